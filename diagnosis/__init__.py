@@ -1,0 +1,1 @@
+"""lumbarload diagnosis package."""

@@ -1,0 +1,1 @@
+"""lumbarload landmarks package."""

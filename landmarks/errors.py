@@ -1,0 +1,53 @@
+"""Errors of the input and landmark stages. Every message names the file or field, the problem and the fix.
+
+``BadInputError`` is the base of every bad-input error in the project (the CLI maps it to exit code 2);
+later packages (musclemodel, pipeline, cohorts, diagnosis) subclass it rather than define their own base.
+"""
+
+from __future__ import annotations
+
+
+class BadInputError(ValueError):
+    """Input that lumbarload refuses: exit code 2.
+
+    Parameters
+    ----------
+    source
+        The file, folder or field at fault (e.g. ``"masks/seg.nii.gz"`` or ``"load_cases.toml: case 'lift'"``).
+    problem
+        What is wrong, with expected and actual values.
+    fix
+        What the user should do.
+    """
+
+    exit_code = 2
+
+    def __init__(self, source: str, problem: str, fix: str) -> None:
+        self.source = str(source)
+        self.problem = problem
+        self.fix = fix
+        super().__init__(f"{self.source}: {problem}. Fix: {fix}")
+
+
+class UnreadableImageError(BadInputError):
+    """A file that is missing, empty, truncated or not an image."""
+
+
+class GridMismatchError(BadInputError):
+    """CT and mask grids differ (shape, spacing, affine or orientation)."""
+
+
+class LabelError(BadInputError):
+    """Unknown, non-integer, missing, fragmented or implausible labels."""
+
+
+class IntensityError(BadInputError):
+    """CT intensities that are not finite Hounsfield units."""
+
+
+class ConventionError(BadInputError):
+    """A mask convention that cannot be detected, or mixed conventions."""
+
+
+class MissingSubregionError(LookupError):
+    """A subregion needed for a landmark is absent in one vertebra (recorded, not fatal)."""

@@ -1,0 +1,285 @@
+"""Frozen dataclasses passed between the landmark stage and the later stages.
+
+Frames (DESIGN.md 3.1): positions are world RAS+ millimetres (``*_mm``, from the NIfTI affine) unless a
+name says otherwise. Rotations are 3x3 matrices whose *columns* are the local axes expressed in world
+RAS: column 0 = local x (anterior), column 1 = local y (left), column 2 = local z (superior).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from landmarks.labels import VertebraLevel
+from landmarks.names import LandmarkName
+
+
+def _frozen(a: NDArray | None, dtype=None) -> NDArray | None:
+    if a is None:
+        return None
+    arr = np.array(a, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+MaskConvention = Literal["verse", "totalseg_folder", "totalseg_multilabel"]
+
+
+@dataclass(frozen=True, eq=False)
+class CaseImages:
+    """One patient's images on one voxel grid (the CT's), labels converted to the VerSe convention.
+
+    Attributes
+    ----------
+    case_id
+        Patient identifier.
+    world_from_voxel
+        4x4 affine mapping voxel indices (i, j, k) to world RAS mm.
+    vertebra_labels
+        int16 array, VerSe/TPTBox vertebra ids (``VertebraLevel``), 0 = background.
+    ct_hu
+        float32 CT in Hounsfield units on the same grid, or None (geometry only).
+    subregion_labels
+        int16 array of TPTBox subregion ids (``Subregion``) or None.
+    structures
+        Boolean masks of other structures by TotalSegmentator class name (``labels.STRUCTURE_NAMES``,
+        tissue types ``subcutaneous_fat``/``torso_fat``/``skeletal_muscle``), same grid.
+    convention
+        Mask convention the labels were read from.
+    sources
+        Input paths by role (``ct``, ``masks``, ``subregions``, ...), for messages and provenance.
+    flags
+        Warnings raised while loading (e.g. masks resampled onto the CT grid).
+    """
+
+    case_id: str
+    world_from_voxel: NDArray[np.float64]
+    vertebra_labels: NDArray[np.int16]
+    ct_hu: NDArray[np.float32] | None = None
+    subregion_labels: NDArray[np.int16] | None = None
+    structures: Mapping[str, NDArray[np.bool_]] = field(default_factory=dict)
+    convention: MaskConvention = "verse"
+    sources: Mapping[str, str] = field(default_factory=dict)
+    flags: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "world_from_voxel", _frozen(self.world_from_voxel, np.float64))
+        object.__setattr__(self, "vertebra_labels", _frozen(self.vertebra_labels, np.int16))
+        object.__setattr__(self, "ct_hu", _frozen(self.ct_hu, np.float32))
+        object.__setattr__(self, "subregion_labels", _frozen(self.subregion_labels, np.int16))
+        object.__setattr__(
+            self, "structures", MappingProxyType({k: _frozen(v, bool) for k, v in self.structures.items()})
+        )
+        object.__setattr__(self, "sources", MappingProxyType(dict(self.sources)))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Voxel grid shape (i, j, k)."""
+        return tuple(self.vertebra_labels.shape)  # type: ignore[return-value]
+
+    @property
+    def spacing_mm(self) -> NDArray[np.float64]:
+        """Voxel edge lengths along i, j, k in mm."""
+        return np.linalg.norm(self.world_from_voxel[:3, :3], axis=0)
+
+    @property
+    def voxel_volume_mm3(self) -> float:
+        """Volume of one voxel in mm^3."""
+        return float(abs(np.linalg.det(self.world_from_voxel[:3, :3])))
+
+
+@dataclass(frozen=True, eq=False)
+class Landmark:
+    """One named point, world RAS mm.
+
+    ``level`` is a vertebra name (``"L4"``, ``"S1"``), ``"pelvis"`` or ``"rib12"``; ``method`` says how
+    it was found (``"extreme point -x of spinous process"``, ``"fallback: offset 0.8 x body depth"``).
+    ``is_fallback`` is True when the structure was not segmented and a documented fallback was used.
+    """
+
+    level: str
+    name: LandmarkName
+    position_mm: NDArray[np.float64]
+    tptbox_id: int | None
+    method: str
+    is_fallback: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_mm", _frozen(self.position_mm, np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class LocalFrame:
+    """A point with orientation: ``origin_mm`` world RAS; ``rotation`` columns = local x, y, z in RAS."""
+
+    origin_mm: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "origin_mm", _frozen(self.origin_mm, np.float64))
+        object.__setattr__(self, "rotation", _frozen(self.rotation, np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class JointFrame:
+    """Intervertebral joint between ``upper`` and ``lower`` (e.g. ``"L4"``, ``"L5"``), named ``"L4_L5"``.
+
+    ``frame.origin_mm`` is the joint centre (midpoint of the upper vertebra's inferior endplate centre and
+    the lower vertebra's superior endplate centre); ``frame.rotation`` column 2 is the centroid-spline
+    tangent at the lower vertebra's upper endplate (superior), column 0 anterior in the mid-sagittal plane,
+    column 1 = z x x (left). ``disc_normal`` is the bisector of the two adjacent endplate normals (unit,
+    pointing superior), the compression axis of DESIGN 4.5.
+    """
+
+    name: str
+    upper: str
+    lower: str
+    frame: LocalFrame
+    disc_normal: NDArray[np.float64]
+    disc_height_mm: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "disc_normal", _frozen(self.disc_normal, np.float64))
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Alignment measures in degrees (None when not measurable from the field of view).
+
+    Lordosis L1-S1 (angle between the L1 superior and S1 superior endplates in the sagittal plane,
+    positive = lordotic), thoracic kyphosis (positive = kyphotic), Cobb angle (frontal plane, largest
+    angle between endplates, unsigned), sacral slope (S1 endplate against the horizontal of the supine
+    scanner frame's anterior axis), pelvic incidence (needs hip centres).
+    """
+
+    lordosis_l1_s1_deg: float
+    sacral_slope_deg: float
+    cobb_deg: float
+    kyphosis_deg: float | None = None
+    pelvic_incidence_deg: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SpineLandmarks:
+    """All landmarks of one patient (world RAS mm).
+
+    ``levels`` lists the vertebrae present, superior to inferior, ending with ``"S1"``; ``vertebra_frames``
+    the local frame of each (origin = body centroid); ``joints`` the intervertebral joints superior to
+    inferior; ``missing`` landmarks that could not be found (``"L3/spinous_process_tip: <reason>"``);
+    ``flags`` QC remarks (cut by the field of view, fallbacks, derived subregions, transitional anatomy).
+    """
+
+    case_id: str
+    levels: tuple[str, ...]
+    points: tuple[Landmark, ...]
+    vertebra_frames: Mapping[str, LocalFrame]
+    joints: tuple[JointFrame, ...]
+    alignment: Alignment
+    missing: tuple[str, ...] = ()
+    flags: tuple[str, ...] = ()
+    frame: Literal["world_ras_mm"] = "world_ras_mm"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vertebra_frames", MappingProxyType(dict(self.vertebra_frames)))
+
+    def get(self, level: str, name: LandmarkName) -> Landmark:
+        """The landmark ``name`` of ``level``; raises KeyError naming both when absent."""
+        for p in self.points:
+            if p.level == level and p.name == name:
+                return p
+        raise KeyError(f"landmark {level}/{name.value} not found")
+
+    def position_mm(self, level: str, name: LandmarkName) -> NDArray[np.float64]:
+        """World RAS mm position of landmark ``name`` of ``level``."""
+        return self.get(level, name).position_mm
+
+    def joint(self, name: str) -> JointFrame:
+        """The joint called ``name`` (e.g. ``"L4_L5"``)."""
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise KeyError(f"joint {name} not found; have {[j.name for j in self.joints]}")
+
+
+MassSource = Literal["ct", "ct+anthropometry", "anthropometry"]
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentMass:
+    """Mass of one body segment: a vertebral level's slab of the torso, or an anthropometric segment.
+
+    ``segment`` is a vertebra name (``"T12"``, ``"L3"``; slab between the planes through the joint centres
+    above and below, normal to the spine curve), ``"pelvis"`` (below the L5/S1 plane), ``"head_neck"``,
+    ``"arm_left"``/``"arm_right"`` (upper arm + forearm + hand). ``com_mm`` world RAS, supine CT pose;
+    ``inertia_about_com_kg_m2`` in world RAS axes; ``anterior_surface_mm`` the most anterior point of the
+    body outline in the slab (for hand-load placement), or None. ``ct_fraction`` is the share of the mass
+    seen in the CT; ``source`` says how it was obtained.
+    """
+
+    segment: str
+    mass_kg: float
+    com_mm: NDArray[np.float64]
+    inertia_about_com_kg_m2: NDArray[np.float64]
+    source: MassSource
+    ct_fraction: float
+    anterior_surface_mm: NDArray[np.float64] | None = None
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "com_mm", _frozen(self.com_mm, np.float64))
+        object.__setattr__(self, "inertia_about_com_kg_m2", _frozen(self.inertia_about_com_kg_m2, np.float64))
+        object.__setattr__(self, "anterior_surface_mm", _frozen(self.anterior_surface_mm, np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentMasses:
+    """Per-segment masses of one patient.
+
+    ``density_model`` is ``"lerchl"`` (lung 0.25, fat 0.96, soft 1.06, bone 1.5 g/cm3) or ``"uniform"``
+    (1.05 g/cm3); ``body_mass_kg`` the patient's mass (record, or estimated from the visible torso, see
+    ``body_mass_source``); ``flags`` which levels were completed from anthropometry and why.
+    """
+
+    segments: tuple[SegmentMass, ...]
+    density_model: Literal["lerchl", "uniform"]
+    body_mass_kg: float
+    body_mass_source: Literal["record", "estimated_from_ct"]
+    height_m: float | None = None
+    flags: tuple[str, ...] = ()
+
+    def get(self, segment: str) -> SegmentMass:
+        """The segment called ``segment``."""
+        for s in self.segments:
+            if s.segment == segment:
+                return s
+        raise KeyError(f"segment {segment} not found; have {[s.segment for s in self.segments]}")
+
+
+@dataclass(frozen=True)
+class PatientRecord:
+    """Optional patient record (CSV/TOML): any field may be None."""
+
+    sex: Literal["male", "female"] | None = None
+    height_m: float | None = None
+    body_mass_kg: float | None = None
+    age: float | None = None
+
+
+__all__ = [
+    "Alignment",
+    "CaseImages",
+    "JointFrame",
+    "Landmark",
+    "LandmarkName",
+    "LocalFrame",
+    "PatientRecord",
+    "SegmentMass",
+    "SegmentMasses",
+    "SpineLandmarks",
+    "VertebraLevel",
+]
