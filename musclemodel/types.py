@@ -1,0 +1,113 @@
+"""Frozen dataclasses shared by the musclemodel modules, the pipeline and diagnosis.
+
+Body names (``BODY_NAMES``): ``pelvis`` (pelvis + sacrum, the base, tilting about the hip axis), ``L5`` ...
+``L1``, ``upper_body`` (T12 and everything above: thorax, ribcage, head-neck), ``arm_left``, ``arm_right``.
+Joint names: ``hip`` (pelvis tilt about the hip axis), ``L5_S1`` ... ``T12_L1`` (spherical),
+``shoulder_left`` / ``shoulder_right`` (arm elevation, prescribed by the load case).
+
+Sign conventions of postures (model frame M: x anterior, y left, z superior):
+trunk flexion positive forward (rotation about -y... i.e. the trunk tips anteriorly); lateral bending
+positive to the left (the trunk tips toward +y); axial rotation positive to the left (counter-clockwise
+seen from above, about +z); arm elevation 0 = hanging at the sides, 90 = horizontal forward, 180 = overhead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+BODY_NAMES: tuple[str, ...] = ("pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body", "arm_left", "arm_right")
+SPINE_JOINT_NAMES: tuple[str, ...] = ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1")
+
+#: Lerchl 2022 (after Liu 2018, Wong 2006, Christophy 2012): share of the lumbar part of trunk flexion per joint.
+LUMBAR_FLEXION_SHARE: dict[str, float] = {
+    "T12_L1": 0.0,
+    "L1_L2": 0.255,
+    "L2_L3": 0.231,
+    "L3_L4": 0.204,
+    "L4_L5": 0.185,
+    "L5_S1": 0.125,
+}
+#: Lerchl 2022: share of trunk flexion done by pelvic rotation about the hip axis (the rest is lumbar).
+PELVIS_FLEXION_SHARE = 0.40
+
+
+@dataclass(frozen=True)
+class LoadCase:
+    """One static load case: a posture and external loads. Angles in degrees, masses in kg.
+
+    ``hip_flexion_deg``: when given, the pelvis rotates by exactly this and the lumbar spine takes
+    ``trunk_flexion_deg - hip_flexion_deg``; otherwise ``pelvis_share`` of the trunk flexion is pelvic.
+    ``hand_load_kg`` is the total held in both hands (split equally), ``hand_load_distance_cm`` its
+    horizontal distance anterior to the chest surface, ``hand_load_height`` where the hands are
+    (``"chest"``: at the height of the upper body's centre of mass; ``"hanging"``: at the end of hanging
+    arms). ``assumptions`` states every posture assumption in words; ``reference`` names the in-vivo
+    measurement the case reproduces (or ``""``).
+    """
+
+    name: str
+    description: str = ""
+    trunk_flexion_deg: float = 0.0
+    hip_flexion_deg: float | None = None
+    pelvis_share: float = PELVIS_FLEXION_SHARE
+    lateral_bending_deg: float = 0.0
+    axial_rotation_deg: float = 0.0
+    arm_elevation_deg: float = 0.0
+    hand_load_kg: float = 0.0
+    hand_load_distance_cm: float = 0.0
+    hand_load_height: Literal["chest", "hanging"] = "chest"
+    assumptions: tuple[str, ...] = ()
+    reference: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class PathPoint:
+    """A point of a muscle or ligament path fixed to ``body``; ``position_mm`` world RAS in the CT pose."""
+
+    body: str
+    position_mm: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        a = np.array(self.position_mm, dtype=np.float64, copy=True)
+        a.setflags(write=False)
+        object.__setattr__(self, "position_mm", a)
+
+
+@dataclass(frozen=True, eq=False)
+class PathElement:
+    """A muscle fascicle or ligament as a polyline of body-fixed points (origin first, insertion last).
+
+    ``group``: muscle group (``rectus_abdominis``, ``internal_oblique``, ``external_oblique``, ``psoas_major``,
+    ``quadratus_lumborum``, ``multifidus``, ``longissimus``, ``iliocostalis``, ``interspinales``) or ligament
+    type (``ALL``, ``PLL``, ``LF``, ``ISL``, ``SSL``, ``ITL``); ``side`` ``left``/``right``/``midline``;
+    ``pcsa_mm2`` and ``max_force_n`` for muscles (``max_force_n = sigma_max * pcsa``), 0 for ligaments;
+    ``source`` the citation of the data row; ``attachment`` how the ends were placed on this patient.
+    """
+
+    name: str
+    group: str
+    side: Literal["left", "right", "midline"]
+    kind: Literal["muscle", "ligament"]
+    points: tuple[PathPoint, ...]
+    pcsa_mm2: float = 0.0
+    max_force_n: float = 0.0
+    source: str = ""
+    attachment: str = ""
+    level: str = ""  # the joint a ligament spans ("L4_L5"); "" for muscles
+
+    @property
+    def bodies(self) -> tuple[str, ...]:
+        """Bodies the path is attached to, in path order."""
+        return tuple(p.body for p in self.points)
+
+
+@dataclass(frozen=True)
+class PostureAngles:
+    """Resolved joint angles of a load case (degrees), after distributing trunk motion over the joints."""
+
+    pelvis_tilt_deg: float
+    spine_deg: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # joint -> (flex, lat, rot)
+    arm_elevation_deg: float = 0.0
