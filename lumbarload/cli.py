@@ -19,6 +19,7 @@ from landmarks.errors import BadInputError
 #: Modules whose ``register(subparsers)`` adds subcommands, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
     "pipeline.commands",
+    "pipeline.landmarks_command",
     "phantom.commands",
     "cohorts.commands",
     "diagnosis.commands",
