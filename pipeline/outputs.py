@@ -1,0 +1,196 @@
+"""Tidy CSV writers for one patient: ``loads.csv``, ``muscles.csv``, ``ligaments.csv``.
+
+One row per patient x load case x level (or x muscle / x ligament), stable column names with units, a fixed
+float format per column (so a rerun with the same inputs gives byte-identical files) and one leading
+``# `` comment line naming the data dictionary and the signs. Read them with
+``pandas.read_csv(path, comment="#")``. Every column is described in ``pipeline/data/data_dictionary.csv``.
+Files are written atomically (``lumbarload.atomic``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from lumbarload.atomic import write_text_atomic
+from pipeline.results import LoadCaseResult
+
+DATA_DICTIONARY: Path = Path(__file__).parent / "data" / "data_dictionary.csv"
+
+#: (column, format) of loads.csv, in order.
+LOADS_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("patient_id", "s"),
+    ("load_case", "s"),
+    ("level", "s"),
+    ("compression_N", ".3f"),
+    ("ap_shear_N", ".3f"),
+    ("lateral_shear_N", ".3f"),
+    ("net_moment_x_Nm", ".4f"),
+    ("net_moment_y_Nm", ".4f"),
+    ("net_moment_z_Nm", ".4f"),
+    ("muscle_moment_share", ".4f"),
+    ("ligament_moment_share", ".4f"),
+    ("disc_moment_share", ".4f"),
+    ("muscle_force_sum_N", ".3f"),
+    ("ligament_force_sum_N", ".3f"),
+    ("max_activation", ".5f"),
+    ("solver_status", "s"),
+    ("equilibrium_residual_Nm", ".3e"),
+)
+MUSCLES_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("patient_id", "s"),
+    ("load_case", "s"),
+    ("muscle", "s"),
+    ("group", "s"),
+    ("side", "s"),
+    ("force_N", ".4f"),
+    ("activation", ".5f"),
+    ("max_force_N", ".3f"),
+    ("pcsa_mm2", ".2f"),
+)
+LIGAMENTS_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("patient_id", "s"),
+    ("load_case", "s"),
+    ("ligament", "s"),
+    ("ligament_type", "s"),
+    ("level", "s"),
+    ("length_m", ".6f"),
+    ("strain", ".5f"),
+    ("force_N", ".4f"),
+    ("failure_force_N", ".2f"),
+    ("failure_fraction", ".5f"),
+)
+
+_HEADER = {
+    "loads.csv": "# lumbarload loads.csv: one row per load case x level; columns, units and signs in "
+    "pipeline/data/data_dictionary.csv. Disc frame: compression_N > 0 compressive, ap_shear_N > 0 upper "
+    "vertebra pushed anteriorly, lateral_shear_N > 0 pushed to the left.",
+    "muscles.csv": "# lumbarload muscles.csv: one row per load case x fascicle; see pipeline/data/data_dictionary.csv.",
+    "ligaments.csv": "# lumbarload ligaments.csv: one row per load case x ligament; see "
+    "pipeline/data/data_dictionary.csv.",
+}
+
+
+def _fmt(value: object, spec: str) -> str:
+    if spec == "s":
+        return str(value)
+    v = float(value)  # type: ignore[arg-type]
+    if math.isnan(v):
+        return "nan"
+    out = format(v, spec)
+    # "-0.000" and "0.000" must not differ between reruns that land on either side of zero
+    if out.lstrip("-").strip("0.e+") == "" and out.startswith("-"):
+        out = out[1:]
+    return out
+
+
+def format_table(comment: str, columns: Sequence[tuple[str, str]], rows: Iterable[dict]) -> str:
+    """CSV text with a ``# `` comment line, the header and rows formatted per column spec."""
+    buf = io.StringIO()
+    buf.write(comment.rstrip("\n") + "\n")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([c for c, _ in columns])
+    for r in rows:
+        w.writerow([_fmt(r[c], spec) for c, spec in columns])
+    return buf.getvalue()
+
+
+def loads_rows(patient_id: str, results: Sequence[LoadCaseResult], levels: Sequence[str]) -> list[dict]:
+    """Rows of loads.csv; a failed case gets one row per level with NaN loads and its status."""
+    rows = []
+    nan = float("nan")
+    for res in results:
+        by_level = {j.level: j for j in res.joints}
+        for level in levels:
+            j = by_level.get(level)
+            row = {
+                "patient_id": patient_id,
+                "load_case": res.load_case.name,
+                "level": level,
+                "solver_status": res.status,
+                "max_activation": res.max_activation,
+                "equilibrium_residual_Nm": res.equilibrium_residual_n_m,
+            }
+            if j is None:
+                row.update({c: nan for c, spec in LOADS_COLUMNS if c not in row and spec != "s"})
+            else:
+                row.update(
+                    compression_N=j.compression_n,
+                    ap_shear_N=j.ap_shear_n,
+                    lateral_shear_N=j.lateral_shear_n,
+                    net_moment_x_Nm=j.net_moment_n_m[0],
+                    net_moment_y_Nm=j.net_moment_n_m[1],
+                    net_moment_z_Nm=j.net_moment_n_m[2],
+                    muscle_moment_share=j.share("muscle"),
+                    ligament_moment_share=j.share("ligament"),
+                    disc_moment_share=j.share("disc"),
+                    muscle_force_sum_N=j.muscle_force_sum_n,
+                    ligament_force_sum_N=j.ligament_force_sum_n,
+                )
+            rows.append(row)
+    return rows
+
+
+def muscles_rows(patient_id: str, results: Sequence[LoadCaseResult]) -> list[dict]:
+    """Rows of muscles.csv (successful cases only)."""
+    return [
+        {
+            "patient_id": patient_id,
+            "load_case": res.load_case.name,
+            "muscle": m.name,
+            "group": m.group,
+            "side": m.side,
+            "force_N": m.force_n,
+            "activation": m.activation,
+            "max_force_N": m.max_force_n,
+            "pcsa_mm2": m.pcsa_mm2,
+        }
+        for res in results
+        for m in res.muscles
+    ]
+
+
+def ligaments_rows(patient_id: str, results: Sequence[LoadCaseResult]) -> list[dict]:
+    """Rows of ligaments.csv (successful cases only)."""
+    return [
+        {
+            "patient_id": patient_id,
+            "load_case": res.load_case.name,
+            "ligament": g.name,
+            "ligament_type": g.ligament_type,
+            "level": g.level,
+            "length_m": g.length_m,
+            "strain": g.strain,
+            "force_N": g.force_n,
+            "failure_force_N": g.failure_force_n,
+            "failure_fraction": g.failure_fraction,
+        }
+        for res in results
+        for g in res.ligaments
+    ]
+
+
+def write_result_tables(
+    out_dir: str | Path, patient_id: str, results: Sequence[LoadCaseResult], levels: Sequence[str]
+) -> dict[str, Path]:
+    """Write loads.csv, muscles.csv and ligaments.csv into ``out_dir``; returns {file name: path}."""
+    out_dir = Path(out_dir)
+    tables = {
+        "loads.csv": (LOADS_COLUMNS, loads_rows(patient_id, results, levels)),
+        "muscles.csv": (MUSCLES_COLUMNS, muscles_rows(patient_id, results)),
+        "ligaments.csv": (LIGAMENTS_COLUMNS, ligaments_rows(patient_id, results)),
+    }
+    written = {}
+    for name, (cols, rows) in tables.items():
+        written[name] = write_text_atomic(out_dir / name, format_table(_HEADER[name], cols, rows))
+    return written
+
+
+def read_table(path: str | Path):
+    """Read one of the CSVs written here into a pandas DataFrame (skips the comment line)."""
+    import pandas as pd
+
+    return pd.read_csv(path, comment="#", keep_default_na=True)

@@ -1,0 +1,219 @@
+"""In-vivo validation: the catalogue cases with a reference measurement, on a reference subject.
+
+The reference data (``pipeline/data/invivo_reference.csv``) are the rows of
+``shared/data/invivo/measurements_and_effect_sizes.csv`` the project uses: Wilke et al. 1999 (Spine 24:755)
+intradiscal pressure at L4-L5 in one male volunteer (45 y, 70 kg), exact abstract values in MPa, and the
+same trial's postures as percent of relaxed standing read from a published figure (Wilke et al. 2001, Clin
+Biomech 16 Suppl 1:S111, as plotted in the AnyBody AMMR validation). Intradiscal pressure is proportional
+to disc compression (Nachemson), so predictions are compared as compression at L4/L5 normalised to standing,
+as the measurements are. Lerchl et al. 2022 reported r = 0.98 and deviations up to 16% (flexion) and 33%
+(20 kg at 55 cm).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from landmarks.errors import BadInputError
+
+log = logging.getLogger(__name__)
+
+REFERENCE_FILE: Path = Path(__file__).parent / "data" / "invivo_reference.csv"
+#: The measured quantity compared (percent of relaxed standing at L4-L5).
+RATIO_MEASURE = "ratio_to_standing_pct"
+VALIDATION_LEVEL = "L4_L5"
+STANDING_CASE = "standing"
+#: The reference subject of Wilke 1999: one male volunteer, 70 kg (height not reported; 1.75 m assumed).
+REFERENCE_SUBJECT = {"sex": "male", "body_mass_kg": 70.0, "height_m": 1.75, "age": 45.0}
+#: Deviation beyond which the validation note must explain the case.
+EXPLAIN_DEVIATION_PCT = 35.0
+
+
+class ValidationError(BadInputError):
+    """Validation cannot be computed (no standing case, no matching reference rows)."""
+
+
+def load_reference(path: str | Path | None = None):
+    """The bundled reference rows as a pandas DataFrame (one row per measurement, with citations)."""
+    import pandas as pd
+
+    return pd.read_csv(REFERENCE_FILE if path is None else path)
+
+
+@dataclass(frozen=True)
+class ValidationResult:
+    """Comparison of predicted and measured L4/L5 loads normalised to standing.
+
+    ``table`` columns: load_case, case_reference, activity, measured_pct, predicted_pct, deviation_pct
+    (``(predicted - measured) / measured x 100``), confidence, study. ``pearson_r`` over every row
+    (standing included, as Lerchl 2022), ``pearson_r_without_standing`` without the trivial 100/100 point,
+    ``max_abs_deviation_pct`` over the non-standing rows.
+    """
+
+    table: object  # pandas.DataFrame
+    pearson_r: float
+    pearson_r_without_standing: float
+    max_abs_deviation_pct: float
+    worst_case: str
+    level: str = VALIDATION_LEVEL
+
+
+def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEVEL) -> ValidationResult:
+    """Compare a loads table (loads.csv layout) with the reference rows.
+
+    Parameters
+    ----------
+    loads
+        DataFrame with at least load_case, level, compression_N.
+    reference
+        Reference DataFrame (default: the bundled file); rows with measure ``ratio_to_standing_pct``
+        whose ``load_case`` is in ``loads`` are compared.
+    """
+    import pandas as pd
+
+    ref = load_reference() if reference is None else reference
+    ref = ref[ref["measure"] == RATIO_MEASURE]
+    at = loads[loads["level"] == level].set_index("load_case")["compression_N"]
+    if STANDING_CASE not in at.index or not np.isfinite(at[STANDING_CASE]) or at[STANDING_CASE] <= 0:
+        raise ValidationError(
+            "validation", f"no positive standing compression at {level}", "include the 'standing' case"
+        )
+    rows = []
+    for _, r in ref.iterrows():
+        if r["load_case"] not in at.index:
+            continue
+        pred = 100.0 * float(at[r["load_case"]]) / float(at[STANDING_CASE])
+        meas = float(r["value"])
+        rows.append(
+            {
+                "load_case": r["load_case"],
+                "case_reference": r["case_reference"],
+                "activity": r["activity"],
+                "measured_pct": meas,
+                "predicted_pct": pred,
+                "deviation_pct": 100.0 * (pred - meas) / meas,
+                "confidence": r["confidence"],
+                "study": r["study"],
+            }
+        )
+    table = pd.DataFrame(rows)
+    if len(table) < 3:
+        raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
+    ok = table[np.isfinite(table["predicted_pct"])]
+    r_all = float(np.corrcoef(ok["measured_pct"], ok["predicted_pct"])[0, 1])
+    rest = ok[ok["load_case"] != STANDING_CASE]
+    r_rest = float(np.corrcoef(rest["measured_pct"], rest["predicted_pct"])[0, 1]) if len(rest) >= 3 else math.nan
+    worst = rest.loc[rest["deviation_pct"].abs().idxmax()] if len(rest) else None
+    return ValidationResult(
+        table=table,
+        pearson_r=r_all,
+        pearson_r_without_standing=r_rest,
+        max_abs_deviation_pct=float(abs(worst["deviation_pct"])) if worst is not None else math.nan,
+        worst_case=str(worst["load_case"]) if worst is not None else "",
+        level=level,
+    )
+
+
+def format_validation(result: ValidationResult) -> str:
+    """Plain-text table plus the summary numbers."""
+    t = result.table
+    lines = [f"In-vivo validation at {result.level}: compression normalised to standing (% of standing)"]
+    lines.append(f"{'case':28s} {'measured':>9s} {'predicted':>10s} {'deviation':>10s}  source")
+    for _, r in t.iterrows():
+        lines.append(
+            f"{r['load_case']:28s} {r['measured_pct']:9.1f} {r['predicted_pct']:10.1f} "
+            f"{r['deviation_pct']:+9.1f}%  {r['confidence']}"
+        )
+    lines.append(
+        f"Pearson r = {result.pearson_r:.3f} (without standing: {result.pearson_r_without_standing:.3f}); "
+        f"max |deviation| = {result.max_abs_deviation_pct:.1f}% ({result.worst_case})"
+    )
+    lines.append("Lerchl 2022 for orientation: r = 0.98, deviations up to 16% (flexion) and 33% (20 kg at 55 cm).")
+    return "\n".join(lines)
+
+
+def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: bool = True) -> dict[str, Path]:
+    """Write validation.csv, validation.json and (optionally) validation.png into ``out_dir``."""
+    from lumbarload.atomic import write_text_atomic
+    from pipeline.outputs import format_table
+
+    out_dir = Path(out_dir)
+    cols = (
+        ("load_case", "s"),
+        ("case_reference", "s"),
+        ("activity", "s"),
+        ("measured_pct", ".2f"),
+        ("predicted_pct", ".2f"),
+        ("deviation_pct", ".2f"),
+        ("confidence", "s"),
+        ("study", "s"),
+    )
+    written = {
+        "validation.csv": write_text_atomic(
+            out_dir / "validation.csv",
+            format_table(
+                f"# lumbarload validation: compression at {result.level} as % of standing vs in-vivo IDP "
+                "(pipeline/data/invivo_reference.csv)",
+                cols,
+                result.table.to_dict("records"),
+            ),
+        )
+    }
+    summary = {
+        "level": result.level,
+        "pearson_r": result.pearson_r,
+        "pearson_r_without_standing": result.pearson_r_without_standing,
+        "max_abs_deviation_pct": result.max_abs_deviation_pct,
+        "worst_case": result.worst_case,
+        "n_cases": len(result.table),
+        "reference_subject": REFERENCE_SUBJECT,
+        "lerchl_2022": {"pearson_r": 0.98, "max_under_pct": 16, "max_over_pct": 33},
+    }
+    written["validation.json"] = write_text_atomic(
+        out_dir / "validation.json", json.dumps(summary, indent=2, sort_keys=True) + "\n"
+    )
+    if figure:
+        from pipeline.figures import plot_validation
+
+        written["validation.png"] = plot_validation(result, out_dir / "validation.png")
+    return written
+
+
+def validation_case_names(reference=None) -> tuple[str, ...]:
+    """Catalogue case names that have a ratio-to-standing reference row (standing first)."""
+    ref = load_reference() if reference is None else reference
+    names = list(dict.fromkeys(ref.loc[ref["measure"] == RATIO_MEASURE, "load_case"]))
+    names.sort(key=lambda n: n != STANDING_CASE)
+    return tuple(names)
+
+
+def run_validation(
+    out_dir: str | Path,
+    *,
+    progress: Callable[[str], None] | None = None,
+    voxel_mm: float | None = None,
+    figures: bool = True,
+) -> ValidationResult:
+    """Run the reference subject (default phantom scaled to the Wilke volunteer) and compare.
+
+    Writes the subject's inputs to ``out_dir/input``, its run to ``out_dir/subject`` and the comparison to
+    ``out_dir``. ``voxel_mm`` coarsens the phantom (tests); None keeps the phantom default.
+    """
+    from pipeline.outputs import read_table
+    from pipeline.run import RunOptions, run_patient, write_reference_subject
+
+    out_dir = Path(out_dir)
+    inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)
+    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures)
+    run_patient(inputs, out_dir / "subject", options=options, progress=progress)
+    loads = read_table(out_dir / "subject" / "loads.csv")
+    result = compare_with_reference(loads)
+    write_validation(result, out_dir, figure=figures)
+    return result
