@@ -1,0 +1,129 @@
+"""Subcommands ``run``, ``loadcases`` and ``validate`` of the ``lumbarload`` console script."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_OUTPUT = Path("lumbarload-output")
+
+
+def register(subparsers) -> None:
+    """Add ``run``, ``loadcases`` and ``validate`` to the top-level parser's subparsers."""
+    p = subparsers.add_parser(
+        "run",
+        help="one patient end to end (no arguments: the embedded default phantom)",
+        description="Run one patient from CT and masks to compression and shear per level and load case. "
+        "With no --masks it writes the embedded default phantom into ./lumbarload-output/default/input/ and "
+        "runs it into ./lumbarload-output/default/.",
+    )
+    p.add_argument("--ct", type=Path, help="CT (NIfTI or DICOM folder)")
+    p.add_argument("--masks", type=Path, help="vertebra masks (VerSe/SPINEPS file, TotalSegmentator folder or file)")
+    p.add_argument("--subregions", type=Path, help="SPINEPS/TPTBox subregion mask (optional)")
+    p.add_argument("--record", type=Path, help="patient record CSV/TOML (sex, height_m, body_mass_kg, age)")
+    p.add_argument("--convention", choices=("verse", "totalseg_folder", "totalseg_multilabel"),
+                   help="mask convention (default: detected)")
+    p.add_argument("--patient-id", help="patient identifier (default: the masks' file stem)")
+    p.add_argument("--load-cases", help="a TOML catalogue file or comma-separated case names (default: all)")
+    p.add_argument("--out", type=Path, help="output folder (default: ./lumbarload-output/<patient-id>)")
+    p.add_argument("--sex", choices=("male", "female"))
+    p.add_argument("--height-m", type=float)
+    p.add_argument("--body-mass-kg", type=float)
+    p.add_argument("--sigma-max-mpa", type=float, default=1.0, help="maximal muscle stress (default 1.0 MPa)")
+    p.add_argument("--density-model", choices=("lerchl", "uniform"), default="lerchl")
+    p.add_argument("--generic", action="store_true",
+                   help="use the population-average geometry scaled to the patient's height and mass")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress messages (batch use)")
+    p.set_defaults(handler=_run)
+
+    p = subparsers.add_parser("loadcases", help="list the load-case catalogue and its posture assumptions")
+    p.add_argument("--load-cases", help="list this TOML file instead of the built-in catalogue")
+    p.set_defaults(handler=_loadcases)
+
+    p = subparsers.add_parser(
+        "validate",
+        help="compare the reference subject with the bundled in-vivo data",
+        description="Run the catalogue cases that have in-vivo references on the default phantom scaled to the "
+        "Wilke 1999 volunteer (male, 70 kg) and compare L4/L5 compression normalised to standing.",
+    )
+    p.add_argument("--out", type=Path, default=DEFAULT_OUTPUT / "validation", help="output folder")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(handler=_validate)
+
+
+def _progress(quiet: bool):
+    if quiet:
+        return None
+
+    def say(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    return say
+
+
+def _run(args: argparse.Namespace) -> int:
+    from landmarks.errors import BadInputError
+    from pipeline.run import PatientFailure, PatientInputs, RunOptions, default_inputs, run_patient
+
+    say = _progress(args.quiet)
+    if args.masks is None:
+        if args.ct is not None or args.subregions is not None:
+            raise BadInputError("--masks", "--ct/--subregions given without --masks", "give --masks as well")
+        pid = args.patient_id or "default"
+        out = args.out or DEFAULT_OUTPUT / pid
+        if say:
+            say(f"no --masks given: running the embedded default phantom; inputs in {out / 'input'}, "
+                f"outputs in {out}")
+        inputs = default_inputs(out / "input", patient_id=pid)
+        if args.record is not None:
+            inputs = PatientInputs(**{**inputs.__dict__, "record": args.record})
+    else:
+        pid = args.patient_id or args.masks.name.split(".")[0]
+        out = args.out or DEFAULT_OUTPUT / pid
+        inputs = PatientInputs(
+            patient_id=pid, ct=args.ct, masks=args.masks, subregions=args.subregions, record=args.record,
+            convention=args.convention,
+        )
+    inputs = PatientInputs(**{**inputs.__dict__, "sex": args.sex, "height_m": args.height_m,
+                              "body_mass_kg": args.body_mass_kg})
+    options = RunOptions(
+        load_cases=args.load_cases, sigma_max_mpa=args.sigma_max_mpa, density_model=args.density_model,
+        generic=args.generic, figures=not args.no_figures,
+    )
+    try:
+        result = run_patient(inputs, out, options=options, progress=say)
+    except PatientFailure as exc:
+        print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
+              file=sys.stderr)
+        return exc.exit_code
+    failed = [k for k, v in result.statuses.items() if v.startswith("failed")]
+    print(f"{pid}: {result.n_load_cases - len(failed)}/{result.n_load_cases} load cases solved; "
+          f"outputs in {result.out_dir}")
+    for name in failed:
+        print(f"  {name}: {result.statuses[name]}", file=sys.stderr)
+    return 0
+
+
+def _loadcases(args: argparse.Namespace) -> int:
+    from pipeline.loadcases import format_catalogue, select_load_cases
+
+    print(format_catalogue(select_load_cases(args.load_cases)))
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from pipeline.run import PatientFailure
+    from pipeline.validate import format_validation, run_validation
+
+    try:
+        result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures)
+    except PatientFailure as exc:
+        print(f"lumbarload validate: reference subject failed in stage {exc.stage}: {exc.error_class}: "
+              f"{exc.message}", file=sys.stderr)
+        return exc.exit_code
+    print(format_validation(result))
+    print(f"table and figure in {args.out}")
+    return 0

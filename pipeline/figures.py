@@ -1,0 +1,131 @@
+"""PNG figures of one patient: loads per level per load case, the model in each posture, validation.
+
+Landmarks over CT reformats (``qc.png``) come from ``pipeline.landmark_outputs``. Figures use the Agg
+backend (no display) and are written atomically.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lumbarload.atomic import atomic_path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    _plt().close(fig)
+    return Path(path)
+
+
+def plot_loads(results: Sequence, path: str | Path, *, patient_id: str = "") -> Path:
+    """Compression, AP shear and lateral shear per level (rows T12/L1 ... L5/S1) for every load case."""
+    plt = _plt()
+    ok = [r for r in results if r.ok]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 0.35 * max(len(ok), 4) + 3), sharey=True)
+    levels = [j.level for j in ok[0].joints] if ok else []
+    y = np.arange(len(levels))
+    n = max(len(ok), 1)
+    height = 0.8 / n
+    cmap = plt.get_cmap("tab20")
+    quantities = (("compression_n", "compression [N]"), ("ap_shear_n", "AP shear [N] (+ anterior)"),
+                  ("lateral_shear_n", "lateral shear [N] (+ left)"))
+    for ax, (attr, label) in zip(axes, quantities, strict=True):
+        for k, r in enumerate(ok):
+            vals = [getattr(j, attr) for j in r.joints]
+            ax.barh(y + (k - (n - 1) / 2) * height, vals, height=height, color=cmap(k % 20), label=r.load_case.name)
+        ax.set_xlabel(label)
+        ax.axvline(0.0, color="k", lw=0.6)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y, [lv.replace("_", "/") for lv in levels])
+    axes[0].invert_yaxis()
+    axes[-1].legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    failed = [r.load_case.name for r in results if not r.ok]
+    title = f"{patient_id}: joint loads in the disc frames"
+    if failed:
+        title += f" (not solved: {', '.join(failed)})"
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: str = "") -> Path:
+    """Sagittal (x-z) and frontal (y-z) views of the model in each posture, with muscle lines.
+
+    Each geometry is a dict: ``name``, ``joints_m`` (k, 3) joint centres, ``bodies_m`` {body: (3,) centre of
+    mass}, ``muscles_m`` list of (p, 3) polylines, ``ligaments_m`` list of (p, 3) polylines, ``load_m``
+    (3,) hand-load point or None, all in the model frame M (x anterior, y left, z superior), metres.
+    """
+    plt = _plt()
+    n = len(geometries)
+    cols = min(n, 5)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(2 * rows, cols, figsize=(2.6 * cols, 5.2 * rows), squeeze=False)
+    for k, g in enumerate(geometries):
+        r, c = divmod(k, cols)
+        for view, (ax, (i, j), xl) in enumerate(
+            ((axes[2 * r, c], (0, 2), "x anterior [m]"), (axes[2 * r + 1, c], (1, 2), "y left [m]"))
+        ):
+            for line in g.get("muscles_m", ()):
+                ax.plot(line[:, i], line[:, j], color="tab:red", lw=0.5, alpha=0.6)
+            for line in g.get("ligaments_m", ()):
+                ax.plot(line[:, i], line[:, j], color="tab:green", lw=0.6, alpha=0.7)
+            jm = np.asarray(g["joints_m"])
+            ax.plot(jm[:, i], jm[:, j], "o-", color="k", ms=3, lw=1.5)
+            for com in g.get("bodies_m", {}).values():
+                ax.plot(com[i], com[j], "s", color="tab:blue", ms=3)
+            if g.get("load_m") is not None:
+                ax.plot(g["load_m"][i], g["load_m"][j], "v", color="tab:purple", ms=7)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.tick_params(labelsize=6)
+            ax.set_xlabel(xl, fontsize=7)
+            if view == 0:
+                ax.set_title(g["name"], fontsize=8)
+    for k in range(n, rows * cols):
+        r, c = divmod(k, cols)
+        axes[2 * r, c].axis("off")
+        axes[2 * r + 1, c].axis("off")
+    fig.suptitle(f"{patient_id}: model in each posture (sagittal above, frontal below; red muscles, green "
+                 "ligaments, blue segment centres of mass, purple hand load)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_validation(result, path: str | Path) -> Path:
+    """Measured versus predicted (percent of standing) with the identity line and the deviations."""
+    plt = _plt()
+    t = result.table
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.8))
+    a1.scatter(t["measured_pct"], t["predicted_pct"], color="tab:blue")
+    for _, r in t.iterrows():
+        a1.annotate(r["load_case"], (r["measured_pct"], r["predicted_pct"]), fontsize=7,
+                    xytext=(3, 3), textcoords="offset points")
+    hi = float(np.nanmax([t["measured_pct"].max(), t["predicted_pct"].max()])) * 1.1
+    a1.plot([0, hi], [0, hi], "k--", lw=0.8)
+    a1.set_xlim(0, hi)
+    a1.set_ylim(0, hi)
+    a1.set_xlabel("in vivo IDP, % of standing")
+    a1.set_ylabel(f"predicted compression at {result.level}, % of standing")
+    a1.set_title(f"r = {result.pearson_r:.3f}")
+    a2.barh(t["load_case"], t["deviation_pct"], color=np.where(t["deviation_pct"] > 0, "tab:red", "tab:blue"))
+    a2.axvline(0, color="k", lw=0.8)
+    for v in (-35, 35):
+        a2.axvline(v, color="grey", ls=":", lw=0.8)
+    a2.set_xlabel("deviation (predicted - measured) / measured [%]")
+    a2.invert_yaxis()
+    a2.set_title(f"max |deviation| {result.max_abs_deviation_pct:.0f}% ({result.worst_case})")
+    fig.tight_layout()
+    return _save(fig, Path(path))

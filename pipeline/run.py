@@ -1,0 +1,434 @@
+"""One patient end to end: CT + masks -> landmarks -> masses -> model -> load cases -> files.
+
+Stage chain (DESIGN 1), each a pure function of frozen dataclasses:
+``load_inputs -> extract_landmarks -> compute_segment_masses -> build_model -> for each load case: pose ->
+inverse dynamics -> passive moments -> solve muscles -> joint loads`` (``pipeline.mechanics``), then the
+writers. A failure in a stage raises ``PatientFailure`` naming the stage; a load case the muscles cannot
+carry is recorded in loads.csv (``solver_status``) and the other cases go on.
+
+Per-patient atomicity: everything is written into a temporary sibling folder which is then renamed onto
+``out_dir`` (replacing an old run), so a killed run leaves no half-written patient. ``provenance.json`` is
+written last and holds ``input_fingerprint``; ``is_complete(out_dir, fingerprint)`` tells a resume whether
+the folder is a finished run of the same inputs and parameters.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.metadata
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from types import MappingProxyType
+
+from landmarks.errors import BadInputError
+from lumbarload.atomic import write_text_atomic
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+
+STAGES: tuple[str, ...] = ("load_inputs", "landmarks", "masses", "model", "load_cases", "write")
+#: Error families a stage may raise that are turned into ``PatientFailure`` (never a bare ``Exception``).
+STAGE_ERRORS: tuple[type[BaseException], ...] = (
+    BadInputError,
+    ValueError,
+    ArithmeticError,
+    LookupError,
+    RuntimeError,
+    OSError,
+)
+#: Subfolders of an existing output folder that a rerun keeps (the default run writes its input there).
+KEPT_SUBFOLDERS: tuple[str, ...] = ("input",)
+_VERSIONED = ("numpy", "scipy", "nibabel", "SimpleITK", "scikit-image", "pin", "cvxpy", "clarabel", "pandas")
+
+
+class StageUnavailableError(NotImplementedError):
+    """A stage package is not installed or not yet implemented (the message names the missing function)."""
+
+
+@dataclass(frozen=True)
+class PatientInputs:
+    """Files of one patient and optional record overrides (None = take from the record or the CT)."""
+
+    patient_id: str
+    ct: Path | None
+    masks: Path
+    subregions: Path | None = None
+    record: Path | None = None
+    convention: str | None = None
+    sex: str | None = None
+    height_m: float | None = None
+    body_mass_kg: float | None = None
+    age: float | None = None
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Parameters of a run. ``load_cases``: comma-separated names or a TOML file (None = whole catalogue)."""
+
+    load_cases: str | None = None
+    sigma_max_mpa: float = 1.0
+    density_model: str = "lerchl"
+    generic: bool = False
+    figures: bool = True
+    criterion: str = "cubic"
+
+
+@dataclass(frozen=True)
+class PatientResult:
+    """Summary of a finished patient run (the files are in ``out_dir``)."""
+
+    patient_id: str
+    out_dir: Path
+    n_load_cases: int
+    statuses: Mapping[str, str]
+    timings_s: Mapping[str, float]
+    flags: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "statuses", MappingProxyType(dict(self.statuses)))
+        object.__setattr__(self, "timings_s", MappingProxyType(dict(self.timings_s)))
+
+
+class PatientFailure(Exception):  # noqa: N818 (name fixed by the cohorts contract)
+    """A patient run stopped in ``stage``; ``exit_code`` 2 for bad input, else 1."""
+
+    def __init__(self, stage: str, error_class: str, message: str, exit_code: int = 1) -> None:
+        self.stage = stage
+        self.error_class = error_class
+        self.message = message
+        self.exit_code = exit_code
+        super().__init__(f"stage {stage}: {error_class}: {message}")
+
+
+@dataclass(frozen=True, eq=False)
+class PatientModel:
+    """Everything computed before the load cases: images, landmarks, masses, the model."""
+
+    images: object
+    landmarks: object
+    masses: object
+    model: object
+    flags: tuple[str, ...] = ()
+    extras: Mapping[str, object] = field(default_factory=dict)
+
+
+# --- fingerprint and resume -----------------------------------------------------------------------------
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def sha256_path(path: str | Path) -> str:
+    """sha256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
+    path = Path(path)
+    if path.is_file():
+        return _sha256_file(path)
+    if path.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(f.relative_to(path).as_posix().encode())
+            h.update(_sha256_file(f).encode())
+        return h.hexdigest()
+    raise BadInputError(str(path), "no such file or folder", "give an existing input path")
+
+
+def library_versions() -> dict[str, str | None]:
+    """Versions of lumbarload and the libraries whose numbers matter."""
+    from lumbarload import __version__
+
+    out: dict[str, str | None] = {"lumbarload": __version__}
+    for lib in _VERSIONED:
+        try:
+            out[lib] = importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            out[lib] = None
+    return out
+
+
+def input_fingerprint(inputs: PatientInputs, options: RunOptions) -> dict:
+    """sha256 of every input file, every parameter and the versions: equal fingerprints = same results.
+
+    Load cases enter by content (the resolved catalogue), not by name, so editing a case file changes it.
+    """
+    from pipeline.loadcases import load_case_to_dict, select_load_cases
+
+    files = {}
+    for role in ("ct", "masks", "subregions", "record"):
+        p = getattr(inputs, role)
+        if p is not None:
+            files[role] = {"path": str(p), "sha256": sha256_path(p)}
+    cases = [load_case_to_dict(c) for c in select_load_cases(options.load_cases)]
+    return {
+        "patient_id": inputs.patient_id,
+        "inputs": files,
+        "convention": inputs.convention,
+        "overrides": {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")},
+        "options": asdict(options),
+        "load_cases": cases,
+        "versions": library_versions(),
+    }
+
+
+def _canonical(obj: object) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)
+
+
+def is_complete(out_dir: str | Path, fingerprint: dict) -> bool:
+    """True when ``out_dir`` holds a finished run (provenance.json) with exactly this fingerprint."""
+    prov = Path(out_dir) / "provenance.json"
+    try:
+        doc = json.loads(prov.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return _canonical(doc.get("fingerprint")) == _canonical(fingerprint)
+
+
+# --- stages ---------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _stage(name: str, timings: dict[str, float], progress: Progress | None, what: str) -> Iterator[None]:
+    if progress is not None:
+        progress(f"[{name}] {what}")
+    t0 = time.perf_counter()
+    try:
+        yield
+    except PatientFailure:
+        raise
+    except BadInputError as exc:
+        raise PatientFailure(name, type(exc).__name__, str(exc), exit_code=exc.exit_code) from exc
+    except STAGE_ERRORS as exc:
+        raise PatientFailure(name, type(exc).__name__, str(exc), exit_code=1) from exc
+    finally:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _require(module: str, attr: str):
+    """Import ``module.attr`` or raise StageUnavailableError naming it."""
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.startswith(exc.name):
+            raise StageUnavailableError(f"{module}.{attr} is not available (module {exc.name} missing)") from exc
+        raise
+    try:
+        return getattr(mod, attr)
+    except AttributeError:
+        raise StageUnavailableError(f"{module}.{attr} is not available yet") from None
+
+
+def resolve_record(inputs: PatientInputs):
+    """The patient record from the file (if any) with the overrides applied (``PatientRecord``)."""
+    from landmarks.types import PatientRecord
+
+    record = PatientRecord()
+    if inputs.record is not None:
+        record = _require("landmarks.io", "load_record")(inputs.record)
+    overrides = {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return replace(record, **overrides) if overrides else record
+
+
+def build_patient_model(
+    inputs: PatientInputs,
+    options: RunOptions,
+    *,
+    timings: dict[str, float],
+    progress: Progress | None = None,
+) -> PatientModel:
+    """The stages before the load cases: load_inputs, landmarks, masses, model."""
+    with _stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
+        load_inputs = _require("landmarks.io", "load_inputs")
+        images = load_inputs(
+            inputs.ct,
+            inputs.masks,
+            subregions=inputs.subregions,
+            convention=inputs.convention,
+            case_id=inputs.patient_id,
+        )
+        record = resolve_record(inputs)
+    with _stage("landmarks", timings, progress, "extracting landmarks"):
+        landmarks = _require("landmarks.extract", "extract_landmarks")(images)
+    with _stage("masses", timings, progress, f"segment masses ({options.density_model} densities)"):
+        masses = _require("landmarks.mass", "compute_segment_masses")(
+            images, landmarks, record=record, density_model=options.density_model
+        )
+    with _stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
+        from pipeline.mechanics import build_patient_spine_model
+
+        model = build_patient_spine_model(images, landmarks, masses, options)
+    flags = (*images.flags, *landmarks.flags, *masses.flags)
+    return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model, flags=tuple(flags))
+
+
+def _replace_dir(tmp: Path, out_dir: Path) -> None:
+    """Rename ``tmp`` onto ``out_dir``; an old ``out_dir`` is replaced, keeping ``KEPT_SUBFOLDERS``."""
+    if out_dir.exists():
+        for name in KEPT_SUBFOLDERS:
+            old = out_dir / name
+            if old.exists() and not (tmp / name).exists():
+                os.replace(old, tmp / name)
+        trash = out_dir.with_name(f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(out_dir, trash)
+        os.replace(tmp, out_dir)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out_dir)
+
+
+def run_patient(
+    inputs: PatientInputs,
+    out_dir: str | Path,
+    *,
+    options: RunOptions = RunOptions(),
+    progress: Progress | None = None,
+) -> PatientResult:
+    """Run one patient and write its outputs atomically into ``out_dir``.
+
+    Raises
+    ------
+    PatientFailure
+        When a stage fails (``.stage``, ``.error_class``, ``.message``, ``.exit_code``: 2 for bad input).
+    """
+    from pipeline.loadcases import select_load_cases
+
+    out_dir = Path(out_dir).resolve()
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    with _stage("load_cases", timings, None, ""):
+        cases = select_load_cases(options.load_cases)
+        fingerprint = input_fingerprint(inputs, options)
+
+    if options.generic:
+        from pipeline.generic import generic_patient_model
+
+        pm = generic_patient_model(inputs, options, timings=timings, progress=progress)
+    else:
+        pm = build_patient_model(inputs, options, timings=timings, progress=progress)
+
+    with _stage("load_cases", timings, progress, f"{len(cases)} load cases"):
+        from pipeline.mechanics import solve_load_cases
+
+        results = solve_load_cases(pm, cases, options, progress=progress)
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        with _stage("write", timings, progress, f"writing outputs to {out_dir}"):
+            flags = _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start)
+        _replace_dir(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    statuses = {r.load_case.name: r.status for r in results}
+    if progress is not None:
+        n_ok = sum(r.ok for r in results)
+        progress(f"[done] {inputs.patient_id}: {n_ok}/{len(results)} load cases solved; outputs in {out_dir}")
+    return PatientResult(
+        patient_id=inputs.patient_id,
+        out_dir=out_dir,
+        n_load_cases=len(results),
+        statuses=statuses,
+        timings_s=timings,
+        flags=flags,
+    )
+
+
+def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start) -> tuple[str, ...]:
+    from pipeline.loadcases import load_case_to_dict
+    from pipeline.mechanics import LEVELS, write_model_files
+    from pipeline.outputs import write_result_tables
+
+    write_result_tables(tmp, inputs.patient_id, results, LEVELS)
+    flags = list(pm.flags)
+    flags += [f"{r.load_case.name}: {r.status}: {r.message}" for r in results if not r.ok]
+    try:
+        landmark_outputs = _require("pipeline.landmark_outputs", "write_landmark_outputs")
+    except StageUnavailableError as exc:
+        flags.append(f"landmarks.json/landmarks.mrk.json/masses.csv/qc.png not written: {exc}")
+        landmark_outputs = None
+    if landmark_outputs is not None:
+        landmark_outputs(tmp, pm.images, pm.landmarks, pm.masses, figures=options.figures)
+    flags += write_model_files(tmp, pm)
+    if options.figures:
+        from pipeline.figures import plot_loads, plot_postures
+        from pipeline.mechanics import posture_geometries
+
+        plot_loads(results, tmp / "loads.png", patient_id=inputs.patient_id)
+        plot_postures(posture_geometries(pm, results), tmp / "postures.png", patient_id=inputs.patient_id)
+    timings_now = dict(timings)
+    timings_now["total"] = time.perf_counter() - t_start
+    provenance = {
+        "fingerprint": fingerprint,
+        "patient_id": inputs.patient_id,
+        "generic_geometry": options.generic,
+        "posture_assumptions": {c.name: list(c.assumptions) for c in cases},
+        "load_cases": [load_case_to_dict(c) for c in cases],
+        "statuses": {r.load_case.name: r.status for r in results},
+        "flags": flags,
+        "parameters": pm.extras.get("parameters", {}),
+        "timings_s": timings_now,
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    write_text_atomic(tmp / "provenance.json", json.dumps(provenance, indent=2, sort_keys=True, default=str) + "\n")
+    return tuple(flags)
+
+
+# --- default and reference subjects ---------------------------------------------------------------------
+
+
+def default_inputs(input_dir: str | Path, *, patient_id: str = "default") -> PatientInputs:
+    """Write the embedded default phantom into ``input_dir`` and return its inputs (VerSe masks)."""
+    write_default_phantom = _require("phantom", "write_default_phantom")
+    files = write_default_phantom(Path(input_dir))
+    return _inputs_from_phantom_files(files, patient_id)
+
+
+def _inputs_from_phantom_files(files, patient_id: str) -> PatientInputs:
+    return PatientInputs(
+        patient_id=patient_id,
+        ct=Path(files.ct),
+        masks=Path(files.vert_mask) if hasattr(files, "vert_mask") else Path(files.verse_vert),
+        subregions=_subregions_of(files),
+        record=Path(files.record) if getattr(files, "record", None) else None,
+    )
+
+
+def _subregions_of(files) -> Path | None:
+    for name in ("subreg_mask", "verse_subreg", "subregions"):
+        p = getattr(files, name, None)
+        if p is not None:
+            return Path(p)
+    return None
+
+
+def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:
+    """The validation subject: the default phantom scaled to the Wilke 1999 volunteer (male, 70 kg)."""
+    from pipeline.generic import write_scaled_phantom
+    from pipeline.validate import REFERENCE_SUBJECT
+
+    return write_scaled_phantom(
+        input_dir,
+        patient_id="wilke_reference",
+        sex=REFERENCE_SUBJECT["sex"],
+        height_m=REFERENCE_SUBJECT["height_m"],
+        body_mass_kg=REFERENCE_SUBJECT["body_mass_kg"],
+        voxel_mm=voxel_mm,
+    )
