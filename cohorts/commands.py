@@ -1,0 +1,139 @@
+"""Subcommands ``lumbarload cohort``, ``lumbarload cohort-one`` (one make target) and ``cohort-aggregate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+#: Exit status when at least one patient failed (bad manifests exit with BadInputError.exit_code = 2).
+EXIT_PATIENT_FAILED = 1
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
+    p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
+    p.add_argument("--criterion", default=None, help="muscle-force criterion (see lumbarload run --help)")
+
+
+def options_from_args(args: argparse.Namespace):
+    """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
+    from pipeline.run import RunOptions
+
+    given = {
+        "load_cases": args.load_cases,
+        "sigma_max_mpa": args.sigma_max_mpa,
+        "criterion": args.criterion,
+    }
+    return RunOptions(**{k: v for k, v in given.items() if v is not None})
+
+
+def _cmd_cohort(args: argparse.Namespace) -> int:
+    from cohorts.manifest import read_manifest
+    from cohorts.runner import run_cohort
+
+    manifest = read_manifest(args.manifest)
+    result = run_cohort(
+        manifest,
+        args.out,
+        workers=args.workers,
+        dask=args.dask,
+        options=options_from_args(args),
+        progress=not args.no_progress,
+    )
+    n = len(result.outcomes)
+    print(
+        f"lumbarload cohort: {n} patients: {result.count('done')} computed, {result.count('skipped')} "
+        f"already complete, {result.n_failed} failed ({result.wall_time_s:.1f} s); tables in {args.out}",
+        file=sys.stderr,
+    )
+    if not result.ok:
+        print(f"lumbarload cohort: failures listed in {Path(args.out) / 'failures.csv'}", file=sys.stderr)
+        return EXIT_PATIENT_FAILED
+    return 0
+
+
+def _cmd_cohort_one(args: argparse.Namespace) -> int:
+    from cohorts.manifest import read_manifest
+    from cohorts.runner import PatientFunctions, process_patient
+
+    manifest = read_manifest(args.manifest)
+    try:
+        entry = manifest.entry(args.patient_id)
+    except KeyError:
+        print(
+            f"lumbarload cohort-one: patient '{args.patient_id}' is not in {args.manifest}", file=sys.stderr
+        )
+        return 2
+    outcome = process_patient(
+        entry, Path(args.out), options_from_args(args), PatientFunctions.from_pipeline()
+    )
+    if outcome.status == "failed":
+        print(
+            f"lumbarload cohort-one: {outcome.patient_id} failed at stage {outcome.stage}: "
+            f"{outcome.error_class}: {outcome.message}",
+            file=sys.stderr,
+        )
+        return EXIT_PATIENT_FAILED
+    return 0
+
+
+def _cmd_cohort_aggregate(args: argparse.Namespace) -> int:
+    from cohorts.aggregate import aggregate
+    from cohorts.manifest import read_manifest
+
+    manifest = read_manifest(args.manifest) if args.manifest else None
+    result = aggregate(Path(args.out), manifest)
+    print(
+        f"lumbarload cohort-aggregate: {result.n_patients} patients, {result.n_rows} rows, "
+        f"{result.n_failures} failures; tables in {args.out}",
+        file=sys.stderr,
+    )
+    return EXIT_PATIENT_FAILED if result.n_failures else 0
+
+
+def register(subparsers) -> None:
+    """Add ``cohort``, ``cohort-one`` and ``cohort-aggregate`` to the ``lumbarload`` parser."""
+    p = subparsers.add_parser(
+        "cohort",
+        help="run many patients from a manifest (resumable, failure-isolating), then aggregate",
+        description="Run every patient of MANIFEST into DIR/patients/<id>, skipping complete ones, recording "
+        "failures in DIR/failures.csv, and write DIR/cohort_loads.parquet|csv, cohort_summary.csv and figures. "
+        "Exit status 0 when all succeeded, 1 when any patient failed, 2 for a bad manifest.",
+    )
+    p.add_argument(
+        "manifest", type=Path, help="CSV/TSV: patient_id, ct, masks[, subregions, record, sex, ...]"
+    )
+    p.add_argument("--out", type=Path, required=True, help="cohort output folder")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--dask",
+        default=None,
+        metavar="ADDRESS|local",
+        help="run on Dask: 'local' starts a LocalCluster with --workers processes, else a scheduler address",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_run_options(p)
+    p.set_defaults(handler=_cmd_cohort)
+
+    one = subparsers.add_parser(
+        "cohort-one",
+        help="run one manifest patient into a cohort folder (the per-patient make target)",
+        description="Run PATIENT_ID of MANIFEST into DIR/patients/<id> unless complete; exit 1 if it failed "
+        "(the failure is recorded in DIR/failures/<id>.json).",
+    )
+    one.add_argument("manifest", type=Path)
+    one.add_argument("patient_id")
+    one.add_argument("--out", type=Path, required=True, help="cohort output folder")
+    _add_run_options(one)
+    one.set_defaults(handler=_cmd_cohort_one)
+
+    agg = subparsers.add_parser(
+        "cohort-aggregate",
+        help="write the cohort tables and figures of a cohort folder",
+        description="Aggregate DIR/patients/* into cohort_loads.parquet|csv, cohort_summary.csv, failures.csv "
+        "and figures; with --manifest, patients without outputs are listed as failures. Exit 1 if any failed.",
+    )
+    agg.add_argument("out", type=Path, help="cohort output folder")
+    agg.add_argument("--manifest", type=Path, default=None)
+    agg.set_defaults(handler=_cmd_cohort_aggregate)

@@ -1,0 +1,481 @@
+"""Run a cohort: every manifest patient through the per-patient pipeline, resumable and failure-isolating.
+
+Output folder layout (``OUT``)::
+
+    OUT/patients/<patient_id>/   the per-patient outputs of ``pipeline.run.run_patient`` (provenance.json last)
+    OUT/logs/<patient_id>.log    log of every attempt on that patient (appended, one header per attempt)
+    OUT/failures/<patient_id>.json   the last failure of that patient (removed when it succeeds)
+    OUT/cohort_loads.parquet|csv, cohort_summary.csv, failures.csv, figures/   written by ``aggregate``
+
+Execution: a process pool of ``workers`` processes (``spawn``; even for one worker, so that a crash or an
+unexpected exception of one patient never takes the run down); ``dask="local"``
+starts a ``distributed.LocalCluster`` on localhost with ``workers`` single-threaded worker processes, any other
+``dask`` string is a scheduler address (e.g. from a dask-jobqueue SLURM cluster; ``OUT`` and the inputs must
+then be on a file system the workers share). Pool workers, like Dask's nanny, run with single-threaded BLAS
+(``OMP_NUM_THREADS=1`` etc.), so both executors compute bit-identical results.
+
+Resume: a patient whose outputs are complete and whose fingerprint (input checksums and parameters,
+``pipeline.run.input_fingerprint``) matches is skipped. ``run_patient`` writes into a temporary sibling
+folder and renames it, so a killed run leaves no half-written patient; a rerun removes the temporaries
+and finishes the rest.
+
+Failure isolation: a patient failure (``PatientFailure`` or a ``BadInputError``) is recorded with its stage,
+error class and message and the other patients go on; so is an unexpected exception or a crashed worker
+process (stage ``"internal"``; a patient that crashes a pool worker is retried once alone before it is
+recorded).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from cohorts.manifest import Manifest, ManifestEntry
+from landmarks.errors import BadInputError
+from lumbarload.atomic import write_text_atomic
+
+logger = logging.getLogger(__name__)
+
+PATIENTS_DIR = "patients"
+LOGS_DIR = "logs"
+FAILURES_DIR = "failures"
+#: Stage recorded for failures outside the pipeline's own stages (unexpected exception, crashed worker).
+INTERNAL_STAGE = "internal"
+#: Stage recorded when the input fingerprint (checksums) cannot be computed.
+FINGERPRINT_STAGE = "load_inputs"
+#: Environment given to pool workers (the same as Dask's ``distributed.nanny.pre-spawn-environ``).
+SINGLE_THREAD_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+}
+
+Status = Literal["done", "skipped", "failed"]
+
+
+@dataclass(frozen=True)
+class PatientFunctions:
+    """The per-patient pipeline the runner calls; every field defaults to ``pipeline.run``'s function.
+
+    ``run(inputs, out_dir, *, options, progress=None)``, ``fingerprint(inputs, options) -> dict``,
+    ``is_complete(out_dir, fingerprint) -> bool``, ``make_inputs(entry) -> inputs``, and ``failure_type``, the
+    exception class with ``.stage``, ``.error_class`` and ``.message`` that ``run`` raises for a failed patient.
+    Must be picklable (module-level functions) for process pools and Dask.
+    """
+
+    run: Callable[..., Any]
+    fingerprint: Callable[[Any, Any], dict]
+    is_complete: Callable[[Path, dict], bool]
+    make_inputs: Callable[[ManifestEntry], Any]
+    failure_type: type[Exception]
+
+    @classmethod
+    def from_pipeline(
+        cls,
+        run_fn: Callable[..., Any] | None = None,
+        *,
+        fingerprint_fn: Callable[[Any, Any], dict] | None = None,
+        complete_fn: Callable[[Path, dict], bool] | None = None,
+        inputs_fn: Callable[[ManifestEntry], Any] | None = None,
+        failure_type: type[Exception] | None = None,
+    ) -> PatientFunctions:
+        """``pipeline.run``'s functions, with any of them replaced (``pipeline.run`` imported only if needed)."""
+        given = (run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)
+        if all(g is not None for g in given):
+            return cls(run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)  # type: ignore[arg-type]
+        from pipeline import run as prun
+
+        return cls(
+            run=run_fn or prun.run_patient,
+            fingerprint=fingerprint_fn or prun.input_fingerprint,
+            is_complete=complete_fn or prun.is_complete,
+            make_inputs=inputs_fn or ManifestEntry.to_inputs,
+            failure_type=failure_type or prun.PatientFailure,
+        )
+
+
+@dataclass(frozen=True)
+class PatientOutcome:
+    """What happened to one patient: ``done`` (computed), ``skipped`` (complete already) or ``failed``."""
+
+    patient_id: str
+    status: Status
+    stage: str | None = None
+    error_class: str | None = None
+    message: str | None = None
+    duration_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class CohortResult:
+    """Outcomes in manifest order, the aggregation (None when not run) and the wall time."""
+
+    out_dir: Path
+    outcomes: tuple[PatientOutcome, ...]
+    aggregate: Any = None
+    wall_time_s: float = 0.0
+    executor: str = "pool"
+    workers: int = 1
+    extra: dict = field(default_factory=dict)
+
+    def count(self, status: Status) -> int:
+        """Number of patients with ``status``."""
+        return sum(o.status == status for o in self.outcomes)
+
+    @property
+    def n_failed(self) -> int:
+        """Number of failed patients."""
+        return self.count("failed")
+
+    @property
+    def ok(self) -> bool:
+        """True when no patient failed."""
+        return self.n_failed == 0
+
+
+def patient_dir(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/patients/<patient_id>``."""
+    return Path(out_dir) / PATIENTS_DIR / patient_id
+
+
+def log_path(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/logs/<patient_id>.log``."""
+    return Path(out_dir) / LOGS_DIR / f"{patient_id}.log"
+
+
+def failure_path(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/failures/<patient_id>.json``."""
+    return Path(out_dir) / FAILURES_DIR / f"{patient_id}.json"
+
+
+def record_outcome(out_dir: Path, outcome: PatientOutcome) -> None:
+    """Write ``failures/<id>.json`` atomically for a failure; remove it for a success or a skip."""
+    target = failure_path(out_dir, outcome.patient_id)
+    if outcome.status == "failed":
+        payload = {
+            "patient_id": outcome.patient_id,
+            "stage": outcome.stage,
+            "error_class": outcome.error_class,
+            "message": outcome.message,
+            "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "log": str(log_path(Path("."), outcome.patient_id)),
+        }
+        write_text_atomic(target, json.dumps(payload, indent=2) + "\n")
+    else:
+        target.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def _patient_log(path: Path, patient_id: str) -> Iterator[None]:
+    """Send INFO and above of every logger to ``path`` (appended) while one patient runs.
+
+    Handlers already on the root logger keep their previous threshold, so a console does not start
+    showing INFO messages.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    root = logging.getLogger()
+    old_level = root.level
+    old_handler_levels = [(h, h.level) for h in root.handlers]
+    for h, lvl in old_handler_levels:
+        if lvl == logging.NOTSET:
+            h.setLevel(root.getEffectiveLevel())
+    handler = logging.FileHandler(path, mode="a", encoding="utf-8")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    root.setLevel(min(old_level or logging.WARNING, logging.INFO))
+    logger.info("=== patient %s, pid %d", patient_id, os.getpid())
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+        root.setLevel(old_level)
+        for h, lvl in old_handler_levels:
+            h.setLevel(lvl)
+
+
+def _failed(pid: str, stage: str | None, error_class: str, message: str, t0: float) -> PatientOutcome:
+    return PatientOutcome(pid, "failed", stage, error_class, message, time.perf_counter() - t0)
+
+
+def process_patient(
+    entry: ManifestEntry,
+    out_dir: Path,
+    options: Any,
+    fns: PatientFunctions,
+) -> PatientOutcome:
+    """Run one patient unless it is complete; log to ``logs/<id>.log``; record a failure in ``failures/``.
+
+    Returns the outcome; a ``PatientFailure`` or ``BadInputError`` becomes a ``failed`` outcome. Any other
+    exception propagates (the caller records it as an internal failure).
+    """
+    out_dir = Path(out_dir)
+    pid = entry.patient_id
+    target = patient_dir(out_dir, pid)
+    t0 = time.perf_counter()
+    with _patient_log(log_path(out_dir, pid), pid):
+        inputs = fns.make_inputs(entry)
+        try:
+            fingerprint = fns.fingerprint(inputs, options)
+        except BadInputError as exc:
+            outcome = _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
+        else:
+            if fns.is_complete(target, fingerprint):
+                logger.info("complete with a matching fingerprint: skipped")
+                outcome = PatientOutcome(pid, "skipped", duration_s=time.perf_counter() - t0)
+            else:
+                try:
+                    fns.run(inputs, target, options=options, progress=None)
+                except fns.failure_type as exc:
+                    outcome = _failed(
+                        pid,
+                        getattr(exc, "stage", None),
+                        getattr(exc, "error_class", type(exc).__name__),
+                        getattr(exc, "message", str(exc)),
+                        t0,
+                    )
+                except BadInputError as exc:
+                    outcome = _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
+                else:
+                    outcome = PatientOutcome(pid, "done", duration_s=time.perf_counter() - t0)
+        if outcome.status == "failed":
+            logger.error("FAILED at stage %s: %s: %s", outcome.stage, outcome.error_class, outcome.message)
+        else:
+            logger.info("%s in %.2f s", outcome.status, outcome.duration_s)
+    record_outcome(out_dir, outcome)
+    return outcome
+
+
+def _crash_outcome(out_dir: Path, entry: ManifestEntry, exc: BaseException, tb_text: str) -> PatientOutcome:
+    """Record an exception that escaped ``process_patient`` (or killed its worker) as an internal failure."""
+    outcome = PatientOutcome(
+        entry.patient_id, "failed", INTERNAL_STAGE, type(exc).__name__, str(exc) or repr(exc)
+    )
+    lp = log_path(out_dir, entry.patient_id)
+    lp.parent.mkdir(parents=True, exist_ok=True)
+    with open(lp, "a", encoding="utf-8") as fh:
+        fh.write(f"=== internal failure of patient {entry.patient_id}\n{tb_text}\n")
+    record_outcome(out_dir, outcome)
+    return outcome
+
+
+def _remote_traceback(exc: BaseException) -> str:
+    cause = exc.__cause__
+    if cause is not None and type(cause).__name__ == "_RemoteTraceback":
+        return str(cause)
+    return "".join(traceback.format_exception(exc))
+
+
+@contextlib.contextmanager
+def _single_thread_env() -> Iterator[None]:
+    """Set ``SINGLE_THREAD_ENV`` (where unset) for the processes spawned inside the block."""
+    added = [k for k in SINGLE_THREAD_ENV if k not in os.environ]
+    for k in added:
+        os.environ[k] = SINGLE_THREAD_ENV[k]
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+def _run_pool(entries, out_dir, options, fns, on_done, workers: int) -> None:
+    ctx = multiprocessing.get_context("spawn")
+    crashed: list[ManifestEntry] = []
+    with _single_thread_env(), ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        futures = {ex.submit(process_patient, e, out_dir, options, fns): e for e in entries}
+        for fut in as_completed(futures):
+            entry = futures[fut]
+            exc = fut.exception()
+            if exc is None:
+                on_done(fut.result())
+            elif isinstance(exc, BrokenProcessPool):
+                crashed.append(entry)
+            else:
+                on_done(_crash_outcome(out_dir, entry, exc, _remote_traceback(exc)))
+    # A dead worker breaks every patient in flight: retry each of them alone, once.
+    for entry in crashed:
+        logger.warning("patient %s was in a crashed worker process; retrying it alone", entry.patient_id)
+        with _single_thread_env(), ProcessPoolExecutor(max_workers=1, mp_context=ctx) as ex:
+            fut = ex.submit(process_patient, entry, out_dir, options, fns)
+            exc = fut.exception()
+        if exc is None:
+            on_done(fut.result())
+        else:
+            on_done(_crash_outcome(out_dir, entry, exc, _remote_traceback(exc)))
+
+
+def _run_dask(entries, out_dir, options, fns, on_done, workers: int, address: str) -> None:
+    from distributed import Client, LocalCluster
+    from distributed import as_completed as dask_as_completed
+
+    with contextlib.ExitStack() as stack:
+        if address == "local":
+            cluster = stack.enter_context(
+                LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                )
+            )
+            client = stack.enter_context(Client(cluster))
+        else:
+            client = stack.enter_context(Client(address))
+        token = f"{os.getpid()}-{time.time_ns()}"
+        futures = client.map(
+            process_patient,
+            list(entries),
+            out_dir=out_dir,
+            options=options,
+            fns=fns,
+            key=[f"lumbarload-patient-{e.patient_id}-{token}" for e in entries],
+            pure=False,
+        )
+        by_key = {f.key: e for f, e in zip(futures, entries, strict=True)}
+        for fut in dask_as_completed(futures):
+            entry = by_key[fut.key]
+            if fut.status == "finished":
+                on_done(fut.result())
+            else:
+                exc = fut.exception()
+                tb = "".join(traceback.format_tb(fut.traceback())) if fut.traceback() else ""
+                on_done(_crash_outcome(out_dir, entry, exc, f"{tb}{type(exc).__name__}: {exc}"))
+            fut.release()
+
+
+def clean_stale_temporaries(out_dir: Path) -> list[Path]:
+    """Remove hidden temporaries left in ``OUT/patients`` and ``OUT/failures`` by a killed run.
+
+    Only call this when no other run writes into ``out_dir`` (``run_cohort`` does, at its start).
+    """
+    removed = []
+    for sub in (PATIENTS_DIR, FAILURES_DIR):
+        folder = Path(out_dir) / sub
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.startswith("."):
+                if p.is_dir():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+                removed.append(p)
+    if removed:
+        logger.info("removed %d temporaries of an interrupted run", len(removed))
+    return removed
+
+
+def run_cohort(
+    manifest: Manifest,
+    out_dir: str | os.PathLike[str],
+    *,
+    workers: int = 1,
+    dask: str | None = None,
+    options: Any = None,
+    run_fn: Callable[..., Any] | None = None,
+    progress: bool = True,
+    patient_functions: PatientFunctions | None = None,
+    aggregate: bool = True,
+    patient_ids: Sequence[str] | None = None,
+) -> CohortResult:
+    """Run every patient of ``manifest`` into ``out_dir``, skip finished ones, isolate failures, aggregate.
+
+    Parameters
+    ----------
+    manifest
+        A validated manifest (``cohorts.manifest.read_manifest``).
+    out_dir
+        The cohort output folder (layout in the module docstring).
+    workers
+        Worker processes of the pool or of the Dask ``LocalCluster``.
+    dask
+        None for the local pool, ``"local"`` for a Dask ``LocalCluster``, or a scheduler address.
+    options
+        ``pipeline.run.RunOptions`` (default ``RunOptions()``), the same for every patient.
+    run_fn
+        The per-patient function (default ``pipeline.run.run_patient``); ``patient_functions`` replaces the
+        whole set (fingerprint, completeness, inputs, failure type) at once, e.g. for a test double.
+    progress
+        Show a progress bar with an ETA on stderr.
+    aggregate
+        Write the cohort tables and figures afterwards (``cohorts.aggregate.aggregate``).
+    patient_ids
+        Run only these patients (default all); aggregation still covers the whole manifest.
+
+    Returns
+    -------
+    CohortResult
+        Outcomes in manifest order; ``ok`` is False when any patient failed.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    fns = patient_functions or PatientFunctions.from_pipeline(run_fn)
+    if options is None:
+        from pipeline.run import RunOptions
+
+        options = RunOptions()
+    entries = manifest.entries
+    if patient_ids is not None:
+        wanted = set(patient_ids)
+        unknown = wanted - set(manifest.patient_ids)
+        if unknown:
+            raise KeyError(f"patients not in the manifest: {', '.join(sorted(unknown))}")
+        entries = tuple(e for e in entries if e.patient_id in wanted)
+    for sub in (PATIENTS_DIR, LOGS_DIR, FAILURES_DIR):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    clean_stale_temporaries(out_dir)
+    executor = "pool" if dask is None else f"dask:{dask}"
+    logger.info("cohort of %d patients into %s (%s, %d workers)", len(entries), out_dir, executor, workers)
+    outcomes: dict[str, PatientOutcome] = {}
+    t0 = time.perf_counter()
+    with tqdm(
+        total=len(entries), desc="cohort", unit="patient", disable=not progress, file=sys.stderr
+    ) as bar:
+
+        def on_done(outcome: PatientOutcome) -> None:
+            outcomes[outcome.patient_id] = outcome
+            bar.update(1)
+            bar.set_postfix(
+                done=sum(o.status == "done" for o in outcomes.values()),
+                skipped=sum(o.status == "skipped" for o in outcomes.values()),
+                failed=sum(o.status == "failed" for o in outcomes.values()),
+                refresh=False,
+            )
+
+        if dask is not None:
+            _run_dask(entries, out_dir, options, fns, on_done, workers, dask)
+        else:
+            _run_pool(entries, out_dir, options, fns, on_done, workers)
+    wall = time.perf_counter() - t0
+    ordered = tuple(outcomes[e.patient_id] for e in entries)
+    agg = None
+    if aggregate:
+        from cohorts.aggregate import aggregate as do_aggregate
+
+        agg = do_aggregate(out_dir, manifest)
+    return CohortResult(out_dir, ordered, agg, wall, executor, workers)
+
+
+def outcome_dict(outcome: PatientOutcome) -> dict:
+    """The outcome as a plain dict (for JSON)."""
+    return asdict(outcome)

@@ -1,0 +1,159 @@
+"""A test double of ``pipeline.run`` for the cohort machinery tests (scheduling, resume, failures, kill).
+
+The "masks" file of a fake patient is a JSON document: ``{"lordosis_deg": 40, "body_mass_kg": 70,
+"fail": {"stage": ..., "error_class": ..., "message": ...} | null, "bad_input": "message" | null,
+"crash": "exception" | "exit" | null}``. ``run_patient`` writes loads.csv (loads that follow a closed form
+of body mass, level and load case), landmarks.json and provenance.json (last, with the fingerprint) into a
+hidden temporary sibling folder and renames it onto ``out_dir``, like the real pipeline.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from landmarks.errors import LabelError
+
+LEVELS = ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")
+CASE_FACTORS = {"standing": 1.0, "flexion_20": 1.8, "lift_10kg": 2.4}
+G = 9.81
+
+
+@dataclass(frozen=True)
+class FakeOptions:
+    """Options of the double: load cases and an artificial delay per patient (seconds)."""
+
+    load_cases: tuple[str, ...] = ("standing", "flexion_20")
+    delay_s: float = 0.0
+
+
+class FakeFailureError(Exception):
+    """Stands in for ``pipeline.run.PatientFailure``."""
+
+    def __init__(self, stage: str, error_class: str, message: str) -> None:
+        self.stage, self.error_class, self.message = stage, error_class, message
+        super().__init__(f"{stage}: {error_class}: {message}")
+
+
+def expected_compression_n(body_mass_kg: float, lordosis_deg: float, level: str, case: str) -> float:
+    """The closed form the double writes: 0.6 m g (1 + 0.05 level index) factor (1 + lordosis/400)."""
+    return (
+        0.6
+        * body_mass_kg
+        * G
+        * (1 + 0.05 * LEVELS.index(level))
+        * CASE_FACTORS[case]
+        * (1 + lordosis_deg / 400)
+    )
+
+
+def make_inputs(entry):
+    """The manifest entry itself serves as the inputs."""
+    return entry
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def input_fingerprint(inputs, options: FakeOptions) -> dict:
+    """Checksum of the fake mask file plus the options."""
+    return {"masks_sha256": _sha256(inputs.masks), "options": repr(options)}
+
+
+def is_complete(out_dir: Path, fingerprint: dict) -> bool:
+    """provenance.json present with the same fingerprint."""
+    prov = Path(out_dir) / "provenance.json"
+    if not prov.is_file():
+        return False
+    return json.loads(prov.read_text())["fingerprint"] == fingerprint
+
+
+def run_patient(inputs, out_dir: Path, *, options: FakeOptions, progress=None):
+    """Write the fake outputs (or fail as the mask file says)."""
+    spec = json.loads(Path(inputs.masks).read_text())
+    time.sleep(options.delay_s)
+    if spec.get("fail"):
+        f = spec["fail"]
+        raise FakeFailureError(f["stage"], f["error_class"], f["message"])
+    if spec.get("bad_input"):
+        raise LabelError(str(inputs.masks), spec["bad_input"], "fix the mask")
+    if spec.get("crash") == "exception":
+        raise RuntimeError("unexpected bug in the double")
+    if spec.get("crash") == "exit":
+        os._exit(3)
+    out_dir = Path(out_dir)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    mass = float(inputs.body_mass_kg or spec.get("body_mass_kg", 70.0))
+    lordosis = float(spec.get("lordosis_deg", 40.0))
+    lines = [
+        "# fake loads",
+        "patient_id,load_case,level,compression_N,ap_shear_N,lateral_shear_N,solver_status",
+    ]
+    for case in options.load_cases:
+        for level in LEVELS:
+            c = expected_compression_n(mass, lordosis, level, case)
+            lines.append(f"{inputs.patient_id},{case},{level},{c:.3f},{0.1 * c:.3f},{0.0:.3f},optimal")
+    (tmp / "loads.csv").write_text("\n".join(lines) + "\n")
+    landmarks = {
+        "alignment": {
+            "lumbar_lordosis_deg": lordosis,
+            "sacral_slope_deg": 0.8 * lordosis,
+            "cobb_angle_deg": 2.0,
+        },
+        "flags": ["field_of_view_truncated: T10"] if spec.get("truncated") else [],
+    }
+    (tmp / "landmarks.json").write_text(json.dumps(landmarks, indent=1))
+    time.sleep(options.delay_s / 2)
+    prov = {"fingerprint": input_fingerprint(inputs, options), "body_mass_kg_used": mass}
+    (tmp / "provenance.json").write_text(json.dumps(prov, indent=1))
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    os.replace(tmp, out_dir)
+
+
+def functions():
+    """The double as ``cohorts.runner.PatientFunctions``."""
+    from cohorts.runner import PatientFunctions
+
+    return PatientFunctions(run_patient, input_fingerprint, is_complete, make_inputs, FakeFailureError)
+
+
+def write_patient(folder: Path, **spec) -> Path:
+    """Write a fake mask file ``folder/<name>.json`` and return its path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "masks.json"
+    path.write_text(json.dumps(spec, sort_keys=True))
+    return path
+
+
+def main(argv=None) -> int:
+    """``python -m tests.cohorts.fake_pipeline MANIFEST OUT WORKERS DELAY_S``: a cohort run with the double."""
+    import sys
+
+    from cohorts.manifest import read_manifest
+    from cohorts.runner import run_cohort
+
+    args = sys.argv[1:] if argv is None else argv
+    manifest = read_manifest(args[0])
+    result = run_cohort(
+        manifest,
+        args[1],
+        workers=int(args[2]),
+        options=FakeOptions(delay_s=float(args[3])),
+        patient_functions=functions(),
+        progress=False,
+    )
+    return 0 if result.ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
