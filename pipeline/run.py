@@ -251,8 +251,9 @@ def build_patient_model(
     *,
     timings: dict[str, float],
     progress: Progress | None = None,
+    with_model: bool = True,
 ) -> PatientModel:
-    """The stages before the load cases: load_inputs, landmarks, masses, model."""
+    """The stages before the load cases: load_inputs, landmarks, masses, model (skipped: ``with_model=False``)."""
     with _stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
         load_inputs = _require("landmarks.io", "load_inputs")
         images = load_inputs(
@@ -269,10 +270,12 @@ def build_patient_model(
         masses = _require("landmarks.mass", "compute_segment_masses")(
             images, landmarks, record=record, density_model=options.density_model
         )
-    with _stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
-        from pipeline.mechanics import build_patient_spine_model
+    model = None
+    if with_model:
+        with _stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
+            from pipeline.mechanics import build_patient_spine_model
 
-        model = build_patient_spine_model(images, landmarks, masses, options)
+            model = build_patient_spine_model(images, landmarks, masses, options)
     flags = (*images.flags, *landmarks.flags, *masses.flags)
     return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model, flags=tuple(flags))
 
@@ -313,6 +316,7 @@ def run_patient(
     t_start = time.perf_counter()
     with _stage("load_cases", timings, None, ""):
         cases = select_load_cases(options.load_cases)
+    with _stage("load_inputs", timings, None, ""):
         fingerprint = input_fingerprint(inputs, options)
 
     if options.generic:

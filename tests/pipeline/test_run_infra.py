@@ -114,3 +114,11 @@ def test_bad_input_in_a_stage_is_exit_code_2_with_the_stage(files, tmp_path, mon
     with pytest.raises(PatientFailure) as info:
         prun.run_patient(files, tmp_path / "o", options=RunOptions(load_cases="nosuch"))
     assert info.value.stage == "load_cases" and info.value.exit_code == 2
+
+
+def test_missing_input_file_fails_in_load_inputs(tmp_path):
+    inputs = PatientInputs(patient_id="p", ct=None, masks=tmp_path / "missing.nii.gz")
+    with pytest.raises(PatientFailure) as info:
+        prun.run_patient(inputs, tmp_path / "o", options=RunOptions(load_cases="standing"))
+    assert info.value.stage == "load_inputs" and info.value.exit_code == 2
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,156 @@
+"""Benchmark of one patient end to end (``python -m bench pipeline [--quick]``).
+
+Scenarios, each in a fresh spawned process so its peak memory is its own:
+1. ``default_patient``: the embedded default phantom with every catalogue load case (figures on).
+2. ``ct512``: the default phantom resampled onto a 512 x 512 x 400 grid at 0.8 mm (CT linear, masks nearest)
+   with 20 load cases (the catalogue plus generated flexion/load variants); target <= 15 s and <= 2 GB peak.
+   Resampling happens before the clock starts. ``--quick`` runs a 256 x 256 x 200 grid at 1.6 mm instead.
+Per-stage times come from ``PatientResult.timings_s``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import tempfile
+import time
+from pathlib import Path
+
+TARGET_S = 15.0
+TARGET_PEAK_MB = 2048.0
+
+
+def _extra_cases_toml(n_extra: int) -> str:
+    lines = ["include_builtin = true"]
+    for k in range(n_extra):
+        flex = 5.0 + 10.0 * k
+        lines += [f"[cases.bench_flexion_{k}]", f"trunk_flexion_deg = {flex}", "hand_load_kg = 5.0",
+                  'hand_load_height = "hanging"', 'assumptions = ["benchmark variant"]']
+    return "\n".join(lines) + "\n"
+
+
+def _resample_inputs(files, out_dir: Path, shape: tuple[int, int, int], spacing_mm: float):
+    """CT and masks of the phantom resampled onto a centred grid of ``shape`` voxels of ``spacing_mm``."""
+    import nibabel as nib
+    import numpy as np
+    from scipy import ndimage
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ct_img = nib.load(str(files.ct))
+    src_aff = ct_img.affine
+    src_shape = np.array(ct_img.shape[:3])
+    centre_mm = src_aff[:3, :3] @ ((src_shape - 1) / 2.0) + src_aff[:3, 3]
+    new_aff = np.diag([spacing_mm, spacing_mm, spacing_mm, 1.0])
+    new_aff[:3, 3] = centre_mm - spacing_mm * (np.array(shape) - 1) / 2.0
+    vox = np.linalg.inv(src_aff) @ new_aff  # new voxel -> source voxel
+    written = {}
+    for role, path, order, dtype, cval in (
+        ("ct", files.ct, 1, np.int16, -1024.0),
+        ("masks", _masks_path(files), 0, np.int16, 0.0),
+        ("subregions", _subreg_path(files), 0, np.int16, 0.0),
+    ):
+        if path is None:
+            continue
+        img = nib.load(str(path))
+        data = np.asanyarray(img.dataobj)
+        res = ndimage.affine_transform(
+            data.astype(np.float32), vox[:3, :3], offset=vox[:3, 3], output_shape=shape, order=order,
+            mode="constant", cval=cval,
+        )
+        target = out_dir / f"{role}.nii.gz"
+        nib.save(nib.Nifti1Image(np.rint(res).astype(dtype), new_aff), str(target))
+        written[role] = target
+        del data, res
+    return written
+
+
+def _masks_path(files):
+    for name in ("vert_mask", "verse_vert", "masks"):
+        if getattr(files, name, None) is not None:
+            return Path(getattr(files, name))
+    raise AttributeError("PhantomFiles has no vertebra-mask path")
+
+
+def _subreg_path(files):
+    for name in ("subreg_mask", "verse_subreg", "subregions"):
+        if getattr(files, name, None) is not None:
+            return Path(getattr(files, name))
+    return None
+
+
+def _prepare(kind: str, quick: bool, tmp: str, queue) -> None:
+    """Write the phantom (and the resampled big grid) into ``tmp``; runs in its own process."""
+    from phantom import write_default_phantom
+
+    tmp = Path(tmp)
+    files = write_default_phantom(tmp / "phantom")
+    record = getattr(files, "record", None)
+    spec = {"patient_id": kind, "record": str(record) if record else None, "grid": None}
+    if kind == "default_patient":
+        sub = _subreg_path(files)
+        spec.update(ct=str(files.ct), masks=str(_masks_path(files)), subregions=str(sub) if sub else None,
+                    load_cases=None)
+    else:
+        shape, spacing = ((256, 256, 200), 1.6) if quick else ((512, 512, 400), 0.8)
+        paths = _resample_inputs(files, tmp / "big", shape, spacing)
+        cases = tmp / "cases.toml"
+        cases.write_text(_extra_cases_toml(5))
+        spec.update(ct=str(paths["ct"]), masks=str(paths["masks"]),
+                    subregions=str(paths["subregions"]) if "subregions" in paths else None,
+                    load_cases=str(cases), grid={"shape": list(shape), "spacing_mm": spacing})
+    queue.put(spec)
+
+
+def _scenario(spec: dict, tmp: str, queue) -> None:
+    """Time one run_patient in a fresh process and report its wall time, peak memory and stage times."""
+    import resource
+
+    from pipeline.run import PatientInputs, RunOptions, run_patient
+
+    def opt(k):
+        return Path(spec[k]) if spec.get(k) else None
+
+    inputs = PatientInputs(spec["patient_id"], opt("ct"), Path(spec["masks"]), opt("subregions"), opt("record"))
+    options = RunOptions(load_cases=spec["load_cases"])
+    base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    t0 = time.perf_counter()
+    res = run_patient(inputs, Path(tmp) / "out", options=options)
+    wall = time.perf_counter() - t0
+    queue.put(
+        {
+            "wall_s": wall,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "peak_rss_before_run_mb": base_mb,
+            "n_load_cases": res.n_load_cases,
+            "statuses": dict(res.statuses),
+            "stage_s": dict(res.timings_s),
+            "grid": spec["grid"],
+        }
+    )
+
+
+def _child(target, *args) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=target, args=(*args, q))
+    p.start()
+    try:
+        return q.get(timeout=1200)
+    finally:
+        p.join(timeout=60)
+
+
+def _in_child(kind: str, quick: bool) -> dict:
+    with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
+        spec = _child(_prepare, kind, quick, tmp)
+        return _child(_scenario, spec, tmp)
+
+
+def run(quick: bool) -> dict:
+    """Both scenarios; targets checked on the 512^2 x 400 case (quick: a 1.6 mm grid, targets not checked)."""
+    default = _in_child("default_patient", quick)
+    big = _in_child("ct512", quick)
+    out = {"default_patient": default, "ct512_20_cases": big}
+    if not quick:
+        out["ct512_meets_time_target_15s"] = big["wall_s"] <= TARGET_S
+        out["ct512_meets_memory_target_2GB"] = big["peak_rss_mb"] <= TARGET_PEAK_MB
+    return out
