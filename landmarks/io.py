@@ -1,0 +1,654 @@
+"""Load one patient's CT, vertebra masks, optional subregion and tissue masks, and the patient record.
+
+Every file is read here and nowhere else (DESIGN 1). Labels are converted to the VerSe/TPTBox ids of
+``landmarks.labels`` on the CT's voxel grid, in the CT's native voxel order (arrays are never reoriented;
+downstream code works in world RAS mm through ``CaseImages.world_from_voxel``).
+
+Mask conventions and how they are detected (``convention=None``):
+
+* a **folder** -> ``"totalseg_folder"`` (TotalSegmentator per-class files ``<class>.nii.gz``);
+* a **file with a NIfTI-1 label-table extension** (TotalSegmentator ``--ml`` writes a CaretExtension XML
+  with ``<Label Key="id">name</Label>``) -> ``"totalseg_multilabel"``, ids mapped by the embedded names;
+* otherwise by the **label set**: any label in 29..99 -> ``"totalseg_multilabel"`` (v2 ids L3..C1 are
+  29..50 and every valid input has L1..L3 = 29..31; VerSe has nothing there); only subregion ids 41..50
+  -> refused (a subregion mask passed as masks); else ``"verse"``.
+
+Grid rule (CT grid is the reference; without a CT the vertebra mask's grid is):
+
+1. same shape and every grid corner within ``GRID_TOLERANCE_MM`` (1e-3 mm) -> accepted as is;
+2. otherwise, if at least ``MIN_OVERLAP_FRACTION`` (90 %) of the mask's labelled voxels fall inside the
+   CT's field of view, the mask is resampled nearest-neighbour onto the CT grid and
+   ``"resampled:<role>"`` is added to ``CaseImages.flags``;
+3. otherwise (no physical overlap) -> ``GridMismatchError`` with both shapes, affines and axcodes.
+   A degenerate affine (determinant ~ 0) is refused too. After resampling, a CT is also checked for the
+   masks sitting on bone (``validate.check_masks_on_bone``), which catches a wrong orientation in a header.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import logging
+import re
+import tomllib
+import xml.etree.ElementTree as ET
+import zlib
+from collections.abc import Mapping
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from landmarks import validate
+from landmarks.dicom import read_dicom_series
+from landmarks.errors import (
+    BadInputError,
+    ConventionError,
+    GridMismatchError,
+    LabelError,
+    UnreadableImageError,
+)
+from landmarks.labels import (
+    STRUCTURE_NAMES,
+    TISSUE_TYPES_IDS,
+    TOTALSEG_ID_BY_NAME,
+    TOTALSEG_TOTAL_IDS,
+    TOTALSEG_VERTEBRA_NAMES,
+    Subregion,
+    VertebraLevel,
+)
+from landmarks.types import CaseImages, MaskConvention, PatientRecord
+
+log = logging.getLogger(__name__)
+
+#: Two grids are the same when every grid corner maps to world points closer than this (mm).
+GRID_TOLERANCE_MM = 1e-3
+#: Share of a mask's labelled voxels that must lie inside the CT's field of view for resampling.
+MIN_OVERLAP_FRACTION = 0.9
+#: Voxel counts sampled when measuring the overlap.
+_OVERLAP_SAMPLE = 20000
+
+#: TotalSegmentator names of vertebrae that map to VerSe ids (S1 is merged into the sacrum, total_v3 L6).
+_TOTALSEG_EXTRA_VERTEBRAE: dict[str, VertebraLevel] = {
+    "vertebrae_S1": VertebraLevel.S1,
+    "vertebrae_L6": VertebraLevel.L6,
+}
+_TOTALSEG_LEVEL_BY_NAME: dict[str, VertebraLevel] = {
+    **{name: lvl for lvl, name in TOTALSEG_VERTEBRA_NAMES.items()},
+    **_TOTALSEG_EXTRA_VERTEBRAE,
+}
+#: TotalSegmentator v2 multilabel ids that lie in a range VerSe never uses (29..99).
+_TOTALSEG_ONLY_MIN, _TOTALSEG_ONLY_MAX = 29, 99
+
+_NIFTI_SUFFIXES = (".nii.gz", ".nii")
+
+
+# --- reading images ---------------------------------------------------------------------------------
+
+
+def _is_nifti(path: Path) -> bool:
+    return path.name.endswith(_NIFTI_SUFFIXES)
+
+
+def _stem(path: Path) -> str:
+    name = path.name
+    for s in _NIFTI_SUFFIXES:
+        if name.endswith(s):
+            return name[: -len(s)]
+    return name
+
+
+def _load_nifti(path: Path, role: str) -> nib.Nifti1Image:
+    """Open a NIfTI file, refusing missing, empty, not-an-image and corrupt-header files."""
+    path = Path(path)
+    if not path.exists():
+        raise UnreadableImageError(str(path), f"the {role} file does not exist", "check the path")
+    if path.is_dir():
+        raise UnreadableImageError(str(path), f"the {role} path is a folder, a NIfTI file was expected",
+                                   "pass the .nii/.nii.gz file")
+    if path.stat().st_size == 0:
+        raise UnreadableImageError(str(path), f"the {role} file is empty (0 bytes)", "write the file again")
+    if not _is_nifti(path):
+        raise UnreadableImageError(str(path), f"the {role} file is not a NIfTI file (.nii or .nii.gz)",
+                                   "convert it to NIfTI, or pass a DICOM series folder for the CT")
+    raw = path.read_bytes()
+    if path.name.endswith(".gz"):
+        # decompress fully here: gzip checks the CRC and the length, nibabel's lazy reader does not
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError, zlib.error) as exc:
+            raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
+                                       "copy or export the file again") from exc
+    try:
+        img = nib.Nifti1Image.from_bytes(raw)
+    except (nib.filebasedimages.ImageFileError, nib.spatialimages.HeaderDataError, OSError, EOFError,
+            ValueError, TypeError) as exc:
+        try:
+            img = nib.Nifti2Image.from_bytes(raw)
+        except (nib.filebasedimages.ImageFileError, nib.spatialimages.HeaderDataError, OSError, EOFError,
+                ValueError, TypeError):
+            raise UnreadableImageError(str(path), f"the {role} file is not a readable NIfTI image ({exc})",
+                                       "check that the file is complete and really a NIfTI image") from exc
+    if len(img.shape) != 3 and not (len(img.shape) == 4 and img.shape[3] == 1):
+        raise UnreadableImageError(str(path), f"the {role} image has shape {img.shape}, a 3D volume was expected",
+                                   "pass a 3D image")
+    return img
+
+
+def _read_data(img: nib.Nifti1Image, path: Path, role: str, *, scaled: bool) -> NDArray:
+    """Read the voxel data, turning truncated/corrupt compressed data into ``UnreadableImageError``."""
+    try:
+        if scaled:
+            data = img.get_fdata(dtype=np.float32)
+        else:
+            data = np.asanyarray(img.dataobj)
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+        raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
+                                   "copy or export the file again") from exc
+    if data.ndim == 4:
+        data = data[..., 0]
+    return data
+
+
+def _affine(img: nib.Nifti1Image, path: Path, role: str) -> NDArray[np.float64]:
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
+        raise GridMismatchError(str(path), f"the {role} affine is degenerate:\n{affine}",
+                                "fix the header (qform/sform) of the file")
+    return affine
+
+
+def _read_label_array(path: Path, role: str) -> tuple[NDArray[np.int16], NDArray[np.float64], nib.Nifti1Image]:
+    """Integer labels (int16) of a mask file; float masks must hold integers."""
+    img = _load_nifti(path, role)
+    data = _read_data(img, path, role, scaled=False)
+    if np.issubdtype(data.dtype, np.floating):
+        validate.check_integer_labels(data, str(path))
+    elif data.dtype == np.bool_:
+        data = data.astype(np.uint8)
+    if data.size and (data.min() < 0 or data.max() > np.iinfo(np.int16).max):
+        raise LabelError(str(path), f"labels range {data.min()}..{data.max()}, outside 0..32767",
+                         "pass a label mask with non-negative integer labels")
+    return data.astype(np.int16, copy=False), _affine(img, path, role), img
+
+
+def read_ct(ct: Path) -> tuple[NDArray[np.float32], NDArray[np.float64], str]:
+    """CT in HU (float32) and its world_from_voxel; ``ct`` is a NIfTI file or a DICOM series folder.
+
+    Returns the array, the affine and a short description of how it was read.
+    """
+    ct = Path(ct)
+    if ct.is_dir():
+        hu, affine = read_dicom_series(ct)
+        how = "DICOM series (rescale slope/intercept applied)"
+    else:
+        img = _load_nifti(ct, "CT")
+        hu = _read_data(img, ct, "CT", scaled=True)
+        affine = _affine(img, ct, "CT")
+        how = "NIfTI (scl_slope/scl_inter applied)"
+    validate.check_ct_intensities(hu, str(ct))
+    return hu, affine, how
+
+
+# --- grids --------------------------------------------------------------------------------------------
+
+
+def _corners(shape: tuple[int, ...]) -> NDArray[np.float64]:
+    s = np.asarray(shape[:3], dtype=np.float64) - 1.0
+    return np.array([[a, b, c] for a in (0, s[0]) for b in (0, s[1]) for c in (0, s[2])])
+
+
+def _apply(affine: NDArray[np.float64], ijk: NDArray[np.float64]) -> NDArray[np.float64]:
+    return ijk @ affine[:3, :3].T + affine[:3, 3]
+
+
+def same_grid(shape_a: tuple[int, ...], affine_a: NDArray, shape_b: tuple[int, ...], affine_b: NDArray,
+              *, tolerance_mm: float = GRID_TOLERANCE_MM) -> bool:
+    """True when both grids have the same shape and every corner maps within ``tolerance_mm``."""
+    if tuple(shape_a[:3]) != tuple(shape_b[:3]):
+        return False
+    c = _corners(shape_a)
+    return bool(np.max(np.linalg.norm(_apply(affine_a, c) - _apply(affine_b, c), axis=1)) <= tolerance_mm)
+
+
+def _grid_description(name: str, shape: tuple[int, ...], affine: NDArray) -> str:
+    codes = "".join(nib.aff2axcodes(affine))
+    rows = "; ".join(" ".join(f"{v:.4g}" for v in row) for row in np.asarray(affine))
+    return f"{name}: shape {tuple(shape[:3])}, axcodes {codes}, affine [{rows}]"
+
+
+def to_reference_grid(
+    labels: NDArray, affine: NDArray[np.float64], ref_shape: tuple[int, ...], ref_affine: NDArray[np.float64],
+    *, source: str, reference: str,
+) -> tuple[NDArray, bool]:
+    """Bring a label array onto the reference grid (the rule in the module docstring).
+
+    Returns the labels on the reference grid and whether they were resampled.
+    """
+    if same_grid(labels.shape, affine, ref_shape, ref_affine):
+        return labels, False
+    nz = np.flatnonzero(labels)
+    detail = (f"{_grid_description(source, labels.shape, affine)}\n"
+              f"{_grid_description(reference, ref_shape, ref_affine)}")
+    if nz.size == 0:
+        return np.zeros(ref_shape[:3], dtype=labels.dtype), True
+    rng = np.random.default_rng(20240601)
+    pick = nz if nz.size <= _OVERLAP_SAMPLE else rng.choice(nz, _OVERLAP_SAMPLE, replace=False)
+    ijk = np.stack(np.unravel_index(pick, labels.shape), axis=1).astype(np.float64)
+    ref_from_src = np.linalg.inv(ref_affine) @ affine
+    ref_ijk = _apply(ref_from_src, ijk)
+    inside = np.all((ref_ijk > -0.5) & (ref_ijk < np.asarray(ref_shape[:3]) - 0.5), axis=1)
+    frac = float(inside.mean())
+    if frac < MIN_OVERLAP_FRACTION:
+        raise GridMismatchError(
+            source,
+            f"the mask does not overlap the {reference} grid: only {100 * frac:.0f}% of its labelled voxels "
+            f"fall inside it (need {100 * MIN_OVERLAP_FRACTION:.0f}%).\n{detail}",
+            "pass the masks that were segmented from this CT, or fix the mask header (affine)",
+        )
+    src_from_ref = np.linalg.inv(affine) @ ref_affine
+    out = ndimage.affine_transform(
+        labels, src_from_ref[:3, :3], offset=src_from_ref[:3, 3], output_shape=tuple(ref_shape[:3]),
+        order=0, mode="constant", cval=0, prefilter=False,
+    )
+    log.warning("%s resampled nearest-neighbour onto the %s grid.\n%s", source, reference, detail)
+    return out.astype(labels.dtype, copy=False), True
+
+
+# --- conventions --------------------------------------------------------------------------------------
+
+
+def read_label_table(img: nib.Nifti1Image) -> dict[int, str] | None:
+    """The ``{id: name}`` label table of a TotalSegmentator ``--ml`` file (NIfTI-1 extension), or None."""
+    exts = getattr(img.header, "extensions", None) or []
+    for ext in exts:
+        content = ext.get_content()
+        if isinstance(content, bytes):
+            content = content.decode("utf-8", errors="replace")
+        if not isinstance(content, str) or "LabelTable" not in content:
+            continue
+        try:
+            root = ET.fromstring(content.strip().strip("\x00"))
+        except ET.ParseError:
+            continue
+        table = {}
+        for lab in root.iter("Label"):
+            key = lab.get("Key")
+            if key is not None and lab.text is not None:
+                table[int(key)] = lab.text.strip()
+        if table:
+            return table
+    return None
+
+
+def detect_convention(masks: Path, present_labels: NDArray | None = None,
+                      label_table: Mapping[int, str] | None = None) -> tuple[MaskConvention, str]:
+    """Mask convention and a sentence saying how it was detected (see the module docstring)."""
+    masks = Path(masks)
+    if masks.is_dir():
+        return "totalseg_folder", "a folder: TotalSegmentator per-class files"
+    if label_table is not None:
+        if any(name in TOTALSEG_ID_BY_NAME or name in _TOTALSEG_LEVEL_BY_NAME for name in label_table.values()):
+            return "totalseg_multilabel", "NIfTI header label-table extension with TotalSegmentator class names"
+    if present_labels is None:
+        raise ConventionError(str(masks), "the mask convention cannot be detected without reading the labels",
+                              "pass convention=")
+    labels = {int(v) for v in present_labels if v != 0}
+    if any(_TOTALSEG_ONLY_MIN <= v <= _TOTALSEG_ONLY_MAX for v in labels):
+        subreg = {int(s) for s in Subregion}
+        if labels and labels <= subreg:
+            raise ConventionError(
+                str(masks),
+                f"the labels {sorted(labels)} are subregion ids (41-50): this is a subregion mask",
+                "pass the vertebra instance mask as masks and this file as subregions",
+            )
+        return "totalseg_multilabel", (
+            f"labels {min(v for v in labels if v >= _TOTALSEG_ONLY_MIN)}.. in 29-99, used only by the "
+            "TotalSegmentator v2 multilabel map")
+    return "verse", "all labels <= 28 (or SPINEPS 100+/200+ offsets): VerSe/SPINEPS instance ids"
+
+
+def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, str], source: str,
+                                 ) -> tuple[NDArray[np.int16], dict[str, NDArray[np.bool_]], list[str]]:
+    """TotalSegmentator multilabel ids -> VerSe vertebra ids and named structures."""
+    present = np.unique(data)
+    lut = np.zeros(int(present.max()) + 1, dtype=np.int16)
+    structures: dict[str, NDArray[np.bool_]] = {}
+    ignored = []
+    for v in present:
+        v = int(v)
+        if v == 0:
+            continue
+        name = table.get(v)
+        if name in _TOTALSEG_LEVEL_BY_NAME:
+            lut[v] = int(_TOTALSEG_LEVEL_BY_NAME[name])
+        elif name in STRUCTURE_NAMES:
+            structures[name] = data == v
+        else:
+            ignored.append(f"{v}:{name}")
+    flags = [f"ignored TotalSegmentator classes not used by lumbarload: {', '.join(ignored)}"] if ignored else []
+    return lut[data], structures, flags
+
+
+def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.float64],
+                                                  dict[str, NDArray[np.bool_]], list[str]]:
+    """Read a TotalSegmentator per-class folder into VerSe vertebra labels and structures."""
+    files = {_stem(p): p for p in sorted(folder.iterdir()) if _is_nifti(p)}
+    if not files:
+        raise UnreadableImageError(str(folder), "the folder holds no .nii/.nii.gz files",
+                                   "pass the TotalSegmentator output folder")
+    validate.check_folder_convention(folder, list(files))
+    vertebra_files = {n: p for n, p in files.items() if n in _TOTALSEG_LEVEL_BY_NAME}
+    if not vertebra_files:
+        raise ConventionError(str(folder), "no vertebrae_*.nii.gz or sacrum.nii.gz file in the folder",
+                              "pass the TotalSegmentator 'total' task output folder")
+    labels: NDArray[np.int16] | None = None
+    ref_affine: NDArray[np.float64] | None = None
+    ref_name = ""
+    structures: dict[str, NDArray[np.bool_]] = {}
+    flags: list[str] = []
+    for name, path in sorted(vertebra_files.items()) + sorted(
+        (n, p) for n, p in files.items() if n in STRUCTURE_NAMES
+    ):
+        arr, affine, _ = _read_label_array(path, f"TotalSegmentator {name}")
+        if labels is None:
+            labels = np.zeros(arr.shape, dtype=np.int16)
+            ref_affine, ref_name = affine, str(path)
+        elif not same_grid(arr.shape, affine, labels.shape, ref_affine):
+            raise GridMismatchError(
+                str(path),
+                "the per-class files of one TotalSegmentator folder have different grids.\n"
+                f"{_grid_description(str(path), arr.shape, affine)}\n"
+                f"{_grid_description(ref_name, labels.shape, ref_affine)}",
+                "pass one TotalSegmentator output folder; do not mix files of different runs",
+            )
+        values = np.unique(arr)
+        if not set(values.tolist()) <= {0, 1}:
+            raise LabelError(str(path), f"a per-class file must be binary (0/1), found labels {values[:10].tolist()}",
+                             "pass the TotalSegmentator per-class files unchanged")
+        if name in _TOTALSEG_LEVEL_BY_NAME:
+            level = _TOTALSEG_LEVEL_BY_NAME[name]
+            overlap = (arr > 0) & (labels > 0) & (labels != level)
+            if np.any(overlap):
+                flags.append(f"{name} overlaps another vertebra in {int(overlap.sum())} voxels; kept the first")
+            labels[(arr > 0) & (labels == 0)] = int(level)
+        else:
+            structures[name] = arr > 0
+    if labels is None or ref_affine is None:
+        raise ConventionError(str(folder), "no readable vertebra file in the folder", "pass the TotalSegmentator folder")
+    return labels, ref_affine, structures, flags
+
+
+def _read_tissue_masks(path: Path) -> tuple[dict[str, NDArray], NDArray[np.float64], tuple[int, ...]]:
+    """TotalSegmentator ``tissue_types`` (multilabel file 1..3 or folder of the three class files)."""
+    path = Path(path)
+    names = set(TISSUE_TYPES_IDS.values())
+    out: dict[str, NDArray] = {}
+    if path.is_dir():
+        files = {_stem(p): p for p in path.iterdir() if _is_nifti(p) and _stem(p) in names}
+        if not files:
+            raise ConventionError(str(path), f"no tissue_types files ({', '.join(sorted(names))}) in the folder",
+                                  "pass the TotalSegmentator tissue_types output folder or multilabel file")
+        affine = None
+        shape: tuple[int, ...] = ()
+        for name, p in files.items():
+            arr, aff, _ = _read_label_array(p, f"tissue mask {name}")
+            if affine is None:
+                affine, shape = aff, arr.shape
+            elif not same_grid(arr.shape, aff, shape, affine):
+                raise GridMismatchError(str(p), "tissue mask files of one folder have different grids",
+                                        "pass one TotalSegmentator tissue_types output folder")
+            out[name] = arr
+        return out, affine, shape
+    arr, affine, _ = _read_label_array(path, "tissue mask")
+    values = {int(v) for v in np.unique(arr)} - {0}
+    unknown = sorted(values - set(TISSUE_TYPES_IDS))
+    if unknown:
+        raise LabelError(str(path), f"unknown tissue_types labels {unknown}; expected "
+                         f"{', '.join(f'{k} {v}' for k, v in TISSUE_TYPES_IDS.items())}",
+                         "pass the TotalSegmentator tissue_types multilabel file")
+    for k, name in TISSUE_TYPES_IDS.items():
+        out[name] = (arr == k).astype(np.int16)
+    return out, affine, arr.shape
+
+
+def _default_case_id(ct: Path | None, masks: Path) -> str:
+    for p in (ct, masks):
+        if p is None:
+            continue
+        m = re.search(r"sub-[A-Za-z0-9]+", str(p))
+        if m:
+            return m.group(0)
+    p = ct if ct is not None else masks
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", _stem(Path(p))) or "case"
+
+
+# --- public API ---------------------------------------------------------------------------------------
+
+
+def load_inputs(
+    ct: Path | None,
+    masks: Path,
+    *,
+    subregions: Path | None = None,
+    convention: MaskConvention | None = None,
+    tissue_masks: Path | None = None,
+    case_id: str | None = None,
+) -> CaseImages:
+    """Read, convert and validate one patient's images (DESIGN 2).
+
+    Parameters
+    ----------
+    ct
+        CT as ``.nii``/``.nii.gz`` or a DICOM series folder, or None (geometry only; the vertebra mask's
+        grid is then the reference).
+    masks
+        Vertebra masks: a VerSe/SPINEPS multilabel file, a TotalSegmentator per-class folder or a
+        TotalSegmentator v2 multilabel file.
+    subregions
+        Optional SPINEPS/TPTBox subregion mask (41..50).
+    convention
+        Force the mask convention instead of detecting it (a contradicting label set is refused).
+    tissue_masks
+        Optional TotalSegmentator ``tissue_types`` multilabel file or folder.
+    case_id
+        Patient id; default ``sub-XXX`` from the file names, else the CT (or mask) file stem.
+
+    Returns
+    -------
+    CaseImages
+        Labels in VerSe ids on the CT grid, CT in HU (float32), world_from_voxel (RAS mm), structures,
+        sources and flags (how the convention was detected, resampling, transitional anatomy, cut
+        vertebrae, metal, ...).
+
+    Raises
+    ------
+    BadInputError
+        Subclasses of ``landmarks.errors`` naming file, problem and fix (module docstring, validate.py).
+    """
+    masks = Path(masks)
+    flags: list[str] = []
+    sources: dict[str, str] = {"masks": str(masks)}
+    hu = None
+    ref_affine = None
+    ref_shape: tuple[int, ...] | None = None
+    ref_name = "vertebra mask"
+    if ct is not None:
+        ct = Path(ct)
+        if not ct.exists():
+            raise UnreadableImageError(str(ct), "the CT file or folder does not exist", "check the path")
+        hu, ref_affine, how = read_ct(ct)
+        ref_shape, ref_name = hu.shape, f"CT {ct}"
+        sources["ct"] = str(ct)
+        flags.append(f"ct: read as {how}")
+    if not masks.exists():
+        raise UnreadableImageError(str(masks), "the masks file or folder does not exist", "check the path")
+
+    structures: dict[str, NDArray] = {}
+    if masks.is_dir():
+        detected, why = detect_convention(masks)
+        if convention is not None and convention != detected:
+            raise ConventionError(str(masks), f"convention={convention!r} was requested but masks is a folder "
+                                  f"({why})", "pass a multilabel file, or drop convention=")
+        labels, mask_affine, structures, more = _read_totalseg_folder(masks)
+        flags += more
+    else:
+        labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
+        present = np.unique(labels)
+        table = read_label_table(img)
+        detected, why = detect_convention(masks, present, table)
+        if convention is not None and convention != detected:
+            if convention == "totalseg_folder":
+                raise ConventionError(str(masks), "convention='totalseg_folder' needs a folder, got a file",
+                                      "pass the TotalSegmentator output folder or drop convention=")
+            if convention == "verse" and detected == "totalseg_multilabel" and table is not None:
+                raise ConventionError(str(masks), f"convention='verse' was requested but the file is "
+                                      f"TotalSegmentator multilabel ({why})", "drop convention=")
+            if convention == "verse" and any(_TOTALSEG_ONLY_MIN <= v <= _TOTALSEG_ONLY_MAX for v in present):
+                raise ConventionError(str(masks), f"convention='verse' was requested but labels "
+                                      f"{[int(v) for v in present if v >= _TOTALSEG_ONLY_MIN][:8]} are not "
+                                      "VerSe ids", "drop convention= or pass the VerSe mask")
+            detected, why = convention, "requested by the caller (convention=)"
+        if detected == "totalseg_multilabel":
+            labels, structures, more = _convert_totalseg_multilabel(labels, table or TOTALSEG_TOTAL_IDS, str(masks))
+            flags += more
+            if table is None:
+                flags.append("totalseg_multilabel without a label table: ids read with the v2 'total' map "
+                             "(26 = vertebrae_S1 merged into the sacrum)")
+        else:
+            labels, more = validate.strip_verse_extras(labels, str(masks))
+            flags += more
+    flags.append(f"masks: convention {detected} ({why})")
+
+    if ref_shape is None:
+        ref_shape, ref_affine = labels.shape, mask_affine
+    labels, resampled = to_reference_grid(labels, mask_affine, ref_shape, ref_affine,
+                                          source=str(masks), reference=ref_name)
+    if resampled:
+        flags.append("resampled:masks (nearest-neighbour onto the CT grid)")
+    for name in list(structures):
+        arr, rs = to_reference_grid(structures[name].astype(np.uint8), mask_affine, ref_shape, ref_affine,
+                                    source=f"{masks}:{name}", reference=ref_name)
+        structures[name] = arr > 0
+        if rs and not resampled:
+            flags.append(f"resampled:{name}")
+
+    sub_labels = None
+    if subregions is not None:
+        subregions = Path(subregions)
+        sources["subregions"] = str(subregions)
+        if subregions.is_dir():
+            raise ConventionError(str(subregions), "the subregion mask must be one multilabel file, got a folder",
+                                  "pass the SPINEPS seg-spine / TPTBox subregion file")
+        sub_raw, sub_affine, _ = _read_label_array(subregions, "subregion mask")
+        sub_raw, more = validate.check_subregion_labels(sub_raw, str(subregions))
+        flags += more
+        sub_labels, rs = to_reference_grid(sub_raw, sub_affine, ref_shape, ref_affine,
+                                           source=str(subregions), reference=ref_name)
+        if rs:
+            flags.append("resampled:subregions (nearest-neighbour onto the CT grid)")
+
+    if tissue_masks is not None:
+        tissue_masks = Path(tissue_masks)
+        sources["tissue_masks"] = str(tissue_masks)
+        if not tissue_masks.exists():
+            raise UnreadableImageError(str(tissue_masks), "the tissue mask file or folder does not exist",
+                                       "check the path")
+        tissues, t_affine, _ = _read_tissue_masks(tissue_masks)
+        for name, arr in tissues.items():
+            arr, rs = to_reference_grid(arr, t_affine, ref_shape, ref_affine,
+                                        source=f"{tissue_masks}:{name}", reference=ref_name)
+            structures[name] = arr > 0
+            if rs:
+                flags.append(f"resampled:{name}")
+
+    flags += validate.validate_case(
+        labels, ref_affine, hu=hu, subregion_labels=sub_labels, structures=structures, source=str(masks),
+    )
+    images = CaseImages(
+        case_id=case_id or _default_case_id(Path(ct) if ct is not None else None, masks),
+        world_from_voxel=ref_affine,
+        vertebra_labels=labels,
+        ct_hu=hu,
+        subregion_labels=sub_labels,
+        structures=structures,
+        convention=detected,
+        sources=sources,
+        flags=tuple(flags),
+    )
+    for f in flags:
+        log.info("%s: %s", images.case_id, f)
+    return images
+
+
+# --- patient record -----------------------------------------------------------------------------------
+
+#: Plausible ranges of the record fields (adults and adolescents; outside these the value is refused).
+RECORD_RANGES: dict[str, tuple[float, float]] = {
+    "height_m": (0.9, 2.5),
+    "body_mass_kg": (25.0, 350.0),
+    "age": (5.0, 120.0),
+}
+_SEX_ALIASES = {"male": "male", "m": "male", "man": "male", "female": "female", "f": "female", "woman": "female"}
+_RECORD_FIELDS = ("sex", "height_m", "body_mass_kg", "age")
+
+
+def _record_value(field: str, raw: object, source: str) -> object:
+    if raw is None or (isinstance(raw, str) and raw.strip() == ""):
+        return None
+    if field == "sex":
+        key = str(raw).strip().lower()
+        if key not in _SEX_ALIASES:
+            raise BadInputError(f"{source}: sex", f"unknown value {raw!r}", "use 'male' or 'female' (or leave empty)")
+        return _SEX_ALIASES[key]
+    try:
+        value = float(raw)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise BadInputError(f"{source}: {field}", f"{raw!r} is not a number", f"give {field} as a number") from exc
+    lo, hi = RECORD_RANGES[field]
+    if not np.isfinite(value) or not lo <= value <= hi:
+        hint = ""
+        if field == "height_m" and 90 <= value <= 250:
+            hint = " (it looks like centimetres)"
+        raise BadInputError(f"{source}: {field}", f"{value:g} is outside the plausible range {lo:g}..{hi:g}{hint}",
+                            f"give {field} in its unit ({field.rsplit('_', 1)[-1] if '_' in field else 'years'})"
+                            f" within {lo:g}..{hi:g}")
+    return value
+
+
+def load_record(path: Path) -> PatientRecord:
+    """Patient record from a CSV file with a header row (one data row) or a TOML file.
+
+    Fields: ``sex`` (male/female), ``height_m``, ``body_mass_kg``, ``age`` (years); any may be empty or
+    absent. TOML keys may sit at the top level or in a ``[patient]`` table. Impossible values raise
+    ``BadInputError`` naming the field and the plausible range (``RECORD_RANGES``); unknown fields are
+    refused (a ``height_cm`` column would otherwise be silently ignored).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise BadInputError(str(path), "the patient record file does not exist", "check the path")
+    text = path.read_text(encoding="utf-8-sig")
+    if path.suffix.lower() == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise BadInputError(str(path), f"not valid TOML ({exc})", "fix the TOML syntax") from exc
+        if "patient" in data and isinstance(data["patient"], dict):
+            data = data["patient"]
+    elif path.suffix.lower() in (".csv", ".tsv", ".txt"):
+        delim = "\t" if path.suffix.lower() == ".tsv" else ","
+        rows = list(csv.DictReader(text.splitlines(), delimiter=delim))
+        if len(rows) != 1:
+            raise BadInputError(str(path), f"expected a header and exactly one data row, found {len(rows)} rows",
+                                "write one header line (sex,height_m,body_mass_kg,age) and one value line")
+        data = {k.strip(): v for k, v in rows[0].items() if k is not None}
+    else:
+        raise BadInputError(str(path), f"unknown record format {path.suffix!r}", "use a .csv or .toml file")
+    unknown = sorted(k for k in data if k not in _RECORD_FIELDS)
+    if unknown:
+        raise BadInputError(str(path), f"unknown field(s) {unknown}", f"use only {', '.join(_RECORD_FIELDS)} "
+                            "(SI units: height in metres, mass in kg)")
+    values = {f: _record_value(f, data.get(f), str(path)) for f in _RECORD_FIELDS}
+    return PatientRecord(**values)  # type: ignore[arg-type]

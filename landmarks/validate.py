@@ -1,0 +1,365 @@
+"""Input checks of DESIGN 2, called by ``landmarks.io.load_inputs``.
+
+Refused (``BadInputError`` subclasses, exit code 2), each message naming file, problem and fix:
+
+* NaN/inf in the CT; uncalibrated intensities (no voxel below ``UNCALIBRATED_MIN_HU`` = 0 HU: a body CT in
+  HU always holds air at about -1000 HU, so the values are raw stored values without rescale);
+* float masks with non-integer values; unknown labels; a subregion mask holding vertebra ids;
+* required vertebrae L1-L5 and the sacrum missing or empty;
+* a label in two or more parts: a second connected part (26-connectivity) of at least
+  ``SPECK_VOLUME_MM3`` (= 200 mm^3) is refused; smaller specks are ignored. A vertebra cut by the field of
+  view may fall apart into parts and is only flagged;
+* implausible whole-vertebra volume (``VOLUME_RANGE_CM3``: lumbar 15-250 cm^3, scaled by region; a
+  vertebra cut by the field of view is only checked against the maximum);
+* labels out of craniocaudal order (centroid S coordinate must decrease C1 -> L6; L5 above the sacrum);
+* left/right swapped (``*_left`` structures must lie on the patient's left, i.e. at lower world RAS x,
+  than their ``*_right`` partners, and subregions 43/45/47 left of 44/46/48 in each vertebra);
+* masks not lying on bone (median CT value inside the vertebra masks below ``MIN_BONE_MEDIAN_HU`` = 50 HU),
+  the symptom of a mask whose affine/orientation is wrong.
+
+Flagged, not refused (strings returned into ``CaseImages.flags``): transitional anatomy (L6, T13, L5
+fused to the sacrum: contact area above ``SACRALISATION_CONTACT_MM2``), a vertebra cut by the field of view
+(labelled voxels on the grid border), a missing level between present ones, metal (at least
+``METAL_MIN_VOXELS`` voxels above ``METAL_HU`` = 2500 HU inside a vertebra).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from landmarks.errors import ConventionError, IntensityError, LabelError
+from landmarks.labels import (
+    REQUIRED_LEVELS,
+    SPINE_ORDER,
+    SPINEPS_DISC_OFFSET,
+    SPINEPS_ENDPLATE_OFFSET,
+    TISSUE_TYPES_IDS,
+    Subregion,
+    VertebraLevel,
+)
+
+log = logging.getLogger(__name__)
+
+UNCALIBRATED_MIN_HU = 0.0
+SPECK_VOLUME_MM3 = 200.0
+MIN_BONE_MEDIAN_HU = 50.0
+METAL_HU = 2500.0
+METAL_MIN_VOXELS = 5
+#: Contact (shared face area) between L5 and the sacrum above which L5 counts as fused (sacralised).
+SACRALISATION_CONTACT_MM2 = 300.0
+
+#: Plausible whole-vertebra volume in cm^3 by region (lumbar range scaled; sacrum includes S1-S5 and may
+#: include the coccyx). Typical adult L3 is about 50-90 cm^3 including the posterior elements.
+VOLUME_RANGE_CM3: dict[str, tuple[float, float]] = {
+    "cervical": (2.0, 60.0),
+    "thoracic": (6.0, 160.0),
+    "lumbar": (15.0, 250.0),
+    "sacrum": (25.0, 700.0),
+}
+
+_VERSE_IDS = frozenset(int(v) for v in VertebraLevel)
+_SUBREGION_IDS = frozenset(int(s) for s in Subregion)
+#: Other SPINEPS ``seg-spine`` ids that may appear in a subregion mask and are dropped (sacrum, cord,
+#: canal, endplate, disc).
+_SPINEPS_SEMANTIC_EXTRAS = frozenset({26, 60, 61, 62, 100})
+_LR_PAIRS_SUBREGION = (
+    (Subregion.TRANSVERSE_PROCESS_LEFT, Subregion.TRANSVERSE_PROCESS_RIGHT),
+    (Subregion.SUPERIOR_ARTICULAR_LEFT, Subregion.SUPERIOR_ARTICULAR_RIGHT),
+    (Subregion.INFERIOR_ARTICULAR_LEFT, Subregion.INFERIOR_ARTICULAR_RIGHT),
+)
+
+
+def region_of(level: VertebraLevel) -> str:
+    """``"cervical"``, ``"thoracic"``, ``"lumbar"`` or ``"sacrum"``."""
+    if level <= VertebraLevel.C7:
+        return "cervical"
+    if level <= VertebraLevel.T12 or level == VertebraLevel.T13:
+        return "thoracic"
+    if level in (VertebraLevel.S1, VertebraLevel.COCCYX):
+        return "sacrum"
+    return "lumbar"
+
+
+# --- single-array checks ------------------------------------------------------------------------------
+
+
+def check_ct_intensities(hu: NDArray, source: str) -> None:
+    """Refuse NaN/inf and uncalibrated (stored-value) CT intensities."""
+    finite = np.isfinite(hu)
+    if not finite.all():
+        n = int(hu.size - np.count_nonzero(finite))
+        raise IntensityError(source, f"the CT holds {n} NaN/inf voxels", "export the CT again or fill the "
+                             "invalid voxels with -1024 HU")
+    lo, hi = float(hu.min()), float(hu.max())
+    if lo >= UNCALIBRATED_MIN_HU:
+        raise IntensityError(
+            source,
+            f"intensities range {lo:g}..{hi:g} with no voxel below {UNCALIBRATED_MIN_HU:g}: these look like raw "
+            "stored values, not Hounsfield units (air should be about -1000 HU)",
+            "apply the DICOM rescale slope/intercept (or the NIfTI scl_slope/scl_inter) when converting",
+        )
+
+
+def check_integer_labels(data: NDArray, source: str) -> None:
+    """Refuse a float mask whose values are not integers (probabilities, interpolated labels)."""
+    if not np.all(np.isfinite(data)):
+        raise LabelError(source, "the mask holds NaN/inf values", "pass an integer label mask")
+    frac = np.abs(data - np.round(data))
+    if np.any(frac > 1e-3):
+        bad = np.unique(data[frac > 1e-3])[:5]
+        raise LabelError(
+            source,
+            f"a float mask with non-integer values (e.g. {', '.join(f'{v:.3g}' for v in bad)}): "
+            "probabilities or labels resampled with interpolation",
+            "pass the integer label mask (resample labels nearest-neighbour only)",
+        )
+
+
+def strip_verse_extras(labels: NDArray[np.int16], source: str) -> tuple[NDArray[np.int16], list[str]]:
+    """Drop SPINEPS disc (100+X) and endplate (200+X) labels; refuse any other unknown id."""
+    present = {int(v) for v in np.unique(labels)} - {0}
+    disc = {v for v in present if v - SPINEPS_DISC_OFFSET in _VERSE_IDS}
+    endplate = {v for v in present if v - SPINEPS_ENDPLATE_OFFSET in _VERSE_IDS}
+    unknown = sorted(present - _VERSE_IDS - disc - endplate)
+    if unknown:
+        raise LabelError(
+            source,
+            f"unknown label(s) {unknown} for the VerSe/SPINEPS convention (known: vertebrae 1-28, "
+            "discs 101-128, endplates 201-228)",
+            "pass a VerSe/SPINEPS vertebra mask, or set the convention (TotalSegmentator) explicitly",
+        )
+    flags = []
+    if disc or endplate:
+        labels = labels.copy()
+        labels[np.isin(labels, sorted(disc | endplate))] = 0
+        flags.append(f"masks: ignored SPINEPS disc/endplate labels {sorted(disc | endplate)}")
+    return labels, flags
+
+
+def check_subregion_labels(sub: NDArray[np.int16], source: str) -> tuple[NDArray[np.int16], list[str]]:
+    """Subregion mask: ids 41-50; SPINEPS extras dropped; vertebra ids or anything else refused."""
+    present = {int(v) for v in np.unique(sub)} - {0}
+    vertebra_like = present - _SPINEPS_SEMANTIC_EXTRAS
+    if vertebra_like and vertebra_like <= _VERSE_IDS:
+        raise ConventionError(source, f"the subregion mask holds vertebra ids {sorted(present)[:10]}",
+                              "pass the vertebra instance mask as masks and the subregion mask as subregions")
+    unknown = sorted(present - _SUBREGION_IDS - _SPINEPS_SEMANTIC_EXTRAS)
+    if unknown:
+        raise LabelError(source, f"unknown subregion label(s) {unknown} (known: 41-50, TPTBox Location)",
+                         "pass a SPINEPS seg-spine or TPTBox subregion mask")
+    if not present & _SUBREGION_IDS:
+        raise LabelError(source, "the subregion mask holds no subregion labels 41-50", "pass the right file")
+    flags = []
+    extra = sorted(present & _SPINEPS_SEMANTIC_EXTRAS)
+    if extra:
+        sub = sub.copy()
+        sub[np.isin(sub, extra)] = 0
+        flags.append(f"subregions: ignored SPINEPS semantic labels {extra}")
+    return sub, flags
+
+
+def check_folder_convention(folder, stems: Sequence[str]) -> None:
+    """Refuse a TotalSegmentator folder that also holds VerSe/SPINEPS multilabel files (mixed conventions)."""
+    mixed = [s for s in stems if "seg-vert" in s or "seg-subreg" in s or "seg-spine" in s or s.endswith("_msk")]
+    if mixed:
+        raise ConventionError(
+            str(folder),
+            f"mixed conventions: VerSe/SPINEPS file(s) {mixed} inside a TotalSegmentator per-class folder",
+            "pass the VerSe file itself as masks, or remove it from the TotalSegmentator folder",
+        )
+
+
+# --- whole-case checks --------------------------------------------------------------------------------
+
+
+def _touches_border(sl: tuple[slice, ...], shape: tuple[int, ...]) -> bool:
+    return any(s.start == 0 or s.stop == n for s, n in zip(sl, shape, strict=True))
+
+
+def _centroid_mm(mask: NDArray[np.bool_], offset: Sequence[int], affine: NDArray) -> NDArray[np.float64]:
+    ijk = np.argwhere(mask).mean(axis=0) + np.asarray(offset)
+    return affine[:3, :3] @ ijk + affine[:3, 3]
+
+
+def validate_case(
+    labels: NDArray[np.int16],
+    world_from_voxel: NDArray[np.float64],
+    *,
+    hu: NDArray[np.float32] | None = None,
+    subregion_labels: NDArray[np.int16] | None = None,
+    structures: Mapping[str, NDArray[np.bool_]] | None = None,
+    source: str = "masks",
+) -> list[str]:
+    """Run the geometry and label checks (module docstring) on labels already on the reference grid.
+
+    Returns the flags; raises ``LabelError``/``GridMismatchError`` subclasses of ``BadInputError``.
+    """
+    flags: list[str] = []
+    voxel_mm3 = float(abs(np.linalg.det(world_from_voxel[:3, :3])))
+    max_label = int(labels.max()) if labels.size else 0
+    objects = ndimage.find_objects(labels, max_label=max(max_label, 1))
+    present = {VertebraLevel(i + 1): sl for i, sl in enumerate(objects) if sl is not None and i + 1 in _VERSE_IDS}
+    unknown = sorted(i + 1 for i, sl in enumerate(objects) if sl is not None and i + 1 not in _VERSE_IDS)
+    if unknown:
+        raise LabelError(source, f"unknown vertebra label(s) {unknown}", "pass a VerSe/SPINEPS vertebra mask")
+
+    missing = [lvl.name for lvl in REQUIRED_LEVELS if lvl not in present]
+    if missing:
+        raise LabelError(
+            source,
+            f"required vertebrae {', '.join(missing)} are missing or empty (present: "
+            f"{', '.join(lvl.name for lvl in present) or 'none'})",
+            "segment L1-L5 and the sacrum; lumbarload needs the whole lumbar spine",
+        )
+
+    centroids: dict[VertebraLevel, NDArray[np.float64]] = {}
+    cut: list[str] = []
+    for lvl, sl in present.items():
+        mask = labels[sl] == int(lvl)
+        is_cut = _touches_border(sl, labels.shape)
+        if is_cut:
+            cut.append(lvl.name)
+        parts, n = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+        sizes_mm3 = np.bincount(parts.ravel())[1:] * voxel_mm3
+        big = np.sort(sizes_mm3)[::-1]
+        if n > 1 and big[1] >= SPECK_VOLUME_MM3:
+            if is_cut:
+                flags.append(f"{lvl.name}: {int((big >= SPECK_VOLUME_MM3).sum())} parts (cut by the field of view)")
+            else:
+                raise LabelError(
+                    source,
+                    f"label {int(lvl)} ({lvl.name}) has {int((big >= SPECK_VOLUME_MM3).sum())} disconnected parts "
+                    f"of {', '.join(f'{v / 1000:.1f}' for v in big[:4])} cm^3 (specks below "
+                    f"{SPECK_VOLUME_MM3:g} mm^3 are ignored)",
+                    "fix the segmentation: one vertebra label must be one connected part",
+                )
+        volume_cm3 = float(mask.sum()) * voxel_mm3 / 1000.0
+        lo, hi = VOLUME_RANGE_CM3[region_of(lvl)]
+        if volume_cm3 > hi or (volume_cm3 < lo and not is_cut):
+            raise LabelError(
+                source,
+                f"label {int(lvl)} ({lvl.name}) has an implausible volume of {volume_cm3:.1f} cm^3 "
+                f"(plausible {region_of(lvl)} range {lo:g}-{hi:g} cm^3)",
+                "check the segmentation (merged or truncated vertebra) and the voxel size in the header",
+            )
+        centroids[lvl] = _centroid_mm(mask, [s.start for s in sl], world_from_voxel)
+        if hu is not None:
+            vals = hu[sl][mask]
+            n_metal = int(np.count_nonzero(vals > METAL_HU))
+            if n_metal >= METAL_MIN_VOXELS:
+                flags.append(f"metal: {lvl.name} has {n_metal} voxels above {METAL_HU:g} HU (implant?); "
+                             "landmarks and masses near it may be biased")
+    if cut:
+        flags.append(f"cut by the field of view: {', '.join(cut)}")
+
+    # transitional anatomy and gaps
+    if VertebraLevel.L6 in present:
+        flags.append("transitional anatomy: L6 present (six lumbar vertebrae)")
+    if VertebraLevel.T13 in present:
+        flags.append("transitional anatomy: T13 present (thirteen thoracic vertebrae)")
+    contact = _contact_area_mm2(labels, VertebraLevel.L5, VertebraLevel.S1, present, world_from_voxel)
+    if contact > SACRALISATION_CONTACT_MM2:
+        flags.append(f"transitional anatomy: L5 fused to the sacrum (contact {contact:.0f} mm^2, sacralised L5)")
+    order = [lvl for lvl in SPINE_ORDER if lvl in present]
+    presacral = [lvl for lvl in order if lvl != VertebraLevel.S1]
+    for a, b in itertools.pairwise(presacral):
+        if SPINE_ORDER.index(b) - SPINE_ORDER.index(a) > 1:
+            skipped = SPINE_ORDER[SPINE_ORDER.index(a) + 1:SPINE_ORDER.index(b)]
+            if not all(s in (VertebraLevel.T13, VertebraLevel.L6) for s in skipped):
+                flags.append(f"gap between labels: {a.name} and {b.name} present, "
+                             f"{', '.join(s.name for s in skipped)} absent")
+
+    # craniocaudal order: S coordinate decreasing from cranial to caudal
+    for a, b in itertools.pairwise(order):
+        if centroids[a][2] <= centroids[b][2]:
+            raise LabelError(
+                source,
+                f"labels out of craniocaudal order: {a.name} (centroid S = {centroids[a][2]:.1f} mm) is not "
+                f"superior to {b.name} (S = {centroids[b][2]:.1f} mm) in world RAS",
+                "check the vertebra labelling (swapped ids) and the orientation in the header",
+            )
+
+    _check_left_right(labels, world_from_voxel, present, centroids, subregion_labels, structures or {}, source)
+
+    if hu is not None:
+        inside = labels > 0
+        median = float(np.median(hu[inside]))
+        if median < MIN_BONE_MEDIAN_HU:
+            raise LabelError(
+                source,
+                f"the vertebra masks do not lie on bone: median CT value inside them is {median:.0f} HU "
+                f"(expected above {MIN_BONE_MEDIAN_HU:g} HU)",
+                "check that masks and CT belong together and that both headers (affines) are right",
+            )
+    return flags
+
+
+def _contact_area_mm2(labels, a: VertebraLevel, b: VertebraLevel, present, affine) -> float:
+    """Area of the shared faces between labels ``a`` and ``b`` (face-adjacent voxel pairs x face area)."""
+    if a not in present or b not in present:
+        return 0.0
+    sa, sb = present[a], present[b]
+    sl = tuple(slice(max(min(x.start, y.start) - 1, 0), max(x.stop, y.stop) + 1)
+               for x, y in zip(sa, sb, strict=True))
+    sub = labels[sl]
+    ma, mb = sub == int(a), sub == int(b)
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    face = (spacing[1] * spacing[2], spacing[0] * spacing[2], spacing[0] * spacing[1])
+    area = 0.0
+    for ax in range(3):
+        n = sub.shape[ax]
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax], hi[ax] = slice(0, n - 1), slice(1, n)
+        pairs = (ma[tuple(lo)] & mb[tuple(hi)]) | (mb[tuple(lo)] & ma[tuple(hi)])
+        area += float(np.count_nonzero(pairs)) * face[ax]
+    return area
+
+
+def _check_left_right(labels, affine, present, centroids, subregion_labels, structures, source) -> None:
+    """Refuse left/right swapped structures and subregions (patient's left = lower world RAS x)."""
+    for name in structures:
+        if not name.endswith("_left") and "_left_" not in name:
+            continue
+        partner = name.replace("_left", "_right")
+        if partner not in structures or name in TISSUE_TYPES_IDS.values():
+            continue
+        ml, mr = structures[name], structures[partner]
+        if not ml.any() or not mr.any():
+            continue
+        xl = _centroid_mm(ml, (0, 0, 0), affine)[0]
+        xr = _centroid_mm(mr, (0, 0, 0), affine)[0]
+        if xl >= xr:
+            raise LabelError(
+                source,
+                f"left/right swapped: {name} (centroid R = {xl:.1f} mm) lies to the right of {partner} "
+                f"(R = {xr:.1f} mm) in world RAS",
+                "check the left-right orientation of the header (affine) or the file names",
+            )
+    if subregion_labels is None:
+        return
+    for lvl, sl in present.items():
+        if lvl == VertebraLevel.S1:
+            continue
+        vert = labels[sl] == int(lvl)
+        sub = np.where(vert, subregion_labels[sl], 0)
+        for left, right in _LR_PAIRS_SUBREGION:
+            ml, mr = sub == int(left), sub == int(right)
+            if not ml.any() or not mr.any():
+                continue
+            offset = [s.start for s in sl]
+            xl = _centroid_mm(ml, offset, affine)[0]
+            xr = _centroid_mm(mr, offset, affine)[0]
+            if xl >= xr:
+                raise LabelError(
+                    source,
+                    f"left/right swapped in the subregion mask at {lvl.name}: {left.name} (R = {xl:.1f} mm) lies "
+                    f"to the right of {right.name} (R = {xr:.1f} mm)",
+                    "check the subregion mask's left-right orientation (header affine)",
+                )

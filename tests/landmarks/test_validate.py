@@ -1,0 +1,219 @@
+"""Label and geometry checks of DESIGN 2: each bad input raises its error naming file, problem and fix."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from landmarks.errors import LabelError
+from landmarks.io import load_inputs
+from landmarks.labels import Subregion, VertebraLevel
+from landmarks.validate import METAL_HU, SPECK_VOLUME_MM3, VOLUME_RANGE_CM3
+from tests.landmarks.test_io_fixtures import (
+    BONE_HU,
+    SOFT_HU,
+    make_box_spine,
+    save,
+    write_totalseg_folder,
+    write_verse,
+)
+
+L = VertebraLevel
+
+
+@pytest.fixture
+def case():
+    return make_box_spine()
+
+
+def _load(case, tmp_path, labels=None, ct=None, *, dtype=np.uint8, **kw):
+    ctp = save((case.ct_hu if ct is None else ct).astype(np.int16), case.affine, tmp_path / "ct.nii.gz")
+    mp = save(case.labels if labels is None else labels, case.affine, tmp_path / "m.nii.gz", dtype=dtype)
+    return ctp, mp, (lambda: load_inputs(ctp, mp, **kw))
+
+
+def _check(exc_info, path, *words):
+    text = str(exc_info.value)
+    assert str(path) in exc_info.value.source
+    assert "Fix:" in text
+    for w in words:
+        assert w in text, f"{w!r} not in {text!r}"
+
+
+def test_valid_case_has_no_error_flags(case, tmp_path):
+    _, _, load = _load(case, tmp_path)
+    images = load()
+    assert not any("cut" in f or "metal" in f or "transitional" in f for f in images.flags)
+
+
+def test_unknown_label(case, tmp_path):
+    lab = case.labels.copy()
+    lab[lab == int(L.T12)] = 150
+    _, mp, load = _load(case, tmp_path, lab)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, "unknown label(s) [150]")
+
+
+def test_float_mask_with_non_integer_values(case, tmp_path):
+    lab = case.labels.astype(np.float32)
+    lab[lab == int(L.L2)] = 21.4
+    _, mp, load = _load(case, tmp_path, lab, dtype=np.float32)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, "non-integer", "21.4")
+
+
+def test_float_mask_with_integer_values_is_accepted(case, tmp_path):
+    _, _, load = _load(case, tmp_path, case.labels.astype(np.float32), dtype=np.float32)
+    np.testing.assert_array_equal(load().vertebra_labels, case.labels)
+
+
+@pytest.mark.parametrize("level", [L.L1, L.L3, L.L5, L.S1])
+def test_required_vertebra_missing(case, tmp_path, level):
+    lab = case.labels.copy()
+    lab[lab == int(level)] = 0
+    _, mp, load = _load(case, tmp_path, lab)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, f"required vertebrae {level.name}", "missing or empty")
+
+
+def test_label_in_two_parts(case, tmp_path):
+    """Half of L3 relabelled into a far-away copy: two parts of several cm^3 each."""
+    lab = case.labels.copy()
+    idx = np.argwhere(lab == int(L.L3))
+    moved = idx[idx[:, 0] < idx[:, 0].mean()]
+    lab[tuple(moved.T)] = 0
+    moved[:, 0] = moved[:, 0] - 25  # 50 mm to the right-hand edge side, not touching the border
+    lab[tuple(moved.T)] = int(L.L3)
+    _, mp, load = _load(case, tmp_path, lab)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, "label 22 (L3) has 2 disconnected parts", f"{SPECK_VOLUME_MM3:g} mm^3")
+
+
+def test_small_speck_is_ignored(case, tmp_path):
+    lab = case.labels.copy()
+    lab[10, 10, 60] = int(L.L3)  # one 8 mm^3 voxel, far away
+    _, _, load = _load(case, tmp_path, lab)
+    load()
+
+
+def test_implausible_volume(case, tmp_path):
+    """A 'vertebra' of 2x2x2 voxels (64 mm^3) inside the grid."""
+    lab = case.labels.copy()
+    lab[lab == int(L.L2)] = 0
+    c = np.argwhere(case.labels == int(L.L2)).mean(axis=0).astype(int)
+    lab[c[0]:c[0] + 2, c[1]:c[1] + 2, c[2]:c[2] + 2] = int(L.L2)
+    _, mp, load = _load(case, tmp_path, lab)
+    with pytest.raises(LabelError) as e:
+        load()
+    lo, hi = VOLUME_RANGE_CM3["lumbar"]
+    _check(e, mp, "implausible volume of 0.1 cm^3", f"{lo:g}-{hi:g} cm^3")
+
+
+def test_implausibly_large_volume_from_a_wrong_voxel_size(case, tmp_path):
+    """The mask header claims 6 mm voxels instead of 2 mm: every vertebra is 27x too large."""
+    aff = case.affine.copy()
+    aff[:3, :3] *= 3.0
+    mp = save(case.labels, aff, tmp_path / "m.nii.gz", dtype=np.uint8)
+    with pytest.raises(LabelError) as e:
+        load_inputs(None, mp)
+    _check(e, mp, "implausible volume", "voxel size")
+
+
+def test_labels_out_of_craniocaudal_order(case, tmp_path):
+    lab = case.labels.copy()
+    lab[case.labels == int(L.L2)] = int(L.L4)
+    lab[case.labels == int(L.L4)] = int(L.L2)
+    _, mp, load = _load(case, tmp_path, lab)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, "craniocaudal order", "L2", "is not superior to L3")
+
+
+def test_left_right_swapped_structures(case, tmp_path):
+    swapped = make_box_spine()
+    swapped.structures["autochthon_left"], swapped.structures["autochthon_right"] = (
+        swapped.structures["autochthon_right"], swapped.structures["autochthon_left"])
+    ctp, _ = write_verse(swapped, tmp_path)
+    folder = write_totalseg_folder(swapped, tmp_path)
+    with pytest.raises(LabelError) as e:
+        load_inputs(ctp, folder)
+    _check(e, folder, "left/right swapped", "autochthon_left")
+
+
+def test_left_right_swapped_subregions(case, tmp_path):
+    sub = np.where(case.labels > 0, int(Subregion.VERTEBRAL_BODY), 0).astype(np.uint8)
+    i = np.indices(case.labels.shape)[0]
+    post = (case.labels == int(L.L3)) & (np.indices(case.labels.shape)[1] < 30)
+    # posterior element of L3: put "left" (43) at high i = world right, "right" (44) at low i
+    sub[post & (i > 40)] = int(Subregion.TRANSVERSE_PROCESS_LEFT)
+    sub[post & (i <= 39)] = int(Subregion.TRANSVERSE_PROCESS_RIGHT)
+    ctp, mp, _ = _load(case, tmp_path)
+    sp = save(sub, case.affine, tmp_path / "sub.nii.gz")
+    with pytest.raises(LabelError) as e:
+        load_inputs(ctp, mp, subregions=sp)
+    _check(e, mp, "left/right swapped in the subregion mask at L3")
+
+
+def test_masks_not_on_bone(case, tmp_path):
+    ct = case.ct_hu.copy()
+    ct[case.labels > 0] = SOFT_HU
+    _, mp, load = _load(case, tmp_path, ct=ct)
+    with pytest.raises(LabelError) as e:
+        load()
+    _check(e, mp, "do not lie on bone", "40 HU")
+
+
+def test_metal_is_flagged_not_refused(case, tmp_path):
+    ct = case.ct_hu.copy()
+    idx = np.argwhere(case.labels == int(L.L4))[:20]
+    ct[tuple(idx.T)] = METAL_HU + 1000
+    _, _, load = _load(case, tmp_path, ct=ct)
+    images = load()
+    assert any(f.startswith("metal: L4 has 20 voxels") for f in images.flags)
+
+
+def test_cut_by_field_of_view_is_flagged(case, tmp_path):
+    """Crop the grid through T12: T12 touches the top border and is only flagged (small volume allowed)."""
+    k = np.argwhere(case.labels == int(L.T12))[:, 2]
+    top = int(k.min() + 3)
+    ct = np.ascontiguousarray(case.ct_hu[:, :, :top])
+    lab = np.ascontiguousarray(case.labels[:, :, :top])
+    ctp = save(ct.astype(np.int16), case.affine, tmp_path / "ct.nii.gz")
+    mp = save(lab, case.affine, tmp_path / "m.nii.gz", dtype=np.uint8)
+    images = load_inputs(ctp, mp)
+    assert "cut by the field of view: T12" in images.flags
+
+
+@pytest.mark.parametrize(
+    ("extra", "flag"),
+    [(L.L6, "L6 present"), (L.T13, "T13 present")],
+)
+def test_transitional_vertebrae_are_flagged(tmp_path, extra, flag):
+    levels = (L.L1, L.L2, L.L3, L.L4, L.L5, L.L6) if extra == L.L6 else (L.T12, L.T13, L.L1, L.L2, L.L3, L.L4, L.L5)
+    case = make_box_spine(levels=levels, shape=(80, 70, 140))
+    _, _, load = _load(case, tmp_path)
+    assert any(flag in f for f in load().flags)
+
+
+def test_sacralised_l5_is_flagged(case, tmp_path):
+    """L5 grown down into contact with the sacrum over its whole endplate (no disc gap)."""
+    lab = case.labels.copy()
+    k5 = np.argwhere(lab == int(L.L5))[:, 2].min()
+    ks = np.argwhere(lab == int(L.S1))[:, 2].max()
+    body = (lab == int(L.L5))[:, :, k5]
+    for k in range(ks + 1, k5):
+        lab[:, :, k][body] = int(L.L5)
+    ct = case.ct_hu.copy()
+    ct[lab > 0] = BONE_HU
+    _, _, load = _load(case, tmp_path, lab, ct=ct)
+    assert any("L5 fused to the sacrum" in f for f in load().flags)
+
+
+def test_gap_between_labels_is_flagged(tmp_path):
+    case = make_box_spine(levels=(L.T10, L.L1, L.L2, L.L3, L.L4, L.L5))
+    _, _, load = _load(case, tmp_path)
+    assert any("gap between labels: T10 and L1" in f for f in load().flags)
