@@ -1,0 +1,769 @@
+"""The landmark set of DESIGN 3.2 from vertebra (and subregion) masks, in world RAS millimetres.
+
+Per presacral vertebra (T-levels present, L1-L5, L6/T13 when present), each found by a small strategy:
+
+- body centroid: mean of the vertebral-body voxels (subregions 49 + 50), TPTBox 50;
+- vertebra frame: z = tangent of the smoothing spline through the body centroids (superior), x = anterior:
+  from the centroid of the posterior elements (arch + spinous process) within 15 mm of the plane through
+  the body centroid normal to z, towards the body centroid, made orthogonal to z; y = z x x (left);
+- edge midpoints (TPTBox 105-108): exit of the rays from the body centroid along +z, -x, -z, +x through
+  the body; endplate centres: the superior/inferior ones of those (the ray along the vertebra axis);
+- rectangle corners (TPTBox 101-104): the corner of the rectangle spanned by the edge midpoints in the
+  mid-sagittal section, projected to the nearest point of the body outline in that section;
+- the same in the parasagittal sections shifted left/right (TPTBox 109-124) by one third of the distance
+  between the superior articular processes (TPTBox's shift; half the inferior articular distance, or a
+  quarter of the body width, when those are missing);
+- lateral body points (TPTBox 84/85): exit of the rays from the centroid along +y / -y;
+- extreme points along the vertebra's own axes (TPTBox 81-89): spinous tip = most posterior spinous voxel
+  with a 0.2 inferior weight, transverse tips = extreme along posterior + lateral, superior/inferior
+  articular = most superior/inferior voxel of the process;
+- ligamentum-flavum points (TPTBox 125/127): in the mid-sagittal section through the spinous-process
+  centroid, the posterior-element point (connected to that centroid, anterior and superior of it)
+  nearest to the body's anterior-superior (125) / posterior-inferior (127) corner: the minimal distance
+  between arch and body; the left/right variants in the shifted sections.
+
+Sacrum: S1 superior endplate centre where the L5 axis, cast from the L5 inferior endplate centre, enters the
+sacrum; endplate normal from a plane fit to the sacral surface around it; anterior/posterior superior
+corners from the mid-sagittal outline. Joints, pelvis, rib-12 tips and fallbacks: see the functions below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from landmarks.geometry import (
+    MaskCrop,
+    approach_walk_mm,
+    centroid_mm,
+    corner_search_mm,
+    crop_affine,
+    extreme_point_mm,
+    fit_plane_normal,
+    fit_sphere_mm,
+    inside_mask,
+    nearest_on_outline_mm,
+    orthonormal_frame,
+    padded_slices,
+    ray_entry_mm,
+    ray_exit_mm,
+    section_outline_mm,
+    surface_points_mm,
+    touches_border,
+    unit,
+)
+from landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
+from landmarks.names import LandmarkName as LN  # noqa: N817
+from landmarks.names import tptbox_id
+from landmarks.spine_curve import SpineCurve, fit_spine_curve
+from landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
+
+log = logging.getLogger(__name__)
+
+#: Half thickness of the slab around the mid-horizontal plane whose posterior elements fix the x axis, mm
+#: (TPTBox ``calc_orientation_of_vertebra_PIR`` dilates its plane by 15 voxels of 1 mm).
+POSTERIOR_SLAB_HALF_MM = 15.0
+#: Spinous tip direction: posterior plus this weight times inferior (TPTBox Location 81).
+SPINOUS_INFERIOR_WEIGHT = 0.2
+#: Lateral shift of the parasagittal sections = articular distance / divisor (TPTBox ``shift_point``).
+SHIFT_DIVISOR_SUPERIOR_ARTICULAR = 3.0
+SHIFT_DIVISOR_INFERIOR_ARTICULAR = 2.0
+SHIFT_DIVISOR_BODY_WIDTH = 4.0
+#: Radius of the sacral surface patch fitted for the S1 endplate normal, as a fraction of L5 body depth.
+S1_PATCH_FRACTION = 0.45
+#: Femur surface within this distance of the hip bone is the hip-joint contact used for the sphere fit, mm.
+HIP_CONTACT_MM = 4.0
+#: Grid step of the flavum search in the section, as a fraction of the smallest voxel edge.
+FLAVUM_GRID_FRACTION = 0.3
+#: Padding of each vertebra's bounding-box crop, voxels.
+CROP_PAD_VOXELS = 2
+
+#: Documented fallback offsets (x anterior, y left, z superior) in units of the L5 body depth, from the
+#: S1 superior endplate centre in the S1 frame, for pelvis landmarks when hips are not segmented. Generic
+#: adult proportions (inter-hip distance ~5 L5 depths, hip axis ~3 depths below and ~0.7 anterior to the
+#: S1 endplate); not a validated regression: use only for muscle attachments, and see the flags.
+PELVIS_FALLBACK_OFFSETS_DEPTH: dict[LN, tuple[float, float, float]] = {
+    LN.HIP_CENTER_LEFT: (0.7, 2.5, -3.0),
+    LN.HIP_CENTER_RIGHT: (0.7, -2.5, -3.0),
+    LN.ASIS_LEFT: (1.9, 3.3, -1.3),
+    LN.ASIS_RIGHT: (1.9, -3.3, -1.3),
+    LN.PSIS_LEFT: (-1.1, 1.2, -0.5),
+    LN.PSIS_RIGHT: (-1.1, -1.2, -0.5),
+    LN.ILIAC_CREST_TOP_LEFT: (0.0, 3.6, 0.8),
+    LN.ILIAC_CREST_TOP_RIGHT: (0.0, -3.6, 0.8),
+    LN.PUBIC_SYMPHYSIS: (2.3, 0.0, -3.7),
+}
+#: Fallback rib-12 tips from the T12 (else uppermost) body centroid in its frame, units of its body depth.
+RIB12_FALLBACK_OFFSETS_DEPTH: dict[LN, tuple[float, float, float]] = {
+    LN.RIB12_TIP_LEFT: (-1.5, 3.0, -1.5),
+    LN.RIB12_TIP_RIGHT: (-1.5, -3.0, -1.5),
+}
+
+_ARTICULAR = {
+    LN.SUPERIOR_ARTICULAR_LEFT: (Subregion.SUPERIOR_ARTICULAR_LEFT, "+z"),
+    LN.SUPERIOR_ARTICULAR_RIGHT: (Subregion.SUPERIOR_ARTICULAR_RIGHT, "+z"),
+    LN.INFERIOR_ARTICULAR_LEFT: (Subregion.INFERIOR_ARTICULAR_LEFT, "-z"),
+    LN.INFERIOR_ARTICULAR_RIGHT: (Subregion.INFERIOR_ARTICULAR_RIGHT, "-z"),
+}
+
+# rectangle points per section: (superior edge, posterior edge, inferior edge, anterior edge) and corners
+_EDGES = {
+    "": (LN.SUPERIOR_EDGE_MIDPOINT, LN.POSTERIOR_EDGE_MIDPOINT, LN.INFERIOR_EDGE_MIDPOINT, LN.ANTERIOR_EDGE_MIDPOINT),
+    "left": (
+        LN.SUPERIOR_EDGE_MIDPOINT_LEFT,
+        LN.POSTERIOR_EDGE_MIDPOINT_LEFT,
+        LN.INFERIOR_EDGE_MIDPOINT_LEFT,
+        LN.ANTERIOR_EDGE_MIDPOINT_LEFT,
+    ),
+    "right": (
+        LN.SUPERIOR_EDGE_MIDPOINT_RIGHT,
+        LN.POSTERIOR_EDGE_MIDPOINT_RIGHT,
+        LN.INFERIOR_EDGE_MIDPOINT_RIGHT,
+        LN.ANTERIOR_EDGE_MIDPOINT_RIGHT,
+    ),
+}
+_CORNERS = {
+    "": (LN.ANTERIOR_SUPERIOR_CORNER, LN.POSTERIOR_SUPERIOR_CORNER, LN.ANTERIOR_INFERIOR_CORNER, LN.POSTERIOR_INFERIOR_CORNER),
+    "left": (
+        LN.ANTERIOR_SUPERIOR_CORNER_LEFT,
+        LN.POSTERIOR_SUPERIOR_CORNER_LEFT,
+        LN.ANTERIOR_INFERIOR_CORNER_LEFT,
+        LN.POSTERIOR_INFERIOR_CORNER_LEFT,
+    ),
+    "right": (
+        LN.ANTERIOR_SUPERIOR_CORNER_RIGHT,
+        LN.POSTERIOR_SUPERIOR_CORNER_RIGHT,
+        LN.ANTERIOR_INFERIOR_CORNER_RIGHT,
+        LN.POSTERIOR_INFERIOR_CORNER_RIGHT,
+    ),
+}
+_FLAVUM = {
+    "": (LN.FLAVUM_SUPERIOR, LN.FLAVUM_INFERIOR),
+    "left": (LN.FLAVUM_SUPERIOR_LEFT, LN.FLAVUM_INFERIOR_LEFT),
+    "right": (LN.FLAVUM_SUPERIOR_RIGHT, LN.FLAVUM_INFERIOR_RIGHT),
+}
+
+SUBREGIONS_DERIVED_FLAG = "subregions derived from whole-vertebra masks"
+
+
+# --------------------------------------------------------------------------------------------------------
+# per-vertebra regions
+
+
+@dataclass(frozen=True, eq=False)
+class VertebraRegions:
+    """Cropped masks of one vertebra: the whole vertebra and its subregions (world affine of the crop)."""
+
+    level: str
+    whole: MaskCrop
+    subregions: Mapping[int, MaskCrop]
+    touches_fov_border: bool
+
+    def region(self, ids: Iterable[int]) -> MaskCrop:
+        """Union of the given subregions (empty mask when none is present)."""
+        mask = np.zeros_like(self.whole.mask)
+        for i in ids:
+            r = self.subregions.get(int(i))
+            if r is not None:
+                mask |= r.mask
+        return MaskCrop(mask, self.whole.world_from_voxel)
+
+
+def vertebra_regions(
+    level: str,
+    labels: NDArray[np.integer],
+    subregions: NDArray[np.integer] | None,
+    label: int,
+    bbox: tuple[slice, ...],
+    world_from_voxel: NDArray[np.float64],
+) -> VertebraRegions:
+    """Crop one vertebra (label ``label``, bounding box ``bbox``) and split it by subregion id."""
+    sl = padded_slices(bbox, labels.shape, CROP_PAD_VOXELS)
+    whole = labels[sl] == label
+    aff = crop_affine(world_from_voxel, [s.start for s in sl])
+    subs: dict[int, MaskCrop] = {}
+    if subregions is not None:
+        sub = np.where(whole, subregions[sl], 0)
+        for sid in Subregion:
+            m = sub == int(sid)
+            if m.any():
+                subs[int(sid)] = MaskCrop(m, aff)
+    return VertebraRegions(level, MaskCrop(whole, aff), subs, bool(touches_border(bbox, labels.shape)))
+
+
+# --------------------------------------------------------------------------------------------------------
+# small strategies
+
+
+def _add(out: list[Landmark], level: str, name: LN, pos: NDArray[np.float64], method: str, fallback=False) -> None:
+    out.append(Landmark(level, name, np.asarray(pos, dtype=np.float64), tptbox_id(name), method, fallback))
+
+
+def posterior_direction(regions: VertebraRegions, centroid: NDArray[np.float64], z_axis: NDArray[np.float64]):
+    """Unit vector from the body centroid towards the posterior elements near its mid-horizontal plane.
+
+    Uses arch + spinous voxels within ``POSTERIOR_SLAB_HALF_MM`` of the plane through ``centroid`` normal
+    to ``z_axis``; all posterior elements if that slab is empty. None when there are none.
+    """
+    post = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+    if post.is_empty():
+        post = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
+    if post.is_empty():
+        return None
+    pts = post.points_mm()
+    h = (pts - centroid) @ z_axis
+    near = pts[np.abs(h) <= POSTERIOR_SLAB_HALF_MM]
+    if len(near) == 0:
+        near = pts
+    v = near.mean(axis=0) - centroid
+    v = v - z_axis * float(v @ z_axis)
+    if np.linalg.norm(v) < 1e-6:
+        return None
+    return unit(v)
+
+
+def rectangle_points(
+    body: MaskCrop,
+    start: NDArray[np.float64],
+    rot: NDArray[np.float64],
+    field: NDArray[np.float32],
+) -> tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]]:
+    """Edge midpoints and corners of the body rectangle in the sagittal section through ``start``.
+
+    Edges: exits of rays from ``start`` along +z (superior), -x (posterior), -z (inferior), +x (anterior).
+    Corners: the rectangle corner spanned by two adjacent edge points, pulled inside and pushed out to the
+    body surface (:func:`landmarks.geometry.corner_search_mm`). Keys "S", "P", "I", "A" and "AS", "PS",
+    "AI", "PI".
+    """
+    x, _, z = rot.T
+    dirs = {"S": z, "P": -x, "I": -z, "A": x}
+    exits = ray_exit_mm(body, start, np.array(list(dirs.values())), field=field)
+    edges = dict(zip(dirs, exits, strict=True))
+    corners = {key: corner_search_mm(body, start, edges[key[0]], edges[key[1]], field=field) for key in ("AS", "PS", "AI", "PI")}
+    return edges, corners
+
+
+def flavum_point(
+    posterior: MaskCrop,
+    start: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    rot: NDArray[np.float64],
+    field: NDArray[np.float32],
+) -> NDArray[np.float64] | None:
+    """Arch point of minimal distance to the body corner ``goal``, reached from ``start`` inside the arch.
+
+    From ``start`` (the spinous-process centroid, or a point shifted from it) the search walks anterior
+    (+x) and superior (+z) inside the arch + spinous mask while the distance to ``goal`` shrinks
+    (:func:`landmarks.geometry.approach_walk_mm`; the TPTBox flavum definition). A start outside the arch
+    is first moved to the nearest arch voxel of its sagittal section. None when there is none.
+    """
+    x, y, z = rot.T
+    if not inside_mask(posterior, start[None, :], field)[0]:
+        pts = posterior.points_mm()
+        sec = pts[np.abs((pts - start) @ y) <= 0.5 * float(posterior.spacing_mm.max())]
+        if len(sec) == 0:
+            return None
+        start = sec[np.argmin(np.linalg.norm(sec - start, axis=1))]
+    return approach_walk_mm(posterior, start, goal, x, z, field=field)
+
+
+# --------------------------------------------------------------------------------------------------------
+# per-vertebra landmarks
+
+
+@dataclass(frozen=True, eq=False)
+class _VertebraResult:
+    points: list[Landmark]
+    missing: list[str]
+    frame: LocalFrame
+    sup_normal: NDArray[np.float64]
+    inf_normal: NDArray[np.float64]
+    depth_mm: float
+
+
+def _endplate_normal(body: MaskCrop, centre: NDArray[np.float64], rot: NDArray[np.float64], sign: float):
+    """Normal of the endplate around ``centre`` (plane fit to the body surface near it), pointing superior."""
+    x, y, z = rot.T
+    surf = surface_points_mm(body)
+    rel = surf - centre
+    depth = np.abs(rel @ x)
+    width = np.abs(rel @ y)
+    height = rel @ z * sign
+    # the endplate: surface within a third of the way to the centre in height, away from the rim walls
+    c_rel = body.points_mm() - centre
+    half_d = max(float(np.abs(c_rel @ x).max()), 1.0)
+    half_w = max(float(np.abs(c_rel @ y).max()), 1.0)
+    sel = (height > -0.25 * half_d) & (depth < 0.6 * half_d) & (width < 0.6 * half_w)
+    if sel.sum() < 6:
+        return z.copy()
+    n = fit_plane_normal(surf[sel])
+    return n if n @ z > 0 else -n
+
+
+def vertebra_landmarks(
+    regions: VertebraRegions,
+    centroid: NDArray[np.float64],
+    z_axis: NDArray[np.float64],
+    x_hint: NDArray[np.float64],
+) -> _VertebraResult:
+    """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
+    lvl = regions.level
+    pts: list[Landmark] = []
+    missing: list[str] = []
+    body = regions.region(BODY_SUBREGIONS)
+    post_dir = posterior_direction(regions, centroid, z_axis)
+    rot = orthonormal_frame(z_axis, -post_dir if post_dir is not None else x_hint)
+    x, y, z = rot.T
+    frame = LocalFrame(centroid, rot)
+    _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
+    field = body.mask.astype(np.float32)
+
+    edges, corners = rectangle_points(body, centroid, rot, field)
+    e_names, c_names = _EDGES[""], _CORNERS[""]
+    for key, name in zip("SPIA", e_names, strict=True):
+        _add(pts, lvl, name, edges[key], f"ray from body centroid along {_axis_text(key)} to the body surface")
+    for key, name in zip(("AS", "PS", "AI", "PI"), c_names, strict=True):
+        _add(pts, lvl, name, corners[key], "mid-sagittal rectangle corner projected to the body outline")
+    _add(pts, lvl, LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from body centroid along +z to the superior endplate")
+    _add(pts, lvl, LN.INFERIOR_ENDPLATE_CENTER, edges["I"], "ray from body centroid along -z to the inferior endplate")
+    lateral = ray_exit_mm(body, centroid, np.array([y, -y]), field=field)
+    _add(pts, lvl, LN.BODY_LATERAL_LEFT, lateral[0], "ray from body centroid along +y (left) to the body surface")
+    _add(pts, lvl, LN.BODY_LATERAL_RIGHT, lateral[1], "ray from body centroid along -y (right) to the body surface")
+    depth = float(np.linalg.norm(edges["A"] - edges["P"]))
+    width = float(np.linalg.norm(lateral[0] - lateral[1]))
+
+    # lateral shift of the parasagittal sections
+    shift, shift_text = _section_shift(regions, width)
+    corner_by_side: dict[str, dict[str, NDArray[np.float64]]] = {"": corners}
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        start = centroid + sgn * shift * y
+        inside = ray_exit_mm(body, start, z, field=field)
+        if np.allclose(inside, start):
+            missing.extend(f"{lvl}/{n.value}: shifted start outside the body" for n in (*_EDGES[side], *_CORNERS[side]))
+            continue
+        e, c = rectangle_points(body, start, rot, field)
+        corner_by_side[side] = c
+        for key, name in zip("SPIA", _EDGES[side], strict=True):
+            _add(pts, lvl, name, e[key], f"ray along {_axis_text(key)} from the centroid shifted {side} by {shift_text}")
+        for key, name in zip(("AS", "PS", "AI", "PI"), _CORNERS[side], strict=True):
+            _add(pts, lvl, name, c[key], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+
+    # posterior elements: extreme points along the vertebra's own axes
+    spinous = regions.region((Subregion.SPINOUS_PROCESS,))
+    if spinous.is_empty():
+        missing.append(f"{lvl}/{LN.SPINOUS_PROCESS_TIP.value}: no spinous-process voxels")
+    else:
+        p = extreme_point_mm(spinous, -x - SPINOUS_INFERIOR_WEIGHT * z)
+        _add(pts, lvl, LN.SPINOUS_PROCESS_TIP, p, "extreme point of spinous process along -x - 0.2 z")
+    for name, sid, lat in (
+        (LN.TRANSVERSE_PROCESS_TIP_LEFT, Subregion.TRANSVERSE_PROCESS_LEFT, 1.0),
+        (LN.TRANSVERSE_PROCESS_TIP_RIGHT, Subregion.TRANSVERSE_PROCESS_RIGHT, -1.0),
+    ):
+        r = regions.region((sid,))
+        if r.is_empty():
+            missing.append(f"{lvl}/{name.value}: no transverse-process voxels (subregion {int(sid)})")
+            continue
+        side = "+y" if lat > 0 else "-y"
+        _add(pts, lvl, name, extreme_point_mm(r, -x + lat * y), f"extreme point of transverse process along -x {side}")
+    for name, (sid, ax) in _ARTICULAR.items():
+        r = regions.region((sid,))
+        if r.is_empty():
+            missing.append(f"{lvl}/{name.value}: no articular-process voxels (subregion {int(sid)})")
+            continue
+        d = z if ax == "+z" else -z
+        _add(pts, lvl, name, extreme_point_mm(r, d), f"extreme point of articular process along {ax}")
+
+    # ligamentum flavum
+    posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+    if posterior.is_empty():
+        missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
+    else:
+        start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
+        pfield = posterior.mask.astype(np.float32)
+        for side, sgn in (("", 0.0), ("left", 1.0), ("right", -1.0)):
+            c = corner_by_side.get(side)
+            if c is None:
+                continue
+            start = start0 + sgn * shift * y
+            for name, goal_key in zip(_FLAVUM[side], ("AS", "PI"), strict=True):
+                p = flavum_point(posterior, start, c[goal_key], rot, pfield)
+                if p is None:
+                    missing.append(f"{lvl}/{name.value}: no arch in the {side or 'mid'}-sagittal section")
+                    continue
+                _add(pts, lvl, name, p, f"arch point nearest the body corner {goal_key} in the {side or 'mid'}-sagittal section")
+
+    sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
+    inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
+    return _VertebraResult(pts, missing, frame, sup_n, inf_n, depth)
+
+
+def _axis_text(key: str) -> str:
+    return {"S": "+z", "P": "-x", "I": "-z", "A": "+x"}[key]
+
+
+def _section_shift(regions: VertebraRegions, body_width_mm: float) -> tuple[float, str]:
+    for a, b, div, what in (
+        (Subregion.SUPERIOR_ARTICULAR_LEFT, Subregion.SUPERIOR_ARTICULAR_RIGHT, SHIFT_DIVISOR_SUPERIOR_ARTICULAR, "superior articular"),
+        (Subregion.INFERIOR_ARTICULAR_LEFT, Subregion.INFERIOR_ARTICULAR_RIGHT, SHIFT_DIVISOR_INFERIOR_ARTICULAR, "inferior articular"),
+    ):
+        ra, rb = regions.region((a,)), regions.region((b,))
+        if not ra.is_empty() and not rb.is_empty():
+            d = float(np.linalg.norm(centroid_mm(ra) - centroid_mm(rb)))
+            return d / div, f"1/{div:g} of the {what} process distance"
+    return body_width_mm / SHIFT_DIVISOR_BODY_WIDTH, f"1/{SHIFT_DIVISOR_BODY_WIDTH:g} of the body width"
+
+
+# --------------------------------------------------------------------------------------------------------
+# sacrum
+
+
+@dataclass(frozen=True, eq=False)
+class _SacrumResult:
+    points: list[Landmark]
+    missing: list[str]
+    frame: LocalFrame
+    normal: NDArray[np.float64]
+
+
+def sacrum_landmarks(
+    sacrum: MaskCrop, l5_inferior_mm: NDArray[np.float64], l5_rot: NDArray[np.float64], l5_depth_mm: float
+) -> _SacrumResult:
+    """S1 superior endplate centre, normal and mid-sagittal corners (world RAS mm).
+
+    Centre: where the ray from the lowest vertebra's inferior endplate centre along its -z enters the
+    sacrum. Normal: plane fit to the sacral surface within ``S1_PATCH_FRACTION`` x L5 depth of the centre,
+    pointing superior. Corners: rectangle of the S1 body in the mid-sagittal section a third of the patch
+    radius below the endplate, projected to the sacrum outline in that section.
+    """
+    x5, _, z5 = l5_rot.T
+    field = sacrum.mask.astype(np.float32)
+    centre = ray_entry_mm(sacrum, l5_inferior_mm, -z5, field=field)
+    missing: list[str] = []
+    pts: list[Landmark] = []
+    if centre is None:
+        # fall back to the sacrum voxel nearest to the L5 endplate
+        allp = sacrum.points_mm()
+        centre = allp[np.argmin(np.linalg.norm(allp - l5_inferior_mm, axis=1))]
+        method = "sacrum voxel nearest to the L5 inferior endplate centre (L5 axis misses the sacrum)"
+    else:
+        method = "entry of the L5 axis (from its inferior endplate centre) into the sacrum"
+    r = S1_PATCH_FRACTION * l5_depth_mm
+    surf = surface_points_mm(sacrum)
+    patch = surf[np.linalg.norm(surf - centre, axis=1) <= r]
+    normal = fit_plane_normal(patch) if len(patch) >= 6 else z5.copy()
+    if normal @ z5 < 0:
+        normal = -normal
+    rot = orthonormal_frame(normal, x5)
+    x, _, z = rot.T
+    _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, centre, method)
+    inner = centre - z * (r / 3.0)
+    exits = ray_exit_mm(sacrum, inner, np.array([x, -x]), field=field)
+    outline = section_outline_mm(sacrum, inner, x, z, field=field)
+    for name, edge in ((LN.ANTERIOR_SUPERIOR_CORNER, exits[0]), (LN.POSTERIOR_SUPERIOR_CORNER, exits[1])):
+        guess = edge + (centre - inner)
+        _add(pts, "S1", name, nearest_on_outline_mm(outline, guess), "S1 rectangle corner projected to the sacrum outline")
+    return _SacrumResult(pts, missing, LocalFrame(centre, rot), normal)
+
+
+# --------------------------------------------------------------------------------------------------------
+# pelvis and ribs
+
+
+def _structure_crop(mask: NDArray[np.bool_], world_from_voxel: NDArray[np.float64]) -> MaskCrop | None:
+    objs = ndimage.find_objects(mask.astype(np.uint8))
+    if not objs or objs[0] is None:
+        return None
+    sl = padded_slices(objs[0], mask.shape, 1)
+    return MaskCrop(mask[sl], crop_affine(world_from_voxel, [s.start for s in sl]))
+
+
+def hip_centre_mm(femur: MaskCrop | None, hip: MaskCrop | None) -> tuple[NDArray[np.float64], str] | None:
+    """Hip joint centre by sphere fit: femoral-head surface in contact with the hip bone, else acetabulum.
+
+    The contact surface is the femur surface within ``HIP_CONTACT_MM`` of the hip bone surface; without a
+    femur, the hip-bone surface facing the acetabulum cannot be isolated reliably and None is returned.
+    """
+    if femur is None or hip is None:
+        return None
+    fs = surface_points_mm(femur)
+    hs = surface_points_mm(hip)
+    if len(fs) < 10 or len(hs) < 10:
+        return None
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(hs).query(fs, distance_upper_bound=HIP_CONTACT_MM)
+    contact = fs[np.isfinite(d)]
+    if len(contact) < 10:
+        return None
+    centre, radius = fit_sphere_mm(contact)
+    return centre, f"sphere fit to the femoral-head surface within {HIP_CONTACT_MM:g} mm of the hip bone (r = {radius:.1f} mm)"
+
+
+def pelvis_landmarks(
+    images: CaseImages, s1_frame: LocalFrame, l5_depth_mm: float
+) -> tuple[list[Landmark], list[str]]:
+    """Pelvis landmarks (level "pelvis"): from hip/femur masks when present, else documented fallbacks."""
+    st = images.structures
+    aff = images.world_from_voxel
+    pts: list[Landmark] = []
+    flags: list[str] = []
+    found: dict[LN, tuple[NDArray[np.float64], str]] = {}
+    crops = {k: _structure_crop(st[k], aff) for k in ("hip_left", "hip_right", "femur_left", "femur_right") if k in st}
+    world_a = np.array([0.0, 1.0, 0.0])
+    world_s = np.array([0.0, 0.0, 1.0])
+    world_l = np.array([-1.0, 0.0, 0.0])
+    for side, lat in (("left", world_l), ("right", -world_l)):
+        hip = crops.get(f"hip_{side}")
+        femur = crops.get(f"femur_{side}")
+        hc = hip_centre_mm(femur, hip)
+        if hc is not None:
+            found[LN(f"hip_center_{side}")] = hc
+        if hip is None or hip.is_empty():
+            continue
+        hp = hip.points_mm()
+        ref_z = hc[0][2] if hc is not None else float(np.median(hp[:, 2]))
+        upper = MaskCrop(hip.mask.copy(), hip.world_from_voxel)
+        ijk_pts = np.argwhere(hip.mask)
+        up_sel = hp[:, 2] > ref_z
+        if up_sel.any():
+            m = np.zeros_like(hip.mask)
+            m[tuple(ijk_pts[up_sel].T)] = True
+            upper = MaskCrop(m, hip.world_from_voxel)
+            found[LN(f"asis_{side}")] = (extreme_point_mm(upper, world_a + 0.5 * world_s), "extreme point of the ilium above the hip centre along anterior + 0.5 superior (world)")
+            found[LN(f"psis_{side}")] = (extreme_point_mm(upper, -world_a + 0.5 * world_s - 0.5 * lat), "extreme point of the ilium above the hip centre along posterior + 0.5 superior + 0.5 medial (world)")
+        found[LN(f"iliac_crest_top_{side}")] = (extreme_point_mm(hip, world_s), "most superior point of the hip bone (world S)")
+    hl, hr = crops.get("hip_left"), crops.get("hip_right")
+    if hl is not None and hr is not None and not hl.is_empty() and not hr.is_empty():
+        zs = [found[n][0][2] for n in (LN.HIP_CENTER_LEFT, LN.HIP_CENTER_RIGHT) if n in found]
+        zlim = min(zs) if zs else np.inf
+        ends = []
+        for crop, towards_mid in ((hl, -world_l), (hr, world_l)):
+            p = crop.points_mm()
+            sel = p[:, 2] < zlim
+            p = p[sel] if sel.any() else p
+            ends.append(p[np.argmax(p @ (towards_mid + 0.5 * world_a))])
+        found[LN.PUBIC_SYMPHYSIS] = (0.5 * (ends[0] + ends[1]), "midpoint of the most medial-anterior pubic points below the hip centres")
+    rot = s1_frame.rotation
+    for name, off in PELVIS_FALLBACK_OFFSETS_DEPTH.items():
+        if name in found:
+            _add(pts, "pelvis", name, found[name][0], found[name][1])
+        else:
+            pos = s1_frame.origin_mm + rot @ (np.asarray(off) * l5_depth_mm)
+            _add(pts, "pelvis", name, pos, f"fallback: offset {off} x L5 body depth ({l5_depth_mm:.1f} mm) in the S1 frame", True)
+            flags.append(f"pelvis/{name.value}: fallback (structure not segmented)")
+    return pts, flags
+
+
+def rib12_landmarks(
+    images: CaseImages, ref_level: str, ref_frame: LocalFrame, ref_depth_mm: float
+) -> tuple[list[Landmark], list[str]]:
+    """Rib-12 tips (level "rib12"): rib voxel farthest from the reference body centroid, else fallback."""
+    pts: list[Landmark] = []
+    flags: list[str] = []
+    for name, side in ((LN.RIB12_TIP_LEFT, "left"), (LN.RIB12_TIP_RIGHT, "right")):
+        m = images.structures.get(f"rib_{side}_12")
+        crop = _structure_crop(m, images.world_from_voxel) if m is not None else None
+        if crop is not None and not crop.is_empty():
+            p = crop.points_mm()
+            tip = p[np.argmax(np.linalg.norm(p - ref_frame.origin_mm, axis=1))]
+            _add(pts, "rib12", name, tip, f"rib-12 voxel farthest from the {ref_level} body centroid")
+        else:
+            off = RIB12_FALLBACK_OFFSETS_DEPTH[name]
+            pos = ref_frame.origin_mm + ref_frame.rotation @ (np.asarray(off) * ref_depth_mm)
+            _add(pts, "rib12", name, pos, f"fallback: offset {off} x {ref_level} body depth in the {ref_level} frame", True)
+            flags.append(f"rib12/{name.value}: fallback (rib_{side}_12 not segmented)")
+    return pts, flags
+
+
+# --------------------------------------------------------------------------------------------------------
+# joints
+
+
+def joint_frame(
+    upper: str,
+    lower: str,
+    upper_inferior_mm: NDArray[np.float64],
+    lower_superior_mm: NDArray[np.float64],
+    upper_inf_normal: NDArray[np.float64],
+    lower_sup_normal: NDArray[np.float64],
+    curve: SpineCurve,
+    x_hint: NDArray[np.float64],
+) -> JointFrame:
+    """Joint between two levels: centre = endplate-centre midpoint; z = spline tangent at the lower upper endplate."""
+    centre = 0.5 * (upper_inferior_mm + lower_superior_mm)
+    z = curve.tangent_at(lower_superior_mm)
+    rot = orthonormal_frame(z, x_hint)
+    disc = unit(unit(upper_inf_normal) + unit(lower_sup_normal))
+    height = float(np.linalg.norm(upper_inferior_mm - lower_superior_mm))
+    return JointFrame(f"{upper}_{lower}", upper, lower, LocalFrame(centre, rot), disc, height)
+
+
+# --------------------------------------------------------------------------------------------------------
+# the public entry point
+
+
+def _level_name(level: VertebraLevel) -> str:
+    return level.name
+
+
+def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None = None) -> SpineLandmarks:
+    """Every landmark of DESIGN 3.2 for the vertebrae present (world RAS mm), joints, alignment and flags.
+
+    Parameters
+    ----------
+    images
+        Vertebra labels in the VerSe convention (and subregions, or they are derived).
+    levels
+        Restrict to these vertebrae (names like ``"L3"`` or VerSe ids); default all present.
+    """
+    from landmarks.alignment import compute_alignment
+
+    labels = images.vertebra_labels
+    flags: list[str] = list(images.flags)
+    missing: list[str] = []
+    subregions = images.subregion_labels
+    if subregions is None:
+        from landmarks.subregions import derive_subregions
+
+        derived = derive_subregions(images.vertebra_labels, images.world_from_voxel)
+        subregions = derived[0] if isinstance(derived, tuple) else derived
+        flags.append(SUBREGIONS_DERIVED_FLAG)
+    wanted = None
+    if levels is not None:
+        wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
+    max_label = max(int(v) for v in VertebraLevel)
+    bboxes = ndimage.find_objects(labels, max_label=max_label)
+    present = [
+        lv for lv in SPINE_ORDER if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
+    ]
+    vertebrae = [lv for lv in present if lv != VertebraLevel.S1]
+    if not vertebrae:
+        raise ValueError("no presacral vertebra to extract landmarks from")
+    aff = images.world_from_voxel
+    regions = {
+        lv.name: vertebra_regions(lv.name, labels, subregions, lv.value, bboxes[lv.value - 1], aff) for lv in vertebrae
+    }
+    for name, r in regions.items():
+        if r.touches_fov_border:
+            flags.append(f"{name}: vertebra touches the field-of-view border (landmarks of the cut part unreliable)")
+    centroids: dict[str, NDArray[np.float64]] = {}
+    for name, r in regions.items():
+        body = r.region(BODY_SUBREGIONS)
+        if body.is_empty():
+            flags.append(f"{name}: no vertebral-body subregion; body taken as the whole vertebra")
+            body = r.whole
+            r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
+            regions[name] = r
+        centroids[name] = centroid_mm(body)
+    names = [lv.name for lv in vertebrae]  # superior to inferior
+
+    def _curve(extra_inferior: NDArray[np.float64] | None) -> SpineCurve:
+        pts = [centroids[n] for n in reversed(names)]
+        if extra_inferior is not None:
+            pts = [extra_inferior, *pts]
+        if len(pts) == 1:
+            pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
+        return fit_spine_curve(pts)
+
+    def _run(curve: SpineCurve) -> dict[str, _VertebraResult]:
+        out: dict[str, _VertebraResult] = {}
+        hint = np.array([0.0, 1.0, 0.0])
+        for n in names:
+            res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint)
+            hint = res.frame.rotation[:, 0]
+            out[n] = res
+        return out
+
+    curve = _curve(None)
+    results = _run(curve)
+    sacrum_res: _SacrumResult | None = None
+    lowest = names[-1]
+    if VertebraLevel.S1 in present:
+        s_bbox = bboxes[VertebraLevel.S1.value - 1]
+        sl = padded_slices(s_bbox, labels.shape, CROP_PAD_VOXELS)
+        sacrum = MaskCrop(labels[sl] == VertebraLevel.S1.value, crop_affine(aff, [s.start for s in sl]))
+        low = results[lowest]
+        inf = _point(low.points, LN.INFERIOR_ENDPLATE_CENTER)
+        sacrum_res = sacrum_landmarks(sacrum, inf, low.frame.rotation, low.depth_mm)
+        curve = _curve(sacrum_res.frame.origin_mm)
+        results = _run(curve)
+        low = results[lowest]
+        sacrum_res = sacrum_landmarks(sacrum, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm)
+        if touches_border(s_bbox, labels.shape):
+            flags.append("S1: sacrum touches the field-of-view border")
+    else:
+        flags.append("S1: sacrum not segmented; no S1 landmarks, no L5_S1 joint")
+
+    points: list[Landmark] = []
+    frames: dict[str, LocalFrame] = {}
+    for n in names:
+        points.extend(results[n].points)
+        missing.extend(results[n].missing)
+        frames[n] = results[n].frame
+    level_names = list(names)
+    if sacrum_res is not None:
+        points.extend(sacrum_res.points)
+        frames["S1"] = sacrum_res.frame
+        level_names.append("S1")
+
+    joints: list[JointFrame] = []
+    for up, lo in itertools.pairwise(level_names):
+        if VertebraLevel[lo].value in (VertebraLevel.S1,) and sacrum_res is not None:
+            lo_sup, lo_n = sacrum_res.frame.origin_mm, sacrum_res.normal
+        else:
+            lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
+        if _adjacent(up, lo):
+            hint = frames[lo].rotation[:, 0] + frames[up].rotation[:, 0]
+            joints.append(
+                joint_frame(up, lo, _point(results[up].points, LN.INFERIOR_ENDPLATE_CENTER), lo_sup, results[up].inf_normal, lo_n, curve, hint)
+            )
+        else:
+            flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
+
+    if sacrum_res is not None:
+        pel, pflags = pelvis_landmarks(images, sacrum_res.frame, results[lowest].depth_mm)
+        points.extend(pel)
+        flags.extend(pflags)
+    ref = "T12" if "T12" in results else names[0]
+    ribs, rflags = rib12_landmarks(images, ref, results[ref].frame, results[ref].depth_mm)
+    points.extend(ribs)
+    flags.extend(rflags)
+
+    provisional = SpineLandmarks(
+        case_id=images.case_id,
+        levels=tuple(level_names),
+        points=tuple(points),
+        vertebra_frames=frames,
+        joints=tuple(joints),
+        alignment=Alignment(float("nan"), float("nan"), float("nan")),
+        missing=tuple(missing),
+        flags=tuple(flags),
+    )
+    return dataclasses.replace(provisional, alignment=compute_alignment(provisional))
+
+
+def _adjacent(upper: str, lower: str) -> bool:
+    order = [lv.name for lv in SPINE_ORDER]
+    i, j = order.index(upper), order.index(lower)
+    if j == i + 1:
+        return True
+    # transitional levels are optional: T12 -> L1 skips T13, L5 -> S1 skips L6
+    between = order[i + 1 : j]
+    return all(b in ("T13", "L6") for b in between)
+
+
+def _point(points: Iterable[Landmark], name: LN) -> NDArray[np.float64]:
+    for p in points:
+        if p.name == name:
+            return p.position_mm
+    raise KeyError(name.value)
+
+
+__all__ = ["SUBREGIONS_DERIVED_FLAG", "extract_landmarks", "joint_name"]

@@ -1,0 +1,110 @@
+"""Peer agreement with TPTBox on the real CT crop (shared/data/tptbox_sample_ct, PIR, 1.5 mm, L2-L4).
+
+TPTBox's ``calc_poi_from_subreg_vert`` runs inside the test on the same masks (cast from uint8 to int32:
+TPTBox overflows on uint8). Its voxel POIs are converted to world RAS mm with the NIfTI affine
+(``POI.to_global()`` with ``itk_coords=False`` is nibabel RAS; checked below against the affine by hand).
+Every landmark of ours that carries a ``tptbox_id`` is compared, except 61 (spinal canal): TPTBox
+computes 61 from a spinal-canal subregion, which the crop lacks; what it leaves under that id is the
+centroid of the posterior elements used in its orientation step, not the canal centre.
+
+Run with ``-s`` to see the per-landmark table.
+"""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from landmarks.extract import extract_landmarks
+from landmarks.labels import VertebraLevel
+from landmarks.names import LandmarkName
+from landmarks.types import CaseImages
+
+SAMPLE = Path(__file__).resolve().parents[3] / "shared" / "data" / "tptbox_sample_ct"
+if not SAMPLE.exists():
+    SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+VERT = SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz"
+SUBREG = SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz"
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+#: TPTBox ids excluded from the comparison, with the reason (see the module docstring).
+EXCLUDED_IDS = {61: "TPTBox needs a spinal-canal subregion (61) that the crop lacks"}
+
+
+def _load():
+    v = nib.load(VERT)
+    s = nib.load(SUBREG)
+    return v.affine, np.asanyarray(v.dataobj).astype(np.int16), np.asanyarray(s.dataobj).astype(np.int16)
+
+
+@pytest.fixture(scope="module")
+def sample_images() -> CaseImages:
+    aff, va, sa = _load()
+    return CaseImages("tptbox_sample", aff, va, subregion_labels=sa)
+
+
+@pytest.fixture(scope="module")
+def ours(sample_images):
+    return extract_landmarks(sample_images)
+
+
+@pytest.fixture(scope="module")
+def tptbox_world(ours):
+    tptbox = pytest.importorskip("TPTBox")
+    aff, va, sa = _load()
+    ids = sorted({p.tptbox_id for p in ours.points if p.tptbox_id is not None and p.tptbox_id not in EXCLUDED_IDS})
+    vert = tptbox.NII(nib.Nifti1Image(va.astype(np.int32), aff), seg=True)
+    sub = tptbox.NII(nib.Nifti1Image(sa.astype(np.int32), aff), seg=True)
+    poi = tptbox.calc_poi_from_subreg_vert(vert, sub, subreg_id=ids)
+    out = {}
+    for region, subregion, xyz in poi.items():
+        # voxel -> world RAS mm with the file's affine, by hand (independent of TPTBox's to_global)
+        out[(int(region), int(subregion))] = np.asarray(xyz, float) @ aff[:3, :3].T + aff[:3, 3]
+    glob = poi.to_global()
+    for region, subregion, xyz in glob.items():
+        assert np.allclose(out[(int(region), int(subregion))], xyz, atol=0.02), "TPTBox global is not RAS"
+    return out
+
+
+def peer_table(ours, tptbox_world) -> list[tuple[str, str, int, float]]:
+    """(level, landmark, tptbox id, distance mm) for every comparable landmark."""
+    rows = []
+    for p in ours.points:
+        if p.tptbox_id is None or p.tptbox_id in EXCLUDED_IDS or p.level not in VertebraLevel.__members__:
+            continue
+        key = (VertebraLevel[p.level].value, p.tptbox_id)
+        if key in tptbox_world:
+            rows.append((p.level, p.name.value, p.tptbox_id, float(np.linalg.norm(tptbox_world[key] - p.position_mm))))
+    return rows
+
+
+def test_tptbox_peer_agreement(ours, tptbox_world, capsys):
+    rows = peer_table(ours, tptbox_world)
+    # every landmark with a TPTBox id that TPTBox also found is compared: at least 30 per vertebra
+    assert len(rows) >= 3 * 30
+    d = np.array([r[3] for r in rows])
+    by_id: dict[tuple[int, str], list[float]] = collections.defaultdict(list)
+    for _lvl, name, tid, dist in rows:
+        by_id[(tid, name)].append(dist)
+    with capsys.disabled():
+        print("\nTPTBox peer comparison (distance mm, L2 / L3 / L4):")
+        for (tid, name), ds in sorted(by_id.items()):
+            print(f"  {tid:4d} {name:34s} " + " ".join(f"{x:6.2f}" for x in ds))
+        print(f"  n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm max={d.max():.2f} mm")
+    assert np.median(d) <= 1.5
+    assert np.percentile(d, 95) <= 3.0
+
+
+def test_tptbox_left_is_patient_left(ours, tptbox_world):
+    """Our *_left points lie at smaller world x (RAS: +x = patient right) than *_right, as TPTBox's."""
+    for lvl in ("L3", "L4"):
+        left = ours.position_mm(lvl, LandmarkName.TRANSVERSE_PROCESS_TIP_LEFT)
+        right = ours.position_mm(lvl, LandmarkName.TRANSVERSE_PROCESS_TIP_RIGHT)
+        assert left[0] < right[0] - 30.0
+        lab = VertebraLevel[lvl].value
+        assert tptbox_world[(lab, 83)][0] < tptbox_world[(lab, 82)][0]
