@@ -89,8 +89,12 @@ class AggregateResult:
 
 
 def complete_patient_ids(out_dir: Path, patient_ids: Sequence[str] | None = None) -> list[str]:
-    """Ids (given order, else sorted) whose folder has ``provenance.json`` and ``loads.csv``."""
-    root = Path(out_dir) / PATIENTS_DIR
+    """Ids (given order, else sorted) of finished patients: ``provenance.json`` and ``loads.csv`` present and
+    no failure record (a failed rerun, e.g. after an input changed, leaves the old outputs in place, which
+    are then stale and not aggregated).
+    """
+    out_dir = Path(out_dir)
+    root = out_dir / PATIENTS_DIR
     if patient_ids is None:
         patient_ids = (
             sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
@@ -100,7 +104,9 @@ def complete_patient_ids(out_dir: Path, patient_ids: Sequence[str] | None = None
     return [
         pid
         for pid in patient_ids
-        if (root / pid / COMPLETE_MARKER).is_file() and (root / pid / LOADS_FILE).is_file()
+        if (root / pid / COMPLETE_MARKER).is_file()
+        and (root / pid / LOADS_FILE).is_file()
+        and not (out_dir / FAILURES_DIR / f"{pid}.json").exists()
     ]
 
 

@@ -11,10 +11,10 @@ masks           yes       vertebra mask file, or a TotalSegmentator per-class fo
 subregions      no        SPINEPS/TPTBox subregion mask
 record          no        patient record file (CSV/TOML)
 convention      no        ``verse``, ``totalseg_folder`` or ``totalseg_multilabel`` (else detected)
-sex             no        ``F``/``M`` (also ``female``/``male``, any case)
-height_m        no        body height in metres, 1.0-2.5
-body_mass_kg    no        body mass in kg, 20-300
-age             no        years, 0-120
+sex             no        ``male``/``female`` (also ``M``/``F``, ``man``/``woman``, any case)
+height_m        no        body height in metres, 0.9-2.5
+body_mass_kg    no        body mass in kg, 25-350
+age             no        years, 5-120
 ==============  ========  ==============================================================================
 
 Aliases accepted for the path columns: ``ct_path``; ``masks_path``, ``vertebra_mask_path``;
@@ -53,15 +53,24 @@ PATH_COLUMNS: dict[str, tuple[str, ...]] = {
     "record": ("record", "record_path"),
 }
 REQUIRED_COLUMNS: tuple[str, ...] = ("patient_id", "ct", "masks")
-#: Record columns with their plausible ranges (inclusive), units in the names.
+#: Record columns with their plausible ranges (inclusive), units in the names; the same as the record
+#: reader's ``landmarks.io.RECORD_RANGES`` (kept here so ``python -m cohorts.manifest list`` stays light).
 RANGE_COLUMNS: dict[str, tuple[float, float]] = {
-    "height_m": (1.0, 2.5),
-    "body_mass_kg": (20.0, 300.0),
-    "age": (0.0, 120.0),
+    "height_m": (0.9, 2.5),
+    "body_mass_kg": (25.0, 350.0),
+    "age": (5.0, 120.0),
 }
 RECORD_COLUMNS: tuple[str, ...] = ("sex", "height_m", "body_mass_kg", "age")
 CONVENTIONS: tuple[str, ...] = ("verse", "totalseg_folder", "totalseg_multilabel")
-SEX_VALUES: dict[str, str] = {"f": "F", "female": "F", "w": "F", "m": "M", "male": "M"}
+#: Accepted spellings of sex (as ``landmarks.io.load_record``), normalised to the record's values.
+SEX_VALUES: dict[str, str] = {
+    "male": "male",
+    "m": "male",
+    "man": "male",
+    "female": "female",
+    "f": "female",
+    "woman": "female",
+}
 KNOWN_COLUMNS: tuple[str, ...] = (
     "patient_id",
     *(alias for aliases in PATH_COLUMNS.values() for alias in aliases),
@@ -294,7 +303,7 @@ def read_manifest(path: str | Path) -> Manifest:
         if sex_cell:
             sex = SEX_VALUES.get(sex_cell.lower())
             if sex is None:
-                problems.append(f"{where}: sex '{sex_cell}' is not F or M")
+                problems.append(f"{where}: sex '{sex_cell}' is not male or female")
                 ok = False
         numbers: dict[str, float | None] = {}
         for col in RANGE_COLUMNS:

@@ -36,8 +36,8 @@ def test_csv_relative_paths_aliases_and_record(tmp_path):
     a, b = m.entries
     assert a.ct == (tmp_path / "data/a/ct.nii.gz").resolve()
     assert a.subregions is not None and a.subregions.name == "sub.nii.gz"
-    assert (a.sex, a.height_m, a.body_mass_kg, a.age) == ("F", 1.76, 65.0, 40.0)
-    assert b.masks.is_dir() and b.subregions is None and b.height_m is None and b.sex == "M"
+    assert (a.sex, a.height_m, a.body_mass_kg, a.age) == ("female", 1.76, 65.0, 40.0)
+    assert b.masks.is_dir() and b.subregions is None and b.height_m is None and b.sex == "male"
     assert m.extra_columns == ("group",)
     assert b.extra["group"] == "case"
     # entries survive pickling (process pools and Dask ship them to workers)
@@ -117,3 +117,11 @@ def test_module_list_and_check_for_make(tmp_path):
         text=True,
     )
     assert bad.returncode == 2 and "nope.nii" in bad.stderr
+
+
+def test_ranges_and_sex_spellings_match_the_record_reader():
+    from cohorts.manifest import RANGE_COLUMNS, SEX_VALUES
+    from landmarks import io
+
+    assert RANGE_COLUMNS == io.RECORD_RANGES
+    assert SEX_VALUES == io._SEX_ALIASES

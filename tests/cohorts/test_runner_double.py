@@ -111,7 +111,7 @@ def test_failures_isolated_and_tables_match_closed_form(tmp_path):
         )
         assert row.lumbar_lordosis_deg == spec["lordosis_deg"]
         assert row.model_body_mass_kg == mass
-    assert set(loads["sex"]) == {"F"} and set(loads["group"]) <= {"g0", "g1"}
+    assert set(loads["sex"]) == {"female"} and set(loads["group"]) <= {"g0", "g1"}
     assert loads.loc[loads.patient_id == "p01", "body_mass_kg"].eq(95.0).all()
     assert loads.loc[loads.patient_id == "p00", "body_mass_kg"].isna().all()
 
@@ -169,6 +169,15 @@ def test_resume_skips_identical_and_reruns_changed(tmp_path):
     new_opts = run_cohort(manifest, out, options=fake.FakeOptions(load_cases=("standing",)), **kw)
     assert {o.status for o in new_opts.outcomes} == {"done"}
     assert set(pd.read_parquet(out / "cohort_loads.parquet")["load_case"]) == {"standing"}
+
+    # a rerun that fails (the input changed into a bad one) keeps the old folder, which is stale: it is
+    # listed as a failure and left out of the tables
+    fake.write_patient(tmp_path / "data" / "p02", bad_input="label 22 absent")
+    stale = run_cohort(manifest, out, options=fake.FakeOptions(load_cases=("standing",)), **kw)
+    assert [o.status for o in stale.outcomes] == ["skipped", "skipped", "failed", "skipped"]
+    assert (out / "patients" / "p02" / "provenance.json").exists()
+    assert list(pd.read_csv(out / "failures.csv")["patient_id"]) == ["p02"]
+    assert "p02" not in set(pd.read_parquet(out / "cohort_loads.parquet")["patient_id"])
 
 
 def test_failures_csv_lists_patients_without_outputs(tmp_path):
