@@ -1,0 +1,508 @@
+"""The patient's Pinocchio lumbar chain (DESIGN 4.1): pelvis base, L5..L1, upper body, arms.
+
+Frames and units
+----------------
+The CT landmarks are world RAS+ millimetres in the supine scan pose. The chain lives in the *standing world
+frame* W of :func:`musclemodel.posture.standing_realignment`: x anterior, y left, z superior (vertical, gravity
+along -z), origin at the S1 superior endplate centre, metres. That conversion (``LumbarChain.realignment``)
+is the single mm -> m boundary of the mechanics.
+
+Topology (parents looked up by name, never by literal id)::
+
+    universe --hip (revolute about the hip axis)--> pelvis
+      --L5_S1 (spherical)--> L5 --L4_L5--> L4 --L3_L4--> L3 --L2_L3--> L2 --L1_L2--> L1
+      --T12_L1--> upper_body --shoulder_left (revolute)--> arm_left
+                             --shoulder_right (revolute)--> arm_right
+
+Each body is attached to the joint that carries it and its body frame coincides with that joint's frame.
+The reference configuration ``q_reference`` (all quaternions identity, all angles 0) is the realigned CT
+pose: joint frame axes there are the landmark ``JointFrame.rotation`` columns (x anterior, y left, z along
+the spine tangent) rotated into W. Spherical joints have nq = 4 (quaternion x, y, z, w) and nv = 3 (local
+angular velocity in the child joint frame).
+
+Anthropometric parts (arm geometry, fallback hip centres, default height) are named constants below with
+their sources; every use of a fallback is recorded in ``LumbarChain.flags``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from landmarks.errors import BadInputError
+from landmarks.labels import SPINE_ORDER, VertebraLevel
+from landmarks.names import LandmarkName
+from landmarks.types import SegmentMasses, SpineLandmarks
+from musclemodel.posture import StandingRealignment, standing_realignment
+from musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
+
+logger = logging.getLogger(__name__)
+
+#: Standard gravity (m/s^2), the value OpenSim models use; the chain's gravity is -this along W's z.
+STANDARD_GRAVITY_M_PER_S2 = 9.80665
+
+#: Default body height when the masses carry none (flagged), m.
+DEFAULT_HEIGHT_M = 1.75
+
+# Arm anthropometry. Segment lengths as fractions of body height (Drillis & Contini 1966, as tabulated in
+# Winter 2009, Biomechanics and Motor Control of Human Movement, 4th ed., Fig. 4.1); centre-of-mass
+# positions as fractions of segment length from the proximal joint (Dempster 1955 via Winter 2009,
+# Table 4.1); mass fractions of body mass (Plagenhoef 1983, male; shared/data/README.md).
+UPPER_ARM_LENGTH_PER_HEIGHT = 0.186
+FOREARM_LENGTH_PER_HEIGHT = 0.146
+HAND_LENGTH_PER_HEIGHT = 0.108
+UPPER_ARM_COM_FRACTION = 0.436
+FOREARM_COM_FRACTION = 0.430
+HAND_COM_FRACTION = 0.506
+UPPER_ARM_MASS_FRACTION = 0.0325
+FOREARM_MASS_FRACTION = 0.0187
+HAND_MASS_FRACTION = 0.0065
+
+# Fallback hip centres when the pelvis is not segmented (flagged): the hip-axis midpoint lies
+# SACROFEMORAL_DISTANCE_MM from the S1 endplate centre, anterior-inferior at PELVIC_TILT_DEG from the
+# vertical of the scan's model frame (mean pelvic tilt about 12 deg, Legaye et al. 1998, Eur Spine J 7:99);
+# the distance (about 100 mm) and the hip-centre separation (about 170 mm) are typical adult values
+# (assumptions, stated in the flag).
+FALLBACK_SACROFEMORAL_DISTANCE_MM = 100.0
+FALLBACK_PELVIC_TILT_DEG = 12.0
+FALLBACK_HIP_SEPARATION_MM = 170.0
+
+#: Joint names of the chain in kinematic order.
+HIP_JOINT = "hip"
+SHOULDER_JOINTS: tuple[str, str] = ("shoulder_left", "shoulder_right")
+ARM_BODIES: tuple[str, str] = ("arm_left", "arm_right")
+UPPER_BODY = "upper_body"
+PELVIS = "pelvis"
+JOINT_NAMES: tuple[str, ...] = (HIP_JOINT, *SPINE_JOINT_NAMES, *SHOULDER_JOINTS)
+
+#: Body carried by each joint.
+BODY_OF_JOINT: Mapping[str, str] = MappingProxyType(
+    {
+        HIP_JOINT: PELVIS,
+        "L5_S1": "L5",
+        "L4_L5": "L4",
+        "L3_L4": "L3",
+        "L2_L3": "L2",
+        "L1_L2": "L1",
+        "T12_L1": UPPER_BODY,
+        "shoulder_left": "arm_left",
+        "shoulder_right": "arm_right",
+    }
+)
+JOINT_OF_BODY: Mapping[str, str] = MappingProxyType({b: j for j, b in BODY_OF_JOINT.items()})
+
+#: Levels whose torso slab belongs to the upper body (T12 and everything above), plus the head and neck.
+_LUMBAR_NAMES = ("L1", "L2", "L3", "L4", "L5")
+UPPER_BODY_SEGMENTS: tuple[str, ...] = (
+    *(lv.name for lv in SPINE_ORDER if lv.name.startswith(("C", "T"))),
+    "head_neck",
+)
+
+
+class ChainInputError(BadInputError):
+    """Landmarks or segment masses that cannot make a chain (missing lumbar level, degenerate frame...)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RigidFrame:
+    """A frame in the standing world frame W: ``origin_m`` (3,), ``rotation`` (3, 3) columns = local axes in W."""
+
+    origin_m: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for name in ("origin_m", "rotation"):
+            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+
+@dataclass(frozen=True, eq=False)
+class LumbarChain:
+    """The multibody chain of one patient (never holds a ``pin.Data``).
+
+    Attributes
+    ----------
+    model
+        Pinocchio model in W (SI units); gravity ``(0, 0, -STANDARD_GRAVITY_M_PER_S2)``.
+    joint_names, body_names, spine_joint_names
+        ``JOINT_NAMES``, ``BODY_NAMES`` and ``SPINE_JOINT_NAMES`` (superior order as in musclemodel.types).
+    realignment
+        The supine-CT -> standing-world transform (``world_from_ct``), see :class:`StandingRealignment`.
+    joint_frames_ref, body_frames_ref
+        Frames of every joint / body in W at the reference configuration (the realigned CT pose).
+    disc_frames_ref
+        Disc frame of every spine joint in W at the reference configuration: z = disc normal (bisector of
+        the endplate normals), x anterior (orthogonalised), y = z x x (left).
+    chest_point_local_m
+        Most anterior chest-surface point in the upper-body frame (hand-load placement).
+    hand_point_local_m
+        Grip point at the end of the hanging arm in the arm frame, (0, 0, -shoulder-to-grip).
+    height_m, body_mass_kg
+        Anthropometric scale used for the arms.
+    flags
+        Every fallback used (pelvis landmarks, T12/L1 joint, arms, chest point, height).
+    """
+
+    model: pin.Model
+    joint_names: tuple[str, ...]
+    body_names: tuple[str, ...]
+    spine_joint_names: tuple[str, ...]
+    realignment: StandingRealignment
+    joint_frames_ref: Mapping[str, RigidFrame]
+    body_frames_ref: Mapping[str, RigidFrame]
+    disc_frames_ref: Mapping[str, NDArray[np.float64]]
+    chest_point_local_m: NDArray[np.float64]
+    hand_point_local_m: NDArray[np.float64]
+    height_m: float
+    body_mass_kg: float
+    flags: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "joint_frames_ref", MappingProxyType(dict(self.joint_frames_ref)))
+        object.__setattr__(self, "body_frames_ref", MappingProxyType(dict(self.body_frames_ref)))
+        discs = {}
+        for k, v in self.disc_frames_ref.items():
+            a = np.array(v, dtype=np.float64, copy=True)
+            a.setflags(write=False)
+            discs[k] = a
+        object.__setattr__(self, "disc_frames_ref", MappingProxyType(discs))
+        for name in ("chest_point_local_m", "hand_point_local_m"):
+            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    @property
+    def world_from_ct(self) -> StandingRealignment:
+        """Alias of ``realignment`` (CT RAS mm -> standing world W m)."""
+        return self.realignment
+
+    def joint_id(self, name: str) -> int:
+        """Pinocchio joint id of joint ``name``; raises KeyError naming the known joints."""
+        if not self.model.existJointName(name):
+            raise KeyError(f"joint {name!r} not in the chain; have {self.joint_names}")
+        return int(self.model.getJointId(name))
+
+    def body_joint_id(self, body: str) -> int:
+        """Pinocchio joint id carrying body ``body``."""
+        if body not in JOINT_OF_BODY:
+            raise KeyError(f"body {body!r} not in the chain; have {self.body_names}")
+        return self.joint_id(JOINT_OF_BODY[body])
+
+    def v_slice(self, joint: str) -> slice:
+        """Slice of joint ``joint`` in the velocity / torque vector (nv,)."""
+        jm = self.model.joints[self.joint_id(joint)]
+        return slice(jm.idx_v, jm.idx_v + jm.nv)
+
+    def q_slice(self, joint: str) -> slice:
+        """Slice of joint ``joint`` in the configuration vector (nq,)."""
+        jm = self.model.joints[self.joint_id(joint)]
+        return slice(jm.idx_q, jm.idx_q + jm.nq)
+
+    def q_reference(self) -> NDArray[np.float64]:
+        """Configuration of the realigned CT pose (identity quaternions, zero angles), (nq,)."""
+        return pin.neutral(self.model)
+
+    def subtree_joint_ids(self, joint: str) -> tuple[int, ...]:
+        """Joint ids of the chain above (and including) ``joint``."""
+        return tuple(int(i) for i in self.model.subtrees[self.joint_id(joint)])
+
+    def body_mass_kg_of(self, body: str) -> float:
+        """Mass of body ``body`` in kg."""
+        return float(self.model.inertias[self.body_joint_id(body)].mass)
+
+
+def _orthonormal(rotation: NDArray[np.float64], what: str) -> NDArray[np.float64]:
+    """Nearest proper rotation to ``rotation`` (SVD); raises ChainInputError when degenerate or improper."""
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise ChainInputError(what, f"rotation must be a finite 3x3 matrix, got shape {r.shape}", "re-extract the landmarks")
+    u, s, vt = np.linalg.svd(r)
+    if s.min() < 0.5 or s.max() > 1.5 or np.linalg.det(u @ vt) < 0:
+        raise ChainInputError(
+            what,
+            f"rotation is not a proper rotation (singular values {np.round(s, 3)}, det {np.linalg.det(r):.3f})",
+            "columns must be unit local x (anterior), y (left), z (superior) axes in RAS",
+        )
+    return u @ vt
+
+
+def _frame_from_axis_y(axis_y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation with local y along ``axis_y`` and local x as close as possible to W's x (anterior)."""
+    y = axis_y / np.linalg.norm(axis_y)
+    x = np.array([1.0, 0.0, 0.0]) - y[0] * y
+    x /= np.linalg.norm(x)
+    z = np.cross(x, y)
+    return np.column_stack([x, y, z])
+
+
+def _combine_segments(
+    masses: SegmentMasses, names: tuple[str, ...], realignment: StandingRealignment
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64], tuple[str, ...]]:
+    """Total mass (kg), COM in W (m) and inertia about the COM in W axes (kg m^2) of the named segments."""
+    have = {s.segment: s for s in masses.segments}
+    used = tuple(n for n in names if n in have)
+    total = sum(float(have[n].mass_kg) for n in used)
+    rot = realignment.rotation_standing_from_ras
+    coms = {n: realignment.standing_m_from_ras_mm(have[n].com_mm) for n in used}
+    if total <= 0.0:
+        centre = np.mean([coms[n] for n in used], axis=0) if used else np.zeros(3)
+        return 0.0, centre, np.zeros((3, 3)), used
+    com = sum(float(have[n].mass_kg) * coms[n] for n in used) / total
+    inertia = np.zeros((3, 3))
+    for n in used:
+        s = have[n]
+        d = coms[n] - com
+        inertia += rot @ np.asarray(s.inertia_about_com_kg_m2) @ rot.T
+        inertia += float(s.mass_kg) * (float(d @ d) * np.eye(3) - np.outer(d, d))
+    return total, com, 0.5 * (inertia + inertia.T), used
+
+
+def _arm_com_and_grip_m(height_m: float) -> tuple[float, float]:
+    """Shoulder-to-COM and shoulder-to-grip distances (m) of a hanging arm (constants above)."""
+    lu = UPPER_ARM_LENGTH_PER_HEIGHT * height_m
+    lf = FOREARM_LENGTH_PER_HEIGHT * height_m
+    lh = HAND_LENGTH_PER_HEIGHT * height_m
+    d_upper = UPPER_ARM_COM_FRACTION * lu
+    d_fore = lu + FOREARM_COM_FRACTION * lf
+    d_hand = lu + lf + HAND_COM_FRACTION * lh
+    m = UPPER_ARM_MASS_FRACTION + FOREARM_MASS_FRACTION + HAND_MASS_FRACTION
+    d_com = (UPPER_ARM_MASS_FRACTION * d_upper + FOREARM_MASS_FRACTION * d_fore + HAND_MASS_FRACTION * d_hand) / m
+    return d_com, d_hand
+
+
+def _hip_centres_mm(landmarks: SpineLandmarks, flags: list[str]) -> tuple[NDArray, NDArray]:
+    """Left and right hip centres in RAS mm: landmarks, else the documented fallback (flagged)."""
+    try:
+        left = landmarks.position_mm("pelvis", LandmarkName.HIP_CENTER_LEFT)
+        right = landmarks.position_mm("pelvis", LandmarkName.HIP_CENTER_RIGHT)
+        lm = landmarks.get("pelvis", LandmarkName.HIP_CENTER_LEFT)
+        if lm.is_fallback:
+            flags.append(f"hip centres are landmark fallbacks ({lm.method})")
+        return np.asarray(left, float), np.asarray(right, float)
+    except KeyError:
+        pass
+    s1 = landmarks.position_mm("S1", LandmarkName.SUPERIOR_ENDPLATE_CENTER)
+    tilt = np.radians(FALLBACK_PELVIC_TILT_DEG)
+    # RAS: +y anterior, +z superior, +x right
+    mid = s1 + FALLBACK_SACROFEMORAL_DISTANCE_MM * np.array([0.0, np.sin(tilt), -np.cos(tilt)])
+    half = 0.5 * FALLBACK_HIP_SEPARATION_MM * np.array([1.0, 0.0, 0.0])
+    flags.append(
+        "hip centres not segmented: hip axis placed "
+        f"{FALLBACK_SACROFEMORAL_DISTANCE_MM:.0f} mm from the S1 endplate centre at {FALLBACK_PELVIC_TILT_DEG:.0f} deg "
+        f"pelvic tilt (Legaye 1998), hips {FALLBACK_HIP_SEPARATION_MM:.0f} mm apart (assumption)"
+    )
+    return mid - half, mid + half
+
+
+def _joint_frames_ras(landmarks: SpineLandmarks, flags: list[str]) -> dict[str, tuple[NDArray, NDArray, NDArray]]:
+    """Per spine joint: origin (RAS mm), rotation (columns in RAS), disc normal (RAS)."""
+    out: dict[str, tuple[NDArray, NDArray, NDArray]] = {}
+    have = {j.name: j for j in landmarks.joints}
+    for name in SPINE_JOINT_NAMES:
+        if name in have:
+            jf = have[name]
+            rot = _orthonormal(jf.frame.rotation, f"landmarks joint {name}")
+            normal = np.asarray(jf.disc_normal, float)
+            nn = np.linalg.norm(normal)
+            if not np.isfinite(nn) or nn < 1e-9:
+                raise ChainInputError(f"landmarks joint {name}", "disc normal is zero or not finite", "re-extract the landmarks")
+            out[name] = (np.asarray(jf.frame.origin_mm, float), rot, normal / nn)
+            continue
+        if name != "T12_L1":
+            raise ChainInputError(
+                "landmarks.joints",
+                f"joint {name} is missing (have {sorted(have)})",
+                "L1-L5 and the sacrum must be segmented and their joints extracted",
+            )
+        # T12 not in the field of view: put the joint on the L1 superior endplate, half an L1/L2 disc above it.
+        try:
+            sup = landmarks.position_mm("L1", LandmarkName.SUPERIOR_ENDPLATE_CENTER)
+            frame = landmarks.vertebra_frames["L1"]
+        except KeyError as exc:
+            raise ChainInputError("landmarks", f"no T12_L1 joint and no L1 superior endplate/frame ({exc})", "segment L1") from exc
+        rot = _orthonormal(frame.rotation, "landmarks vertebra frame L1")
+        half_disc = 0.5 * float(have["L1_L2"].disc_height_mm)
+        out[name] = (np.asarray(sup, float) + half_disc * rot[:, 2], rot, rot[:, 2].copy())
+        flags.append("T12_L1 joint not in landmarks (T12 outside the field of view): placed half an L1/L2 disc above the L1 endplate")
+    return out
+
+
+def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain:
+    """Build the patient's Pinocchio chain in the standing world frame W (SI units).
+
+    Parameters
+    ----------
+    landmarks
+        Landmarks in world RAS mm (supine CT pose); needs the joints L5_S1 ... L1_L2 (T12_L1 optional,
+        completed when absent), the S1 endplate centre and the uppermost vertebra centroid.
+    masses
+        Segment masses (``"L1"`` ... ``"L5"`` required; ``"pelvis"``, thoracic levels, ``"head_neck"``,
+        ``"arm_left"``/``"arm_right"`` when present) with COMs in world RAS mm and inertias in RAS axes.
+
+    Returns
+    -------
+    LumbarChain
+        Frozen chain; joint ids are looked up by name (``chain.joint_id("L4_L5")``).
+
+    Raises
+    ------
+    ChainInputError
+        A lumbar joint or segment is missing, a frame is degenerate, or a mass is negative / not finite.
+    """
+    flags: list[str] = []
+    realign = standing_realignment(landmarks)
+    rot_w = realign.rotation_standing_from_ras
+    have_masses = {s.segment: s for s in masses.segments}
+    for s in masses.segments:
+        if not np.isfinite(s.mass_kg) or s.mass_kg < 0 or not np.all(np.isfinite(s.com_mm)):
+            raise ChainInputError(f"segment masses: {s.segment}", f"mass {s.mass_kg} kg / COM {s.com_mm} not valid", "recompute the masses")
+    for lv in _LUMBAR_NAMES:
+        if lv not in have_masses:
+            raise ChainInputError("segment masses", f"segment {lv} is missing", "compute the masses of every lumbar slab")
+
+    height_m = float(masses.height_m) if masses.height_m else DEFAULT_HEIGHT_M
+    if not masses.height_m:
+        flags.append(f"no body height: arm geometry scaled to the default {DEFAULT_HEIGHT_M} m")
+
+    # --- joint frames in W at the reference pose --------------------------------------------------------
+    frames_ras = _joint_frames_ras(landmarks, flags)
+    joint_frames: dict[str, RigidFrame] = {}
+    disc_frames: dict[str, NDArray] = {}
+    for name, (origin_mm, rot_ras, normal_ras) in frames_ras.items():
+        rot = rot_w @ rot_ras
+        joint_frames[name] = RigidFrame(realign.standing_m_from_ras_mm(origin_mm), rot)
+        z = rot_w @ normal_ras
+        x = rot[:, 0] - (rot[:, 0] @ z) * z
+        x /= np.linalg.norm(x)
+        disc_frames[name] = np.column_stack([x, np.cross(z, x), z])
+
+    left_mm, right_mm = _hip_centres_mm(landmarks, flags)
+    left_m, right_m = realign.standing_m_from_ras_mm(left_mm), realign.standing_m_from_ras_mm(right_mm)
+    axis = left_m - right_m
+    if np.linalg.norm(axis) < 1e-3:
+        raise ChainInputError("landmarks pelvis", "hip centres coincide", "check the hip segmentation")
+    joint_frames[HIP_JOINT] = RigidFrame(0.5 * (left_m + right_m), _frame_from_axis_y(axis))
+
+    # --- arms: shoulders above the arm COMs by the anthropometric shoulder-to-COM distance ----------------
+    d_com, d_grip = _arm_com_and_grip_m(height_m)
+    arm_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
+    ub_mass, ub_com, ub_inertia, ub_used = _combine_segments(masses, UPPER_BODY_SEGMENTS, realign)
+    if not ub_used:
+        raise ChainInputError("segment masses", "no segment for the upper body (T12 and above, head_neck)", "complete the upper body from anthropometry")
+    for side, arm in zip(("left", "right"), ARM_BODIES, strict=True):
+        m, com, inertia, used = _combine_segments(masses, (arm,), realign)
+        if not used:
+            sign = 1.0 if side == "left" else -1.0
+            half_width = 0.129 * height_m  # biacromial half-breadth ~0.259 H (Drillis & Contini 1966)
+            com = ub_com + np.array([0.0, sign * half_width, 0.0])
+            flags.append(f"{arm}: no segment mass; arm massless, shoulder placed {half_width:.3f} m lateral of the upper-body COM")
+            inertia = np.zeros((3, 3))
+        arm_inertia[arm] = (m, com, inertia)
+        shoulder = com + np.array([0.0, 0.0, d_com])
+        joint_frames[f"shoulder_{side}"] = RigidFrame(shoulder, np.eye(3))
+    if masses.flags:
+        logger.debug("segment mass flags: %s", masses.flags)
+
+    # --- Pinocchio model ---------------------------------------------------------------------------------
+    model = pin.Model()
+    model.name = f"lumbarload_{landmarks.case_id}"
+    model.gravity = pin.Motion(np.array([0.0, 0.0, -STANDARD_GRAVITY_M_PER_S2]), np.zeros(3))
+    parent_of = {
+        HIP_JOINT: None,
+        "L5_S1": HIP_JOINT,
+        "L4_L5": "L5_S1",
+        "L3_L4": "L4_L5",
+        "L2_L3": "L3_L4",
+        "L1_L2": "L2_L3",
+        "T12_L1": "L1_L2",
+        "shoulder_left": "T12_L1",
+        "shoulder_right": "T12_L1",
+    }
+    body_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
+    pel = _combine_segments(masses, ("pelvis", "S1"), realign)
+    if pel[0] <= 0:
+        flags.append("pelvis: no mass given (the pelvis is the base; spine joint loads do not depend on it)")
+    body_inertia[PELVIS] = pel[:3]
+    for lv in _LUMBAR_NAMES:
+        body_inertia[lv] = _combine_segments(masses, (lv,), realign)[:3]
+    body_inertia[UPPER_BODY] = (ub_mass, ub_com, ub_inertia)
+    body_inertia.update(arm_inertia)
+
+    body_frames: dict[str, RigidFrame] = {}
+    for jname in JOINT_NAMES:
+        frame = joint_frames[jname]
+        pname = parent_of[jname]
+        if pname is None:
+            parent_id = 0
+            placement = pin.SE3(frame.rotation, frame.origin_m)
+        else:
+            parent_id = int(model.getJointId(pname))
+            pf = joint_frames[pname]
+            placement = pin.SE3(pf.rotation.T @ frame.rotation, pf.rotation.T @ (frame.origin_m - pf.origin_m))
+        if jname in SPINE_JOINT_NAMES:
+            jmodel = pin.JointModelSpherical()
+        else:
+            jmodel = pin.JointModelRY()
+        jid = model.addJoint(parent_id, jmodel, placement, jname)
+        body = BODY_OF_JOINT[jname]
+        m, com_w, inertia_w = body_inertia[body]
+        com_local = frame.rotation.T @ (com_w - frame.origin_m)
+        inertia_local = frame.rotation.T @ inertia_w @ frame.rotation
+        model.appendBodyToJoint(jid, pin.Inertia(float(m), com_local, inertia_local), pin.SE3.Identity())
+        joint_frame_id = model.addJointFrame(jid, -1)
+        model.addBodyFrame(body, jid, pin.SE3.Identity(), int(joint_frame_id))
+        body_frames[body] = frame
+
+    # --- chest surface point for hand loads ---------------------------------------------------------------
+    chest_w = None
+    candidates = [
+        (abs(realign.standing_m_from_ras_mm(have_masses[n].com_mm)[2] - ub_com[2]), n)
+        for n in ub_used
+        if have_masses[n].anterior_surface_mm is not None
+    ]
+    if candidates:
+        _, best = min(candidates)
+        chest_w = realign.standing_m_from_ras_mm(have_masses[best].anterior_surface_mm)
+        chest_w = np.array([chest_w[0], ub_com[1], chest_w[2]])
+    else:
+        # 0.10 H anterior of the upper-body COM: about half the chest depth (assumption, flagged)
+        chest_w = ub_com + np.array([0.10 * height_m, 0.0, 0.0])
+        flags.append("no anterior chest surface in the masses: chest surface placed 0.10 x height anterior of the upper-body COM")
+    ub_frame = joint_frames["T12_L1"]
+    chest_local = ub_frame.rotation.T @ (chest_w - ub_frame.origin_m)
+
+    return LumbarChain(
+        model=model,
+        joint_names=JOINT_NAMES,
+        body_names=BODY_NAMES,
+        spine_joint_names=SPINE_JOINT_NAMES,
+        realignment=realign,
+        joint_frames_ref=joint_frames,
+        body_frames_ref=body_frames,
+        disc_frames_ref=disc_frames,
+        chest_point_local_m=chest_local,
+        hand_point_local_m=np.array([0.0, 0.0, -d_grip]),
+        height_m=height_m,
+        body_mass_kg=float(masses.body_mass_kg),
+        flags=tuple(flags) + tuple(realign.flags),
+    )
+
+
+__all__ = [
+    "BODY_OF_JOINT",
+    "JOINT_NAMES",
+    "JOINT_OF_BODY",
+    "STANDARD_GRAVITY_M_PER_S2",
+    "ChainInputError",
+    "LumbarChain",
+    "RigidFrame",
+    "VertebraLevel",
+    "build_chain",
+]

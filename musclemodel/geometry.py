@@ -1,0 +1,331 @@
+"""Muscle and ligament path geometry: body-fixed points, lengths, moment arms, lines of action.
+
+Each ``PathElement`` point (world RAS mm, supine CT pose) is converted once into its body's frame (metres)
+at the chain's reference configuration (:func:`body_fixed_paths`); every later computation poses these
+body-fixed points with forward kinematics.
+
+Moment arms (:func:`moment_arm_matrix_m`) are ``-dL/dv``: the derivative of the path length along the
+tangent space of each joint (for a spherical joint the local angular velocity of the child frame, for the
+revolute hip and shoulders the joint rate), computed exactly from Pinocchio joint Jacobians -- for a path
+point p on body k, ``dp/dv = J_lin,k - [p]x J_ang,k`` (WORLD-frame Jacobian), and
+``dL/dv = sum_segments u^T (dp_b/dv - dp_a/dv)`` with u the unit vector from a to b. No finite differences.
+
+Axis sign convention of the rows ``"<joint>/<axis>"`` (joint frame, posed): ``flexion`` = about +y (left):
+a positive arm shortens the element when the upper body flexes, i.e. muscles with positive flexion arms
+are flexors and produce a positive (forward-bending) moment; ``lateral_bending`` = about -x: positive arm
+= left lateral bender; ``axial_rotation`` = about +z: positive arm = rotates the upper body to the left.
+Required moments use the same rows (:meth:`musclemodel.dynamics.RequiredLoads.moment_vector_n_m`), so
+``A @ F = b`` is the moment balance of the solver.
+
+:func:`moment_arms_cross_product` is the independent check: sum over the path segments crossing a joint of
+``(p_upper - o_j) x u`` (u from the upper-side point toward the lower-side point, the direction the tension
+pulls the upper body) in the joint frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from landmarks.errors import BadInputError
+from musclemodel.chain import LumbarChain
+from musclemodel.dynamics import AXIS_DIRECTIONS
+from musclemodel.types import PathElement
+
+DEFAULT_AXES: tuple[str, ...] = ("flexion", "lateral_bending")
+ALL_AXES: tuple[str, ...] = ("flexion", "lateral_bending", "axial_rotation")
+#: Segments shorter than this (m) have no defined direction.
+MIN_SEGMENT_M = 1e-9
+
+
+class PathGeometryError(BadInputError):
+    """A path element that cannot be posed (unknown body, fewer than two points, coincident points)."""
+
+
+def _frozen(a, dtype=np.float64) -> NDArray:
+    arr = np.array(a, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class BodyFixedPaths:
+    """Path elements as body-fixed points (the once-converted form).
+
+    ``point_local_m`` (P, 3) in the frame of the joint ``point_joint_id`` (P,) carrying each point's body;
+    ``point_element`` (P,) element index; segments run ``seg_a -> seg_b`` (indices into the points) and
+    belong to ``seg_element``.
+    """
+
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    groups: tuple[str, ...]
+    point_local_m: NDArray[np.float64]
+    point_joint_id: NDArray[np.int64]
+    point_element: NDArray[np.int64]
+    seg_a: NDArray[np.int64]
+    seg_b: NDArray[np.int64]
+    seg_element: NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point_local_m", _frozen(self.point_local_m))
+        for name in ("point_joint_id", "point_element", "seg_a", "seg_b", "seg_element"):
+            object.__setattr__(self, name, _frozen(getattr(self, name), np.int64))
+
+    @property
+    def n_elements(self) -> int:
+        """Number of path elements."""
+        return len(self.names)
+
+
+def body_fixed_paths(chain: LumbarChain, elements: Sequence[PathElement] | BodyFixedPaths) -> BodyFixedPaths:
+    """Convert path elements (world RAS mm, CT pose) into body-fixed points (m) of the chain; idempotent."""
+    if isinstance(elements, BodyFixedPaths):
+        return elements
+    realign = chain.realignment
+    local, jids, owner, seg_a, seg_b, seg_el = [], [], [], [], [], []
+    for e_idx, el in enumerate(elements):
+        if len(el.points) < 2:
+            raise PathGeometryError(f"path element {el.name!r}", f"{len(el.points)} point(s)", "give origin and insertion at least")
+        start = len(local)
+        for p in el.points:
+            if p.body not in chain.body_names:
+                raise PathGeometryError(
+                    f"path element {el.name!r}", f"body {p.body!r} is not a chain body", f"use one of {chain.body_names}"
+                )
+            if not np.all(np.isfinite(p.position_mm)):
+                raise PathGeometryError(f"path element {el.name!r}", "point not finite", "fix the attachment")
+            frame = chain.body_frames_ref[p.body]
+            w = realign.standing_m_from_ras_mm(p.position_mm)
+            local.append(frame.rotation.T @ (w - frame.origin_m))
+            jids.append(chain.body_joint_id(p.body))
+            owner.append(e_idx)
+        for k in range(start, len(local) - 1):
+            seg_a.append(k)
+            seg_b.append(k + 1)
+            seg_el.append(e_idx)
+    return BodyFixedPaths(
+        names=tuple(e.name for e in elements),
+        kinds=tuple(e.kind for e in elements),
+        groups=tuple(e.group for e in elements),
+        point_local_m=np.array(local, dtype=np.float64).reshape(-1, 3),
+        point_joint_id=np.array(jids, dtype=np.int64),
+        point_element=np.array(owner, dtype=np.int64),
+        seg_a=np.array(seg_a, dtype=np.int64),
+        seg_b=np.array(seg_b, dtype=np.int64),
+        seg_element=np.array(seg_el, dtype=np.int64),
+    )
+
+
+def _joint_placements(chain: LumbarChain, data: pin.Data) -> tuple[NDArray, NDArray]:
+    n = chain.model.njoints
+    rot = np.empty((n, 3, 3))
+    trans = np.empty((n, 3))
+    for i in range(n):
+        rot[i] = data.oMi[i].rotation
+        trans[i] = data.oMi[i].translation
+    return rot, trans
+
+
+def _points_world(paths: BodyFixedPaths, rot: NDArray, trans: NDArray) -> NDArray[np.float64]:
+    r = rot[paths.point_joint_id]
+    return np.einsum("pij,pj->pi", r, paths.point_local_m) + trans[paths.point_joint_id]
+
+
+def path_points_world_m(
+    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+) -> tuple[NDArray[np.float64], BodyFixedPaths]:
+    """World positions (W, m) of every path point at configuration ``q``: ``(points (P, 3), paths)``."""
+    paths = body_fixed_paths(chain, elements)
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
+    rot, trans = _joint_placements(chain, data)
+    return _points_world(paths, rot, trans), paths
+
+
+def _segment_vectors(points: NDArray, paths: BodyFixedPaths) -> tuple[NDArray, NDArray]:
+    d = points[paths.seg_b] - points[paths.seg_a]
+    length = np.linalg.norm(d, axis=1)
+    if length.size and length.min() < MIN_SEGMENT_M:
+        bad = paths.names[int(paths.seg_element[int(np.argmin(length))])]
+        raise PathGeometryError(f"path element {bad!r}", "two consecutive points coincide", "remove the duplicate point")
+    return d, length
+
+
+def element_lengths_m(
+    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+) -> NDArray[np.float64]:
+    """Length (m) of every element at configuration ``q``, (n,)."""
+    points, paths = path_points_world_m(chain, q, elements)
+    _, length = _segment_vectors(points, paths)
+    return np.bincount(paths.seg_element, weights=length, minlength=paths.n_elements)
+
+
+@dataclass(frozen=True, eq=False)
+class MomentArms:
+    """Moment-arm matrix ``matrix_m`` (rows, n) with ``row_names`` ``"L4_L5/flexion"``... and ``element_names``."""
+
+    matrix_m: NDArray[np.float64]
+    row_names: tuple[str, ...]
+    element_names: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "matrix_m", _frozen(self.matrix_m))
+
+    def row(self, name: str) -> NDArray[np.float64]:
+        """One row by name."""
+        return self.matrix_m[self.row_names.index(name)]
+
+
+def row_names(joints: Sequence[str], axes: Sequence[str] = DEFAULT_AXES) -> tuple[str, ...]:
+    """Row names ``"<joint>/<axis>"``, joint-major."""
+    for a in axes:
+        if a not in AXIS_DIRECTIONS:
+            raise KeyError(f"axis {a!r} not one of {tuple(AXIS_DIRECTIONS)}")
+    return tuple(f"{j}/{a}" for j in joints for a in axes)
+
+
+def length_jacobian(
+    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+) -> NDArray[np.float64]:
+    """Exact ``dL/dv`` (n, nv) of every element from joint Jacobians (W frame)."""
+    paths = body_fixed_paths(chain, elements)
+    model = chain.model
+    data = model.createData()
+    q = np.asarray(q, dtype=np.float64)
+    pin.computeJointJacobians(model, data, q)
+    rot, trans = _joint_placements(chain, data)
+    points = _points_world(paths, rot, trans)
+    d, length = _segment_vectors(points, paths)
+    u = d / length[:, None]
+    jac = np.empty((model.njoints, 6, model.nv))
+    jac[0] = 0.0
+    for i in range(1, model.njoints):
+        jac[i] = pin.getJointJacobian(model, data, i, pin.ReferenceFrame.WORLD)
+    jp = jac[paths.point_joint_id]  # (P, 6, nv)
+    # dp/dv = J_lin - [p]x J_ang  ->  (P, 3, nv)
+    dp = jp[:, :3, :] + np.cross(jp[:, 3:, :], points[:, :, None], axis=1)
+    # a segment with both ends on one body keeps its length: skip it (its derivative is exactly zero)
+    moving = paths.point_joint_id[paths.seg_a] != paths.point_joint_id[paths.seg_b]
+    a, b = paths.seg_a[moving], paths.seg_b[moving]
+    seg = np.einsum("si,siv->sv", u[moving], dp[b] - dp[a])
+    out = np.zeros((paths.n_elements, model.nv))
+    np.add.at(out, paths.seg_element[moving], seg)
+    return out
+
+
+def moment_arm_matrix_m(
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    elements: Sequence[PathElement] | BodyFixedPaths,
+    *,
+    axes: Sequence[str] = DEFAULT_AXES,
+    joints: Sequence[str] | None = None,
+) -> MomentArms:
+    """Moment arms ``-dL/dv`` (m) of every element about each spine joint axis, rows ``"<joint>/<axis>"``.
+
+    Parameters
+    ----------
+    chain, q
+        Chain and configuration (nq,).
+    elements
+        Path elements or their :func:`body_fixed_paths` form.
+    axes
+        Subset of ``("flexion", "lateral_bending", "axial_rotation")`` (module docstring for signs).
+    joints
+        Spine joints (default ``chain.spine_joint_names``).
+    """
+    paths = body_fixed_paths(chain, elements)
+    joints = tuple(chain.spine_joint_names if joints is None else joints)
+    names = row_names(joints, axes)
+    dl = length_jacobian(chain, q, paths)
+    mat = np.empty((len(names), paths.n_elements))
+    k = 0
+    for j in joints:
+        block = -dl[:, chain.v_slice(j)]  # (n, 3) local angular components
+        for a in axes:
+            mat[k] = block @ AXIS_DIRECTIONS[a]
+            k += 1
+    return MomentArms(mat, names, paths.names)
+
+
+@dataclass(frozen=True, eq=False)
+class LineOfAction:
+    """One path segment crossing a joint: element ``element`` (index), ``point_upper_world_m`` on the upper
+    side, ``unit_world`` from that point toward the lower side (the pull on the upper body), W."""
+
+    element: int
+    point_upper_world_m: NDArray[np.float64]
+    unit_world: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point_upper_world_m", _frozen(self.point_upper_world_m))
+        object.__setattr__(self, "unit_world", _frozen(self.unit_world))
+
+
+def lines_of_action(
+    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths, joint: str
+) -> tuple[LineOfAction, ...]:
+    """Every path segment crossing ``joint`` (one end on the chain above it, the other below), posed at ``q``."""
+    points, paths = path_points_world_m(chain, q, elements)
+    above = np.isin(paths.point_joint_id, np.array(chain.subtree_joint_ids(joint)))
+    out = []
+    for a, b, e in zip(paths.seg_a, paths.seg_b, paths.seg_element, strict=True):
+        if above[a] == above[b]:
+            continue
+        up, low = (a, b) if above[a] else (b, a)
+        d = points[low] - points[up]
+        n = np.linalg.norm(d)
+        if n < MIN_SEGMENT_M:
+            raise PathGeometryError(f"path element {paths.names[e]!r}", "two consecutive points coincide", "remove the duplicate point")
+        out.append(LineOfAction(int(e), points[up], d / n))
+    return tuple(out)
+
+
+def moment_arms_cross_product(
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    elements: Sequence[PathElement] | BodyFixedPaths,
+    *,
+    axes: Sequence[str] = DEFAULT_AXES,
+    joints: Sequence[str] | None = None,
+) -> MomentArms:
+    """Moment arms as ``r x u`` summed over the segments crossing each joint (independent check), m."""
+    paths = body_fixed_paths(chain, elements)
+    joints = tuple(chain.spine_joint_names if joints is None else joints)
+    names = row_names(joints, axes)
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
+    mat = np.zeros((len(names), paths.n_elements))
+    k = 0
+    for j in joints:
+        m = data.oMi[chain.joint_id(j)]
+        per_el = np.zeros((paths.n_elements, 3))
+        for line in lines_of_action(chain, q, paths, j):
+            per_el[line.element] += m.rotation.T @ np.cross(line.point_upper_world_m - m.translation, line.unit_world)
+        for a in axes:
+            mat[k] = per_el @ AXIS_DIRECTIONS[a]
+            k += 1
+    return MomentArms(mat, names, paths.names)
+
+
+__all__ = [
+    "ALL_AXES",
+    "DEFAULT_AXES",
+    "BodyFixedPaths",
+    "LineOfAction",
+    "MomentArms",
+    "PathGeometryError",
+    "body_fixed_paths",
+    "element_lengths_m",
+    "length_jacobian",
+    "lines_of_action",
+    "moment_arm_matrix_m",
+    "moment_arms_cross_product",
+    "path_points_world_m",
+    "row_names",
+]

@@ -1,0 +1,451 @@
+"""Postures (DESIGN 4.2): supine-to-standing realignment, neutral standing posture, load-case postures.
+
+Standing world frame W: x anterior, y left, z superior = vertical (gravity along -z), origin at the S1
+superior endplate centre, metres. It is the model frame M of landmarks.frames (x = A, y = L, z = S) rotated
+about the S1 centre by the smallest rotation that puts the uppermost available vertebra centroid vertically
+above the S1 endplate centre (Lerchl 2022 aligned T1 with L5; abdomen-only scans use what they have).
+
+Joint angles (degrees) of a spine joint are (flexion, lateral bending, axial rotation) of the upper body
+relative to the lower one, about the joint's own axes: flexion = positive rotation about the joint's +y
+(left) axis, tipping the upper part anteriorly; lateral bending positive to the left = rotation about the
+joint's -x axis; axial rotation positive to the left = rotation about +z (counter-clockwise from above).
+The joint rotation is ``Ry(flexion) @ Rx(-lateral) @ Rz(axial)`` (flexion applied first). The hip joint
+rotates the pelvis about the hip axis (left-pointing), positive = anterior pelvic tilt (trunk flexion).
+Arm elevation is relative to gravity: 0 = hanging vertically, 90 = horizontal forward, 180 = overhead,
+whatever the trunk posture (the shoulder angle is solved from the trunk's orientation).
+
+Distribution of trunk motion (``pose``): trunk flexion theta -> pelvis ``pelvis_share * theta`` (or exactly
+``hip_flexion_deg``), lumbar rest shared by ``LUMBAR_FLEXION_SHARE`` (Lerchl 2022 after Liu 2018, Wong 2006,
+Christophy 2012: 25.5% L1/L2, 23.1% L2/L3, 20.4% L3/L4, 18.5% L4/L5, 12.5% L5/S1, 0 at T12/L1). Lateral
+bending and axial rotation: no per-level shares are given by Lerchl 2022, so they are distributed with the
+*same* lumbar shares and no pelvic part (the hip joint is a single tilt axis).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from landmarks.errors import BadInputError
+from landmarks.frames import MODEL_FROM_RAS_ROTATION
+from landmarks.names import LandmarkName
+from landmarks.types import SpineLandmarks
+from musclemodel.types import LUMBAR_FLEXION_SHARE, LoadCase, PostureAngles
+
+if TYPE_CHECKING:
+    from musclemodel.chain import LumbarChain
+
+logger = logging.getLogger(__name__)
+
+#: Per-level limit of the neutral-posture compensation, degrees either side of the CT (realigned) angle.
+#: Lerchl 2022 optimised the T12-sacrum angles "within physiological limits"; +-8 deg per level keeps every
+#: level well inside its sagittal range of motion (about 12-17 deg flexion-extension per lumbar level,
+#: White & Panjabi 1990, Clinical Biomechanics of the Spine, table 2-5).
+NEUTRAL_LIMIT_DEG = 8.0
+
+#: Lumbar share of lateral bending and axial rotation per joint (the flexion shares; see module docstring).
+LATERAL_BENDING_SHARE: Mapping[str, float] = MappingProxyType(dict(LUMBAR_FLEXION_SHARE))
+AXIAL_ROTATION_SHARE: Mapping[str, float] = MappingProxyType(dict(LUMBAR_FLEXION_SHARE))
+
+
+class LoadCaseError(BadInputError):
+    """A load case with values outside the modelled range (non-finite angle, share outside [0, 1]...)."""
+
+
+class LandmarkFrameError(BadInputError):
+    """Landmarks that cannot define the standing frame (S1 centre or top centroid missing/coincident)."""
+
+
+def _frozen(a: ArrayLike) -> NDArray[np.float64]:
+    arr = np.array(a, dtype=np.float64, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class StandingRealignment:
+    """Supine CT (world RAS mm) -> standing world W (m).
+
+    ``rotation_standing_from_ras`` (3, 3) maps RAS directions to W; points map as
+    ``W = rotation_standing_from_ras @ (p_ras_mm - s1_center_ras_mm) / 1000``. ``tilt_deg`` is the angle of
+    the realignment rotation (after the RAS -> M axis change), ``top_level`` the vertebra used.
+    """
+
+    rotation_standing_from_ras: NDArray[np.float64]
+    s1_center_ras_mm: NDArray[np.float64]
+    top_level: str
+    tilt_deg: float
+    flags: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rotation_standing_from_ras", _frozen(self.rotation_standing_from_ras))
+        object.__setattr__(self, "s1_center_ras_mm", _frozen(self.s1_center_ras_mm))
+
+    def standing_m_from_ras_mm(self, points_mm: ArrayLike) -> NDArray[np.float64]:
+        """Map points ``(..., 3)`` in CT world RAS mm to W metres."""
+        p = np.asarray(points_mm, dtype=np.float64) - self.s1_center_ras_mm
+        return (p @ self.rotation_standing_from_ras.T) / 1000.0
+
+    @property
+    def standing_m_from_ras_mm_affine(self) -> NDArray[np.float64]:
+        """4x4 affine taking homogeneous RAS mm to W m (includes the 1/1000 scale)."""
+        a = np.eye(4)
+        a[:3, :3] = self.rotation_standing_from_ras / 1000.0
+        a[:3, 3] = -self.rotation_standing_from_ras @ self.s1_center_ras_mm / 1000.0
+        return a
+
+
+def _rotation_between(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Smallest rotation taking unit direction ``a`` onto unit direction ``b`` (Rodrigues)."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    s = np.linalg.norm(v)
+    c = float(a @ b)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        raise LandmarkFrameError("landmarks", "uppermost vertebra lies directly below S1", "check the level labels")
+    k = v / s
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    ang = np.arctan2(s, c)
+    return np.eye(3) + np.sin(ang) * kx + (1.0 - np.cos(ang)) * (kx @ kx)
+
+
+def standing_realignment(landmarks: SpineLandmarks) -> StandingRealignment:
+    """Rotation of the supine CT into the standing frame W (uppermost centroid vertically above S1).
+
+    Parameters
+    ----------
+    landmarks
+        Needs the S1 superior endplate centre and the body centroid (or vertebra frame origin) of the
+        uppermost vertebra in ``landmarks.levels``.
+
+    Returns
+    -------
+    StandingRealignment
+        ``rotation_standing_from_ras`` = R_align @ MODEL_FROM_RAS_ROTATION.
+    """
+    try:
+        s1 = np.asarray(landmarks.position_mm("S1", LandmarkName.SUPERIOR_ENDPLATE_CENTER), float)
+    except KeyError as exc:
+        raise LandmarkFrameError("landmarks", "S1 superior endplate centre missing", "segment the sacrum") from exc
+    presacral = [lv for lv in landmarks.levels if lv != "S1"]
+    if not presacral:
+        raise LandmarkFrameError("landmarks.levels", f"no vertebra above S1 (levels {landmarks.levels})", "segment L1-L5")
+    top = presacral[0]
+    try:
+        top_mm = np.asarray(landmarks.position_mm(top, LandmarkName.BODY_CENTROID), float)
+    except KeyError:
+        if top not in landmarks.vertebra_frames:
+            raise LandmarkFrameError("landmarks", f"no centroid for the uppermost level {top}", "re-extract") from None
+        top_mm = np.asarray(landmarks.vertebra_frames[top].origin_mm, float)
+    d_model = MODEL_FROM_RAS_ROTATION @ (top_mm - s1)
+    if np.linalg.norm(d_model) < 1.0:
+        raise LandmarkFrameError("landmarks", f"{top} centroid coincides with the S1 centre", "check the level labels")
+    r_align = _rotation_between(d_model, np.array([0.0, 0.0, 1.0]))
+    tilt = float(np.degrees(np.arccos(np.clip((np.trace(r_align) - 1.0) / 2.0, -1.0, 1.0))))
+    flags = () if top == "T1" else (f"standing realignment aligns {top} (uppermost available) with S1, not T1",)
+    return StandingRealignment(r_align @ MODEL_FROM_RAS_ROTATION, s1, top, tilt, flags)
+
+
+# --- joint rotations -------------------------------------------------------------------------------------
+
+
+def _rx(a: float) -> NDArray[np.float64]:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> NDArray[np.float64]:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> NDArray[np.float64]:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def spine_joint_rotation(flexion_deg: float, lateral_deg: float, axial_deg: float) -> NDArray[np.float64]:
+    """Rotation of a spine joint (upper relative to lower, joint axes) for the module's angle convention."""
+    return _ry(np.radians(flexion_deg)) @ _rx(-np.radians(lateral_deg)) @ _rz(np.radians(axial_deg))
+
+
+def _quat_xyzw(rotation: NDArray[np.float64]) -> NDArray[np.float64]:
+    return pin.Quaternion(rotation).normalized().coeffs().copy()
+
+
+@dataclass(frozen=True, eq=False)
+class HandLoadPoint:
+    """Where one hand holds its share of the load: on ``body``, at ``point_world_m`` (W, posed) ."""
+
+    body: str
+    point_world_m: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "point_world_m", _frozen(self.point_world_m))
+
+
+@dataclass(frozen=True, eq=False)
+class Posture:
+    """A resolved static posture.
+
+    ``q`` (nq,) the chain configuration; ``angles`` the joint angles of the load case relative to the
+    neutral posture (``PostureAngles.spine_deg`` joint -> (flexion, lateral, axial) degrees,
+    ``pelvis_tilt_deg`` the hip rotation, ``arm_elevation_deg`` relative to gravity); ``total_spine_deg``
+    the angles relative to the realigned CT pose (neutral + load case); ``shoulder_angle_rad`` the solved
+    shoulder joint angle; ``hand_loads`` the hand-load points (one per hand, empty without a hand load).
+    """
+
+    q: NDArray[np.float64]
+    angles: PostureAngles
+    total_spine_deg: Mapping[str, tuple[float, float, float]]
+    shoulder_angle_rad: float
+    hand_loads: tuple[HandLoadPoint, ...] = ()
+    load_case: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _frozen(self.q))
+        object.__setattr__(self, "total_spine_deg", MappingProxyType(dict(self.total_spine_deg)))
+
+
+def configuration(
+    chain: LumbarChain,
+    spine_deg: Mapping[str, tuple[float, float, float]],
+    *,
+    hip_deg: float = 0.0,
+    arm_elevation_deg: float = 0.0,
+) -> tuple[NDArray[np.float64], float]:
+    """Configuration q (nq,) for the given joint angles (relative to the realigned CT pose).
+
+    The shoulder angle is solved so that both arms point at ``arm_elevation_deg`` relative to gravity in
+    the sagittal plane of W. Returns ``(q, shoulder_angle_rad)``.
+    """
+    q = chain.q_reference()
+    for j in chain.spine_joint_names:
+        f, lat, rot = spine_deg.get(j, (0.0, 0.0, 0.0))
+        q[chain.q_slice(j)] = _quat_xyzw(spine_joint_rotation(f, lat, rot))
+    q[chain.q_slice("hip")] = np.radians(hip_deg)
+    # upper-body orientation change from the reference pose (shoulder frames are W-aligned at reference)
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, q)
+    r_ub = data.oMi[chain.joint_id("T12_L1")].rotation @ chain.joint_frames_ref["T12_L1"].rotation.T
+    axis = r_ub[:, 1]
+    u0 = -r_ub[:, 2]
+    e = np.radians(arm_elevation_deg)
+    target = np.array([np.sin(e), 0.0, -np.cos(e)])
+    t_perp = target - (target @ axis) * axis
+    u_perp = u0 - (u0 @ axis) * axis
+    phi = float(np.arctan2(axis @ np.cross(u_perp, t_perp), u_perp @ t_perp))
+    for sh in ("shoulder_left", "shoulder_right"):
+        q[chain.q_slice(sh)] = phi
+    return q, phi
+
+
+def sagittal_moments_n_m(chain: LumbarChain, q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Flexion components (about each joint's +y) of the gravity moment the joints must supply, (6,) N m.
+
+    In ``chain.spine_joint_names`` order; no external loads (``pin.computeGeneralizedGravity``).
+    """
+    data = chain.model.createData()
+    tau = pin.computeGeneralizedGravity(chain.model, data, q)
+    return np.array([tau[chain.v_slice(j)][1] for j in chain.spine_joint_names])
+
+
+@dataclass(frozen=True, eq=False)
+class NeutralPosture:
+    """The neutral standing posture (no load, arms hanging).
+
+    ``compensation_deg`` joint -> flexion change (deg) from the realigned CT angle (negative = extension);
+    ``overall_compensation_deg`` their sum (Lerchl 2022 found about -4 deg for both subjects);
+    ``sagittal_moments_before_n_m`` / ``_after_`` the flexion moments per joint at the CT pose and at the
+    optimum; ``objective_before`` / ``objective_after`` the summed squares (N^2 m^2); ``limit_deg`` the
+    per-level bound; ``at_limit`` joints whose compensation sits on the bound.
+    """
+
+    q: NDArray[np.float64]
+    compensation_deg: Mapping[str, float]
+    overall_compensation_deg: float
+    sagittal_moments_before_n_m: Mapping[str, float]
+    sagittal_moments_after_n_m: Mapping[str, float]
+    objective_before: float
+    objective_after: float
+    limit_deg: float
+    at_limit: tuple[str, ...] = ()
+    success: bool = True
+    message: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _frozen(self.q))
+        for name in ("compensation_deg", "sagittal_moments_before_n_m", "sagittal_moments_after_n_m"):
+            object.__setattr__(self, name, MappingProxyType(dict(getattr(self, name))))
+
+    def spine_deg(self) -> dict[str, tuple[float, float, float]]:
+        """Neutral joint angles as (flexion, 0, 0) per spine joint."""
+        return {j: (float(v), 0.0, 0.0) for j, v in self.compensation_deg.items()}
+
+
+def neutral_objective(chain: LumbarChain, flexion_deg: ArrayLike) -> float:
+    """Sum of squared sagittal joint moments (N^2 m^2) with the spine flexion angles ``flexion_deg`` (6,)."""
+    q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(chain.spine_joint_names, flexion_deg, strict=True)})
+    m = sagittal_moments_n_m(chain, q)
+    return float(m @ m)
+
+
+def neutral_posture(chain: LumbarChain, *, limit_deg: float = NEUTRAL_LIMIT_DEG) -> NeutralPosture:
+    """Neutral standing posture: minimise the summed squared sagittal moments over the spine flexion angles.
+
+    Bounded least squares (scipy ``least_squares``, trust-region reflective) over the flexion angle of the
+    six joints T12/L1 ... L5/S1 within ``+-limit_deg`` of the realigned CT angles; pelvis at the realigned
+    pose, arms hanging. The residuals are the sagittal moments in N m.
+    """
+    if not np.isfinite(limit_deg) or limit_deg < 0:
+        raise LoadCaseError("neutral_posture(limit_deg)", f"limit must be >= 0 deg, got {limit_deg}", "pass a finite limit")
+    names = chain.spine_joint_names
+
+    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, x, strict=True)})
+        return sagittal_moments_n_m(chain, q)
+
+    x0 = np.zeros(len(names))
+    before = residual(x0)
+    if limit_deg == 0:
+        sol_x, ok, msg = x0, True, "limit 0: CT pose kept"
+    else:
+        sol = least_squares(
+            residual,
+            x0,
+            bounds=(-limit_deg * np.ones_like(x0), limit_deg * np.ones_like(x0)),
+            method="trf",
+            x_scale=1.0,
+            xtol=1e-12,
+            ftol=1e-14,
+            gtol=1e-12,
+            diff_step=1e-7,
+        )
+        sol_x, ok, msg = sol.x, bool(sol.success), str(sol.message)
+    after = residual(sol_x)
+    q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, sol_x, strict=True)})
+    at_limit = tuple(j for j, v in zip(names, sol_x, strict=True) if abs(abs(v) - limit_deg) < 1e-6 and limit_deg > 0)
+    comp = {j: float(v) for j, v in zip(names, sol_x, strict=True)}
+    logger.debug("neutral posture: compensation %s deg (overall %.2f)", comp, sum(comp.values()))
+    return NeutralPosture(
+        q=q,
+        compensation_deg=comp,
+        overall_compensation_deg=float(np.sum(sol_x)),
+        sagittal_moments_before_n_m=dict(zip(names, map(float, before), strict=True)),
+        sagittal_moments_after_n_m=dict(zip(names, map(float, after), strict=True)),
+        objective_before=float(before @ before),
+        objective_after=float(after @ after),
+        limit_deg=float(limit_deg),
+        at_limit=at_limit,
+        success=ok,
+        message=msg,
+    )
+
+
+def _check_load_case(lc: LoadCase) -> None:
+    src = f"load case {lc.name!r}"
+    for name in (
+        "trunk_flexion_deg",
+        "pelvis_share",
+        "lateral_bending_deg",
+        "axial_rotation_deg",
+        "arm_elevation_deg",
+        "hand_load_kg",
+        "hand_load_distance_cm",
+    ):
+        v = getattr(lc, name)
+        if not np.isfinite(v):
+            raise LoadCaseError(src, f"{name} = {v} is not finite", "give a finite number")
+    if lc.hip_flexion_deg is not None and not np.isfinite(lc.hip_flexion_deg):
+        raise LoadCaseError(src, f"hip_flexion_deg = {lc.hip_flexion_deg} is not finite", "give a number or omit it")
+    if not 0.0 <= lc.pelvis_share <= 1.0:
+        raise LoadCaseError(src, f"pelvis_share = {lc.pelvis_share} outside [0, 1]", "use a share between 0 and 1")
+    if lc.hand_load_kg < 0 or lc.hand_load_distance_cm < 0:
+        raise LoadCaseError(src, "hand load mass and distance must be >= 0", "use non-negative values")
+    if lc.hand_load_height not in ("chest", "hanging"):
+        raise LoadCaseError(src, f"hand_load_height = {lc.hand_load_height!r}", "use 'chest' or 'hanging'")
+    for name in ("trunk_flexion_deg", "lateral_bending_deg", "axial_rotation_deg"):
+        if abs(getattr(lc, name)) > 120:
+            raise LoadCaseError(src, f"{name} = {getattr(lc, name)} deg beyond +-120", "use a physiological angle")
+
+
+def pose(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase) -> Posture:
+    """Posture of a load case: trunk motion distributed over the hip and spine joints around ``neutral``.
+
+    Hand loads (``hand_load_kg > 0``): one point per hand, each carrying half the mass. ``"chest"``: on the
+    upper body, ``hand_load_distance_cm`` horizontally anterior of the (posed) chest-surface point, at the
+    height of the upper body's centre of mass, laterally at each shoulder. ``"hanging"``: on each arm at the
+    grip point at the end of the arm (the arm at the load case's elevation; the distance is not used).
+    """
+    _check_load_case(load_case)
+    theta = float(load_case.trunk_flexion_deg)
+    hip = float(load_case.hip_flexion_deg) if load_case.hip_flexion_deg is not None else load_case.pelvis_share * theta
+    lumbar = theta - hip
+    angles: dict[str, tuple[float, float, float]] = {}
+    total: dict[str, tuple[float, float, float]] = {}
+    for j in chain.spine_joint_names:
+        lc_angles = (
+            LUMBAR_FLEXION_SHARE[j] * lumbar,
+            LATERAL_BENDING_SHARE[j] * float(load_case.lateral_bending_deg),
+            AXIAL_ROTATION_SHARE[j] * float(load_case.axial_rotation_deg),
+        )
+        angles[j] = lc_angles
+        total[j] = (neutral.compensation_deg.get(j, 0.0) + lc_angles[0], lc_angles[1], lc_angles[2])
+    q, phi = configuration(chain, total, hip_deg=hip, arm_elevation_deg=float(load_case.arm_elevation_deg))
+
+    hands: list[HandLoadPoint] = []
+    if load_case.hand_load_kg > 0:
+        data = chain.model.createData()
+        pin.forwardKinematics(chain.model, data, q)
+        if load_case.hand_load_height == "chest":
+            ub = data.oMi[chain.joint_id("T12_L1")]
+            com_w = ub.act(chain.model.inertias[chain.joint_id("T12_L1")].lever)
+            chest_w = ub.act(chain.chest_point_local_m)
+            for sh in ("shoulder_left", "shoulder_right"):
+                y = data.oMi[chain.joint_id(sh)].translation[1]
+                p = np.array([chest_w[0] + load_case.hand_load_distance_cm / 100.0, y, com_w[2]])
+                hands.append(HandLoadPoint("upper_body", p))
+        else:
+            if load_case.hand_load_distance_cm > 0:
+                logger.info("load case %s: hanging hands; hand_load_distance_cm not used", load_case.name)
+            for sh, arm in (("shoulder_left", "arm_left"), ("shoulder_right", "arm_right")):
+                hands.append(HandLoadPoint(arm, data.oMi[chain.joint_id(sh)].act(chain.hand_point_local_m)))
+    return Posture(
+        q=q,
+        angles=PostureAngles(pelvis_tilt_deg=hip, spine_deg=angles, arm_elevation_deg=float(load_case.arm_elevation_deg)),
+        total_spine_deg=total,
+        shoulder_angle_rad=phi,
+        hand_loads=tuple(hands),
+        load_case=load_case.name,
+    )
+
+
+__all__ = [
+    "AXIAL_ROTATION_SHARE",
+    "LATERAL_BENDING_SHARE",
+    "NEUTRAL_LIMIT_DEG",
+    "HandLoadPoint",
+    "LandmarkFrameError",
+    "LoadCaseError",
+    "NeutralPosture",
+    "Posture",
+    "StandingRealignment",
+    "configuration",
+    "neutral_objective",
+    "neutral_posture",
+    "pose",
+    "sagittal_moments_n_m",
+    "spine_joint_rotation",
+    "standing_realignment",
+]

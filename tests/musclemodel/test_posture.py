@@ -1,0 +1,147 @@
+"""Postures: neutral posture is a true bounded minimum, trunk-motion distribution, arms relative to gravity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from musclemodel.chain import build_chain
+from musclemodel.posture import (
+    LoadCaseError,
+    neutral_objective,
+    neutral_posture,
+    pose,
+    spine_joint_rotation,
+)
+from musclemodel.types import LUMBAR_FLEXION_SHARE, PELVIS_FLEXION_SHARE, SPINE_JOINT_NAMES, LoadCase
+from tests.musclemodel.test_chain import synthetic_case
+
+
+@pytest.fixture(scope="module")
+def planar():
+    lms, masses = synthetic_case()
+    chain = build_chain(lms, masses)
+    return chain, neutral_posture(chain)
+
+
+@pytest.fixture(scope="module")
+def curved():
+    lms, masses = synthetic_case(frontal_offset_mm=15.0, twist_deg=6.0, lordosis_deg=25.0)
+    chain = build_chain(lms, masses)
+    return chain, neutral_posture(chain, limit_deg=6.0)
+
+
+@pytest.mark.parametrize("which", ["planar", "curved"])
+def test_neutral_is_true_minimum_under_limits(which, request):
+    chain, neutral = request.getfixturevalue(which)
+    x = np.array([neutral.compensation_deg[j] for j in chain.spine_joint_names])
+    best = neutral_objective(chain, x)
+    assert best == pytest.approx(neutral.objective_after, rel=1e-9, abs=1e-12)
+    assert best <= neutral.objective_before
+    lim = neutral.limit_deg
+    assert np.all(np.abs(x) <= lim + 1e-9)
+    for k in range(len(x)):
+        for step in (-0.5, -0.05, 0.05, 0.5):
+            y = x.copy()
+            y[k] = np.clip(y[k] + step, -lim, lim)
+            if y[k] == x[k]:
+                continue
+            assert neutral_objective(chain, y) >= best - 1e-9 * max(best, 1.0), (k, step)
+
+
+def test_compensation_reported(curved):
+    chain, neutral = curved
+    assert set(neutral.compensation_deg) == set(SPINE_JOINT_NAMES)
+    assert neutral.overall_compensation_deg == pytest.approx(sum(neutral.compensation_deg.values()))
+    assert neutral.objective_after < neutral.objective_before
+    for j in neutral.at_limit:
+        assert abs(neutral.compensation_deg[j]) == pytest.approx(neutral.limit_deg)
+    zero = neutral_posture(chain, limit_deg=0.0)
+    assert all(v == 0.0 for v in zero.compensation_deg.values())
+    assert zero.objective_after == pytest.approx(neutral.objective_before)
+
+
+def test_unconstrained_neutral_balances_sagittal_moments(planar):
+    chain, _ = planar
+    wide = neutral_posture(chain, limit_deg=30.0)
+    assert not wide.at_limit
+    assert max(abs(v) for v in wide.sagittal_moments_after_n_m.values()) < 1e-6
+
+
+def _upper_body_rotation(chain, q):
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, q)
+    return data.oMi[chain.joint_id("T12_L1")].rotation, data
+
+
+def test_trunk_flexion_distribution(planar):
+    chain, neutral = planar
+    theta = 30.0
+    p = pose(chain, neutral, LoadCase("f", trunk_flexion_deg=theta))
+    assert p.angles.pelvis_tilt_deg == pytest.approx(PELVIS_FLEXION_SHARE * theta)
+    for j in SPINE_JOINT_NAMES:
+        assert p.angles.spine_deg[j][0] == pytest.approx((1 - PELVIS_FLEXION_SHARE) * theta * LUMBAR_FLEXION_SHARE[j])
+        assert p.total_spine_deg[j][0] == pytest.approx(neutral.compensation_deg[j] + p.angles.spine_deg[j][0])
+    # planar spine: every joint's y axis is W's y, so the upper body turns by exactly theta about y
+    r_f, _ = _upper_body_rotation(chain, p.q)
+    r_n, _ = _upper_body_rotation(chain, neutral.q)
+    np.testing.assert_allclose(r_f @ r_n.T, spine_joint_rotation(theta, 0.0, 0.0), atol=1e-12)
+    hip = pose(chain, neutral, LoadCase("h", trunk_flexion_deg=60.0, hip_flexion_deg=20.0))
+    assert hip.angles.pelvis_tilt_deg == 20.0
+    assert sum(v[0] for v in hip.angles.spine_deg.values()) == pytest.approx(40.0)
+
+
+def test_lateral_bending_and_rotation_tip_the_trunk_the_named_way(planar):
+    chain, neutral = planar
+    _, d0 = _upper_body_rotation(chain, neutral.q)
+    top0 = d0.oMi[chain.joint_id("shoulder_left")].translation.copy()
+    _, d1 = _upper_body_rotation(chain, pose(chain, neutral, LoadCase("l", lateral_bending_deg=20.0)).q)
+    assert d1.oMi[chain.joint_id("shoulder_left")].translation[1] > top0[1] + 0.02  # toward the left (+y)
+    r_rot, _ = _upper_body_rotation(chain, pose(chain, neutral, LoadCase("r", axial_rotation_deg=20.0)).q)
+    r_n, _ = _upper_body_rotation(chain, neutral.q)
+    fwd = (r_rot @ r_n.T) @ np.array([1.0, 0.0, 0.0])
+    assert fwd[1] > 0.2  # anterior direction turned toward the left: counter-clockwise from above
+
+
+@pytest.mark.parametrize("elev", [0.0, 90.0, 180.0])
+def test_arm_elevation_is_relative_to_gravity(planar, elev):
+    chain, neutral = planar
+    p = pose(chain, neutral, LoadCase("a", trunk_flexion_deg=35.0, arm_elevation_deg=elev))
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, p.q)
+    for sh in ("shoulder_left", "shoulder_right"):
+        m = data.oMi[chain.joint_id(sh)]
+        d = m.act(chain.hand_point_local_m) - m.translation
+        d /= np.linalg.norm(d)
+        e = np.radians(elev)
+        np.testing.assert_allclose(d, [np.sin(e), 0.0, -np.cos(e)], atol=1e-9)
+
+
+def test_hanging_hand_loads_sit_on_the_arms(planar):
+    chain, neutral = planar
+    p = pose(chain, neutral, LoadCase("c", hand_load_kg=10.0, hand_load_height="hanging"))
+    assert [h.body for h in p.hand_loads] == ["arm_left", "arm_right"]
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, p.q)
+    for h, sh in zip(p.hand_loads, ("shoulder_left", "shoulder_right"), strict=True):
+        below = data.oMi[chain.joint_id(sh)].translation - h.point_world_m
+        assert below[2] == pytest.approx(-chain.hand_point_local_m[2], rel=1e-9)
+    assert pose(chain, neutral, LoadCase("none")).hand_loads == ()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        LoadCase("nan", trunk_flexion_deg=float("nan")),
+        LoadCase("share", pelvis_share=1.5),
+        LoadCase("neg", hand_load_kg=-1.0),
+        LoadCase("where", hand_load_height="overhead"),  # type: ignore[arg-type]
+        LoadCase("far", lateral_bending_deg=150.0),
+    ],
+    ids=lambda c: c.name,
+)
+def test_bad_load_cases_are_bad_input(planar, bad):
+    chain, neutral = planar
+    with pytest.raises(LoadCaseError, match=bad.name):
+        pose(chain, neutral, bad)
