@@ -1,0 +1,249 @@
+"""Fast path: batched Newton's method on the dual of the sum-of-powers static optimisation.
+
+PROBLEM (per load case b, frames and units of the caller: A in m, F in N, tau in N m)
+    minimise   f(F) = sum_i c_i F_i^p,   c_i = PCSA_i^-p,  p > 1
+    subject to A F = tau,  0 <= F_i <= U_i  (U_i = Fmax_i, may be +inf for reserve actuators).
+
+DUAL. With multipliers lambda (m,) and s = A^T lambda, the Lagrangian separates per fascicle and its
+minimiser over the box is explicit:  F_i(s_i) = clip((max(s_i, 0) / (p c_i))^(1/(p-1)), 0, U_i).
+The negated dual  phi(lambda) = sum_i h_i(s_i) - lambda^T tau,  h_i(s) = s F_i(s) - c_i F_i(s)^p,
+is convex and continuously differentiable with  grad phi = A F(s) - tau  (the equilibrium residual) and
+generalised Hessian  A diag(dF/ds) A^T,  dF_i/ds_i = F_i / ((p - 1) s_i) on 0 < F_i < U_i and 0 elsewhere.
+
+SOLVING STRATEGY. Damped (Levenberg-regularised) Newton on phi with an Armijo line search whose trial
+steps are all evaluated at once, vectorised over the whole batch. At the solution grad phi = 0 is primal
+feasibility, and stationarity, bounds and complementarity hold by construction of F(s).
+
+INFEASIBILITY. If tau is not reachable, phi is unbounded below and lambda runs off along a Farkas direction
+y: y^T tau > sum_i U_i max(0, (A^T y)_i) >= y^T A F for every F in the box. Each iteration tests
+y = lambda / max|lambda| and reports the certificate when the inequality holds with margin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: Armijo sufficient-decrease constant and the trial step lengths (all tried at once).
+_ARMIJO_C = 1e-4
+_STEPS = 0.3 ** np.arange(0, 14, dtype=np.float64)
+#: Levenberg regularisation relative to the largest Hessian diagonal, raised when a line search fails.
+_REG_REL_START = 1e-12
+_REG_REL_MAX = 1e-2
+#: A Farkas margin must exceed this multiple of the tolerance scale to count as a certificate.
+_FARKAS_MARGIN_REL = 1e-8
+
+
+@dataclass(frozen=True, eq=False)
+class DualNewtonResult:
+    """Raw batched result: forces (B, n), multipliers (B, m), per-case convergence and certificates.
+
+    ``converged[b]``: max|A F - tau| <= tolerance; ``farkas[b]``: a certified infeasibility direction y
+    (B, m) is in ``farkas_y[b]`` with margin ``farkas_margin[b]`` (N m, on the y scale max|y| = 1).
+    """
+
+    force_n: NDArray[np.float64]
+    multipliers: NDArray[np.float64]
+    residual_n_m: NDArray[np.float64]
+    converged: NDArray[np.bool_]
+    farkas: NDArray[np.bool_]
+    farkas_y: NDArray[np.float64]
+    farkas_margin_n_m: NDArray[np.float64]
+    iterations: NDArray[np.int64]
+
+
+def primal_from_dual(s: NDArray[np.float64], c: NDArray[np.float64], upper: NDArray[np.float64], p: float):
+    """Box-constrained Lagrangian minimiser F(s) and its derivative dF/ds (elementwise, any shape)."""
+    s_pos = np.maximum(s, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = s_pos / (p * c)
+        if p == 3.0:
+            free = np.sqrt(ratio)
+        elif p == 2.0:
+            free = ratio
+        else:
+            free = ratio ** (1.0 / (p - 1.0))
+        force = np.minimum(free, upper)
+        interior = (s > 0.0) & (free < upper)
+        dfds = np.where(interior, free / ((p - 1.0) * np.where(interior, s, 1.0)), 0.0)
+    return force, dfds
+
+
+def _force(s, c, upper, p):
+    """F(s) only (no derivative), for line-search trials."""
+    ratio = np.maximum(s, 0.0) / (p * c)
+    if p == 3.0:
+        free = np.sqrt(ratio)
+    elif p == 2.0:
+        free = ratio
+    else:
+        free = ratio ** (1.0 / (p - 1.0))
+    return np.minimum(free, upper)
+
+
+def _power(x, p):
+    """x**p with the common exponents as multiplications (x >= 0)."""
+    if p == 3.0:
+        return x * x * x
+    if p == 2.0:
+        return x * x
+    return x**p
+
+
+def _phi(s, force, c, p, lam, tau):
+    """Negated dual value sum_i (s_i F_i - c_i F_i^p) - lambda^T tau over the last axes."""
+    h = s * force - c * _power(force, p)
+    return h.sum(axis=-1) - np.einsum("...m,...m->...", lam, tau)
+
+
+def farkas_margin(moment_arms_m, tau_n_m, upper_n, y):
+    """Margin y^T tau - sum_i U_i max(0, (A^T y)_i) for y (..., m); positive proves infeasibility.
+
+    Fascicles with an infinite bound contribute +inf when (A^T y)_i > 0 and 0 otherwise.
+    """
+    s = np.einsum("...mn,...m->...n", moment_arms_m, y)
+    with np.errstate(invalid="ignore"):
+        reach = np.where(s > 0.0, upper_n * s, 0.0).sum(axis=-1)
+    return np.einsum("...m,...m->...", y, tau_n_m) - reach
+
+
+def solve_dual_newton(
+    moment_arms_m: NDArray[np.float64],
+    tau_n_m: NDArray[np.float64],
+    c: NDArray[np.float64],
+    upper_n: NDArray[np.float64],
+    p: float,
+    *,
+    tol_rel: float = 1e-11,
+    max_iter: int = 80,
+    lambda0: NDArray[np.float64] | None = None,
+) -> DualNewtonResult:
+    """Solve a batch of sum-of-powers problems by Newton on the dual.
+
+    Parameters
+    ----------
+    moment_arms_m : (B, m, n) moment-arm matrices (rows: joint axes, columns: fascicles), m.
+    tau_n_m : (B, m) required moments, N m.
+    c : (n,) or (B, n) objective weights (PCSA^-p); upper_n : (n,) or (B, n) bounds (inf allowed).
+    p : exponent > 1.
+    tol_rel : stop when max|A F - tau| <= tol_rel * max(1, max|tau|) per case.
+    lambda0 : optional (B, m) warm start.
+    """
+    A = np.asarray(moment_arms_m, dtype=np.float64)
+    tau = np.asarray(tau_n_m, dtype=np.float64)
+    B, m, n = A.shape
+    c = np.broadcast_to(np.asarray(c, dtype=np.float64), (B, n))
+    U = np.broadcast_to(np.asarray(upper_n, dtype=np.float64), (B, n))
+    tol = tol_rel * np.maximum(1.0, np.abs(tau).max(axis=1))
+    bounded = bool(np.all(np.isfinite(U)))
+    eye = np.eye(m)
+
+    lam = _initial_multipliers(A, tau, c, U, p) if lambda0 is None else np.array(lambda0, dtype=np.float64)
+    s = np.einsum("bmn,bm->bn", A, lam)
+    force, dfds = primal_from_dual(s, c, U, p)
+    phi = _phi(s, force, c, p, lam, tau)
+    grad = np.einsum("bmn,bn->bm", A, force) - tau
+
+    reg_rel = np.full(B, _REG_REL_START)
+    active = np.ones(B, dtype=bool)
+    converged = np.zeros(B, dtype=bool)
+    farkas = np.zeros(B, dtype=bool)
+    farkas_y = np.zeros((B, m))
+    farkas_m = np.full(B, -np.inf)
+    iterations = np.zeros(B, dtype=np.int64)
+
+    for _ in range(max_iter + 1):
+        res = np.abs(grad).max(axis=1)
+        converged = res <= tol
+        if bounded:
+            y = lam / np.maximum(np.abs(lam).max(axis=1, keepdims=True), 1e-300)
+            marg = farkas_margin(A, tau, U, y)
+            newly = (marg > _FARKAS_MARGIN_REL * np.maximum(1.0, np.abs(tau).max(axis=1))) & ~converged
+            farkas_y[newly] = y[newly]
+            farkas_m[newly] = marg[newly]
+            farkas |= newly
+        active = ~(converged | farkas)
+        if not active.any():
+            break
+        # Views (no copies) while every case is still iterating, fancy indexing once some are done.
+        sel = slice(None) if active.all() else np.flatnonzero(active)
+        iterations[sel] += 1
+        Ai, ci, Ui, lam_i, s_i, g_i, phi_i, tau_i = A[sel], c[sel], U[sel], lam[sel], s[sel], grad[sel], phi[sel], tau[sel]
+        H = (Ai * dfds[sel][:, None, :]) @ Ai.transpose(0, 2, 1)
+        diag_max = np.maximum(np.einsum("bmm->bm", H).max(axis=1), 1e-300)
+        H = H + (reg_rel[sel] * diag_max)[:, None, None] * eye
+        step = -np.linalg.solve(H, g_i[..., None])[..., 0]
+        slope = np.einsum("bm,bm->b", g_i, step)
+        ds = np.einsum("bmn,bm->bn", Ai, step)
+        slack = 1e-15 * (np.abs(phi_i) + 1.0)
+        # Full Newton step first for everyone; the shorter steps only for the cases that reject it.
+        s_new = s_i + ds
+        lam_new = lam_i + step
+        f_new = _force(s_new, ci, Ui, p)
+        phi_new = _phi(s_new, f_new, ci, p, lam_new, tau_i)
+        ok = (phi_new <= phi_i + slack + _ARMIJO_C * slope) & np.isfinite(phi_new)
+        accepted = ok.copy()
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            t = _STEPS[1:]
+            s_try = s_i[bad][:, None, :] + t[None, :, None] * ds[bad][:, None, :]
+            lam_try = lam_i[bad][:, None, :] + t[None, :, None] * step[bad][:, None, :]
+            f_try = _force(s_try, ci[bad][:, None, :], Ui[bad][:, None, :], p)
+            phi_try = _phi(s_try, f_try, ci[bad][:, None, :], p, lam_try, tau_i[bad][:, None, :])
+            ok_try = phi_try <= (phi_i[bad] + slack[bad])[:, None] + _ARMIJO_C * t[None, :] * slope[bad][:, None]
+            ok_try &= np.isfinite(phi_try)
+            any_ok = ok_try.any(axis=1)
+            k = ok_try.argmax(axis=1)
+            good = bad[any_ok]
+            rows = np.flatnonzero(any_ok)
+            s_new[good] = s_try[rows, k[rows]]
+            lam_new[good] = lam_try[rows, k[rows]]
+            phi_new[good] = phi_try[rows, k[rows]]
+            accepted[good] = True
+        # A failed line search means the quadratic model is poor: regularise more and stay put.
+        reg_rel[sel] = np.where(accepted, np.maximum(reg_rel[sel] * 0.1, _REG_REL_START),
+                                np.minimum(reg_rel[sel] * 1e3, _REG_REL_MAX))
+        keep = ~accepted
+        s_new[keep] = s_i[keep]
+        lam_new[keep] = lam_i[keep]
+        phi_new[keep] = phi_i[keep]
+        f_acc, d_acc = primal_from_dual(s_new, ci, Ui, p)
+        s[sel], lam[sel], phi[sel], force[sel], dfds[sel] = s_new, lam_new, phi_new, f_acc, d_acc
+        grad[sel] = np.einsum("bmn,bn->bm", Ai, f_acc) - tau_i
+
+    residual = np.abs(np.einsum("bmn,bn->bm", A, force) - tau).max(axis=1)
+    converged = residual <= tol
+    return DualNewtonResult(force, lam, residual, converged & ~farkas, farkas, farkas_y, farkas_m, iterations)
+
+
+def _initial_multipliers(A, tau, c, U, p):
+    """A starting lambda: the direction of the unbounded weighted least-norm solution, best scale on a grid.
+
+    The direction solves (A W A^T) v = tau with W = diag(Fmax^2) (what the p = 2 criterion would give
+    without bounds); the scale alpha of lambda = alpha v minimising phi is picked from a log grid.
+    """
+    B, m, _n = A.shape
+    finite_u = np.where(np.isfinite(U), U, np.nan)
+    w_scale = np.nanmax(finite_u, axis=1, keepdims=True)
+    w_scale = np.where(np.isfinite(w_scale), w_scale, 1.0)
+    W = np.where(np.isfinite(U), U, w_scale) ** 2
+    M = (A * W[:, None, :]) @ A.transpose(0, 2, 1)
+    M = M + (1e-12 * np.maximum(np.einsum("bmm->bm", M).max(axis=1), 1e-300))[:, None, None] * np.eye(m)
+    v = np.linalg.solve(M, tau[..., None])[..., 0]
+    sv = np.einsum("bmn,bm->bn", A, v)
+    # Scale so that the largest fascicle sits near the middle of its range, then search a grid around it.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        target = np.where(np.isfinite(U), 0.5 * U, w_scale)
+        s_needed = p * c * target ** (p - 1.0)
+        ratio = np.where(sv > 0, s_needed / sv, np.inf).min(axis=1)
+    ratio = np.where(np.isfinite(ratio) & (ratio > 0), ratio, 1.0)
+    alphas = ratio[:, None] * np.logspace(-6, 3, 28)[None, :]
+    lam_try = alphas[..., None] * v[:, None, :]
+    s_try = alphas[..., None] * sv[:, None, :]
+    f_try, _ = primal_from_dual(s_try, c[:, None, :], U[:, None, :], p)
+    phi_try = _phi(s_try, f_try, c[:, None, :], p, lam_try, tau[:, None, :])
+    phi_try = np.where(np.isfinite(phi_try), phi_try, np.inf)
+    best = phi_try.argmin(axis=1)
+    return lam_try[np.arange(B), best]

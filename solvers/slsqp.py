@@ -1,0 +1,97 @@
+"""Cross-check path: scipy SLSQP from many random starts (the seed study used MATLAB globalsearch).
+
+For tests and benchmarks only; the pipeline uses :class:`solvers.StaticOptimizer`. The variable is the
+activation x = F / Fmax in [0, 1]; the objective sum ((Fmax x) / PCSA)^p is scaled by its value at the first
+start so SLSQP's ftol is relative.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+
+
+@dataclass(frozen=True, eq=False)
+class MultistartResult:
+    """Best SLSQP solution over the starts; per-start objectives (inf when a start failed or was infeasible).
+
+    ``objective`` is sum (F/PCSA)^p of ``force_n``; ``equilibrium_residual_n_m`` its max|A F - tau|.
+    """
+
+    force_n: NDArray[np.float64]
+    objective: float
+    equilibrium_residual_n_m: float
+    objectives: NDArray[np.float64]
+    residuals_n_m: NDArray[np.float64]
+    n_success: int
+    solve_time_s: float
+
+
+def solve_slsqp_multistart(
+    moment_arms_m: NDArray[np.float64],
+    required_moment_n_m: NDArray[np.float64],
+    pcsa_mm2: NDArray[np.float64],
+    max_force_n: NDArray[np.float64],
+    *,
+    p: float = 3.0,
+    n_starts: int = 20,
+    seed: int = 20240601,
+    ftol: float = 1e-12,
+    max_iter: int = 500,
+    feasibility_tol_n_m: float = 1e-6,
+) -> MultistartResult:
+    """Minimise sum (F/PCSA)^p s.t. A F = tau, 0 <= F <= Fmax by SLSQP from ``n_starts`` random starts.
+
+    Starts are uniform activations in [0, 1] (seeded). A start counts when SLSQP reports success and
+    max|A F - tau| <= ``feasibility_tol_n_m``; the best such start is returned (NaN forces if none).
+    """
+    t0 = time.perf_counter()
+    A = np.asarray(moment_arms_m, dtype=np.float64)
+    tau = np.asarray(required_moment_n_m, dtype=np.float64)
+    pcsa = np.asarray(pcsa_mm2, dtype=np.float64)
+    fmax = np.asarray(max_force_n, dtype=np.float64)
+    n = pcsa.size
+    sigma = fmax / pcsa
+    arms_scaled = A * fmax[None, :]
+    rng = np.random.default_rng(seed)
+    starts = rng.uniform(0.0, 1.0, size=(n_starts, n))
+    ref_obj = max(float(np.sum((sigma * 0.1) ** p)), 1e-300)
+
+    def fun(x):
+        xp = np.maximum(x, 0.0)
+        return float(np.sum((sigma * xp) ** p)) / ref_obj
+
+    def jac(x):
+        xp = np.maximum(x, 0.0)
+        return p * sigma**p * xp ** (p - 1.0) / ref_obj
+
+    cons = {"type": "eq", "fun": lambda x: arms_scaled @ x - tau, "jac": lambda x: arms_scaled}
+    bounds = [(0.0, 1.0)] * n
+    objectives = np.full(n_starts, np.inf)
+    residuals = np.full(n_starts, np.inf)
+    best_x = None
+    n_success = 0
+    for k in range(n_starts):
+        res = minimize(fun, starts[k], jac=jac, method="SLSQP", bounds=bounds, constraints=[cons],
+                       options={"ftol": ftol, "maxiter": max_iter})
+        x = np.clip(res.x, 0.0, 1.0)
+        resid = float(np.abs(arms_scaled @ x - tau).max())
+        residuals[k] = resid
+        if res.success and resid <= feasibility_tol_n_m:
+            n_success += 1
+            objectives[k] = float(np.sum((sigma * x) ** p))
+            if best_x is None or objectives[k] < np.min(objectives[:k], initial=np.inf):
+                best_x = x
+    if best_x is None:
+        force = np.full(n, np.nan)
+        obj = float("nan")
+        resid = float("nan")
+    else:
+        force = best_x * fmax
+        obj = float(np.sum((force / pcsa) ** p))
+        resid = float(np.abs(A @ force - tau).max())
+    return MultistartResult(force, obj, resid, objectives, residuals, n_success, time.perf_counter() - t0)
