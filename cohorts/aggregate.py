@@ -5,9 +5,10 @@ Writes into ``OUT``:
 - ``cohort_loads.parquet`` and ``cohort_loads.csv``: tidy, one row per patient x load case x level: the
   columns of every patient's ``loads.csv``, then the record columns (``sex``, ``height_m``,
   ``body_mass_kg``, ``age`` and any extra manifest columns), the alignment measures of ``landmarks.json``
-  (``*_deg``), the body mass the model used (``model_body_mass_kg``) and QC columns
-  (``qc_truncated_fov``, ``qc_fallbacks_used``, ``qc_n_flags``, ``qc_flags``); ``solver_status`` comes with
-  ``loads.csv``. Patients in manifest order (else sorted by id), rows in each patient's file order.
+  (``*_deg``), the body mass the model used (``model_body_mass_kg``) and QC columns: per patient
+  ``qc_truncated_fov``, ``qc_fallbacks_used``, ``qc_n_flags``, ``qc_flags`` (all flags, ``;``-joined), per row
+  ``qc_level_flags`` (the flags naming either vertebra of the level) and ``qc_level_truncated_fov``;
+  ``solver_status`` comes with ``loads.csv``. Patients in manifest order (else sorted by id), rows in each patient's file order.
 - ``cohort_summary.csv``: per load case x level x quantity (``compression_N``, ``ap_shear_N``,
   ``lateral_shear_N``): n, mean, sd, min, q05, q25, median, q75, q95, max over patients (NaN rows of failed
   load cases excluded from the statistics, counted in ``n_missing``).
@@ -26,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,7 +57,7 @@ QUANTILES: tuple[tuple[str, float], ...] = (
 )
 FAILURE_COLUMNS: tuple[str, ...] = ("patient_id", "stage", "error_class", "message", "log")
 #: Flag codes/texts meaning the field of view cut the anatomy (matched case-insensitively as substrings).
-TRUNCATION_MARKERS: tuple[str, ...] = ("truncat", "field_of_view", "field of view", "fov")
+TRUNCATION_MARKERS: tuple[str, ...] = ("truncat", "field_of_view", "field of view", "field-of-view", "fov")
 FALLBACK_MARKERS: tuple[str, ...] = ("fallback", "anthropometr")
 #: Alignment keys with their cohort column names when the patient file uses other spellings.
 ALIGNMENT_ALIASES: dict[str, str] = {
@@ -164,6 +166,20 @@ def _nested_get(data: Mapping, *keys: str) -> object:
     return None
 
 
+def _level_flags(flags: str, levels: pd.Series) -> list[str]:
+    """Per row: the patient's flags naming either vertebra of the row's level (``"L4_L5"`` -> L4, L5)."""
+    items = [f for f in flags.split(";") if f]
+    cache: dict[str, str] = {}
+    out = []
+    for level in levels.astype(str):
+        if level not in cache:
+            names = [n for n in level.split("_") if n]
+            pattern = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b") if names else None
+            cache[level] = ";".join(f for f in items if pattern is not None and pattern.search(f))
+        out.append(cache[level])
+    return out
+
+
 def patient_metadata(patient_folder: Path) -> dict[str, object]:
     """Alignment measures, model body mass, record values and QC flags of one finished patient."""
     landmarks = _read_json(patient_folder / LANDMARKS_FILE)
@@ -228,6 +244,11 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
             meta[MODEL_BODY_MASS_COLUMN] = float(df["body_mass_kg"].iloc[0]) if len(df) else math.nan
         for key, value in meta.items():
             df[key] = value
+        level_flags = _level_flags(str(meta["qc_flags"]), df["level"])
+        df["qc_level_flags"] = level_flags
+        df["qc_level_truncated_fov"] = [
+            any(m in f.lower() for f in lf.split(";") if f for m in TRUNCATION_MARKERS) for lf in level_flags
+        ]
         frames.append(df)
     if not frames:
         return pd.DataFrame(

@@ -182,21 +182,20 @@ def record_outcome(out_dir: Path, outcome: PatientOutcome) -> None:
 def _patient_log(path: Path, patient_id: str) -> Iterator[None]:
     """Send INFO and above of every logger to ``path`` (appended) while one patient runs.
 
-    Handlers already on the root logger keep their previous threshold, so a console does not start
-    showing INFO messages.
+    Handlers already on the root logger (a console) are muted meanwhile: everything about the patient is
+    in its log, and messages of parallel patients do not interleave on the terminal.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     root = logging.getLogger()
     old_level = root.level
     old_handler_levels = [(h, h.level) for h in root.handlers]
-    for h, lvl in old_handler_levels:
-        if lvl == logging.NOTSET:
-            h.setLevel(root.getEffectiveLevel())
+    for h, _ in old_handler_levels:
+        h.setLevel(logging.CRITICAL + 1)
     handler = logging.FileHandler(path, mode="a", encoding="utf-8")
     handler.setLevel(logging.INFO)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root.addHandler(handler)
-    root.setLevel(min(old_level or logging.WARNING, logging.INFO))
+    root.setLevel(logging.INFO)
     logger.info("=== patient %s, pid %d", patient_id, os.getpid())
     try:
         yield

@@ -2,7 +2,7 @@
 
 The "masks" file of a fake patient is a JSON document: ``{"lordosis_deg": 40, "body_mass_kg": 70,
 "fail": {"stage": ..., "error_class": ..., "message": ...} | null, "bad_input": "message" | null,
-"crash": "exception" | "exit" | null}``. ``run_patient`` writes loads.csv (loads that follow a closed form
+"crash": "exception" | "exit" | null, "flags": [...]}``. ``run_patient`` writes loads.csv (loads that follow a closed form
 of body mass, level and load case), landmarks.json and provenance.json (last, with the fingerprint) into a
 hidden temporary sibling folder and renames it onto ``out_dir``, like the real pipeline.
 """
@@ -109,7 +109,7 @@ def run_patient(inputs, out_dir: Path, *, options: FakeOptions, progress=None):
             "sacral_slope_deg": 0.8 * lordosis,
             "cobb_angle_deg": 2.0,
         },
-        "flags": ["field_of_view_truncated: T10"] if spec.get("truncated") else [],
+        "flags": list(spec.get("flags", [])),
     }
     (tmp / "landmarks.json").write_text(json.dumps(landmarks, indent=1))
     time.sleep(options.delay_s / 2)

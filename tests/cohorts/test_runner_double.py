@@ -60,6 +60,10 @@ def _digests(folder: Path) -> dict[str, tuple[str, int]]:
 
 def test_failures_isolated_and_tables_match_closed_form(tmp_path):
     specs = _good_specs(5)
+    specs["p03"]["flags"] = [
+        "T12: vertebra touches the field-of-view border",
+        "pelvis/asis_left: fallback (x)",
+    ]
     specs["p_fail"] = {"fail": {"stage": "landmarks", "error_class": "LabelError", "message": "L3 missing"}}
     specs["p_bad"] = {"bad_input": "label 22 absent"}
     specs["p_bug"] = {"crash": "exception"}
@@ -111,6 +115,13 @@ def test_failures_isolated_and_tables_match_closed_form(tmp_path):
         )
         assert row.lumbar_lordosis_deg == spec["lordosis_deg"]
         assert row.model_body_mass_kg == mass
+    qc = loads.groupby("patient_id")[["qc_truncated_fov", "qc_fallbacks_used", "qc_n_flags"]].first()
+    assert qc.loc["p03"].tolist() == [True, True, 2] and qc.loc["p00"].tolist() == [False, False, 0]
+    p03 = loads[loads.patient_id == "p03"].set_index(["load_case", "level"])
+    assert p03.loc[("standing", "T12_L1"), "qc_level_truncated_fov"]
+    assert not p03.loc[("standing", "L1_L2"), "qc_level_truncated_fov"]
+    assert p03.loc[("standing", "L1_L2"), "qc_level_flags"] == ""
+    assert p03.loc[("standing", "T12_L1"), "qc_level_flags"] == "T12: vertebra touches the field-of-view border"
     assert set(loads["sex"]) == {"female"} and set(loads["group"]) <= {"g0", "g1"}
     assert loads.loc[loads.patient_id == "p01", "body_mass_kg"].eq(95.0).all()
     assert loads.loc[loads.patient_id == "p00", "body_mass_kg"].isna().all()
