@@ -1,0 +1,139 @@
+"""Geometry strategies on rasterised solids with analytic answers, in several voxel grids and orientations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from landmarks.frames import voxel_to_world_mm
+from landmarks.geometry import (
+    MaskCrop,
+    approach_walk_mm,
+    centroid_mm,
+    corner_search_mm,
+    extreme_point_mm,
+    fit_plane_normal,
+    fit_sphere_mm,
+    ray_entry_mm,
+    ray_exit_mm,
+)
+from landmarks.spine_curve import fit_spine_curve
+
+
+def _rotation(deg_z: float, deg_x: float) -> np.ndarray:
+    a, b = np.radians(deg_z), np.radians(deg_x)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    return rz @ rx
+
+
+GRIDS = {
+    "1mm_RAS": (np.diag([1.0, 1.0, 1.0]), np.eye(3)),
+    "aniso_LPS": (np.diag([0.8, 0.8, 2.5]), np.diag([-1.0, -1.0, 1.0])),
+    "aniso_PIR": (np.diag([0.8, 2.5, 0.8]), np.array([[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]])),
+}
+
+
+def _raster(contains, grid: str):
+    """Rasterise a world-space solid on a grid centred at the world origin; returns a MaskCrop."""
+    scale, perm = GRIDS[grid]
+    lin = perm @ scale
+    # choose the voxel count per axis so the volume covers +-50 mm
+    n = np.ceil(100.0 / np.diag(scale)).astype(int)
+    aff = np.eye(4)
+    aff[:3, :3] = lin
+    aff[:3, 3] = -lin @ ((n - 1) / 2.0)
+    ijk = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), axis=-1)
+    pts = voxel_to_world_mm(aff, ijk)
+    return MaskCrop(contains(pts), aff)
+
+
+def _diag(grid: str) -> float:
+    return float(np.linalg.norm(np.diag(GRIDS[grid][0])))
+
+
+@pytest.mark.parametrize("grid", GRIDS)
+def test_ray_exit_of_a_sphere_is_on_its_surface(grid):
+    r = 20.0
+    c = np.array([3.0, -2.0, 1.0])
+    crop = _raster(lambda p: np.linalg.norm(p - c, axis=-1) <= r, grid)
+    rng = np.random.default_rng(20240601)
+    dirs = rng.normal(size=(50, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    exits = ray_exit_mm(crop, c, dirs)
+    dist = np.linalg.norm(exits - c, axis=1)
+    # the 0.5 iso-surface of the trilinear mask lies within half a voxel step of the true sphere
+    assert np.all(np.abs(dist - r) <= 0.5 * GRIDS[grid][0].max() + 0.05)
+    entry = ray_entry_mm(crop, c + np.array([0, 0, 40.0]), np.array([0, 0, -1.0]))
+    assert entry is not None and abs(entry[2] - (c[2] + r)) <= 0.5 * GRIDS[grid][0].max() + 0.05
+
+
+@pytest.mark.parametrize("grid", GRIDS)
+def test_box_corner_edges_and_extreme_points(grid):
+    rot = _rotation(20.0, -10.0)
+    half = np.array([18.0, 12.0, 9.0])
+    centre = np.array([1.0, 2.0, -3.0])
+
+    def contains(p):
+        q = (p - centre) @ rot
+        return np.all(np.abs(q) <= half, axis=-1)
+
+    crop = _raster(contains, grid)
+    x, _, z = rot.T
+    tol = _diag(grid)
+    c = centroid_mm(crop)
+    assert np.linalg.norm(c - centre) <= 0.5 * tol
+    sup = ray_exit_mm(crop, c, z)
+    ant = ray_exit_mm(crop, c, x)
+    np.testing.assert_allclose(sup, centre + half[2] * z, atol=tol)
+    np.testing.assert_allclose(ant, centre + half[0] * x, atol=tol)
+    corner = corner_search_mm(crop, c, ant, sup)
+    assert np.linalg.norm(corner - (centre + half[0] * x + half[2] * z)) <= tol
+    tip = extreme_point_mm(crop, -x)
+    assert abs((tip - centre) @ -x - half[0]) <= tol
+    # a surface patch of the top face gives the face normal
+    pts = crop.points_mm()
+    top = pts[(pts - centre) @ z > half[2] - 1.5 * GRIDS[grid][0].max()]
+    n = fit_plane_normal(top)
+    assert abs(abs(n @ z) - 1.0) < 0.01
+
+
+def test_approach_walk_stops_at_minimal_distance():
+    """An L-shaped bar: walking +x/+z from inside its foot towards a goal ends at the nearest reachable point."""
+
+    def contains(p):
+        foot = (np.abs(p[..., 1]) <= 4) & (p[..., 0] >= -30) & (p[..., 0] <= 0) & (p[..., 2] >= -30) & (p[..., 2] <= -22)
+        leg = (np.abs(p[..., 1]) <= 4) & (p[..., 0] >= -8) & (p[..., 0] <= 0) & (p[..., 2] >= -30) & (p[..., 2] <= 10)
+        return foot | leg
+
+    crop = _raster(contains, "1mm_RAS")
+    goal = np.array([20.0, 0.0, 10.0])
+    end = approach_walk_mm(crop, np.array([-26.0, 0.0, -26.0]), goal, np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
+    # the reachable point nearest the goal is the top-front corner of the leg (0, 0, 10)
+    assert np.linalg.norm(end - np.array([0.0, 0.0, 10.0])) <= 1.0
+
+
+def test_sphere_fit_exact_and_robust_to_noise():
+    rng = np.random.default_rng(7)
+    d = rng.normal(size=(400, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d[d[:, 2] > 0.2]  # a cap only, as a femoral head contact patch
+    centre = np.array([80.0, -20.0, -150.0])
+    c, r = fit_sphere_mm(centre + 24.0 * d)
+    np.testing.assert_allclose(c, centre, atol=1e-6)
+    assert r == pytest.approx(24.0, abs=1e-6)
+    c2, r2 = fit_sphere_mm(centre + 24.0 * d + rng.normal(scale=0.3, size=d.shape))
+    assert np.linalg.norm(c2 - centre) < 1.0 and abs(r2 - 24.0) < 1.0
+
+
+def test_spine_curve_tangent_on_a_circular_arc():
+    """Points on a circle of radius 300 mm (a lordotic arc): the tangent matches the analytic one."""
+    radius = 300.0
+    ang = np.radians(np.linspace(-20, 20, 6))
+    pts = np.c_[np.zeros(6), radius * (1 - np.cos(ang)), radius * np.sin(ang)]
+    curve = fit_spine_curve(pts)
+    for a in np.radians([-10.0, 0.0, 12.0]):
+        p = np.array([0.0, radius * (1 - np.cos(a)), radius * np.sin(a)])
+        t = curve.tangent_at(p)
+        exact = np.array([0.0, np.sin(a), np.cos(a)])
+        assert np.degrees(np.arccos(min(1.0, t @ exact))) < 1.0
