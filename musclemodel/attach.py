@@ -1,0 +1,234 @@
+"""Similarity transforms (scale, rotation, translation) mapping reference-model bones onto a patient's CT.
+
+Each bone of the reference model (Christophy 2012 via MyoTorso, neutral posture, RAS-oriented axes, mm; see
+``tools/derive_fascicles.py``) has a few located points (``data/reference_bone_points.csv``): joint centres,
+transverse-process tips, pelvic landmarks. ``fit_similarity`` finds the least-squares ``s R p + t``
+(Umeyama 1991, IEEE TPAMI 13:376) taking those points onto the patient's landmarks of the same meaning
+(world RAS mm); ``bone_transforms`` does this for every body of ``musclemodel.types.BODY_NAMES`` that muscles
+attach to. The upper body (T12 and above, welded to L1 in the reference model) takes L1's scale and rotation,
+is translated onto the patient's T12/L1 joint centre and, when the patient's T12 axis is visible (T11/T12
+joint or T12 body centroid), rotated by the smallest rotation that aligns the reference T12 axis with it.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from landmarks.errors import BadInputError
+from landmarks.names import LandmarkName
+from landmarks.types import SpineLandmarks
+
+DATA_DIR = Path(__file__).parent / "data"
+REFERENCE_BONE_POINTS_PATH = DATA_DIR / "reference_bone_points.csv"
+#: Minimum number of point pairs for a similarity fit (3 non-collinear points fix rotation, scale, translation).
+MIN_POINT_PAIRS = 3
+#: Singular-value ratio below which a point set counts as collinear.
+COLLINEAR_TOLERANCE = 1e-6
+
+
+class AttachmentError(BadInputError):
+    """Not enough (or degenerate) landmarks to place a bone's muscle attachments."""
+
+
+@dataclass(frozen=True, eq=False)
+class SimilarityTransform:
+    """``x_target = scale * rotation @ x_source + translation`` (both frames in mm).
+
+    ``rms_residual_mm`` is the root-mean-square distance between the mapped source points and the target
+    points of the fit; ``n_points`` how many pairs were used; ``points`` their names.
+    """
+
+    scale: float
+    rotation: NDArray[np.float64]
+    translation: NDArray[np.float64]
+    rms_residual_mm: float = 0.0
+    n_points: int = 0
+    points: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("rotation", "translation"):
+            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def apply(self, points_mm: ArrayLike) -> NDArray[np.float64]:
+        """Map points ``(..., 3)`` of the source frame into the target frame."""
+        p = np.asarray(points_mm, dtype=np.float64)
+        return self.scale * p @ self.rotation.T + self.translation
+
+
+def fit_similarity(
+    source_mm: ArrayLike, target_mm: ArrayLike, *, weights: ArrayLike | None = None, what: str = "points"
+) -> SimilarityTransform:
+    """Least-squares similarity transform taking ``source_mm`` (n, 3) onto ``target_mm`` (n, 3).
+
+    Minimises ``sum_i w_i |s R a_i + t - b_i|^2`` over s > 0, R in SO(3) (no reflection) and t, in closed
+    form (Umeyama 1991). Raises ``AttachmentError`` for fewer than 3 pairs or collinear points.
+    """
+    a = np.asarray(source_mm, dtype=np.float64)
+    b = np.asarray(target_mm, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise AttachmentError(
+            what, f"source {a.shape} and target {b.shape} must both be (n, 3)", "pass matching point lists"
+        )
+    n = a.shape[0]
+    if n < MIN_POINT_PAIRS:
+        raise AttachmentError(
+            what, f"{n} point pairs, need at least {MIN_POINT_PAIRS}", "provide more landmarks of this bone"
+        )
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_a = w @ a
+    mu_b = w @ b
+    da = a - mu_a
+    db = b - mu_b
+    sv = np.linalg.svd(da, compute_uv=False)
+    if sv[0] <= 0 or sv[1] / sv[0] < COLLINEAR_TOLERANCE:
+        raise AttachmentError(
+            what,
+            "source points are collinear, the rotation is undetermined",
+            "provide landmarks off the line (e.g. transverse-process tips)",
+        )
+    cov = (db * w[:, None]).T @ da
+    u, d, vt = np.linalg.svd(cov)
+    e = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2, 2] = -1.0
+    rot = u @ e @ vt
+    var_a = float(np.sum(w * np.sum(da**2, axis=1)))
+    scale = float(np.sum(d * np.diag(e)) / var_a)
+    trans = mu_b - scale * rot @ mu_a
+    resid = scale * a @ rot.T + trans - b
+    rms = float(np.sqrt(np.mean(np.sum(resid**2, axis=1))))
+    return SimilarityTransform(scale, rot, trans, rms, n)
+
+
+@dataclass(frozen=True)
+class ReferenceBonePoint:
+    """A located point of a reference bone (RAS axes, mm, reference neutral frame)."""
+
+    bone: str
+    point: str  # a LandmarkName value or "joint:<name>"
+    position_mm: tuple[float, float, float]
+    derivation: str
+
+
+def load_reference_bone_points(path: Path = REFERENCE_BONE_POINTS_PATH) -> tuple[ReferenceBonePoint, ...]:
+    """Read ``reference_bone_points.csv`` (comment lines start with ``#``)."""
+    with open(path, encoding="utf-8") as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    out = []
+    for r in rows:
+        try:
+            pos = (float(r["r_mm"]), float(r["a_mm"]), float(r["s_mm"]))
+        except (KeyError, ValueError) as err:
+            raise BadInputError(
+                str(path), f"row {r}: bad coordinates ({err})", "regenerate the file"
+            ) from err
+        out.append(ReferenceBonePoint(r["bone"], r["point"], pos, r["derivation"]))
+    return tuple(out)
+
+
+def patient_point_mm(landmarks: SpineLandmarks, bone: str, point: str) -> NDArray[np.float64] | None:
+    """The patient's position (world RAS mm) of a reference bone point, or None when not available.
+
+    ``joint:<name>`` is the joint centre; landmark names of a vertebra use the bone as level; pelvic
+    landmarks use level ``"pelvis"``.
+    """
+    if point.startswith("joint:"):
+        try:
+            return landmarks.joint(point.split(":", 1)[1]).frame.origin_mm
+        except KeyError:
+            return None
+    level = "pelvis" if bone == "pelvis" else bone
+    try:
+        return landmarks.position_mm(level, LandmarkName(point))
+    except KeyError:
+        return None
+
+
+def fit_bone(
+    landmarks: SpineLandmarks, bone: str, reference: tuple[ReferenceBonePoint, ...]
+) -> SimilarityTransform:
+    """Similarity transform of one bone from its reference points onto the patient's available landmarks."""
+    src, dst, names = [], [], []
+    for rp in reference:
+        if rp.bone != bone:
+            continue
+        p = patient_point_mm(landmarks, bone, rp.point)
+        if p is None:
+            continue
+        src.append(rp.position_mm)
+        dst.append(p)
+        names.append(rp.point)
+    t = fit_similarity(
+        np.array(src).reshape(-1, 3), np.array(dst).reshape(-1, 3), what=f"{landmarks.case_id}: bone {bone}"
+    )
+    return SimilarityTransform(
+        t.scale, t.rotation, t.translation, t.rms_residual_mm, t.n_points, tuple(names)
+    )
+
+
+def _min_rotation(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Smallest rotation taking unit direction u onto unit direction v (Rodrigues)."""
+    u = u / np.linalg.norm(u)
+    v = v / np.linalg.norm(v)
+    axis = np.cross(u, v)
+    s = np.linalg.norm(axis)
+    c = float(np.dot(u, v))
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def upper_body_transform(
+    landmarks: SpineLandmarks, l1: SimilarityTransform, reference: tuple[ReferenceBonePoint, ...]
+) -> SimilarityTransform:
+    """Upper-body mapping: L1's scale and rotation, pinned at T12/L1, T12 axis aligned when visible."""
+    ref = {rp.point: np.array(rp.position_mm) for rp in reference if rp.bone == "upper_body"}
+    j_ref = ref["joint:T12_L1"]
+    j_pat = patient_point_mm(landmarks, "upper_body", "joint:T12_L1")
+    if j_pat is None:
+        raise AttachmentError(
+            f"{landmarks.case_id}: joint T12_L1",
+            "the T12/L1 joint centre is missing",
+            "include T12 in the segmentation (or its fallback)",
+        )
+    rot = l1.rotation
+    names = ["joint:T12_L1"]
+    axis_pat = None
+    up = patient_point_mm(landmarks, "upper_body", "joint:T11_T12")
+    if up is not None:
+        axis_pat = up - j_pat
+        names.append("joint:T11_T12")
+    else:
+        try:
+            axis_pat = landmarks.position_mm("T12", LandmarkName.BODY_CENTROID) - j_pat
+            names.append("T12/body_centroid")
+        except KeyError:
+            axis_pat = None
+    if axis_pat is not None:
+        axis_ref_mapped = rot @ (ref["joint:T11_T12"] - j_ref)
+        rot = _min_rotation(axis_ref_mapped, axis_pat) @ rot
+    trans = j_pat - l1.scale * rot @ j_ref
+    return SimilarityTransform(l1.scale, rot, trans, 0.0, len(names), tuple(names))
+
+
+def bone_transforms(
+    landmarks: SpineLandmarks, reference: tuple[ReferenceBonePoint, ...] | None = None
+) -> Mapping[str, SimilarityTransform]:
+    """Similarity transforms of ``pelvis``, ``L5`` ... ``L1`` and ``upper_body`` for one patient."""
+    reference = load_reference_bone_points() if reference is None else reference
+    out: dict[str, SimilarityTransform] = {}
+    for bone in ("pelvis", "L5", "L4", "L3", "L2", "L1"):
+        out[bone] = fit_bone(landmarks, bone, reference)
+    out["upper_body"] = upper_body_transform(landmarks, out["L1"], reference)
+    return out

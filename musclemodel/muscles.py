@@ -1,0 +1,321 @@
+"""Muscle fascicles of one patient: the project's fascicle table placed on the patient's CT landmarks.
+
+The table ``data/lumbar_fascicles.csv`` (derived by ``tools/derive_fascicles.py`` from Christophy et al.
+2012 via MyoTorso, Apache-2.0, see ``data/NOTICE``) covers the nine muscle groups of Lerchl et al. 2022:
+rectus abdominis, internal and external oblique, psoas major, quadratus lumborum, multifidus, longissimus
+(pars lumborum plus one global pars-thoracis actuator per side), iliocostalis (idem) and interspinales
+(added at 1 cm2 PCSA between adjacent spinous-process tips, as Lerchl did). Global muscles (RA, IO, EO and
+the LT/IL/QL fascicles from the pelvis to the ribcage) are one actuator per side.
+
+Placement (world RAS mm, CT pose): a point whose ``*_attach`` names a landmark (``LandmarkName`` value and
+level) takes that landmark's position; every other point (``mapped``, and via points) is mapped from the
+reference neutral frame by its bone's similarity transform (``musclemodel.attach``). When a named landmark
+is missing the point falls back to the mapped reference coordinate, and ``PathElement.attachment`` says so.
+
+Strength: ``max_force_n = sigma_max_mpa * pcsa_mm2`` (1 MPa = 1 N/mm2), PCSA from the table (reference
+F_max / 0.46 N/mm2), optionally scaled per side by the patient's muscle cross-sections
+(``musclemodel.individualise``).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from landmarks.errors import BadInputError
+from landmarks.names import LandmarkName
+from landmarks.types import CaseImages, SpineLandmarks
+from musclemodel.attach import SimilarityTransform, bone_transforms
+from musclemodel.individualise import individualise_pcsa
+from musclemodel.types import BODY_NAMES, PathElement, PathPoint
+
+log = logging.getLogger(__name__)
+
+DATA_DIR = Path(__file__).parent / "data"
+FASCICLE_TABLE_PATH = DATA_DIR / "lumbar_fascicles.csv"
+
+MUSCLE_GROUPS: tuple[str, ...] = (
+    "rectus_abdominis",
+    "internal_oblique",
+    "external_oblique",
+    "psoas_major",
+    "quadratus_lumborum",
+    "multifidus",
+    "longissimus",
+    "iliocostalis",
+    "interspinales",
+)
+SIDES: tuple[str, ...] = ("left", "right", "midline")
+MAPPED = "mapped"
+#: Levels a landmark-attached end may name.
+LANDMARK_LEVELS: tuple[str, ...] = ("T11", "T12", "L1", "L2", "L3", "L4", "L5", "S1", "pelvis", "rib12")
+TABLE_COLUMNS: tuple[str, ...] = (
+    "name",
+    "group",
+    "side",
+    "bodies",
+    "origin_attach",
+    "origin_level",
+    "insertion_attach",
+    "insertion_level",
+    "path_ref_mm",
+    "pcsa_mm2",
+    "fmax_reference_n",
+    "reference_fascicles",
+    "source",
+)
+
+
+class FascicleTableError(BadInputError):
+    """A fascicle table that does not validate (unknown landmarks, bodies, groups, numbers)."""
+
+
+@dataclass(frozen=True)
+class FascicleEnd:
+    """How one end attaches: a landmark (``attach`` = LandmarkName value, ``level``) or ``"mapped"``."""
+
+    attach: str
+    level: str
+
+
+@dataclass(frozen=True)
+class FascicleRow:
+    """One validated row of the fascicle table.
+
+    ``bodies`` and ``ref_points_mm`` in path order (inferior end first); reference coordinates in the
+    reference neutral frame (RAS axes, mm), ``None`` where the table leaves them empty (allowed only for
+    landmark-attached ends).
+    """
+
+    name: str
+    group: str
+    side: str
+    bodies: tuple[str, ...]
+    origin: FascicleEnd
+    insertion: FascicleEnd
+    ref_points_mm: tuple[tuple[float, float, float] | None, ...]
+    pcsa_mm2: float
+    fmax_reference_n: float
+    reference_fascicles: tuple[str, ...]
+    source: str
+
+
+def _parse_path(text: str) -> tuple[list[str], list[tuple[float, float, float] | None]]:
+    bodies, pts = [], []
+    for item in text.split(";"):
+        parts = item.split(":")
+        if len(parts) != 4:
+            raise ValueError(f"path point {item!r} is not body:r:a:s")
+        bodies.append(parts[0])
+        if all(p.strip() == "" for p in parts[1:]):
+            pts.append(None)
+        else:
+            xyz = tuple(float(p) for p in parts[1:])
+            if not all(math.isfinite(v) for v in xyz):
+                raise ValueError(f"path point {item!r} is not finite")
+            pts.append(xyz)  # type: ignore[arg-type]
+    return bodies, pts
+
+
+def load_fascicle_table(path: str | Path = FASCICLE_TABLE_PATH) -> tuple[FascicleRow, ...]:
+    """Read and validate a fascicle table; every problem of the file is reported in one error.
+
+    Raises ``FascicleTableError`` listing unknown landmark names (with their rows), unknown groups, sides,
+    bodies or levels, malformed paths, non-positive PCSA, missing columns and duplicate names.
+    """
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            lines = [line for line in fh if not line.startswith("#")]
+    except OSError as err:
+        raise FascicleTableError(str(path), f"cannot read ({err})", "pass an existing fascicle CSV") from err
+    reader = csv.DictReader(lines)
+    missing_cols = [c for c in TABLE_COLUMNS if c not in (reader.fieldnames or [])]
+    if missing_cols:
+        raise FascicleTableError(
+            str(path), f"missing columns {missing_cols}", f"use the columns {TABLE_COLUMNS}"
+        )
+    known_landmarks = {n.value for n in LandmarkName}
+    unknown_landmarks: list[str] = []
+    problems: list[str] = []
+    rows: list[FascicleRow] = []
+    seen: set[str] = set()
+    for k, r in enumerate(reader, start=1):
+        where = f"row {k} ({r.get('name', '?')})"
+        try:
+            bodies, pts = _parse_path(r["path_ref_mm"])
+        except ValueError as err:
+            problems.append(f"{where}: {err}")
+            continue
+        if r["name"] in seen:
+            problems.append(f"{where}: duplicate name")
+        seen.add(r["name"])
+        if r["group"] not in MUSCLE_GROUPS:
+            problems.append(f"{where}: unknown group {r['group']!r}")
+        if r["side"] not in SIDES:
+            problems.append(f"{where}: unknown side {r['side']!r}")
+        bad_bodies = [b for b in bodies if b not in BODY_NAMES]
+        if bad_bodies:
+            problems.append(f"{where}: unknown bodies {bad_bodies}")
+        if r["bodies"].split(";") != bodies:
+            problems.append(f"{where}: bodies {r['bodies']!r} disagree with path_ref_mm")
+        if len(bodies) < 2:
+            problems.append(f"{where}: a path needs at least two points")
+        ends = []
+        for end, idx in (("origin", 0), ("insertion", -1)):
+            attach, level = r[f"{end}_attach"], r[f"{end}_level"]
+            if attach != MAPPED:
+                if attach not in known_landmarks:
+                    unknown_landmarks.append(f"{where} {end}: {attach!r}")
+                if level not in LANDMARK_LEVELS:
+                    problems.append(f"{where} {end}: unknown level {level!r}")
+            elif pts and pts[idx] is None:
+                problems.append(f"{where} {end}: a mapped end needs reference coordinates")
+            ends.append(FascicleEnd(attach, level))
+        if any(p is None for p in pts[1:-1]):
+            problems.append(f"{where}: via points need reference coordinates")
+        try:
+            pcsa = float(r["pcsa_mm2"])
+            fmax = float(r["fmax_reference_n"] or "nan")
+        except ValueError:
+            problems.append(f"{where}: pcsa_mm2/fmax_reference_n not numbers")
+            continue
+        if not (pcsa > 0 and math.isfinite(pcsa)):
+            problems.append(f"{where}: pcsa_mm2 must be > 0, got {pcsa}")
+        if not r["source"].strip():
+            problems.append(f"{where}: empty source")
+        rows.append(
+            FascicleRow(
+                r["name"],
+                r["group"],
+                r["side"],
+                tuple(bodies),
+                ends[0],
+                ends[1],
+                tuple(pts),
+                pcsa,
+                fmax,
+                tuple(x for x in r["reference_fascicles"].split(";") if x),
+                r["source"],
+            )
+        )
+    if unknown_landmarks:
+        problems.insert(0, "unknown landmark names: " + "; ".join(unknown_landmarks))
+    if problems:
+        raise FascicleTableError(
+            str(path),
+            " | ".join(problems),
+            f"use LandmarkName values ({sorted(known_landmarks)[:3]}...), "
+            f"groups {MUSCLE_GROUPS}, bodies {BODY_NAMES}",
+        )
+    if not rows:
+        raise FascicleTableError(str(path), "no fascicles", "regenerate it with tools/derive_fascicles.py")
+    return tuple(rows)
+
+
+def _place_point(
+    landmarks: SpineLandmarks,
+    transforms: dict[str, SimilarityTransform],
+    body: str,
+    end: FascicleEnd | None,
+    ref_mm: tuple[float, float, float] | None,
+    name: str,
+) -> tuple[np.ndarray, str]:
+    if end is not None and end.attach != MAPPED:
+        try:
+            return landmarks.position_mm(end.level, LandmarkName(end.attach)), f"{end.level}/{end.attach}"
+        except KeyError:
+            if ref_mm is None:
+                raise
+            log.warning(
+                "%s: landmark %s/%s missing, using the mapped reference point", name, end.level, end.attach
+            )
+            t = transforms[body]
+            return t.apply(ref_mm), f"mapped {body} (landmark {end.level}/{end.attach} missing)"
+    t = transforms[body]
+    return t.apply(ref_mm), f"mapped {body}"
+
+
+def build_muscles(
+    landmarks: SpineLandmarks,
+    *,
+    images: CaseImages | None = None,
+    sigma_max_mpa: float = 1.0,
+    individualise: bool = True,
+    table_path: str | Path = FASCICLE_TABLE_PATH,
+) -> tuple[PathElement, ...]:
+    """The patient's muscle fascicles (``kind="muscle"``), points in world RAS mm in the CT pose.
+
+    Parameters
+    ----------
+    landmarks
+        The patient's landmarks (world RAS mm).
+    images
+        The patient's images; with ``individualise`` and autochthon/iliopsoas masks in ``images.structures``
+        the erector spinae and psoas PCSA are scaled by the measured cross-sections.
+    sigma_max_mpa
+        Maximal muscle stress (N/mm2): ``max_force_n = sigma_max_mpa * pcsa_mm2``.
+    individualise
+        Apply the cross-section scaling when the masks exist.
+    table_path
+        Fascicle table (default: the project's ``data/lumbar_fascicles.csv``).
+    """
+    if not (sigma_max_mpa > 0 and math.isfinite(sigma_max_mpa)):
+        raise BadInputError(
+            "sigma_max_mpa",
+            f"must be a positive number, got {sigma_max_mpa}",
+            "use e.g. 1.0 (Lerchl 2022) or 0.6",
+        )
+    rows = load_fascicle_table(table_path)
+    transforms = dict(bone_transforms(landmarks))
+    scales: dict[tuple[str, str], float] = {}
+    scale_notes: dict[tuple[str, str], str] = {}
+    if individualise and images is not None:
+        report = individualise_pcsa(landmarks, images)
+        for f in report.factors:
+            scales[(f.group, f.side)] = f.scale
+            scale_notes[(f.group, f.side)] = f.note
+    out = []
+    for row in rows:
+        points = []
+        notes = []
+        n = len(row.bodies)
+        skip = False
+        for i, (body, ref) in enumerate(zip(row.bodies, row.ref_points_mm, strict=True)):
+            end = row.origin if i == 0 else row.insertion if i == n - 1 else None
+            try:
+                pos, how = _place_point(landmarks, transforms, body, end, ref, row.name)
+            except KeyError as err:
+                log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
+                skip = True
+                break
+            points.append(PathPoint(body, pos))
+            if i in (0, n - 1):
+                notes.append(("origin: " if i == 0 else "insertion: ") + how)
+        if skip:
+            continue
+        if n > 2:
+            notes.append(f"{n - 2} via point(s) mapped")
+        scale = scales.get((row.group, row.side), 1.0)
+        pcsa = row.pcsa_mm2 * scale
+        if (row.group, row.side) in scale_notes:
+            notes.append(scale_notes[(row.group, row.side)])
+        out.append(
+            PathElement(
+                name=row.name,
+                group=row.group,
+                side=row.side,
+                kind="muscle",
+                points=tuple(points),  # type: ignore[arg-type]
+                pcsa_mm2=pcsa,
+                max_force_n=sigma_max_mpa * pcsa,
+                source=row.source,
+                attachment="; ".join(notes),
+            )
+        )
+    return tuple(out)

@@ -1,0 +1,222 @@
+"""Similarity transforms and per-bone mapping (musclemodel.attach).
+
+``reference_spine_landmarks`` builds a SpineLandmarks whose bones are the reference model's bones moved by a
+known similarity transform, with the landmarks the reference does not locate (body corners, spinous tips,
+flavum points) placed in each vertebra's own frame at typical adult dimensions. Other test modules use it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from landmarks.names import LandmarkName as Lm
+from landmarks.types import Alignment, JointFrame, Landmark, LocalFrame, SpineLandmarks
+from musclemodel.attach import (
+    AttachmentError,
+    SimilarityTransform,
+    bone_transforms,
+    fit_similarity,
+    load_reference_bone_points,
+)
+
+RNG_SEED = 20240601
+BODY_DEPTH_MM = 35.0
+BODY_HALF_WIDTH_MM = 22.0
+CORNER_SHIFT_MM = 12.0
+SPINOUS_DEPTH_MM = 70.0
+LAMINA_DEPTH_MM = 30.0
+FLAVUM_SHIFT_MM = 8.0
+VERTEBRAE = ("T12", "L1", "L2", "L3", "L4", "L5")
+
+
+def random_rotation(rng: np.random.Generator, max_angle_rad: float = np.pi) -> np.ndarray:
+    """A random proper rotation (axis uniform on the sphere, angle up to ``max_angle_rad``)."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = rng.uniform(-max_angle_rad, max_angle_rad)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(ang) * k + (1 - np.cos(ang)) * k @ k
+
+
+def _frame(z_dir: np.ndarray) -> np.ndarray:
+    """Columns x anterior, y left, z superior (RAS) for a superior direction ``z_dir``."""
+    z = z_dir / np.linalg.norm(z_dir)
+    a = np.array([0.0, 1.0, 0.0])
+    x = a - (a @ z) * z
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def reference_spine_landmarks(
+    transform: SimilarityTransform | None = None, *, case_id: str = "reference", drop: tuple = ()
+) -> SpineLandmarks:
+    """Landmarks of the reference model's bones moved by ``transform`` (identity by default), world RAS mm."""
+    t = transform or SimilarityTransform(1.0, np.eye(3), np.zeros(3))
+    ref = load_reference_bone_points()
+    rp = {(p.bone, p.point): np.array(p.position_mm) for p in ref}
+    joints_ref = {
+        "T11_T12": rp[("upper_body", "joint:T11_T12")],
+        "T12_L1": rp[("upper_body", "joint:T12_L1")],
+        "L1_L2": rp[("L1", "joint:L1_L2")],
+        "L2_L3": rp[("L2", "joint:L2_L3")],
+        "L3_L4": rp[("L3", "joint:L3_L4")],
+        "L4_L5": rp[("L4", "joint:L4_L5")],
+        "L5_S1": rp[("L5", "joint:L5_S1")],
+    }
+    names = list(joints_ref)
+    pts: list[tuple[str, Lm, np.ndarray]] = []
+    frames: dict[str, LocalFrame] = {}
+    for k, lv in enumerate(VERTEBRAE):
+        sup, inf = joints_ref[names[k]], joints_ref[names[k + 1]]
+        c = (sup + inf) / 2
+        rot = _frame(sup - inf)
+        x, y, z = rot.T
+        h = 0.75 * np.linalg.norm(sup - inf) / 2
+        frames[lv] = LocalFrame(t.apply(c), t.rotation @ rot)
+        local = {
+            Lm.BODY_CENTROID: c,
+            Lm.SUPERIOR_ENDPLATE_CENTER: c + h * z,
+            Lm.INFERIOR_ENDPLATE_CENTER: c - h * z,
+            Lm.SPINOUS_PROCESS_TIP: c - SPINOUS_DEPTH_MM * x - 0.4 * h * z,
+            Lm.BODY_LATERAL_LEFT: c + BODY_HALF_WIDTH_MM * y,
+            Lm.BODY_LATERAL_RIGHT: c - BODY_HALF_WIDTH_MM * y,
+            Lm.FLAVUM_SUPERIOR: c - LAMINA_DEPTH_MM * x + 0.8 * h * z,
+            Lm.FLAVUM_INFERIOR: c - LAMINA_DEPTH_MM * x - 0.8 * h * z,
+        }
+        for side, sgn in (("LEFT", 1.0), ("RIGHT", -1.0)):
+            local[Lm[f"FLAVUM_SUPERIOR_{side}"]] = local[Lm.FLAVUM_SUPERIOR] + sgn * FLAVUM_SHIFT_MM * y
+            local[Lm[f"FLAVUM_INFERIOR_{side}"]] = local[Lm.FLAVUM_INFERIOR] + sgn * FLAVUM_SHIFT_MM * y
+        for ap, ax in (("ANTERIOR", 1.0), ("POSTERIOR", -1.0)):
+            for si, az in (("SUPERIOR", 1.0), ("INFERIOR", -1.0)):
+                corner = c + ax * BODY_DEPTH_MM / 2 * x + az * h * z
+                local[Lm[f"{ap}_{si}_CORNER"]] = corner
+                local[Lm[f"{ap}_{si}_CORNER_LEFT"]] = corner + CORNER_SHIFT_MM * y
+                local[Lm[f"{ap}_{si}_CORNER_RIGHT"]] = corner - CORNER_SHIFT_MM * y
+        if lv != "T12":
+            for side in ("left", "right"):
+                local[Lm(f"transverse_process_tip_{side}")] = rp[(lv, f"transverse_process_tip_{side}")]
+        else:
+            for side, sgn in (("left", 1.0), ("right", -1.0)):
+                local[Lm(f"transverse_process_tip_{side}")] = c - 25 * x + sgn * 28 * y
+        pts.extend((lv, n, p) for n, p in local.items())
+    # sacrum: S1 superior endplate corners below the L5/S1 joint, in the L5 frame direction
+    rot5 = _frame(joints_ref["L4_L5"] - joints_ref["L5_S1"])
+    x5, y5, z5 = rot5.T
+    s1_top = joints_ref["L5_S1"] - 5.0 * z5
+    frames["S1"] = LocalFrame(t.apply(s1_top - 20 * z5), t.rotation @ rot5)
+    s1 = {Lm.SUPERIOR_ENDPLATE_CENTER: s1_top, Lm.BODY_CENTROID: s1_top - 20 * z5}
+    for ap, ax in (("ANTERIOR", 1.0), ("POSTERIOR", -1.0)):
+        corner = s1_top + ax * BODY_DEPTH_MM / 2 * x5
+        s1[Lm[f"{ap}_SUPERIOR_CORNER"]] = corner
+        s1[Lm[f"{ap}_SUPERIOR_CORNER_LEFT"]] = corner + CORNER_SHIFT_MM * y5
+        s1[Lm[f"{ap}_SUPERIOR_CORNER_RIGHT"]] = corner - CORNER_SHIFT_MM * y5
+    s1[Lm.SPINOUS_PROCESS_TIP] = s1_top - 60 * x5 - 15 * z5
+    s1[Lm.FLAVUM_SUPERIOR] = s1_top - LAMINA_DEPTH_MM * x5 - 3 * z5
+    for side, sgn in (("LEFT", 1.0), ("RIGHT", -1.0)):
+        s1[Lm[f"FLAVUM_SUPERIOR_{side}"]] = s1[Lm.FLAVUM_SUPERIOR] + sgn * FLAVUM_SHIFT_MM * y5
+    pts.extend(("S1", n, p) for n, p in s1.items())
+    for (bone, point), p in rp.items():
+        if bone == "pelvis" and not point.startswith("joint:"):
+            pts.append(("pelvis", Lm(point), p))
+    points = tuple(
+        Landmark(lv, n, t.apply(p), None, "reference model, known transform")
+        for lv, n, p in pts
+        if (lv, n) not in drop
+    )
+    levels_sup = ("T12", "L1", "L2", "L3", "L4", "L5", "S1")
+    jlist = []
+    for jn in names:
+        up, lo = jn.split("_")
+        below = joints_ref[names[min(names.index(jn) + 1, len(names) - 1)]]
+        above = joints_ref[names[max(names.index(jn) - 1, 0)]]
+        rot = _frame(
+            above - below
+            if jn not in ("T11_T12", "L5_S1")
+            else (
+                joints_ref["T11_T12"] - joints_ref["T12_L1"]
+                if jn == "T11_T12"
+                else joints_ref["L4_L5"] - joints_ref["L5_S1"]
+            )
+        )
+        jlist.append(
+            JointFrame(
+                jn,
+                up,
+                lo,
+                LocalFrame(t.apply(joints_ref[jn]), t.rotation @ rot),
+                t.rotation @ rot[:, 2],
+                10.0 * t.scale,
+            )
+        )
+    return SpineLandmarks(case_id, levels_sup, points, frames, tuple(jlist), Alignment(40.0, 35.0, 0.0))
+
+
+def test_fit_recovers_known_transform_exactly():
+    rng = np.random.default_rng(RNG_SEED)
+    for _ in range(20):
+        rot = random_rotation(rng)
+        s = rng.uniform(0.5, 2.0)
+        t = rng.normal(scale=100.0, size=3)
+        src = rng.normal(scale=50.0, size=(int(rng.integers(3, 12)), 3))
+        dst = s * src @ rot.T + t
+        fit = fit_similarity(src, dst)
+        assert fit.scale == pytest.approx(s, rel=1e-10)
+        np.testing.assert_allclose(fit.rotation, rot, atol=1e-10)
+        np.testing.assert_allclose(fit.translation, t, atol=1e-8)
+        assert fit.rms_residual_mm < 1e-8
+        assert np.linalg.det(fit.rotation) == pytest.approx(1.0)
+
+
+def test_fit_is_least_squares_under_noise():
+    """With noise the residual of the fit is not beaten by small perturbations of its parameters."""
+    rng = np.random.default_rng(RNG_SEED + 1)
+    src = rng.normal(scale=40.0, size=(8, 3))
+    dst = 1.2 * src @ random_rotation(rng).T + 5.0 + rng.normal(scale=2.0, size=(8, 3))
+    fit = fit_similarity(src, dst)
+    base = np.sum((fit.apply(src) - dst) ** 2)
+    for _ in range(50):
+        dr = random_rotation(rng, 0.02)
+        trial = SimilarityTransform(
+            fit.scale * rng.uniform(0.98, 1.02),
+            dr @ fit.rotation,
+            fit.translation + rng.normal(scale=0.5, size=3),
+        )
+        assert np.sum((trial.apply(src) - dst) ** 2) >= base - 1e-9
+
+
+def test_fit_never_reflects():
+    """A mirrored target gives a proper rotation (det +1), not a reflection."""
+    rng = np.random.default_rng(RNG_SEED + 2)
+    src = rng.normal(size=(6, 3))
+    dst = src * np.array([-1.0, 1.0, 1.0])
+    fit = fit_similarity(src, dst)
+    assert np.linalg.det(fit.rotation) == pytest.approx(1.0)
+    assert fit.rms_residual_mm > 0.1
+
+
+def test_fit_rejects_too_few_and_collinear_points():
+    with pytest.raises(AttachmentError, match="at least 3"):
+        fit_similarity(np.zeros((2, 3)), np.zeros((2, 3)))
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(AttachmentError, match="collinear"):
+        fit_similarity(line, line)
+
+
+def test_bone_transforms_recover_the_moving_transform():
+    rng = np.random.default_rng(RNG_SEED + 3)
+    known = SimilarityTransform(1.13, random_rotation(rng), np.array([12.0, -240.0, 800.0]))
+    lm = reference_spine_landmarks(known)
+    tf = bone_transforms(lm)
+    assert set(tf) == {"pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body"}
+    for bone, t in tf.items():
+        assert t.scale == pytest.approx(known.scale, rel=1e-9), bone
+        np.testing.assert_allclose(t.rotation, known.rotation, atol=1e-9)
+        np.testing.assert_allclose(t.translation, known.translation, atol=1e-6)
+
+
+def test_missing_bone_landmarks_are_reported():
+    drop = tuple(("L3", Lm(f"transverse_process_tip_{s}")) for s in ("left", "right"))
+    lm = reference_spine_landmarks(drop=drop)
+    with pytest.raises(AttachmentError, match="L3"):
+        bone_transforms(lm)

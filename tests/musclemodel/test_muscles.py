@@ -1,0 +1,249 @@
+"""Muscle fascicles: table validation, placement on landmarks, moment arms against the reference model."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import logging
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from landmarks.names import LandmarkName
+from musclemodel.attach import SimilarityTransform
+from musclemodel.muscles import (
+    FASCICLE_TABLE_PATH,
+    MUSCLE_GROUPS,
+    FascicleTableError,
+    build_muscles,
+    load_fascicle_table,
+)
+from musclemodel.types import PathElement
+from tests.musclemodel.test_attach import RNG_SEED, random_rotation, reference_spine_landmarks
+
+log = logging.getLogger(__name__)
+REFERENCE_DIR = Path("/work/shared/data/muscle_reference")
+RANK = {"pelvis": 0, "L5": 1, "L4": 2, "L3": 3, "L2": 4, "L1": 5, "upper_body": 6}
+REF_RANK = {
+    "sacrum": 0,
+    "Abdomen": 1,
+    "lumbar5": 1,
+    "lumbar4": 2,
+    "lumbar3": 3,
+    "lumbar2": 4,
+    "lumbar1": 5,
+    "torso": 6,
+}
+MOMENT_ARM_TOLERANCE = 0.25
+
+
+# --- independent reference computation (MyoTorso frames, x anterior, y superior, z right, metres) --------
+
+
+def reference_world_points() -> dict[str, tuple[str, str, list[tuple[str, np.ndarray]]]]:
+    """Fascicle name -> (group, side, [(myotorso body, world point m)]) in the neutral posture."""
+    root = ET.parse(REFERENCE_DIR / "myotorso" / "myotorso_chain.xml").getroot()
+    poses = {}
+
+    def visit(el, rot, org, is_root):
+        if is_root:
+            r, o = np.eye(3), np.zeros(3)
+        else:
+            ang = float(el.get("euler", "0 0 0").split()[2])
+            c, s = np.cos(ang), np.sin(ang)
+            r = rot @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+            o = org + rot @ np.array([float(v) for v in el.get("pos").split()])
+        poses[el.get("name")] = (r, o)
+        for ch in el.findall("body"):
+            visit(ch, r, o, False)
+
+    visit(root.find("body"), np.eye(3), np.zeros(3), True)
+    out = {}
+    with open(REFERENCE_DIR / "christophy2012_fascicles_from_myotorso.csv", encoding="utf-8") as fh:
+        for row in csv.DictReader(fh):
+            sign = 1.0 if row["side"] == "right" else -1.0
+            pts = []
+            for body, x, y, z in json.loads(row["points"]):
+                r, o = poses[body]
+                pts.append((body, o + r @ np.array([x, y, sign * abs(z)])))
+            out[row["fascicle"]] = (row["group"], row["side"], pts)
+    return out, poses
+
+
+def flexion_moment_arm(points, rank, centre, axis, upper_rank, lower_rank):
+    """(r x u) . axis of the segment crossing the joint; force on the upper body toward the lower body."""
+    for (b0, p0), (b1, p1) in itertools.pairwise(points):
+        r0, r1 = rank[b0], rank[b1]
+        if min(r0, r1) <= lower_rank and max(r0, r1) >= upper_rank:
+            up, lo = (p1, p0) if r1 > r0 else (p0, p1)
+            u = (lo - up) / np.linalg.norm(lo - up)
+            return float(np.cross(up - centre, u) @ axis)
+    return None
+
+
+def reference_l4l5_arms_m() -> dict[str, float]:
+    fasc, poses = reference_world_points()
+    r4, c4 = poses["lumbar4"]
+    axis = -r4[:, 2]  # +z rotation extends (anterior x tips toward -x); flexion about -z (= left)
+    out = {}
+    for name, (_, _, pts) in fasc.items():
+        m = flexion_moment_arm(pts, REF_RANK, c4, axis, REF_RANK["lumbar4"], REF_RANK["lumbar5"])
+        if m is not None:
+            out[name] = m
+    return out
+
+
+def model_l4l5_arms_m(muscles: tuple[PathElement, ...], landmarks) -> dict[str, float]:
+    jf = landmarks.joint("L4_L5").frame
+    out = {}
+    for m in muscles:
+        pts = [(p.body, p.position_mm / 1000.0) for p in m.points]
+        a = flexion_moment_arm(pts, RANK, jf.origin_mm / 1000.0, jf.rotation[:, 1], RANK["L4"], RANK["L5"])
+        if a is not None:
+            out[m.name] = a
+    return out
+
+
+GROUP_SETS = {
+    "rectus_abdominis": lambda n: n.startswith("rect_abd") or n.startswith("rectus_abdominis"),
+    "erector_spinae": lambda n: n.startswith(("LTpL_", "IL_L", "MF_")),
+    "psoas_major": lambda n: n.startswith("Ps_"),
+}
+
+
+def compare_moment_arms(muscles, landmarks, scale: float = 1.0) -> list[tuple[str, float, float, int]]:
+    """Rows (group, model mean arm / scale, reference mean arm, n) over the same fascicles crossing L4/L5."""
+    ref = reference_l4l5_arms_m()
+    ours = model_l4l5_arms_m(muscles, landmarks)
+    table = []
+    for group, pred in GROUP_SETS.items():
+        if group == "rectus_abdominis":
+            ref_vals = [v for n, v in ref.items() if pred(n)]
+            our_vals = [v for n, v in ours.items() if pred(n)]
+        else:
+            common = sorted(n for n in ours if pred(n) and n in ref)
+            ref_vals = [ref[n] for n in common]
+            our_vals = [ours[n] for n in common]
+        table.append((group, float(np.mean(our_vals)) / scale, float(np.mean(ref_vals)), len(our_vals)))
+    return table
+
+
+# --- tests -----------------------------------------------------------------------------------------------
+
+
+def test_project_table_covers_the_nine_groups():
+    rows = load_fascicle_table()
+    assert 100 <= len(rows) <= 210
+    assert {r.group for r in rows} == set(MUSCLE_GROUPS)
+    for group in ("rectus_abdominis", "external_oblique", "internal_oblique"):
+        sides = sorted(r.side for r in rows if r.group == group)
+        assert sides == ["left", "right"], group  # global muscles: one actuator per side
+    for r in rows:
+        assert r.pcsa_mm2 > 0 and r.source
+        assert RANK[r.bodies[0]] <= RANK[r.bodies[-1]]  # inferior end first
+    assert all(r.pcsa_mm2 == pytest.approx(100.0) for r in rows if r.group == "interspinales")
+    left = {r.name[:-2]: r.pcsa_mm2 for r in rows if r.side == "left"}
+    right = {r.name[:-2]: r.pcsa_mm2 for r in rows if r.side == "right"}
+    assert set(left) == set(right)
+
+
+def _write_table(tmp_path: Path, mutate) -> Path:
+    with open(FASCICLE_TABLE_PATH, encoding="utf-8") as fh:
+        lines = [ln for ln in fh if not ln.startswith("#")]
+    rows = list(csv.DictReader(lines))
+    mutate(rows)
+    out = tmp_path / "bad.csv"
+    with open(out, "w", encoding="utf-8", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return out
+
+
+def test_validator_lists_every_unknown_landmark_in_one_error(tmp_path):
+    def mutate(rows):
+        rows[0]["origin_attach"] = "spinous_tip_typo"
+        rows[0]["origin_level"] = "L4"
+        rows[5]["insertion_attach"] = "nonexistent_point"
+        rows[5]["insertion_level"] = "L2"
+
+    with pytest.raises(FascicleTableError) as err:
+        load_fascicle_table(_write_table(tmp_path, mutate))
+    assert "spinous_tip_typo" in str(err.value) and "nonexistent_point" in str(err.value)
+    assert err.value.exit_code == 2
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("pcsa_mm2", "-5", "pcsa_mm2"),
+        ("group", "deltoid", "unknown group"),
+        ("bodies", "pelvis;femur", "bodies"),
+        ("path_ref_mm", "pelvis:1:2;L4:1:2:3", "body:r:a:s"),
+        ("side", "up", "unknown side"),
+    ],
+)
+def test_validator_rejects_bad_rows(tmp_path, field, value, match):
+    def mutate(rows):
+        rows[3][field] = value
+
+    with pytest.raises(FascicleTableError, match=match):
+        load_fascicle_table(_write_table(tmp_path, mutate))
+
+
+def test_mapped_and_attached_points_follow_a_known_transform():
+    """On the reference bones moved by a known similarity, mapped points = T(reference), attached = landmark."""
+    rng = np.random.default_rng(RNG_SEED)
+    known = SimilarityTransform(1.08, random_rotation(rng, 0.5), np.array([5.0, -200.0, 900.0]))
+    lm = reference_spine_landmarks(known)
+    muscles = build_muscles(lm, sigma_max_mpa=0.6)
+    rows = {r.name: r for r in load_fascicle_table()}
+    assert len(muscles) == len(rows)
+    n_attached = 0
+    for m in muscles:
+        row = rows[m.name]
+        assert m.kind == "muscle" and m.bodies == row.bodies
+        assert m.max_force_n == pytest.approx(0.6 * m.pcsa_mm2)
+        assert m.pcsa_mm2 == pytest.approx(row.pcsa_mm2)
+        for i, (pt, ref) in enumerate(zip(m.points, row.ref_points_mm, strict=True)):
+            end = row.origin if i == 0 else row.insertion if i == len(m.points) - 1 else None
+            if end is not None and end.attach != "mapped":
+                n_attached += 1
+                np.testing.assert_allclose(
+                    pt.position_mm, lm.position_mm(end.level, LandmarkName(end.attach))
+                )
+            else:
+                np.testing.assert_allclose(pt.position_mm, known.apply(ref), atol=1e-6)
+    assert n_attached > 20
+
+
+def test_missing_landmark_falls_back_to_mapping_and_says_so():
+    lm = reference_spine_landmarks(drop=(("L3", LandmarkName.BODY_LATERAL_LEFT),))
+    muscles = {m.name: m for m in build_muscles(lm)}
+    assert "Ps_L3_VB_l" not in muscles or "missing" in muscles["Ps_L3_VB_l"].attachment
+    ql = [m for m in muscles.values() if "transverse_process_tip" in m.attachment]
+    assert ql
+
+
+def test_moment_arms_match_reference_on_reference_bones():
+    """Same geometry moved and scaled: mean L4/L5 flexion moment arms equal the reference's times the scale."""
+    rng = np.random.default_rng(RNG_SEED + 7)
+    scale = 1.1
+    known = SimilarityTransform(scale, random_rotation(rng), np.array([0.0, 0.0, 1000.0]))
+    lm = reference_spine_landmarks(known)
+    table = compare_moment_arms(build_muscles(lm), lm, scale)
+    for group, ours, ref, n in table:
+        log.info("%s: model %.1f mm, reference %.1f mm (n=%d)", group, 1e3 * ours, 1e3 * ref, n)
+        assert n > 0
+        assert abs(ours - ref) <= MOMENT_ARM_TOLERANCE * abs(ref), group
+    signs = {g: np.sign(r) for g, _, r, _ in table}
+    assert signs == {"rectus_abdominis": 1.0, "erector_spinae": -1.0, "psoas_major": signs["psoas_major"]}
+
+
+def test_sigma_max_must_be_positive():
+    lm = reference_spine_landmarks()
+    with pytest.raises(ValueError, match="sigma_max"):
+        build_muscles(lm, sigma_max_mpa=0.0)

@@ -1,0 +1,152 @@
+"""Passive tissues: Lerchl eq. 1, ligament geometry in flexion, disc laws, passive joint moments."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from musclemodel.passive import (
+    LIGAMENT_JOINTS,
+    PassiveTissueError,
+    build_ligaments,
+    disc_moments_n_m,
+    law_from_parameters,
+    lerchl_eq1,
+    ligament_failure_fraction,
+    ligament_forces_n,
+    ligament_laws,
+    load_disc_laws,
+    load_ligament_parameters,
+    passive_joint_moments_n_m,
+    path_lengths_m,
+)
+from tests.musclemodel.test_attach import reference_spine_landmarks
+
+PARAMS = load_ligament_parameters()
+
+
+@pytest.mark.parametrize("key", sorted(PARAMS))
+def test_eq1_continuous_at_transition_and_failure_point(key):
+    law = law_from_parameters("x", key[1], PARAMS[key], 0.02)
+    eps = 1e-9
+    for l_star in (law.l_a_m, law.l_b_m):
+        lo, hi = law.force_n(l_star - eps), law.force_n(l_star + eps)
+        assert abs(hi - lo) <= 2 * eps * law.k_lin_n_per_m * 1.001  # no jump beyond the slope
+    # slope continuity at A: left and right difference quotients agree
+    h = 1e-7
+    left = (law.force_n(law.l_a_m) - law.force_n(law.l_a_m - h)) / h
+    right = (law.force_n(law.l_a_m + h) - law.force_n(law.l_a_m)) / h
+    assert left == pytest.approx(right, rel=1e-4)
+    assert right == pytest.approx(law.k_lin_n_per_m, rel=1e-4)
+    assert law.force_n(law.l_b_m) == pytest.approx(law.f_b_n)
+    # the toe is the power law of eq. 1 with the exponent of the table
+    mid = law.l0_m + 0.5 * (law.l_a_m - law.l0_m)
+    assert law.force_n(mid) == pytest.approx(law.f_a_n * 0.5**law.exponent)
+
+
+def test_eq1_slack_zero_and_monotonic():
+    key = ("SSL", "L4_L5")
+    law = law_from_parameters("SSL", "L4_L5", PARAMS[key], 0.03)
+    lengths = np.linspace(0.5 * law.l0_m, 1.2 * law.l_b_m, 2001)
+    f = law.force_n(lengths)
+    assert np.all(f[lengths <= law.l0_m] == 0.0)
+    assert np.all(np.diff(f) >= 0) and np.all(np.diff(f[lengths > law.l0_m]) > 0)
+    # vectorised form equals the scalar calls
+    np.testing.assert_allclose(
+        lerchl_eq1(lengths, law.l0_m, law.k_nl_n_per_m_e, law.exponent, law.l_a_m, law.k_lin_n_per_m), f
+    )
+
+
+def test_rest_length_from_prestrain_and_failure_fraction():
+    lm = reference_spine_landmarks()
+    ligs = build_ligaments(lm)
+    neutral = path_lengths_m(ligs)
+    laws = ligament_laws(ligs, neutral)
+    for lig, law, ln in zip(ligs, laws, neutral, strict=True):
+        assert law.l0_m == pytest.approx(ln / (1 + PARAMS[(lig.group, lig.level)].prestrain))
+    f = ligament_forces_n(laws, neutral)
+    pre = np.array([w.prestrain for w in laws])
+    assert np.all(f[pre == 0] == 0) and np.all(f[pre > 0] > 0)
+    at_b = ligament_forces_n(laws, np.array([w.l_b_m for w in laws]))
+    np.testing.assert_allclose(ligament_failure_fraction(laws, at_b), 1.0)
+
+
+def test_ligament_set_covers_every_joint_and_type():
+    ligs = build_ligaments(reference_spine_landmarks())
+    for joint in LIGAMENT_JOINTS:
+        types = {e.group for e in ligs if e.level == joint}
+        assert {"ALL", "PLL", "LF", "SSL", "ISL", "ITL"} <= types | (
+            {"ITL"} if joint == "L5_S1" else set()
+        ), joint
+        assert all(e.kind == "ligament" for e in ligs)
+    assert sum(1 for e in ligs if e.group == "ALL" and e.level == "L4_L5") == 3
+    assert not any(e.group == "ITL" for e in build_ligaments(reference_spine_landmarks(), include_itl=False))
+
+
+def _rotate_upper(ligs, landmarks, joint: str, angle_rad: float, axis_col: int):
+    """Lengths after rotating every point of the bodies above ``joint`` about its axis (rigid, about the centre)."""
+    jf = landmarks.joint(joint).frame
+    k = jf.rotation[:, axis_col]
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    rot = np.eye(3) + np.sin(angle_rad) * kx + (1 - np.cos(angle_rad)) * kx @ kx
+    order = ["pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body"]
+    _upper, lower = joint.split("_")
+    lower_body = {"S1": "pelvis"}.get(lower, lower)
+    cut = order.index(lower_body)
+    out = []
+    for e in ligs:
+        pts = []
+        for p in e.points:
+            x = p.position_mm
+            if order.index(p.body) > cut:
+                x = jf.origin_mm + rot @ (x - jf.origin_mm)
+            pts.append(x)
+        out.append(np.sum(np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1)) / 1000)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("joint", ["L1_L2", "L4_L5", "L5_S1"])
+def test_posterior_ligaments_lengthen_in_flexion(joint):
+    lm = reference_spine_landmarks()
+    ligs = [e for e in build_ligaments(lm) if e.level == joint]
+    l0 = path_lengths_m(ligs)
+    lf = _rotate_upper(ligs, lm, joint, np.radians(5.0), axis_col=1)  # +y (left) = flexion
+    le = _rotate_upper(ligs, lm, joint, np.radians(-5.0), axis_col=1)
+    for e, a, b, c in zip(ligs, l0, lf, le, strict=True):
+        if e.group in ("LF", "ISL", "SSL", "PLL"):
+            assert b > a > c, e.name
+        if e.group == "ALL":
+            assert b < a < c, e.name
+
+
+def test_disc_moments_restoring_and_monotonic():
+    for law_name in ("schmidt1998_linear", "han2010_polynomial"):
+        laws = load_disc_laws(law=law_name)
+        angles = np.radians(np.linspace(-15, 15, 61))
+        for k in range(3):
+            m = []
+            for a in angles:
+                v = np.zeros(3)
+                v[k] = a
+                m.append(disc_moments_n_m(laws, {"L4_L5": v})["L4_L5"][k])
+            m = np.array(m)
+            assert np.all(m * angles <= 0), (law_name, k)
+            assert np.all(np.diff(m) < 0), (law_name, k)
+    lin = load_disc_laws()
+    mom = disc_moments_n_m(lin, {"L4_L5": np.radians([1.0, -1.0, 1.0])})["L4_L5"]
+    np.testing.assert_allclose(mom, [-0.3 * 1.8, 0.3 * 2.3, -0.3 * 8.4])
+    ext = disc_moments_n_m(lin, {"L4_L5": np.radians([-2.0, 0, 0])})["L4_L5"]
+    assert ext[0] == pytest.approx(0.3 * 2.6 * 2.0)
+
+
+def test_passive_joint_moments_sum_ligaments_and_discs():
+    rng = np.random.default_rng(20240601)
+    arms = rng.normal(scale=0.03, size=(4, 5))
+    forces = rng.uniform(0, 100, size=5)
+    rows = ["L4_L5:flexion", ("L4_L5", 1), "L5_S1/axial", "L3_L4:flexion"]
+    disc = {"L4_L5": np.array([-2.0, 1.0, 0.5]), "L5_S1": np.array([0.0, 0.0, -3.0])}
+    out = passive_joint_moments_n_m(forces, arms, disc, rows)
+    expect = arms @ forces + np.array([-2.0, 1.0, -3.0, 0.0])
+    np.testing.assert_allclose(out, expect)
+    with pytest.raises(PassiveTissueError):
+        passive_joint_moments_n_m(forces, arms, disc, ["L4_L5:twist"] * 4)

@@ -1,0 +1,569 @@
+"""Derive ``musclemodel/data/lumbar_fascicles.csv`` and ``reference_bone_points.csv`` from the reference model.
+
+Run from the repository root::
+
+    .venv/bin/python tools/derive_fascicles.py [--reference /work/shared/data/muscle_reference]
+
+Inputs (``shared/data/muscle_reference``): ``christophy2012_fascicles_from_myotorso.csv`` (210 fascicles of
+Christophy et al. 2012, "Lumbar_C_210", as converted to MuJoCo by MyoTorso, MyoHub/myo_sim, Apache-2.0) and
+``myotorso/myotorso_chain.xml`` (the MyoTorso body tree). Never mixed with the OpenSim skeleton's offsets.
+
+How the reference geometry is located
+-------------------------------------
+1. Reference frame. The MyoTorso ``sacrum`` body frame with every joint at zero (the model's neutral
+   posture). Body poses are composed from each ``<body pos=... euler=...>`` of the chain (angles in radians:
+   the joint ranges such as ``flex_extension -1.35..0.7538`` only make sense in radians; the euler angles are
+   all about the body z axis). MyoTorso axes are x anterior, y superior, z lateral right; the files written
+   here use RAS-oriented axes: r = z, a = x, s = y (a proper rotation), in millimetres.
+2. Lateral sign. Left fascicles must have r < 0 and right ones r > 0. A few MyoTorso sites break this
+   (``rect_abd_r`` has z < 0 at both ends, ``LTpT_T12_l`` at its sacrum site): the sign of r is set from the
+   fascicle's side, |r| kept. Every such fix is listed in the ``source`` column of the row.
+3. Bone points used to fit the per-bone similarity transforms (``reference_bone_points.csv``):
+   joint centres are the lumbar body origins (MyoTorso/Christophy lumbar frames sit at the vertebra's
+   inferior intervertebral joint); T12/L1 and T11/T12 are the origins of the ``thoracic12``/``thoracic11``
+   meshes in the ``torso`` body (the mesh frames also sit at the inferior joint); transverse-process tips
+   of L1-L4 are the insertion sites of iliocostalis lumborum pars lumborum ``IL_L<k>`` (which inserts on the
+   tips, Bogduk 1992); the L5 transverse process is the psoas ``Ps_L5_TP`` origin; the pubic symphysis is
+   the midpoint of the two rectus abdominis origins; ASIS is the internal oblique ``IO1`` origin (left and
+   right averaged in |r|, the MyoTorso sites differ by 2 cm); PSIS the mean of the ``IL_L1`` and ``LTpL_L1``
+   origins (posterior iliac crest next to the PSIS); the iliac crest top the most superior pelvis site
+   lateral of 50 mm. These are approximations of the bony landmarks by muscle attachment sites; they are
+   flagged as such in the file.
+
+How the fascicle table is made
+------------------------------
+* Local fascicles keep the reference's one-to-one fascicles (psoas 11, quadratus lumborum 7 posterior +
+  5 middle, multifidus 25, longissimus pars lumborum 5, iliocostalis pars lumborum 4, per side).
+* Global muscles, one actuator per side as Lerchl et al. 2022: rectus abdominis, external oblique, internal
+  oblique, and the fascicles of longissimus thoracis pars thoracis, iliocostalis lumborum pars thoracis and
+  quadratus lumborum anterior that run from the pelvis to the ribcage. The path is the largest-force
+  reference fascicle of the set that spans pelvis to ribcage (with its via points); PCSA is the sum over all
+  fascicles of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are
+  represented by this actuator).
+* Interspinales (not in Christophy 2012) are added by ``musclemodel.muscles`` at 1 cm2 (Lerchl 2022), one
+  midline fascicle per level between adjacent spinous-process tips.
+* PCSA_mm2 = F_max / sigma_ref, sigma_ref = 0.46 N/mm2 (46 N/cm2, the maximal muscle stress of Bogduk,
+  Macintosh & Pearcy 1992 used for the Christophy 2012 forces [unverified: the converter re-fitted F_max]).
+* Ends attached to a CT landmark of the same anatomical meaning: quadratus lumborum and iliocostalis
+  pars lumborum on the lumbar transverse-process tips, psoas vertebral-body origins on the lateral body
+  points, rectus abdominis on the pubic symphysis. Every other point is ``mapped``.
+* Path order: the end on the inferior body first ("origin"), the superior body last ("insertion").
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_REFERENCE = Path("/work/shared/data/muscle_reference")
+OUT_DIR = REPO / "musclemodel" / "data"
+
+SIGMA_REF_N_PER_MM2 = 0.46  # Bogduk, Macintosh & Pearcy 1992 (46 N/cm2)
+INTERSPINALES_PCSA_MM2 = 100.0  # Lerchl et al. 2022: 1 cm2
+BODY_MAP = {
+    "sacrum": "pelvis",
+    "lumbar5": "L5",
+    "lumbar4": "L4",
+    "lumbar3": "L3",
+    "lumbar2": "L2",
+    "lumbar1": "L1",
+    "torso": "upper_body",
+    "Abdomen": "abdomen",
+}
+BODY_RANK = {"pelvis": 0, "L5": 1, "L4": 2, "L3": 3, "L2": 4, "L1": 5, "upper_body": 6}
+GROUP_MAP = {
+    "psoas_major": "psoas_major",
+    "quadratus_lumborum": "quadratus_lumborum",
+    "multifidus": "multifidus",
+    "longissimus_thoracis_pars_lumborum": "longissimus",
+    "longissimus_thoracis_pars_thoracis": "longissimus",
+    "iliocostalis_lumborum_pars_lumborum": "iliocostalis",
+    "iliocostalis_lumborum_pars_thoracis": "iliocostalis",
+    "rectus_abdominis": "rectus_abdominis",
+    "external_oblique": "external_oblique",
+    "internal_oblique": "internal_oblique",
+}
+SOURCE = (
+    "Christophy et al. 2012 Biomech Model Mechanobiol 11:19 (Lumbar_C_210) via MyoTorso "
+    "(MyoHub/myo_sim, Apache-2.0; Walia et al. 2025)"
+)
+
+
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def body_poses(chain_xml: Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], dict[str, np.ndarray]]:
+    """World (sacrum-frame) rotation and origin of every body, and the thoracic mesh origins (MyoTorso axes, m)."""
+    root = ET.parse(chain_xml).getroot()
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    meshes: dict[str, np.ndarray] = {}
+
+    def visit(elem: ET.Element, rot: np.ndarray, org: np.ndarray, is_root: bool) -> None:
+        name = elem.get("name")
+        if is_root:
+            r, o = np.eye(3), np.zeros(3)
+        else:
+            pos = np.array([float(v) for v in elem.get("pos", "0 0 0").split()])
+            euler = np.array([float(v) for v in elem.get("euler", "0 0 0").split()])
+            if abs(euler[0]) > 0 or abs(euler[1]) > 0 or elem.get("quat") is not None:
+                raise ValueError(f"body {name}: only rotations about z are handled")
+            r = rot @ _rot_z(euler[2])
+            o = org + rot @ pos
+        poses[name] = (r, o)
+        for geom in elem.findall("geom"):
+            mesh = geom.get("mesh") or ""
+            m = re.search(r"thoracic(\d+)_s$", mesh)
+            if m:
+                gpos = np.array([float(v) for v in geom.get("pos", "0 0 0").split()])
+                meshes[f"T{m.group(1)}"] = o + r @ gpos
+        for child in elem.findall("body"):
+            visit(child, r, o, False)
+
+    sacrum = root.find("body") if root.tag != "body" else root
+    visit(sacrum, np.eye(3), np.zeros(3), True)
+    return poses, meshes
+
+
+def to_ras_mm(p_myo_m: np.ndarray) -> np.ndarray:
+    """MyoTorso axes (x anterior, y superior, z right) in m -> RAS-oriented axes (r, a, s) in mm."""
+    p = np.asarray(p_myo_m, dtype=float)
+    return 1000.0 * np.array([p[2], p[0], p[1]])
+
+
+def load_reference(reference: Path):
+    poses, meshes = body_poses(reference / "myotorso" / "myotorso_chain.xml")
+    rows = list(
+        csv.DictReader(open(reference / "christophy2012_fascicles_from_myotorso.csv", encoding="utf-8"))
+    )
+    fascicles = {}
+    for r in rows:
+        pts = []
+        fixes = []
+        sign = 1.0 if r["side"] == "right" else -1.0
+        for k, (body, x, y, z) in enumerate(json.loads(r["points"])):
+            rot, org = poses[body]
+            if z != 0 and np.sign(z) != sign:
+                fixes.append(f"point {k} lateral sign set from side")
+            zc = sign * abs(z)
+            world = org + rot @ np.array([x, y, zc])
+            pts.append((BODY_MAP[body], to_ras_mm(world)))
+        fascicles[r["fascicle"]] = {
+            "group": GROUP_MAP[r["group"]],
+            "ref_group": r["group"],
+            "side": r["side"],
+            "points": pts,
+            "fmax_n": float(r["max_isometric_force_N"]),
+            "fixes": fixes,
+        }
+    return poses, meshes, fascicles
+
+
+def _ordered(points):
+    if BODY_RANK[points[0][0]] > BODY_RANK[points[-1][0]]:
+        return list(reversed(points))
+    return list(points)
+
+
+def _landmark_for(name: str, side: str, end_body: str, group: str) -> tuple[str, str]:
+    """(landmark name, level) a fascicle end attaches to, or ("mapped", "")."""
+    if end_body in ("L1", "L2", "L3", "L4", "L5"):
+        if group in ("quadratus_lumborum", "iliocostalis") and (
+            name.startswith("QL_") or name.startswith("IL_L")
+        ):
+            return f"transverse_process_tip_{side}", end_body
+        if name.startswith("Ps_") and name.endswith(f"_VB_{side[0]}"):
+            return f"body_lateral_{side}", end_body
+    if end_body == "pelvis" and group == "rectus_abdominis":
+        return "pubic_symphysis", "pelvis"
+    return "mapped", ""
+
+
+def _row(name, group, side, points, pcsa_mm2, fmax_n, members, note):
+    pts = _ordered(points)
+    o_attach, o_level = (
+        _landmark_for(members[0], side, pts[0][0], group) if len(members) == 1 else ("mapped", "")
+    )
+    i_attach, i_level = (
+        _landmark_for(members[0], side, pts[-1][0], group) if len(members) == 1 else ("mapped", "")
+    )
+    if group == "rectus_abdominis":
+        o_attach, o_level = _landmark_for(members[0], side, pts[0][0], group)
+    path = ";".join(f"{b}:{p[0]:.2f}:{p[1]:.2f}:{p[2]:.2f}" for b, p in pts)
+    return {
+        "name": name,
+        "group": group,
+        "side": side,
+        "bodies": ";".join(b for b, _ in pts),
+        "origin_attach": o_attach,
+        "origin_level": o_level,
+        "insertion_attach": i_attach,
+        "insertion_level": i_level,
+        "path_ref_mm": path,
+        "pcsa_mm2": f"{pcsa_mm2:.1f}",
+        "fmax_reference_n": f"{fmax_n:.2f}",
+        "reference_fascicles": ";".join(members),
+        "source": SOURCE + (f"; {note}" if note else ""),
+    }
+
+
+def build_rows(fascicles) -> list[dict]:
+    rows = []
+    global_sets = {
+        "rectus_abdominis": lambda n, f: f["ref_group"] == "rectus_abdominis",
+        "external_oblique": lambda n, f: f["ref_group"] == "external_oblique",
+        "internal_oblique": lambda n, f: f["ref_group"] == "internal_oblique",
+        "longissimus_thoracic": lambda n, f: f["ref_group"] == "longissimus_thoracis_pars_thoracis",
+        "iliocostalis_thoracic": lambda n, f: f["ref_group"] == "iliocostalis_lumborum_pars_thoracis",
+        "quadratus_lumborum_ribcage": lambda n, f: n.startswith("QL_ant"),
+    }
+    used = set()
+    for side in ("right", "left"):
+        for gname, pred in global_sets.items():
+            members = [n for n, f in fascicles.items() if f["side"] == side and pred(n, f)]
+            spanning = [
+                n
+                for n in members
+                if {fascicles[n]["points"][0][0], fascicles[n]["points"][-1][0]} == {"pelvis", "upper_body"}
+            ]
+            rep = max(spanning, key=lambda n: fascicles[n]["fmax_n"])
+            fmax = sum(fascicles[n]["fmax_n"] for n in members)
+            fixes = [f"{n}: {x}" for n in members for x in fascicles[n]["fixes"]]
+            note = (
+                f"global actuator (Lerchl 2022): path of {rep}, PCSA = sum over {len(members)} fascicles"
+                + (f"; {', '.join(fixes)}" if fixes else "")
+            )
+            group = fascicles[rep]["group"]
+            rows.append(
+                _row(
+                    f"{gname}_global_{side[0]}",
+                    group,
+                    side,
+                    fascicles[rep]["points"],
+                    fmax / SIGMA_REF_N_PER_MM2,
+                    fmax,
+                    [rep] if group == "rectus_abdominis" else members,
+                    note,
+                )
+            )
+            used.update(members)
+    for n, f in fascicles.items():
+        if n in used:
+            continue
+        note = "; ".join(f["fixes"])
+        rows.append(
+            _row(
+                n,
+                f["group"],
+                f["side"],
+                f["points"],
+                f["fmax_n"] / SIGMA_REF_N_PER_MM2,
+                f["fmax_n"],
+                [n],
+                note,
+            )
+        )
+    rows.extend(interspinales_rows())
+    return rows
+
+
+def interspinales_rows() -> list[dict]:
+    """Interspinales between adjacent spinous-process tips (T12/L1 ... L4/L5; the sacrum has no tip landmark)."""
+    body_of = {"T12": "upper_body", "L1": "L1", "L2": "L2", "L3": "L3", "L4": "L4", "L5": "L5"}
+    pairs = [("L1", "T12"), ("L2", "L1"), ("L3", "L2"), ("L4", "L3"), ("L5", "L4")]
+    out = []
+    for lower, upper in pairs:
+        out.append(
+            {
+                "name": f"IS_{upper}_{lower}",
+                "group": "interspinales",
+                "side": "midline",
+                "bodies": f"{body_of[lower]};{body_of[upper]}",
+                "origin_attach": "spinous_process_tip",
+                "origin_level": lower,
+                "insertion_attach": "spinous_process_tip",
+                "insertion_level": upper,
+                "path_ref_mm": f"{body_of[lower]}:::;{body_of[upper]}:::",
+                "pcsa_mm2": f"{INTERSPINALES_PCSA_MM2:.1f}",
+                "fmax_reference_n": "",
+                "reference_fascicles": "",
+                "source": "Lerchl et al. 2022 Front Bioeng Biotechnol 10:862804: interspinales added at 1 cm2 PCSA "
+                "(not in Christophy 2012)",
+            }
+        )
+    return out
+
+
+def bone_points(poses, meshes, fascicles) -> list[dict]:
+    out = []
+
+    def add(bone, key, p, how):
+        out.append(
+            {
+                "bone": bone,
+                "point": key,
+                "r_mm": f"{p[0]:.2f}",
+                "a_mm": f"{p[1]:.2f}",
+                "s_mm": f"{p[2]:.2f}",
+                "derivation": how,
+            }
+        )
+
+    def site(name, index):
+        return fascicles[name]["points"][index][1]
+
+    levels = ["L1", "L2", "L3", "L4", "L5"]
+    origin = {lv: to_ras_mm(poses[f"lumbar{lv[1]}"][1]) for lv in levels}
+    t12 = to_ras_mm(meshes["T12"])
+    t11 = to_ras_mm(meshes["T11"])
+    for k, lv in enumerate(levels):
+        below = "S1" if lv == "L5" else levels[k + 1]
+        above = "T12" if lv == "L1" else levels[k - 1]
+        add(lv, f"joint:{lv}_{below}", origin[lv], f"origin of MyoTorso body lumbar{lv[1]} (inferior joint)")
+        sup = t12 if lv == "L1" else origin[above]
+        add(lv, f"joint:{above}_{lv}", sup, "origin of the body above (T12 mesh origin for L1)")
+        for side in ("left", "right"):
+            s = side[0]
+            if lv == "L5":
+                p = site(f"Ps_L5_TP_{s}", 0)
+                how = f"Ps_L5_TP_{s} origin (psoas on the L5 transverse process) [approximate tip]"
+            else:
+                p = next(pt for b, pt in fascicles[f"IL_{lv}_{s}"]["points"] if b == lv)
+                how = f"IL_{lv}_{s} insertion (iliocostalis lumborum on the transverse-process tip)"
+            add(lv, f"transverse_process_tip_{side}", p, how)
+    add("pelvis", "joint:L5_S1", origin["L5"], "origin of MyoTorso body lumbar5")
+    ra = [next(pt for b, pt in fascicles[f"rect_abd_{s}"]["points"] if b == "pelvis") for s in "rl"]
+    add(
+        "pelvis",
+        "pubic_symphysis",
+        (ra[0] + ra[1]) / 2,
+        "midpoint of the rectus abdominis origins [approximate]",
+    )
+    io1 = [next(pt for b, pt in fascicles[f"IO1_{s}"]["points"] if b == "pelvis") for s in "rl"]
+    half = (abs(io1[0][0]) + abs(io1[1][0])) / 2
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        p = (io1[0] + io1[1]) / 2
+        p = np.array([sign * half, p[1], p[2]])
+        add("pelvis", f"asis_{side}", p, "IO1 origin, |r| averaged over sides [approximate]")
+        s = side[0]
+        ps = (
+            np.array(next(pt for b, pt in fascicles[f"IL_L1_{s}"]["points"] if b == "pelvis"))
+            + np.array(next(pt for b, pt in fascicles[f"LTpL_L1_{s}"]["points"] if b == "pelvis"))
+        ) / 2
+        add(
+            "pelvis",
+            f"psis_{side}",
+            ps,
+            "mean of IL_L1 and LTpL_L1 origins (posterior iliac crest) [approximate]",
+        )
+        crest = [
+            pt
+            for n, f in fascicles.items()
+            if f["side"] == side
+            for b, pt in f["points"]
+            if b == "pelvis" and abs(pt[0]) > 50.0
+        ]
+        top = max(crest, key=lambda p: p[2])
+        add(
+            "pelvis",
+            f"iliac_crest_top_{side}",
+            top,
+            "most superior pelvis site lateral of 50 mm [approximate]",
+        )
+    add("upper_body", "joint:T12_L1", t12, "origin of the thoracic12 mesh in body torso")
+    add("upper_body", "joint:T11_T12", t11, "origin of the thoracic11 mesh in body torso")
+    return out
+
+
+def _write_csv(path: Path, rows: list[dict], header_comment: str) -> None:
+    buf = io.StringIO()
+    for line in header_comment.strip().splitlines():
+        buf.write(f"# {line}\n")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    path.write_text(buf.getvalue(), encoding="utf-8")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
+    ap.add_argument("--out-dir", type=Path, default=OUT_DIR)
+    args = ap.parse_args()
+    poses, meshes, fascicles = load_reference(args.reference)
+    rows = build_rows(fascicles)
+    comment = (
+        "Lumbar muscle fascicles of lumbarload, derived by tools/derive_fascicles.py from Christophy et al. 2012\n"
+        "(Lumbar_C_210) as converted by MyoTorso (MyoHub/myo_sim, Apache-2.0, see NOTICE).\n"
+        "path_ref_mm: body:r:a:s per path point, reference neutral frame (MyoTorso sacrum frame, RAS axes, mm),\n"
+        "inferior end first. *_attach: LandmarkName value or 'mapped' (similarity transform of the bone).\n"
+        f"pcsa_mm2 = fmax_reference_n / {SIGMA_REF_N_PER_MM2} N/mm2 (Bogduk et al. 1992 maximal stress)."
+    )
+    _write_csv(args.out_dir / "lumbar_fascicles.csv", rows, comment)
+    _write_csv(
+        args.out_dir / "reference_bone_points.csv",
+        bone_points(poses, meshes, fascicles),
+        "Reference bone points in the reference neutral frame (RAS axes, mm); see tools/derive_fascicles.py.",
+    )
+    write_passive(args.reference.parent / "passive_tissue_literature.csv", args.out_dir)
+    print(f"wrote {len(rows)} fascicles and the passive-tissue tables to {args.out_dir}")
+
+
+# --- passive tissues -----------------------------------------------------------------------------------
+#: Parts each ligament is split into here, and the parts of the tabulated stiffness (AMMR per-part values).
+LIGAMENT_PARTS = {"ALL": 3, "PLL": 1, "LF": 2, "ISL": 1, "SSL": 1, "ITL": 2}
+TABULATED_PARTS = {"ALL": 1, "PLL": 1, "LF": 2, "ISL": 1, "SSL": 1, "ITL": 4}
+#: Transition point A of Lerchl eq. 1 as a fraction of the failure strain [assumption, see passive.py].
+TRANSITION_FRACTION = 0.25
+TOE_EXPONENT = 2.0
+#: ITL failure strain of Chazal 1985 as tabulated (epsIT = 0.16).
+ITL_FAILURE_STRAIN = 0.16
+#: Neutral pre-strains of the literature Lerchl 2022 used; the shared data holds none of them.
+PRESTRAIN = {
+    "ALL": (
+        0.10,
+        "Tkaczuk 1968 Acta Orthop Scand Suppl 115 (ALL pre-tension), as used by Lerchl 2022",
+        "value not in shared data: verify",
+    ),
+    "PLL": (
+        0.10,
+        "Tkaczuk 1968 Acta Orthop Scand Suppl 115 (PLL pre-tension), as used by Lerchl 2022",
+        "value not in shared data: verify",
+    ),
+    "LF": (
+        0.05,
+        "Nachemson & Evans 1968 J Biomech 1:211 (about 10%), reduced to 5% by Lerchl 2022",
+        "value not in shared data: verify",
+    ),
+    "ISL": (
+        0.0,
+        "Robertson et al. 2013 J Mech Behav Biomed Mater 23:117 (near-zero/negative pre-strain)",
+        "value not in shared data: assumed 0, verify",
+    ),
+    "SSL": (
+        0.0,
+        "Robertson et al. 2013 J Mech Behav Biomed Mater 23:117 (near-zero/negative pre-strain)",
+        "value not in shared data: assumed 0, verify",
+    ),
+    "ITL": (0.0, "no measurement available", "assumed 0"),
+}
+
+
+def derive_ligaments(literature: Path) -> tuple[list[dict], list[dict]]:
+    """Rows of ``ligaments.csv`` and ``discs.csv`` from ``passive_tissue_literature.csv``."""
+    rows = list(csv.DictReader(open(literature, encoding="utf-8")))
+    vals: dict[tuple[str, str, str], tuple[float, dict]] = {}
+    for r in rows:
+        if r["type"] == "ligament":
+            vals[(r["tissue"], r["level"], r["parameter"])] = (float(r["value"]), r)
+    levels = ["T12L1", "L1L2", "L2L3", "L3L4", "L4L5", "L5S1"]
+    joint = {
+        "T12L1": "T12_L1",
+        "L1L2": "L1_L2",
+        "L2L3": "L2_L3",
+        "L3L4": "L3_L4",
+        "L4L5": "L4_L5",
+        "L5S1": "L5_S1",
+    }
+    lig_rows = []
+    for lv in levels:
+        for lig in ("ALL", "PLL", "LF", "ISL", "SSL", "ITL"):
+            k_tab, src = vals[(lig, lv, "stiffness_k_per_part")]
+            k_total = k_tab * TABULATED_PARTS[lig]
+            if lig == "ITL":
+                eps_f = ITL_FAILURE_STRAIN
+                eps_src = "Chazal et al. 1985 J Biomech 18:167 (epsIT = 0.16 as tabulated in AMMR v3.2.1)"
+            else:
+                eps_f = vals[(lig, lv, "failure_strain_raw")][0]
+                eps_src = src["original_source"]
+            pre, pre_src, pre_flag = PRESTRAIN[lig]
+            lig_rows.append(
+                {
+                    "ligament": lig,
+                    "joint": joint[lv],
+                    "n_parts": LIGAMENT_PARTS[lig],
+                    "stiffness_total_n_per_mm": f"{k_total:.3f}",
+                    "stiffness_part_n_per_mm": f"{k_total / LIGAMENT_PARTS[lig]:.3f}",
+                    "failure_strain": f"{eps_f:.3f}",
+                    "transition_strain": f"{TRANSITION_FRACTION * eps_f:.4f}",
+                    "toe_exponent": f"{TOE_EXPONENT:.1f}",
+                    "prestrain": f"{pre:.3f}",
+                    "stiffness_source": src["original_source"] + "; tabulated in " + src["tabulated_in"],
+                    "failure_source": eps_src,
+                    "transition_source": f"assumed {TRANSITION_FRACTION:g} x failure strain, toe exponent "
+                    f"{TOE_EXPONENT:g} with slope continuity (Lerchl 2022 eq. 1 shape) [assumption]",
+                    "prestrain_source": pre_src,
+                    "prestrain_flag": pre_flag,
+                }
+            )
+    disc_rows = []
+    for r in csv.DictReader(open(literature, encoding="utf-8")):
+        if r["type"] == "disc_rotational_stiffness_linear" and r["tissue"].startswith("IVD (cumulative"):
+            axis = {"Flex": "flexion", "Ext": "extension", "Latbend": "lateral", "AxialRot": "axial"}[
+                r["parameter"]
+            ]
+            disc_rows.append(
+                {
+                    "law": "schmidt1998_linear",
+                    "axis": axis,
+                    "c1_n_m_per_deg": r["value"],
+                    "c2_n_m_per_deg2": "0",
+                    "c3_n_m_per_deg3": "0",
+                    "disc_share": "0.3",
+                    "source": r["original_source"] + "; disc share 0.3 of the motion-segment stiffness "
+                    "when ligaments are modelled (AMMR v3.2.1)",
+                }
+            )
+    han = {
+        "flexion": ("0.4726", "-0.0141", "0.002"),
+        "extension": ("0.4726", "0.0141", "0.002"),
+        "lateral": ("0.6989", "0.0087", "0"),
+        "axial": ("1.0191", "0", "0.0061"),
+    }
+    for axis, (c1, c2, c3) in han.items():
+        disc_rows.append(
+            {
+                "law": "han2010_polynomial",
+                "axis": axis,
+                "c1_n_m_per_deg": c1,
+                "c2_n_m_per_deg2": c2,
+                "c3_n_m_per_deg3": c3,
+                "disc_share": "1.0",
+                "source": 'K.S. Han et al. 2010 "checked against Heuer et al." (AMMR v3.2.1); '
+                "the tabulated polynomial written as a magnitude per direction of rotation, see musclemodel/passive.py",
+            }
+        )
+    return lig_rows, disc_rows
+
+
+def write_passive(literature: Path, out_dir: Path) -> None:
+    lig_rows, disc_rows = derive_ligaments(literature)
+    _write_csv(
+        out_dir / "ligaments.csv",
+        lig_rows,
+        "Ligament parameters for Lerchl 2022 eq. 1 (musclemodel/passive.py), derived by\n"
+        "tools/derive_fascicles.py from shared/data/passive_tissue_literature.csv. Stiffness per part =\n"
+        "total / n_parts; linear-region stiffness = Pintar 1992 k; failure point B at the failure strain;\n"
+        "transition point A at transition_strain; rest length l0 = neutral length / (1 + prestrain).",
+    )
+    _write_csv(
+        out_dir / "discs.csv",
+        disc_rows,
+        "Disc moment-rotation laws (musclemodel/passive.py), angle x in degrees, moment in N*m.\n"
+        "Magnitude |M| = disc_share * (c1 |x| + c2 x^2 + c3 |x|^3) opposite to the rotation (restoring).\n"
+        "Han 2010 flexion polynomial as tabulated: M = -0.4726 x + 0.0141 x^2 - 0.002 x^3 (x > 0 flexion),\n"
+        "written here in magnitude form per direction.",
+    )
+
+
+if __name__ == "__main__":
+    main()
