@@ -262,7 +262,8 @@ class StaticOptimizer:
                            method, solver_status)
             return self._solution(report.force_n, STATUS_FAILED, method, A, tau, None, elapsed, iters, None,
                                   message=f"solver failed ({solver_status or 'no convergence'}) on a feasible case")
-        if certificate is None or certificate.margin_n_m <= 0:
+        # Prefer the LP certificate: with max|y| = 1 its margin is the minimal total reserve moment.
+        if report.certificate is not None or certificate is None or certificate.margin_n_m <= 0:
             certificate = report.certificate
         rows = report.rows
         message = (describe_rows(rows) + "; fix: check the load case (hand load, posture) and the model "

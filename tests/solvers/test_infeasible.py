@@ -1,0 +1,107 @@
+"""Infeasible moments: detected, certified (Farkas), rows named with numbers, reserves on request."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solvers import MuscleForceInfeasibleError, StaticOptimizer
+from solvers.dual_newton import farkas_margin, solve_dual_newton
+from solvers.feasibility import row_ranges
+from solvers.synthetic import random_batch
+
+NAMES3 = ("L4_L5/flexion", "L4_L5/lateral_bending", "L5_S1/flexion")
+
+
+def _assert_certificate_proves_infeasibility(A, tau, fmax, cert, rng):
+    """Check the Farkas inequality independently: y^T A F <= bound < y^T tau for every F in the box."""
+    y = cert.y
+    assert cert.margin_n_m > 0
+    bound = np.maximum(A.T @ y, 0) @ fmax
+    assert bound == pytest.approx(cert.achievable_n_m, rel=1e-12, abs=1e-9)
+    assert y @ tau == pytest.approx(cert.required_n_m, rel=1e-12, abs=1e-9)
+    assert y @ tau > bound
+    samples = rng.uniform(0, 1, (2000, A.shape[1])) * fmax
+    assert np.all(samples @ (A.T @ y) <= bound + 1e-9)
+
+
+@pytest.fixture
+def over_demand():
+    """A 210 x 12 case whose L4_L5 flexion demand is 1.5x what the muscles can produce on that row alone."""
+    b = random_batch(np.random.default_rng(5), n_cases=1)
+    A, tau = b.moment_arms_m[0], b.required_moment_n_m[0].copy()
+    j = b.row_names.index("L4_L5/flexion")
+    tau[j] = 1.5 * row_ranges(A, b.max_force_n)[1][j]
+    return b, A, tau, j
+
+
+def test_over_demand_raises_with_row_names_and_numbers(over_demand):
+    b, A, tau, j = over_demand
+    opt = StaticOptimizer(b.pcsa_mm2, b.max_force_n, n_rows=12, row_names=b.row_names)
+    upper = row_ranges(A, b.max_force_n)[1][j]
+    with pytest.raises(MuscleForceInfeasibleError, match=r"L4_L5/flexion: required [\d.]+ N m exceeds") as exc:
+        opt.solve(A, tau)
+    msg = str(exc.value)
+    assert f"{tau[j]:.1f} N m" in msg and f"{upper:.1f} N m" in msg and "fix:" in msg
+    sol = exc.value.solution
+    assert sol.status == "infeasible"
+    assert np.all(np.isnan(sol.force_n))
+    assert [r.row for r in sol.infeasible_rows] == ["L4_L5/flexion"]
+    assert sol.infeasible_rows[0].shortfall_n_m >= tau[j] - upper - 1e-6
+    _assert_certificate_proves_infeasibility(A, tau, b.max_force_n, sol.certificate, np.random.default_rng(1))
+
+
+def test_fast_path_itself_returns_a_farkas_certificate(over_demand):
+    b, A, tau, _ = over_demand
+    raw = solve_dual_newton(A[None], tau[None], b.pcsa_mm2 ** -3.0, b.max_force_n, 3.0)
+    assert raw.farkas[0] and not raw.converged[0]
+    assert farkas_margin(A, tau, b.max_force_n, raw.farkas_y[0]) > 0
+
+
+def test_jointly_infeasible_rows_are_named():
+    """Each row reachable alone, but not together: nearly parallel rows asked to differ."""
+    rng = np.random.default_rng(9)
+    n = 30
+    pcsa = rng.uniform(50, 1500, n)
+    a1 = rng.uniform(0.01, 0.08, n)
+    A = np.vstack([a1, a1 * rng.uniform(0.95, 1.05, n), rng.uniform(-0.08, 0.08, n)])
+    lo, hi = row_ranges(A, pcsa)
+    tau = np.array([0.8 * hi[0], 0.2 * hi[1], 0.0])
+    assert np.all((tau >= lo) & (tau <= hi))
+    opt = StaticOptimizer(pcsa, pcsa, n_rows=3, row_names=NAMES3)
+    sol = opt.solve(A, tau, on_infeasible="return")
+    assert sol.status == "infeasible"
+    named = {r.row for r in sol.infeasible_rows}
+    assert named & {"L4_L5/flexion", "L4_L5/lateral_bending"}
+    assert "cannot be balanced together" in sol.message
+    _assert_certificate_proves_infeasibility(A, tau, pcsa, sol.certificate, rng)
+    # The certificate margin equals the minimal total reserve (LP duality, |y|_inf <= 1).
+    total = sum(abs(r.shortfall_n_m) for r in sol.infeasible_rows)
+    assert sol.certificate.margin_n_m == pytest.approx(total, rel=1e-6)
+
+
+@pytest.mark.parametrize("method", ["auto", "reference"])
+def test_reserve_actuators_balance_and_are_reported(over_demand, method):
+    b, A, tau, j = over_demand
+    opt = StaticOptimizer(b.pcsa_mm2, b.max_force_n, n_rows=12, row_names=b.row_names)
+    sol = opt.solve(A, tau, reserve=True, method=method)
+    assert sol.status == "infeasible_reserve"
+    assert sol.reserve_n_m.shape == (12,)
+    np.testing.assert_allclose(A @ sol.force_n + sol.reserve_n_m, tau, atol=1e-6)
+    assert np.all(sol.force_n >= -1e-9) and np.all(sol.force_n <= b.max_force_n * (1 + 1e-9))
+    # The heavy penalty puts the reserve on the over-demanded row, at least the single-row shortfall.
+    upper = row_ranges(A, b.max_force_n)[1][j]
+    assert np.argmax(np.abs(sol.reserve_n_m)) == j
+    assert sol.reserve_n_m[j] >= tau[j] - upper - 1e-6
+    assert [r.row for r in sol.infeasible_rows] == ["L4_L5/flexion"]
+
+
+def test_batch_mixes_feasible_and_infeasible_cases(over_demand):
+    b, A, tau, _ = over_demand
+    opt = StaticOptimizer(b.pcsa_mm2, b.max_force_n, n_rows=12, row_names=b.row_names)
+    arms = np.stack([A, A, A])
+    taus = np.stack([b.required_moment_n_m[0], tau, 0.5 * b.required_moment_n_m[0]])
+    sols = opt.solve_batch(arms, taus)
+    assert [s.status for s in sols] == ["optimal", "infeasible", "optimal"]
+    with pytest.raises(MuscleForceInfeasibleError, match="load case 1: L4_L5/flexion"):
+        opt.solve_batch(arms, taus, on_infeasible="raise")
