@@ -4,7 +4,8 @@ Writes into ``OUT``:
 
 - ``cohort_loads.parquet`` and ``cohort_loads.csv``: tidy, one row per patient x load case x level: the
   columns of every patient's ``loads.csv``, then the record columns (``sex``, ``height_m``,
-  ``body_mass_kg``, ``age`` and any extra manifest columns), the alignment measures of ``landmarks.json``
+  ``body_mass_kg``, ``age``: the manifest's values over the patient's record file, as the pipeline resolves
+  them; and any extra manifest columns), the alignment measures of ``landmarks.json``
   (``*_deg``), the body mass the model used (``model_body_mass_kg``) and QC columns: per patient
   ``qc_truncated_fov``, ``qc_fallbacks_used``, ``qc_n_flags``, ``qc_flags`` (all flags, ``;``-joined), per row
   ``qc_level_flags`` (the flags naming either vertebra of the level) and ``qc_level_truncated_fov``;
@@ -206,6 +207,21 @@ def patient_metadata(patient_folder: Path) -> dict[str, object]:
     return meta
 
 
+def _resolved_record(entry) -> dict[str, object]:
+    """The record the pipeline used: the manifest's record file with the manifest's values on top."""
+    values = entry.record_values()
+    if entry.record is None:
+        return values
+    from pipeline.run import resolve_record
+
+    try:
+        rec = resolve_record(entry.to_inputs())
+    except BadInputError as exc:
+        logger.warning("patient %s: record not readable for the tables (%s)", entry.patient_id, exc)
+        return values
+    return {**values, **{k: getattr(rec, k) for k in RECORD_COLUMNS}}
+
+
 def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFrame:
     """Concatenate the ``loads.csv`` of every finished patient with record, alignment and QC columns."""
     out_dir = Path(out_dir)
@@ -231,7 +247,7 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
         meta = patient_metadata(folder)
         rec_out = meta.pop("_record")
         entry = manifest.entry(pid) if manifest is not None else None
-        record = entry.record_values() if entry is not None else {}
+        record = _resolved_record(entry) if entry is not None else {}
         for col in RECORD_COLUMNS:
             value = record.get(col)
             if value is None:

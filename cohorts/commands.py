@@ -14,6 +14,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
     p.add_argument("--criterion", default=None, help="muscle-force criterion (see lumbarload run --help)")
+    p.add_argument("--no-figures", action="store_true", help="skip the per-patient PNG figures")
 
 
 def options_from_args(args: argparse.Namespace):
@@ -24,6 +25,7 @@ def options_from_args(args: argparse.Namespace):
         "load_cases": args.load_cases,
         "sigma_max_mpa": args.sigma_max_mpa,
         "criterion": args.criterion,
+        "figures": False if args.no_figures else None,
     }
     return RunOptions(**{k: v for k, v in given.items() if v is not None})
 

@@ -121,7 +121,9 @@ def test_failures_isolated_and_tables_match_closed_form(tmp_path):
     assert p03.loc[("standing", "T12_L1"), "qc_level_truncated_fov"]
     assert not p03.loc[("standing", "L1_L2"), "qc_level_truncated_fov"]
     assert p03.loc[("standing", "L1_L2"), "qc_level_flags"] == ""
-    assert p03.loc[("standing", "T12_L1"), "qc_level_flags"] == "T12: vertebra touches the field-of-view border"
+    assert (
+        p03.loc[("standing", "T12_L1"), "qc_level_flags"] == "T12: vertebra touches the field-of-view border"
+    )
     assert set(loads["sex"]) == {"female"} and set(loads["group"]) <= {"g0", "g1"}
     assert loads.loc[loads.patient_id == "p01", "body_mass_kg"].eq(95.0).all()
     assert loads.loc[loads.patient_id == "p00", "body_mass_kg"].isna().all()
