@@ -247,3 +247,70 @@ def test_sigma_max_must_be_positive():
     lm = reference_spine_landmarks()
     with pytest.raises(ValueError, match="sigma_max"):
         build_muscles(lm, sigma_max_mpa=0.0)
+
+
+#: Largest distance (mm) of a fascicle point from the nearest landmark of its bone.
+NEAR_BONE_MM = {"L5": 35.0, "L4": 35.0, "L3": 35.0, "L2": 35.0, "L1": 35.0, "pelvis": 80.0}
+#: Ribcage points: at most this far from an upper-body landmark and above the L2/L3 joint plane (the lower
+#: ribs' tips hang down to about the L2 level).
+NEAR_RIBCAGE_MM = 200.0
+BONE_LEVELS = {
+    "pelvis": ("pelvis", "S1"),
+    "L5": ("L5",),
+    "L4": ("L4",),
+    "L3": ("L3",),
+    "L2": ("L2",),
+    "L1": ("L1",),
+    "upper_body": ("T12", "T11", "rib12"),
+}
+
+
+def assert_ends_near_their_bones(muscles, landmarks):
+    j = landmarks.joint("L2_L3").frame
+    for m in muscles:
+        for p in m.points:
+            pts = np.array([q.position_mm for q in landmarks.points if q.level in BONE_LEVELS[p.body]])
+            d = float(np.min(np.linalg.norm(pts - p.position_mm, axis=1)))
+            if p.body == "upper_body":
+                assert d <= NEAR_RIBCAGE_MM, (m.name, d)
+                height = float((p.position_mm - j.origin_mm) @ j.rotation[:, 2])
+                assert height >= 0.0, (m.name, height)
+            else:
+                assert d <= NEAR_BONE_MM[p.body], (m.name, p.body, d)
+
+
+def test_every_end_lies_near_its_bone():
+    rng = np.random.default_rng(RNG_SEED + 11)
+    known = SimilarityTransform(0.95, random_rotation(rng), np.array([30.0, 10.0, -500.0]))
+    lm = reference_spine_landmarks(known)
+    assert_ends_near_their_bones(build_muscles(lm), lm)
+
+
+# --- on the default phantom ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def phantom_landmarks():
+    truth_mod = pytest.importorskip("phantom.truth")
+    phantom = pytest.importorskip("phantom")
+    if not hasattr(phantom, "generate_phantom"):
+        pytest.skip("phantom.generate_phantom not available yet")
+    ph = phantom.generate_phantom(phantom.default_params())
+    return truth_mod.truth_to_spine_landmarks(ph.truth if hasattr(ph, "truth") else ph)
+
+
+def test_phantom_moment_arms_within_25_percent_of_reference(phantom_landmarks, capsys):
+    lm = phantom_landmarks
+    muscles = build_muscles(lm)
+    table = compare_moment_arms(muscles, lm)
+    with capsys.disabled():
+        print("\nL4/L5 flexion moment arms (mm), mean over the same fascicles crossing L4/L5")
+        print(f"{'group':18s} {'phantom':>9s} {'Christophy':>11s} {'ratio':>6s}  n")
+        for group, ours, ref, n in table:
+            print(f"{group:18s} {1e3 * ours:9.1f} {1e3 * ref:11.1f} {ours / ref:6.2f}  {n}")
+    for group, ours, ref, _ in table:
+        assert abs(ours - ref) <= MOMENT_ARM_TOLERANCE * abs(ref), group
+
+
+def test_phantom_ends_lie_near_their_bones(phantom_landmarks):
+    assert_ends_near_their_bones(build_muscles(phantom_landmarks), phantom_landmarks)
