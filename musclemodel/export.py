@@ -1,0 +1,289 @@
+"""Model exports: URDF (Pinocchio round trip) and OpenSim 4.0 ``.osim`` (cross-checks in OpenSim).
+
+URDF (``write_urdf``)
+    Links ``ground`` (root, massless) and one per chain body with its mass, COM and inertia in the body
+    frame. The hip and shoulder joints are ``revolute`` about y. Each spherical spine joint becomes three
+    ``revolute`` joints ``<joint>_rx``, ``<joint>_ry``, ``<joint>_rz`` about the joint frame's x, y, z through
+    two massless links ``<body>_rx`` / ``<body>_ry``; the spherical rotation R equals ``Rx(a) Ry(b) Rz(c)``.
+    Why not ``floating``: it adds three translations that our discs do not have. With three revolutes the
+    spatial force transmitted into each body (``data.f`` of ``<joint>_rz``, in the body frame) is identical to
+    the spherical joint's, and at the reference pose the three torques are the spherical joint's torque
+    components (x, y, z). URDF has no gravity: Pinocchio's default (-9.81 z) applies on loading, so set
+    ``model.gravity`` to the chain's (9.80665 m/s^2) before comparing. Numbers are written with 17
+    significant digits.
+
+OpenSim (``write_osim``, CONVENTIONS.md section 6, 4.0 syntax)
+    OpenSim frames are Y-up: x_os = anterior (W x), y_os = superior (W z), z_os = right (-W y); every body
+    frame is the chain's body frame with the same axis change, positions in metres. Joints are CustomJoints:
+    ``ground_hip`` (one rotation ``hip_tilt`` about the hip axis), three rotations per spine joint in the
+    order of :func:`musclemodel.posture.spine_joint_rotation` (``<joint>_flexion`` about the joint's left axis
+    = -z_os, ``<joint>_lateral_bending`` about -x_os, ``<joint>_axial_rotation`` about y_os), and
+    ``<shoulder>_elevation``. Spine flexion coordinates default to the neutral posture. Muscles are
+    ``PathActuator``s (``optimal_force`` = max force) with their path points on their bodies; ligaments are
+    not exported.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from lumbarload.atomic import write_text_atomic
+from musclemodel.chain import BODY_OF_JOINT, JOINT_NAMES, STANDARD_GRAVITY_M_PER_S2
+from musclemodel.geometry import body_fixed_paths
+from musclemodel.model import SpineModel
+
+#: W -> OpenSim axes: v_os = OSIM_FROM_W @ v_w (x anterior, y superior, z right).
+OSIM_FROM_W = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+OSIM_FROM_W.setflags(write=False)
+#: Joint-frame rotation axes of a spherical joint's coordinates in OpenSim body axes.
+SPINE_COORDINATE_AXES_OSIM: tuple[tuple[str, NDArray[np.float64]], ...] = (
+    ("flexion", OSIM_FROM_W @ np.array([0.0, 1.0, 0.0])),
+    ("lateral_bending", OSIM_FROM_W @ np.array([-1.0, 0.0, 0.0])),
+    ("axial_rotation", OSIM_FROM_W @ np.array([0.0, 0.0, 1.0])),
+)
+_URDF_LIMIT_RAD = 3.14159
+_OSIM_RANGE_RAD = 1.5707963
+
+
+def _f(x: float) -> str:
+    return f"{float(x):.17g}"
+
+
+def _vec(v) -> str:
+    return " ".join(_f(x) for x in np.asarray(v, dtype=np.float64).ravel())
+
+
+def _inertial_xml(parent: ET.Element, inertia: pin.Inertia) -> None:
+    el = ET.SubElement(parent, "inertial")
+    ET.SubElement(el, "origin", xyz=_vec(inertia.lever), rpy="0 0 0")
+    ET.SubElement(el, "mass", value=_f(inertia.mass))
+    i = np.asarray(inertia.inertia)
+    ET.SubElement(
+        el,
+        "inertia",
+        ixx=_f(i[0, 0]),
+        ixy=_f(i[0, 1]),
+        ixz=_f(i[0, 2]),
+        iyy=_f(i[1, 1]),
+        iyz=_f(i[1, 2]),
+        izz=_f(i[2, 2]),
+    )
+
+
+def _joint_xml(robot: ET.Element, name: str, parent: str, child: str, placement: pin.SE3, axis: str) -> None:
+    j = ET.SubElement(robot, "joint", name=name, type="revolute")
+    ET.SubElement(j, "origin", xyz=_vec(placement.translation), rpy=_vec(pin.rpy.matrixToRpy(placement.rotation)))
+    ET.SubElement(j, "parent", link=parent)
+    ET.SubElement(j, "child", link=child)
+    ET.SubElement(j, "axis", xyz=axis)
+    ET.SubElement(j, "limit", lower=_f(-_URDF_LIMIT_RAD), upper=_f(_URDF_LIMIT_RAD), effort="100000", velocity="100")
+
+
+def urdf_string(model: SpineModel) -> str:
+    """The URDF text of ``model`` (see module docstring)."""
+    chain = model.chain
+    pm = chain.model
+    robot = ET.Element("robot", name=f"lumbarload_{model.metadata.get('case_id', 'patient')}")
+    ET.SubElement(robot, "link", name="ground")
+    for jname in JOINT_NAMES:
+        jid = chain.joint_id(jname)
+        body = BODY_OF_JOINT[jname]
+        parent_joint = pm.names[int(pm.parents[jid])]
+        parent_link = "ground" if parent_joint == "universe" else BODY_OF_JOINT[parent_joint]
+        link = ET.SubElement(robot, "link", name=body)
+        _inertial_xml(link, pm.inertias[jid])
+        placement = pm.jointPlacements[jid]
+        if jname in chain.spine_joint_names:
+            ET.SubElement(robot, "link", name=f"{body}_rx")
+            ET.SubElement(robot, "link", name=f"{body}_ry")
+            _joint_xml(robot, f"{jname}_rx", parent_link, f"{body}_rx", placement, "1 0 0")
+            _joint_xml(robot, f"{jname}_ry", f"{body}_rx", f"{body}_ry", pin.SE3.Identity(), "0 1 0")
+            _joint_xml(robot, f"{jname}_rz", f"{body}_ry", body, pin.SE3.Identity(), "0 0 1")
+        else:
+            _joint_xml(robot, jname, parent_link, body, placement, "0 1 0")
+    ET.indent(robot)
+    return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
+
+
+def write_urdf(model: SpineModel, path: str | os.PathLike[str]) -> Path:
+    """Write ``model.urdf`` atomically; ``pin.buildModelFromUrdf(path)`` loads it back. Returns the path."""
+    return write_text_atomic(path, urdf_string(model))
+
+
+def spherical_to_xyz_angles(q_xyzw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angles (a, b, c) rad with ``R(q) = Rx(a) Ry(b) Rz(c)`` (the URDF joints of a spherical joint)."""
+    r = pin.Quaternion(np.asarray(q_xyzw, dtype=np.float64)).normalized().toRotationMatrix()
+    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
+    a = np.arctan2(-r[1, 2], r[2, 2])
+    c = np.arctan2(-r[0, 1], r[0, 0])
+    return np.array([a, b, c])
+
+
+def urdf_configuration(model: SpineModel, urdf_model: pin.Model, q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Map a chain configuration q (nq,) onto the URDF model's configuration (joint names, never ids)."""
+    chain = model.chain
+    q2 = pin.neutral(urdf_model)
+    for jname in JOINT_NAMES:
+        qj = np.asarray(q[chain.q_slice(jname)])
+        if jname in chain.spine_joint_names:
+            angles = spherical_to_xyz_angles(qj)
+            for suffix, ang in zip(("_rx", "_ry", "_rz"), angles, strict=True):
+                jm = urdf_model.joints[urdf_model.getJointId(jname + suffix)]
+                q2[jm.idx_q] = ang
+        else:
+            q2[urdf_model.joints[urdf_model.getJointId(jname)].idx_q] = qj[0]
+    return q2
+
+
+# --- OpenSim ------------------------------------------------------------------------------------------------
+
+
+def _xyz_body_fixed(rotation: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Body-fixed XYZ Euler angles (rad) with R = Rx Ry Rz (OpenSim ``orientation``)."""
+    return spherical_to_xyz_angles(pin.Quaternion(rotation).coeffs())
+
+
+def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrib: str) -> ET.Element:
+    el = ET.SubElement(parent, tag, attrib)
+    if text is not None:
+        el.text = text
+    return el
+
+
+def _offset_frame(frames: ET.Element, name: str, parent_path: str, translation, rotation) -> None:
+    f = _sub(frames, "PhysicalOffsetFrame", name=name)
+    _sub(f, "socket_parent", parent_path)
+    _sub(f, "translation", _vec(translation))
+    _sub(f, "orientation", _vec(_xyz_body_fixed(rotation)))
+
+
+def _coordinate(coords: ET.Element, name: str, default: float) -> None:
+    c = _sub(coords, "Coordinate", name=name)
+    _sub(c, "default_value", _f(default))
+    _sub(c, "default_speed_value", "0")
+    _sub(c, "range", f"{-_OSIM_RANGE_RAD} {_OSIM_RANGE_RAD}")
+    _sub(c, "clamped", "false")
+    _sub(c, "locked", "false")
+
+
+def _spatial_transform(joint: ET.Element, rotations: list[tuple[str, NDArray[np.float64]]]) -> None:
+    st = _sub(joint, "SpatialTransform")
+    used = [ax for _, ax in rotations]
+    # complete the rotation axes to three independent ones (unused axes carry a constant 0)
+    spare = [np.array(v, dtype=float) for v in ((1, 0, 0), (0, 1, 0), (0, 0, 1))]
+    while len(used) < 3:
+        for v in spare:
+            if np.linalg.matrix_rank(np.array([*used, v])) == len(used) + 1:
+                used.append(v)
+                break
+    for k in range(3):
+        ta = _sub(st, "TransformAxis", name=f"rotation{k + 1}")
+        if k < len(rotations):
+            _sub(ta, "coordinates", rotations[k][0])
+            _sub(ta, "axis", _vec(used[k]))
+            lf = _sub(ta, "LinearFunction", name="function")
+            _sub(lf, "coefficients", "1 0")
+        else:
+            _sub(ta, "coordinates", "")
+            _sub(ta, "axis", _vec(used[k]))
+            c = _sub(ta, "Constant", name="function")
+            _sub(c, "value", "0")
+    for k, axis in enumerate(("1 0 0", "0 1 0", "0 0 1")):
+        ta = _sub(st, "TransformAxis", name=f"translation{k + 1}")
+        _sub(ta, "coordinates", "")
+        _sub(ta, "axis", axis)
+        c = _sub(ta, "Constant", name="function")
+        _sub(c, "value", "0")
+
+
+def osim_string(model: SpineModel) -> str:
+    """The OpenSim 4.0 model text of ``model`` (see module docstring)."""
+    chain = model.chain
+    pm = chain.model
+    p = OSIM_FROM_W
+    doc = ET.Element("OpenSimDocument", Version="40000")
+    m = _sub(doc, "Model", name=f"lumbarload_{model.metadata.get('case_id', 'patient')}")
+    _sub(m, "credits", "lumbarload export (patient-specific lumbar model from CT)")
+    _sub(m, "publications", "Lerchl et al. 2022, Front Bioeng Biotechnol 10:862804")
+    _sub(m, "length_units", "meters")
+    _sub(m, "force_units", "N")
+    _sub(m, "Ground", name="ground")
+    _sub(m, "gravity", f"0 {-STANDARD_GRAVITY_M_PER_S2} 0")
+    bodies = _sub(_sub(m, "BodySet", name="bodyset"), "objects")
+    for jname in JOINT_NAMES:
+        jid = chain.joint_id(jname)
+        inertia = pm.inertias[jid]
+        b = _sub(bodies, "Body", name=BODY_OF_JOINT[jname])
+        _sub(b, "mass", _f(inertia.mass))
+        _sub(b, "mass_center", _vec(p @ np.asarray(inertia.lever)))
+        i = p @ np.asarray(inertia.inertia) @ p.T
+        _sub(b, "inertia", _vec([i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]))
+    joints = _sub(_sub(m, "JointSet", name="jointset"), "objects")
+    for jname in JOINT_NAMES:
+        jid = chain.joint_id(jname)
+        body = BODY_OF_JOINT[jname]
+        parent_joint = pm.names[int(pm.parents[jid])]
+        parent_path = "/ground" if parent_joint == "universe" else f"/bodyset/{BODY_OF_JOINT[parent_joint]}"
+        parent_frame = f"{'ground' if parent_joint == 'universe' else BODY_OF_JOINT[parent_joint]}_offset_{jname}"
+        child_frame = f"{body}_offset_{jname}"
+        j = _sub(joints, "CustomJoint", name=f"{jname}_joint")
+        _sub(j, "socket_parent_frame", parent_frame)
+        _sub(j, "socket_child_frame", child_frame)
+        coords = _sub(j, "coordinates")
+        if jname in chain.spine_joint_names:
+            rotations = []
+            for axis_name, axis in SPINE_COORDINATE_AXES_OSIM:
+                cname = f"{jname}_{axis_name}"
+                default = np.radians(model.neutral.compensation_deg.get(jname, 0.0)) if axis_name == "flexion" else 0.0
+                _coordinate(coords, cname, default)
+                rotations.append((cname, axis))
+        else:
+            cname = "hip_tilt" if jname == "hip" else f"{jname}_elevation"
+            _coordinate(coords, cname, 0.0)
+            rotations = [(cname, p @ np.array([0.0, 1.0, 0.0]))]
+        frames = _sub(j, "frames")
+        placement = pm.jointPlacements[jid]
+        _offset_frame(frames, parent_frame, parent_path, p @ placement.translation, p @ placement.rotation @ p.T)
+        _offset_frame(frames, child_frame, f"/bodyset/{body}", np.zeros(3), np.eye(3))
+        _spatial_transform(j, rotations)
+    forces = _sub(_sub(m, "ForceSet", name="forceset"), "objects")
+    paths = body_fixed_paths(chain, model.muscles)
+    body_of_joint = {chain.body_joint_id(b): b for b in chain.body_names}
+    for k, el in enumerate(model.muscles):
+        act = _sub(forces, "PathActuator", name=el.name)
+        gp = _sub(act, "GeometryPath", name="path")
+        pts = _sub(_sub(gp, "PathPointSet"), "objects")
+        idx = np.flatnonzero(paths.point_element == k)
+        for n, i in enumerate(idx):
+            pp = _sub(pts, "PathPoint", name=f"{el.name}-P{n + 1}")
+            _sub(pp, "socket_parent_frame", f"/bodyset/{body_of_joint[int(paths.point_joint_id[i])]}")
+            _sub(pp, "location", _vec(p @ paths.point_local_m[i]))
+        _sub(gp, "PathWrapSet")
+        _sub(act, "optimal_force", _f(max(el.max_force_n, 1.0)))
+        _sub(act, "min_control", "0")
+        _sub(act, "max_control", "1")
+    ET.indent(doc)
+    return '<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(doc, encoding="unicode") + "\n"
+
+
+def write_osim(model: SpineModel, path: str | os.PathLike[str]) -> Path:
+    """Write the OpenSim 4.0 model atomically; returns the path."""
+    return write_text_atomic(path, osim_string(model))
+
+
+__all__ = [
+    "OSIM_FROM_W",
+    "SPINE_COORDINATE_AXES_OSIM",
+    "osim_string",
+    "spherical_to_xyz_angles",
+    "urdf_configuration",
+    "urdf_string",
+    "write_osim",
+    "write_urdf",
+]

@@ -1,0 +1,161 @@
+"""Exports: URDF round trip through Pinocchio (identical torques), OpenSim 4.0 file structure and geometry."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from musclemodel.chain import JOINT_NAMES
+from musclemodel.export import OSIM_FROM_W, urdf_configuration, write_osim, write_urdf
+from musclemodel.geometry import path_points_world_m
+from musclemodel.model import build_model
+from musclemodel.posture import pose
+from musclemodel.types import BODY_NAMES, LoadCase
+from tests.musclemodel.test_chain import synthetic_case
+from tests.musclemodel.test_geometry import hand_made_elements
+
+
+@pytest.fixture(scope="module")
+def spine_model():
+    lms, masses = synthetic_case(frontal_offset_mm=10.0, twist_deg=5.0)
+    elements = hand_made_elements(lms)
+    muscles = tuple(e for e in elements if e.kind == "muscle")
+    ligaments = tuple(e for e in elements if e.kind == "ligament")
+    return build_model(lms, masses, muscles=muscles, ligaments=ligaments)
+
+
+CASES = (
+    LoadCase("standing"),
+    LoadCase("flex", trunk_flexion_deg=45.0, arm_elevation_deg=60.0),
+    LoadCase("mixed", trunk_flexion_deg=20.0, lateral_bending_deg=-15.0, axial_rotation_deg=25.0),
+)
+
+
+def test_urdf_round_trip_identical_torques(spine_model, tmp_path):
+    path = write_urdf(spine_model, tmp_path / "model.urdf")
+    urdf = pin.buildModelFromUrdf(str(path))
+    urdf.gravity = spine_model.chain.model.gravity
+    chain = spine_model.chain
+    assert urdf.nv == chain.model.nv
+    assert pin.computeTotalMass(urdf) == pytest.approx(pin.computeTotalMass(chain.model), rel=1e-12)
+    d1, d2 = chain.model.createData(), urdf.createData()
+    # reference pose: the three revolute torques are the spherical joint's torque components
+    q1 = chain.q_reference()
+    tau1 = pin.computeGeneralizedGravity(chain.model, d1, q1)
+    tau2 = pin.computeGeneralizedGravity(urdf, d2, urdf_configuration(spine_model, urdf, q1))
+    for j in JOINT_NAMES:
+        t1 = tau1[chain.v_slice(j)]
+        if j in chain.spine_joint_names:
+            t2 = [tau2[urdf.joints[urdf.getJointId(j + s)].idx_v] for s in ("_rx", "_ry", "_rz")]
+        else:
+            t2 = [tau2[urdf.joints[urdf.getJointId(j)].idx_v]]
+        np.testing.assert_allclose(t2, t1, rtol=1e-10, atol=1e-10)
+    # any posture: the spatial force transmitted into each body is identical
+    for case in CASES:
+        q1 = pose(chain, spine_model.neutral, case).q
+        q2 = urdf_configuration(spine_model, urdf, q1)
+        zero1, zero2 = np.zeros(chain.model.nv), np.zeros(urdf.nv)
+        pin.rnea(chain.model, d1, q1, zero1, zero1)
+        pin.rnea(urdf, d2, q2, zero2, zero2)
+        for j in JOINT_NAMES:
+            jid1 = chain.joint_id(j)
+            jid2 = urdf.getJointId(j + "_rz" if j in chain.spine_joint_names else j)
+            np.testing.assert_allclose(d2.oMi[jid2].homogeneous, d1.oMi[jid1].homogeneous, atol=1e-12)
+            np.testing.assert_allclose(d2.f[jid2].vector, d1.f[jid1].vector, rtol=1e-10, atol=1e-9)
+
+
+def _pose_of(frame_xml: ET.Element) -> tuple[np.ndarray, np.ndarray]:
+    t = np.array(frame_xml.findtext("translation").split(), dtype=float)
+    a, b, c = np.array(frame_xml.findtext("orientation").split(), dtype=float)
+
+    def rx(x):
+        return np.array([[1, 0, 0], [0, np.cos(x), -np.sin(x)], [0, np.sin(x), np.cos(x)]])
+
+    def ry(x):
+        return np.array([[np.cos(x), 0, np.sin(x)], [0, 1, 0], [-np.sin(x), 0, np.cos(x)]])
+
+    def rz(x):
+        return np.array([[np.cos(x), -np.sin(x), 0], [np.sin(x), np.cos(x), 0], [0, 0, 1]])
+
+    return rx(a) @ ry(b) @ rz(c), t
+
+
+def test_osim_structure_and_geometry(spine_model, tmp_path):
+    path = write_osim(spine_model, tmp_path / "model.osim")
+    root = ET.parse(path).getroot()
+    assert root.tag == "OpenSimDocument" and root.get("Version") == "40000"
+    model = root.find("Model")
+    assert model.find("Ground").get("name") == "ground"
+    assert model.findtext("length_units") == "meters"
+    g = np.array(model.findtext("gravity").split(), dtype=float)
+    np.testing.assert_allclose(g, [0, -9.80665, 0])
+    bodies = {b.get("name"): b for b in model.find("BodySet/objects")}
+    assert tuple(bodies) == BODY_NAMES
+    chain = spine_model.chain
+    for name, b in bodies.items():
+        assert float(b.findtext("mass")) == pytest.approx(chain.body_mass_kg_of(name), rel=1e-12)
+        assert len(b.findtext("inertia").split()) == 6
+    valid_parents = {"/ground"} | {f"/bodyset/{n}" for n in bodies}
+    joints = list(model.find("JointSet/objects"))
+    assert len(joints) == len(JOINT_NAMES)
+    body_pose = {"ground": (np.eye(3), np.zeros(3))}
+    children = set()
+    for j in joints:
+        assert j.tag == "CustomJoint"
+        frames = {f.get("name"): f for f in j.find("frames")}
+        assert j.findtext("socket_parent_frame") in frames and j.findtext("socket_child_frame") in frames
+        for f in frames.values():
+            assert f.findtext("socket_parent") in valid_parents
+        coords = {c.get("name") for c in j.find("coordinates")}
+        axes = j.findall("SpatialTransform/TransformAxis")
+        assert [a.get("name") for a in axes] == [f"rotation{k}" for k in (1, 2, 3)] + [f"translation{k}" for k in (1, 2, 3)]
+        used = {a.findtext("coordinates") for a in axes if a.findtext("coordinates")}
+        assert used == coords
+        rot_axes = np.array([a.findtext("axis").split() for a in axes[:3]], dtype=float)
+        assert abs(np.linalg.det(rot_axes)) > 0.5  # three independent rotation axes
+        # compose the parent offset to get the child body's pose at the zero coordinates
+        pf = frames[j.findtext("socket_parent_frame")]
+        cf = frames[j.findtext("socket_child_frame")]
+        parent = pf.findtext("socket_parent").split("/")[-1]
+        child = cf.findtext("socket_parent").split("/")[-1]
+        assert child not in children
+        children.add(child)
+        r_p, t_p = body_pose[parent]
+        r_o, t_o = _pose_of(pf)
+        np.testing.assert_allclose(_pose_of(cf)[1], 0.0)
+        body_pose[child] = (r_p @ r_o, r_p @ t_o + t_p)
+    assert children == set(BODY_NAMES)
+    for name in BODY_NAMES:
+        ref = chain.body_frames_ref[name]
+        r, t = body_pose[name]
+        np.testing.assert_allclose(t, OSIM_FROM_W @ ref.origin_m, atol=1e-12)
+        np.testing.assert_allclose(r, OSIM_FROM_W @ ref.rotation @ OSIM_FROM_W.T, atol=1e-12)
+    # muscles: every path point on an existing body, at the realigned CT position
+    acts = list(model.find("ForceSet/objects"))
+    assert [a.get("name") for a in acts] == [m.name for m in spine_model.muscles]
+    points_w, _ = path_points_world_m(chain, chain.q_reference(), spine_model.muscles)
+    k = 0
+    for a in acts:
+        assert a.tag == "PathActuator" and float(a.findtext("optimal_force")) > 0
+        for pp in a.findall("GeometryPath/PathPointSet/objects/PathPoint"):
+            parent = pp.findtext("socket_parent_frame")
+            assert parent in valid_parents - {"/ground"}
+            r, t = body_pose[parent.split("/")[-1]]
+            loc = np.array(pp.findtext("location").split(), dtype=float)
+            np.testing.assert_allclose(r @ loc + t, OSIM_FROM_W @ points_w[k], atol=1e-12)
+            k += 1
+    assert k == len(points_w)
+
+
+def test_osim_in_opensim_optional(spine_model, tmp_path):
+    opensim = pytest.importorskip("opensim")
+    path = write_osim(spine_model, tmp_path / "model.osim")
+    m = opensim.Model(str(path))
+    m.initSystem()
+    assert m.getBodySet().getSize() == len(BODY_NAMES)
+
+
+test_osim_in_opensim_optional = pytest.mark.opensim(test_osim_in_opensim_optional)
