@@ -80,8 +80,10 @@ SHIFT_DIVISOR_BODY_WIDTH = 4.0
 S1_PATCH_FRACTION = 0.45
 #: Femur surface within this distance of the hip bone is the hip-joint contact used for the sphere fit, mm.
 HIP_CONTACT_MM = 4.0
-#: Grid step of the flavum search in the section, as a fraction of the smallest voxel edge.
-FLAVUM_GRID_FRACTION = 0.3
+#: Femur surface searched for the head when the hip bone is not segmented, mm from its top point.
+FEMORAL_HEAD_SEARCH_MM = 35.0
+#: Inlier band of the iterated femoral-head sphere fit, mm.
+SPHERE_INLIER_MM = 1.5
 #: Padding of each vertebra's bounding-box crop, voxels.
 CROP_PAD_VOXELS = 2
 
@@ -165,6 +167,16 @@ class VertebraRegions:
     whole: MaskCrop
     subregions: Mapping[int, MaskCrop]
     touches_fov_border: bool
+    slices: tuple[slice, ...] = ()
+    volume_shape: tuple[int, ...] = ()
+
+    def cut_by_fov(self, region: MaskCrop) -> bool:
+        """True when ``region`` (a mask on this crop) has voxels on the first or last plane of the volume."""
+        for ax, (sl, n) in enumerate(zip(self.slices, self.volume_shape, strict=True)):
+            m = np.moveaxis(region.mask, ax, 0)
+            if (sl.start == 0 and m[0].any()) or (sl.stop == n and m[-1].any()):
+                return True
+        return False
 
     def region(self, ids: Iterable[int]) -> MaskCrop:
         """Union of the given subregions (empty mask when none is present)."""
@@ -195,7 +207,9 @@ def vertebra_regions(
             m = sub == int(sid)
             if m.any():
                 subs[int(sid)] = MaskCrop(m, aff)
-    return VertebraRegions(level, MaskCrop(whole, aff), subs, bool(touches_border(bbox, labels.shape)))
+    return VertebraRegions(
+        level, MaskCrop(whole, aff), subs, bool(touches_border(bbox, labels.shape)), sl, tuple(labels.shape)
+    )
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -271,7 +285,7 @@ def flavum_point(
         if len(sec) == 0:
             return None
         start = sec[np.argmin(np.linalg.norm(sec - start, axis=1))]
-    return approach_walk_mm(posterior, start, goal, x, z, field=field)
+    return approach_walk_mm(posterior, start, goal, z, x, field=field)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -484,26 +498,38 @@ def _structure_crop(mask: NDArray[np.bool_], world_from_voxel: NDArray[np.float6
     return MaskCrop(mask[sl], crop_affine(world_from_voxel, [s.start for s in sl]))
 
 
-def hip_centre_mm(femur: MaskCrop | None, hip: MaskCrop | None) -> tuple[NDArray[np.float64], str] | None:
-    """Hip joint centre by sphere fit: femoral-head surface in contact with the hip bone, else acetabulum.
+def hip_centre_mm(
+    femur: MaskCrop | None, hip: MaskCrop | None, medial: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], str] | None:
+    """Hip joint centre by sphere fit to the femoral head (world RAS mm) and how it was found.
 
-    The contact surface is the femur surface within ``HIP_CONTACT_MM`` of the hip bone surface; without a
-    femur, the hip-bone surface facing the acetabulum cannot be isolated reliably and None is returned.
+    With femur and hip bone: the femur surface within ``HIP_CONTACT_MM`` of the hip-bone surface (the
+    joint surface of the head). With the femur only: its surface within ``FEMORAL_HEAD_SEARCH_MM`` of its
+    most superior-medial point, refitted twice on the points within ``SPHERE_INLIER_MM`` of the sphere.
+    None without a femur (the acetabulum alone is not fitted).
     """
-    if femur is None or hip is None:
-        return None
-    fs = surface_points_mm(femur)
-    hs = surface_points_mm(hip)
-    if len(fs) < 10 or len(hs) < 10:
+    if femur is None or femur.is_empty():
         return None
     from scipy.spatial import cKDTree
 
-    d, _ = cKDTree(hs).query(fs, distance_upper_bound=HIP_CONTACT_MM)
-    contact = fs[np.isfinite(d)]
-    if len(contact) < 10:
+    fs = surface_points_mm(femur)
+    if hip is not None and not hip.is_empty():
+        d, _ = cKDTree(surface_points_mm(hip)).query(fs, distance_upper_bound=HIP_CONTACT_MM)
+        contact = fs[np.isfinite(d)]
+        if len(contact) >= 20:
+            centre, radius = fit_sphere_mm(contact)
+            return centre, f"sphere fit to the femoral-head surface within {HIP_CONTACT_MM:g} mm of the hip bone (r = {radius:.1f} mm)"
+    top = extreme_point_mm(femur, np.array([0.0, 0.0, 1.0]) + 0.3 * medial)
+    pts = fs[np.linalg.norm(fs - top, axis=1) <= FEMORAL_HEAD_SEARCH_MM]
+    if len(pts) < 20:
         return None
-    centre, radius = fit_sphere_mm(contact)
-    return centre, f"sphere fit to the femoral-head surface within {HIP_CONTACT_MM:g} mm of the hip bone (r = {radius:.1f} mm)"
+    centre, radius = fit_sphere_mm(pts)
+    for _ in range(2):
+        keep = np.abs(np.linalg.norm(pts - centre, axis=1) - radius) <= SPHERE_INLIER_MM
+        if keep.sum() < 20:
+            break
+        centre, radius = fit_sphere_mm(pts[keep])
+    return centre, f"sphere fit to the femoral-head surface near the femur's top (r = {radius:.1f} mm)"
 
 
 def pelvis_landmarks(
@@ -522,7 +548,7 @@ def pelvis_landmarks(
     for side, lat in (("left", world_l), ("right", -world_l)):
         hip = crops.get(f"hip_{side}")
         femur = crops.get(f"femur_{side}")
-        hc = hip_centre_mm(femur, hip)
+        hc = hip_centre_mm(femur, hip, -lat)
         if hc is not None:
             found[LN(f"hip_center_{side}")] = hc
         if hip is None or hip.is_empty():
@@ -654,6 +680,7 @@ def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None 
         if r.touches_fov_border:
             flags.append(f"{name}: vertebra touches the field-of-view border (landmarks of the cut part unreliable)")
     centroids: dict[str, NDArray[np.float64]] = {}
+    body_cut: dict[str, bool] = {}
     for name, r in regions.items():
         body = r.region(BODY_SUBREGIONS)
         if body.is_empty():
@@ -662,10 +689,18 @@ def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None 
             r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
             regions[name] = r
         centroids[name] = centroid_mm(body)
+        body_cut[name] = r.cut_by_fov(body)
+        if body_cut[name]:
+            flags.append(f"{name}: vertebral body cut by the field of view (centroid and frame biased)")
     names = [lv.name for lv in vertebrae]  # superior to inferior
 
+    # cut bodies have biased centroids: leave them out of the spline when two others remain
+    spline_names = [n for n in names if not body_cut[n]]
+    if len(spline_names) < 2:
+        spline_names = names
+
     def _curve(extra_inferior: NDArray[np.float64] | None) -> SpineCurve:
-        pts = [centroids[n] for n in reversed(names)]
+        pts = [centroids[n] for n in reversed(spline_names)]
         if extra_inferior is not None:
             pts = [extra_inferior, *pts]
         if len(pts) == 1:

@@ -1,0 +1,53 @@
+"""Landmarks from subregions derived from whole-vertebra masks against those from the expert subregions.
+
+On the real crop (shared/data/tptbox_sample_ct): the same extraction runs once with the expert subregion
+mask and once with ``subregion_labels=None`` (engineer A's ``derive_subregions``); every landmark found in
+both runs is compared. Requirement: median distance <= 3 mm.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from landmarks.extract import SUBREGIONS_DERIVED_FLAG, extract_landmarks
+from landmarks.types import CaseImages
+
+SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+
+
+@pytest.fixture(scope="module")
+def both():
+    pytest.importorskip("landmarks.subregions")
+    v = nib.load(SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz")
+    s = nib.load(SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz")
+    labels = np.asanyarray(v.dataobj).astype(np.int16)
+    expert = extract_landmarks(CaseImages("expert", v.affine, labels, subregion_labels=np.asanyarray(s.dataobj).astype(np.int16)))
+    derived = extract_landmarks(CaseImages("derived", v.affine, labels))
+    return expert, derived
+
+
+def test_derived_subregions_flagged(both):
+    expert, derived = both
+    assert SUBREGIONS_DERIVED_FLAG in derived.flags
+    assert SUBREGIONS_DERIVED_FLAG not in expert.flags
+
+
+def test_derived_landmarks_close_to_expert(both, capsys):
+    expert, derived = both
+    d_by = {(p.level, p.name): p.position_mm for p in derived.points}
+    rows = [
+        (p.level, p.name.value, float(np.linalg.norm(p.position_mm - d_by[(p.level, p.name)])))
+        for p in expert.points
+        if (p.level, p.name) in d_by and not p.is_fallback and p.level in ("L2", "L3", "L4")
+    ]
+    assert len(rows) >= 0.8 * sum(1 for p in expert.points if p.level in ("L2", "L3", "L4"))
+    d = np.array([r[2] for r in rows])
+    with capsys.disabled():
+        worst = sorted(rows, key=lambda r: -r[2])[:8]
+        print(f"\nderived vs expert subregions: n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm")
+        print("  worst: " + "; ".join(f"{lv}/{n} {x:.1f}" for lv, n, x in worst))
+    assert np.median(d) <= 3.0
