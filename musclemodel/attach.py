@@ -13,6 +13,7 @@ joint or T12 body centroid), rotated by the smallest rotation that aligns the re
 from __future__ import annotations
 
 import csv
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,8 @@ from numpy.typing import ArrayLike, NDArray
 from landmarks.errors import BadInputError
 from landmarks.names import LandmarkName
 from landmarks.types import SpineLandmarks
+
+log = logging.getLogger(__name__)
 
 DATA_DIR = Path(__file__).parent / "data"
 REFERENCE_BONE_POINTS_PATH = DATA_DIR / "reference_bone_points.csv"
@@ -222,13 +225,50 @@ def upper_body_transform(
     return SimilarityTransform(l1.scale, rot, trans, 0.0, len(names), tuple(names))
 
 
+def _pinned(template: SimilarityTransform, ref_pts: list[np.ndarray], pat_pts: list[np.ndarray], note: str):
+    """``template``'s scale and rotation, translated so the reference points' centroid maps onto the patient's."""
+    c_ref = np.mean(ref_pts, axis=0)
+    c_pat = np.mean(pat_pts, axis=0)
+    trans = c_pat - template.scale * template.rotation @ c_ref
+    return SimilarityTransform(template.scale, template.rotation, trans, 0.0, len(ref_pts), (note,))
+
+
 def bone_transforms(
     landmarks: SpineLandmarks, reference: tuple[ReferenceBonePoint, ...] | None = None
 ) -> Mapping[str, SimilarityTransform]:
-    """Similarity transforms of ``pelvis``, ``L5`` ... ``L1`` and ``upper_body`` for one patient."""
+    """Similarity transforms of ``pelvis``, ``L5`` ... ``L1`` and ``upper_body`` for one patient.
+
+    A bone with fewer than three usable landmarks falls back to the scale and rotation of the nearest
+    fitted lumbar bone, translated onto the joint centres it does have; the transform's ``points`` then
+    start with ``"fallback: ..."`` (and a warning is logged). Raises ``AttachmentError`` when no lumbar bone
+    can be fitted or a fallback bone has no joint centre either.
+    """
     reference = load_reference_bone_points() if reference is None else reference
+    order = ("L5", "L4", "L3", "L2", "L1")
     out: dict[str, SimilarityTransform] = {}
-    for bone in ("pelvis", "L5", "L4", "L3", "L2", "L1"):
-        out[bone] = fit_bone(landmarks, bone, reference)
+    failed: dict[str, AttachmentError] = {}
+    for bone in ("pelvis", *order):
+        try:
+            out[bone] = fit_bone(landmarks, bone, reference)
+        except AttachmentError as err:
+            failed[bone] = err
+    fitted = [b for b in order if b in out]
+    if not fitted:
+        raise failed["L5"]
+    for bone, err in failed.items():
+        pos = order.index(bone) if bone in order else -1
+        donor = min(fitted, key=lambda b: abs(order.index(b) - pos))
+        ref_pts, pat_pts = [], []
+        for rp in reference:
+            if rp.bone == bone and rp.point.startswith("joint:"):
+                p = patient_point_mm(landmarks, bone, rp.point)
+                if p is not None:
+                    ref_pts.append(np.array(rp.position_mm))
+                    pat_pts.append(p)
+        if not ref_pts:
+            raise err
+        note = f"fallback: scale and rotation of {donor}, pinned at {len(ref_pts)} joint centre(s) ({err.problem})"
+        log.warning("%s: bone %s: %s", landmarks.case_id, bone, note)
+        out[bone] = _pinned(out[donor], ref_pts, pat_pts, note)
     out["upper_body"] = upper_body_transform(landmarks, out["L1"], reference)
     return out

@@ -158,7 +158,7 @@ def _ligament_point_pairs(
     )
     out.append(("ISL", "midline", bases[0], bases[1]))
     out.append(("SSL", "midline", tips[0], tips[1]))
-    if include_itl:
+    if include_itl and lower != "S1":  # the sacrum has no transverse processes
         for side, s in (("left", "LEFT"), ("right", "RIGHT")):
             out.append(
                 (

@@ -215,8 +215,23 @@ def test_bone_transforms_recover_the_moving_transform():
         np.testing.assert_allclose(t.translation, known.translation, atol=1e-6)
 
 
-def test_missing_bone_landmarks_are_reported():
+def test_missing_bone_landmarks_fall_back_to_a_neighbour_and_say_so():
+    rng = np.random.default_rng(RNG_SEED + 4)
+    known = SimilarityTransform(1.05, random_rotation(rng), np.array([1.0, 2.0, 3.0]))
     drop = tuple(("L3", Lm(f"transverse_process_tip_{s}")) for s in ("left", "right"))
-    lm = reference_spine_landmarks(drop=drop)
-    with pytest.raises(AttachmentError, match="L3"):
-        bone_transforms(lm)
+    tf = bone_transforms(reference_spine_landmarks(known, drop=drop))
+    assert tf["L3"].points[0].startswith("fallback")
+    assert not tf["L2"].points[0].startswith("fallback")
+    # the donor's rotation and scale are exact here, and the pinning joints are exact, so the map is too
+    np.testing.assert_allclose(tf["L3"].rotation, known.rotation, atol=1e-9)
+    np.testing.assert_allclose(tf["L3"].translation, known.translation, atol=1e-6)
+
+
+def test_no_fittable_lumbar_bone_raises():
+    drop = tuple(
+        (lv, Lm(f"transverse_process_tip_{s}"))
+        for lv in ("L1", "L2", "L3", "L4", "L5")
+        for s in ("left", "right")
+    )
+    with pytest.raises(AttachmentError, match="L5"):
+        bone_transforms(reference_spine_landmarks(drop=drop))
