@@ -6,7 +6,9 @@ Writes into ``OUT``:
   columns of every patient's ``loads.csv``, then the record columns (``sex``, ``height_m``,
   ``body_mass_kg``, ``age``: the manifest's values over the patient's record file, as the pipeline resolves
   them; and any extra manifest columns), the alignment measures of ``landmarks.json``
-  (``*_deg``), the body mass the model used (``model_body_mass_kg``) and QC columns: per patient
+  (``*_deg``), the body mass the model used (``model_body_mass_kg``: from provenance.json when the
+  pipeline records it, else the record's), the sum of the modelled segment masses of masses.csv
+  (``segment_mass_sum_kg``) and QC columns: per patient
   ``qc_truncated_fov``, ``qc_fallbacks_used``, ``qc_n_flags``, ``qc_flags`` (all flags, ``;``-joined), per row
   ``qc_level_flags`` (the flags naming either vertebra of the level) and ``qc_level_truncated_fov``;
   ``solver_status`` comes with ``loads.csv``. Patients in manifest order (else sorted by id), rows in each patient's file order.
@@ -71,6 +73,9 @@ ALIGNMENT_ALIASES: dict[str, str] = {
 }
 LORDOSIS_COLUMN = "lumbar_lordosis_deg"
 MODEL_BODY_MASS_COLUMN = "model_body_mass_kg"
+#: Sum of the modelled segment masses (masses.csv: trunk levels, pelvis, head-neck, arms; no legs).
+SEGMENT_MASS_COLUMN = "segment_mass_sum_kg"
+MASSES_FILE = "masses.csv"
 
 
 class AggregationError(BadInputError):
@@ -202,6 +207,14 @@ def patient_metadata(patient_folder: Path) -> dict[str, object]:
         "record.body_mass_kg",
     )
     meta[MODEL_BODY_MASS_COLUMN] = float(mass) if isinstance(mass, int | float) else math.nan
+    masses_csv = patient_folder / MASSES_FILE
+    if masses_csv.is_file():
+        seg = pd.read_csv(masses_csv, comment="#")
+        meta[SEGMENT_MASS_COLUMN] = (
+            float(pd.to_numeric(seg["mass_kg"], errors="coerce").sum()) if "mass_kg" in seg else math.nan
+        )
+    else:
+        meta[SEGMENT_MASS_COLUMN] = math.nan
     record = provenance.get("record_used") or provenance.get("record") or {}
     meta["_record"] = {k: record.get(k) for k in RECORD_COLUMNS} if isinstance(record, Mapping) else {}
     return meta

@@ -427,7 +427,7 @@ def run_cohort(
         raise ValueError(f"workers must be >= 1, got {workers}")
     from tqdm import tqdm
 
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()  # workers may run elsewhere (Dask): absolute paths only
     fns = patient_functions or PatientFunctions.from_pipeline(run_fn)
     if options is None:
         from pipeline.run import RunOptions
