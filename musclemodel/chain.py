@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
@@ -163,6 +163,8 @@ class LumbarChain:
     height_m: float
     body_mass_kg: float
     flags: tuple[str, ...] = ()
+    #: (njoints, nv) 1 where velocity index v moves joint i (its supporting joints); derived, not an input.
+    support_mask_v: NDArray[np.float64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joint_frames_ref", MappingProxyType(dict(self.joint_frames_ref)))
@@ -177,6 +179,14 @@ class LumbarChain:
             a = np.array(getattr(self, name), dtype=np.float64, copy=True)
             a.setflags(write=False)
             object.__setattr__(self, name, a)
+        mask = np.zeros((self.model.njoints, self.model.nv))
+        for i in range(1, self.model.njoints):
+            for k in self.model.supports[i]:
+                if k > 0:
+                    jm = self.model.joints[k]
+                    mask[i, jm.idx_v : jm.idx_v + jm.nv] = 1.0
+        mask.setflags(write=False)
+        object.__setattr__(self, "support_mask_v", mask)
 
     @property
     def world_from_ct(self) -> StandingRealignment:

@@ -162,7 +162,9 @@ def external_forces_local(
     return fext
 
 
-def joint_loads_required(chain: LumbarChain, posture: Posture, load_case: LoadCase) -> RequiredLoads:
+def joint_loads_required(
+    chain: LumbarChain, posture: Posture, load_case: LoadCase, *, data: pin.Data | None = None
+) -> RequiredLoads:
     """Required moments and forces at every spine joint of a static posture (``pin.rnea`` with hand loads).
 
     Parameters
@@ -173,6 +175,8 @@ def joint_loads_required(chain: LumbarChain, posture: Posture, load_case: LoadCa
         From :func:`musclemodel.posture.pose` (its ``q`` and hand-load points).
     load_case
         The load case (hand load mass).
+    data
+        Optional reusable scratch ``chain.model.createData()`` (creating one costs about 0.1 ms).
 
     Returns
     -------
@@ -180,7 +184,8 @@ def joint_loads_required(chain: LumbarChain, posture: Posture, load_case: LoadCa
         In the posed joint frames and in W.
     """
     model = chain.model
-    data = model.createData()
+    if data is None:
+        data = model.createData()
     q = np.asarray(posture.q, dtype=np.float64)
     pin.forwardKinematics(model, data, q)
     loads = hand_loads(chain, posture, load_case)

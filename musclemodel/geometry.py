@@ -137,11 +137,16 @@ def _points_world(paths: BodyFixedPaths, rot: NDArray, trans: NDArray) -> NDArra
 
 
 def path_points_world_m(
-    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    elements: Sequence[PathElement] | BodyFixedPaths,
+    *,
+    data: pin.Data | None = None,
 ) -> tuple[NDArray[np.float64], BodyFixedPaths]:
     """World positions (W, m) of every path point at configuration ``q``: ``(points (P, 3), paths)``."""
     paths = body_fixed_paths(chain, elements)
-    data = chain.model.createData()
+    if data is None:
+        data = chain.model.createData()
     pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
     rot, trans = _joint_placements(chain, data)
     return _points_world(paths, rot, trans), paths
@@ -157,10 +162,14 @@ def _segment_vectors(points: NDArray, paths: BodyFixedPaths) -> tuple[NDArray, N
 
 
 def element_lengths_m(
-    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    elements: Sequence[PathElement] | BodyFixedPaths,
+    *,
+    data: pin.Data | None = None,
 ) -> NDArray[np.float64]:
     """Length (m) of every element at configuration ``q``, (n,)."""
-    points, paths = path_points_world_m(chain, q, elements)
+    points, paths = path_points_world_m(chain, q, elements, data=data)
     _, length = _segment_vectors(points, paths)
     return np.bincount(paths.seg_element, weights=length, minlength=paths.n_elements)
 
@@ -190,28 +199,37 @@ def row_names(joints: Sequence[str], axes: Sequence[str] = DEFAULT_AXES) -> tupl
 
 
 def length_jacobian(
-    chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    elements: Sequence[PathElement] | BodyFixedPaths,
+    *,
+    data: pin.Data | None = None,
 ) -> NDArray[np.float64]:
     """Exact ``dL/dv`` (n, nv) of every element from joint Jacobians (W frame)."""
     paths = body_fixed_paths(chain, elements)
     model = chain.model
-    data = model.createData()
+    if data is None:
+        data = model.createData()
     q = np.asarray(q, dtype=np.float64)
     pin.computeJointJacobians(model, data, q)
     rot, trans = _joint_placements(chain, data)
     points = _points_world(paths, rot, trans)
     d, length = _segment_vectors(points, paths)
     u = d / length[:, None]
-    jac = np.empty((model.njoints, 6, model.nv))
-    jac[0] = 0.0
-    for i in range(1, model.njoints):
-        jac[i] = pin.getJointJacobian(model, data, i, pin.ReferenceFrame.WORLD)
-    jp = jac[paths.point_joint_id]  # (P, 6, nv)
-    # dp/dv = J_lin - [p]x J_ang  ->  (P, 3, nv)
-    dp = jp[:, :3, :] + np.cross(jp[:, 3:, :], points[:, :, None], axis=1)
     # a segment with both ends on one body keeps its length: skip it (its derivative is exactly zero)
     moving = paths.point_joint_id[paths.seg_a] != paths.point_joint_id[paths.seg_b]
     a, b = paths.seg_a[moving], paths.seg_b[moving]
+    # WORLD joint Jacobian of joint i = data.J restricted to the joints supporting i
+    jac = np.asarray(data.J)  # (6, nv)
+    mask = chain.support_mask_v[paths.point_joint_id]  # (P, nv)
+    lin = jac[None, :3, :] * mask[:, None, :]
+    ang = jac[None, 3:, :] * mask[:, None, :]
+    # dp/dv = J_lin + J_ang x p  (per column)
+    px, py, pz = points[:, 0, None], points[:, 1, None], points[:, 2, None]
+    dp = np.empty_like(lin)
+    dp[:, 0] = lin[:, 0] + ang[:, 1] * pz - ang[:, 2] * py
+    dp[:, 1] = lin[:, 1] + ang[:, 2] * px - ang[:, 0] * pz
+    dp[:, 2] = lin[:, 2] + ang[:, 0] * py - ang[:, 1] * px
     seg = np.einsum("si,siv->sv", u[moving], dp[b] - dp[a])
     out = np.zeros((paths.n_elements, model.nv))
     np.add.at(out, paths.seg_element[moving], seg)
@@ -225,6 +243,7 @@ def moment_arm_matrix_m(
     *,
     axes: Sequence[str] = DEFAULT_AXES,
     joints: Sequence[str] | None = None,
+    data: pin.Data | None = None,
 ) -> MomentArms:
     """Moment arms ``-dL/dv`` (m) of every element about each spine joint axis, rows ``"<joint>/<axis>"``.
 
@@ -238,11 +257,13 @@ def moment_arm_matrix_m(
         Subset of ``("flexion", "lateral_bending", "axial_rotation")`` (module docstring for signs).
     joints
         Spine joints (default ``chain.spine_joint_names``).
+    data
+        Optional reusable scratch ``chain.model.createData()``.
     """
     paths = body_fixed_paths(chain, elements)
     joints = tuple(chain.spine_joint_names if joints is None else joints)
     names = row_names(joints, axes)
-    dl = length_jacobian(chain, q, paths)
+    dl = length_jacobian(chain, q, paths, data=data)
     mat = np.empty((len(names), paths.n_elements))
     k = 0
     for j in joints:

@@ -224,11 +224,14 @@ def configuration(
     *,
     hip_deg: float = 0.0,
     arm_elevation_deg: float = 0.0,
+    data: pin.Data | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """Configuration q (nq,) for the given joint angles (relative to the realigned CT pose).
 
     The shoulder angle is solved so that both arms point at ``arm_elevation_deg`` relative to gravity in
-    the sagittal plane of W. Returns ``(q, shoulder_angle_rad)``.
+    the sagittal plane of W. Returns ``(q, shoulder_angle_rad)``. ``data`` is an optional scratch
+    ``chain.model.createData()`` to reuse (creating one costs about 0.1 ms); on return it holds the forward
+    kinematics of q.
     """
     q = chain.q_reference()
     for j in chain.spine_joint_names:
@@ -236,7 +239,8 @@ def configuration(
         q[chain.q_slice(j)] = _quat_xyzw(spine_joint_rotation(f, lat, rot))
     q[chain.q_slice("hip")] = np.radians(hip_deg)
     # upper-body orientation change from the reference pose (shoulder frames are W-aligned at reference)
-    data = chain.model.createData()
+    if data is None:
+        data = chain.model.createData()
     pin.forwardKinematics(chain.model, data, q)
     r_ub = data.oMi[chain.joint_id("T12_L1")].rotation @ chain.joint_frames_ref["T12_L1"].rotation.T
     axis = r_ub[:, 1]
@@ -248,15 +252,17 @@ def configuration(
     phi = float(np.arctan2(axis @ np.cross(u_perp, t_perp), u_perp @ t_perp))
     for sh in ("shoulder_left", "shoulder_right"):
         q[chain.q_slice(sh)] = phi
+    pin.forwardKinematics(chain.model, data, q)
     return q, phi
 
 
-def sagittal_moments_n_m(chain: LumbarChain, q: NDArray[np.float64]) -> NDArray[np.float64]:
+def sagittal_moments_n_m(chain: LumbarChain, q: NDArray[np.float64], *, data: pin.Data | None = None) -> NDArray[np.float64]:
     """Flexion components (about each joint's +y) of the gravity moment the joints must supply, (6,) N m.
 
     In ``chain.spine_joint_names`` order; no external loads (``pin.computeGeneralizedGravity``).
     """
-    data = chain.model.createData()
+    if data is None:
+        data = chain.model.createData()
     tau = pin.computeGeneralizedGravity(chain.model, data, q)
     return np.array([tau[chain.v_slice(j)][1] for j in chain.spine_joint_names])
 
@@ -311,10 +317,11 @@ def neutral_posture(chain: LumbarChain, *, limit_deg: float = NEUTRAL_LIMIT_DEG)
     if not np.isfinite(limit_deg) or limit_deg < 0:
         raise LoadCaseError("neutral_posture(limit_deg)", f"limit must be >= 0 deg, got {limit_deg}", "pass a finite limit")
     names = chain.spine_joint_names
+    data = chain.model.createData()
 
     def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, x, strict=True)})
-        return sagittal_moments_n_m(chain, q)
+        q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, x, strict=True)}, data=data)
+        return sagittal_moments_n_m(chain, q, data=data)
 
     x0 = np.zeros(len(names))
     before = residual(x0)
@@ -380,13 +387,14 @@ def _check_load_case(lc: LoadCase) -> None:
             raise LoadCaseError(src, f"{name} = {getattr(lc, name)} deg beyond +-120", "use a physiological angle")
 
 
-def pose(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase) -> Posture:
+def pose(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase, *, data: pin.Data | None = None) -> Posture:
     """Posture of a load case: trunk motion distributed over the hip and spine joints around ``neutral``.
 
     Hand loads (``hand_load_kg > 0``): one point per hand, each carrying half the mass. ``"chest"``: on the
     upper body, ``hand_load_distance_cm`` horizontally anterior of the (posed) chest-surface point, at the
     height of the upper body's centre of mass, laterally at each shoulder. ``"hanging"``: on each arm at the
     grip point at the end of the arm (the arm at the load case's elevation; the distance is not used).
+    ``data``: optional reusable scratch ``chain.model.createData()``.
     """
     _check_load_case(load_case)
     theta = float(load_case.trunk_flexion_deg)
@@ -402,12 +410,12 @@ def pose(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase) -> Po
         )
         angles[j] = lc_angles
         total[j] = (neutral.compensation_deg.get(j, 0.0) + lc_angles[0], lc_angles[1], lc_angles[2])
-    q, phi = configuration(chain, total, hip_deg=hip, arm_elevation_deg=float(load_case.arm_elevation_deg))
+    if data is None:
+        data = chain.model.createData()
+    q, phi = configuration(chain, total, hip_deg=hip, arm_elevation_deg=float(load_case.arm_elevation_deg), data=data)
 
     hands: list[HandLoadPoint] = []
     if load_case.hand_load_kg > 0:
-        data = chain.model.createData()
-        pin.forwardKinematics(chain.model, data, q)
         if load_case.hand_load_height == "chest":
             ub = data.oMi[chain.joint_id("T12_L1")]
             com_w = ub.act(chain.model.inertias[chain.joint_id("T12_L1")].lever)
