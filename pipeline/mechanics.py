@@ -1,34 +1,247 @@
-"""Mechanics of one patient: model building and the load-case loop (pose -> inverse dynamics -> passive
-moments -> muscle forces -> joint loads), adapting the musclemodel and solvers APIs to ``pipeline.results``.
+"""Mechanics of one patient: the model, then per load case pose -> inverse dynamics -> passive moments ->
+muscle forces -> joint loads, adapting the musclemodel and solvers APIs to ``pipeline.results``.
+
+Per load case (all SI, standing world frame W of ``musclemodel.chain``):
+
+1. ``posture = pose(chain, neutral, case)``; ``required = joint_loads_required(chain, posture, case)``
+   (``pin.rnea`` with the hand loads): the moment the tissues crossing each joint must exert on the chain
+   above.
+2. Passive moments: ligament tensions from Lerchl 2022 eq. 1 at the posed lengths (rest lengths from the
+   neutral standing posture and the pre-strains), disc restoring moments (Schmidt 1998 linear) for the
+   joint angles relative to the neutral posture; ``passive_joint_moments_n_m`` projects them on the rows.
+3. Rows ``<joint>/<axis>`` for every spine joint and the axes ``SOLVED_AXES`` (flexion-extension and
+   lateral bending, as Lerchl 2022); ``A`` = muscle moment arms ``-dL/dv``; ``tau`` = required - passive.
+   One ``StaticOptimizer`` per patient; all load cases in one ``solve_batch`` call.
+4. ``joint_contact_loads``: compression / AP / lateral shear in the posed disc frame, and the moment check
+   (cross products, independent of the Jacobian moment arms) whose largest component on the solved axes is
+   ``equilibrium_residual_n_m``.
+
+A case the muscles cannot carry is reported with the solver status (``infeasible``) and NaN loads; the
+other cases go on.
 """
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
 from landmarks.labels import LUMBAR_JOINTS
+from pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
+
+log = logging.getLogger(__name__)
 
 #: Levels written to loads.csv, superior to inferior.
 LEVELS: tuple[str, ...] = LUMBAR_JOINTS
+#: Moment axes balanced by the muscles (Lerchl 2022: flexion-extension and lateral bending).
+SOLVED_AXES: tuple[str, ...] = ("flexion", "lateral_bending")
+#: Disc law (musclemodel.passive): Schmidt et al. 1998 linear stiffness.
+DISC_LAW = "schmidt1998_linear"
+#: Index of each row axis in a joint-frame vector, and the sign of the row direction along it
+#: (musclemodel.dynamics.AXIS_DIRECTIONS: flexion = +y, lateral_bending = -x, axial_rotation = +z).
+_AXIS_COMPONENT = {"flexion": (1, 1.0), "lateral_bending": (0, -1.0), "axial_rotation": (2, 1.0)}
+_CRITERIA = ("cubic", "squares", "minmax")
+#: Solver statuses whose forces are reported (``solvers.types``); any other status gives NaN loads.
+SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
 
 
 def build_patient_spine_model(images, landmarks, masses, options):
-    """Muscles, ligaments and the multibody model of one patient."""
-    from pipeline.run import StageUnavailableError
+    """Muscles (``sigma_max_mpa``, CT individualisation), ligaments and the multibody model of one patient."""
+    from musclemodel.model import build_model
+    from musclemodel.muscles import build_muscles
+    from musclemodel.passive import build_ligaments
 
-    raise StageUnavailableError("musclemodel.model.build_model is not available yet")
+    muscles = build_muscles(landmarks, images=images, sigma_max_mpa=options.sigma_max_mpa)
+    ligaments = build_ligaments(landmarks)
+    return build_model(landmarks, masses, muscles=muscles, ligaments=ligaments)
 
 
-def solve_load_cases(pm, cases, options, *, progress=None):
+def _criterion(name: str):
+    from landmarks.errors import BadInputError
+    from solvers import Criterion
+
+    if name not in _CRITERIA:
+        raise BadInputError("criterion", f"unknown criterion {name!r}", f"use one of {', '.join(_CRITERIA)}")
+    return getattr(Criterion, name)()
+
+
+@dataclass(frozen=True, eq=False)
+class _Case:
+    posture: object
+    required: object
+    arms_m: NDArray[np.float64]
+    tau_n_m: NDArray[np.float64]
+    ligament_forces_n: NDArray[np.float64]
+    ligament_lengths_m: NDArray[np.float64]
+    disc_moments_local: dict
+
+
+def _joint_vector(components: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Disc law components (flexion, lateral, axial), signs of musclemodel.types -> joint-frame vector."""
+    flex, lat, rot = components
+    return np.array([-lat, flex, rot])
+
+
+def _shares(req: NDArray, parts: Sequence[NDArray], mask: NDArray) -> list[float]:
+    r = req * mask
+    n2 = float(r @ r)
+    if n2 < 1e-18:
+        return [float("nan")] * len(parts)
+    return [float((p * mask) @ r) / n2 for p in parts]
+
+
+def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResult, ...]:
     """Every load case of one patient -> ``LoadCaseResult`` (infeasible cases recorded, not raised)."""
-    from pipeline.run import StageUnavailableError
+    from musclemodel.contact import joint_contact_loads
+    from musclemodel.dynamics import joint_loads_required
+    from musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
+    from musclemodel.passive import (
+        disc_moments_n_m,
+        ligament_forces_n,
+        ligament_laws,
+        load_disc_laws,
+        passive_joint_moments_n_m,
+    )
+    from musclemodel.posture import pose
+    from solvers import StaticOptimizer
 
-    raise StageUnavailableError("the load-case mechanics (musclemodel.posture/dynamics) are not available yet")
+    model = pm.model
+    chain = model.chain
+    joints = tuple(chain.spine_joint_names)
+    rows = row_names(joints, SOLVED_AXES)
+    mask = np.zeros(3)
+    for a in SOLVED_AXES:
+        mask[_AXIS_COMPONENT[a][0]] = 1.0
+    laws = ligament_laws(model.ligaments, element_lengths_m(chain, model.neutral.q, model.ligament_paths))
+    disc_laws = load_disc_laws(joints, law=DISC_LAW)
+    pcsa = np.array([m.pcsa_mm2 for m in model.muscles])
+    fmax = np.array([m.max_force_n for m in model.muscles])
+    optimizer = StaticOptimizer(pcsa, fmax, n_rows=len(rows), criterion=_criterion(options.criterion), row_names=rows)
+
+    prepared: list[_Case] = []
+    for case in cases:
+        posture = pose(chain, model.neutral, case)
+        required = joint_loads_required(chain, posture, case)
+        arms = moment_arm_matrix_m(chain, posture.q, model.muscle_paths, axes=SOLVED_AXES).matrix_m
+        lig_len = element_lengths_m(chain, posture.q, model.ligament_paths)
+        f_lig = ligament_forces_n(laws, lig_len)
+        lig_arms = moment_arm_matrix_m(chain, posture.q, model.ligament_paths, axes=SOLVED_AXES).matrix_m
+        angles = {j: np.radians(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))) for j in joints}
+        disc = disc_moments_n_m(disc_laws, angles)
+        # passive_joint_moments_n_m reads rows "joint/axis"; its lateral axis is the row's lateral_bending
+        passive = passive_joint_moments_n_m(f_lig, lig_arms, disc, rows)
+        tau = required.moment_vector_n_m(rows) - passive
+        prepared.append(_Case(posture, required, arms, tau, f_lig, lig_len, {j: _joint_vector(disc[j]) for j in joints}))
+
+    if progress is not None:
+        progress(f"[load_cases] solving {len(prepared)} cases x {len(rows)} moment rows x {len(pcsa)} fascicles")
+    solutions = optimizer.solve_batch(
+        np.stack([c.arms_m for c in prepared]), np.stack([c.tau_n_m for c in prepared]), on_infeasible="return"
+    )
+
+    results = []
+    for case, prep, sol in zip(cases, prepared, solutions, strict=True):
+        if sol.status not in SOLVED_STATUSES or not np.all(np.isfinite(sol.force_n)):
+            results.append(
+                LoadCaseResult(case, sol.status, float("nan"), float("nan"), message=sol.message or sol.status)
+            )
+            if progress is not None:
+                progress(f"[load_cases] {case.name}: {sol.status}: {sol.message}")
+            continue
+        loads = joint_contact_loads(
+            chain, prep.posture, prep.required, model.elements, sol.force_n, prep.ligament_forces_n,
+            disc_moments_n_m=prep.disc_moments_local,
+        )
+        joint_rows = []
+        residual = 0.0
+        for k, jl in enumerate(loads):
+            req_local = prep.required.required_moment_local_n_m[k]
+            disc_local = prep.disc_moments_local[jl.joint]
+            residual = max(residual, float(np.max(np.abs(jl.residual_moment_local_n_m * mask))))
+            # net external moment (= -required) from the joint frame into the posed disc frame
+            to_disc = jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
+            s_mus, s_lig, s_disc = _shares(
+                req_local, (jl.muscle_moment_local_n_m, jl.ligament_moment_local_n_m, disc_local), mask
+            )
+            joint_rows.append(
+                JointLoad(
+                    level=jl.joint,
+                    compression_n=jl.compression_n,
+                    ap_shear_n=jl.ap_shear_n,
+                    lateral_shear_n=jl.lateral_shear_n,
+                    net_moment_n_m=to_disc @ (-req_local),
+                    muscle_moment_share=s_mus,
+                    ligament_moment_share=s_lig,
+                    disc_moment_share=s_disc,
+                    muscle_force_resultant_n=float(np.linalg.norm(jl.muscle_force_world_n)),
+                    ligament_force_resultant_n=float(np.linalg.norm(jl.ligament_force_world_n)),
+                    residual_n_m=float(np.max(np.abs(jl.residual_moment_local_n_m * mask))),
+                )
+            )
+        muscles = tuple(
+            MuscleResult(m.name, m.group, m.side, float(f), float(a), float(m.max_force_n), float(m.pcsa_mm2))
+            for m, f, a in zip(model.muscles, sol.force_n, sol.activation, strict=True)
+        )
+        ligaments = tuple(
+            LigamentResult(g.name, g.group, g.level, float(length), float((length - w.l0_m) / w.l0_m), float(f),
+                           float(w.f_b_n))
+            for g, w, length, f in zip(model.ligaments, laws, prep.ligament_lengths_m, prep.ligament_forces_n,
+                                       strict=True)
+        )
+        results.append(
+            LoadCaseResult(
+                case, sol.status, float(sol.max_activation), max(residual, float(sol.equilibrium_residual_n_m)),
+                tuple(joint_rows), muscles, ligaments, message=sol.message,
+            )
+        )
+    return tuple(results)
 
 
-def write_model_files(out_dir, pm) -> list[str]:
-    """model.urdf and model.osim; returns flags for files that could not be written."""
-    return ["model.urdf/model.osim not written: musclemodel.export not available yet"]
+def write_model_files(out_dir: str | Path, pm) -> list[str]:
+    """model.urdf and model.osim into ``out_dir``; returns flags for files that could not be written."""
+    flags = []
+    try:
+        from musclemodel import export
+    except ModuleNotFoundError as exc:
+        return [f"model.urdf/model.osim not written: {exc}"]
+    for name, fn in (("model.urdf", "write_urdf"), ("model.osim", "write_osim")):
+        writer = getattr(export, fn, None)
+        if writer is None:
+            flags.append(f"{name} not written: musclemodel.export.{fn} missing")
+            continue
+        writer(pm.model, Path(out_dir) / name)
+    return flags
 
 
-def posture_geometries(pm, results) -> list[dict]:
-    """Model-frame geometry of each solved posture for ``figures.plot_postures``."""
-    return []
+def posture_geometries(pm, results: Sequence[LoadCaseResult]) -> list[dict]:
+    """Model-frame geometry (W, m) of each load case's posture for ``figures.plot_postures``."""
+    import pinocchio as pin
+
+    from musclemodel.geometry import path_points_world_m
+    from musclemodel.posture import pose
+
+    model = pm.model
+    chain = model.chain
+    out = []
+    for res in results:
+        posture = pose(chain, model.neutral, res.load_case)
+        data = chain.model.createData()
+        pin.forwardKinematics(chain.model, data, posture.q)
+        joints = np.array([data.oMi[chain.joint_id(j)].translation for j in ("hip", *chain.spine_joint_names)])
+        bodies = {}
+        for b in chain.body_names:
+            jid = chain.body_joint_id(b)
+            bodies[b] = data.oMi[jid].act(chain.model.inertias[jid].lever)
+        lines = {}
+        for key, paths in (("muscles_m", model.muscle_paths), ("ligaments_m", model.ligament_paths)):
+            pts, p = path_points_world_m(chain, posture.q, paths)
+            lines[key] = [pts[p.point_element == e] for e in range(p.n_elements)]
+        load = None
+        if posture.hand_loads:
+            load = np.mean([h.point_world_m for h in posture.hand_loads], axis=0)
+        out.append({"name": res.load_case.name, "joints_m": joints, "bodies_m": bodies, "load_m": load, **lines})
+    return out

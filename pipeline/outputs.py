@@ -34,8 +34,8 @@ LOADS_COLUMNS: tuple[tuple[str, str], ...] = (
     ("muscle_moment_share", ".4f"),
     ("ligament_moment_share", ".4f"),
     ("disc_moment_share", ".4f"),
-    ("muscle_force_sum_N", ".3f"),
-    ("ligament_force_sum_N", ".3f"),
+    ("muscle_force_resultant_N", ".3f"),
+    ("ligament_force_resultant_N", ".3f"),
     ("max_activation", ".5f"),
     ("solver_status", "s"),
     ("equilibrium_residual_Nm", ".3e"),
@@ -124,11 +124,11 @@ def loads_rows(patient_id: str, results: Sequence[LoadCaseResult], levels: Seque
                     net_moment_x_Nm=j.net_moment_n_m[0],
                     net_moment_y_Nm=j.net_moment_n_m[1],
                     net_moment_z_Nm=j.net_moment_n_m[2],
-                    muscle_moment_share=j.share("muscle"),
-                    ligament_moment_share=j.share("ligament"),
-                    disc_moment_share=j.share("disc"),
-                    muscle_force_sum_N=j.muscle_force_sum_n,
-                    ligament_force_sum_N=j.ligament_force_sum_n,
+                    muscle_moment_share=j.muscle_moment_share,
+                    ligament_moment_share=j.ligament_moment_share,
+                    disc_moment_share=j.disc_moment_share,
+                    muscle_force_resultant_N=j.muscle_force_resultant_n,
+                    ligament_force_resultant_N=j.ligament_force_resultant_n,
                 )
             rows.append(row)
     return rows

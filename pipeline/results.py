@@ -22,14 +22,16 @@ def _vec3(a) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, eq=False)
 class JointLoad:
-    """Loads of one intervertebral joint in one load case (disc frame, SI).
+    """Loads of one intervertebral joint in one load case (SI).
 
-    ``net_moment_n_m``: moment about the joint centre of gravity and external loads acting on the chain
-    above (+y = flexing forward, +x = bending to the right, +z = twisting to the left).
-    ``muscle_moment_n_m`` / ``ligament_moment_n_m`` / ``disc_moment_n_m``: moments those tissues exert on the
-    upper body about the joint centre; in equilibrium they sum to ``-net_moment_n_m``.
     ``compression_n`` > 0 compressive; ``ap_shear_n`` > 0 the upper vertebra pushed anteriorly;
-    ``lateral_shear_n`` > 0 the upper vertebra pushed to the left.
+    ``lateral_shear_n`` > 0 the upper vertebra pushed to the left (posed disc frame, DESIGN 4.5).
+    ``net_moment_n_m``: moment about the joint centre of gravity and external loads acting on the chain
+    above, in the posed disc frame (+y = flexing forward, +x = tipping to the right, +z = twisting left).
+    ``*_moment_share``: share of the required moment (-net moment) on the solved axes carried by the
+    muscles, ligaments and disc, ``(M_tissue . M_req) / |M_req|^2`` (NaN when |M_req| < 1e-9 N m); they sum to
+    one in equilibrium. ``*_force_resultant_n``: magnitude of the resultant of the muscle (ligament) forces
+    on the upper body. ``residual_n_m``: largest moment-equilibrium residual on the solved axes.
     """
 
     level: str
@@ -37,28 +39,15 @@ class JointLoad:
     ap_shear_n: float
     lateral_shear_n: float
     net_moment_n_m: NDArray[np.float64]
-    muscle_moment_n_m: NDArray[np.float64]
-    ligament_moment_n_m: NDArray[np.float64]
-    disc_moment_n_m: NDArray[np.float64]
-    muscle_force_sum_n: float = 0.0
-    ligament_force_sum_n: float = 0.0
+    muscle_moment_share: float = float("nan")
+    ligament_moment_share: float = float("nan")
+    disc_moment_share: float = float("nan")
+    muscle_force_resultant_n: float = 0.0
+    ligament_force_resultant_n: float = 0.0
+    residual_n_m: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("net_moment_n_m", "muscle_moment_n_m", "ligament_moment_n_m", "disc_moment_n_m"):
-            object.__setattr__(self, name, _vec3(getattr(self, name)))
-
-    def share(self, tissue: str) -> float:
-        """Share of the required moment carried by ``tissue`` (``muscle``, ``ligament``, ``disc``).
-
-        ``share = (M_tissue . M_req) / |M_req|^2`` with ``M_req = -net_moment``; the three shares sum to one
-        in equilibrium. NaN when the required moment is below 1e-9 N m.
-        """
-        req = -self.net_moment_n_m
-        norm2 = float(req @ req)
-        if norm2 < 1e-18:
-            return float("nan")
-        m = getattr(self, f"{tissue}_moment_n_m")
-        return float(m @ req) / norm2
+        object.__setattr__(self, "net_moment_n_m", _vec3(self.net_moment_n_m))
 
 
 @dataclass(frozen=True)

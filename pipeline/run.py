@@ -368,10 +368,19 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
     except StageUnavailableError as exc:
         flags.append(f"landmarks.json/landmarks.mrk.json/masses.csv/qc.png not written: {exc}")
         landmark_outputs = None
-    if landmark_outputs is not None:
-        landmark_outputs(tmp, pm.images, pm.landmarks, pm.masses, figures=options.figures)
-    flags += write_model_files(tmp, pm)
-    if options.figures:
+    if landmark_outputs is not None and pm.landmarks is not None:
+        if options.figures:
+            landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses)
+        else:
+            from pipeline import landmark_outputs as lo
+
+            lo.write_landmarks_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["landmarks"])
+            lo.write_markups_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["markups"])
+            lo.write_alignment_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["alignment"])
+            lo.write_masses_csv(pm.masses, tmp / lo.OUTPUT_NAMES["masses"])
+    if pm.model is not None:
+        flags += write_model_files(tmp, pm)
+    if options.figures and pm.model is not None:
         from pipeline.figures import plot_loads, plot_postures
         from pipeline.mechanics import posture_geometries
 

@@ -20,12 +20,8 @@ from pipeline.validate import ValidationError, compare_with_reference, load_refe
 
 
 def _result(name, compression, rng):
-    net = rng.normal(size=3)
-    mus = -0.7 * net
-    lig = -0.2 * net
-    disc = -net - mus - lig
     joints = tuple(
-        JointLoad(lv, compression + i, rng.normal(), -0.0, net, mus, lig, disc, 100.0, 5.0)
+        JointLoad(lv, compression + i, rng.normal(), -0.0, rng.normal(size=3), 0.7, 0.2, 0.1, 100.0, 5.0, 1e-9)
         for i, lv in enumerate(("L4_L5", "L5_S1"))
     )
     muscles = (MuscleResult("MF_L4", "multifidus", "left", 12.5, 0.125, 100.0, 100.0),)

@@ -48,7 +48,7 @@ def _fake_model(inputs, options, *, timings, progress=None):
 def _fake_solve(pm, cases, options, *, progress=None):
     out = []
     for k, c in enumerate(cases):
-        j = tuple(JointLoad(lv, 100.0 + k, 0, 0, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+        j = tuple(JointLoad(lv, 100.0 + k, 0, 0, np.zeros(3))
                   for lv in mech.LEVELS)
         out.append(LoadCaseResult(c, "optimal", 0.1, 0.0, j))
     return tuple(out)
