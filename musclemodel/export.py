@@ -20,7 +20,9 @@ OpenSim (``write_osim``, CONVENTIONS.md section 6, 4.0 syntax)
     = -z_os, ``<joint>_lateral_bending`` about -x_os, ``<joint>_axial_rotation`` about y_os), and
     ``<shoulder>_elevation``. Spine flexion coordinates default to the neutral posture. Muscles are
     ``PathActuator``s (``optimal_force`` = max force) with their path points on their bodies; ligaments are
-    not exported.
+    not exported. Checked with OpenSim 4.6 (pip, throwaway venv): ``InverseDynamicsSolver`` on the exported
+    file reproduces :func:`osim_generalized_forces` to 1e-14 relative in sagittal, lateral and rotated
+    postures (gravity only).
 """
 
 from __future__ import annotations
@@ -34,9 +36,11 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from lumbarload.atomic import write_text_atomic
-from musclemodel.chain import BODY_OF_JOINT, JOINT_NAMES, STANDARD_GRAVITY_M_PER_S2
+from musclemodel.chain import BODY_OF_JOINT, JOINT_NAMES, SHOULDER_JOINTS, STANDARD_GRAVITY_M_PER_S2
+from musclemodel.dynamics import AXIS_DIRECTIONS, RequiredLoads
 from musclemodel.geometry import body_fixed_paths
 from musclemodel.model import SpineModel
+from musclemodel.posture import Posture, spine_joint_rotation
 
 #: W -> OpenSim axes: v_os = OSIM_FROM_W @ v_w (x anterior, y superior, z right).
 OSIM_FROM_W = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -272,6 +276,41 @@ def osim_string(model: SpineModel) -> str:
     return '<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(doc, encoding="unicode") + "\n"
 
 
+def osim_coordinates(model: SpineModel, posture: Posture) -> dict[str, float]:
+    """OpenSim coordinate values (rad) of a posture, by coordinate name."""
+    coords = {"hip_tilt": float(np.radians(posture.angles.pelvis_tilt_deg))}
+    for sh in SHOULDER_JOINTS:
+        coords[f"{sh}_elevation"] = float(posture.shoulder_angle_rad)
+    for j in model.chain.spine_joint_names:
+        for (axis_name, _), angle in zip(SPINE_COORDINATE_AXES_OSIM, posture.total_spine_deg[j], strict=True):
+            coords[f"{j}_{axis_name}"] = float(np.radians(angle))
+    return coords
+
+
+def osim_generalized_forces(model: SpineModel, posture: Posture, required: RequiredLoads) -> dict[str, float]:
+    """The OpenSim inverse-dynamics generalized forces (N m) our required moments predict, per spine coordinate.
+
+    OpenSim's CustomJoint applies its rotations as a body-fixed sequence, so its generalized force of
+    rotation k is the joint moment projected on axis k as carried into the child by rotations k+1..3:
+    flexion on ``(R_lat R_axial)^T y``, lateral bending on ``R_axial^T (-x)``, axial rotation on ``z``
+    (joint axes). In sagittal postures these are exactly the moment rows of ``RequiredLoads``.
+    """
+    out = {}
+    for k, j in enumerate(required.joint_names):
+        _, lat, axial = posture.total_spine_deg[j]
+        r_lat = spine_joint_rotation(0.0, lat, 0.0)
+        r_ax = spine_joint_rotation(0.0, 0.0, axial)
+        m = required.required_moment_local_n_m[k]
+        axes = (
+            (r_lat @ r_ax).T @ AXIS_DIRECTIONS["flexion"],
+            r_ax.T @ AXIS_DIRECTIONS["lateral_bending"],
+            AXIS_DIRECTIONS["axial_rotation"],
+        )
+        for (axis_name, _), axis in zip(SPINE_COORDINATE_AXES_OSIM, axes, strict=True):
+            out[f"{j}_{axis_name}"] = float(m @ axis)
+    return out
+
+
 def write_osim(model: SpineModel, path: str | os.PathLike[str]) -> Path:
     """Write the OpenSim 4.0 model atomically; returns the path."""
     return write_text_atomic(path, osim_string(model))
@@ -280,6 +319,8 @@ def write_osim(model: SpineModel, path: str | os.PathLike[str]) -> Path:
 __all__ = [
     "OSIM_FROM_W",
     "SPINE_COORDINATE_AXES_OSIM",
+    "osim_coordinates",
+    "osim_generalized_forces",
     "osim_string",
     "spherical_to_xyz_angles",
     "urdf_configuration",

@@ -9,7 +9,15 @@ import pinocchio as pin
 import pytest
 
 from musclemodel.chain import JOINT_NAMES
-from musclemodel.export import OSIM_FROM_W, urdf_configuration, write_osim, write_urdf
+from musclemodel.dynamics import joint_loads_required
+from musclemodel.export import (
+    OSIM_FROM_W,
+    osim_coordinates,
+    osim_generalized_forces,
+    urdf_configuration,
+    write_osim,
+    write_urdf,
+)
 from musclemodel.geometry import path_points_world_m
 from musclemodel.model import build_model
 from musclemodel.posture import pose
@@ -150,12 +158,24 @@ def test_osim_structure_and_geometry(spine_model, tmp_path):
     assert k == len(points_w)
 
 
-def test_osim_in_opensim_optional(spine_model, tmp_path):
+@pytest.mark.opensim
+def test_osim_inverse_dynamics_agrees_in_opensim(spine_model, tmp_path):
     opensim = pytest.importorskip("opensim")
     path = write_osim(spine_model, tmp_path / "model.osim")
     m = opensim.Model(str(path))
-    m.initSystem()
+    state = m.initSystem()
     assert m.getBodySet().getSize() == len(BODY_NAMES)
-
-
-test_osim_in_opensim_optional = pytest.mark.opensim(test_osim_in_opensim_optional)
+    coords = m.getCoordinateSet()
+    names = [coords.get(i).getName() for i in range(coords.getSize())]
+    chain = spine_model.chain
+    for case in (*CASES, LoadCase("arms", trunk_flexion_deg=30.0, arm_elevation_deg=90.0)):
+        posture = pose(chain, spine_model.neutral, case)
+        required = joint_loads_required(chain, posture, case)
+        for name, value in osim_coordinates(spine_model, posture).items():
+            coords.get(name).setValue(state, value, False)
+        m.assemble(state)
+        tau = opensim.InverseDynamicsSolver(m).solve(state, opensim.Vector(state.getNU(), 0.0))
+        expected = osim_generalized_forces(spine_model, posture, required)
+        for i, name in enumerate(names):
+            if name in expected:
+                assert tau.get(i) == pytest.approx(expected[name], rel=0.01, abs=0.01), (case.name, name)
