@@ -70,6 +70,9 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
     (3,) hand-load point or None, all in the model frame M (x anterior, y left, z superior), metres.
     """
     plt = _plt()
+    from matplotlib.collections import LineCollection
+    from matplotlib.ticker import MaxNLocator
+
     n = len(geometries)
     cols = min(n, 5)
     rows = math.ceil(n / cols)
@@ -79,10 +82,10 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
         for view, (ax, (i, j), xl) in enumerate(
             ((axes[2 * r, c], (0, 2), "x anterior [m]"), (axes[2 * r + 1, c], (1, 2), "y left [m]"))
         ):
-            for line in g.get("muscles_m", ()):
-                ax.plot(line[:, i], line[:, j], color="tab:red", lw=0.5, alpha=0.6)
-            for line in g.get("ligaments_m", ()):
-                ax.plot(line[:, i], line[:, j], color="tab:green", lw=0.6, alpha=0.7)
+            for key, color, lw in (("muscles_m", "tab:red", 0.5), ("ligaments_m", "tab:green", 0.6)):
+                lines = [np.asarray(line)[:, [i, j]] for line in g.get(key, ())]
+                if lines:
+                    ax.add_collection(LineCollection(lines, colors=color, linewidths=lw, alpha=0.6))
             jm = np.asarray(g["joints_m"])
             ax.plot(jm[:, i], jm[:, j], "o-", color="k", ms=3, lw=1.5)
             for com in g.get("bodies_m", {}).values():
@@ -90,6 +93,8 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
             if g.get("load_m") is not None:
                 ax.plot(g["load_m"][i], g["load_m"][j], "v", color="tab:purple", ms=7)
             ax.set_aspect("equal", adjustable="datalim")
+            ax.xaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_major_locator(MaxNLocator(4))
             ax.tick_params(labelsize=6)
             ax.set_xlabel(xl, fontsize=7)
             if view == 0:
@@ -100,7 +105,8 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
         axes[2 * r + 1, c].axis("off")
     fig.suptitle(f"{patient_id}: model in each posture (sagittal above, frontal below; red muscles, green "
                  "ligaments, blue segment centres of mass, purple hand load)", fontsize=9)
-    fig.tight_layout()
+    # tight_layout costs seconds with dozens of axes; fixed margins instead
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.04, top=0.95, wspace=0.35, hspace=0.4)
     return _save(fig, Path(path))
 
 

@@ -86,10 +86,14 @@ def _joint_vector(components: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([-lat, flex, rot])
 
 
+#: Below this required moment (N m, on the solved axes) the moment shares are not defined (NaN).
+MIN_SHARE_MOMENT_N_M = 1.0
+
+
 def _shares(req: NDArray, parts: Sequence[NDArray], mask: NDArray) -> list[float]:
     r = req * mask
     n2 = float(r @ r)
-    if n2 < 1e-18:
+    if n2 < MIN_SHARE_MOMENT_N_M**2:
         return [float("nan")] * len(parts)
     return [float((p * mask) @ r) / n2 for p in parts]
 

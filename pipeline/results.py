@@ -29,7 +29,7 @@ class JointLoad:
     ``net_moment_n_m``: moment about the joint centre of gravity and external loads acting on the chain
     above, in the posed disc frame (+y = flexing forward, +x = tipping to the right, +z = twisting left).
     ``*_moment_share``: share of the required moment (-net moment) on the solved axes carried by the
-    muscles, ligaments and disc, ``(M_tissue . M_req) / |M_req|^2`` (NaN when |M_req| < 1e-9 N m); they sum to
+    muscles, ligaments and disc, ``(M_tissue . M_req) / |M_req|^2`` (NaN when |M_req| < 1 N m, ``mechanics.MIN_SHARE_MOMENT_N_M``); they sum to
     one in equilibrium. ``*_force_resultant_n``: magnitude of the resultant of the muscle (ligament) forces
     on the upper body. ``residual_n_m``: largest moment-equilibrium residual on the solved axes.
     """

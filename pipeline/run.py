@@ -276,8 +276,15 @@ def build_patient_model(
             from pipeline.mechanics import build_patient_spine_model
 
             model = build_patient_spine_model(images, landmarks, masses, options)
-    flags = (*images.flags, *landmarks.flags, *masses.flags)
-    return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model, flags=tuple(flags))
+    flags = [*images.flags, *landmarks.flags, *masses.flags]
+    if model is not None:
+        flags += [f for f in model.metadata.get("chain_flags", ()) if isinstance(f, str)]
+    params = {"sigma_max_mpa": options.sigma_max_mpa, "density_model": options.density_model,
+              "criterion": options.criterion}
+    if model is not None:
+        params["model"] = {k: v for k, v in model.metadata.items() if k != "chain_flags"}
+    return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model,
+                        flags=tuple(dict.fromkeys(flags)), extras={"parameters": params})
 
 
 def _replace_dir(tmp: Path, out_dir: Path) -> None:
