@@ -64,6 +64,13 @@ UPPER_ARM_MASS_FRACTION = 0.0325
 FOREARM_MASS_FRACTION = 0.0187
 HAND_MASS_FRACTION = 0.0065
 
+# Shoulder (glenohumeral) centre when the arms are not at the sides in the CT: acromion height 0.818 H and
+# hip (greater trochanter) height 0.530 H above the floor, biacromial breadth 0.259 H (Drillis & Contini
+# 1966 via Winter 2009, Fig. 4.1); the arm as a rod of radius ARM_RADIUS_M for its inertia (assumption).
+SHOULDER_ABOVE_HIP_PER_HEIGHT = 0.288
+SHOULDER_HALF_BREADTH_PER_HEIGHT = 0.1295
+ARM_RADIUS_M = 0.04
+
 # Fallback hip centres when the pelvis is not segmented (flagged): the hip-axis midpoint lies
 # SACROFEMORAL_DISTANCE_MM from the S1 endplate centre, anterior-inferior at PELVIC_TILT_DEG from the
 # vertical of the scan's model frame (mean pelvic tilt about 12 deg, Legaye et al. 1998, Eur Spine J 7:99);
@@ -400,22 +407,35 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
         raise ChainInputError("landmarks pelvis", "hip centres coincide", "check the hip segmentation")
     joint_frames[HIP_JOINT] = RigidFrame(0.5 * (left_m + right_m), _frame_from_axis_y(axis))
 
-    # --- arms: shoulders above the arm COMs by the anthropometric shoulder-to-COM distance ----------------
+    # --- arms ---------------------------------------------------------------------------------------------
+    # In the reference pose each arm hangs vertically, its COM d_com below the shoulder. Arms at the sides
+    # in the CT (COM below the upper-body COM) keep their CT COM and the shoulder goes d_com above it; raised
+    # or missing arms get an anthropometric shoulder (flagged) and the arm COM is moved below it.
     d_com, d_grip = _arm_com_and_grip_m(height_m)
     arm_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
     ub_mass, ub_com, ub_inertia, ub_used = _combine_segments(masses, UPPER_BODY_SEGMENTS, realign)
     if not ub_used:
         raise ChainInputError("segment masses", "no segment for the upper body (T12 and above, head_neck)", "complete the upper body from anthropometry")
+    hip_z = joint_frames[HIP_JOINT].origin_m[2]
     for side, arm in zip(("left", "right"), ARM_BODIES, strict=True):
         m, com, inertia, used = _combine_segments(masses, (arm,), realign)
-        if not used:
-            sign = 1.0 if side == "left" else -1.0
-            half_width = 0.129 * height_m  # biacromial half-breadth ~0.259 H (Drillis & Contini 1966)
-            com = ub_com + np.array([0.0, sign * half_width, 0.0])
-            flags.append(f"{arm}: no segment mass; arm massless, shoulder placed {half_width:.3f} m lateral of the upper-body COM")
-            inertia = np.zeros((3, 3))
+        sign = 1.0 if side == "left" else -1.0
+        if used and com[2] < ub_com[2]:
+            shoulder = com + np.array([0.0, 0.0, d_com])
+        else:
+            shoulder = np.array(
+                [ub_com[0], ub_com[1] + sign * SHOULDER_HALF_BREADTH_PER_HEIGHT * height_m, hip_z + SHOULDER_ABOVE_HIP_PER_HEIGHT * height_m]
+            )
+            com = shoulder - np.array([0.0, 0.0, d_com])
+            length = d_grip
+            rod = m * length**2 / 12.0
+            inertia = np.diag([rod, rod, 0.5 * m * ARM_RADIUS_M**2])
+            why = "no segment mass (massless arm)" if not used else "arm not at the side in the CT (raised)"
+            flags.append(
+                f"{arm}: {why}; shoulder from anthropometry ({SHOULDER_ABOVE_HIP_PER_HEIGHT} H above the hip axis, "
+                f"{SHOULDER_HALF_BREADTH_PER_HEIGHT} H lateral; Drillis & Contini 1966), arm hanging below it"
+            )
         arm_inertia[arm] = (m, com, inertia)
-        shoulder = com + np.array([0.0, 0.0, d_com])
         joint_frames[f"shoulder_{side}"] = RigidFrame(shoulder, np.eye(3))
     if masses.flags:
         logger.debug("segment mass flags: %s", masses.flags)

@@ -266,3 +266,37 @@ def test_degenerate_joint_frame_is_bad_input():
     bad = SpineLandmarks(lms.case_id, lms.levels, lms.points, lms.vertebra_frames, joints, lms.alignment)
     with pytest.raises(ChainInputError, match=j.name):
         build_chain(bad, masses)
+
+
+def test_arms_at_the_sides_keep_their_com_and_hang_below_the_shoulder():
+    lms, masses = synthetic_case()
+    ch = build_chain(lms, masses)
+    data = ch.model.createData()
+    pin.forwardKinematics(ch.model, data, ch.q_reference())
+    for arm, sh in (("arm_left", "shoulder_left"), ("arm_right", "shoulder_right")):
+        jid = ch.body_joint_id(arm)
+        com = data.oMi[jid].act(ch.model.inertias[jid].lever)
+        np.testing.assert_allclose(com, ch.realignment.standing_m_from_ras_mm(masses.get(arm).com_mm), atol=1e-12)
+        below = data.oMi[ch.joint_id(sh)].translation - com
+        np.testing.assert_allclose(below[:2], 0.0, atol=1e-12)
+        assert 0.15 * ch.height_m < below[2] < 0.2 * ch.height_m  # shoulder-to-arm-COM ~0.17 H (Winter 2009)
+    assert not any("arm_" in f for f in ch.flags)
+
+
+def test_raised_arms_get_anthropometric_shoulders():
+    lms, masses = synthetic_case()
+    segs = []
+    for s in masses.segments:
+        if s.segment.startswith("arm_"):
+            raised = s.com_mm + np.array([0.0, 0.0, 600.0])  # above the head, as in a supine CT with arms up
+            segs.append(SegmentMass(s.segment, s.mass_kg, raised, s.inertia_about_com_kg_m2, s.source, 0.0))
+        else:
+            segs.append(s)
+    ch = build_chain(lms, SegmentMasses(tuple(segs), "lerchl", 70.0, "record", height_m=1.76))
+    assert sum("raised" in f for f in ch.flags) == 2
+    hip = ch.joint_frames_ref["hip"].origin_m
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        sh = ch.joint_frames_ref[f"shoulder_{side}"].origin_m
+        assert sh[2] - hip[2] == pytest.approx(0.288 * 1.76)
+        assert sign * sh[1] > 0.2
+    assert ch.body_mass_kg_of("arm_left") == pytest.approx(3.6)
