@@ -34,6 +34,7 @@ import itertools
 import logging
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -154,6 +155,14 @@ _FLAVUM = {
 
 SUBREGIONS_DERIVED_FLAG = "subregions derived from whole-vertebra masks"
 
+#: Which definitions to use where DESIGN 3.2 (and the phantom truth) and TPTBox's ``Location`` strategies
+#: differ. ``"design"`` (default): spinous tip = most posterior (-x) point, transverse tips = most lateral
+#: (+-y), shifted sections at a third of the body's largest half-width, flavum points = arch points of the
+#: sagittal section nearest to the body corners. ``"tptbox"``: spinous tip along -x - 0.2 z, transverse tips
+#: along -x +- y, sections shifted by a third of the superior-articular distance, flavum points by TPTBox's
+#: walk (superior and anterior for both). Everything else is the same in both.
+Definitions = Literal["design", "tptbox"]
+
 
 # --------------------------------------------------------------------------------------------------------
 # per-vertebra regions
@@ -270,13 +279,15 @@ def flavum_point(
     goal: NDArray[np.float64],
     rot: NDArray[np.float64],
     field: NDArray[np.float32],
+    vertical: float = 1.0,
 ) -> NDArray[np.float64] | None:
     """Arch point of minimal distance to the body corner ``goal``, reached from ``start`` inside the arch.
 
-    From ``start`` (the spinous-process centroid, or a point shifted from it) the search walks anterior
-    (+x) and superior (+z) inside the arch + spinous mask while the distance to ``goal`` shrinks
-    (:func:`landmarks.geometry.approach_walk_mm`; the TPTBox flavum definition). A start outside the arch
-    is first moved to the nearest arch voxel of its sagittal section. None when there is none.
+    From ``start`` (the spinous-process centroid, or a point shifted from it) the search walks superior
+    (``vertical`` = +1; TPTBox uses +1 for both flavum points) or inferior (-1) and anterior (+x) inside
+    the arch + spinous mask while the distance to ``goal`` shrinks (:func:`landmarks.geometry.approach_walk_mm`,
+    TPTBox's flavum search). A start outside the arch is first moved to the nearest arch voxel of its
+    sagittal section. None when there is none.
     """
     x, y, z = rot.T
     if not inside_mask(posterior, start[None, :], field)[0]:
@@ -285,7 +296,37 @@ def flavum_point(
         if len(sec) == 0:
             return None
         start = sec[np.argmin(np.linalg.norm(sec - start, axis=1))]
-    return approach_walk_mm(posterior, start, goal, z, x, field=field)
+    return approach_walk_mm(posterior, start, goal, vertical * z, x, field=field)
+
+
+def flavum_section_point(
+    posterior: MaskCrop,
+    start: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    rot: NDArray[np.float64],
+    field: NDArray[np.float32],
+    *,
+    reach_mm: float = 45.0,
+) -> NDArray[np.float64] | None:
+    """Point of the arch section nearest to the body corner ``goal``: the minimal arch-body distance.
+
+    The section is the sagittal plane (local x-z) through ``start``, sampled on a grid of half the smallest
+    voxel edge within ``reach_mm``; only the connected part of the arch + spinous section nearest to
+    ``start`` counts. None when the section holds no arch.
+    """
+    x, _, z = rot.T
+    step = 0.5 * float(posterior.spacing_mm.min())
+    a = np.arange(-reach_mm, reach_mm + step, step)
+    grid = start[None, None, :] + a[:, None, None] * x[None, None, :] + a[None, :, None] * z[None, None, :]
+    inside = inside_mask(posterior, grid, field)
+    if not inside.any():
+        return None
+    comp, _ = ndimage.label(inside)
+    idx = np.argwhere(inside)
+    centre = np.array([len(a) // 2, len(a) // 2])
+    seed = comp[tuple(idx[np.argmin(((idx - centre) ** 2).sum(axis=1))])]
+    pts = grid[comp == seed]
+    return pts[np.argmin(np.linalg.norm(pts - goal, axis=1))]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -326,6 +367,7 @@ def vertebra_landmarks(
     centroid: NDArray[np.float64],
     z_axis: NDArray[np.float64],
     x_hint: NDArray[np.float64],
+    definitions: Definitions = "design",
 ) -> _VertebraResult:
     """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
     lvl = regions.level
@@ -354,7 +396,8 @@ def vertebra_landmarks(
     width = float(np.linalg.norm(lateral[0] - lateral[1]))
 
     # lateral shift of the parasagittal sections
-    shift, shift_text = _section_shift(regions, width)
+    tpt = definitions == "tptbox"
+    shift, shift_text = _section_shift(regions, body, centroid, y, width, "tptbox" if tpt else "body_third")
     corner_by_side: dict[str, dict[str, NDArray[np.float64]]] = {"": corners}
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         start = centroid + sgn * shift * y
@@ -374,8 +417,8 @@ def vertebra_landmarks(
     if spinous.is_empty():
         missing.append(f"{lvl}/{LN.SPINOUS_PROCESS_TIP.value}: no spinous-process voxels")
     else:
-        p = extreme_point_mm(spinous, -x - SPINOUS_INFERIOR_WEIGHT * z)
-        _add(pts, lvl, LN.SPINOUS_PROCESS_TIP, p, "extreme point of spinous process along -x - 0.2 z")
+        d, txt = (-x - SPINOUS_INFERIOR_WEIGHT * z, "-x - 0.2 z") if tpt else (-x, "-x")
+        _add(pts, lvl, LN.SPINOUS_PROCESS_TIP, extreme_point_mm(spinous, d), f"extreme point of spinous process along {txt}")
     for name, sid, lat in (
         (LN.TRANSVERSE_PROCESS_TIP_LEFT, Subregion.TRANSVERSE_PROCESS_LEFT, 1.0),
         (LN.TRANSVERSE_PROCESS_TIP_RIGHT, Subregion.TRANSVERSE_PROCESS_RIGHT, -1.0),
@@ -385,7 +428,8 @@ def vertebra_landmarks(
             missing.append(f"{lvl}/{name.value}: no transverse-process voxels (subregion {int(sid)})")
             continue
         side = "+y" if lat > 0 else "-y"
-        _add(pts, lvl, name, extreme_point_mm(r, -x + lat * y), f"extreme point of transverse process along -x {side}")
+        d, txt = (-x + lat * y, f"-x {side}") if tpt else (lat * y, side)
+        _add(pts, lvl, name, extreme_point_mm(r, d), f"extreme point of transverse process along {txt}")
     for name, (sid, ax) in _ARTICULAR.items():
         r = regions.region((sid,))
         if r.is_empty():
@@ -394,24 +438,49 @@ def vertebra_landmarks(
         d = z if ax == "+z" else -z
         _add(pts, lvl, name, extreme_point_mm(r, d), f"extreme point of articular process along {ax}")
 
-    # ligamentum flavum
+    # spinal canal: between the body's posterior surface and the arch along -x; its half-width along +-y
     posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+    canal_hw = None
+    if posterior.is_empty():
+        missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch voxels")
+    else:
+        pfield = posterior.mask.astype(np.float32)
+        wall = ray_entry_mm(posterior, edges["P"], -x, field=pfield)
+        if wall is None:
+            missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch behind the body along -x")
+        else:
+            canal = 0.5 * (edges["P"] + wall)
+            _add(pts, lvl, LN.SPINAL_CANAL_CENTER, canal, "midpoint between the body's posterior surface and the arch along -x")
+            arch_all = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
+            sides = [ray_entry_mm(arch_all, canal, d) for d in (y, -y)]
+            if all(sd is not None for sd in sides):
+                canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
+
+    # ligamentum flavum
     if posterior.is_empty():
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
     else:
         start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
-        pfield = posterior.mask.astype(np.float32)
+        fshift = canal_hw / 2.0 if canal_hw is not None else shift
+        ftext = "half the canal half-width" if canal_hw is not None else shift_text
         for side, sgn in (("", 0.0), ("left", 1.0), ("right", -1.0)):
             c = corner_by_side.get(side)
             if c is None:
                 continue
-            start = start0 + sgn * shift * y
+            start = start0 + sgn * fshift * y
+            goal_shift = sgn * (fshift - shift) * y if side else 0.0
             for name, goal_key in zip(_FLAVUM[side], ("AS", "PI"), strict=True):
-                p = flavum_point(posterior, start, c[goal_key], rot, pfield)
+                goal = c[goal_key] + goal_shift
+                if tpt:
+                    p = flavum_point(posterior, start, goal, rot, pfield, 1.0)
+                else:
+                    p = flavum_section_point(posterior, start, goal, rot, pfield)
+                where = f"section shifted {side} by {ftext}" if side else "mid-sagittal section"
                 if p is None:
-                    missing.append(f"{lvl}/{name.value}: no arch in the {side or 'mid'}-sagittal section")
+                    missing.append(f"{lvl}/{name.value}: no arch in the {where}")
                     continue
-                _add(pts, lvl, name, p, f"arch point nearest the body corner {goal_key} in the {side or 'mid'}-sagittal section")
+                how = "TPTBox walk +z/+x towards" if tpt else "arch point of the section nearest to"
+                _add(pts, lvl, name, p, f"{how} the body corner {goal_key} in the {where}")
 
     sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
     inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
@@ -422,7 +491,18 @@ def _axis_text(key: str) -> str:
     return {"S": "+z", "P": "-x", "I": "-z", "A": "+x"}[key]
 
 
-def _section_shift(regions: VertebraRegions, body_width_mm: float) -> tuple[float, str]:
+def _section_shift(
+    regions: VertebraRegions,
+    body: MaskCrop,
+    centroid: NDArray[np.float64],
+    y: NDArray[np.float64],
+    body_width_mm: float,
+    rule: Literal["tptbox", "body_third"],
+) -> tuple[float, str]:
+    if rule == "body_third":
+        yy = (body.points_mm() - centroid) @ y
+        half = 0.5 * float(yy.max() - yy.min()) + 0.5 * float(np.abs(body.spacing_mm @ np.abs(y)))
+        return half / 3.0, "1/3 of the body's largest half-width"
     for a, b, div, what in (
         (Subregion.SUPERIOR_ARTICULAR_LEFT, Subregion.SUPERIOR_ARTICULAR_RIGHT, SHIFT_DIVISOR_SUPERIOR_ARTICULAR, "superior articular"),
         (Subregion.INFERIOR_ARTICULAR_LEFT, Subregion.INFERIOR_ARTICULAR_RIGHT, SHIFT_DIVISOR_INFERIOR_ARTICULAR, "inferior articular"),
@@ -639,7 +719,12 @@ def _level_name(level: VertebraLevel) -> str:
     return level.name
 
 
-def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None = None) -> SpineLandmarks:
+def extract_landmarks(
+    images: CaseImages,
+    *,
+    levels: Sequence[str | int] | None = None,
+    definitions: Definitions = "design",
+) -> SpineLandmarks:
     """Every landmark of DESIGN 3.2 for the vertebrae present (world RAS mm), joints, alignment and flags.
 
     Parameters
@@ -648,6 +733,9 @@ def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None 
         Vertebra labels in the VerSe convention (and subregions, or they are derived).
     levels
         Restrict to these vertebrae (names like ``"L3"`` or VerSe ids); default all present.
+    definitions
+        ``"design"`` (DESIGN 3.2 and the phantom truth, default) or ``"tptbox"`` (TPTBox's ``Location``
+        strategies where they differ); see ``Definitions``.
     """
     from landmarks.alignment import compute_alignment
 
@@ -711,7 +799,7 @@ def extract_landmarks(images: CaseImages, *, levels: Sequence[str | int] | None 
         out: dict[str, _VertebraResult] = {}
         hint = np.array([0.0, 1.0, 0.0])
         for n in names:
-            res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint)
+            res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
             hint = res.frame.rotation[:, 0]
             out[n] = res
         return out

@@ -7,6 +7,11 @@ Every landmark of ours that carries a ``tptbox_id`` is compared, except 61 (spin
 computes 61 from a spinal-canal subregion, which the crop lacks; what it leaves under that id is the
 centroid of the posterior elements used in its orientation step, not the canal centre.
 
+Where DESIGN 3.2 and TPTBox define a point differently (spinous and transverse tips, the lateral shift of
+the 109-124 sections, the flavum points; see ``landmarks.extract.Definitions``), the criteria apply to
+``definitions="tptbox"``; the default ``"design"`` definitions (those of the phantom truth) are compared
+too: their numbers are printed, and the landmarks whose definitions are shared must meet the criteria.
+
 Run with ``-s`` to see the per-landmark table.
 """
 
@@ -50,6 +55,11 @@ def sample_images() -> CaseImages:
 
 @pytest.fixture(scope="module")
 def ours(sample_images):
+    return extract_landmarks(sample_images, definitions="tptbox")
+
+
+@pytest.fixture(scope="module")
+def ours_design(sample_images):
     return extract_landmarks(sample_images)
 
 
@@ -98,6 +108,19 @@ def test_tptbox_peer_agreement(ours, tptbox_world, capsys):
         print(f"  n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm max={d.max():.2f} mm")
     assert np.median(d) <= 1.5
     assert np.percentile(d, 95) <= 3.0
+
+
+def test_design_definitions_against_tptbox(ours_design, tptbox_world, capsys):
+    rows = peer_table(ours_design, tptbox_world)
+    d = np.array([r[3] for r in rows])
+    differing = {"spinous_process_tip", "transverse_process_tip_left", "transverse_process_tip_right", "flavum_superior", "flavum_inferior"}
+    shared = np.array([r[3] for r in rows if r[1] not in differing and not r[1].endswith(("_left", "_right"))])
+    with capsys.disabled():
+        print(f"\ndefault (design) definitions vs TPTBox: n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm;"
+              f" shared definitions only: n={len(shared)} median={np.median(shared):.2f} p95={np.percentile(shared, 95):.2f}")
+    assert len(shared) >= 3 * 9
+    assert np.median(shared) <= 1.5
+    assert np.percentile(shared, 95) <= 3.0
 
 
 def test_tptbox_left_is_patient_left(ours, tptbox_world):
