@@ -38,9 +38,10 @@ LOAD_CASES: tuple[LoadCase, ...] = tuple(
 def _inputs():
     """(landmarks, masses, muscles or None, ligaments or None, description)."""
     try:
-        from phantom import default_params, generate_phantom  # type: ignore[attr-defined]
+        from phantom.generate import generate_phantom
+        from phantom.params import default_params
         from phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
-    except (ImportError, AttributeError):
+    except ImportError:
         from musclemodel.chain import build_chain
         from tests.musclemodel.test_chain import synthetic_case
         from tests.musclemodel.test_contact import random_elements
@@ -51,7 +52,8 @@ def _inputs():
         ligaments = tuple(e for e in els if e.kind == "ligament")
         return lms, masses, muscles, ligaments, "synthetic lordotic spine, 100 random fascicles (phantom unavailable)"
     truth = generate_phantom(default_params()).truth
-    return truth_to_spine_landmarks(truth), truth_to_segment_masses(truth), None, None, "default phantom truth"
+    what = "default phantom truth, project muscles (build_muscles) and ligaments (build_ligaments)"
+    return truth_to_spine_landmarks(truth), truth_to_segment_masses(truth), None, None, what
 
 
 def run(quick: bool) -> dict:

@@ -172,6 +172,8 @@ class LumbarChain:
     flags: tuple[str, ...] = ()
     #: (njoints, nv) 1 where velocity index v moves joint i (its supporting joints); derived, not an input.
     support_mask_v: NDArray[np.float64] = field(init=False, repr=False)
+    #: joint name -> (id, idx_q, nq, idx_v, nv), looked up by name once at construction; derived.
+    joint_index: Mapping[str, tuple[int, int, int, int, int]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joint_frames_ref", MappingProxyType(dict(self.joint_frames_ref)))
@@ -194,6 +196,14 @@ class LumbarChain:
                     mask[i, jm.idx_v : jm.idx_v + jm.nv] = 1.0
         mask.setflags(write=False)
         object.__setattr__(self, "support_mask_v", mask)
+        index = {}
+        for name in self.joint_names:
+            jid = int(self.model.getJointId(name))
+            if jid >= self.model.njoints:
+                raise ChainInputError("LumbarChain", f"joint {name!r} not in the Pinocchio model", "build it with build_chain")
+            jm = self.model.joints[jid]
+            index[name] = (jid, int(jm.idx_q), int(jm.nq), int(jm.idx_v), int(jm.nv))
+        object.__setattr__(self, "joint_index", MappingProxyType(index))
 
     @property
     def world_from_ct(self) -> StandingRealignment:
@@ -202,9 +212,10 @@ class LumbarChain:
 
     def joint_id(self, name: str) -> int:
         """Pinocchio joint id of joint ``name``; raises KeyError naming the known joints."""
-        if not self.model.existJointName(name):
-            raise KeyError(f"joint {name!r} not in the chain; have {self.joint_names}")
-        return int(self.model.getJointId(name))
+        try:
+            return self.joint_index[name][0]
+        except KeyError:
+            raise KeyError(f"joint {name!r} not in the chain; have {self.joint_names}") from None
 
     def body_joint_id(self, body: str) -> int:
         """Pinocchio joint id carrying body ``body``."""
@@ -214,13 +225,13 @@ class LumbarChain:
 
     def v_slice(self, joint: str) -> slice:
         """Slice of joint ``joint`` in the velocity / torque vector (nv,)."""
-        jm = self.model.joints[self.joint_id(joint)]
-        return slice(jm.idx_v, jm.idx_v + jm.nv)
+        _, _, _, iv, nv = self.joint_index[joint]
+        return slice(iv, iv + nv)
 
     def q_slice(self, joint: str) -> slice:
         """Slice of joint ``joint`` in the configuration vector (nq,)."""
-        jm = self.model.joints[self.joint_id(joint)]
-        return slice(jm.idx_q, jm.idx_q + jm.nq)
+        _, iq, nq, _, _ = self.joint_index[joint]
+        return slice(iq, iq + nq)
 
     def q_reference(self) -> NDArray[np.float64]:
         """Configuration of the realigned CT pose (identity quaternions, zero angles), (nq,)."""
@@ -409,8 +420,9 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
 
     # --- arms ---------------------------------------------------------------------------------------------
     # In the reference pose each arm hangs vertically, its COM d_com below the shoulder. Arms at the sides
-    # in the CT (COM below the upper-body COM) keep their CT COM and the shoulder goes d_com above it; raised
-    # or missing arms get an anthropometric shoulder (flagged) and the arm COM is moved below it.
+    # in the CT (COM below the upper-body COM) lie along the scan's superior axis: the shoulder is d_com up
+    # that axis from the CT arm COM (fixed to the thorax) and the arm then hangs vertically below it. Raised
+    # or missing arms get an anthropometric shoulder (flagged).
     d_com, d_grip = _arm_com_and_grip_m(height_m)
     arm_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
     ub_mass, ub_com, ub_inertia, ub_used = _combine_segments(masses, UPPER_BODY_SEGMENTS, realign)
@@ -421,7 +433,8 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
         m, com, inertia, used = _combine_segments(masses, (arm,), realign)
         sign = 1.0 if side == "left" else -1.0
         if used and com[2] < ub_com[2]:
-            shoulder = com + np.array([0.0, 0.0, d_com])
+            shoulder = com + d_com * realign.rotation_standing_from_ras[:, 2]
+            com = shoulder - np.array([0.0, 0.0, d_com])
         else:
             shoulder = np.array(
                 [ub_com[0], ub_com[1] + sign * SHOULDER_HALF_BREADTH_PER_HEIGHT * height_m, hip_z + SHOULDER_ABOVE_HIP_PER_HEIGHT * height_m]

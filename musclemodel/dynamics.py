@@ -157,7 +157,9 @@ def external_forces_local(
         fext.append(pin.Force.Zero())
     for load in loads:
         jid = chain.body_joint_id(load.body)
-        f_world = pin.Force(load.force_world_n, np.cross(load.point_world_m, load.force_world_n))
+        p, f = load.point_world_m, load.force_world_n
+        torque = np.array([p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2], p[0] * f[1] - p[1] * f[0]])
+        f_world = pin.Force(f, torque)
         fext[jid] = fext[jid] + data.oMi[jid].actInv(f_world)
     return fext
 

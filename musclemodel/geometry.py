@@ -219,18 +219,24 @@ def length_jacobian(
     # a segment with both ends on one body keeps its length: skip it (its derivative is exactly zero)
     moving = paths.point_joint_id[paths.seg_a] != paths.point_joint_id[paths.seg_b]
     a, b = paths.seg_a[moving], paths.seg_b[moving]
-    # WORLD joint Jacobian of joint i = data.J restricted to the joints supporting i
+    # WORLD joint Jacobian of joint i = data.J restricted to the joints supporting i. For a Jacobian column
+    # (v_c, w_c) a point p moves at v_c + w_c x p, so u . dp = u . v_c + w_c . (p x u).
     jac = np.asarray(data.J)  # (6, nv)
-    mask = chain.support_mask_v[paths.point_joint_id]  # (P, nv)
-    lin = jac[None, :3, :] * mask[:, None, :]
-    ang = jac[None, 3:, :] * mask[:, None, :]
-    # dp/dv = J_lin + J_ang x p  (per column)
-    px, py, pz = points[:, 0, None], points[:, 1, None], points[:, 2, None]
-    dp = np.empty_like(lin)
-    dp[:, 0] = lin[:, 0] + ang[:, 1] * pz - ang[:, 2] * py
-    dp[:, 1] = lin[:, 1] + ang[:, 2] * px - ang[:, 0] * pz
-    dp[:, 2] = lin[:, 2] + ang[:, 0] * py - ang[:, 1] * px
-    seg = np.einsum("si,siv->sv", u[moving], dp[b] - dp[a])
+    u_m = u[moving]
+    ju = u_m @ jac[:3]  # (S, nv)
+
+    def _end(idx: NDArray[np.int64]) -> NDArray[np.float64]:
+        p = points[idx]
+        pxu = np.column_stack(
+            [
+                p[:, 1] * u_m[:, 2] - p[:, 2] * u_m[:, 1],
+                p[:, 2] * u_m[:, 0] - p[:, 0] * u_m[:, 2],
+                p[:, 0] * u_m[:, 1] - p[:, 1] * u_m[:, 0],
+            ]
+        )
+        return (ju + pxu @ jac[3:]) * chain.support_mask_v[paths.point_joint_id[idx]]
+
+    seg = _end(b) - _end(a)
     out = np.zeros((paths.n_elements, model.nv))
     np.add.at(out, paths.seg_element[moving], seg)
     return out

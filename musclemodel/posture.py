@@ -249,7 +249,14 @@ def configuration(
     target = np.array([np.sin(e), 0.0, -np.cos(e)])
     t_perp = target - (target @ axis) * axis
     u_perp = u0 - (u0 @ axis) * axis
-    phi = float(np.arctan2(axis @ np.cross(u_perp, t_perp), u_perp @ t_perp))
+    cross = np.array(
+        [
+            u_perp[1] * t_perp[2] - u_perp[2] * t_perp[1],
+            u_perp[2] * t_perp[0] - u_perp[0] * t_perp[2],
+            u_perp[0] * t_perp[1] - u_perp[1] * t_perp[0],
+        ]
+    )
+    phi = float(np.arctan2(axis @ cross, u_perp @ t_perp))
     for sh in ("shoulder_left", "shoulder_right"):
         q[chain.q_slice(sh)] = phi
     pin.forwardKinematics(chain.model, data, q)

@@ -210,10 +210,14 @@ def test_masses_and_com_follow_segments():
     assert ch.body_mass_kg_of("arm_left") == pytest.approx(3.6)
     total = sum(s.mass_kg for s in masses.segments)
     assert pin.computeTotalMass(ch.model) == pytest.approx(total)
-    # whole-body COM preserved by the realignment (rigid map of every segment COM)
-    com_all = sum(s.mass_kg * ch.realignment.standing_m_from_ras_mm(s.com_mm) for s in masses.segments) / total
-    arm_shift = 0.0  # arms hang where the masses put them in the reference pose
-    np.testing.assert_allclose(pin.centerOfMass(ch.model, data, q), com_all, atol=1e-12 + arm_shift)
+    # whole-body COM: every trunk segment mapped rigidly by the realignment, the arms hanging (own test)
+    com_all = sum(
+        s.mass_kg * ch.realignment.standing_m_from_ras_mm(s.com_mm) for s in masses.segments if not s.segment.startswith("arm_")
+    )
+    for arm in ("arm_left", "arm_right"):
+        jid = ch.body_joint_id(arm)
+        com_all = com_all + masses.get(arm).mass_kg * data.oMi[jid].act(ch.model.inertias[jid].lever)
+    np.testing.assert_allclose(pin.centerOfMass(ch.model, data, q), com_all / total, atol=1e-12)
 
 
 def test_gravity_and_joint_frames(chain):
@@ -268,18 +272,22 @@ def test_degenerate_joint_frame_is_bad_input():
         build_chain(bad, masses)
 
 
-def test_arms_at_the_sides_keep_their_com_and_hang_below_the_shoulder():
+def test_arms_at_the_sides_hang_below_the_ct_shoulder():
     lms, masses = synthetic_case()
     ch = build_chain(lms, masses)
     data = ch.model.createData()
     pin.forwardKinematics(ch.model, data, ch.q_reference())
+    superior_w = ch.realignment.rotation_standing_from_ras[:, 2]
     for arm, sh in (("arm_left", "shoulder_left"), ("arm_right", "shoulder_right")):
         jid = ch.body_joint_id(arm)
         com = data.oMi[jid].act(ch.model.inertias[jid].lever)
-        np.testing.assert_allclose(com, ch.realignment.standing_m_from_ras_mm(masses.get(arm).com_mm), atol=1e-12)
-        below = data.oMi[ch.joint_id(sh)].translation - com
-        np.testing.assert_allclose(below[:2], 0.0, atol=1e-12)
+        shoulder = data.oMi[ch.joint_id(sh)].translation
+        below = shoulder - com
+        np.testing.assert_allclose(below[:2], 0.0, atol=1e-12)  # hanging vertically in W
         assert 0.15 * ch.height_m < below[2] < 0.2 * ch.height_m  # shoulder-to-arm-COM ~0.17 H (Winter 2009)
+        # the shoulder sits on the CT arm axis (the scan's superior direction), d_com above the CT arm COM
+        ct_com = ch.realignment.standing_m_from_ras_mm(masses.get(arm).com_mm)
+        np.testing.assert_allclose(shoulder, ct_com + below[2] * superior_w, atol=1e-12)
     assert not any("arm_" in f for f in ch.flags)
 
 

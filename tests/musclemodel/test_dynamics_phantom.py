@@ -1,0 +1,106 @@
+"""The mechanics core on the default phantom's truth with the project's muscles and ligaments.
+
+Skipped until the phantom package (``phantom.generate``, ``phantom.truth``) is importable. One phantom
+generation (about 6 s) serves the whole module.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from musclemodel.contact import joint_contact_loads
+from musclemodel.dynamics import direct_sum_moments, joint_loads_required
+from musclemodel.geometry import ALL_AXES, moment_arm_matrix_m, moment_arms_cross_product
+from musclemodel.model import build_model
+from musclemodel.posture import neutral_objective, pose
+from musclemodel.types import SPINE_JOINT_NAMES, LoadCase
+
+logger = logging.getLogger(__name__)
+
+CASES = (
+    LoadCase("standing"),
+    LoadCase("flexion_30_10kg", trunk_flexion_deg=30.0, hand_load_kg=10.0, hand_load_distance_cm=20.0),
+    LoadCase("wilke_20kg_55cm", hand_load_kg=20.0, hand_load_distance_cm=55.0),
+    LoadCase("rohlmann_arms_up_30", trunk_flexion_deg=30.0, arm_elevation_deg=180.0),
+    LoadCase("lateral_rotation", lateral_bending_deg=15.0, axial_rotation_deg=-10.0),
+)
+
+
+@pytest.fixture(scope="module")
+def phantom_model():
+    generate = pytest.importorskip("phantom.generate")
+    params = pytest.importorskip("phantom.params")
+    truth_mod = pytest.importorskip("phantom.truth")
+    truth = generate.generate_phantom(params.default_params()).truth
+    lms = truth_mod.truth_to_spine_landmarks(truth)
+    masses = truth_mod.truth_to_segment_masses(truth)
+    return truth, build_model(lms, masses)
+
+
+def test_chain_on_phantom(phantom_model):
+    truth, model = phantom_model
+    chain = model.chain
+    assert len(model.muscles) > 50 and len(model.ligaments) > 10
+    # shoulders from the hanging arms' COMs land within 3 cm of the phantom's shoulders
+    body = truth["body"]
+    for side in ("left", "right"):
+        ras = [body["arm_center_x_mm"][side], body["arm_center_a_mm"], body["shoulder_z_mm"]]
+        expected = chain.realignment.standing_m_from_ras_mm(ras)
+        got = chain.joint_frames_ref[f"shoulder_{side}"].origin_m
+        assert np.linalg.norm(got - expected) < 0.03, (side, got, expected)
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
+def test_required_direct_sum_and_moment_arms(phantom_model, case):
+    _, model = phantom_model
+    chain = model.chain
+    posture = pose(chain, model.neutral, case)
+    req = joint_loads_required(chain, posture, case)
+    direct = direct_sum_moments(chain, posture, case)
+    for k, j in enumerate(req.joint_names):
+        m_d, f_d = direct[j]
+        assert np.linalg.norm(req.external_moment_world_n_m[k] - m_d) <= 1e-9 * max(np.linalg.norm(m_d), 1e-3)
+        assert np.linalg.norm(req.external_force_world_n[k] - f_d) <= 1e-9 * np.linalg.norm(f_d)
+    a = moment_arm_matrix_m(chain, posture.q, model.muscle_paths, axes=ALL_AXES)
+    b = moment_arms_cross_product(chain, posture.q, model.muscle_paths, axes=ALL_AXES)
+    np.testing.assert_allclose(a.matrix_m, b.matrix_m, atol=1e-9, rtol=1e-6)
+
+
+def test_neutral_posture_on_phantom_is_a_bounded_minimum(phantom_model):
+    _, model = phantom_model
+    chain, neutral = model.chain, model.neutral
+    x = np.array([neutral.compensation_deg[j] for j in chain.spine_joint_names])
+    best = neutral_objective(chain, x)
+    for k in range(len(x)):
+        for step in (-0.3, 0.3):
+            y = x.copy()
+            y[k] = np.clip(y[k] + step, -neutral.limit_deg, neutral.limit_deg)
+            if y[k] != x[k]:
+                assert neutral_objective(chain, y) >= best - 1e-9 * max(best, 1.0)
+    assert neutral.objective_after < neutral.objective_before
+    logger.info(
+        "phantom neutral compensation %s deg, overall %.2f deg",
+        {j: round(v, 2) for j, v in neutral.compensation_deg.items()},
+        neutral.overall_compensation_deg,
+    )
+
+
+def test_contact_equilibrium_on_phantom(phantom_model):
+    _, model = phantom_model
+    chain = model.chain
+    case = CASES[1]
+    posture = pose(chain, model.neutral, case)
+    req = joint_loads_required(chain, posture, case)
+    arms = moment_arm_matrix_m(chain, posture.q, model.muscle_paths)
+    b = req.moment_vector_n_m(arms.row_names)
+    forces, *_ = np.linalg.lstsq(arms.matrix_m, b, rcond=None)
+    loads = joint_contact_loads(chain, posture, req, model.elements, forces, np.zeros(len(model.ligaments)))
+    assert [x.joint for x in loads] == list(SPINE_JOINT_NAMES)
+    for x in loads:
+        # balanced axes (flexion, lateral bending) have no residual; axial is not balanced by the solver rows
+        res = x.residual_moment_local_n_m
+        assert abs(res[1]) < 1e-6 and abs(res[0]) < 1e-6
+        assert np.isfinite([x.compression_n, x.ap_shear_n, x.lateral_shear_n]).all()
