@@ -32,7 +32,7 @@ from landmarks.errors import BadInputError
 from landmarks.types import JointFrame
 from musclemodel.chain import LumbarChain
 from musclemodel.dynamics import RequiredLoads
-from musclemodel.geometry import BodyFixedPaths, body_fixed_paths, lines_of_action
+from musclemodel.geometry import BodyFixedPaths, body_fixed_paths, crossing_segments, path_points_world_m
 from musclemodel.posture import Posture
 from musclemodel.types import PathElement
 
@@ -108,11 +108,22 @@ def _disc_frames_reference(
     return out
 
 
-def posed_disc_frame(chain: LumbarChain, q: NDArray[np.float64], joint: str, disc_ref: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Disc frame (3, 3) in W at ``q``: fixed to the lower body, turned by half the joint rotation."""
+def posed_disc_frame(
+    chain: LumbarChain,
+    q: NDArray[np.float64],
+    joint: str,
+    disc_ref: NDArray[np.float64],
+    *,
+    data: pin.Data | None = None,
+) -> NDArray[np.float64]:
+    """Disc frame (3, 3) in W at ``q``: fixed to the lower body, turned by half the joint rotation.
+
+    ``data``: optional scratch; when given it must already hold the forward kinematics of ``q``.
+    """
     model = chain.model
-    data = model.createData()
-    pin.forwardKinematics(model, data, q)
+    if data is None:
+        data = model.createData()
+        pin.forwardKinematics(model, data, q)
     jid = chain.joint_id(joint)
     parent = int(model.parents[jid])
     j_ref = chain.joint_frames_ref[joint].rotation
@@ -153,6 +164,7 @@ def joint_contact_loads(
     joints_disc_frames: Mapping[str, ArrayLike] | Sequence[JointFrame] | None = None,
     *,
     disc_moments_n_m: Mapping[str, ArrayLike] | None = None,
+    data: pin.Data | None = None,
 ) -> tuple[JointLoad, ...]:
     """Contact force and its compression / AP / lateral shear at every spine joint (DESIGN 4.5).
 
@@ -171,6 +183,8 @@ def joint_contact_loads(
         ``JointFrame``s (disc normal + anterior axis, RAS).
     disc_moments_n_m
         Optional passive disc moment on the upper vertebra per joint, joint frame (3,), for the moment check.
+    data
+        Optional reusable scratch ``chain.model.createData()``.
 
     Returns
     -------
@@ -182,28 +196,24 @@ def joint_contact_loads(
     is_lig = np.array([k == "ligament" for k in paths.kinds], dtype=bool)
     discs = _disc_frames_reference(chain, joints_disc_frames)
     q = np.asarray(posture.q, dtype=np.float64)
+    if data is None:
+        data = chain.model.createData()
+    points, _ = path_points_world_m(chain, q, paths, data=data)  # leaves the forward kinematics of q in data
     out = []
     for k, joint in enumerate(required.joint_names):
         if joint not in discs:
             raise ContactInputError("joints_disc_frames", f"no disc frame for {joint}", "pass the landmark joints")
         origin = required.joint_origin_world_m[k]
         r_joint = required.joint_rotation_world[k]
-        f_mus = np.zeros(3)
-        f_lig = np.zeros(3)
-        m_mus = np.zeros(3)
-        m_lig = np.zeros(3)
-        for line in lines_of_action(chain, q, paths, joint):
-            f = tension[line.element] * line.unit_world
-            m = np.cross(line.point_upper_world_m - origin, f)
-            if is_lig[line.element]:
-                f_lig += f
-                m_lig += m
-            else:
-                f_mus += f
-                m_mus += m
+        el, p_up, unit = crossing_segments(chain, points, paths, joint)
+        f = tension[el][:, None] * unit
+        m = np.cross(p_up - origin, f)
+        lig = is_lig[el]
+        f_mus, f_lig = f[~lig].sum(axis=0), f[lig].sum(axis=0)
+        m_mus, m_lig = m[~lig].sum(axis=0), m[lig].sum(axis=0)
         f_ext = required.external_force_world_n[k]
         contact = -(f_ext + f_mus + f_lig)
-        disc = posed_disc_frame(chain, q, joint, discs[joint])
+        disc = posed_disc_frame(chain, q, joint, discs[joint], data=data)
         load_disc = disc.T @ (-contact)
         m_disc = np.zeros(3)
         if disc_moments_n_m is not None and joint in disc_moments_n_m:

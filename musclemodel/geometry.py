@@ -294,23 +294,31 @@ class LineOfAction:
         object.__setattr__(self, "unit_world", _frozen(self.unit_world))
 
 
+def crossing_segments(
+    chain: LumbarChain, points_world_m: NDArray[np.float64], paths: BodyFixedPaths, joint: str
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Vectorised :func:`lines_of_action` on already posed points: ``(element (K,), p_upper (K, 3), unit (K, 3))``."""
+    above = np.isin(paths.point_joint_id, np.array(chain.subtree_joint_ids(joint)))
+    cross = above[paths.seg_a] != above[paths.seg_b]
+    a, b = paths.seg_a[cross], paths.seg_b[cross]
+    a_up = above[a]
+    up = np.where(a_up, a, b)
+    low = np.where(a_up, b, a)
+    d = points_world_m[low] - points_world_m[up]
+    n = np.linalg.norm(d, axis=1)
+    if n.size and n.min() < MIN_SEGMENT_M:
+        bad = paths.names[int(paths.seg_element[cross][int(np.argmin(n))])]
+        raise PathGeometryError(f"path element {bad!r}", "two consecutive points coincide", "remove the duplicate point")
+    return paths.seg_element[cross], points_world_m[up], d / n[:, None]
+
+
 def lines_of_action(
     chain: LumbarChain, q: NDArray[np.float64], elements: Sequence[PathElement] | BodyFixedPaths, joint: str
 ) -> tuple[LineOfAction, ...]:
     """Every path segment crossing ``joint`` (one end on the chain above it, the other below), posed at ``q``."""
     points, paths = path_points_world_m(chain, q, elements)
-    above = np.isin(paths.point_joint_id, np.array(chain.subtree_joint_ids(joint)))
-    out = []
-    for a, b, e in zip(paths.seg_a, paths.seg_b, paths.seg_element, strict=True):
-        if above[a] == above[b]:
-            continue
-        up, low = (a, b) if above[a] else (b, a)
-        d = points[low] - points[up]
-        n = np.linalg.norm(d)
-        if n < MIN_SEGMENT_M:
-            raise PathGeometryError(f"path element {paths.names[e]!r}", "two consecutive points coincide", "remove the duplicate point")
-        out.append(LineOfAction(int(e), points[up], d / n))
-    return tuple(out)
+    el, p_up, unit = crossing_segments(chain, points, paths, joint)
+    return tuple(LineOfAction(int(e), p, u) for e, p, u in zip(el, p_up, unit, strict=True))
 
 
 def moment_arms_cross_product(
@@ -326,14 +334,14 @@ def moment_arms_cross_product(
     joints = tuple(chain.spine_joint_names if joints is None else joints)
     names = row_names(joints, axes)
     data = chain.model.createData()
-    pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
+    points, _ = path_points_world_m(chain, q, paths, data=data)
     mat = np.zeros((len(names), paths.n_elements))
     k = 0
     for j in joints:
         m = data.oMi[chain.joint_id(j)]
         per_el = np.zeros((paths.n_elements, 3))
-        for line in lines_of_action(chain, q, paths, j):
-            per_el[line.element] += m.rotation.T @ np.cross(line.point_upper_world_m - m.translation, line.unit_world)
+        el, p_up, unit = crossing_segments(chain, points, paths, j)
+        np.add.at(per_el, el, np.cross(p_up - m.translation, unit) @ m.rotation)
         for a in axes:
             mat[k] = per_el @ AXIS_DIRECTIONS[a]
             k += 1
@@ -348,6 +356,7 @@ __all__ = [
     "MomentArms",
     "PathGeometryError",
     "body_fixed_paths",
+    "crossing_segments",
     "element_lengths_m",
     "length_jacobian",
     "lines_of_action",
