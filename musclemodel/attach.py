@@ -5,9 +5,15 @@ Each bone of the reference model (Christophy 2012 via MyoTorso, neutral posture,
 transverse-process tips, pelvic landmarks. ``fit_similarity`` finds the least-squares ``s R p + t``
 (Umeyama 1991, IEEE TPAMI 13:376) taking those points onto the patient's landmarks of the same meaning
 (world RAS mm); ``bone_transforms`` does this for every body of ``musclemodel.types.BODY_NAMES`` that muscles
-attach to. The upper body (T12 and above, welded to L1 in the reference model) takes L1's scale and rotation,
-is translated onto the patient's T12/L1 joint centre and, when the patient's T12 axis is visible (T11/T12
+attach to. The upper body (T12 and above, welded to L1 in the reference model) takes L1's rotation and scale (as
+the reference's torso is one rigid body with L1; optionally the ratio of the lumbar spine lengths, the
+joint-centre polyline T12/L1 ... L5/S1, patient over reference, ``scale_from="lumbar_length"``), is
+translated onto the patient's T12/L1 joint centre and, when the patient's T12 axis is visible (T11/T12
 joint or T12 body centroid), rotated by the smallest rotation that aligns the reference T12 axis with it.
+
+Lumbar bones are fitted to their two joint centres and the midpoint of their transverse-process tips
+(``MERGE_TRANSVERSE_TIPS``): the reference's tip points are muscle attachment sites medial of the bony
+tips, so only their posterior offset is comparable with the CT's.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,6 +38,14 @@ DATA_DIR = Path(__file__).parent / "data"
 REFERENCE_BONE_POINTS_PATH = DATA_DIR / "reference_bone_points.csv"
 #: Minimum number of point pairs for a similarity fit (3 non-collinear points fix rotation, scale, translation).
 MIN_POINT_PAIRS = 3
+#: Weight of a joint centre relative to another bone point in the per-bone fit: joint centres are located
+#: alike in both models (disc centres), whereas the reference's process and pelvic points are
+#: approximations by muscle attachment sites (see ``tools/derive_fascicles.py``).
+JOINT_WEIGHT = 1.0
+#: Use the midpoint of the two transverse-process tips instead of the tips themselves: the reference's
+#: "tips" are attachment sites (iliocostalis, psoas) medial of the bony tips, so their lateral distance
+#: is not comparable with the CT's, while their posterior offset is.
+MERGE_TRANSVERSE_TIPS = True
 #: Singular-value ratio below which a point set counts as collinear.
 COLLINEAR_TOLERANCE = 1e-6
 
@@ -160,7 +175,7 @@ def fit_bone(
     landmarks: SpineLandmarks, bone: str, reference: tuple[ReferenceBonePoint, ...]
 ) -> SimilarityTransform:
     """Similarity transform of one bone from its reference points onto the patient's available landmarks."""
-    src, dst, names = [], [], []
+    src, dst, names, weights = [], [], [], []
     for rp in reference:
         if rp.bone != bone:
             continue
@@ -170,8 +185,20 @@ def fit_bone(
         src.append(rp.position_mm)
         dst.append(p)
         names.append(rp.point)
+        weights.append(JOINT_WEIGHT if rp.point.startswith("joint:") else 1.0)
+    if MERGE_TRANSVERSE_TIPS:
+        tips = [i for i, n in enumerate(names) if n.startswith("transverse_process_tip_")]
+        if len(tips) == 2:
+            keep = [i for i in range(len(names)) if i not in tips]
+            src = [src[i] for i in keep] + [tuple(np.mean([src[i] for i in tips], axis=0))]
+            dst = [dst[i] for i in keep] + [np.mean([dst[i] for i in tips], axis=0)]
+            names = [names[i] for i in keep] + ["transverse_process_tips_midpoint"]
+            weights = [weights[i] for i in keep] + [1.0]
     t = fit_similarity(
-        np.array(src).reshape(-1, 3), np.array(dst).reshape(-1, 3), what=f"{landmarks.case_id}: bone {bone}"
+        np.array(src).reshape(-1, 3),
+        np.array(dst).reshape(-1, 3),
+        weights=np.array(weights) if weights else None,
+        what=f"{landmarks.case_id}: bone {bone}",
     )
     return SimilarityTransform(
         t.scale, t.rotation, t.translation, t.rms_residual_mm, t.n_points, tuple(names)
@@ -193,9 +220,14 @@ def _min_rotation(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.
 
 
 def upper_body_transform(
-    landmarks: SpineLandmarks, l1: SimilarityTransform, reference: tuple[ReferenceBonePoint, ...]
+    landmarks: SpineLandmarks,
+    l1: SimilarityTransform,
+    reference: tuple[ReferenceBonePoint, ...],
+    *,
+    scale_from: Literal["L1", "lumbar_length"] = "L1",
 ) -> SimilarityTransform:
-    """Upper-body mapping: L1's scale and rotation, pinned at T12/L1, T12 axis aligned when visible."""
+    """Upper-body mapping: L1's rotation and scale (or the lumbar length ratio), pinned at T12/L1, T12 axis
+    aligned when visible."""
     ref = {rp.point: np.array(rp.position_mm) for rp in reference if rp.bone == "upper_body"}
     j_ref = ref["joint:T12_L1"]
     j_pat = patient_point_mm(landmarks, "upper_body", "joint:T12_L1")
@@ -207,6 +239,11 @@ def upper_body_transform(
         )
     rot = l1.rotation
     names = ["joint:T12_L1"]
+    scale = l1.scale
+    ratio = lumbar_length_ratio(landmarks, reference) if scale_from == "lumbar_length" else None
+    if ratio is not None:
+        scale = ratio
+        names.append("scale: lumbar length T12/L1-L5/S1")
     axis_pat = None
     up = patient_point_mm(landmarks, "upper_body", "joint:T11_T12")
     if up is not None:
@@ -221,8 +258,29 @@ def upper_body_transform(
     if axis_pat is not None:
         axis_ref_mapped = rot @ (ref["joint:T11_T12"] - j_ref)
         rot = _min_rotation(axis_ref_mapped, axis_pat) @ rot
-    trans = j_pat - l1.scale * rot @ j_ref
-    return SimilarityTransform(l1.scale, rot, trans, 0.0, len(names), tuple(names))
+    trans = j_pat - scale * rot @ j_ref
+    return SimilarityTransform(scale, rot, trans, 0.0, len(names), tuple(names))
+
+
+LUMBAR_CHAIN_JOINTS: tuple[str, ...] = ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")
+
+
+def lumbar_length_ratio(landmarks: SpineLandmarks, reference: tuple[ReferenceBonePoint, ...]) -> float | None:
+    """Patient / reference length of the joint-centre polyline T12/L1 ... L5/S1, or None if a joint is missing."""
+    ref = {
+        rp.point.split(":", 1)[1]: np.array(rp.position_mm)
+        for rp in reference
+        if rp.point.startswith("joint:")
+    }
+    pat = []
+    for jn in LUMBAR_CHAIN_JOINTS:
+        p = patient_point_mm(landmarks, "", f"joint:{jn}")
+        if p is None or jn not in ref:
+            return None
+        pat.append(p)
+    ref_pts = np.array([ref[j] for j in LUMBAR_CHAIN_JOINTS])
+    length = lambda pts: float(np.sum(np.linalg.norm(np.diff(np.asarray(pts), axis=0), axis=1)))  # noqa: E731
+    return length(pat) / length(ref_pts)
 
 
 def _pinned(template: SimilarityTransform, ref_pts: list[np.ndarray], pat_pts: list[np.ndarray], note: str):

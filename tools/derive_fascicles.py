@@ -40,6 +40,10 @@ How the fascicle table is made
   reference fascicle of the set that spans pelvis to ribcage (with its via points); PCSA is the sum over all
   fascicles of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are
   represented by this actuator).
+* Psoas fascicles from L1-L4 get a via point on L5 (not in the reference): the point where the reference's
+  straight line crosses the L5 mid-body plane (normal along the L5 joint-to-joint axis). It lies on the
+  reference line, so the reference geometry is unchanged; on a patient it keeps the psoas against the
+  lower lumbar bodies instead of letting a differently placed pelvis swing the whole line.
 * Interspinales (not in Christophy 2012) are added by ``musclemodel.muscles`` at 1 cm2 (Lerchl 2022), one
   midline fascicle per level between adjacent spinous-process tips.
 * PCSA_mm2 = F_max / sigma_ref, sigma_ref = 0.46 N/mm2 (46 N/cm2, the maximal muscle stress of Bogduk,
@@ -216,7 +220,16 @@ def _row(name, group, side, points, pcsa_mm2, fmax_n, members, note):
     }
 
 
-def build_rows(fascicles) -> list[dict]:
+def psoas_via_l5(points, l5_centre_mm: np.ndarray, l5_axis: np.ndarray):
+    """Insert an L5 via point where a psoas line from the pelvis to L1-L4 crosses the L5 mid-body plane."""
+    (b0, p), (b1, q) = points[0], points[-1]
+    if len(points) != 2 or b0 != "pelvis" or b1 not in ("L1", "L2", "L3", "L4"):
+        return points
+    t = float((l5_centre_mm - p) @ l5_axis / ((q - p) @ l5_axis))
+    return [(b0, p), ("L5", p + t * (q - p)), (b1, q)]
+
+
+def build_rows(fascicles, l5_centre_mm: np.ndarray, l5_axis: np.ndarray) -> list[dict]:
     rows = []
     global_sets = {
         "rectus_abdominis": lambda n, f: f["ref_group"] == "rectus_abdominis",
@@ -260,12 +273,19 @@ def build_rows(fascicles) -> list[dict]:
         if n in used:
             continue
         note = "; ".join(f["fixes"])
+        pts = _ordered(f["points"])
+        if f["group"] == "psoas_major":
+            pts = psoas_via_l5(pts, l5_centre_mm, l5_axis)
+            if len(pts) == 3:
+                note = "; ".join(
+                    [*f["fixes"], "via point on L5 added on the reference line (L5 mid-body plane)"]
+                )
         rows.append(
             _row(
                 n,
                 f["group"],
                 f["side"],
-                f["points"],
+                pts,
                 f["fmax_n"] / SIGMA_REF_N_PER_MM2,
                 f["fmax_n"],
                 [n],
@@ -400,7 +420,10 @@ def main() -> None:
     ap.add_argument("--out-dir", type=Path, default=OUT_DIR)
     args = ap.parse_args()
     poses, meshes, fascicles = load_reference(args.reference)
-    rows = build_rows(fascicles)
+    j5 = to_ras_mm(poses["lumbar5"][1])
+    j4 = to_ras_mm(poses["lumbar4"][1])
+    axis5 = (j4 - j5) / np.linalg.norm(j4 - j5)
+    rows = build_rows(fascicles, (j4 + j5) / 2, axis5)
     comment = (
         "Lumbar muscle fascicles of lumbarload, derived by tools/derive_fascicles.py from Christophy et al. 2012\n"
         "(Lumbar_C_210) as converted by MyoTorso (MyoHub/myo_sim, Apache-2.0, see NOTICE).\n"

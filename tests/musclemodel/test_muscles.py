@@ -268,7 +268,7 @@ BONE_LEVELS = {
 def assert_ends_near_their_bones(muscles, landmarks):
     j = landmarks.joint("L2_L3").frame
     for m in muscles:
-        for p in m.points:
+        for p in (m.points[0], m.points[-1]):  # the attachments; via points follow the muscle belly
             pts = np.array([q.position_mm for q in landmarks.points if q.level in BONE_LEVELS[p.body]])
             d = float(np.min(np.linalg.norm(pts - p.position_mm, axis=1)))
             if p.body == "upper_body":
@@ -290,13 +290,18 @@ def test_every_end_lies_near_its_bone():
 
 
 @pytest.fixture(scope="module")
-def phantom_landmarks():
+def phantom_case():
+    """The default phantom's truth landmarks and its images (structures and CT)."""
     truth_mod = pytest.importorskip("phantom.truth")
-    phantom = pytest.importorskip("phantom")
-    if not hasattr(phantom, "generate_phantom"):
-        pytest.skip("phantom.generate_phantom not available yet")
-    ph = phantom.generate_phantom(phantom.default_params())
-    return truth_mod.truth_to_spine_landmarks(ph.truth if hasattr(ph, "truth") else ph)
+    generate = pytest.importorskip("phantom.generate")
+    params = pytest.importorskip("phantom.params")
+    ph = generate.generate_phantom(params.default_params())
+    return truth_mod.truth_to_spine_landmarks(ph.truth), ph
+
+
+@pytest.fixture(scope="module")
+def phantom_landmarks(phantom_case):
+    return phantom_case[0]
 
 
 def test_phantom_moment_arms_within_25_percent_of_reference(phantom_landmarks, capsys):
