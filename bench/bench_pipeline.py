@@ -64,17 +64,11 @@ def _resample_inputs(files, out_dir: Path, shape: tuple[int, int, int], spacing_
 
 
 def _masks_path(files):
-    for name in ("vert_mask", "verse_vert", "masks"):
-        if getattr(files, name, None) is not None:
-            return Path(getattr(files, name))
-    raise AttributeError("PhantomFiles has no vertebra-mask path")
+    return Path(files.verse_vertebrae)
 
 
 def _subreg_path(files):
-    for name in ("subreg_mask", "verse_subreg", "subregions"):
-        if getattr(files, name, None) is not None:
-            return Path(getattr(files, name))
-    return None
+    return Path(files.verse_subregions)
 
 
 def _prepare(kind: str, quick: bool, tmp: str, queue) -> None:

@@ -51,8 +51,9 @@ def write_scaled_phantom(
     from pipeline.run import _inputs_from_phantom_files, _require
 
     params = scaled_params(sex=sex, height_m=height_m, body_mass_kg=body_mass_kg, voxel_mm=voxel_mm)
+    generate_phantom = _require("phantom", "generate_phantom")
     write_phantom = _require("phantom", "write_phantom")
-    files = write_phantom(Path(input_dir), params)
+    files = write_phantom(generate_phantom(params), Path(input_dir))
     return _inputs_from_phantom_files(files, patient_id)
 
 

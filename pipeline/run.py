@@ -421,22 +421,20 @@ def default_inputs(input_dir: str | Path, *, patient_id: str = "default") -> Pat
     return _inputs_from_phantom_files(files, patient_id)
 
 
-def _inputs_from_phantom_files(files, patient_id: str) -> PatientInputs:
+def _inputs_from_phantom_files(files, patient_id: str, *, convention: str = "verse") -> PatientInputs:
+    """``PatientInputs`` of a written phantom (``phantom.PhantomFiles``) in one of its mask conventions."""
+    masks = {
+        "verse": files.verse_vertebrae,
+        "totalseg_folder": files.totalseg_dir,
+        "totalseg_multilabel": files.totalseg_multilabel,
+    }[convention]
     return PatientInputs(
         patient_id=patient_id,
         ct=Path(files.ct),
-        masks=Path(files.vert_mask) if hasattr(files, "vert_mask") else Path(files.verse_vert),
-        subregions=_subregions_of(files),
-        record=Path(files.record) if getattr(files, "record", None) else None,
+        masks=Path(masks),
+        subregions=Path(files.verse_subregions) if convention == "verse" else None,
+        record=Path(files.record),
     )
-
-
-def _subregions_of(files) -> Path | None:
-    for name in ("subreg_mask", "verse_subreg", "subregions"):
-        p = getattr(files, name, None)
-        if p is not None:
-            return Path(p)
-    return None
 
 
 def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:

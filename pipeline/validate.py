@@ -54,7 +54,8 @@ class ValidationResult:
     ``table`` columns: load_case, case_reference, activity, measured_pct, predicted_pct, deviation_pct
     (``(predicted - measured) / measured x 100``), confidence, study. ``pearson_r`` over every row
     (standing included, as Lerchl 2022), ``pearson_r_without_standing`` without the trivial 100/100 point,
-    ``max_abs_deviation_pct`` over the non-standing rows.
+    ``max_abs_deviation_pct`` over the non-standing rows; ``not_solved`` the cases without a prediction
+    (solver status not optimal), left out of r and the deviations.
     """
 
     table: object  # pandas.DataFrame
@@ -63,6 +64,7 @@ class ValidationResult:
     max_abs_deviation_pct: float
     worst_case: str
     level: str = VALIDATION_LEVEL
+    not_solved: tuple[str, ...] = ()
 
 
 def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEVEL) -> ValidationResult:
@@ -107,9 +109,10 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
     ok = table[np.isfinite(table["predicted_pct"])]
-    r_all = float(np.corrcoef(ok["measured_pct"], ok["predicted_pct"])[0, 1])
+    not_solved = tuple(table.loc[~np.isfinite(table["predicted_pct"]), "load_case"])
+    r_all = _pearson(ok["measured_pct"], ok["predicted_pct"])
     rest = ok[ok["load_case"] != STANDING_CASE]
-    r_rest = float(np.corrcoef(rest["measured_pct"], rest["predicted_pct"])[0, 1]) if len(rest) >= 3 else math.nan
+    r_rest = _pearson(rest["measured_pct"], rest["predicted_pct"])
     worst = rest.loc[rest["deviation_pct"].abs().idxmax()] if len(rest) else None
     return ValidationResult(
         table=table,
@@ -118,7 +121,17 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         max_abs_deviation_pct=float(abs(worst["deviation_pct"])) if worst is not None else math.nan,
         worst_case=str(worst["load_case"]) if worst is not None else "",
         level=level,
+        not_solved=not_solved,
     )
+
+
+def _pearson(x, y) -> float:
+    """Pearson r, NaN with fewer than three points."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.size < 3 or np.std(x) == 0 or np.std(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
 
 
 def format_validation(result: ValidationResult) -> str:
@@ -135,6 +148,8 @@ def format_validation(result: ValidationResult) -> str:
         f"Pearson r = {result.pearson_r:.3f} (without standing: {result.pearson_r_without_standing:.3f}); "
         f"max |deviation| = {result.max_abs_deviation_pct:.1f}% ({result.worst_case})"
     )
+    if result.not_solved:
+        lines.append(f"not solved (left out of r and deviations): {', '.join(result.not_solved)}")
     lines.append("Lerchl 2022 for orientation: r = 0.98, deviations up to 16% (flexion) and 33% (20 kg at 55 cm).")
     return "\n".join(lines)
 
@@ -172,6 +187,7 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
         "pearson_r_without_standing": result.pearson_r_without_standing,
         "max_abs_deviation_pct": result.max_abs_deviation_pct,
         "worst_case": result.worst_case,
+        "not_solved": list(result.not_solved),
         "n_cases": len(result.table),
         "reference_subject": REFERENCE_SUBJECT,
         "lerchl_2022": {"pearson_r": 0.98, "max_under_pct": 16, "max_over_pct": 33},
