@@ -1,0 +1,566 @@
+"""Per-level tissue-density segment masses from the CT (DESIGN 3.3), completed from anthropometry.
+
+Steps, all in world RAS mm through ``CaseImages.world_from_voxel`` (no reorientation):
+
+1. **Body outline.** Foreground = CT above ``OUTLINE_HU`` (-500 HU). The outline is worked out on a coarse
+   grid (the centre voxel of each block of ``f`` voxels, ``f`` = round(``COARSE_MM`` / spacing) per axis,
+   about 3 mm; the sampling phase makes results depend on the grid at the 0.5 % level):
+   *patient table*: a morphological opening with ``TABLE_OPENING_ITERATIONS`` (2) coarse voxels removes
+   every structure thinner than about 2 x 2 x 3 = 12 mm (table tops, cushions, straps, blankets), the largest
+   remaining 3D component is the body core, and the body is the foreground within
+   ``TABLE_OPENING_ITERATIONS + 1`` coarse voxels of that core. The table is whatever foreground falls outside
+   (its volume is logged). *Cavities* (lungs, bowel gas, trachea) are filled in 2D sections.
+   *Arms*: sections are taken normal to the voxel axis closest to the mean vertebra-frame z (the spine
+   axis, "axial"); in each section the torso is the 2D component containing the spine point (the body
+   centroid curve interpolated to that section). When an arm touches the torso, the section's distance
+   map is cut at increasing radii (``ARM_SPLIT_RADII_MM``, 6-30 mm) until it falls into separate cores,
+   and each pixel goes to the nearest core, which cuts the arm off at its narrow contact; other components
+   (arms, hands, table remnants) are dropped. The coarse torso is
+   dilated by one coarse voxel and intersected at full resolution with the foreground (or a filled
+   cavity), so the surface is exact to the fine voxel.
+2. **Tissue classes** (``"lerchl"``, Lerchl 2022 after Pearsall 1996): bone = vertebra masks or above
+   150 HU: 1.5 g/cm3; fat -190..-30 HU: 0.96; other soft tissue -30..150 HU: 1.06; below -400 HU lung
+   0.25 inside the thorax (the lung masks when given, else voxels in thoracic slabs), bowel gas 0 elsewhere;
+   -400..-190 HU (partial volume at air/fat borders) counts as fat. With tissue masks, ``subcutaneous_fat``
+   and ``torso_fat`` voxels are fat and ``skeletal_muscle`` voxels soft tissue, overriding HU (not bone).
+   ``"uniform"``: 1.05 g/cm3 for every torso voxel at or above -400 HU (air spaces weigh nothing).
+3. **Slabs.** Planes through the joint centres with normal = joint frame z (rotation column 2). Going from
+   the lowest plane (L5_S1) up, a voxel on the superior side of a plane belongs to that joint's upper
+   vertebra; below L5_S1 it is ``"pelvis"``; above the uppermost plane it is the uppermost vertebra (flagged:
+   cut by the field of view). Per segment: mass, COM (world RAS), inertia about the COM from the voxels
+   (point masses; a voxel's own inertia is neglected), the most anterior torso point along the joint
+   frame x of the plane below the slab.
+4. **Completion.** Body mass = the record's, else estimated from the visible torso: the CT masses of the
+   complete slabs (every level between two planes) divided by their Pearsall fractions
+   (``anthropometry.csv``). Height = the record's, else the mean lumbar joint-to-joint distance divided by
+   the table's lumbar level length fraction (0.020 H). The uppermost (cut) level is completed to its
+   anthropometric mass when the CT part is smaller (``"ct+anthropometry"``; COM and inertia shape stay the
+   CT part's, as in ``phantom/truth.py``). Missing trunk levels up to T1,
+   ``head_neck`` and the two arms come from the table scaled by body mass (``"anthropometry"``), placed by
+   extending the spine straight along the uppermost joint's z with the table's level lengths scaled by
+   height, each level's COM offset from the spine like the uppermost complete CT level's; the head-neck COM
+   sits the table's C7/T1-to-ear-canal height above T1; the arms hang from the shoulders (half biacromial
+   width to either side of T1 along the frame y) down the trunk (supine CT pose, arms at the sides) with
+   the whole-arm COM at its Winter distance from the shoulder. Inertia of completed trunk levels is the
+   uppermost complete CT level's scaled by mass; the head-neck is a 0.1 m sphere and each arm a slender rod.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from landmarks import anthropometry as anth
+from landmarks.errors import BadInputError
+from landmarks.labels import SPINE_ORDER, VertebraLevel
+from landmarks.types import CaseImages, PatientRecord, SegmentMass, SegmentMasses, SpineLandmarks
+
+log = logging.getLogger(__name__)
+
+OUTLINE_HU = -500.0
+COARSE_MM = 3.0
+TABLE_OPENING_ITERATIONS = 1
+#: Core radii tried, smallest first, to split an arm touching the torso in a section (mm).
+ARM_SPLIT_RADII_MM = (6.0, 12.0, 18.0, 24.0, 30.0)
+#: Smallest core (area at the splitting radius) that counts as a separate part (mm^2).
+_MIN_CORE_MM2 = 50.0
+LUNG_OR_GAS_HU = -400.0
+FAT_MIN_HU = -190.0
+FAT_MAX_HU = -30.0
+BONE_MIN_HU = 150.0
+
+#: Densities in g/cm^3 (Lerchl et al. 2022 after Pearsall et al. 1996; shared/data/README.md).
+DENSITY_LUNG = 0.25
+DENSITY_GAS = 0.0
+DENSITY_FAT = 0.96
+DENSITY_SOFT = 1.06
+DENSITY_BONE = 1.5
+#: The CT-slice uniform density of the other seed studies (g/cm^3).
+DENSITY_UNIFORM = 1.05
+
+#: Slices of the fine grid processed at once (bounds the temporary memory).
+_CHUNK_VOXELS = 8_000_000
+_LUNG_STRUCTURES = ("lung_upper_lobe_left", "lung_lower_lobe_left", "lung_upper_lobe_right",
+                    "lung_middle_lobe_right", "lung_lower_lobe_right")
+_FAT_STRUCTURES = ("subcutaneous_fat", "torso_fat")
+_MUSCLE_STRUCTURES = ("skeletal_muscle",)
+_HEAD_RADIUS_M = 0.10
+_ARM_RADIUS_M = 0.04
+
+
+@dataclass(frozen=True)
+class _Plane:
+    name: str
+    upper: str
+    origin_mm: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    anterior: NDArray[np.float64]
+
+
+def _is_thoracic(level: str) -> bool:
+    return level.startswith("T")
+
+
+def _section_axis(images: CaseImages, landmarks: SpineLandmarks) -> int:
+    """Voxel axis closest to the mean spine axis (vertebra frames' z)."""
+    zs = [f.rotation[:, 2] for f in landmarks.vertebra_frames.values()]
+    z = np.mean(zs, axis=0) if zs else np.array([0.0, 0.0, 1.0])
+    cols = images.world_from_voxel[:3, :3] / images.spacing_mm
+    return int(np.argmax(np.abs(z @ cols)))
+
+
+def _spine_points_ijk(images: CaseImages, landmarks: SpineLandmarks, axis: int, coarse: tuple[int, int, int],
+                      n_sections: int) -> NDArray[np.float64]:
+    """Coarse-grid (i, j, k) of the spine point in every coarse section along ``axis``."""
+    inv = np.linalg.inv(images.world_from_voxel)
+    pts = np.array([f.origin_mm for f in landmarks.vertebra_frames.values()])
+    if len(pts) == 0:
+        raise BadInputError("landmarks", "no vertebra frames to locate the spine", "run extract_landmarks first")
+    ijk = pts @ inv[:3, :3].T + inv[:3, 3]
+    cijk = ijk / np.asarray(coarse, dtype=np.float64)
+    order = np.argsort(cijk[:, axis])
+    cijk = cijk[order]
+    sec = np.arange(n_sections, dtype=np.float64)
+    out = np.empty((n_sections, 3))
+    for a in range(3):
+        out[:, a] = sec if a == axis else np.interp(sec, cijk[:, axis], cijk[:, a])
+    return out
+
+
+def _in_plane_structure(axis: int) -> NDArray[np.bool_]:
+    s = np.zeros((3, 3, 3), dtype=bool)
+    idx = [slice(None)] * 3
+    idx[axis] = 1
+    s[tuple(idx)] = ndimage.generate_binary_structure(2, 1)
+    return s
+
+
+def _coarse_torso(images: CaseImages, landmarks: SpineLandmarks, flags: list[str]
+                  ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], tuple[int, int, int]]:
+    """Coarse torso mask (cavities filled, table and arms removed) and the coarse cavity mask."""
+    hu = images.ct_hu
+    spacing = images.spacing_mm
+    f = tuple(max(1, round(COARSE_MM / s)) for s in spacing)
+    coarse_fg = hu[f[0] // 2:: f[0], f[1] // 2:: f[1], f[2] // 2:: f[2]] > OUTLINE_HU  # block centres
+    eroded = ndimage.binary_erosion(coarse_fg, iterations=TABLE_OPENING_ITERATIONS, border_value=1)
+    opened = coarse_fg & ndimage.binary_dilation(eroded, iterations=TABLE_OPENING_ITERATIONS)
+    lab, n = ndimage.label(opened)
+    if n == 0:
+        raise BadInputError(images.sources.get("ct", "ct"), f"no body outline above {OUTLINE_HU:g} HU",
+                            "check that the CT is in Hounsfield units and contains the patient")
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    core = lab == int(np.argmax(sizes))
+    body = core
+    table_vox = int(np.count_nonzero(coarse_fg & ~body))
+    if table_vox:
+        vol_cm3 = table_vox * float(np.prod(spacing * np.asarray(f))) / 1000.0
+        log.info("removed %.0f cm^3 of foreground outside the body (table, cushions)", vol_cm3)
+        flags.append(f"outline: {vol_cm3:.0f} cm^3 of thin foreground outside the body removed (table)")
+    axis = _section_axis(images, landmarks)
+    plane = _in_plane_structure(axis)
+    filled = ndimage.binary_fill_holes(body, structure=plane)
+    cavity = filled & ~coarse_fg
+    # arms: keep the 2D component containing the spine point, after an erosion split where needed
+    spine = _spine_points_ijk(images, landmarks, axis, f, filled.shape[axis])
+    other = [a for a in range(3) if a != axis]
+    pixel_mm = (float(spacing[other[0]] * f[other[0]]), float(spacing[other[1]] * f[other[1]]))
+    torso = _keep_spine_components(filled, spine, axis, pixel_mm)
+    dropped = int(np.count_nonzero(filled & ~torso))
+    if dropped:
+        vol_cm3 = dropped * float(np.prod(spacing * np.asarray(f))) / 1000.0
+        flags.append(f"outline: {vol_cm3:.0f} cm^3 outside the torso in axial sections removed (arms, hands)")
+    # fine-grid band: the torso plus one coarse voxel, except next to removed foreground (table, arms),
+    # so that the surface is exact to the fine voxel without taking in what was cut off
+    removed = coarse_fg & ~torso
+    band = torso | (ndimage.binary_dilation(torso) & ~ndimage.binary_dilation(removed))
+    return band, cavity, f
+
+
+def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64], axis: int,
+                           pixel_mm: tuple[float, float]) -> NDArray[np.bool_]:
+    """Per section: the torso part of ``filled`` (the spine's component, arms split off at their contact).
+
+    The section's Euclidean distance map is thresholded at ``ARM_SPLIT_RADII_MM`` in turn; at the first
+    radius that splits the section into two or more cores (each at least ``_MIN_CORE_MM2``), every pixel
+    goes to its nearest core and the spine's core is kept. Sections that never split keep the 2D
+    component containing the spine point.
+    """
+    out = np.zeros_like(filled)
+    other = [a for a in range(3) if a != axis]
+    min_core_px = _MIN_CORE_MM2 / (pixel_mm[0] * pixel_mm[1])
+    for s in range(filled.shape[axis]):
+        idx = [slice(None)] * 3
+        idx[axis] = s
+        sec = filled[tuple(idx)]
+        if not sec.any():
+            continue
+        p = np.clip(np.round(spine[s, other]).astype(int), 0, np.asarray(sec.shape) - 1)
+        comp, _ = ndimage.label(sec)
+        keep = comp == _label_near(comp, p)
+        dist = ndimage.distance_transform_edt(keep, sampling=pixel_mm)
+        for r in ARM_SPLIT_RADII_MM:
+            lab, n = ndimage.label(dist > r)
+            if n < 2:
+                if n == 0:
+                    break
+                continue
+            sizes = np.bincount(lab.ravel())
+            big = np.nonzero(sizes[1:] >= min_core_px)[0] + 1
+            if big.size < 2:
+                continue
+            lab = np.where(np.isin(lab, big), lab, 0)
+            _, (ii, jj) = ndimage.distance_transform_edt(lab == 0, sampling=pixel_mm, return_indices=True)
+            target = _label_near(lab, p)
+            part = keep & (lab[ii, jj] == target)
+            pc, _ = ndimage.label(part)
+            keep = pc == _label_near(pc, p)
+            break
+        out[tuple(idx)] = keep
+    return out
+
+
+def _label_near(lab: NDArray[np.int32], p: NDArray[np.int64]) -> int:
+    """The label at pixel ``p``, else the label of the nearest labelled pixel."""
+    v = int(lab[p[0], p[1]])
+    if v:
+        return v
+    pts = np.argwhere(lab > 0)
+    d = np.sum((pts - p) ** 2, axis=1)
+    q = pts[int(np.argmin(d))]
+    return int(lab[q[0], q[1]])
+
+
+def _planes(landmarks: SpineLandmarks) -> list[_Plane]:
+    planes = [
+        _Plane(j.name, j.upper, np.asarray(j.frame.origin_mm), np.asarray(j.frame.rotation[:, 2]),
+               np.asarray(j.frame.rotation[:, 0]))
+        for j in landmarks.joints
+    ]
+    if not planes:
+        raise BadInputError("landmarks", "no intervertebral joints: slabs cannot be formed",
+                            "extract landmarks from masks with at least L1-L5 and the sacrum")
+    return planes  # superior to inferior
+
+
+def _density_lut(model: str) -> NDArray[np.float32]:
+    """Density (g/cm^3) by class index: 0 gas, 1 lung, 2 fat, 3 soft, 4 bone."""
+    if model == "uniform":
+        return np.array([0.0, 0.0, DENSITY_UNIFORM, DENSITY_UNIFORM, DENSITY_UNIFORM], dtype=np.float32)
+    return np.array([DENSITY_GAS, DENSITY_LUNG, DENSITY_FAT, DENSITY_SOFT, DENSITY_BONE], dtype=np.float32)
+
+
+def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArray[np.bool_],
+                f: tuple[int, int, int], axis: int, planes: list[_Plane], segment_names: list[str], model: str,
+                ) -> dict[str, NDArray[np.float64]]:
+    """Sums per segment over the fine grid: mass, first and second moments (voxel ijk), anterior point.
+
+    Works on dense float32 chunks of the torso's bounding box, a few sections at a time (voxel indices in
+    the returned sums are in the transposed order ``perm``; ``sums["rot"]`` maps them to world). Plane distances are
+    separable (d = a.ijk + c), so a plane whose sign is the same at all corners of a chunk is settled for
+    the whole chunk; moments come from 2D marginal sums of each segment's weight array.
+    """
+    # work in a transposed view whose first axis is the section axis (chunks then settle most planes)
+    perm = (axis, *(a for a in range(3) if a != axis))
+    hu = images.ct_hu.transpose(perm)
+    labels = images.vertebra_labels.transpose(perm)
+    torso_c = torso_c.transpose(perm)
+    cavity_c = cavity_c.transpose(perm)
+    f = tuple(f[a] for a in perm)
+    aff = images.world_from_voxel
+    shape = hu.shape
+    n_seg = len(segment_names)
+    voxel_cm3 = images.voxel_volume_mm3 / 1000.0
+    lut = _density_lut(model)
+    thoracic = np.array([_is_thoracic(s) for s in segment_names])
+
+    def view(names: tuple[str, ...]) -> list[NDArray[np.bool_]]:
+        return [images.structures[n].transpose(perm) for n in names if n in images.structures]
+
+    lung_struct = view(_LUNG_STRUCTURES)
+    fat_struct = view(_FAT_STRUCTURES)
+    musc_struct = view(_MUSCLE_STRUCTURES)
+    nz = np.argwhere(torso_c)
+    lo = np.maximum(nz.min(axis=0) * np.asarray(f) - np.asarray(f), 0)
+    hi = np.minimum((nz.max(axis=0) + 2) * np.asarray(f), shape)
+    rot = aff[:3, :3][:, list(perm)]
+    sums = {
+        "rot": rot,
+        "mass_g": np.zeros(n_seg), "m1": np.zeros((n_seg, 3)), "m2": np.zeros((n_seg, 6)),
+        "ant_val": np.full(n_seg, -np.inf), "ant_ijk": np.zeros((n_seg, 3)),
+    }
+    cshape = torso_c.shape
+    jj = np.arange(lo[1], hi[1])
+    kk = np.arange(lo[2], hi[2])
+    cj = np.minimum(jj // f[1], cshape[1] - 1)
+    ck = np.minimum(kk // f[2], cshape[2] - 1)
+    plane_a = [rot.T @ p.normal for p in planes]  # d = ijk . a + c0
+    plane_c = [float((aff[:3, 3] - p.origin_mm) @ p.normal) for p in planes]
+    ant_a = [rot.T @ p.anterior for p in planes]
+    # chunks of whole (j, k) planes along the first array axis: contiguous memory
+    chunk_i = max(1, _CHUNK_VOXELS // max(1, len(jj) * len(kk)))
+    fj, fk = jj.astype(np.float32), kk.astype(np.float32)
+    coarse_t = torso_c[:, cj][:, :, ck]
+    coarse_cav = cavity_c[:, cj][:, :, ck]
+    for i0 in range(lo[0], hi[0], chunk_i):
+        ii = np.arange(i0, min(i0 + chunk_i, hi[0]))
+        fi = ii.astype(np.float32)
+        box = (slice(ii[0], ii[-1] + 1), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
+        ci = np.minimum(ii // f[0], cshape[0] - 1)
+        tc = coarse_t[ci]
+        if not tc.any():
+            continue
+        sub = hu[box]
+        inside = tc & ((sub > OUTLINE_HU) | coarse_cav[ci])
+        if not inside.any():
+            continue
+        # slab index per voxel (0 = uppermost level ... len(planes) = pelvis)
+        seg = np.full(sub.shape, len(planes), dtype=np.int8)
+        corners = np.array([[x, y, z] for x in (ii[0], ii[-1]) for y in (jj[0], jj[-1]) for z in (kk[0], kk[-1])],
+                           dtype=np.float64)
+        present = {len(planes)}
+        for n in range(len(planes) - 1, -1, -1):
+            dc = corners @ plane_a[n] + plane_c[n]
+            if np.all(dc >= 0):
+                seg[...] = n
+                present = {n}
+            elif np.any(dc >= 0):
+                a = plane_a[n].astype(np.float32)
+                d = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2] + plane_c[n])[None, None, :]
+                seg[d >= 0] = n
+                present.add(n)
+        # tissue class -> density
+        cls = np.full(sub.shape, 3, dtype=np.int8)
+        cls[sub <= FAT_MAX_HU] = 2
+        low = sub < LUNG_OR_GAS_HU
+        cls[low] = 0
+        for m in fat_struct:
+            cls[m[box]] = 2
+        for m in musc_struct:
+            cls[m[box]] = 3
+        cls[(sub > BONE_MIN_HU) | (labels[box] > 0)] = 4
+        if lung_struct:
+            lung = np.zeros(sub.shape, dtype=bool)
+            for m in lung_struct:
+                lung |= m[box]
+            cls[low & lung] = 1
+        elif thoracic.any():
+            cls[low & thoracic[seg]] = 1
+        w = lut[cls]
+        w[~inside] = 0.0
+        for n in sorted(present):
+            ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
+            w_ij = ws.sum(axis=2, dtype=np.float64)
+            w_ik = ws.sum(axis=1, dtype=np.float64)
+            w_jk = ws.sum(axis=0, dtype=np.float64)
+            mi, mj, mk = w_ij.sum(axis=1), w_ij.sum(axis=0), w_ik.sum(axis=0)
+            total = mi.sum()
+            if total <= 0:
+                continue
+            gi, gj, gk = ii.astype(np.float64), jj.astype(np.float64), kk.astype(np.float64)
+            sums["mass_g"][n] += total * voxel_cm3
+            sums["m1"][n] += voxel_cm3 * np.array([mi @ gi, mj @ gj, mk @ gk])
+            sums["m2"][n] += voxel_cm3 * np.array([
+                mi @ gi**2, mj @ gj**2, mk @ gk**2, gi @ w_ij @ gj, gi @ w_ik @ gk, gj @ w_jk @ gk])
+            a = ant_a[min(n, len(planes) - 1)].astype(np.float32)
+            proj = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2])[None, None, :]
+            proj[ws <= 0] = -np.inf
+            best = int(np.argmax(proj))
+            val = float(proj.flat[best])
+            if val > sums["ant_val"][n]:
+                bi, bj, bk = np.unravel_index(best, proj.shape)
+                sums["ant_val"][n] = val
+                sums["ant_ijk"][n] = (ii[bi], jj[bj], kk[bk])
+    return sums
+
+
+def _inertia_world(mass_kg: float, m1: NDArray, m2: NDArray, rot: NDArray, grams: float) -> NDArray[np.float64]:
+    """Inertia about the COM in world RAS axes (kg m^2) from voxel-index moments."""
+    if grams <= 0:
+        return np.zeros((3, 3))
+    mean = m1 / grams
+    s = np.array([[m2[0], m2[3], m2[4]], [m2[3], m2[1], m2[5]], [m2[4], m2[5], m2[2]]]) / grams
+    cov_ijk = s - np.outer(mean, mean)
+    cov_mm2 = rot @ cov_ijk @ rot.T
+    c = mass_kg * cov_mm2 * 1e-6
+    return np.trace(c) * np.eye(3) - c
+
+
+def compute_segment_masses(
+    images: CaseImages,
+    landmarks: SpineLandmarks,
+    *,
+    record: PatientRecord | None = None,
+    density_model: Literal["lerchl", "uniform"] = "lerchl",
+) -> SegmentMasses:
+    """Per-level masses, COMs and inertias of the torso from the CT, completed from anthropometry.
+
+    Parameters
+    ----------
+    images
+        The case; ``ct_hu`` is required.
+    landmarks
+        Joints (planes) and vertebra frames (spine curve) in world RAS mm.
+    record
+        Patient record: body mass and height scale the anthropometric segments (estimated otherwise).
+    density_model
+        ``"lerchl"`` (tissue classes) or ``"uniform"`` (1.05 g/cm^3).
+
+    Returns
+    -------
+    SegmentMasses
+        Segments superior to inferior (``head_neck``, completed trunk levels, CT levels, ``pelvis``) then
+        ``arm_left``/``arm_right``; COMs world RAS mm (supine CT pose), inertia about the COM in world
+        axes (kg m^2). The module docstring gives every rule.
+    """
+    if images.ct_hu is None:
+        raise BadInputError(images.sources.get("masks", images.case_id), "segment masses need the CT",
+                            "pass the CT (--ct)")
+    if density_model not in ("lerchl", "uniform"):
+        raise BadInputError("density_model", f"unknown density model {density_model!r}", "use 'lerchl' or 'uniform'")
+    flags: list[str] = []
+    planes = _planes(landmarks)
+    top = planes[0].upper
+    names = [p.upper for p in planes] + ["pelvis"]
+    torso_c, cavity_c, f = _coarse_torso(images, landmarks, flags)
+    sums = _accumulate(images, torso_c, cavity_c, f, _section_axis(images, landmarks), planes, names,
+                       density_model)
+    aff = images.world_from_voxel
+    rot = sums["rot"]
+
+    ct_seg: dict[str, SegmentMass] = {}
+    for n, name in enumerate(names):
+        grams = float(sums["mass_g"][n])
+        mass_kg = grams / 1000.0
+        if grams > 0:
+            com = rot @ (sums["m1"][n] / grams) + aff[:3, 3]
+            ant = rot @ sums["ant_ijk"][n] + aff[:3, 3]
+        else:
+            com = np.full(3, np.nan)
+            ant = None
+        inertia = _inertia_world(mass_kg, sums["m1"][n], sums["m2"][n], rot, grams)
+        ct_seg[name] = SegmentMass(name, mass_kg, com, inertia, "ct", 1.0, ant,
+                                   note="CT voxels in the slab" if name != "pelvis" else "CT voxels below L5_S1")
+
+    # height and body mass
+    height_m, height_note = _height_m(landmarks, record)
+    if height_note:
+        flags.append(height_note)
+    sex = record.sex if record is not None else None
+    complete = [n for n in names[1:-1]]
+    if record is not None and record.body_mass_kg is not None:
+        body_mass, bm_source = float(record.body_mass_kg), "record"
+    else:
+        frac = sum(anth.mass_fraction(n, sex) for n in complete)
+        if frac <= 0 or not complete:
+            raise BadInputError("masks", "no complete level between two joint planes to estimate the body mass",
+                                "give the patient record (body_mass_kg)")
+        body_mass = sum(ct_seg[n].mass_kg for n in complete) / frac
+        bm_source = "estimated_from_ct"
+        flags.append(f"body mass {body_mass:.1f} kg estimated from the CT masses of {', '.join(complete)} "
+                     f"divided by their Pearsall fractions ({100 * frac:.1f}% of body mass)")
+
+    segments: list[SegmentMass] = []
+    # uppermost (cut) level: complete to the anthropometric mass when the CT part is smaller
+    expected_top = anth.mass_fraction(top, sex) * body_mass
+    top_ct = ct_seg[top]
+    ref_name = complete[0] if complete else top
+    ref = ct_seg[ref_name]
+    z_top = planes[0].normal
+    top_len = anth.level_length_mm(top, height_m)
+    if top_ct.mass_kg < expected_top:
+        # the COM stays the CT part's (as phantom/truth.py defines it): the missing part's position is unknown
+        com = top_ct.com_mm if np.all(np.isfinite(top_ct.com_mm)) else planes[0].origin_mm + 0.5 * top_len * z_top
+        ct_frac = top_ct.mass_kg / expected_top
+        ct_seg[top] = SegmentMass(
+            top, expected_top, com, ref.inertia_about_com_kg_m2 * (expected_top / max(ref.mass_kg, 1e-9)),
+            "ct+anthropometry", ct_frac, top_ct.anterior_surface_mm,
+            note=f"cut by the field of view: {top_ct.mass_kg:.2f} kg in the CT above {planes[0].name}, completed "
+                 f"to the Pearsall share {100 * anth.mass_fraction(top, sex):.2f}% of body mass")
+        flags.append(f"{top}: cut by the field of view, CT part {100 * ct_frac:.0f}%, completed from anthropometry")
+    else:
+        ct_seg[top] = SegmentMass(top, top_ct.mass_kg, top_ct.com_mm, top_ct.inertia_about_com_kg_m2, "ct", 1.0,
+                                  top_ct.anterior_surface_mm,
+                                  note=f"all CT above {planes[0].name} (cut by the field of view)")
+        flags.append(f"{top}: cut by the field of view (all CT above {planes[0].name} assigned to it)")
+
+    # completed trunk levels above the top, up to T1
+    above = _levels_above(top)
+    offset = (ref.com_mm - landmarks.vertebra_frames[ref_name].origin_mm
+              if ref_name in landmarks.vertebra_frames and np.all(np.isfinite(ref.com_mm)) else np.zeros(3))
+    start = planes[0].origin_mm + top_len * z_top
+    completed: list[SegmentMass] = []
+    cursor = start
+    for lvl in reversed(above):  # from just above the top upward
+        length = anth.level_length_mm(lvl, height_m)
+        centre = cursor + 0.5 * length * z_top
+        m = anth.mass_fraction(lvl, sex) * body_mass
+        completed.append(SegmentMass(
+            lvl, m, centre + offset, ref.inertia_about_com_kg_m2 * (m / max(ref.mass_kg, 1e-9)), "anthropometry",
+            0.0, None, note=f"outside the field of view: {anth.source_of(lvl)}; placed by extending the spine"))
+        cursor = cursor + length * z_top
+    if above:
+        flags.append(f"{above[0]}-{above[-1]}: outside the field of view, from anthropometry (Pearsall 1996 "
+                     "slices, interpolated between T1 1.1% and L5 2.6%)")
+    t1_top = cursor
+    y_axis = planes[0].origin_mm * 0 + landmarks.joints[0].frame.rotation[:, 1]
+    head_mass = anth.mass_fraction("head_neck", sex) * body_mass
+    head = SegmentMass(
+        "head_neck", head_mass, t1_top + anth.head_neck_com_height_mm(height_m) * z_top,
+        0.4 * head_mass * _HEAD_RADIUS_M**2 * np.eye(3), "anthropometry", 0.0, None,
+        note=f"{anth.source_of('head_neck')}; COM above T1 along the extended spine")
+    arms = []
+    shoulder_level = t1_top - 0.5 * anth.level_length_mm("T1", height_m) * z_top
+    arm_mass = anth.mass_fraction("arm", sex) * body_mass
+    arm_len_m = anth.arm_length_mm(height_m) / 1000.0
+    for side, sign in (("arm_left", 1.0), ("arm_right", -1.0)):
+        shoulder = shoulder_level + sign * anth.shoulder_half_width_mm(height_m) * y_axis
+        com = shoulder - anth.arm_com_distance_from_shoulder_mm(height_m, sex) * z_top
+        rod = arm_mass * arm_len_m**2 / 12.0
+        axial = 0.5 * arm_mass * _ARM_RADIUS_M**2
+        inertia = rod * (np.eye(3) - np.outer(z_top, z_top)) + axial * np.outer(z_top, z_top)
+        arms.append(SegmentMass(side, arm_mass, com, inertia, "anthropometry", 0.0, None,
+                                note=f"{anth.source_of('arm', sex=sex)}; arm at the side, supine"))
+    flags.append("head_neck, arm_left, arm_right: from anthropometry (always)")
+
+    segments = [head, *reversed(completed), *(ct_seg[n] for n in names), *arms]
+    return SegmentMasses(
+        segments=tuple(segments),
+        density_model=density_model,
+        body_mass_kg=body_mass,
+        body_mass_source=bm_source,
+        height_m=height_m,
+        flags=tuple(flags),
+    )
+
+
+def _levels_above(top: str) -> list[str]:
+    """Trunk levels from T1 down to the one just above ``top`` (superior to inferior)."""
+    names = [lvl.name for lvl in SPINE_ORDER if VertebraLevel.T1 <= lvl <= VertebraLevel.T12]
+    if top not in names and top != "T13":
+        if top.startswith("L"):
+            return names
+        return []
+    if top == "T13":
+        return names
+    return names[: names.index(top)]
+
+
+def _height_m(landmarks: SpineLandmarks, record: PatientRecord | None) -> tuple[float, str]:
+    if record is not None and record.height_m is not None:
+        return float(record.height_m), ""
+    lumbar = [j for j in landmarks.joints if j.upper.startswith("L") or j.lower.startswith("L")]
+    origins = [j.frame.origin_mm for j in lumbar]
+    if len(origins) >= 2:
+        d = np.linalg.norm(np.diff(np.array(origins), axis=0), axis=1)
+        ell = float(np.mean(d))
+    else:
+        ell = 35.0
+    h = ell / (anth.lookup("L3", "length_fraction_of_height").value * 1000.0)
+    return h, (f"height {h:.2f} m estimated from the mean lumbar joint spacing {ell:.1f} mm "
+               "(0.020 x height per lumbar level)")
