@@ -314,24 +314,41 @@ def neutral_objective(chain: LumbarChain, flexion_deg: ArrayLike) -> float:
     return float(m @ m)
 
 
-def neutral_posture(chain: LumbarChain, *, limit_deg: float = NEUTRAL_LIMIT_DEG) -> NeutralPosture:
+def neutral_posture(
+    chain: LumbarChain, *, limit_deg: float = NEUTRAL_LIMIT_DEG, angle_weight_n_m_per_deg: float = 0.0
+) -> NeutralPosture:
     """Neutral standing posture: minimise the summed squared sagittal moments over the spine flexion angles.
 
     Bounded least squares (scipy ``least_squares``, trust-region reflective) over the flexion angle of the
     six joints T12/L1 ... L5/S1 within ``+-limit_deg`` of the realigned CT angles; pelvis at the realigned
     pose, arms hanging. The residuals are the sagittal moments in N m.
+
+    The sagittal moments of a well-balanced trunk are a few N m and depend weakly on some angle
+    combinations, so the plain minimum can sit on the bounds with alternating signs. A positive
+    ``angle_weight_n_m_per_deg`` adds ``weight * angle`` residuals (Tikhonov) and picks the smallest
+    compensation that balances the moments nearly as well (an option beyond Lerchl 2022; default 0 = the
+    plain criterion). ``objective_*`` always report the moments alone.
     """
     if not np.isfinite(limit_deg) or limit_deg < 0:
         raise LoadCaseError("neutral_posture(limit_deg)", f"limit must be >= 0 deg, got {limit_deg}", "pass a finite limit")
+    if not np.isfinite(angle_weight_n_m_per_deg) or angle_weight_n_m_per_deg < 0:
+        raise LoadCaseError(
+            "neutral_posture(angle_weight_n_m_per_deg)", f"weight must be >= 0, got {angle_weight_n_m_per_deg}", "pass 0 or more"
+        )
     names = chain.spine_joint_names
     data = chain.model.createData()
 
-    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def moments(x: NDArray[np.float64]) -> NDArray[np.float64]:
         q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, x, strict=True)}, data=data)
         return sagittal_moments_n_m(chain, q, data=data)
 
+    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        if angle_weight_n_m_per_deg == 0.0:
+            return moments(x)
+        return np.concatenate([moments(x), angle_weight_n_m_per_deg * x])
+
     x0 = np.zeros(len(names))
-    before = residual(x0)
+    before = moments(x0)
     if limit_deg == 0:
         sol_x, ok, msg = x0, True, "limit 0: CT pose kept"
     else:
@@ -347,7 +364,7 @@ def neutral_posture(chain: LumbarChain, *, limit_deg: float = NEUTRAL_LIMIT_DEG)
             diff_step=1e-7,
         )
         sol_x, ok, msg = sol.x, bool(sol.success), str(sol.message)
-    after = residual(sol_x)
+    after = moments(sol_x)
     q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, sol_x, strict=True)})
     at_limit = tuple(j for j, v in zip(names, sol_x, strict=True) if abs(abs(v) - limit_deg) < 1e-6 and limit_deg > 0)
     comp = {j: float(v) for j, v in zip(names, sol_x, strict=True)}

@@ -104,3 +104,29 @@ def test_contact_equilibrium_on_phantom(phantom_model):
         res = x.residual_moment_local_n_m
         assert abs(res[1]) < 1e-6 and abs(res[0]) < 1e-6
         assert np.isfinite([x.compression_n, x.ap_shear_n, x.lateral_shear_n]).all()
+
+
+def test_muscle_group_moment_arm_signs_on_phantom(phantom_model):
+    _, model = phantom_model
+    chain = model.chain
+    arms = moment_arm_matrix_m(chain, model.neutral.q, model.muscle_paths)
+    flex = arms.row("L4_L5/flexion")
+    lat = arms.row("L4_L5/lateral_bending")
+    groups = np.array([m.group for m in model.muscles])
+    sides = np.array([m.side for m in model.muscles])
+    crossing = np.abs(flex) + np.abs(lat) > 1e-9
+
+    def sel(group: str, side: str | None = None) -> np.ndarray:
+        s = (groups == group) & crossing
+        return s & (sides == side) if side else s
+
+    assert sel("rectus_abdominis").any() and np.all(flex[sel("rectus_abdominis")] > 0.05)  # flexors, > 5 cm
+    for g in ("longissimus", "iliocostalis", "multifidus"):
+        if sel(g).any():
+            # extensors; a few multifidus fascicles whose mapped pelvis origin lies level with L4/L5 are nearly
+            # horizontal (engineer D's attachment), so the check is on the group, not on every fascicle
+            assert np.mean(flex[sel(g)]) < -0.02 and np.mean(flex[sel(g)] < 0) >= 0.75, g
+    for g in ("quadratus_lumborum", "iliocostalis", "external_oblique", "internal_oblique"):
+        if sel(g, "left").any():
+            assert np.mean(lat[sel(g, "left")]) > 0, g  # left muscles bend to the left
+            assert np.mean(lat[sel(g, "right")]) < 0, g

@@ -145,3 +145,15 @@ def test_bad_load_cases_are_bad_input(planar, bad):
     chain, neutral = planar
     with pytest.raises(LoadCaseError, match=bad.name):
         pose(chain, neutral, bad)
+
+
+def test_angle_weight_shrinks_the_compensation(curved):
+    chain, plain = curved
+    reg = neutral_posture(chain, limit_deg=plain.limit_deg, angle_weight_n_m_per_deg=0.5)
+    size = lambda n: float(np.linalg.norm(list(n.compensation_deg.values())))  # noqa: E731
+    assert size(reg) < size(plain)
+    # the plain criterion is the lower bound of the summed squared moments
+    assert reg.objective_after >= plain.objective_after - 1e-9
+    assert reg.objective_after < reg.objective_before
+    with pytest.raises(LoadCaseError):
+        neutral_posture(chain, angle_weight_n_m_per_deg=-1.0)
