@@ -452,6 +452,10 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
         joint_frames[f"shoulder_{side}"] = RigidFrame(shoulder, np.eye(3))
     if masses.flags:
         logger.debug("segment mass flags: %s", masses.flags)
+    known = {"pelvis", "S1", *_LUMBAR_NAMES, *UPPER_BODY_SEGMENTS, *ARM_BODIES}
+    for name in have_masses:
+        if name not in known:
+            flags.append(f"segment {name} not part of any chain body (mass {have_masses[name].mass_kg:.2f} kg ignored)")
 
     # --- Pinocchio model ---------------------------------------------------------------------------------
     model = pin.Model()

@@ -308,3 +308,11 @@ def test_raised_arms_get_anthropometric_shoulders():
         assert sh[2] - hip[2] == pytest.approx(0.288 * 1.76)
         assert sign * sh[1] > 0.2
     assert ch.body_mass_kg_of("arm_left") == pytest.approx(3.6)
+
+
+def test_unknown_segment_is_flagged_not_silently_used():
+    lms, masses = synthetic_case()
+    extra = SegmentMass("L6", 1.0, masses.get("L5").com_mm, np.eye(3) * 1e-3, "ct", 1.0)
+    ch = build_chain(lms, SegmentMasses((*masses.segments, extra), "lerchl", 70.0, "record", height_m=1.76))
+    assert any("segment L6" in f for f in ch.flags)
+    assert pin.computeTotalMass(ch.model) == pytest.approx(sum(s.mass_kg for s in masses.segments))
