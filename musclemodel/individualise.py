@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from landmarks.errors import BadInputError
-from landmarks.frames import voxel_to_world_mm
+from landmarks.frames import world_to_voxel
 from landmarks.types import CaseImages, SpineLandmarks
 
 log = logging.getLogger(__name__)
@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 REFERENCE_CSA_PATH = Path(__file__).parent / "data" / "reference_muscle_csa.csv"
 #: HU range of fat (DESIGN 3.3).
 FAT_HU_RANGE: tuple[float, float] = (-190.0, -30.0)
+#: Only mask voxels within this distance (per axis, mm) of the joint centre are considered: a lumbar muscle's
+#: cross-section lies well within it, and the rest of a long mask (the whole autochthon) is skipped.
+CROP_RADIUS_MM = 100.0
 #: Slab thickness as a multiple of the largest voxel spacing (at least 2 voxel layers in any direction).
 SLAB_SPACINGS = 2.0
 #: Scale factors outside this range are clipped (segmentation errors) and flagged.
@@ -91,24 +94,38 @@ def cross_section_mm2(
     ct_hu: np.ndarray | None = None,
     slab_mm: float | None = None,
 ) -> tuple[float, float]:
-    """Cross-section (mm2) of a boolean mask in the plane through ``origin_mm`` with unit ``normal`` (RAS).
+    """Cross-section (mm2) of a boolean mask in the plane through ``origin_mm`` with unit ``normal`` (RAS),
+    within ``CROP_RADIUS_MM`` of ``origin_mm``.
 
     Returns ``(csa_mm2, fat_fraction)``; the fat fraction is NaN without a CT.
     """
     spacing = np.linalg.norm(world_from_voxel[:3, :3], axis=0)
     h = float(slab_mm) if slab_mm is not None else SLAB_SPACINGS * float(spacing.max())
-    idx = np.argwhere(mask)
-    if idx.size == 0:
+    # only the block within CROP_RADIUS_MM of the plane's origin can hold the section (speed)
+    centre_vox = world_to_voxel(world_from_voxel, origin_mm)
+    half = np.ceil(CROP_RADIUS_MM / spacing).astype(int)
+    lo = np.clip(np.floor(centre_vox).astype(int) - half, 0, None)
+    hi = np.minimum(np.ceil(centre_vox).astype(int) + half + 1, mask.shape)
+    if np.any(hi <= lo):
         return 0.0, float("nan")
-    xyz = voxel_to_world_mm(world_from_voxel, idx)
+    block = mask[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     n = np.asarray(normal, dtype=np.float64)
     n = n / np.linalg.norm(n)
-    d = (xyz - np.asarray(origin_mm, dtype=np.float64)) @ n
-    inside = np.abs(d) <= h / 2
+    # signed distance to the plane is separable in the voxel indices: d = a_i + b_j + c_k
+    lin = world_from_voxel[:3, :3].T @ n  # d per unit step along i, j, k
+    d0 = (world_from_voxel[:3, 3] - np.asarray(origin_mm, dtype=np.float64)) @ n
+    a = (d0 + lin[0] * np.arange(lo[0], hi[0])).astype(np.float32)
+    b = (lin[1] * np.arange(lo[1], hi[1])).astype(np.float32)
+    c = (lin[2] * np.arange(lo[2], hi[2])).astype(np.float32)
+    dist = a[:, None, None] + b[None, :, None] + c[None, None, :]
+    inside_block = block & (np.abs(dist) <= h / 2)
     voxel_mm3 = float(abs(np.linalg.det(world_from_voxel[:3, :3])))
-    csa = float(inside.sum()) * voxel_mm3 / h
-    if ct_hu is None or not inside.any():
+    count = int(inside_block.sum())
+    csa = count * voxel_mm3 / h
+    if ct_hu is None or count == 0:
         return csa, float("nan")
+    idx = np.argwhere(inside_block) + lo
+    inside = np.ones(len(idx), dtype=bool)
     sel = idx[inside]
     hu = ct_hu[sel[:, 0], sel[:, 1], sel[:, 2]]
     fat = float(np.mean((hu >= FAT_HU_RANGE[0]) & (hu <= FAT_HU_RANGE[1])))

@@ -184,6 +184,11 @@ def build_ligaments(landmarks: SpineLandmarks, *, include_itl: bool = True) -> t
             continue
         for typ, side, lo, up in _ligament_point_pairs(landmarks, upper, lower, include_itl):
             if lo is None or up is None:
+                if lower == "S1" and typ in ("LF", "ISL", "SSL"):
+                    log.info(
+                        "%s: %s %s: no posterior sacral landmarks, left out", landmarks.case_id, typ, joint
+                    )
+                    continue
                 log.warning(
                     "%s: %s %s %s: landmarks missing, ligament left out", landmarks.case_id, typ, joint, side
                 )

@@ -143,7 +143,7 @@ def test_passive_joint_moments_sum_ligaments_and_discs():
     rng = np.random.default_rng(20240601)
     arms = rng.normal(scale=0.03, size=(4, 5))
     forces = rng.uniform(0, 100, size=5)
-    rows = ["L4_L5:flexion", ("L4_L5", 1), "L5_S1/axial", "L3_L4:flexion"]
+    rows = ["L4_L5/flexion", ("L4_L5", 1), "L5_S1/axial_rotation", "L3_L4:flexion"]
     disc = {"L4_L5": np.array([-2.0, 1.0, 0.5]), "L5_S1": np.array([0.0, 0.0, -3.0])}
     out = passive_joint_moments_n_m(forces, arms, disc, rows)
     expect = arms @ forces + np.array([-2.0, 1.0, -3.0, 0.0])
