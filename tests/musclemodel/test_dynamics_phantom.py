@@ -30,13 +30,17 @@ CASES = (
 
 
 @pytest.fixture(scope="module")
-def phantom_model():
+def phantom_inputs():
     generate = pytest.importorskip("phantom.generate")
     params = pytest.importorskip("phantom.params")
     truth_mod = pytest.importorskip("phantom.truth")
     truth = generate.generate_phantom(params.default_params()).truth
-    lms = truth_mod.truth_to_spine_landmarks(truth)
-    masses = truth_mod.truth_to_segment_masses(truth)
+    return truth, truth_mod.truth_to_spine_landmarks(truth), truth_mod.truth_to_segment_masses(truth)
+
+
+@pytest.fixture(scope="module")
+def phantom_model(phantom_inputs):
+    truth, lms, masses = phantom_inputs
     return truth, build_model(lms, masses)
 
 
@@ -130,3 +134,27 @@ def test_muscle_group_moment_arm_signs_on_phantom(phantom_model):
         if sel(g, "left").any():
             assert np.mean(lat[sel(g, "left")]) > 0, g  # left muscles bend to the left
             assert np.mean(lat[sel(g, "right")]) < 0, g
+
+
+def test_chain_moment_arms_equal_ct_frame_cross_products(phantom_inputs, phantom_model):
+    """At the reference pose, -dL/dq about L4/L5 equals r x u computed directly in CT RAS mm with the
+    landmark joint frame: the mm -> m boundary, the realignment and the axis signs are consistent."""
+    _, model = phantom_model
+    chain = model.chain
+    rank = {b: k for k, b in enumerate(("pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body", "arm_left", "arm_right"))}
+    rank["arm_right"] = rank["arm_left"] = rank["upper_body"]
+    arms = moment_arm_matrix_m(chain, chain.q_reference(), model.muscle_paths, axes=ALL_AXES)
+    joint = phantom_inputs[1].joint("L4_L5")
+    c_mm, rot = joint.frame.origin_mm, joint.frame.rotation
+    directions = {"flexion": rot[:, 1], "lateral_bending": -rot[:, 0], "axial_rotation": rot[:, 2]}
+    for k, m in enumerate(model.muscles):
+        total = np.zeros(3)
+        for p0, p1 in zip(m.points[:-1], m.points[1:], strict=True):
+            r0, r1 = rank[p0.body], rank[p1.body]
+            if (r0 >= rank["L4"]) == (r1 >= rank["L4"]):
+                continue
+            up, lo = (p0.position_mm, p1.position_mm) if r0 > r1 else (p1.position_mm, p0.position_mm)
+            u = (lo - up) / np.linalg.norm(lo - up)
+            total += np.cross(up - c_mm, u) / 1000.0
+        for axis, d in directions.items():
+            assert arms.row(f"L4_L5/{axis}")[k] == pytest.approx(total @ d, abs=1e-9), (m.name, axis)
