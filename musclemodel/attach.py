@@ -232,11 +232,9 @@ def upper_body_transform(
     j_ref = ref["joint:T12_L1"]
     j_pat = patient_point_mm(landmarks, "upper_body", "joint:T12_L1")
     if j_pat is None:
-        raise AttachmentError(
-            f"{landmarks.case_id}: joint T12_L1",
-            "the T12/L1 joint centre is missing",
-            "include T12 in the segmentation (or its fallback)",
-        )
+        note = "fallback: L1's transform (no T12/L1 joint centre; the reference torso is welded to L1)"
+        log.warning("%s: upper body: %s", landmarks.case_id, note)
+        return SimilarityTransform(l1.scale, l1.rotation, l1.translation, 0.0, 0, (note,))
     rot = l1.rotation
     names = ["joint:T12_L1"]
     scale = l1.scale

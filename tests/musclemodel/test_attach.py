@@ -235,3 +235,39 @@ def test_no_fittable_lumbar_bone_raises():
     )
     with pytest.raises(AttachmentError, match="L5"):
         bone_transforms(reference_spine_landmarks(drop=drop))
+
+
+def test_pelvis_without_landmarks_uses_l5_pinned_at_l5_s1():
+    rng = np.random.default_rng(RNG_SEED + 5)
+    known = SimilarityTransform(0.9, random_rotation(rng), np.array([-4.0, 8.0, 15.0]))
+    pelvic = (
+        "pubic_symphysis",
+        "asis_left",
+        "asis_right",
+        "psis_left",
+        "psis_right",
+        "iliac_crest_top_left",
+        "iliac_crest_top_right",
+    )
+    lm = reference_spine_landmarks(known, drop=tuple(("pelvis", Lm(n)) for n in pelvic))
+    tf = bone_transforms(lm)
+    assert tf["pelvis"].points[0].startswith("fallback")
+    np.testing.assert_allclose(
+        tf["pelvis"].apply([0.0, -50.0, -20.0]), known.apply([0.0, -50.0, -20.0]), atol=1e-6
+    )
+
+
+def test_upper_body_without_t12_l1_joint_uses_l1():
+    lm = reference_spine_landmarks()
+    cut = SpineLandmarks(
+        lm.case_id,
+        lm.levels,
+        lm.points,
+        lm.vertebra_frames,
+        tuple(j for j in lm.joints if j.name not in ("T12_L1", "T11_T12")),
+        lm.alignment,
+    )
+    tf = bone_transforms(cut)
+    assert tf["upper_body"].points[0].startswith("fallback")
+    np.testing.assert_allclose(tf["upper_body"].rotation, tf["L1"].rotation)
+    np.testing.assert_allclose(tf["upper_body"].translation, tf["L1"].translation)
