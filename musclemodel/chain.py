@@ -36,7 +36,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from landmarks.errors import BadInputError
-from landmarks.labels import SPINE_ORDER, VertebraLevel
+from landmarks.labels import SPINE_ORDER
 from landmarks.names import LandmarkName
 from landmarks.types import SegmentMasses, SpineLandmarks
 from musclemodel.posture import StandingRealignment, standing_realignment
@@ -550,6 +550,5 @@ __all__ = [
     "ChainInputError",
     "LumbarChain",
     "RigidFrame",
-    "VertebraLevel",
     "build_chain",
 ]
