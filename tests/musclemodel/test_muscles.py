@@ -319,3 +319,20 @@ def test_phantom_moment_arms_within_25_percent_of_reference(phantom_landmarks, c
 
 def test_phantom_ends_lie_near_their_bones(phantom_landmarks):
     assert_ends_near_their_bones(build_muscles(phantom_landmarks), phantom_landmarks)
+
+
+def test_phantom_chain_moment_arms_agree_with_r_cross_u(phantom_case):
+    """Engineer C's -dL/dq at the realigned CT pose equals this module's r x u at L4/L5 (rigid motion)."""
+    truth_mod = pytest.importorskip("phantom.truth")
+    model_mod = pytest.importorskip("musclemodel.model")
+    geometry = pytest.importorskip("musclemodel.geometry")
+    lm, ph = phantom_case
+    muscles = build_muscles(lm)
+    model = model_mod.build_model(lm, truth_mod.truth_to_segment_masses(ph.truth), muscles=muscles)
+    arms = geometry.moment_arm_matrix_m(
+        model.chain, model.chain.q_reference(), model.muscle_paths, axes=("flexion",), joints=("L4_L5",)
+    )
+    ours = model_l4l5_arms_m(muscles, lm)
+    row = dict(zip(arms.element_names, arms.row("L4_L5/flexion"), strict=True))
+    for name, value in ours.items():
+        assert row[name] == pytest.approx(value, abs=1e-6), name
