@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,12 @@ MUSCLE_HU = 50.0
 
 
 def _grid(centre_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    return _grid_cached(tuple(float(v) for v in centre_mm))
+
+
+@functools.lru_cache(maxsize=4)
+def _grid_cached(centre: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    centre_mm = np.array(centre)
     n = int(2 * HALF_EXTENT_MM / SPACING_MM)
     aff = np.diag([SPACING_MM, SPACING_MM, SPACING_MM, 1.0])
     aff[:3, 3] = centre_mm - HALF_EXTENT_MM
