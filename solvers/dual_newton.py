@@ -34,6 +34,8 @@ _REG_REL_START = 1e-12
 _REG_REL_MAX = 1e-2
 #: A Farkas margin must exceed this multiple of the tolerance scale to count as a certificate.
 _FARKAS_MARGIN_REL = 1e-8
+#: Relative rounding allowance of phi in the Armijo test.
+_PHI_ROUNDING = 1e-14
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,32 +57,42 @@ class DualNewtonResult:
 
 
 def primal_from_dual(s: NDArray[np.float64], c: NDArray[np.float64], upper: NDArray[np.float64], p: float):
-    """Box-constrained Lagrangian minimiser F(s) and its derivative dF/ds (elementwise, any shape)."""
-    s_pos = np.maximum(s, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = s_pos / (p * c)
-        if p == 3.0:
-            free = np.sqrt(ratio)
-        elif p == 2.0:
-            free = ratio
-        else:
-            free = ratio ** (1.0 / (p - 1.0))
-        force = np.minimum(free, upper)
-        interior = (s > 0.0) & (free < upper)
-        dfds = np.where(interior, free / ((p - 1.0) * np.where(interior, s, 1.0)), 0.0)
+    """Box-constrained Lagrangian minimiser F(s) and its derivative dF/ds (elementwise, any shape).
+
+    F_i = clip((max(s_i, 0) / (p c_i))^(1/(p-1)), 0, U_i); dF/ds = F / ((p-1) s) where 0 < F < U, else 0.
+    """
+    free = _free_force(s, c, p)
+    force = np.minimum(free, upper)
+    interior = (s > 0.0) & (free < upper)
+    dfds = np.zeros_like(free)
+    np.divide(free, (p - 1.0) * s, out=dfds, where=interior)
     return force, dfds
+
+
+def _free_force(s, c, p):
+    """Unbounded maximiser (max(s, 0) / (p c))^(1/(p-1))."""
+    ratio = np.maximum(s, 0.0)
+    ratio /= p * c
+    if p == 3.0:
+        return np.sqrt(ratio, out=ratio)
+    if p == 2.0:
+        return ratio
+    return np.power(ratio, 1.0 / (p - 1.0), out=ratio)
 
 
 def _force(s, c, upper, p):
     """F(s) only (no derivative), for line-search trials."""
-    ratio = np.maximum(s, 0.0) / (p * c)
-    if p == 3.0:
-        free = np.sqrt(ratio)
-    elif p == 2.0:
-        free = ratio
-    else:
-        free = ratio ** (1.0 / (p - 1.0))
-    return np.minimum(free, upper)
+    return np.minimum(_free_force(s, c, p), upper)
+
+
+def _mv(a, x):
+    """Batched A x: a (..., m, n), x (..., n) -> (..., m) (matmul, about 2x faster than einsum here)."""
+    return (a @ x[..., None])[..., 0]
+
+
+def _rmv(a, y):
+    """Batched A^T y: a (..., m, n), y (..., m) -> (..., n)."""
+    return (y[..., None, :] @ a)[..., 0, :]
 
 
 def _power(x, p):
@@ -103,7 +115,7 @@ def farkas_margin(moment_arms_m, tau_n_m, upper_n, y):
 
     Fascicles with an infinite bound contribute +inf when (A^T y)_i > 0 and 0 otherwise.
     """
-    s = np.einsum("...mn,...m->...n", moment_arms_m, y)
+    s = _rmv(np.asarray(moment_arms_m), np.asarray(y))
     with np.errstate(invalid="ignore"):
         reach = np.where(s > 0.0, upper_n * s, 0.0).sum(axis=-1)
     return np.einsum("...m,...m->...", y, tau_n_m) - reach
@@ -134,17 +146,18 @@ def solve_dual_newton(
     A = np.asarray(moment_arms_m, dtype=np.float64)
     tau = np.asarray(tau_n_m, dtype=np.float64)
     B, m, n = A.shape
-    c = np.broadcast_to(np.asarray(c, dtype=np.float64), (B, n))
-    U = np.broadcast_to(np.asarray(upper_n, dtype=np.float64), (B, n))
+    # Contiguous per-case copies: ufuncs on stride-0 broadcast views are about 2x slower here.
+    c = np.ascontiguousarray(np.broadcast_to(np.asarray(c, dtype=np.float64), (B, n)))
+    U = np.ascontiguousarray(np.broadcast_to(np.asarray(upper_n, dtype=np.float64), (B, n)))
     tol = tol_rel * np.maximum(1.0, np.abs(tau).max(axis=1))
     bounded = bool(np.all(np.isfinite(U)))
     eye = np.eye(m)
 
     lam = _initial_multipliers(A, tau, c, U, p) if lambda0 is None else np.array(lambda0, dtype=np.float64)
-    s = np.einsum("bmn,bm->bn", A, lam)
+    s = _rmv(A, lam)
     force, dfds = primal_from_dual(s, c, U, p)
     phi = _phi(s, force, c, p, lam, tau)
-    grad = np.einsum("bmn,bn->bm", A, force) - tau
+    grad = _mv(A, force) - tau
 
     reg_rel = np.full(B, _REG_REL_START)
     active = np.ones(B, dtype=bool)
@@ -176,16 +189,22 @@ def solve_dual_newton(
         H = H + (reg_rel[sel] * diag_max)[:, None, None] * eye
         step = -np.linalg.solve(H, g_i[..., None])[..., 0]
         slope = np.einsum("bm,bm->b", g_i, step)
-        ds = np.einsum("bmn,bm->bn", Ai, step)
-        slack = 1e-15 * (np.abs(phi_i) + 1.0)
+        ds = _rmv(Ai, step)
+        slack = _PHI_ROUNDING * np.abs(phi_i)
         # Full Newton step first for everyone; the shorter steps only for the cases that reject it.
+        # Near the optimum the decrease of phi drowns in rounding, so a full step that halves the
+        # equilibrium residual is accepted too.
         s_new = s_i + ds
         lam_new = lam_i + step
         f_new = _force(s_new, ci, Ui, p)
         phi_new = _phi(s_new, f_new, ci, p, lam_new, tau_i)
-        ok = (phi_new <= phi_i + slack + _ARMIJO_C * slope) & np.isfinite(phi_new)
+        g_new = _mv(Ai, f_new) - tau_i
+        res_new = np.abs(g_new).max(axis=1)
+        ok = (phi_new <= phi_i + slack + _ARMIJO_C * slope) | (res_new <= 0.5 * np.abs(g_i).max(axis=1))
+        ok &= np.isfinite(phi_new)
         accepted = ok.copy()
         bad = np.flatnonzero(~ok)
+        full = ok
         if bad.size:
             t = _STEPS[1:]
             s_try = s_i[bad][:, None, :] + t[None, :, None] * ds[bad][:, None, :]
@@ -211,9 +230,13 @@ def solve_dual_newton(
         phi_new[keep] = phi_i[keep]
         f_acc, d_acc = primal_from_dual(s_new, ci, Ui, p)
         s[sel], lam[sel], phi[sel], force[sel], dfds[sel] = s_new, lam_new, phi_new, f_acc, d_acc
-        grad[sel] = np.einsum("bmn,bn->bm", Ai, f_acc) - tau_i
+        # The full-step residual is already known; recompute only where a shorter step (or none) was taken.
+        redo = np.flatnonzero(~full)
+        if redo.size:
+            g_new[redo] = _mv(Ai[redo], f_acc[redo]) - tau_i[redo]
+        grad[sel] = g_new
 
-    residual = np.abs(np.einsum("bmn,bn->bm", A, force) - tau).max(axis=1)
+    residual = np.abs(_mv(A, force) - tau).max(axis=1)
     converged = residual <= tol
     return DualNewtonResult(force, lam, residual, converged & ~farkas, farkas, farkas_y, farkas_m, iterations)
 
@@ -232,14 +255,14 @@ def _initial_multipliers(A, tau, c, U, p):
     M = (A * W[:, None, :]) @ A.transpose(0, 2, 1)
     M = M + (1e-12 * np.maximum(np.einsum("bmm->bm", M).max(axis=1), 1e-300))[:, None, None] * np.eye(m)
     v = np.linalg.solve(M, tau[..., None])[..., 0]
-    sv = np.einsum("bmn,bm->bn", A, v)
+    sv = _rmv(A, v)
     # Scale so that the largest fascicle sits near the middle of its range, then search a grid around it.
     with np.errstate(divide="ignore", invalid="ignore"):
         target = np.where(np.isfinite(U), 0.5 * U, w_scale)
         s_needed = p * c * target ** (p - 1.0)
         ratio = np.where(sv > 0, s_needed / sv, np.inf).min(axis=1)
     ratio = np.where(np.isfinite(ratio) & (ratio > 0), ratio, 1.0)
-    alphas = ratio[:, None] * np.logspace(-6, 3, 28)[None, :]
+    alphas = ratio[:, None] * np.logspace(-6, 3, 10)[None, :]
     lam_try = alphas[..., None] * v[:, None, :]
     s_try = alphas[..., None] * sv[:, None, :]
     f_try, _ = primal_from_dual(s_try, c[:, None, :], U[:, None, :], p)
