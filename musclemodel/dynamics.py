@@ -23,6 +23,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from landmarks.errors import BadInputError
 from musclemodel.chain import LumbarChain
 from musclemodel.posture import Posture
 from musclemodel.types import LoadCase
@@ -35,6 +36,10 @@ AXIS_DIRECTIONS: Mapping[str, NDArray[np.float64]] = MappingProxyType(
         "axial_rotation": np.array([0.0, 0.0, 1.0]),
     }
 )
+
+
+class PostureMismatchError(BadInputError):
+    """A posture that does not fit the chain or the load case it is used with."""
 
 
 def _frozen(a) -> NDArray[np.float64]:
@@ -189,6 +194,11 @@ def joint_loads_required(
     if data is None:
         data = model.createData()
     q = np.asarray(posture.q, dtype=np.float64)
+    if q.shape != (model.nq,) or not np.all(np.isfinite(q)):
+        raise PostureMismatchError(
+            f"posture {posture.load_case!r}", f"q has shape {q.shape} (model nq = {model.nq}) or is not finite",
+            "pose the load case with musclemodel.posture.pose on this chain",
+        )
     pin.forwardKinematics(model, data, q)
     loads = hand_loads(chain, posture, load_case)
     fext = external_forces_local(chain, data, loads)
@@ -309,6 +319,7 @@ def direct_sum_moments(
 __all__ = [
     "AXIS_DIRECTIONS",
     "ExternalLoad",
+    "PostureMismatchError",
     "RequiredLoads",
     "direct_sum_moments",
     "external_forces_local",

@@ -421,6 +421,10 @@ def pose(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase, *, da
     ``data``: optional reusable scratch ``chain.model.createData()``.
     """
     _check_load_case(load_case)
+    if set(neutral.compensation_deg) != set(chain.spine_joint_names) or np.shape(neutral.q) != (chain.model.nq,):
+        raise LoadCaseError(
+            "pose(neutral)", "the neutral posture does not belong to this chain", "compute it with neutral_posture(chain)"
+        )
     theta = float(load_case.trunk_flexion_deg)
     hip = float(load_case.hip_flexion_deg) if load_case.hip_flexion_deg is not None else load_case.pelvis_share * theta
     lumbar = theta - hip

@@ -139,3 +139,20 @@ def test_moment_vector_rows(model_parts):
     np.testing.assert_allclose(v, [m[1], -m[0], m[2]])
     with pytest.raises(KeyError):
         req.moment_vector_n_m(["L3_L4/twist"])
+
+
+def test_posture_of_another_chain_is_bad_input(model_parts):
+    from musclemodel.dynamics import PostureMismatchError
+    from musclemodel.posture import LoadCaseError, Posture
+
+    chain, neutral = model_parts
+    case = LoadCase("standing")
+    good = pose(chain, neutral, case)
+    bad = Posture(good.q[:-1], good.angles, good.total_spine_deg, good.shoulder_angle_rad)
+    with pytest.raises(PostureMismatchError, match="nq"):
+        joint_loads_required(chain, bad, case)
+    lms, masses = synthetic_case(with_t12=True)
+    other = neutral_posture(build_chain(lms, masses), limit_deg=0.0)
+    foreign = type(other)(other.q[:-2], other.compensation_deg, 0.0, {}, {}, 0.0, 0.0, 0.0)
+    with pytest.raises(LoadCaseError, match="neutral"):
+        pose(chain, foreign, case)
