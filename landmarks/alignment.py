@@ -10,10 +10,11 @@ anterior (sagittal) or left (frontal) axis.
 - inclination of an endplate line: atan2(superior component, anterior component), positive when the
   anterior corner is higher;
 - lordosis L1-S1 = inclination(L1 superior) - inclination(S1 superior) (positive = lordotic);
-- kyphosis = inclination(T12 inferior) - inclination(uppermost visible T superior), when a thoracic
-  vertebra above T12 is visible (positive = kyphotic); :func:`kyphosis_levels` says which;
+- kyphosis = inclination(T12 inferior) - inclination(uppermost visible T superior), when that vertebra is
+  T4 or higher and not cut by the field of view (positive = kyphotic); :func:`kyphosis_levels` says which;
 - sacral slope = -inclination(S1 superior) (the endplate falls anteriorly in normal anatomy);
-- Cobb = largest difference of frontal inclinations over all endplates of the visible vertebrae (unsigned);
+- Cobb = largest difference of frontal inclinations over all endplates of the visible vertebrae and the
+  S1 superior endplate, vertebrae cut by the field of view excluded (unsigned);
 - pelvic incidence = angle in the sagittal plane between the S1 endplate's perpendicular (pointing into
   the sacrum) at its centre and the line from that centre to the midpoint of the hip centres; only when
   both hip centres come from segmented hips (not fallbacks).
@@ -35,6 +36,16 @@ _S = np.array([0.0, 0.0, 1.0])
 _L = np.array([-1.0, 0.0, 0.0])
 
 _THORACIC = tuple(f"T{i}" for i in range(1, 14))
+#: Flag text (after ``"<level>: "``) that marks a vertebral body cut by the field of view.
+BODY_CUT_FLAG = "vertebral body cut by the field of view"
+#: Kyphosis is measured from the uppermost visible thoracic vertebra when it is this level or higher
+#: (the usual T4-T12 measure); otherwise it is not measurable from the field of view.
+KYPHOSIS_LOWEST_TOP = "T4"
+
+
+def cut_levels(lm: SpineLandmarks) -> set[str]:
+    """Levels whose vertebral body is flagged as cut by the field of view."""
+    return {f.split(":", 1)[0] for f in lm.flags if BODY_CUT_FLAG in f}
 
 
 def _pos(lm: SpineLandmarks, level: str, name: LN) -> NDArray[np.float64] | None:
@@ -73,11 +84,13 @@ def _endplate_frontal(lm: SpineLandmarks, level: str, superior: bool) -> float |
 
 
 def kyphosis_levels(lm: SpineLandmarks) -> tuple[str, str] | None:
-    """(upper, lower) vertebrae of the kyphosis measure: uppermost visible T level above T12, and T12."""
+    """(upper, lower) vertebrae of the kyphosis measure: the uppermost uncut thoracic level if it is T4 or
+    higher, and T12; None when not measurable."""
     if "T12" not in lm.levels:
         return None
-    upper = [lv for lv in lm.levels if lv in _THORACIC and VertebraLevel[lv] < VertebraLevel.T12]
-    if not upper:
+    cut = cut_levels(lm)
+    upper = [lv for lv in lm.levels if lv in _THORACIC and lv != "T13" and VertebraLevel[lv] < VertebraLevel.T12 and lv not in cut]
+    if not upper or VertebraLevel[upper[0]] > VertebraLevel[KYPHOSIS_LOWEST_TOP]:
         return None
     return upper[0], "T12"
 
@@ -96,10 +109,11 @@ def compute_alignment(lm: SpineLandmarks) -> Alignment:
         lo = _endplate_sagittal(lm, kl[1], False)
         if up is not None and lo is not None:
             kyph = lo - up
+    cut = cut_levels(lm)
     frontal = [
         a
         for lv in lm.levels
-        if lv != "S1"
+        if lv not in cut
         for a in (_endplate_frontal(lm, lv, True), _endplate_frontal(lm, lv, False))
         if a is not None
     ]
@@ -150,7 +164,7 @@ def alignment_report(lm: SpineLandmarks) -> dict:
         "lordosis_levels": ["L1 superior endplate", "S1 superior endplate"],
         "sacral_slope_deg": f(al.sacral_slope_deg),
         "cobb_deg": f(al.cobb_deg),
-        "cobb_levels": [lv for lv in lm.levels if lv != "S1"],
+        "cobb_levels": [lv for lv in lm.levels if lv not in cut_levels(lm)],
         "kyphosis_deg": f(al.kyphosis_deg),
         "kyphosis_levels": [f"{kl[0]} superior endplate", f"{kl[1]} inferior endplate"] if kl else None,
         "pelvic_incidence_deg": f(al.pelvic_incidence_deg),

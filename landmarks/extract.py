@@ -38,8 +38,8 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
+from landmarks.alignment import BODY_CUT_FLAG, compute_alignment
 from landmarks.geometry import (
     MaskCrop,
     approach_walk_mm,
@@ -47,9 +47,12 @@ from landmarks.geometry import (
     corner_search_mm,
     crop_affine,
     extreme_point_mm,
+    extreme_point_subvoxel_mm,
     fit_plane_normal,
     fit_sphere_mm,
     inside_mask,
+    label_bboxes,
+    mask_bbox,
     nearest_on_outline_mm,
     orthonormal_frame,
     padded_slices,
@@ -83,6 +86,8 @@ S1_PATCH_FRACTION = 0.45
 HIP_CONTACT_MM = 4.0
 #: Femur surface searched for the head when the hip bone is not segmented, mm from its top point.
 FEMORAL_HEAD_SEARCH_MM = 35.0
+#: Half edge of the box around the femur's top in which the head and acetabulum are searched, mm.
+HIP_SEARCH_HALF_MM = 50.0
 #: Inlier band of the iterated femoral-head sphere fit, mm.
 SPHERE_INLIER_MM = 1.5
 #: Padding of each vertebra's bounding-box crop, voxels.
@@ -257,19 +262,27 @@ def rectangle_points(
     start: NDArray[np.float64],
     rot: NDArray[np.float64],
     field: NDArray[np.float32],
+    definitions: Definitions = "design",
 ) -> tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]]:
     """Edge midpoints and corners of the body rectangle in the sagittal section through ``start``.
 
     Edges: exits of rays from ``start`` along +z (superior), -x (posterior), -z (inferior), +x (anterior).
-    Corners: the rectangle corner spanned by two adjacent edge points, pulled inside and pushed out to the
-    body surface (:func:`landmarks.geometry.corner_search_mm`). Keys "S", "P", "I", "A" and "AS", "PS",
-    "AI", "PI".
+    Corners ("design"): the points of the section outline furthest along the rectangle's diagonals
+    (+-x +- z), i.e. where the rectangle fitted to the section touches it
+    (:func:`landmarks.geometry.diagonal_corner_mm`); ("tptbox"): the corner spanned by the two adjacent edge
+    points, pulled inside and pushed out to the surface (:func:`landmarks.geometry.corner_search_mm`).
+    Keys "S", "P", "I", "A" and "AS", "PS", "AI", "PI".
     """
     x, _, z = rot.T
     dirs = {"S": z, "P": -x, "I": -z, "A": x}
     exits = ray_exit_mm(body, start, np.array(list(dirs.values())), field=field)
     edges = dict(zip(dirs, exits, strict=True))
-    corners = {key: corner_search_mm(body, start, edges[key[0]], edges[key[1]], field=field) for key in ("AS", "PS", "AI", "PI")}
+    sign = {"A": 1.0, "P": -1.0, "S": 1.0, "I": -1.0}
+    if definitions == "tptbox":
+        corners = {k: corner_search_mm(body, start, edges[k[0]], edges[k[1]], field=field) for k in ("AS", "PS", "AI", "PI")}
+    else:
+        outline = section_outline_mm(body, start, x, z, n_rays=720, field=field)
+        corners = {k: outline[np.argmax(outline @ (sign[k[0]] * x + sign[k[1]] * z))] for k in ("AS", "PS", "AI", "PI")}
     return edges, corners
 
 
@@ -302,17 +315,19 @@ def flavum_point(
 def flavum_section_point(
     posterior: MaskCrop,
     start: NDArray[np.float64],
-    goal: NDArray[np.float64],
     rot: NDArray[np.float64],
     field: NDArray[np.float32],
+    vertical: float,
     *,
     reach_mm: float = 45.0,
 ) -> NDArray[np.float64] | None:
-    """Point of the arch section nearest to the body corner ``goal``: the minimal arch-body distance.
+    """Anterior-superior (``vertical`` = +1) or anterior-inferior (-1) corner of the arch section.
 
     The section is the sagittal plane (local x-z) through ``start``, sampled on a grid of half the smallest
-    voxel edge within ``reach_mm``; only the connected part of the arch + spinous section nearest to
-    ``start`` counts. None when the section holds no arch.
+    voxel edge within ``reach_mm``; the arch + spinous point furthest along ``x + vertical z`` is where the
+    lamina comes nearest to the body at its upper / lower edge (the ligamentum-flavum attachment). The
+    nearest point to a body corner is ill-conditioned here (the distance barely changes along the lamina's
+    anterior face), the diagonal extreme is not. None when the section holds no arch.
     """
     x, _, z = rot.T
     step = 0.5 * float(posterior.spacing_mm.min())
@@ -321,12 +336,8 @@ def flavum_section_point(
     inside = inside_mask(posterior, grid, field)
     if not inside.any():
         return None
-    comp, _ = ndimage.label(inside)
-    idx = np.argwhere(inside)
-    centre = np.array([len(a) // 2, len(a) // 2])
-    seed = comp[tuple(idx[np.argmin(((idx - centre) ** 2).sum(axis=1))])]
-    pts = grid[comp == seed]
-    return pts[np.argmin(np.linalg.norm(pts - goal, axis=1))]
+    pts = grid[inside]
+    return pts[np.argmax(pts @ (x + vertical * z))]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -381,12 +392,12 @@ def vertebra_landmarks(
     _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
     field = body.mask.astype(np.float32)
 
-    edges, corners = rectangle_points(body, centroid, rot, field)
+    edges, corners = rectangle_points(body, centroid, rot, field, definitions)
     e_names, c_names = _EDGES[""], _CORNERS[""]
     for key, name in zip("SPIA", e_names, strict=True):
         _add(pts, lvl, name, edges[key], f"ray from body centroid along {_axis_text(key)} to the body surface")
     for key, name in zip(("AS", "PS", "AI", "PI"), c_names, strict=True):
-        _add(pts, lvl, name, corners[key], "mid-sagittal rectangle corner projected to the body outline")
+        _add(pts, lvl, name, corners[key], f"mid-sagittal section corner ({_corner_text(definitions)})")
     _add(pts, lvl, LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from body centroid along +z to the superior endplate")
     _add(pts, lvl, LN.INFERIOR_ENDPLATE_CENTER, edges["I"], "ray from body centroid along -z to the inferior endplate")
     lateral = ray_exit_mm(body, centroid, np.array([y, -y]), field=field)
@@ -405,12 +416,12 @@ def vertebra_landmarks(
         if np.allclose(inside, start):
             missing.extend(f"{lvl}/{n.value}: shifted start outside the body" for n in (*_EDGES[side], *_CORNERS[side]))
             continue
-        e, c = rectangle_points(body, start, rot, field)
+        e, c = rectangle_points(body, start, rot, field, definitions)
         corner_by_side[side] = c
         for key, name in zip("SPIA", _EDGES[side], strict=True):
             _add(pts, lvl, name, e[key], f"ray along {_axis_text(key)} from the centroid shifted {side} by {shift_text}")
         for key, name in zip(("AS", "PS", "AI", "PI"), _CORNERS[side], strict=True):
-            _add(pts, lvl, name, c[key], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+            _add(pts, lvl, name, c[key], f"corner ({_corner_text(definitions)}) of the section shifted {side} by {shift_text}")
 
     # posterior elements: extreme points along the vertebra's own axes
     spinous = regions.region((Subregion.SPINOUS_PROCESS,))
@@ -418,7 +429,7 @@ def vertebra_landmarks(
         missing.append(f"{lvl}/{LN.SPINOUS_PROCESS_TIP.value}: no spinous-process voxels")
     else:
         d, txt = (-x - SPINOUS_INFERIOR_WEIGHT * z, "-x - 0.2 z") if tpt else (-x, "-x")
-        _add(pts, lvl, LN.SPINOUS_PROCESS_TIP, extreme_point_mm(spinous, d), f"extreme point of spinous process along {txt}")
+        _add(pts, lvl, LN.SPINOUS_PROCESS_TIP, _extreme(spinous, d, tpt), f"extreme point of spinous process along {txt}")
     for name, sid, lat in (
         (LN.TRANSVERSE_PROCESS_TIP_LEFT, Subregion.TRANSVERSE_PROCESS_LEFT, 1.0),
         (LN.TRANSVERSE_PROCESS_TIP_RIGHT, Subregion.TRANSVERSE_PROCESS_RIGHT, -1.0),
@@ -429,14 +440,14 @@ def vertebra_landmarks(
             continue
         side = "+y" if lat > 0 else "-y"
         d, txt = (-x + lat * y, f"-x {side}") if tpt else (lat * y, side)
-        _add(pts, lvl, name, extreme_point_mm(r, d), f"extreme point of transverse process along {txt}")
+        _add(pts, lvl, name, _extreme(r, d, tpt), f"extreme point of transverse process along {txt}")
     for name, (sid, ax) in _ARTICULAR.items():
         r = regions.region((sid,))
         if r.is_empty():
             missing.append(f"{lvl}/{name.value}: no articular-process voxels (subregion {int(sid)})")
             continue
         d = z if ax == "+z" else -z
-        _add(pts, lvl, name, extreme_point_mm(r, d), f"extreme point of articular process along {ax}")
+        _add(pts, lvl, name, _extreme(r, d, tpt), f"extreme point of articular process along {ax}")
 
     # spinal canal: between the body's posterior surface and the arch along -x; its half-width along +-y
     posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
@@ -474,17 +485,31 @@ def vertebra_landmarks(
                 if tpt:
                     p = flavum_point(posterior, start, goal, rot, pfield, 1.0)
                 else:
-                    p = flavum_section_point(posterior, start, goal, rot, pfield)
+                    p = flavum_section_point(posterior, start, rot, pfield, 1.0 if goal_key == "AS" else -1.0)
                 where = f"section shifted {side} by {ftext}" if side else "mid-sagittal section"
                 if p is None:
                     missing.append(f"{lvl}/{name.value}: no arch in the {where}")
                     continue
-                how = "TPTBox walk +z/+x towards" if tpt else "arch point of the section nearest to"
-                _add(pts, lvl, name, p, f"{how} the body corner {goal_key} in the {where}")
+                if tpt:
+                    how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
+                else:
+                    how = f"arch point furthest along +x {'+' if goal_key == 'AS' else '-'}z (lamina edge nearest the body)"
+                _add(pts, lvl, name, p, f"{how} in the {where}")
 
     sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
     inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
     return _VertebraResult(pts, missing, frame, sup_n, inf_n, depth)
+
+
+def _extreme(region: MaskCrop, direction: NDArray[np.float64], voxel_centre: bool) -> NDArray[np.float64]:
+    """Extreme point: voxel centre (TPTBox) or sub-voxel on the iso-surface (default)."""
+    if voxel_centre:
+        return extreme_point_mm(region, direction)
+    return extreme_point_subvoxel_mm(region, unit(direction))
+
+
+def _corner_text(definitions: Definitions) -> str:
+    return "TPTBox corner search" if definitions == "tptbox" else "outline point furthest along the diagonal"
 
 
 def _axis_text(key: str) -> str:
@@ -524,32 +549,72 @@ class _SacrumResult:
     missing: list[str]
     frame: LocalFrame
     normal: NDArray[np.float64]
+    endplate_mm: NDArray[np.float64]
 
 
 def sacrum_landmarks(
-    sacrum: MaskCrop, l5_inferior_mm: NDArray[np.float64], l5_rot: NDArray[np.float64], l5_depth_mm: float
+    regions: VertebraRegions,
+    l5_inferior_mm: NDArray[np.float64],
+    l5_rot: NDArray[np.float64],
+    l5_depth_mm: float,
+    definitions: Definitions = "design",
 ) -> _SacrumResult:
-    """S1 superior endplate centre, normal and mid-sagittal corners (world RAS mm).
+    """S1 landmarks (world RAS mm): endplate centre and normal, superior corners; more with a body subregion.
 
-    Centre: where the ray from the lowest vertebra's inferior endplate centre along its -z enters the
-    sacrum. Normal: plane fit to the sacral surface within ``S1_PATCH_FRACTION`` x L5 depth of the centre,
-    pointing superior. Corners: rectangle of the S1 body in the mid-sagittal section a third of the patch
-    radius below the endplate, projected to the sacrum outline in that section.
+    With a sacral body subregion (49/50): frame origin = S1 body centroid, z = normal of the superior
+    endplate (plane fit to the body surface there), superior endplate centre = exit of the ray from the
+    centroid along z, the superior corners and edge midpoints of the mid-sagittal and shifted sections as for
+    a vertebra, superior articular points. Without it: endplate centre where the ray from the lowest
+    vertebra's inferior endplate centre along its -z enters the sacrum; normal by a plane fit to the sacral
+    surface within ``S1_PATCH_FRACTION`` x L5 depth; corners from the mid-sagittal outline a third of that
+    radius below the endplate; frame origin = the endplate centre (flagged).
     """
     x5, _, z5 = l5_rot.T
+    sacrum = regions.whole
+    body = regions.region(BODY_SUBREGIONS)
+    pts: list[Landmark] = []
+    missing: list[str] = []
+    if not body.is_empty():
+        bfield = body.mask.astype(np.float32)
+        c = centroid_mm(body)
+        prov = orthonormal_frame(z5, x5)
+        top0 = ray_exit_mm(body, c, z5, field=bfield)
+        n = _endplate_normal(body, top0, prov, 1.0)
+        rot = orthonormal_frame(n, x5)
+        x, y, z = rot.T
+        _add(pts, "S1", LN.BODY_CENTROID, c, "mean of sacral-body voxels (subregions 49+50)")
+        edges, corners = rectangle_points(body, c, rot, bfield, definitions)
+        _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from the S1 body centroid along +z to the endplate")
+        _add(pts, "S1", LN.SUPERIOR_EDGE_MIDPOINT, edges["S"], "ray from the S1 body centroid along +z to the body surface")
+        _add(pts, "S1", LN.ANTERIOR_SUPERIOR_CORNER, corners["AS"], "mid-sagittal rectangle corner projected to the body outline")
+        _add(pts, "S1", LN.POSTERIOR_SUPERIOR_CORNER, corners["PS"], "mid-sagittal rectangle corner projected to the body outline")
+        lateral = ray_exit_mm(body, c, np.array([y, -y]), field=bfield)
+        width = float(np.linalg.norm(lateral[0] - lateral[1]))
+        shift, shift_text = _section_shift(regions, body, c, y, width, "tptbox" if definitions == "tptbox" else "body_third")
+        for side, sgn in (("left", 1.0), ("right", -1.0)):
+            e, cc = rectangle_points(body, c + sgn * shift * y, rot, bfield, definitions)
+            _add(pts, "S1", _EDGES[side][0], e["S"], f"ray along +z from the centroid shifted {side} by {shift_text}")
+            _add(pts, "S1", _CORNERS[side][0], cc["AS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+            _add(pts, "S1", _CORNERS[side][1], cc["PS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+        for name in (LN.SUPERIOR_ARTICULAR_LEFT, LN.SUPERIOR_ARTICULAR_RIGHT):
+            sid, _ = _ARTICULAR[name]
+            r = regions.region((sid,))
+            if r.is_empty():
+                missing.append(f"S1/{name.value}: no articular-process voxels (subregion {int(sid)})")
+            else:
+                _add(pts, "S1", name, _extreme(r, z, definitions == "tptbox"), "extreme point of articular process along +z")
+        return _SacrumResult(pts, missing, LocalFrame(c, rot), n, edges["S"])
+
     field = sacrum.mask.astype(np.float32)
     centre = ray_entry_mm(sacrum, l5_inferior_mm, -z5, field=field)
-    missing: list[str] = []
-    pts: list[Landmark] = []
     if centre is None:
-        # fall back to the sacrum voxel nearest to the L5 endplate
         allp = sacrum.points_mm()
         centre = allp[np.argmin(np.linalg.norm(allp - l5_inferior_mm, axis=1))]
         method = "sacrum voxel nearest to the L5 inferior endplate centre (L5 axis misses the sacrum)"
     else:
         method = "entry of the L5 axis (from its inferior endplate centre) into the sacrum"
     r = S1_PATCH_FRACTION * l5_depth_mm
-    surf = surface_points_mm(sacrum)
+    surf = surface_points_mm(sacrum.sub_box(centre, 2.0 * r))
     patch = surf[np.linalg.norm(surf - centre, axis=1) <= r]
     normal = fit_plane_normal(patch) if len(patch) >= 6 else z5.copy()
     if normal @ z5 < 0:
@@ -563,7 +628,8 @@ def sacrum_landmarks(
     for name, edge in ((LN.ANTERIOR_SUPERIOR_CORNER, exits[0]), (LN.POSTERIOR_SUPERIOR_CORNER, exits[1])):
         guess = edge + (centre - inner)
         _add(pts, "S1", name, nearest_on_outline_mm(outline, guess), "S1 rectangle corner projected to the sacrum outline")
-    return _SacrumResult(pts, missing, LocalFrame(centre, rot), normal)
+    missing.append("S1/body_centroid: no sacral-body subregion; S1 frame origin = superior endplate centre")
+    return _SacrumResult(pts, missing, LocalFrame(centre, rot), normal, centre)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -571,10 +637,10 @@ def sacrum_landmarks(
 
 
 def _structure_crop(mask: NDArray[np.bool_], world_from_voxel: NDArray[np.float64]) -> MaskCrop | None:
-    objs = ndimage.find_objects(mask.astype(np.uint8))
-    if not objs or objs[0] is None:
+    bb = mask_bbox(mask)
+    if bb is None:
         return None
-    sl = padded_slices(objs[0], mask.shape, 1)
+    sl = padded_slices(bb, mask.shape, 1)
     return MaskCrop(mask[sl], crop_affine(world_from_voxel, [s.start for s in sl]))
 
 
@@ -592,14 +658,18 @@ def hip_centre_mm(
         return None
     from scipy.spatial import cKDTree
 
+    top = extreme_point_mm(femur, np.array([0.0, 0.0, 1.0]) + 0.3 * medial)
+    femur = femur.sub_box(top, HIP_SEARCH_HALF_MM)
     fs = surface_points_mm(femur)
     if hip is not None and not hip.is_empty():
-        d, _ = cKDTree(surface_points_mm(hip)).query(fs, distance_upper_bound=HIP_CONTACT_MM)
-        contact = fs[np.isfinite(d)]
+        hs = surface_points_mm(hip.sub_box(top, HIP_SEARCH_HALF_MM))
+        contact = np.empty((0, 3))
+        if len(hs):
+            d, _ = cKDTree(hs).query(fs, distance_upper_bound=HIP_CONTACT_MM)
+            contact = fs[np.isfinite(d)]
         if len(contact) >= 20:
             centre, radius = fit_sphere_mm(contact)
             return centre, f"sphere fit to the femoral-head surface within {HIP_CONTACT_MM:g} mm of the hip bone (r = {radius:.1f} mm)"
-    top = extreme_point_mm(femur, np.array([0.0, 0.0, 1.0]) + 0.3 * medial)
     pts = fs[np.linalg.norm(fs - top, axis=1) <= FEMORAL_HEAD_SEARCH_MM]
     if len(pts) < 20:
         return None
@@ -635,15 +705,11 @@ def pelvis_landmarks(
             continue
         hp = hip.points_mm()
         ref_z = hc[0][2] if hc is not None else float(np.median(hp[:, 2]))
-        upper = MaskCrop(hip.mask.copy(), hip.world_from_voxel)
-        ijk_pts = np.argwhere(hip.mask)
         up_sel = hp[:, 2] > ref_z
         if up_sel.any():
-            m = np.zeros_like(hip.mask)
-            m[tuple(ijk_pts[up_sel].T)] = True
-            upper = MaskCrop(m, hip.world_from_voxel)
-            found[LN(f"asis_{side}")] = (extreme_point_mm(upper, world_a + 0.5 * world_s), "extreme point of the ilium above the hip centre along anterior + 0.5 superior (world)")
-            found[LN(f"psis_{side}")] = (extreme_point_mm(upper, -world_a + 0.5 * world_s - 0.5 * lat), "extreme point of the ilium above the hip centre along posterior + 0.5 superior + 0.5 medial (world)")
+            up = hp[up_sel]
+            found[LN(f"asis_{side}")] = (up[np.argmax(up @ world_a)], "most anterior (world A) hip-bone point above the hip centre")
+        found[LN(f"psis_{side}")] = (extreme_point_mm(hip, -world_a), "most posterior (world P) point of the hip bone")
         found[LN(f"iliac_crest_top_{side}")] = (extreme_point_mm(hip, world_s), "most superior point of the hip bone (world S)")
     hl, hr = crops.get("hip_left"), crops.get("hip_right")
     if hl is not None and hr is not None and not hl.is_empty() and not hr.is_empty():
@@ -651,11 +717,12 @@ def pelvis_landmarks(
         zlim = min(zs) if zs else np.inf
         ends = []
         for crop, towards_mid in ((hl, -world_l), (hr, world_l)):
-            p = crop.points_mm()
-            sel = p[:, 2] < zlim
-            p = p[sel] if sel.any() else p
-            ends.append(p[np.argmax(p @ (towards_mid + 0.5 * world_a))])
-        found[LN.PUBIC_SYMPHYSIS] = (0.5 * (ends[0] + ends[1]), "midpoint of the most medial-anterior pubic points below the hip centres")
+            low = crop.mask.copy()
+            ijk = crop.ijk
+            low[tuple(ijk[crop.points_mm()[:, 2] >= zlim].T)] = False
+            part = MaskCrop(low, crop.world_from_voxel) if low.any() else crop
+            ends.append(extreme_point_subvoxel_mm(part, towards_mid))
+        found[LN.PUBIC_SYMPHYSIS] = (0.5 * (ends[0] + ends[1]), "midpoint of the most medial hip-bone points below the hip centres")
     rot = s1_frame.rotation
     for name, off in PELVIS_FALLBACK_OFFSETS_DEPTH.items():
         if name in found:
@@ -737,7 +804,7 @@ def extract_landmarks(
         ``"design"`` (DESIGN 3.2 and the phantom truth, default) or ``"tptbox"`` (TPTBox's ``Location``
         strategies where they differ); see ``Definitions``.
     """
-    from landmarks.alignment import compute_alignment
+
 
     labels = images.vertebra_labels
     flags: list[str] = list(images.flags)
@@ -753,7 +820,7 @@ def extract_landmarks(
     if levels is not None:
         wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
     max_label = max(int(v) for v in VertebraLevel)
-    bboxes = ndimage.find_objects(labels, max_label=max_label)
+    bboxes = label_bboxes(labels, max_label)
     present = [
         lv for lv in SPINE_ORDER if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
     ]
@@ -779,7 +846,7 @@ def extract_landmarks(
         centroids[name] = centroid_mm(body)
         body_cut[name] = r.cut_by_fov(body)
         if body_cut[name]:
-            flags.append(f"{name}: vertebral body cut by the field of view (centroid and frame biased)")
+            flags.append(f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)")
     names = [lv.name for lv in vertebrae]  # superior to inferior
 
     # cut bodies have biased centroids: leave them out of the spline when two others remain
@@ -795,34 +862,33 @@ def extract_landmarks(
             pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
         return fit_spine_curve(pts)
 
-    def _run(curve: SpineCurve) -> dict[str, _VertebraResult]:
+    def _run(curve: SpineCurve, only: Sequence[str] | None = None) -> dict[str, _VertebraResult]:
         out: dict[str, _VertebraResult] = {}
         hint = np.array([0.0, 1.0, 0.0])
-        for n in names:
+        for n in only or names:
             res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
             hint = res.frame.rotation[:, 0]
             out[n] = res
         return out
 
     curve = _curve(None)
-    results = _run(curve)
     sacrum_res: _SacrumResult | None = None
     lowest = names[-1]
-    if VertebraLevel.S1 in present:
+    if VertebraLevel.S1 not in present:
+        results = _run(curve)
+        flags.append("S1: sacrum not segmented; no S1 landmarks, no L5_S1 joint")
+    else:
+        results = _run(curve, [lowest])
         s_bbox = bboxes[VertebraLevel.S1.value - 1]
-        sl = padded_slices(s_bbox, labels.shape, CROP_PAD_VOXELS)
-        sacrum = MaskCrop(labels[sl] == VertebraLevel.S1.value, crop_affine(aff, [s.start for s in sl]))
+        s_regions = vertebra_regions("S1", labels, subregions, VertebraLevel.S1.value, s_bbox, aff)
         low = results[lowest]
-        inf = _point(low.points, LN.INFERIOR_ENDPLATE_CENTER)
-        sacrum_res = sacrum_landmarks(sacrum, inf, low.frame.rotation, low.depth_mm)
-        curve = _curve(sacrum_res.frame.origin_mm)
+        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
+        curve = _curve(sacrum_res.endplate_mm)
         results = _run(curve)
         low = results[lowest]
-        sacrum_res = sacrum_landmarks(sacrum, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm)
-        if touches_border(s_bbox, labels.shape):
+        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
+        if s_regions.touches_fov_border:
             flags.append("S1: sacrum touches the field-of-view border")
-    else:
-        flags.append("S1: sacrum not segmented; no S1 landmarks, no L5_S1 joint")
 
     points: list[Landmark] = []
     frames: dict[str, LocalFrame] = {}
@@ -833,13 +899,14 @@ def extract_landmarks(
     level_names = list(names)
     if sacrum_res is not None:
         points.extend(sacrum_res.points)
+        missing.extend(sacrum_res.missing)
         frames["S1"] = sacrum_res.frame
         level_names.append("S1")
 
     joints: list[JointFrame] = []
     for up, lo in itertools.pairwise(level_names):
         if VertebraLevel[lo].value in (VertebraLevel.S1,) and sacrum_res is not None:
-            lo_sup, lo_n = sacrum_res.frame.origin_mm, sacrum_res.normal
+            lo_sup, lo_n = sacrum_res.endplate_mm, sacrum_res.normal
         else:
             lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
         if _adjacent(up, lo):
@@ -851,7 +918,8 @@ def extract_landmarks(
             flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
 
     if sacrum_res is not None:
-        pel, pflags = pelvis_landmarks(images, sacrum_res.frame, results[lowest].depth_mm)
+        s1_plate_frame = LocalFrame(sacrum_res.endplate_mm, sacrum_res.frame.rotation)
+        pel, pflags = pelvis_landmarks(images, s1_plate_frame, results[lowest].depth_mm)
         points.extend(pel)
         flags.extend(pflags)
     ref = "T12" if "T12" in results else names[0]

@@ -16,6 +16,7 @@ Strategies (TPTBox style, small pure functions parameterised by region and direc
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,9 +37,27 @@ class MaskCrop:
         """Voxel edge lengths of the crop in mm."""
         return np.linalg.norm(self.world_from_voxel[:3, :3], axis=0)
 
+    @cached_property
+    def ijk(self) -> NDArray[np.int64]:
+        """Voxel indices of the set voxels (computed once), shape (n, 3)."""
+        return np.argwhere(self.mask)
+
     def points_mm(self) -> NDArray[np.float64]:
         """World RAS mm centres of the mask voxels, shape (n, 3)."""
-        return voxel_to_world_mm(self.world_from_voxel, np.argwhere(self.mask))
+        return self._points
+
+    @cached_property
+    def _points(self) -> NDArray[np.float64]:
+        return voxel_to_world_mm(self.world_from_voxel, self.ijk)
+
+    def sub_box(self, centre_mm: ArrayLike, half_mm: float) -> MaskCrop:
+        """The part of the mask within a world box of half edge ``half_mm`` around ``centre_mm`` (a new crop)."""
+        c = world_to_voxel(self.world_from_voxel, np.asarray(centre_mm, dtype=np.float64))
+        r = half_mm / self.spacing_mm
+        lo = np.clip(np.floor(c - r).astype(int), 0, np.array(self.mask.shape))
+        hi = np.clip(np.ceil(c + r).astype(int) + 1, 0, np.array(self.mask.shape))
+        sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+        return MaskCrop(self.mask[sl], crop_affine(self.world_from_voxel, lo))
 
     def is_empty(self) -> bool:
         """True when no voxel is set."""
@@ -61,7 +80,7 @@ def centroid_mm(region: MaskCrop) -> NDArray[np.float64]:
     """Mean world RAS mm position of the region's voxel centres (NaN when empty)."""
     if region.is_empty():
         return np.full(3, np.nan)
-    ijk = np.argwhere(region.mask).mean(axis=0)
+    ijk = region.ijk.mean(axis=0)
     return voxel_to_world_mm(region.world_from_voxel, ijk)
 
 
@@ -340,3 +359,107 @@ def approach_walk_mm(
             sa /= 2.0
             sb /= 2.0
     return s + fa * da + fb * db
+
+
+def mask_bbox(mask: NDArray[np.bool_]) -> tuple[slice, ...] | None:
+    """Bounding box (slices) of the set voxels of a boolean array, or None when empty (axis projections)."""
+    out = []
+    for ax in range(mask.ndim):
+        other = tuple(a for a in range(mask.ndim) if a != ax)
+        idx = np.flatnonzero(mask.any(axis=other))
+        if len(idx) == 0:
+            return None
+        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
+    return tuple(out)
+
+
+def label_bboxes(labels: NDArray[np.integer], max_label: int) -> list[tuple[slice, ...] | None]:
+    """``scipy.ndimage.find_objects`` for labels 1..max_label, run on the crop around all nonzero labels."""
+    outer = mask_bbox(labels != 0)
+    if outer is None:
+        return [None] * max_label
+    sub = labels[outer]
+    inner = ndimage.find_objects(np.where(sub <= max_label, sub, 0), max_label=max_label)
+    out: list[tuple[slice, ...] | None] = [None] * max_label
+    for i, bb in enumerate(inner):
+        if bb is not None:
+            out[i] = tuple(slice(o.start + b.start, o.start + b.stop) for o, b in zip(outer, bb, strict=True))
+    return out
+
+
+def extreme_point_subvoxel_mm(
+    region: MaskCrop,
+    direction: ArrayLike,
+    *,
+    field: NDArray[np.float32] | None = None,
+    band_voxels: float = 1.5,
+    cap_voxels: float = 0.3,
+) -> NDArray[np.float64]:
+    """Sub-voxel extreme point of ``region`` along unit ``direction`` (world RAS mm).
+
+    The voxel columns whose centres lie within ``band_voxels`` voxels of the extreme are each followed along
+    ``direction`` to the 0.5 iso-surface of the trilinear mask; the exits within ``cap_voxels`` of the
+    furthest one form the cap, whose mean is projected back to the surface along the direction. This
+    removes the staircase error of voxel-centre extremes along the direction, and averages the cap
+    instead of trusting one staircase step across it.
+    """
+    if field is None:
+        field = region.mask.astype(np.float32)
+    d = unit(direction)
+    pts = region.points_mm()
+    score = pts @ d
+    vox = float(region.spacing_mm.max())
+    cand = pts[score >= score.max() - band_voxels * vox]
+    starts = cand - d[None, :] * (0.5 * vox)
+    inside = _inside(region, starts, field)
+    if not inside.any():
+        return extreme_point_mm(region, d)
+    starts = starts[inside]
+    exits = _ray_exit_short(region, starts, d, field, 2.5 * vox)
+    proj = exits @ d
+    cap = exits[proj >= proj.max() - cap_voxels * vox]
+    m = cap.mean(axis=0)
+    back = m - d * vox
+    if _inside(region, back[None, :], field)[0]:
+        return _ray_exit_short(region, back[None, :], d, field, 2.5 * vox)[0]
+    return m
+
+
+def _ray_exit_short(
+    region: MaskCrop, starts: NDArray[np.float64], d: NDArray[np.float64], field: NDArray[np.float32], max_len: float
+) -> NDArray[np.float64]:
+    """Exit points of parallel rays from inside points ``starts`` (n, 3) along ``d``, within ``max_len`` mm."""
+    step = float(region.spacing_mm.min()) * 0.1
+    t = np.arange(0.0, max_len + step, step)
+    samples = starts[:, None, :] + t[None, :, None] * d[None, None, :]
+    inside = _inside(region, samples, field)
+    outside = ~inside
+    outside[:, -1] = True
+    first_out = outside.argmax(axis=1)
+    lo = t[np.maximum(first_out - 1, 0)]
+    hi = t[first_out]
+    for _ in range(7):
+        mid = 0.5 * (lo + hi)
+        ok = _inside(region, starts + d[None, :] * mid[:, None], field)
+        lo = np.where(ok, mid, lo)
+        hi = np.where(ok, hi, mid)
+    return starts + d[None, :] * lo[:, None]
+
+
+def diagonal_corner_mm(
+    region: MaskCrop,
+    start_mm: ArrayLike,
+    axis_u: ArrayLike,
+    axis_v: ArrayLike,
+    sign_u: float,
+    sign_v: float,
+    *,
+    field: NDArray[np.float32] | None = None,
+    n_rays: int = 720,
+) -> NDArray[np.float64]:
+    """Corner of the section of ``region`` through ``start_mm`` (plane spanned by unit ``axis_u``, ``axis_v``):
+    the outline point furthest along the diagonal ``sign_u * u + sign_v * v``.
+    """
+    outline = section_outline_mm(region, start_mm, axis_u, axis_v, n_rays=n_rays, field=field)
+    d = sign_u * np.asarray(axis_u, dtype=np.float64) + sign_v * np.asarray(axis_v, dtype=np.float64)
+    return outline[np.argmax(outline @ d)]

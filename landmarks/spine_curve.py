@@ -1,8 +1,10 @@
-"""Smoothing spline through the vertebral-body centroids (world RAS mm) and its tangents.
+"""Spline through the vertebral-body centroids (world RAS mm) and its tangents.
 
 The spline is parameterised by cumulative chord length from the most inferior point to the most superior
-one, so its derivative points superior. Degree ``min(3, n - 1)``; smoothing ``s = n * (0.5 mm)^2``, so
-the curve passes within about half a millimetre of each centroid and does not oscillate.
+one, so its derivative points superior. Degree ``min(3, n - 1)``; smoothing ``s = n * tol^2`` with the
+per-point tolerance ``SPLINE_TOLERANCE_MM``. The default 0 makes it interpolating: a body centroid is the
+mean of some 10^4 voxels and precise to about 0.1 mm, and on the phantom (exact centroids on a known
+curve) any smoothing above 0.05 mm turned the tangents by 1-3 degrees, interpolation by at most 1 degree.
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import interpolate
 
-#: Per-point smoothing tolerance of the centroid spline, mm.
-SPLINE_TOLERANCE_MM = 0.5
+#: Per-point smoothing tolerance of the centroid spline, mm (0 = interpolating; see the module docstring).
+SPLINE_TOLERANCE_MM = 0.0
 #: Samples per mm of chord length used to locate the curve point nearest to a query point.
 _SAMPLES_PER_MM = 4.0
 

@@ -41,13 +41,13 @@ def _vertebra(level, z_mm, sup_deg, inf_deg, frontal_sup_deg=0.0, frontal_inf_de
     return pts
 
 
-def _spine(l1_deg, s1_deg, *, t10=None, frontal=(0.0, 0.0), hips=None):
+def _spine(l1_deg, s1_deg, *, top=None, top_deg=0.0, frontal=(0.0, 0.0), hips=None):
     pts = []
     levels = []
-    if t10 is not None:
-        pts += _vertebra("T10", 200.0, t10, 0.0)
+    if top is not None:
+        pts += _vertebra(top, 200.0, top_deg, 0.0)
         pts += _vertebra("T12", 150.0, 0.0, 0.0)
-        levels += ["T10", "T12"]
+        levels += [top, "T12"]
     pts += _vertebra("L1", 100.0, l1_deg, 0.0, frontal[0], 0.0)
     pts += _vertebra("L3", 50.0, 0.0, 0.0, 0.0, frontal[1])
     pts += _vertebra("S1", 0.0, s1_deg, 0.0)
@@ -71,13 +71,20 @@ def test_lordosis_grows_with_l1_tilt():
     assert np.all(np.diff(values) > 0)
 
 
-def test_kyphosis_when_thoracic_visible():
-    lm = _spine(0.0, -30.0, t10=-25.0)
+def test_kyphosis_when_upper_thoracic_visible():
+    lm = _spine(0.0, -30.0, top="T4", top_deg=-25.0)
     al = compute_alignment(lm)
-    assert kyphosis_levels(lm) == ("T10", "T12")
+    assert kyphosis_levels(lm) == ("T4", "T12")
     assert al.kyphosis_deg == pytest.approx(25.0, abs=1e-9)
     rep = alignment_report(SpineLandmarks(**{**lm.__dict__, "alignment": al}))
-    assert rep["kyphosis_levels"] == ["T10 superior endplate", "T12 inferior endplate"]
+    assert rep["kyphosis_levels"] == ["T4 superior endplate", "T12 inferior endplate"]
+
+
+def test_no_kyphosis_from_lower_thoracic_or_cut_top():
+    assert compute_alignment(_spine(0.0, -30.0, top="T10", top_deg=-25.0)).kyphosis_deg is None
+    lm = _spine(0.0, -30.0, top="T3", top_deg=-25.0)
+    cut = SpineLandmarks(**{**lm.__dict__, "flags": ("T3: vertebral body cut by the field of view (centroid and frame biased)",)})
+    assert kyphosis_levels(cut) is None and compute_alignment(cut).kyphosis_deg is None
 
 
 def test_cobb_is_largest_frontal_difference():

@@ -110,15 +110,25 @@ def test_tptbox_peer_agreement(ours, tptbox_world, capsys):
     assert np.percentile(d, 95) <= 3.0
 
 
+#: TPTBox ids whose definition is the same in both definition sets (centroid, edge midpoints, lateral
+#: body points, articular extremes; the latter sub-voxel in ours, voxel centres in TPTBox).
+SHARED_IDS = {50, 84, 85, 86, 87, 88, 89, 105, 106, 107, 108}
+
+
 def test_design_definitions_against_tptbox(ours_design, tptbox_world, capsys):
     rows = peer_table(ours_design, tptbox_world)
     d = np.array([r[3] for r in rows])
-    differing = {"spinous_process_tip", "transverse_process_tip_left", "transverse_process_tip_right", "flavum_superior", "flavum_inferior"}
-    shared = np.array([r[3] for r in rows if r[1] not in differing and not r[1].endswith(("_left", "_right"))])
+    shared = np.array([r[3] for r in rows if r[2] in SHARED_IDS])
+    by_id: dict[tuple[int, str], list[float]] = collections.defaultdict(list)
+    for _lvl, name, tid, dist in rows:
+        by_id[(tid, name)].append(dist)
     with capsys.disabled():
-        print(f"\ndefault (design) definitions vs TPTBox: n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm;"
-              f" shared definitions only: n={len(shared)} median={np.median(shared):.2f} p95={np.percentile(shared, 95):.2f}")
-    assert len(shared) >= 3 * 9
+        print("\ndefault (design) definitions vs TPTBox (distance mm, L2 / L3 / L4):")
+        for (tid, name), ds in sorted(by_id.items()):
+            print(f"  {tid:4d} {name:34s} " + " ".join(f"{x:6.2f}" for x in ds) + ("" if tid in SHARED_IDS else "  (definition differs)"))
+        print(f"  all: n={len(d)} median={np.median(d):.2f} mm p95={np.percentile(d, 95):.2f} mm;"
+              f" shared definitions: n={len(shared)} median={np.median(shared):.2f} p95={np.percentile(shared, 95):.2f}")
+    assert len(shared) == 3 * len(SHARED_IDS)
     assert np.median(shared) <= 1.5
     assert np.percentile(shared, 95) <= 3.0
 
