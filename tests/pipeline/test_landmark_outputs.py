@@ -121,5 +121,8 @@ def test_all_outputs_written_and_png_valid(sample, tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     al = json.loads(written["alignment"].read_text())
     assert al["lordosis_l1_s1_deg"] is None  # L1 and S1 are outside this crop
-    assert al["cobb_levels"] == ["L2", "L3", "L4"]
+    # L2 and L4 are cut by the crop's upper and lower edges: flagged and left out of the Cobb angle
+    assert al["cobb_levels"] == ["L3"]
+    assert any(f.startswith("L2: vertebral body cut") for f in lm.flags)
+    assert any(f.startswith("L4: vertebral body cut") for f in lm.flags)
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary files
