@@ -11,6 +11,7 @@ solved with heavily penalised reserve actuators (``reserve=True``, status ``"inf
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -136,6 +137,9 @@ class StaticOptimizer:
 
         Infeasible cases come back with status ``"infeasible"`` (``on_infeasible="return"``, the default
         here so one bad case does not discard the batch) or raise for the first one (``"raise"``).
+        ``reserve=True``: cases the muscles cannot balance are solved with reserve moments r (cost
+        (r / R_opt)^p, ``settings.reserve_optimal_moment_n_m``), status ``"infeasible_reserve"``; feasible
+        cases keep the muscle-only optimum with ``reserve_n_m`` all zero.
         """
         A, tau = self._check_inputs(moment_arms_m, required_moment_n_m)
         if method not in _METHODS:
@@ -151,6 +155,10 @@ class StaticOptimizer:
         for b in range(B):
             if results[b] is None:
                 results[b] = self._reference_case(A[b], tau[b], reserve)
+        if reserve:
+            # Reserves are engaged only where the muscles cannot balance tau; elsewhere they are zero.
+            results = [r if r.reserve_n_m is not None else dataclasses.replace(r, reserve_n_m=np.zeros(self.n_rows))
+                       for r in results]
         if on_infeasible == "raise":
             for b, sol in enumerate(results):
                 if sol.status == STATUS_INFEASIBLE:

@@ -7,12 +7,22 @@ start so SLSQP's ftol is relative.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
+
+try:  # optional: SLSQP's small dense solves run ~25x slower with multithreaded OpenBLAS on a loaded machine
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - threadpoolctl is not a declared dependency
+    threadpool_limits = None
+
+
+def _single_threaded_blas():
+    return threadpool_limits(limits=1, user_api="blas") if threadpool_limits else contextlib.nullcontext()
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,8 +86,9 @@ def solve_slsqp_multistart(
     best_x = None
     n_success = 0
     for k in range(n_starts):
-        res = minimize(fun, starts[k], jac=jac, method="SLSQP", bounds=bounds, constraints=[cons],
-                       options={"ftol": ftol, "maxiter": max_iter})
+        with _single_threaded_blas():
+            res = minimize(fun, starts[k], jac=jac, method="SLSQP", bounds=bounds, constraints=[cons],
+                           options={"ftol": ftol, "maxiter": max_iter})
         x = np.clip(res.x, 0.0, 1.0)
         resid = float(np.abs(arms_scaled @ x - tau).max())
         residuals[k] = resid

@@ -103,5 +103,9 @@ def test_batch_mixes_feasible_and_infeasible_cases(over_demand):
     taus = np.stack([b.required_moment_n_m[0], tau, 0.5 * b.required_moment_n_m[0]])
     sols = opt.solve_batch(arms, taus)
     assert [s.status for s in sols] == ["optimal", "infeasible", "optimal"]
+    with_reserve = opt.solve_batch(arms, taus, reserve=True)
+    assert [s.status for s in with_reserve] == ["optimal", "infeasible_reserve", "optimal"]
+    assert np.all(with_reserve[0].reserve_n_m == 0) and np.abs(with_reserve[1].reserve_n_m).max() > 1
+    np.testing.assert_allclose(with_reserve[0].force_n, sols[0].force_n)
     with pytest.raises(MuscleForceInfeasibleError, match="load case 1: L4_L5/flexion"):
         opt.solve_batch(arms, taus, on_infeasible="raise")
