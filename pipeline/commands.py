@@ -99,11 +99,13 @@ def _run(args: argparse.Namespace) -> int:
         print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
               file=sys.stderr)
         return exc.exit_code
-    failed = [k for k, v in result.statuses.items() if v.startswith("failed")]
+    from pipeline.mechanics import SOLVED_STATUSES
+
+    failed = [k for k, v in result.statuses.items() if v not in SOLVED_STATUSES]
     print(f"{pid}: {result.n_load_cases - len(failed)}/{result.n_load_cases} load cases solved; "
           f"outputs in {result.out_dir}")
     for name in failed:
-        print(f"  {name}: {result.statuses[name]}", file=sys.stderr)
+        print(f"  not solved: {name}: {result.statuses[name]} (NaN loads in loads.csv)", file=sys.stderr)
     return 0
 
 

@@ -7,6 +7,7 @@ backend (no display) and are written atomically.
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -56,8 +57,8 @@ def plot_loads(results: Sequence, path: str | Path, *, patient_id: str = "") -> 
     failed = [r.load_case.name for r in results if not r.ok]
     title = f"{patient_id}: joint loads in the disc frames"
     if failed:
-        title += f" (not solved: {', '.join(failed)})"
-    fig.suptitle(title)
+        title += "\n" + textwrap.fill(f"not solved (no loads): {', '.join(failed)}", 160)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, Path(path))
 

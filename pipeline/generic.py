@@ -79,7 +79,8 @@ def generic_patient_model(inputs, options, *, timings: dict[str, float], progres
         flags.append(f"generic: height/mass from the patient's CT ({own.masses.body_mass_source})")
     with tempfile.TemporaryDirectory(prefix="lumbarload_generic_") as tmp:
         with _stage("load_inputs", timings, progress, "writing the generic phantom"):
-            g = write_scaled_phantom(tmp, patient_id=inputs.patient_id, sex=sex, height_m=height, body_mass_kg=mass)
+            g = write_scaled_phantom(tmp, patient_id=inputs.patient_id, sex=sex, height_m=height, body_mass_kg=mass,
+                                     voxel_mm=options.generic_voxel_mm)
             g = PatientInputs(**{**g.__dict__, "sex": sex, "height_m": height, "body_mass_kg": mass})
         pm = build_patient_model(g, options, timings=timings, progress=progress)
     flags.append(

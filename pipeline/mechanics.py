@@ -55,7 +55,9 @@ def build_patient_spine_model(images, landmarks, masses, options):
     from musclemodel.muscles import build_muscles
     from musclemodel.passive import build_ligaments
 
-    muscles = build_muscles(landmarks, images=images, sigma_max_mpa=options.sigma_max_mpa)
+    muscles = build_muscles(
+        landmarks, images=images, sigma_max_mpa=options.sigma_max_mpa, individualise=options.individualise_muscles
+    )
     ligaments = build_ligaments(landmarks)
     return build_model(landmarks, masses, muscles=muscles, ligaments=ligaments)
 

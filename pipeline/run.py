@@ -80,6 +80,8 @@ class RunOptions:
     generic: bool = False
     figures: bool = True
     criterion: str = "cubic"
+    generic_voxel_mm: float | None = None  # voxel size of the generic phantom (None: phantom default 1.5 mm)
+    individualise_muscles: bool = True  # scale ES/psoas PCSA by the CT cross-sections when the masks exist
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from lumbarload.cli import main
 
 
@@ -30,3 +32,35 @@ def test_run_missing_masks_file_fails_in_load_inputs_with_exit_2(tmp_path, capsy
     code = main(["run", "--masks", str(tmp_path / "nope.nii.gz"), "--out", str(tmp_path / "o"), "--quiet"])
     assert code == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_run_with_masks_writes_the_patient_and_reports_unsolved_cases(symmetric_phantom, tmp_path, capsys):
+    out = tmp_path / "p"
+    code = main(["run", "--ct", str(symmetric_phantom.ct), "--masks", str(symmetric_phantom.verse_vertebrae),
+                 "--subregions", str(symmetric_phantom.verse_subregions), "--record", str(symmetric_phantom.record),
+                 "--load-cases", "standing,flexion_10", "--out", str(out), "--quiet", "--no-figures"])
+    assert code == 0
+    captured = capsys.readouterr()
+    assert "2/2 load cases solved" in captured.out
+    assert "[landmarks]" not in captured.err  # --quiet
+    assert (out / "loads.csv").exists() and (out / "provenance.json").exists()
+    assert not (out / "postures.png").exists()
+
+
+@pytest.mark.slow
+def test_run_without_arguments_runs_the_default_phantom(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run"]) == 0
+    captured = capsys.readouterr()
+    assert "default phantom" in captured.err
+    out = tmp_path / "lumbarload-output" / "default"
+    assert (out / "input" / "ct.nii.gz").exists()
+    for name in ("loads.csv", "postures.png", "loads.png", "qc.png", "model.urdf", "provenance.json"):
+        assert (out / name).exists(), name
+
+
+@pytest.mark.slow
+def test_validate_command_prints_the_table(tmp_path, capsys):
+    assert main(["validate", "--out", str(tmp_path / "v"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "Pearson r" in out and "standing_20kg_55cm" in out

@@ -9,12 +9,16 @@ conventions; byte-identical CSVs on a rerun.
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
+from landmarks.labels import TOTALSEG_TOTAL_IDS
 from pipeline.mechanics import LEVELS, SOLVED_STATUSES
+from pipeline.outputs import read_table
 from tests.pipeline.conftest import run_fixture
 
 LEVEL = "L4_L5"
@@ -70,7 +74,7 @@ def test_compression_rises_with_flexion_among_solved_cases(symmetric_run):
     # the unsolved (infeasible) ones are the known gap of the xfail test below
     assert solved[:2] == cases[:2], f"flexion cases not solved: {set(cases) - set(solved)}"
     values = [_compression(loads, c) for c in solved]
-    assert all(a < b for a, b in zip(values, values[1:], strict=False)), dict(zip(solved, values, strict=True))
+    assert all(a < b for a, b in itertools.pairwise(values)), dict(zip(solved, values, strict=True))
 
 
 @pytest.mark.xfail(
@@ -82,8 +86,8 @@ def test_issue_trends_hold_over_the_whole_catalogue_at_default_sigma_max(symmetr
     loads = symmetric_run.loads()
     flex = [_compression(loads, c) for c in ("standing", "flexion_10", "flexion_20", "flexion_30")]
     hand = [_compression(loads, c) for c in ("standing", "standing_20kg_20cm", "standing_20kg_55cm")]
-    assert all(a < b for a, b in zip(flex, flex[1:], strict=False)), flex
-    assert all(a < b for a, b in zip(hand, hand[1:], strict=False)), hand
+    assert all(a < b for a, b in itertools.pairwise(flex)), flex
+    assert all(a < b for a, b in itertools.pairwise(hand)), hand
 
 
 def test_elevated_arms_load_the_spine_more_than_standing(symmetric_run):
@@ -117,14 +121,46 @@ def test_rerun_gives_byte_identical_tables(symmetric_phantom, symmetric_run, tmp
         assert (rerun.out_dir / name).read_bytes() == (again.out_dir / name).read_bytes()
 
 
+def _vertebrae_only(files, root):
+    """The phantom's TotalSegmentator folder and multilabel file reduced to vertebrae + sacrum (VerSe's content)."""
+    import shutil
+
+    import nibabel as nib
+
+    from landmarks.labels import TOTALSEG_VERTEBRA_NAMES
+
+    names = set(TOTALSEG_VERTEBRA_NAMES.values())
+    folder = root / "totalseg"
+    folder.mkdir(parents=True)
+    for p in files.totalseg_dir.glob("*.nii.gz"):
+        if p.name.removesuffix(".nii.gz") in names:
+            shutil.copy(p, folder / p.name)
+    img = nib.load(str(files.totalseg_multilabel))
+    data = np.asanyarray(img.dataobj).copy()
+    keep = [i for i, n in TOTALSEG_TOTAL_IDS.items() if n in names]
+    data[~np.isin(data, keep)] = 0
+    multi = root / "totalseg_multilabel.nii.gz"
+    nib.save(nib.Nifti1Image(data, img.affine, img.header), str(multi))
+    return folder, multi
+
+
 def test_three_mask_conventions_give_identical_loads(symmetric_phantom, tmp_path):
-    """VerSe, TotalSegmentator folder and multilabel: same phantom, no subregion mask in any of them."""
+    """VerSe, TotalSegmentator folder and multilabel of the same phantom, with the same information.
+
+    No subregion mask in any of them (TotalSegmentator has none), and the TotalSegmentator files reduced to the
+    vertebrae and sacrum: their extra structures (autochthon, iliopsoas, hips, ribs, lungs) legitimately change
+    the model (PCSA individualisation, hip centres, rib tips), so they are compared separately.
+    """
     pytest.importorskip("landmarks.subregions", reason="derived subregions (landmarks engineer) not landed yet")
+    from pipeline.run import PatientInputs, RunOptions, run_patient
+
+    folder, multi = _vertebrae_only(symmetric_phantom, tmp_path / "ts")
+    opts = RunOptions(load_cases="standing,flexion_10", figures=False)
     tables = {}
-    for conv in ("verse", "totalseg_folder", "totalseg_multilabel"):
-        fx = run_fixture(symmetric_phantom, tmp_path / conv, patient_id="sym", convention=conv, subregions=False,
-                         load_cases="standing,flexion_10", figures=False)
-        tables[conv] = fx.loads()
-    ref = tables["verse"]
+    for conv, masks in (("verse", symmetric_phantom.verse_vertebrae), ("totalseg_folder", folder),
+                        ("totalseg_multilabel", multi)):
+        inputs = PatientInputs("sym", symmetric_phantom.ct, masks, record=symmetric_phantom.record)
+        run_patient(inputs, tmp_path / conv, options=opts)
+        tables[conv] = read_table(tmp_path / conv / "loads.csv")
     for conv, t in tables.items():
-        assert t.equals(ref), conv
+        pd.testing.assert_frame_equal(t, tables["verse"], obj=conv)

@@ -13,7 +13,14 @@ import pipeline.mechanics as mech
 import pipeline.run as prun
 from landmarks.errors import LabelError
 from pipeline.results import JointLoad, LoadCaseResult
-from pipeline.run import PatientFailure, PatientInputs, RunOptions, input_fingerprint, is_complete, sha256_path
+from pipeline.run import (
+    PatientFailure,
+    PatientInputs,
+    RunOptions,
+    input_fingerprint,
+    is_complete,
+    sha256_path,
+)
 
 
 @pytest.fixture
