@@ -1,0 +1,100 @@
+"""Subregions derived from whole-vertebra masks against expert and phantom subregion masks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from landmarks.labels import Subregion, VertebraLevel
+from landmarks.subregions import derive_subregions
+
+SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+BODY = (int(Subregion.VERTEBRAL_BODY_BORDER), int(Subregion.VERTEBRAL_BODY))
+SPINOUS = (int(Subregion.SPINOUS_PROCESS),)
+
+
+def _dice(a: np.ndarray, b: np.ndarray) -> float:
+    return 2.0 * float(np.count_nonzero(a & b)) / max(1, int(a.sum() + b.sum()))
+
+
+@pytest.fixture(scope="module")
+def crop():
+    if not SAMPLE.exists():
+        pytest.skip("shared/data/tptbox_sample_ct not available")
+    v = nib.load(SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz")
+    s = nib.load(SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz")
+    labels = np.asanyarray(v.dataobj).astype(np.int16)  # stored as uint8
+    expert = np.asanyarray(s.dataobj).astype(np.int16)
+    return labels, expert, v.affine, derive_subregions(labels, v.affine)
+
+
+@pytest.mark.parametrize("level", [VertebraLevel.L2, VertebraLevel.L3, VertebraLevel.L4])
+def test_real_crop_dice_per_vertebra(crop, level, capsys):
+    """Body (49+50) Dice >= 0.85 and spinous process Dice >= 0.7 per vertebra (L2, L4 cut by the crop)."""
+    labels, expert, _, derived = crop
+    m = labels == int(level)
+    body = _dice(m & np.isin(expert, BODY), m & np.isin(derived, BODY))
+    spinous = _dice(m & np.isin(expert, SPINOUS), m & np.isin(derived, SPINOUS))
+    with capsys.disabled():
+        print(f"\n{level.name}: Dice body {body:.3f}, spinous {spinous:.3f}")
+    assert body >= 0.85
+    assert spinous >= 0.7
+
+
+def test_labels_only_inside_vertebrae_and_left_is_left(crop):
+    labels, _, affine, derived = crop
+    assert np.all((derived > 0) == (labels > 0))
+    assert set(np.unique(derived)) <= {0, *(int(s) for s in Subregion)}
+    for level in (VertebraLevel.L3, VertebraLevel.L4):
+        m = labels == int(level)
+        xl = (np.argwhere(m & (derived == int(Subregion.TRANSVERSE_PROCESS_LEFT))).mean(axis=0) @ affine[:3, :3].T)[0]
+        xr = (np.argwhere(m & (derived == int(Subregion.TRANSVERSE_PROCESS_RIGHT))).mean(axis=0) @ affine[:3, :3].T)[0]
+        assert xl < xr  # patient's left = lower world RAS x
+
+
+def test_orientation_invariance(crop):
+    """The same crop stored in another voxel order gives the same subregion of every voxel."""
+    labels, _, affine, derived = crop
+    perm = (2, 0, 1)
+    flipped = np.flip(np.transpose(labels, perm), axis=0)
+    aff = affine.copy()
+    aff[:3, :3] = affine[:3, :3][:, list(perm)]
+    aff[:3, 3] = affine[:3, 3]
+    n0 = flipped.shape[0]
+    aff[:3, 3] = aff[:3, 3] + aff[:3, 0] * (n0 - 1)
+    aff[:3, 0] = -aff[:3, 0]
+    other = derive_subregions(np.ascontiguousarray(flipped), aff)
+    back = np.transpose(np.flip(other, axis=0), np.argsort(perm))
+    agree = np.mean(back[labels > 0] == derived[labels > 0])
+    assert agree > 0.995
+
+
+def test_sacrum_is_body_and_empty_input():
+    lab = np.zeros((10, 10, 10), dtype=np.int16)
+    lab[2:8, 2:8, 2:5] = int(VertebraLevel.S1)
+    out = derive_subregions(lab, np.eye(4))
+    assert np.all(out[lab > 0] == int(Subregion.VERTEBRAL_BODY)) and np.all(out[lab == 0] == 0)
+    assert not derive_subregions(np.zeros((4, 4, 4), dtype=np.int16), np.eye(4)).any()
+
+
+@pytest.fixture(scope="module")
+def phantom_case():
+    gen = pytest.importorskip("phantom.generate")
+    from phantom.params import PhantomParams
+
+    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(1.5, 1.5, 1.5), orientation="LPS"))
+    return ph, derive_subregions(ph.vertebra_labels, ph.world_from_voxel)
+
+
+def test_phantom_dice_lumbar(phantom_case):
+    """An independent geometry (the phantom's analytic vertebrae): lumbar body >= 0.85, spinous >= 0.7."""
+    ph, derived = phantom_case
+    body_t, body_d = np.isin(ph.subregion_labels, BODY), np.isin(derived, BODY)
+    sp_t, sp_d = ph.subregion_labels == SPINOUS[0], derived == SPINOUS[0]
+    for level in (VertebraLevel.L1, VertebraLevel.L2, VertebraLevel.L3, VertebraLevel.L4, VertebraLevel.L5):
+        m = ph.vertebra_labels == int(level)
+        assert _dice(m & body_t, m & body_d) >= 0.85, level.name
+        assert _dice(m & sp_t, m & sp_d) >= 0.7, level.name
