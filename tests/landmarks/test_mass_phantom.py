@@ -1,0 +1,68 @@
+"""Segment masses on the synthetic phantom against its truth (phantom/truth.py), slabs from the truth joints.
+
+Uses ``phantom.truth.truth_to_spine_landmarks`` for the joint planes so the test does not depend on the
+landmark extractor. Voxels of 2.5 mm keep the phantom fast; the truth is computed on the same voxels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from landmarks.mass import compute_segment_masses
+from landmarks.types import CaseImages, PatientRecord
+
+gen = pytest.importorskip("phantom.generate")
+truth_mod = pytest.importorskip("phantom.truth")
+from phantom.params import PhantomParams  # noqa: E402
+
+VOXEL = (2.5, 2.5, 2.5)
+
+
+def _run(**params):
+    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=VOXEL, **params))
+    images = CaseImages("phantom", ph.world_from_voxel, ph.vertebra_labels, ph.ct_hu.astype(np.float32),
+                        structures=dict(ph.structures))
+    landmarks = truth_mod.truth_to_spine_landmarks(ph.truth)
+    record = PatientRecord(sex=ph.params.sex, height_m=ph.params.height_m, body_mass_kg=ph.params.body_mass_kg)
+    return ph, compute_segment_masses(images, landmarks, record=record), truth_mod.truth_to_segment_masses(ph.truth)
+
+
+@pytest.fixture(scope="module")
+def sides():
+    return _run(arms="sides", orientation="PIR")
+
+
+def test_ct_levels_within_2_percent_and_2_mm(sides):
+    _, got, truth = sides
+    ct_levels = [s for s in truth.segments if s.source == "ct"]
+    assert len(ct_levels) >= 7  # T11 ... L5 and pelvis at least
+    for t in ct_levels:
+        g = got.get(t.segment)
+        assert g.source == "ct"
+        assert g.mass_kg == pytest.approx(t.mass_kg, rel=0.02), t.segment
+        assert np.linalg.norm(g.com_mm - t.com_mm) <= 2.0, t.segment
+
+
+def test_cut_top_level_flagged_and_completed(sides):
+    ph, got, truth = sides
+    top = ph.truth["levels"][0]
+    t, g = truth.get(top), got.get(top)
+    assert t.source == g.source == "ct+anthropometry"
+    assert g.mass_kg == pytest.approx(t.mass_kg, rel=0.02)
+    assert g.ct_fraction == pytest.approx(t.ct_fraction, abs=0.02)
+    assert any(f.startswith(f"{top}: cut by the field of view") for f in got.flags)
+    for name in ("T1", "head_neck", "arm_left", "arm_right"):
+        assert got.get(name).source == "anthropometry"
+        assert got.get(name).mass_kg == pytest.approx(truth.get(name).mass_kg, rel=1e-6)
+
+
+def test_arms_raised_or_at_the_sides_give_the_same_torso_masses(sides):
+    _, at_sides, _ = sides
+    _, raised, _ = _run(arms="raised", orientation="PIR")
+    assert any("arms" in f for f in at_sides.flags)
+    for s in at_sides.segments:
+        if s.source != "ct":
+            continue
+        assert raised.get(s.segment).mass_kg == pytest.approx(s.mass_kg, rel=0.01), s.segment
+        assert np.linalg.norm(raised.get(s.segment).com_mm - s.com_mm) <= 1.0, s.segment
