@@ -6,9 +6,10 @@ Joint names: ``hip`` (pelvis tilt about the hip axis), ``L5_S1`` ... ``T12_L1`` 
 ``shoulder_left`` / ``shoulder_right`` (arm elevation, prescribed by the load case).
 
 Sign conventions of postures (model frame M: x anterior, y left, z superior):
-trunk flexion positive forward (rotation about -y... i.e. the trunk tips anteriorly); lateral bending
-positive to the left (the trunk tips toward +y); axial rotation positive to the left (counter-clockwise
-seen from above, about +z); arm elevation 0 = hanging at the sides, 90 = horizontal forward, 180 = overhead.
+trunk flexion positive forward (a positive rotation about +y, the left axis, tips the superior axis
+toward +x, anterior); lateral bending positive to the left (the trunk tips toward +y); axial rotation
+positive to the left (counter-clockwise seen from above, about +z); arm elevation 0 = hanging at the
+sides, 90 = horizontal forward, 180 = overhead.
 """
 
 from __future__ import annotations
