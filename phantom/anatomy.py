@@ -1,0 +1,621 @@
+"""Continuous anatomy of the phantom in world RAS mm: spine curve, vertebrae, sacrum, pelvis, ribs, torso.
+
+Everything here is geometry only (no voxels). The spine is laid out along a smooth curve starting at the
+S1 superior endplate centre (arc length s = 0) and running superiorly: a constant-curvature lordotic part
+from S1 to the L1 body centroid (tangent turning by ``lordosis_deg``), a straight thoracolumbar part to the
+T12 centroid, and a kyphotic part above (tangent turning back by ``kyphosis_deg`` up to T1). The optional
+frontal curve tilts the tangent laterally by ``phi(s) = cobb/2 sin(2 pi s / s_L1)`` over the lumbar part.
+Each vertebra is a rigid solid whose body centroid lies on the curve, with the local frame of
+``landmarks.types`` (z = curve tangent at the centroid, x = world anterior projected perpendicular to z,
+y = z x x = left).
+
+Dimensions are typical adult values (of the order of Panjabi et al. 1992, Spine 17:299, "Human lumbar
+vertebrae: quantitative three-dimensional anatomy"): L4 body 35 mm deep, 50 mm wide, 27 mm high, discs
+~10 mm, canal ~22 x 15 mm, spinous process reaching 30 mm posterior of the canal, transverse-process tips
+35-45 mm lateral, hip joint centres 85 mm lateral of the midline; they scale with ``vertebra_scale``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from landmarks.labels import Subregion, VertebraLevel
+from phantom.params import PhantomParams
+from phantom.shapes import (
+    Box,
+    Ellipsoid,
+    EllipticCapsule,
+    HalfSpaceSlab,
+    Sphere,
+    SphereShell,
+    WaistedBody,
+    capsule,
+)
+
+#: World RAS mm position of the S1 superior endplate centre (arbitrary scanner origin offset).
+S1_ENDPLATE_WORLD_MM = np.array([0.0, 30.0, -250.0])
+#: Pelvic incidence used to place the hip centres (typical adult value ~52 deg, Legaye et al. 1998).
+PELVIC_INCIDENCE_DEG = 52.0
+#: Distance from the S1 endplate centre to the hip axis midpoint (typical adult ~105 mm).
+SACRO_FEMORAL_DISTANCE_MM = 105.0
+#: Hip centres lateral of the midline (typical adult 80-90 mm).
+HIP_HALF_WIDTH_MM = 85.0
+FEMORAL_HEAD_RADIUS_MM = 24.0
+
+WORLD_ANTERIOR = np.array([0.0, 1.0, 0.0])
+WORLD_SUPERIOR = np.array([0.0, 0.0, 1.0])
+WORLD_RIGHT = np.array([1.0, 0.0, 0.0])
+
+# (depth AP, width, height) of the vertebral bodies in mm, typical adult values.
+_LUMBAR_BODY_MM = {
+    "L1": (32.0, 42.0, 25.0),
+    "L2": (33.0, 44.0, 26.0),
+    "L3": (34.0, 47.0, 26.5),
+    "L4": (35.0, 50.0, 27.0),
+    "L5": (35.0, 52.0, 26.0),
+    "L6": (35.0, 52.0, 25.0),
+}
+#: Disc height below each level (to the next level down), mm.
+_LUMBAR_DISC_BELOW_MM = {"L1": 9.0, "L2": 10.0, "L3": 11.0, "L4": 11.0, "L5": 10.0, "L6": 10.0}
+#: Transverse-process tip distance from the midline (mm), lumbar; thoracic in _thoracic_dims.
+_LUMBAR_TP_TIP_MM = {"L1": 34.0, "L2": 38.0, "L3": 43.0, "L4": 42.0, "L5": 41.0, "L6": 41.0}
+
+
+def _thoracic_dims(i: int) -> tuple[float, float, float, float, float]:
+    """(depth, width, height, disc below, TP tip lateral) of thoracic vertebra Ti (i = 1..13)."""
+    f = (min(i, 12) - 1) / 11.0
+    depth = 15.0 + 15.0 * f
+    width = 25.0 + 15.0 * f
+    height = 15.0 + 8.0 * f
+    disc = 4.0 + 4.0 * f
+    tp = 36.0 - 6.0 * max(0.0, (i - 9) / 3.0) if i < 12 else 24.0
+    return depth, width, height, disc, tp
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """One solid of a bone with the subregion id it is labelled with."""
+
+    name: str
+    subregion: int
+    solid: object
+
+
+@dataclass(frozen=True, eq=False)
+class VertebraAnatomy:
+    """A vertebra (or the sacrum): frame, body, posterior elements; all world RAS mm.
+
+    ``rotation`` columns are the local x (anterior), y (left), z (superior) axes in world RAS.
+    ``parts`` are painted in order (later parts win overlapping voxels); the body is last.
+    """
+
+    name: str
+    label: int
+    region: str  # "thoracic" | "lumbar" | "sacrum"
+    center_mm: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+    body: WaistedBody
+    parts: tuple[Part, ...]
+    lamina: Box | None
+    spinous: EllipticCapsule | None
+    tp: dict[str, EllipticCapsule]
+    sap: dict[str, EllipticCapsule]
+    iap: dict[str, EllipticCapsule]
+    canal_depth_mm: float
+    canal_half_width_mm: float
+    arc_length_mm: float
+    flavum_shift_mm: float = 0.0
+
+    @property
+    def superior_endplate_mm(self) -> NDArray[np.float64]:
+        """Centre of the superior endplate (where local z through the centroid exits the body)."""
+        return self.center_mm + self.body.half_height_mm * self.rotation[:, 2]
+
+    @property
+    def inferior_endplate_mm(self) -> NDArray[np.float64]:
+        """Centre of the inferior endplate."""
+        return self.center_mm - self.body.half_height_mm * self.rotation[:, 2]
+
+
+@dataclass(frozen=True, eq=False)
+class SpineCurve:
+    """Densely sampled spine curve: arc length, positions and unit tangents (world RAS mm)."""
+
+    s_mm: NDArray[np.float64]
+    points_mm: NDArray[np.float64]
+    tangents: NDArray[np.float64]
+
+    def at(self, s: float) -> tuple[NDArray, NDArray]:
+        """Position and unit tangent at arc length ``s`` (linear interpolation)."""
+        p = np.array([np.interp(s, self.s_mm, self.points_mm[:, k]) for k in range(3)])
+        t = np.array([np.interp(s, self.s_mm, self.tangents[:, k]) for k in range(3)])
+        return p, t / np.linalg.norm(t)
+
+
+def frame_from_tangent(t: NDArray) -> NDArray[np.float64]:
+    """Local frame of ``landmarks.types``: z = t, x = world anterior projected perpendicular to z, y = z x x."""
+    z = t / np.linalg.norm(t)
+    x = WORLD_ANTERIOR - (WORLD_ANTERIOR @ z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+@dataclass(frozen=True, eq=False)
+class Torso:
+    """Elliptic torso outline per height: centre A(z), semi-axes; plus layer thicknesses (mm)."""
+
+    rx_mm: float
+    ry_mm: float
+    z_knots_mm: NDArray[np.float64]
+    a_center_knots_mm: NDArray[np.float64]
+    x_spine_knots_mm: NDArray[np.float64]
+    a_spine_knots_mm: NDArray[np.float64]
+    skin_mm: float
+    fat_mm: float
+    wall_mm: float
+    back_depth_mm: float
+    table_top_a_mm: float
+
+    def center_a_mm(self, z: NDArray) -> NDArray:
+        """World A coordinate of the torso ellipse centre at heights ``z``."""
+        return np.interp(z, self.z_knots_mm, self.a_center_knots_mm)
+
+    def spine_x_mm(self, z: NDArray) -> NDArray:
+        """World R coordinate of the spine curve at heights ``z``."""
+        return np.interp(z, self.z_knots_mm, self.x_spine_knots_mm)
+
+    def spine_a_mm(self, z: NDArray) -> NDArray:
+        """World A coordinate of the spine (body-centroid curve, extended along the sacrum) at ``z``."""
+        return np.interp(z, self.z_knots_mm, self.a_spine_knots_mm)
+
+
+@dataclass(frozen=True, eq=False)
+class Pelvis:
+    """Hip bones, femora and their landmarks (world RAS mm). Keys ``"left"``/``"right"``."""
+
+    hip_center_mm: dict[str, NDArray]
+    hip_parts: dict[str, tuple[object, ...]]
+    femur_parts: dict[str, tuple[object, ...]]
+    ilium: dict[str, Ellipsoid]
+    pubis: dict[str, EllipticCapsule]
+
+
+@dataclass(frozen=True, eq=False)
+class Rib:
+    """A rib as a chain of capsules along a polyline; ``number`` 1-12, ``side`` left/right."""
+
+    number: int
+    side: str
+    vertebra: str
+    points_mm: NDArray[np.float64]
+    radius_mm: float
+
+    @property
+    def segments(self) -> tuple[EllipticCapsule, ...]:
+        """Capsules between consecutive polyline points."""
+        return tuple(capsule(self.points_mm[i], self.points_mm[i + 1], self.radius_mm)
+                     for i in range(len(self.points_mm) - 1))
+
+
+@dataclass(frozen=True, eq=False)
+class Anatomy:
+    """Complete continuous phantom anatomy."""
+
+    params: PhantomParams
+    curve: SpineCurve
+    presacral: tuple[str, ...]  # every level laid out, superior to inferior
+    vertebrae: tuple[VertebraAnatomy, ...]  # built levels, superior to inferior, sacrum last
+    discs: tuple[tuple[str, str, HalfSpaceSlab], ...]
+    torso: Torso
+    pelvis: Pelvis
+    ribs: tuple[Rib, ...]
+    sacral_slope_deg: float
+    fov_lo_mm: NDArray[np.float64]
+    fov_hi_mm: NDArray[np.float64]
+    arm_radius_upper_mm: float
+    arm_radius_lower_mm: float
+    elbow_z_mm: float
+    shoulder_z_mm: float
+    lung_parts: tuple[tuple[str, Ellipsoid], ...] = field(default=())
+    level_arc_mm: dict[str, float] = field(default_factory=dict)
+
+    def vertebra(self, name: str) -> VertebraAnatomy:
+        """The built vertebra called ``name``."""
+        for v in self.vertebrae:
+            if v.name == name:
+                return v
+        raise KeyError(name)
+
+
+def presacral_levels(params: PhantomParams) -> tuple[str, ...]:
+    """All presacral levels laid out (T1 ... L5, with T13/L6 when transitional), superior to inferior."""
+    names = [f"T{i}" for i in range(1, 13)]
+    if params.transitional == "T13":
+        names.append("T13")
+    names += [f"L{i}" for i in range(1, 6)]
+    if params.transitional == "L6":
+        names.append("L6")
+    return tuple(names)
+
+
+def _level_dims(name: str, params: PhantomParams) -> dict[str, float]:
+    k = params.vertebra_scale
+    if name.startswith("L"):
+        depth, width, height = _LUMBAR_BODY_MM[name]
+        disc = _LUMBAR_DISC_BELOW_MM[name]
+        tp = _LUMBAR_TP_TIP_MM[name]
+        region = "lumbar"
+    else:
+        i = 13 if name == "T13" else int(name[1:])
+        depth, width, height, disc, tp = _thoracic_dims(i)
+        region = "thoracic"
+    return {"depth": depth * k, "width": width * k, "height": height * k, "disc_below": disc * k,
+            "tp": tp * k, "region": region, "k": k}
+
+
+def _layout(params: PhantomParams, levels: tuple[str, ...]) -> dict[str, float]:
+    """Arc length of every body centroid above the S1 endplate centre (discs and heights stacked)."""
+    dims = {n: _level_dims(n, params) for n in levels}
+    if params.transitional == "sacralized_L5":
+        dims["L5"]["disc_below"] = 5.0 * params.vertebra_scale
+    arc: dict[str, float] = {}
+    s = 0.0
+    for n in reversed(levels):
+        d = dims[n]
+        s += d["disc_below"]
+        arc[n] = s + d["height"] / 2.0
+        s += d["height"]
+    return arc
+
+
+def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str, float], s_grid: NDArray,
+                  theta0: float) -> tuple[NDArray, NDArray]:
+    """Sagittal angle theta(s) (from +S toward +A) and frontal angle phi(s) (toward +R), radians.
+
+    Lordosis is concentrated caudally as in vivo (curvature falling linearly to zero at the L1 centroid):
+    theta = theta0 - LL (1 - (1 - s/s_L1)^2); straight to the T12 centroid; kyphosis above, linear in s.
+    """
+    lumbar = [n for n in levels if n.startswith("L")]
+    s_l1 = arc[lumbar[0]]
+    s_t12 = arc[[n for n in levels if n.startswith("T")][-1]]
+    s_t1 = arc["T1"]
+    ll, ky = math.radians(params.lordosis_deg), math.radians(params.kyphosis_deg)
+    u = np.clip(s_grid / s_l1, 0.0, 1.0)
+    theta = theta0 - ll * (1.0 - (1.0 - u) ** 2) + ky * np.clip((s_grid - s_t12) / (s_t1 - s_t12), 0.0, None)
+    phi = np.where(s_grid <= s_l1, 0.5 * math.radians(params.cobb_deg) * np.sin(2 * np.pi * s_grid / s_l1), 0.0)
+    return theta, phi
+
+
+def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineCurve, dict[str, float], float]:
+    """Integrate the spine curve from the S1 endplate upward; returns curve, centroid arc lengths, theta0.
+
+    theta0 (the sacral slope against the scanner's anterior axis) is chosen so that the T12 body centroid
+    lies at the same anterior (A) coordinate as the S1 endplate centre: the supine spine lies along the
+    table with its curves about that chord.
+    """
+    arc = _layout(params, levels)
+    ds = 0.25
+    s_grid = np.arange(0.0, max(arc.values()) + 80.0 + ds, ds)
+    s_t12 = arc[[n for n in levels if n.startswith("T")][-1]]
+    sel = s_grid <= s_t12
+
+    def offset(theta0: float) -> float:
+        th, ph = _curve_angles(params, levels, arc, s_grid[sel], theta0)
+        return float(np.sum(np.cos(ph) * np.sin(th)) * ds)
+
+    lo, hi = math.radians(-30.0), math.radians(90.0)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if offset(mid) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    theta0 = 0.5 * (lo + hi)
+    theta, phi = _curve_angles(params, levels, arc, s_grid, theta0)
+    t = np.column_stack([np.sin(phi), np.cos(phi) * np.sin(theta), np.cos(phi) * np.cos(theta)])
+    steps = 0.5 * (t[1:] + t[:-1]) * ds
+    pts = S1_ENDPLATE_WORLD_MM + np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
+    return SpineCurve(s_grid, pts, t), arc, math.degrees(theta0)
+
+
+def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: float) -> VertebraAnatomy:
+    d = _level_dims(name, params)
+    k = d["k"]
+    c, t = curve.at(s_c)
+    rot = frame_from_tangent(t)
+    a, b, hh = d["depth"] / 2.0, d["width"] / 2.0, d["height"] / 2.0
+    lumbar = d["region"] == "lumbar"
+    waist = 0.08 if lumbar else 0.06
+    body = WaistedBody(c, rot, a, b, hh, waist)
+    # posterior-element size factor (smaller for the small upper thoracic vertebrae)
+    g = (0.6 + 0.4 * d["width"] / (50.0 * k)) * k
+    canal_depth = (15.0 if lumbar else 13.0) * g
+    canal_hw = (11.0 if lumbar else 8.5) * g
+    x_la = -a * (1.0 - waist) - canal_depth  # lamina anterior face at y = 0, z = 0
+    lam_t = (7.0 if lumbar else 6.0) * g
+    lam_hy = canal_hw + 4.0 * g
+    lam_hh = (0.32 if lumbar else 0.35) * d["height"]
+    beta = math.radians(15.0 if lumbar else 20.0)
+    ux = np.array([math.cos(beta), 0.0, -math.sin(beta)])  # lamina thickness axis (anterior face normal)
+    uz = np.array([math.sin(beta), 0.0, math.cos(beta)])  # lamina height axis (upper edge more anterior)
+    lam_c_local = np.array([x_la, 0.0, 0.0]) - 0.5 * lam_t * ux
+    lam_rot_local = np.column_stack([ux, [0.0, 1.0, 0.0], uz])
+
+    def w(q: NDArray) -> NDArray:
+        return c + rot @ np.asarray(q, float)
+
+    lamina = Box(w(lam_c_local), rot @ lam_rot_local, np.array([lam_t / 2.0, lam_hy, lam_hh]))
+    z_p = 0.25 * hh
+    parts: list[Part] = [Part("lamina", Subregion.VERTEBRAL_ARCH, lamina)]
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        y_ped = sgn * (canal_hw + 3.5 * g)
+        ped = EllipticCapsule(w([-0.6 * a, y_ped, z_p]), w([x_la - lam_t / 2.0, y_ped, z_p]), rot,
+                              np.array([4.0 * g, 4.0 * g, 6.5 * g]))
+        parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
+    tau = math.radians(10.0 if lumbar else 40.0)
+    sp_len = (26.0 if lumbar else 28.0) * g
+    sp_root = lam_c_local - 0.5 * lam_t * ux  # on the lamina's posterior face
+    sp_tip = sp_root + sp_len * np.array([-math.cos(tau), 0.0, -math.sin(tau)])
+    sp_axis = np.array([-math.cos(tau), 0.0, -math.sin(tau)])
+    sp_perp = np.cross(sp_axis, [0.0, 1.0, 0.0])
+    sp_rot = rot @ np.column_stack([sp_axis, [0.0, 1.0, 0.0], sp_perp])
+    spinous = EllipticCapsule(w(sp_root), w(sp_tip), sp_rot,
+                              np.array([5.0 * g, 3.5 * g, (8.0 if lumbar else 5.0) * g]))
+    parts.append(Part("spinous", Subregion.SPINOUS_PROCESS, spinous))
+    tp: dict[str, EllipticCapsule] = {}
+    sap: dict[str, EllipticCapsule] = {}
+    iap: dict[str, EllipticCapsule] = {}
+    tp_tip = d["tp"]
+    tp_rz = 5.5 * g
+    tp_z = z_p
+    if params.transitional == "sacralized_L5" and name == "L5":
+        tp_tip = 50.0 * k
+        tp_rz = 9.0 * k
+        tp_z = z_p - 6.0 * k
+    tp_x_tip = x_la + 4.0 * g if lumbar else x_la - 10.0 * g
+    y_sap = canal_hw + 8.5 * g
+    y_iap = canal_hw - 1.0 * g
+    r_art = 3.5 * g
+    for side, sgn, tp_sub, sap_sub, iap_sub in (
+        ("left", 1.0, Subregion.TRANSVERSE_PROCESS_LEFT, Subregion.SUPERIOR_ARTICULAR_LEFT,
+         Subregion.INFERIOR_ARTICULAR_LEFT),
+        ("right", -1.0, Subregion.TRANSVERSE_PROCESS_RIGHT, Subregion.SUPERIOR_ARTICULAR_RIGHT,
+         Subregion.INFERIOR_ARTICULAR_RIGHT),
+    ):
+        r_tp = 4.0 * g
+        tp[side] = EllipticCapsule(w([x_la + 2.0 * g, sgn * (canal_hw + 4.0 * g), tp_z]),
+                                   w([tp_x_tip, sgn * (tp_tip - r_tp), tp_z]), rot,
+                                   np.array([4.0 * g, r_tp, tp_rz]))
+        sap[side] = EllipticCapsule(w([x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
+                                    w([x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
+        iap[side] = EllipticCapsule(w([x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
+                                    w([x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 4.0 * g]), rot,
+                                    np.full(3, r_art))
+        parts += [Part(f"tp_{side}", tp_sub, tp[side]), Part(f"sap_{side}", sap_sub, sap[side]),
+                  Part(f"iap_{side}", iap_sub, iap[side])]
+    parts.append(Part("body", Subregion.VERTEBRAL_BODY, body))
+    return VertebraAnatomy(
+        name=name, label=int(VertebraLevel[name]), region=d["region"], center_mm=c, rotation=rot, body=body,
+        parts=tuple(parts), lamina=lamina, spinous=spinous, tp=tp, sap=sap, iap=iap,
+        canal_depth_mm=canal_depth, canal_half_width_mm=canal_hw, arc_length_mm=s_c,
+        flavum_shift_mm=canal_hw / 2.0,
+    )
+
+
+def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
+    k = params.vertebra_scale
+    p0, t0 = curve.at(0.0)
+    rot = frame_from_tangent(t0)
+    a, b, hh = 19.0 * k, 25.0 * k, 12.5 * k
+    c = p0 - hh * rot[:, 2]
+    body = WaistedBody(c, rot, a, b, hh, 0.0)
+
+    def w(q: NDArray) -> NDArray:
+        return c + rot @ np.asarray(q, float)
+
+    canal_depth, canal_hw = 12.0 * k, 11.0 * k
+    x_la = -a - canal_depth
+    parts: list[Part] = []
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        ala = Box(w([-4.0 * k, sgn * (b + 3.0 * k), -8.0 * k]), rot, np.array([15.0 * k, 11.0 * k, 15.0 * k]))
+        parts.append(Part(f"ala_{side}", Subregion.VERTEBRAL_ARCH, ala))
+        ped = capsule(w([-a + 4.0 * k, sgn * 17.0 * k, -2.0 * k]), w([x_la - 3.0 * k, sgn * 17.0 * k, -2.0 * k]),
+                      5.0 * k)
+        parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
+    # lower sacrum curving posteriorly (S2-S5), in a frame tilted 25 deg toward -x
+    tilt = math.radians(25.0)
+    down = rot @ np.array([-math.sin(tilt), 0.0, -math.cos(tilt)])
+    lx = rot @ np.array([math.cos(tilt), 0.0, -math.sin(tilt)])
+    low_rot = np.column_stack([lx, rot[:, 1], -down])
+    top = c - (hh - 2.0 * k) * rot[:, 2]
+    s23 = Box(top + 24.0 * k * down, low_rot, np.array([13.0 * k, 28.0 * k, 24.0 * k]))
+    s45 = Box(top + 60.0 * k * down - 6.0 * k * lx, low_rot, np.array([8.0 * k, 17.0 * k, 14.0 * k]))
+    dorsal = Box(w([x_la - 3.5 * k, 0.0, -22.0 * k]), low_rot, np.array([3.5 * k, 24.0 * k, 26.0 * k]))
+    parts += [Part("s2_s3", Subregion.VERTEBRAL_ARCH, s23), Part("s4_s5", Subregion.VERTEBRAL_ARCH, s45),
+              Part("dorsal_plate", Subregion.VERTEBRAL_ARCH, dorsal)]
+    sap: dict[str, EllipticCapsule] = {}
+    y_sap = canal_hw + 8.5 * k
+    for side, sgn, sub in (("left", 1.0, Subregion.SUPERIOR_ARTICULAR_LEFT),
+                           ("right", -1.0, Subregion.SUPERIOR_ARTICULAR_RIGHT)):
+        sap[side] = EllipticCapsule(w([x_la - 1.0 * k, sgn * y_sap, -4.0 * k]),
+                                    w([x_la - 1.0 * k, sgn * y_sap, hh + 6.0 * k]), rot, np.full(3, 3.5 * k))
+        parts.append(Part(f"sap_{side}", sub, sap[side]))
+    parts.append(Part("body", Subregion.VERTEBRAL_BODY, body))
+    return VertebraAnatomy(
+        name="S1", label=int(VertebraLevel.S1), region="sacrum", center_mm=c, rotation=rot, body=body,
+        parts=tuple(parts), lamina=None, spinous=None, tp={}, sap=sap, iap={}, canal_depth_mm=canal_depth,
+        canal_half_width_mm=canal_hw, arc_length_mm=-hh,
+    )
+
+
+def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float) -> Pelvis:
+    pt = math.radians(PELVIC_INCIDENCE_DEG - sacral_slope_deg)
+    L = SACRO_FEMORAL_DISTANCE_MM
+    hips, hip_parts, femur_parts, ilium, pubis = {}, {}, {}, {}, {}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):  # RAS: left = -x
+        lateral = np.array([sgn, 0.0, 0.0])
+        h = s1_mm + np.array([sgn * HIP_HALF_WIDTH_MM, L * math.sin(pt), -L * math.cos(pt)])
+        hips[side] = h
+        a_s1 = s1_mm[1]
+        psis_c = np.array([sgn * 47.0, a_s1 - 42.0, s1_mm[2] - 5.0])
+        asis_c = np.array([sgn * 115.0, h[1] + 45.0, h[2] + 80.0])
+        e1 = (asis_c - psis_c) / np.linalg.norm(asis_c - psis_c)
+        e2 = WORLD_SUPERIOR + 0.2 * lateral
+        e2 = e2 - (e2 @ e1) * e1
+        e2 /= np.linalg.norm(e2)
+        e3 = np.cross(e1, e2)
+        mid = 0.5 * (asis_c + psis_c) + np.array([0.0, 0.0, 8.0])
+        il = Ellipsoid(mid, np.column_stack([e1, e2, e3]),
+                       np.array([0.5 * np.linalg.norm(asis_c - psis_c) * 1.02, 66.0, 6.0]))
+        ilium[side] = il
+        medial = -lateral
+        axis = 0.5 * medial + 0.8 * WORLD_SUPERIOR
+        axis /= np.linalg.norm(axis)
+        acet = SphereShell(h, FEMORAL_HEAD_RADIUS_MM + 2.0, FEMORAL_HEAD_RADIUS_MM + 10.0, axis, -0.45)
+        pub_start = h + 35.0 * _unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
+        pub_r = 8.0
+        pub_end = np.array([-sgn * 0.0 + sgn * (1.5 + pub_r), h[1] + 38.0, h[2] - 38.0])
+        pub = capsule(pub_start, pub_end, pub_r)
+        pubis[side] = pub
+        isc = capsule(h + 37.0 * _unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
+                      h + np.array([-sgn * 10.0, -12.0, -62.0]), 10.0)
+        ram = capsule(isc.p1_mm, pub_end + np.array([0.0, -8.0, -12.0]), 6.0)
+        hip_parts[side] = (il, acet, pub, isc, ram)
+        head = Sphere(h, FEMORAL_HEAD_RADIUS_MM)
+        troch = h + np.array([sgn * 48.0, -6.0, -32.0])
+        neck = capsule(h, troch, 15.0)
+        shaft = capsule(troch, troch + np.array([-sgn * 12.0, 4.0, -220.0]), 14.0)
+        gt = Ellipsoid(troch + np.array([sgn * 4.0, -6.0, 8.0]), np.eye(3), np.array([12.0, 14.0, 18.0]))
+        femur_parts[side] = (head, neck, shaft, gt)
+    return Pelvis(hips, hip_parts, femur_parts, ilium, pubis)
+
+
+def _unit(v: NDArray) -> NDArray:
+    return v / np.linalg.norm(v)
+
+
+def _fat_thickness_mm(rx: float, ry: float, fat_fraction: float) -> float:
+    """Subcutaneous layer thickness whose annulus holds ~75% of ``fat_fraction`` of the ellipse area."""
+    f = 0.75 * fat_fraction
+    s = rx + ry
+    return (s - math.sqrt(s * s - 4.0 * rx * ry * f)) / 2.0
+
+
+def build_anatomy(params: PhantomParams) -> Anatomy:
+    """The continuous anatomy for ``params`` (deterministic; no random numbers)."""
+    levels = presacral_levels(params)
+    curve, arc, sacral_slope = _build_curve(params, levels)
+    top = params.resolved_top_vertebra
+    built = levels[levels.index(top):]
+    verts = [_build_vertebra(n, params, curve, arc[n]) for n in built]
+    sacrum = _build_sacrum(params, curve)
+    allv = (*verts, sacrum)
+    discs = []
+    for up, lo in itertools.pairwise(allv):
+        e_u, e_l = up.inferior_endplate_mm, lo.superior_endplate_mm
+        mid = 0.5 * (e_u + e_l)
+        z = up.rotation[:, 2] + lo.rotation[:, 2]
+        rot = frame_from_tangent(z)
+        a = 0.5 * (up.body.a_mm + lo.body.a_mm)
+        b = 0.5 * (up.body.b_mm + lo.body.b_mm)
+        discs.append((up.name, lo.name, HalfSpaceSlab(
+            mid, rot, a, b, lo.superior_endplate_mm, lo.rotation[:, 2], e_u, up.rotation[:, 2],
+            0.5 * np.linalg.norm(e_u - e_l) + 6.0)))
+    s1 = curve.at(0.0)[0]
+    pelvis = _build_pelvis(s1, sacral_slope)
+
+    # --- torso ---------------------------------------------------------------------------------------
+    area_mm2 = 0.45 * params.body_mass_kg / 1.0e-6 / (0.30 * params.height_m * 1000.0)  # 1.0 g/cm3 trunk
+    ry = math.sqrt(area_mm2 / (math.pi * 1.45))
+    rx = 1.45 * ry
+    fat = _fat_thickness_mm(rx, ry, params.fat_fraction)
+    skin = 2.0
+    l4 = next((v for v in verts if v.name == "L4"), verts[-1])
+    spinous_reach = -float((l4.spinous.extreme_point_mm(-l4.rotation[:, 0]) - l4.center_mm) @ l4.rotation[:, 0])
+    back_depth = spinous_reach + 6.0 + fat + skin
+    z_curve = curve.points_mm[:, 2]
+    order = np.argsort(z_curve)
+    zc, xc, ac = z_curve[order], curve.points_mm[order, 0], curve.points_mm[order, 1]
+    # extend below S1 along the sacrum (posterior-inferior), clamped: the buttocks
+    z_below = np.linspace(s1[2] - 400.0, s1[2] - 1.0, 60)
+    a_below = s1[1] - np.minimum(0.45 * (s1[2] - z_below), 45.0)
+    z_kn = np.concatenate([z_below, zc])
+    x_kn = np.concatenate([np.full_like(z_below, s1[0]), xc])
+    a_kn = np.concatenate([a_below, ac])
+    wall = 12.0
+
+    # --- field of view (z) ---------------------------------------------------------------------------
+    hip_z = min(h[2] for h in pelvis.hip_center_mm.values())
+    z_lo = hip_z - 85.0  # below the ischial tuberosities and the psoas insertion
+    top_v = verts[0]
+    if params.field_of_view == "abdomen":
+        z_hi = float(top_v.center_mm[2])
+    else:
+        z_hi = float(top_v.superior_endplate_mm[2] + 25.0)
+    in_fov = (z_kn >= z_lo - 1.0) & (z_kn <= z_hi + 1.0)
+    # supine: the back lies on the table, lifted a little under the lumbar lordosis
+    a_ref = np.where(z_kn >= s1[2], a_kn, s1[1])
+    lift = 0.35 * (a_ref - np.min(a_ref[in_fov]))
+    spine_zone = in_fov & (z_kn >= s1[2])
+    bone_a_min = min(float(sol.bounds_mm()[0][1]) for sol in
+                     [p.solid for p in sacrum.parts] + [q for side in pelvis.hip_parts.values() for q in side])
+    table_top = min(float(np.min((a_kn - back_depth - lift)[spine_zone])), bone_a_min - fat - skin - 12.0)
+    a_center = table_top + lift + ry
+
+    # --- field of view (x, y) ------------------------------------------------------------------------
+    arm_upper, arm_lower = 42.0, 34.0
+    x_half = rx + (2.0 * arm_upper if params.arms == "sides" else 0.0) + 8.0
+    a_front = float(np.max(a_center[in_fov])) + ry + 8.0
+    fov_lo = np.array([-x_half, table_top - 50.0 - 5.0, z_lo])
+    fov_hi = np.array([x_half, a_front, z_hi])
+
+    # --- ribs ----------------------------------------------------------------------------------------
+    ribs: list[Rib] = []
+    for v in verts:
+        if v.region != "thoracic" or v.name == "T13":
+            continue
+        n = int(v.name[1:])
+        sweep = {12: 40.0, 11: 70.0}.get(n, 150.0 if n <= 7 else 150.0 - 8.0 * (n - 7))
+        for side in ("left", "right"):
+            tp_tip = v.tp[side].extreme_point_mm(v.rotation[:, 1] * (1.0 if side == "left" else -1.0))
+            sgn = -1.0 if side == "left" else 1.0
+            r_rib = 4.5
+            start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
+            zc0 = start[2]
+            ac0 = float(np.interp(zc0, z_kn, a_center))
+            rx_in = rx - fat - skin - 18.0
+            ry_in = ry - fat - skin - 18.0
+            s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
+            psi0 = math.asin(s0)
+            psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
+            drop = 45.0 if n >= 8 else 30.0
+            pts = [start]
+            for psi in psis:
+                pts.append(np.array([sgn * rx_in * math.sin(psi), ac0 - ry_in * math.cos(psi),
+                                     zc0 - drop * (psi - psi0) - 6.0]))
+            ribs.append(Rib(n, side, v.name, np.array(pts), r_rib))
+
+    # --- lungs ---------------------------------------------------------------------------------------
+    lungs: list[tuple[str, Ellipsoid]] = []
+    t11 = next((v for v in verts if v.name == "T11"), None)
+    z_base = float(t11.center_mm[2] - 10.0) if t11 is not None else float(verts[0].center_mm[2] + 20.0)
+    z_apex = float(curve.at(arc["T1"])[0][2] + 30.0)
+    zc_l = 0.5 * (z_base + z_apex)
+    a_lung = float(np.interp(zc_l, z_kn, a_center)) - 0.1 * ry
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        lungs.append((side, Ellipsoid(np.array([sgn * 0.5 * rx, a_lung, zc_l]), np.eye(3),
+                                      np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
+    return Anatomy(
+        params=params, curve=curve, presacral=levels, vertebrae=allv, discs=tuple(discs),
+        torso=Torso(rx, ry, z_kn, a_center, x_kn, a_kn, skin, fat, wall, back_depth, table_top),
+        pelvis=pelvis, ribs=tuple(ribs), sacral_slope_deg=sacral_slope, fov_lo_mm=fov_lo, fov_hi_mm=fov_hi,
+        arm_radius_upper_mm=arm_upper, arm_radius_lower_mm=arm_lower,
+        elbow_z_mm=float(curve.at(arc["L1"])[0][2]), shoulder_z_mm=float(curve.at(arc["T1"])[0][2] + 10.0),
+        lung_parts=tuple(lungs), level_arc_mm=arc,
+    )

@@ -1,0 +1,473 @@
+"""Voxelise the continuous anatomy: HU, tissue classes, body regions and label maps on a RAS grid.
+
+Shapes are evaluated at voxel centres in world RAS mm. The grid is built in canonical RAS axis order on a
+lattice of the voxel size through the world origin; other orientations are pure axis permutations and
+flips of these arrays (``phantom.generate``), so orientation never changes which world points are sampled.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from landmarks.labels import TOTALSEG_ID_BY_NAME, Subregion
+from phantom.anatomy import Anatomy
+
+log = logging.getLogger(__name__)
+
+
+class Tissue(IntEnum):
+    """Tissue class of a voxel (the generator knows it exactly)."""
+
+    AIR = 0
+    LUNG = 1
+    FAT = 2
+    SOFT = 3
+    BONE = 4
+    GAS = 5
+    TABLE = 6
+
+
+class Region(IntEnum):
+    """Which body a voxel belongs to."""
+
+    OUTSIDE = 0
+    TORSO = 1
+    ARM_LEFT = 2
+    ARM_RIGHT = 3
+    TABLE = 4
+
+
+#: Lerchl 2022 densities in kg/m^3 by tissue class (lung 0.25, fat 0.96, soft 1.06, bone 1.5 g/cm3, gas 0).
+DENSITY_KG_PER_M3: dict[Tissue, float] = {
+    Tissue.AIR: 0.0,
+    Tissue.LUNG: 250.0,
+    Tissue.FAT: 960.0,
+    Tissue.SOFT: 1060.0,
+    Tissue.BONE: 1500.0,
+    Tissue.GAS: 0.0,
+    Tissue.TABLE: 0.0,
+}
+
+HU_AIR = -1000.0
+HU_LUNG = -850.0
+HU_FAT = -100.0
+HU_SKIN = 20.0
+HU_MUSCLE = 50.0
+HU_VISCERA = 40.0
+HU_GAS = -950.0
+HU_DISC = 90.0
+HU_CSF = 15.0
+HU_CANCELLOUS = 220.0
+HU_CORTICAL = 700.0
+HU_POSTERIOR_ELEMENTS = 450.0
+HU_SACRUM = 320.0
+HU_HIP = 380.0
+HU_FEMUR = 420.0
+HU_RIB = 420.0
+HU_ARM_BONE = 650.0
+HU_TABLE_SHELL = 500.0
+HU_TABLE_CORE = -850.0
+CORTICAL_SHELL_MM = 1.2
+
+
+@dataclass
+class Grid:
+    """Canonical RAS lattice: voxel-centre coordinates along R, A, S (mm) and spacing."""
+
+    x_mm: NDArray[np.float64]
+    y_mm: NDArray[np.float64]
+    z_mm: NDArray[np.float64]
+    spacing_mm: NDArray[np.float64]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Array shape (nR, nA, nS)."""
+        return (len(self.x_mm), len(self.y_mm), len(self.z_mm))
+
+    @property
+    def world_from_voxel(self) -> NDArray[np.float64]:
+        """4x4 affine of the canonical RAS arrays."""
+        aff = np.diag([*self.spacing_mm, 1.0])
+        aff[:3, 3] = [self.x_mm[0], self.y_mm[0], self.z_mm[0]]
+        return aff
+
+    def index_range(self, lo: NDArray, hi: NDArray) -> tuple[slice, slice, slice] | None:
+        """Index slices of voxels whose centres lie within the world box [lo, hi], or None."""
+        sl = []
+        for ax, coords in enumerate((self.x_mm, self.y_mm, self.z_mm)):
+            i0 = int(np.ceil((lo[ax] - coords[0]) / self.spacing_mm[ax] - 1e-9))
+            i1 = int(np.floor((hi[ax] - coords[0]) / self.spacing_mm[ax] + 1e-9)) + 1
+            i0, i1 = max(i0, 0), min(i1, len(coords))
+            if i1 <= i0:
+                return None
+            sl.append(slice(i0, i1))
+        return tuple(sl)  # type: ignore[return-value]
+
+    def points(self, sl: tuple[slice, slice, slice]) -> NDArray[np.float64]:
+        """World RAS mm coordinates ``(nx, ny, nz, 3)`` of the voxel centres in ``sl``."""
+        x, y, z = self.x_mm[sl[0]], self.y_mm[sl[1]], self.z_mm[sl[2]]
+        out = np.empty((len(x), len(y), len(z), 3))
+        out[..., 0] = x[:, None, None]
+        out[..., 1] = y[None, :, None]
+        out[..., 2] = z[None, None, :]
+        return out
+
+
+def make_grid(lo: NDArray, hi: NDArray, spacing_ras_mm: NDArray) -> Grid:
+    """Lattice of spacing ``spacing_ras_mm`` through the world origin covering the box [lo, hi]."""
+    axes = []
+    for ax in range(3):
+        s = float(spacing_ras_mm[ax])
+        i0 = int(np.ceil(lo[ax] / s - 1e-9))
+        i1 = int(np.floor(hi[ax] / s + 1e-9))
+        axes.append(np.arange(i0, i1 + 1) * s)
+    return Grid(axes[0], axes[1], axes[2], np.asarray(spacing_ras_mm, float))
+
+
+@dataclass
+class Volumes:
+    """Canonical-RAS voxel arrays of the phantom being painted."""
+
+    grid: Grid
+    hu: NDArray[np.float32]
+    tissue: NDArray[np.uint8]
+    region: NDArray[np.uint8]
+    vertebra: NDArray[np.int16]
+    subregion: NDArray[np.int16]
+    structure: NDArray[np.uint8]  # TotalSegmentator ``total`` id of non-vertebra structures
+    bone_owner: NDArray[np.int16]  # which bone owns each bone voxel (for overlap checks)
+    overlaps: dict[str, int] = field(default_factory=dict)
+
+
+def _new_volumes(grid: Grid) -> Volumes:
+    shp = grid.shape
+    return Volumes(
+        grid=grid,
+        hu=np.full(shp, HU_AIR, np.float32),
+        tissue=np.zeros(shp, np.uint8),
+        region=np.zeros(shp, np.uint8),
+        vertebra=np.zeros(shp, np.int16),
+        subregion=np.zeros(shp, np.int16),
+        structure=np.zeros(shp, np.uint8),
+        bone_owner=np.zeros(shp, np.int16),
+    )
+
+
+def _paint_torso(v: Volumes, an: Anatomy) -> None:
+    g, t = v.grid, an.torso
+    x2 = (g.x_mm.astype(np.float32) ** 2)[:, None, None]
+    yc = t.center_a_mm(g.z_mm)
+    dy = (g.y_mm[:, None] - yc[None, :]).astype(np.float32)  # (ny, nz)
+    dy2 = (dy**2)[None, :, :]
+
+    def inside(inset: float) -> NDArray[np.bool_]:
+        rx, ry = t.rx_mm - inset, t.ry_mm - inset
+        return x2 * np.float32(1.0 / rx**2) + dy2 * np.float32(1.0 / ry**2) <= 1.0
+
+    outer = inside(0.0)
+    v.region[outer] = Region.TORSO
+    v.tissue[outer] = Tissue.SOFT
+    v.hu[outer] = HU_SKIN
+    fat = inside(t.skin_mm)
+    v.tissue[fat] = Tissue.FAT
+    v.hu[fat] = HU_FAT
+    wall = inside(t.skin_mm + t.fat_mm)
+    v.tissue[wall] = Tissue.SOFT
+    v.hu[wall] = HU_MUSCLE
+    inner = inside(t.skin_mm + t.fat_mm + t.wall_mm)
+    v.hu[inner] = HU_VISCERA
+    # rectus abdominis: the wall is 4 mm thicker paramedian anteriorly
+    rectus = ((np.abs(g.x_mm) < 60.0)[:, None, None] & (dy > 0.5 * t.ry_mm)[None, :, :] & inner
+              & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0))
+    v.hu[rectus] = HU_MUSCLE
+
+
+def _paint_table(v: Volumes, an: Anatomy) -> None:
+    g = v.grid
+    top = an.torso.table_top_a_mm
+    y = g.y_mm
+    shell = ((y <= top) & (y > top - 6.0)) | ((y <= top - 44.0) & (y > top - 50.0))
+    core = (y <= top - 6.0) & (y > top - 44.0)
+    xin = np.abs(g.x_mm) <= 240.0
+    for sel, hu in ((shell, HU_TABLE_SHELL), (core, HU_TABLE_CORE)):
+        m = xin[:, None, None] & sel[None, :, None] & (v.region == Region.OUTSIDE)
+        v.region[m] = Region.TABLE
+        v.tissue[m] = Tissue.TABLE
+        v.hu[m] = hu
+
+
+def arm_center_a_mm(an: Anatomy, z_mm: NDArray) -> NDArray:
+    """World A of the arm axes at heights ``z_mm``: on the table, or beside the torso where it is higher."""
+    r = np.where(z_mm > an.elbow_z_mm, an.arm_radius_upper_mm, an.arm_radius_lower_mm)
+    yc = an.torso.center_a_mm(z_mm)
+    return np.maximum(an.torso.table_top_a_mm + r + 1.0, yc - 0.3 * an.torso.ry_mm)
+
+
+def _paint_arms(v: Volumes, an: Anatomy) -> None:
+    if an.params.arms != "sides":
+        return
+    g, t = v.grid, an.torso
+    zz = g.z_mm
+    r = np.where(zz > an.elbow_z_mm, an.arm_radius_upper_mm, an.arm_radius_lower_mm)
+    r = np.where(zz > an.shoulder_z_mm, 0.0, r)
+    yc = t.center_a_mm(zz)
+    ya = arm_center_a_mm(an, zz)
+    # torso half width at the arm's A level, so that the arm touches the torso in every slice
+    q = np.clip(1.0 - ((ya - yc) / t.ry_mm) ** 2, 0.0, 1.0)
+    half = t.rx_mm * np.sqrt(q)
+    y = g.y_mm[None, :, None].astype(np.float32)
+    bone_r = np.where(zz > an.elbow_z_mm, 11.0, 9.0)[None, None, :]
+    for region, sgn in ((Region.ARM_LEFT, -1.0), (Region.ARM_RIGHT, 1.0)):
+        xa = sgn * (half + r - 2.0)
+        live = r > 0
+        if not np.any(live):
+            continue
+        lo, hi = float(np.min((xa - r)[live])), float(np.max((xa + r)[live]))
+        isl = slice(int(np.searchsorted(g.x_mm, lo)), int(np.searchsorted(g.x_mm, hi, side="right")))
+        x = g.x_mm[isl][:, None, None].astype(np.float32)
+        d2 = (x - xa[None, None, :].astype(np.float32)) ** 2 + (y - ya[None, None, :].astype(np.float32)) ** 2
+        rr = r[None, None, :]
+        reg, tis, hus = v.region[isl], v.tissue[isl], v.hu[isl]
+        arm = (d2 <= rr**2) & (reg == Region.OUTSIDE) & (rr > 0)
+        reg[arm] = region
+        tis[arm] = Tissue.SOFT
+        hus[arm] = HU_SKIN
+        for inset, tissue, hu in ((2.0, Tissue.FAT, HU_FAT), (2.0 + 6.0 + 20.0 * an.params.fat_fraction,
+                                                                 Tissue.SOFT, HU_MUSCLE)):
+            m = arm & (d2 <= (rr - inset) ** 2)
+            tis[m] = tissue
+            hus[m] = hu
+        m = arm & (d2 <= bone_r**2)
+        tis[m] = Tissue.BONE
+        hus[m] = HU_ARM_BONE
+
+
+def _paint(v: Volumes, solid, *, only_torso: bool = True, **values) -> tuple | None:
+    """Evaluate ``solid`` on its bounding block and set ``values`` (array name -> value) where inside."""
+    lo, hi = solid.bounds_mm()
+    sl = v.grid.index_range(lo, hi)
+    if sl is None:
+        return None
+    m = solid.contains(v.grid.points(sl))
+    if only_torso:
+        m &= v.region[sl] == Region.TORSO
+    for name, val in values.items():
+        getattr(v, name)[sl][m] = val
+    return sl, m
+
+
+def _paint_bone(v: Volumes, solid, owner: int, owner_name: str, hu: float, *, vertebra: int = 0,
+                subregion: int = 0, structure: int = 0) -> tuple | None:
+    lo, hi = solid.bounds_mm()
+    sl = v.grid.index_range(lo, hi)
+    if sl is None:
+        return None
+    m = solid.contains(v.grid.points(sl)) & (v.region[sl] == Region.TORSO)
+    other = v.bone_owner[sl][m]
+    n_over = int(np.count_nonzero((other != 0) & (other != owner)))
+    if n_over:
+        v.overlaps[owner_name] = v.overlaps.get(owner_name, 0) + n_over
+    v.bone_owner[sl][m] = owner
+    v.tissue[sl][m] = Tissue.BONE
+    v.hu[sl][m] = hu
+    v.vertebra[sl][m] = vertebra
+    v.subregion[sl][m] = subregion
+    v.structure[sl][m] = structure
+    return sl, m
+
+
+def _paint_tube(v: Volumes, an: Anatomy, z_lo: float, z_hi: float, x_off, a_off, rx, ra, structure: int) -> None:
+    """Paint muscle in per-slice ellipses about the spine curve: centre (spine_x + x_off, spine_a + a_off)."""
+    g, t = v.grid, an.torso
+    ksl = slice(int(np.searchsorted(g.z_mm, z_lo)), int(np.searchsorted(g.z_mm, z_hi, side="right")))
+    zz = g.z_mm[ksl]
+    if len(zz) == 0:
+        return
+    xs = t.spine_x_mm(zz) + x_off(zz)
+    as_ = t.spine_a_mm(zz) + a_off(zz)
+    rxs, ras = rx(zz), ra(zz)
+    isl = slice(int(np.searchsorted(g.x_mm, np.min(xs - rxs))), int(np.searchsorted(g.x_mm, np.max(xs + rxs), "right")))
+    jsl = slice(int(np.searchsorted(g.y_mm, np.min(as_ - ras))), int(np.searchsorted(g.y_mm, np.max(as_ + ras), "right")))
+    x = g.x_mm[isl][:, None, None]
+    y = g.y_mm[jsl][None, :, None]
+    m = (((x - xs[None, None, :]) / rxs[None, None, :]) ** 2
+         + ((y - as_[None, None, :]) / ras[None, None, :]) ** 2 <= 1.0)
+    sl = (isl, jsl, ksl)
+    m &= v.region[sl] == Region.TORSO
+    v.tissue[sl][m] = Tissue.SOFT
+    v.hu[sl][m] = HU_MUSCLE
+    v.structure[sl][m] = structure
+
+
+def _paint_muscles(v: Volumes, an: Anatomy) -> None:
+    verts = [vt for vt in an.vertebrae if vt.region != "sacrum"]
+    zc = np.array([vt.center_mm[2] for vt in verts])[::-1]
+    bw = np.array([vt.body.b_mm for vt in verts])[::-1]
+    ad = np.array([vt.body.a_mm for vt in verts])[::-1]
+    lumbar = np.array([1.0 if vt.region == "lumbar" else 0.0 for vt in verts])[::-1]
+    s1 = an.vertebrae[-1]
+    def interp(arr):
+        return lambda z: np.interp(z, zc, arr)
+
+    lum = interp(lumbar)
+    k = an.params.vertebra_scale
+    # autochthon (erector spinae + multifidus), bilateral, posterior to the laminae
+    z0 = s1.center_mm[2] - 45.0
+    for name, sgn in (("autochthon_left", -1.0), ("autochthon_right", 1.0)):
+        _paint_tube(
+            v, an, z0, 1e9,
+            lambda z, s=sgn: s * k * (25.0 + 6.0 * lum(z)),
+            lambda z: -k * (42.0 + 9.0 * lum(z)),
+            lambda z: k * (15.0 + 6.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
+            lambda z: k * (13.0 + 4.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
+            TOTALSEG_ID_BY_NAME[name],
+        )
+    # psoas along the lumbar bodies, then a capsule chain to the lesser trochanter (iliopsoas)
+    names = [vt.name for vt in verts]
+    top_name = "T12" if "T12" in names else names[0]
+    z_top = an.vertebra(top_name).center_mm[2]
+    l5 = verts[-1]
+    z_bot = 0.5 * (l5.inferior_endplate_mm[2] + s1.superior_endplate_mm[2])
+
+    def r_ps(z):
+        return 6.0 + 16.0 * np.clip((z_top - z) / (z_top - z_bot), 0.0, 1.0)
+
+    for name, sgn, side in (("iliopsoas_left", -1.0, "left"), ("iliopsoas_right", 1.0, "right")):
+        _paint_tube(
+            v, an, z_bot, z_top,
+            lambda z, s=sgn: s * (interp(bw)(z) + 0.6 * r_ps(z)),
+            lambda z: -0.2 * interp(ad)(z),
+            r_ps, lambda z: 0.85 * r_ps(z),
+            TOTALSEG_ID_BY_NAME[name],
+        )
+        h = an.pelvis.hip_center_mm[side]
+        p_a = np.array([float(an.torso.spine_x_mm(z_bot)) + sgn * (l5.body.b_mm + 0.6 * 22.0),
+                        float(an.torso.spine_a_mm(z_bot)) - 0.2 * l5.body.a_mm, z_bot])
+        p_b = np.array([sgn * 62.0, s1.superior_endplate_mm[1] + 45.0, s1.superior_endplate_mm[2] - 60.0])
+        p_c = np.array([sgn * 72.0, h[1] + 30.0, h[2]])
+        p_d = np.array([sgn * 62.0, h[1] - 6.0, h[2] - 58.0])
+        from phantom.shapes import capsule
+
+        for p, q, r in ((p_a, p_b, 20.0), (p_b, p_c, 17.0), (p_c, p_d, 13.0)):
+            _paint(v, capsule(p, q, r), tissue=Tissue.SOFT, hu=HU_MUSCLE, structure=TOTALSEG_ID_BY_NAME[name])
+
+
+def _paint_lungs(v: Volumes, an: Anatomy) -> None:
+    for side, ell in an.lung_parts:
+        lo, hi = ell.bounds_mm()
+        sl = v.grid.index_range(lo, hi)
+        if sl is None:
+            continue
+        pts = v.grid.points(sl)
+        m = ell.contains(pts) & (v.region[sl] == Region.TORSO)
+        c, semi = ell.center_mm, ell.semi_mm
+        dz = pts[..., 2] - c[2]
+        dy = pts[..., 1] - c[1]
+        lower = dz + 0.9 * dy < -0.1 * semi[2]
+        if side == "left":
+            ids = np.where(lower, TOTALSEG_ID_BY_NAME["lung_lower_lobe_left"],
+                           TOTALSEG_ID_BY_NAME["lung_upper_lobe_left"])
+        else:
+            middle = ~lower & (dz < 0.2 * semi[2]) & (dy > -0.1 * semi[1])
+            ids = np.where(lower, TOTALSEG_ID_BY_NAME["lung_lower_lobe_right"],
+                           np.where(middle, TOTALSEG_ID_BY_NAME["lung_middle_lobe_right"],
+                                    TOTALSEG_ID_BY_NAME["lung_upper_lobe_right"]))
+        v.tissue[sl][m] = Tissue.LUNG
+        v.hu[sl][m] = HU_LUNG
+        v.structure[sl][m] = ids[m]
+
+
+def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
+    from phantom.shapes import Ellipsoid
+
+    verts = [vt for vt in an.vertebrae if vt.region != "sacrum"]
+    s1 = an.vertebrae[-1]
+    z_lo = s1.superior_endplate_mm[2] + 15.0
+    z_hi = min(verts[-6].center_mm[2] if len(verts) >= 6 else verts[0].center_mm[2], an.fov_hi_mm[2] - 20.0)
+    pockets = []
+    n = int(rng.integers(3, 7))
+    t = an.torso
+    for _ in range(n):
+        z = float(rng.uniform(z_lo, z_hi))
+        yc = float(t.center_a_mm(z))
+        a_min = float(t.spine_a_mm(z)) + 55.0
+        a_max = yc + 0.55 * t.ry_mm
+        y = float(rng.uniform(a_min, max(a_min + 1.0, a_max)))
+        x = float(rng.uniform(-0.5, 0.5) * t.rx_mm)
+        r = float(rng.uniform(8.0, 18.0))
+        ell = Ellipsoid(np.array([x, y, z]), np.eye(3), np.array([r, 0.8 * r, 1.3 * r]))
+        res = _paint(v, ell, tissue=Tissue.GAS, hu=HU_GAS)
+        if res is not None:
+            sl, m = res
+            v.structure[sl][m] = 0
+        pockets.append({"center_mm": [x, y, z], "semi_axes_mm": [r, 0.8 * r, 1.3 * r]})
+    return pockets
+
+
+def _paint_spine(v: Volumes, an: Anatomy) -> None:
+    from phantom.shapes import EllipticCapsule
+
+    # spinal canal (CSF) and discs first; bones overwrite
+    for vt in an.vertebrae:
+        if vt.region == "sacrum":
+            continue
+        z = vt.rotation[:, 2]
+        xc = -vt.body.a_mm * (1.0 - vt.body.waist) - 0.5 * vt.canal_depth_mm
+        c = vt.center_mm + xc * vt.rotation[:, 0]
+        L = vt.body.half_height_mm + 6.0
+        canal = EllipticCapsule(c - L * z, c + L * z, vt.rotation,
+                                np.array([0.5 * vt.canal_depth_mm, vt.canal_half_width_mm, 6.0]))
+        _paint(v, canal, tissue=Tissue.SOFT, hu=HU_CSF, structure=0)
+    for _, _, disc in an.discs:
+        _paint(v, disc, tissue=Tissue.SOFT, hu=HU_DISC, structure=0)
+    for vt in an.vertebrae:
+        for part in vt.parts:
+            hu = HU_SACRUM if vt.region == "sacrum" else HU_POSTERIOR_ELEMENTS
+            if part.name == "body":
+                res = _paint_bone(v, part.solid, vt.label, vt.name, HU_CORTICAL, vertebra=vt.label,
+                                  subregion=int(Subregion.VERTEBRAL_BODY_BORDER))
+                if res is not None:
+                    sl, m = res
+                    core = part.solid.contains(v.grid.points(sl), inset_mm=CORTICAL_SHELL_MM) & m
+                    v.subregion[sl][core] = int(Subregion.VERTEBRAL_BODY)
+                    v.hu[sl][core] = HU_CANCELLOUS
+            else:
+                _paint_bone(v, part.solid, vt.label, vt.name, hu, vertebra=vt.label, subregion=int(part.subregion))
+
+
+def _paint_pelvis_ribs(v: Volumes, an: Anatomy) -> None:
+    owner = 1000
+    for side in ("left", "right"):
+        owner += 1
+        for s in an.pelvis.hip_parts[side]:
+            _paint_bone(v, s, owner, f"hip_{side}", HU_HIP, structure=TOTALSEG_ID_BY_NAME[f"hip_{side}"])
+        owner += 1
+        for s in an.pelvis.femur_parts[side]:
+            _paint_bone(v, s, owner, f"femur_{side}", HU_FEMUR, structure=TOTALSEG_ID_BY_NAME[f"femur_{side}"])
+    for rib in an.ribs:
+        owner += 1
+        name = f"rib_{rib.side}_{rib.number}"
+        for seg in rib.segments:
+            _paint_bone(v, seg, owner, name, HU_RIB, structure=TOTALSEG_ID_BY_NAME[name])
+
+
+def rasterize(an: Anatomy, spacing_ras_mm: NDArray, rng: np.random.Generator) -> tuple[Volumes, list[dict]]:
+    """Paint every structure of ``an`` on the canonical grid; returns the volumes and the gas pockets."""
+    grid = make_grid(an.fov_lo_mm, an.fov_hi_mm, spacing_ras_mm)
+    v = _new_volumes(grid)
+    _paint_torso(v, an)
+    _paint_table(v, an)
+    _paint_arms(v, an)
+    _paint_lungs(v, an)
+    pockets = _paint_gas(v, an, rng)
+    _paint_muscles(v, an)
+    _paint_spine(v, an)
+    _paint_pelvis_ribs(v, an)
+    if v.overlaps:
+        log.warning("phantom bones overlap (voxels painted over another bone): %s", v.overlaps)
+    return v, pockets

@@ -1,0 +1,31 @@
+"""Shared phantoms for the phantom tests: generated once per session (seeded, deterministic)."""
+
+from __future__ import annotations
+
+import pytest
+
+from phantom import PhantomParams, default_params, generate_phantom, write_phantom
+
+
+@pytest.fixture(scope="session")
+def default_phantom():
+    """The embedded default phantom (1.5 mm, RAS, abdomen)."""
+    return generate_phantom(default_params())
+
+
+@pytest.fixture(scope="session")
+def default_files(default_phantom, tmp_path_factory):
+    """The default phantom written to disk."""
+    return write_phantom(default_phantom, tmp_path_factory.mktemp("default_phantom"))
+
+
+@pytest.fixture(scope="session")
+def coarse_phantoms():
+    """The same anatomy sampled in RAS, LPS and PIR at 3 mm and in RAS at 2 mm (lordosis 30, Cobb 12)."""
+    base = PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0), lordosis_deg=30.0, cobb_deg=12.0)
+    return {
+        "RAS3": generate_phantom(base),
+        "LPS3": generate_phantom(base.replace(orientation="LPS")),
+        "PIR3": generate_phantom(base.replace(orientation="PIR")),
+        "RAS2": generate_phantom(base.replace(voxel_size_mm=(2.0, 2.0, 2.0))),
+    }

@@ -1,0 +1,244 @@
+"""Phantom generation: determinism, orientation/voxel-size invariance, mask conventions, options, CLI."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import nibabel as nib
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from landmarks.errors import BadInputError
+from landmarks.labels import TOTALSEG_TOTAL_IDS, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+from phantom import PhantomParamError, PhantomParams, generate_phantom
+from phantom.raster import Region, Tissue
+
+SMALL = PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0))
+
+
+def test_same_params_give_byte_identical_arrays_and_seed_matters():
+    a, b = generate_phantom(SMALL), generate_phantom(SMALL)
+    for name in ("ct_hu", "vertebra_labels", "subregion_labels", "tissue_class", "body_region", "structure_ids"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+    assert a.truth == b.truth
+    c = generate_phantom(SMALL.replace(seed=7))
+    assert c.ct_hu.tobytes() != a.ct_hu.tobytes()  # bowel gas pockets move with the seed
+    assert c.truth["vertebrae"] == a.truth["vertebrae"]  # the skeleton does not
+
+
+def _centroids(ph) -> dict[str, np.ndarray]:
+    """World centroid of every vertebra, vertebra subregion, structure and region not cut by the volume edge."""
+    aff = ph.world_from_voxel
+    shape = ph.shape
+    out = {}
+
+    def add(prefix: str, labels: np.ndarray, names: dict[int, str]) -> None:
+        ids = [i for i in names if i > 0]
+        boxes = ndimage.find_objects(labels.astype(np.int32))
+        coms = ndimage.center_of_mass(np.ones(shape), labels, ids)
+        for i, com in zip(ids, coms, strict=True):
+            box = boxes[i - 1] if i - 1 < len(boxes) else None
+            if box is None or any(sl.start == 0 or sl.stop == n for sl, n in zip(box, shape, strict=True)):
+                continue  # absent, or touching the volume edge (depends on where the lattice ends)
+            out[f"{prefix}{names[i]}"] = aff[:3, :3] @ np.asarray(com) + aff[:3, 3]
+
+    vert = np.asarray(ph.vertebra_labels, dtype=np.int32)
+    add("", vert, {int(i): VertebraLevel(int(i)).name for i in np.unique(vert) if i > 0})
+    combo = np.where(vert > 0, vert * 64 + (np.asarray(ph.subregion_labels) - 40), 0)
+    add("", combo, {int(i): f"{VertebraLevel(int(i) // 64).name}/{int(i) % 64 + 40}" for i in np.unique(combo) if i > 0})
+    ids = np.asarray(ph.structure_ids, dtype=np.int32)
+    add("", ids, {int(i): TOTALSEG_TOTAL_IDS[int(i)] for i in np.unique(ids) if int(i) in TOTALSEG_TOTAL_IDS})
+    reg = np.asarray(ph.body_region, dtype=np.int32)
+    add("region/", reg, {int(r): Region(int(r)).name for r in np.unique(reg) if r > 0})
+    return out
+
+
+def test_orientations_and_voxel_sizes_give_the_same_world_centroids(coarse_phantoms):
+    ref = _centroids(coarse_phantoms["RAS3"])
+    assert {"L1", "L4/42", "S1", "hip_left", "iliopsoas_right", "rib_left_12"} <= set(ref)
+    for key in ("LPS3", "PIR3", "RAS2"):
+        ph = coarse_phantoms[key]
+        other = _centroids(ph)
+        common = set(ref) & set(other)
+        assert len(common) >= 0.9 * len(ref), key
+        tol = 3.0  # one voxel of the coarser grid
+        for name in common:
+            assert np.linalg.norm(other[name] - ref[name]) <= tol, (key, name, other[name], ref[name])
+    assert coarse_phantoms["PIR3"].truth["vertebrae"] == coarse_phantoms["RAS3"].truth["vertebrae"]
+    # grid orientation codes as asked; identical voxel sets for pure reorientations
+    for key, codes in (("RAS3", ("R", "A", "S")), ("LPS3", ("L", "P", "S")), ("PIR3", ("P", "I", "R"))):
+        assert nib.aff2axcodes(coarse_phantoms[key].world_from_voxel) == codes
+    ras, pir = coarse_phantoms["RAS3"], coarse_phantoms["PIR3"]
+    assert np.count_nonzero(ras.vertebra_labels) == np.count_nonzero(pir.vertebra_labels)
+    assert ras.truth["masses"] == pir.truth["masses"]
+
+
+def test_anisotropic_voxels_follow_the_array_axes():
+    ph = generate_phantom(PhantomParams(voxel_size_mm=(2.0, 2.5, 3.0), orientation="PIR"))
+    assert np.allclose(np.linalg.norm(ph.world_from_voxel[:3, :3], axis=0), [2.0, 2.5, 3.0])
+
+
+def _read(path):
+    img = nib.load(path)
+    return img, np.asanyarray(img.dataobj)
+
+
+def test_written_files_share_the_grid_and_the_three_conventions_agree(default_phantom, default_files):
+    ph = default_phantom
+    ct_img, ct = _read(default_files.ct)
+    assert ct.dtype == np.int16
+    assert np.array_equal(ct, ph.ct_hu)
+    _, vert = _read(default_files.verse_vertebrae)
+    _, sub = _read(default_files.verse_subregions)
+    ml_img, ml = _read(default_files.totalseg_multilabel)
+    for path in default_files.all_paths():
+        if path.name.endswith(".nii.gz"):
+            img = nib.load(path)
+            assert img.shape == ct_img.shape, path
+            assert np.allclose(img.affine, ct_img.affine, atol=1e-6), path
+    # multilabel label map from the CaretExtension header (code 0)
+    ext = [e for e in ml_img.header.extensions if e.get_code() == 0]
+    assert len(ext) == 1
+    root = ET.fromstring(ext[0].get_content().decode("utf-8"))
+    label_map = {int(lab.get("Key")): lab.text for lab in root.iter("Label")}
+    assert label_map[28] == "vertebrae_L4" and label_map[25] == "sacrum"
+    assert set(np.unique(ml)) - {0} == set(label_map)
+    by_name = {name: i for i, name in label_map.items()}
+    levels = [int(x) for x in np.unique(vert) if x > 0]
+    assert levels == [17, 18, 19, 20, 21, 22, 23, 24, 26]
+    for lab in levels:
+        name = TOTALSEG_VERTEBRA_NAMES[VertebraLevel(lab)]
+        verse = vert == lab
+        _, per_class = _read(default_files.totalseg_dir / f"{name}.nii.gz")
+        assert np.array_equal(per_class.astype(bool), verse), name
+        assert np.array_equal(ml == by_name[name], verse), name
+        assert np.all(sub[verse] > 0) and np.all(sub[~(vert > 0)] == 0)
+    # every TotalSegmentator class file exists, absent ones empty
+    _, rib1 = _read(default_files.totalseg_dir / "rib_left_1.nii.gz")
+    assert not rib1.any()
+    for name in ("autochthon_left", "iliopsoas_right", "hip_left", "femur_right", "rib_left_12",
+                 "lung_lower_lobe_right"):
+        _, m = _read(default_files.totalseg_dir / f"{name}.nii.gz")
+        assert m.any(), name
+    rec = default_files.record.read_text()
+    assert 'sex = "male"' in rec and "body_mass_kg = 70.0" in rec
+
+
+def test_default_phantom_is_small_on_disk(default_files):
+    total = sum(p.stat().st_size for p in default_files.all_paths())
+    assert total < 20e6, total
+
+
+def test_structures_are_single_connected_components_without_overlap(default_phantom):
+    ph = default_phantom
+    assert ph.truth["bone_overlaps_voxels"] == {}
+    for lab in np.unique(ph.vertebra_labels):
+        if lab == 0:
+            continue
+        _, n = ndimage.label(ph.vertebra_labels == lab)
+        assert n == 1, VertebraLevel(int(lab)).name
+    for name in ("hip_left", "hip_right", "femur_left", "femur_right", "rib_left_12", "rib_right_11",
+                 "autochthon_left", "iliopsoas_right"):
+        _, n = ndimage.label(ph.structures[name])
+        assert n == 1, name
+    # bone voxels are bone tissue; labels only inside the torso
+    assert np.all(ph.tissue_class[ph.vertebra_labels > 0] == Tissue.BONE)
+    assert np.all(ph.body_region[ph.vertebra_labels > 0] == Region.TORSO)
+
+
+def test_hu_ranges_by_tissue(default_phantom):
+    ph = default_phantom
+    hu, t = ph.ct_hu, ph.tissue_class
+    assert np.all(hu[ph.body_region == Region.OUTSIDE] == -1000)
+    assert np.all(hu[t == Tissue.FAT] == -100)
+    assert np.all(hu[t == Tissue.BONE] >= 200)
+    assert np.all((hu[t == Tissue.SOFT] > -30) & (hu[t == Tissue.SOFT] < 150))
+    assert np.all(hu[t == Tissue.GAS] < -900)
+
+
+@pytest.mark.parametrize(
+    ("changes", "option"),
+    [
+        ({"voxel_size_mm": (0.3, 1.0, 1.0)}, "voxel_size_mm"),
+        ({"voxel_size_mm": (1.0, 1.0, 4.0)}, "voxel_size_mm"),
+        ({"orientation": "RAR"}, "orientation"),
+        ({"orientation": "XYZ"}, "orientation"),
+        ({"lordosis_deg": 95.0}, "lordosis_deg"),
+        ({"cobb_deg": -5.0}, "cobb_deg"),
+        ({"vertebra_scale": 2.0}, "vertebra_scale"),
+        ({"body_mass_kg": 10.0}, "body_mass_kg"),
+        ({"fat_fraction": 0.9}, "fat_fraction"),
+        ({"field_of_view": "head"}, "field_of_view"),
+        ({"arms": "up"}, "arms"),
+        ({"top_vertebra": "L1"}, "top_vertebra"),
+        ({"transitional": "L7"}, "transitional"),
+        ({"seed": -1}, "seed"),
+    ],
+)
+def test_bad_options_raise_bad_input_naming_the_option(changes, option):
+    with pytest.raises(PhantomParamError) as err:
+        PhantomParams(**changes)
+    assert isinstance(err.value, BadInputError)
+    assert err.value.source == option
+
+
+def test_option_effects_are_physiological():
+    base = SMALL
+    heavy = generate_phantom(base.replace(body_mass_kg=95.0))
+    light = generate_phantom(base.replace(body_mass_kg=55.0))
+    for lev in ("L2", "L4"):
+        assert heavy.truth["masses"]["segments"][lev]["mass_kg"] > light.truth["masses"]["segments"][lev]["mass_kg"]
+    fat = generate_phantom(base.replace(fat_fraction=0.4))
+    lean = generate_phantom(base.replace(fat_fraction=0.1))
+
+    def fat_share(ph):
+        torso = ph.body_region == Region.TORSO
+        return np.count_nonzero(ph.tissue_class[torso] == Tissue.FAT) / np.count_nonzero(torso)
+
+    assert fat_share(fat) > fat_share(lean) + 0.1
+    for ll in (20.0, 55.0):
+        t = generate_phantom(base.replace(lordosis_deg=ll)).truth
+        assert t["alignment"]["lordosis_l1_s1_deg"] == pytest.approx(ll, abs=1e-6)
+    scol = generate_phantom(base.replace(cobb_deg=20.0)).truth
+    assert 12.0 < scol["alignment"]["cobb_deg"] <= 20.0
+    assert abs(np.array(scol["vertebrae"]["L2"]["frame"]["origin_mm"])[0]) > 3.0  # lateral deviation
+
+
+def test_trunk_field_of_view_and_transitional_anatomy():
+    trunk = generate_phantom(PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0), field_of_view="trunk", arms="raised"))
+    t = trunk.truth
+    assert t["levels"][0] == "T1" and not t["vertebrae"]["T1"]["cut_by_fov"]
+    assert t["alignment"]["kyphosis_deg"] == pytest.approx(40.0, abs=1e-6)
+    assert "lung_upper_lobe_left" in trunk.structures and "rib_right_1" in trunk.structures
+    assert not np.any(trunk.body_region == Region.ARM_LEFT)
+    assert trunk.truth["bone_overlaps_voxels"] == {}
+    l6 = generate_phantom(SMALL.replace(transitional="L6")).truth
+    assert l6["levels"][-3:] == ["L5", "L6", "S1"] and "L6_S1" in l6["joints"]
+    t13 = generate_phantom(SMALL.replace(transitional="T13")).truth
+    assert "T13" in t13["levels"] and "T13_L1" in t13["joints"]
+
+
+def test_cli_writes_the_phantom_in_process(tmp_path, capsys):
+    from lumbarload.cli import main
+
+    rc = main(["phantom", str(tmp_path / "out"), "--voxel-size", "3", "--orientation", "LPS", "--seed", "3"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "truth.json" in out
+    img = nib.load(tmp_path / "out" / "ct.nii.gz")
+    assert nib.aff2axcodes(img.affine) == ("L", "P", "S")
+    assert (tmp_path / "out" / "totalseg" / "vertebrae_L3.nii.gz").exists()
+    rc = main(["phantom", str(tmp_path / "bad"), "--lordosis-deg", "120"])
+    assert rc == 2
+    assert "lordosis_deg" in capsys.readouterr().err
+
+
+def test_write_default_phantom_api(tmp_path, monkeypatch):
+    import phantom
+
+    calls = []
+    monkeypatch.setattr(phantom, "generate_phantom", lambda p: calls.append(p) or generate_phantom(SMALL))
+    files = phantom.write_default_phantom(tmp_path)
+    assert calls == [phantom.default_params()]
+    assert files.truth.exists() and files.ct.exists()
