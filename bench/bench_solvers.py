@@ -11,6 +11,7 @@ StaticOptimization is not compared: opensim is not installed here.
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 
@@ -56,6 +57,13 @@ def _one_size(n_axes: int, quick: bool) -> dict:
                       "slsqp_20_starts": 1}
     per_case_ms = {k: 1e3 * v / cases_per_call[k] for k, v in timing["median_s"].items()}
     fast_ms = per_case_ms["fast_batch"]
+    # Process CPU time per case as well: on a shared, overloaded machine wall time mostly measures waiting.
+    cpu_ms = {}
+    for name in ("fast_batch", "reference_resolve"):
+        t0 = time.process_time()
+        for _ in range(repeats):
+            alternatives[name]()
+        cpu_ms[name] = 1e3 * (time.process_time() - t0) / (repeats * cases_per_call[name])
     load = os.getloadavg()
     return {
         "load_average_1_5_15min": [round(x, 2) for x in load],
@@ -65,6 +73,7 @@ def _one_size(n_axes: int, quick: bool) -> dict:
         "repeats": repeats,
         "per_case_median_ms": per_case_ms,
         "ratio_to_fast_batch": {k: v / fast_ms for k, v in per_case_ms.items()},
+        "cpu_time_per_case_ms": cpu_ms,
         "fast_newton_iterations_max": int(max(s.iterations for s in fast)),
         "fast_newton_iterations_median": float(np.median([s.iterations for s in fast])),
         "fast_statuses": sorted({s.status for s in fast}),
