@@ -34,6 +34,8 @@ _REG_REL_START = 1e-12
 _REG_REL_MAX = 1e-2
 #: A Farkas margin must exceed this multiple of the tolerance scale to count as a certificate.
 _FARKAS_MARGIN_REL = 1e-8
+#: First iteration at which the Farkas test runs.
+_FARKAS_FIRST_ITER = 2
 #: Relative rounding allowance of phi in the Armijo test.
 _PHI_ROUNDING = 1e-14
 
@@ -167,16 +169,19 @@ def solve_dual_newton(
     farkas_m = np.full(B, -np.inf)
     iterations = np.zeros(B, dtype=np.int64)
 
-    for _ in range(max_iter + 1):
+    for it in range(max_iter + 1):
         res = np.abs(grad).max(axis=1)
         converged = res <= tol
-        if bounded:
-            y = lam / np.maximum(np.abs(lam).max(axis=1, keepdims=True), 1e-300)
-            marg = farkas_margin(A, tau, U, y)
-            newly = (marg > _FARKAS_MARGIN_REL * np.maximum(1.0, np.abs(tau).max(axis=1))) & ~converged
-            farkas_y[newly] = y[newly]
-            farkas_m[newly] = marg[newly]
-            farkas |= newly
+        pending = ~(converged | farkas)
+        if bounded and it >= _FARKAS_FIRST_ITER and pending.any():
+            # Farkas test on the cases still iterating (feasible ones converge before this matters).
+            idx = np.flatnonzero(pending)
+            y = lam[idx] / np.maximum(np.abs(lam[idx]).max(axis=1, keepdims=True), 1e-300)
+            marg = farkas_margin(A[idx], tau[idx], U[idx], y)
+            hit = marg > _FARKAS_MARGIN_REL * np.maximum(1.0, np.abs(tau[idx]).max(axis=1))
+            farkas_y[idx[hit]] = y[hit]
+            farkas_m[idx[hit]] = marg[hit]
+            farkas[idx[hit]] = True
         active = ~(converged | farkas)
         if not active.any():
             break
