@@ -145,6 +145,24 @@ def solve_dual_newton(
     tol_rel : stop when max|A F - tau| <= tol_rel * max(1, max|tau|) per case.
     lambda0 : optional (B, m) warm start.
     """
+    # Trial steps of infeasible cases can overflow; they are rejected by the finiteness checks.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _solve_dual_newton(moment_arms_m, tau_n_m, c, upper_n, p, tol_rel=tol_rel, max_iter=max_iter,
+                                  lambda0=lambda0)
+
+
+def _solve_dual_newton(
+    moment_arms_m: NDArray[np.float64],
+    tau_n_m: NDArray[np.float64],
+    c: NDArray[np.float64],
+    upper_n: NDArray[np.float64],
+    p: float,
+    *,
+    tol_rel: float = 1e-11,
+    max_iter: int = 80,
+    lambda0: NDArray[np.float64] | None = None,
+) -> DualNewtonResult:
+    """Implementation of :func:`solve_dual_newton` (floating-point warnings silenced by the caller)."""
     A = np.asarray(moment_arms_m, dtype=np.float64)
     tau = np.asarray(tau_n_m, dtype=np.float64)
     B, m, n = A.shape
@@ -206,7 +224,7 @@ def solve_dual_newton(
         g_new = _mv(Ai, f_new) - tau_i
         res_new = np.abs(g_new).max(axis=1)
         ok = (phi_new <= phi_i + slack + _ARMIJO_C * slope) | (res_new <= 0.5 * np.abs(g_i).max(axis=1))
-        ok &= np.isfinite(phi_new)
+        ok &= np.isfinite(phi_new) & np.isfinite(lam_new).all(axis=1)
         accepted = ok.copy()
         bad = np.flatnonzero(~ok)
         full = ok
@@ -217,7 +235,7 @@ def solve_dual_newton(
             f_try = _force(s_try, ci[bad][:, None, :], Ui[bad][:, None, :], p)
             phi_try = _phi(s_try, f_try, ci[bad][:, None, :], p, lam_try, tau_i[bad][:, None, :])
             ok_try = phi_try <= (phi_i[bad] + slack[bad])[:, None] + _ARMIJO_C * t[None, :] * slope[bad][:, None]
-            ok_try &= np.isfinite(phi_try)
+            ok_try &= np.isfinite(phi_try) & np.isfinite(lam_try).all(axis=2)
             any_ok = ok_try.any(axis=1)
             k = ok_try.argmax(axis=1)
             good = bad[any_ok]
