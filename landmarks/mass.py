@@ -84,7 +84,7 @@ DENSITY_BONE = 1.5
 DENSITY_UNIFORM = 1.05
 
 #: Slices of the fine grid processed at once (bounds the temporary memory).
-_CHUNK_VOXELS = 8_000_000
+_CHUNK_VOXELS = 2_000_000
 _LUNG_STRUCTURES = ("lung_upper_lobe_left", "lung_lower_lobe_left", "lung_upper_lobe_right",
                     "lung_middle_lobe_right", "lung_lower_lobe_right")
 _FAT_STRUCTURES = ("subcutaneous_fat", "torso_fat")
@@ -278,6 +278,7 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
     voxel_cm3 = images.voxel_volume_mm3 / 1000.0
     lut = _density_lut(model)
     thoracic = np.array([_is_thoracic(s) for s in segment_names])
+    n_thoracic = int(np.argmin(thoracic)) if not thoracic.all() else len(thoracic)
 
     def view(names: tuple[str, ...]) -> list[NDArray[np.bool_]]:
         return [images.structures[n].transpose(perm) for n in names if n in images.structures]
@@ -315,7 +316,7 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
         tc = coarse_t[ci]
         if not tc.any():
             continue
-        sub = hu[box]
+        sub = np.ascontiguousarray(hu[box])  # one strided copy; every later pass is contiguous
         inside = tc & ((sub > OUTLINE_HU) | coarse_cav[ci])
         if not inside.any():
             continue
@@ -340,19 +341,20 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
         low = sub < LUNG_OR_GAS_HU
         cls[low] = 0
         for m in fat_struct:
-            cls[m[box]] = 2
+            cls[np.ascontiguousarray(m[box])] = 2
         for m in musc_struct:
-            cls[m[box]] = 3
-        cls[(sub > BONE_MIN_HU) | (labels[box] > 0)] = 4
+            cls[np.ascontiguousarray(m[box])] = 3
+        cls[(sub > BONE_MIN_HU) | (np.ascontiguousarray(labels[box]) > 0)] = 4
         if lung_struct:
             lung = np.zeros(sub.shape, dtype=bool)
             for m in lung_struct:
-                lung |= m[box]
+                lung |= np.ascontiguousarray(m[box])
             cls[low & lung] = 1
         elif thoracic.any():
-            cls[low & thoracic[seg]] = 1
+            # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1
+            cls[low & (seg < n_thoracic)] = 1
         w = lut[cls]
-        w[~inside] = 0.0
+        np.multiply(w, inside, out=w)
         for n in sorted(present):
             ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
             w_ij = ws.sum(axis=2, dtype=np.float64)

@@ -85,7 +85,7 @@ def phantom_case():
     gen = pytest.importorskip("phantom.generate")
     from phantom.params import PhantomParams
 
-    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(1.5, 1.5, 1.5), orientation="LPS"))
+    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(2.0, 2.0, 2.0), orientation="LPS"))
     return ph, derive_subregions(ph.vertebra_labels, ph.world_from_voxel)
 
 
