@@ -306,8 +306,8 @@ class StaticOptimizer:
         A_aug = np.hstack([A, np.eye(m), -np.eye(m)])
         c_aug = np.concatenate([self.pcsa_mm2 ** (-p), c_res])
         u_aug = np.concatenate([self.max_force_n, np.full(2 * m, np.inf)])
-        # The heavy penalty makes the dual nearly an LP dual (multipliers ~1e6, every muscle saturated), where
-        # Newton stalls on the kinks; reserves are the rare case, so they always take the reference path.
+        # The heavy penalty makes the dual nearly an LP dual (multipliers ~1e6, many muscles saturated), where
+        # a cold-started Newton stalls on the kinks: Clarabel first, then a warm-started Newton polish.
         t0 = time.perf_counter()
         if self._reference_reserve is None:
             crit = self.criterion if self.criterion.is_power else Criterion.cubic()
@@ -317,11 +317,24 @@ class StaticOptimizer:
         if res.force_n is None:
             return self._solution(np.full(n, np.nan), STATUS_FAILED, "reference", A, tau, None,
                                   time.perf_counter() - t0, res.iterations, None, reserve=np.full(m, np.nan))
+        # Polish: Newton on the dual warm-started at Clarabel's multipliers converges where a cold start
+        # stalls, and fixes muscle forces that the interior point leaves undetermined (their cost is ~1e-10
+        # of the reserve cost, below its relative gap tolerance).
+        raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_aug, p, tol_rel=s.fast_tol_rel,
+                                max_iter=s.fast_max_iter, lambda0=res.multipliers[None])
+        kkt_pol = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_aug, p)[0]
+        iters = res.iterations + int(raw.iterations[0])
+        if raw.converged[0] and kkt_pol.max() <= s.kkt_tol:
+            x = raw.force_n[0]
+            r = x[n:n + m] - x[n + m:]
+            return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_pol, time.perf_counter() - t0,
+                                  iters, raw.multipliers[0], reserve=r,
+                                  message="Clarabel solution polished by dual Newton")
         x = np.concatenate([res.force_n, np.maximum(res.reserve_n_m, 0), np.maximum(-res.reserve_n_m, 0)])
         kkt = kkt_residuals_batch(A_aug[None], tau[None], x[None], res.multipliers[None], c_aug, u_aug, p)[0]
         status = STATUS_OPTIMAL if kkt.max() <= s.reference_kkt_tol else STATUS_OPTIMAL_INACCURATE
         return self._solution(res.force_n, status, "reference", A, tau - res.reserve_n_m, kkt,
-                              time.perf_counter() - t0, res.iterations, res.multipliers, reserve=res.reserve_n_m)
+                              time.perf_counter() - t0, iters, res.multipliers, reserve=res.reserve_n_m)
 
     def _solution(self, force, status, method, A, tau, kkt, elapsed, iters, multipliers, *, reserve=None,
                   message="", objective_override=None) -> MuscleForceSolution:
