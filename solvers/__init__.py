@@ -1,11 +1,19 @@
 """Certified convex static optimisation of muscle forces (issue 4, DESIGN.md section 5).
 
-A leaf package on plain numpy arrays: moment-arm matrix A (joint axes x fascicles, m), required moments
-tau (N m), PCSA (mm2) and Fmax (N) in; muscle forces (N) with status, objective, KKT residuals and, when
-infeasible, a Farkas certificate and the rows that cannot be balanced out.
+A leaf package on plain numpy arrays (it imports nothing else from lumbarload): moment-arm matrix A (rows:
+joint axes such as ``"L4_L5/flexion"``; columns: fascicles; metres), required moments tau (N m), PCSA
+(mm2) and Fmax (N) in; muscle forces (N) out, with status, objective, max activation, equilibrium
+residual, KKT residuals, timing and, when infeasible, a Farkas certificate and the rows that cannot be
+balanced.
 
->>> opt = StaticOptimizer(pcsa_mm2, max_force_n, n_rows=12, row_names=names)   # doctest: +SKIP
->>> sol = opt.solve(A, tau)                                                      # doctest: +SKIP
+    opt = StaticOptimizer(pcsa_mm2, max_force_n, n_rows=12, row_names=names)  # once per patient model
+    sol = opt.solve(A, tau)                      # raises MuscleForceInfeasibleError when infeasible
+    sols = opt.solve_batch(A_b, tau_b)           # (B, m, n), (B, m): one vectorised fast solve
+    sol = opt.solve(A, tau, reserve=True)        # reserve actuators when the muscles cannot balance tau
+
+``method="auto"`` (default) uses the dual-Newton fast path for the power criteria and verifies every
+answer (KKT residuals <= ``SolverSettings.kkt_tol``); unverified cases are re-solved by cvxpy + Clarabel
+(``method="reference"``). ``Criterion.minmax()`` always takes the reference path.
 """
 
 from solvers.criteria import Criterion

@@ -96,7 +96,7 @@ def describe_rows(rows: Sequence[RowShortfall]) -> str:
             what = f"required {r.required_n_m:.1f} N m exceeds the muscles' capacity {r.upper_n_m:.1f} N m"
         elif r.required_n_m < r.lower_n_m:
             what = (f"required {r.required_n_m:.1f} N m exceeds the muscles' capacity {r.lower_n_m:.1f} N m "
-                    "(opposite direction)")
+                    "in the negative direction")
         else:
             what = (f"required {r.required_n_m:.1f} N m lies within the row's own range "
                     f"{r.lower_n_m:.1f}..{r.upper_n_m:.1f} N m but cannot be balanced together with the other rows")
