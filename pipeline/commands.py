@@ -49,6 +49,7 @@ def register(subparsers) -> None:
         "Wilke 1999 volunteer (male, 70 kg) and compare L4/L5 compression normalised to standing.",
     )
     p.add_argument("--out", type=Path, default=DEFAULT_OUTPUT / "validation", help="output folder")
+    p.add_argument("--sigma-max-mpa", type=float, default=1.0, help="maximal muscle stress (default 1.0 MPa)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(handler=_validate)
@@ -121,7 +122,8 @@ def _validate(args: argparse.Namespace) -> int:
     from pipeline.validate import format_validation, run_validation
 
     try:
-        result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures)
+        result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures,
+                                sigma_max_mpa=args.sigma_max_mpa)
     except PatientFailure as exc:
         print(f"lumbarload validate: reference subject failed in stage {exc.stage}: {exc.error_class}: "
               f"{exc.message}", file=sys.stderr)

@@ -216,6 +216,7 @@ def run_validation(
     progress: Callable[[str], None] | None = None,
     voxel_mm: float | None = None,
     figures: bool = True,
+    sigma_max_mpa: float = 1.0,
 ) -> ValidationResult:
     """Run the reference subject (default phantom scaled to the Wilke volunteer) and compare.
 
@@ -227,7 +228,7 @@ def run_validation(
 
     out_dir = Path(out_dir)
     inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)
-    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures)
+    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa)
     run_patient(inputs, out_dir / "subject", options=options, progress=progress)
     loads = read_table(out_dir / "subject" / "loads.csv")
     result = compare_with_reference(loads)
