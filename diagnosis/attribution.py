@@ -1,0 +1,325 @@
+"""Which effect closes the gap, and how far: response surfaces, cross-validated fits, bootstrap, greedy
+combinations, identifiability.
+
+Per effect the real model is evaluated once per grid magnitude (``response_surfaces``); fits interpolate
+those predictions linearly between grid points (discrete effects use the grid points only). A fit minimises
+sum z^2, z = (prediction - measured) / sd, in the measurement's normalisation. Held-out scoring: leave one
+load case out (and one study out when the data hold several): fit on the rest, predict the held-out rows.
+The gap is the RMSE and maximal absolute value of the relative residuals (prediction - measured)/measured
+in percent. Combinations assume the effects' changes add (first order); the chosen combination is then
+re-run on the real model with all effects applied together and that run's gap is reported as well.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diagnosis.effects import Effect
+from diagnosis.model import Observations, Predictions, Variant, predict, prediction_vector
+from landmarks.errors import BadInputError
+
+log = logging.getLogger(__name__)
+
+#: Points of the dense magnitude grid a fit searches between the surface's grid points.
+FIT_POINTS = 121
+#: An objective whose range over the grid is below this (sum z^2 units) is flat: not identifiable.
+FLAT_CHI2 = 1.0
+#: Two effects whose standardised sensitivity vectors have |cosine| above this are collinear.
+COLLINEAR_COS = 0.95
+#: An effect is attributed when its held-out RMSE shrinks by at least MIN_SHRINK and its in-sample fit
+#: lowers sum z^2 by at least MIN_DELTA_CHI2 (a likelihood-ratio test at about p = 0.003 for one parameter).
+MIN_SHRINK = 0.25
+MIN_DELTA_CHI2 = 9.0
+#: A further effect joins a combination when it lowers the held-out RMSE by at least this fraction.
+MIN_COMBINATION_GAIN = 0.10
+#: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved.
+UNSOLVED_PENALTY = 100.0
+
+
+class DiagnosisError(BadInputError):
+    """A diagnosis that cannot be computed from these inputs."""
+
+
+@dataclass(frozen=True, eq=False)
+class ResponseSurface:
+    """Real-model predictions of one effect at each grid magnitude (``predictions[k]`` at ``grid[k]``)."""
+
+    effect: Effect
+    grid: NDArray[np.float64]
+    predictions: tuple  # Predictions per grid point
+
+    def matrix(self, obs: Observations) -> NDArray[np.float64]:
+        """(n_grid, n_obs) predictions in the measurement normalisation."""
+        return np.stack([prediction_vector(p, obs) for p in self.predictions])
+
+
+def response_surfaces(base: Variant, effects: Sequence[Effect], *, baseline: Predictions | None = None,
+                      progress=None) -> dict[str, ResponseSurface]:
+    """Evaluate every effect on its grid with the real model (the neutral grid point reuses the baseline)."""
+    baseline = predict(base) if baseline is None else baseline
+    out = {}
+    for e in effects:
+        preds = []
+        for g in e.grid:
+            if float(g) == float(e.neutral):
+                preds.append(baseline)
+            else:
+                preds.append(predict(e.apply(base, float(g))))
+        out[e.name] = ResponseSurface(e, np.array(e.grid, dtype=np.float64), tuple(preds))
+        if progress is not None:
+            progress(f"[diagnose] response surface of {e.name}: {len(e.grid)} magnitudes")
+    return out
+
+
+# --- fitting ------------------------------------------------------------------------------------------------
+
+
+def _dense(grid: NDArray, discrete: bool) -> NDArray:
+    return grid.copy() if discrete else np.linspace(grid[0], grid[-1], FIT_POINTS)
+
+
+def _interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
+    """Linear interpolation of each column of ``mat`` (n_grid, n) at ``thetas`` (t,) -> (t, n)."""
+    idx = np.clip(np.searchsorted(grid, thetas, side="right") - 1, 0, len(grid) - 2)
+    w = (thetas - grid[idx]) / (grid[idx + 1] - grid[idx])
+    return mat[idx] * (1 - w)[:, None] + mat[idx + 1] * w[:, None]
+
+
+def _objective(pred: NDArray, obs_value: NDArray, obs_sd: NDArray, base_ok: NDArray, rows: NDArray) -> NDArray:
+    """sum z^2 over ``rows`` for each prediction row (t, n); unsolved rows the baseline solved are penalised."""
+    z = (pred[:, rows] - obs_value[rows]) / obs_sd[rows]
+    bad = ~np.isfinite(z)
+    z = np.where(bad, 0.0, z)
+    pen = (bad & base_ok[rows]).sum(axis=1) * UNSOLVED_PENALTY
+    return (z**2).sum(axis=1) + pen
+
+
+@dataclass(frozen=True, eq=False)
+class EffectFit:
+    """Everything the report says about one effect (or combination): fit, uncertainty, held-out gap."""
+
+    names: tuple[str, ...]
+    magnitude: tuple[float, ...]
+    magnitude_ci: tuple[tuple[float, float], ...]
+    magnitude_sd: tuple[float, ...]
+    plausible: tuple[bool, ...]
+    chi2_baseline: float
+    chi2_fit: float
+    identifiable: tuple[bool, ...]
+    flat: tuple[bool, ...]
+    heldout_rmse_before_pct: float
+    heldout_rmse_after_pct: float
+    heldout_maxdev_before_pct: float
+    heldout_maxdev_after_pct: float
+    heldout_per_case_pct: Mapping[str, tuple[float, float]]  # case -> (before, after) mean relative residual
+    study_heldout_rmse_after_pct: float = math.nan
+    heldout_magnitudes: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
+
+    @property
+    def shrink(self) -> float:
+        """Held-out RMSE reduction 1 - after/before (fraction)."""
+        if not self.heldout_rmse_before_pct > 0:
+            return 0.0
+        return 1.0 - self.heldout_rmse_after_pct / self.heldout_rmse_before_pct
+
+    @property
+    def attributed(self) -> bool:
+        return (self.shrink >= MIN_SHRINK and self.chi2_baseline - self.chi2_fit >= MIN_DELTA_CHI2
+                and all(self.identifiable))
+
+    def to_dict(self) -> dict:
+        return {
+            "effects": list(self.names), "magnitude": list(self.magnitude),
+            "magnitude_ci68": [list(c) for c in self.magnitude_ci], "magnitude_sd": list(self.magnitude_sd),
+            "plausible": list(self.plausible), "identifiable": list(self.identifiable), "flat_objective": list(self.flat),
+            "chi2_baseline": self.chi2_baseline, "chi2_fit": self.chi2_fit,
+            "heldout_rmse_before_pct": self.heldout_rmse_before_pct, "heldout_rmse_after_pct": self.heldout_rmse_after_pct,
+            "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
+            "heldout_shrink": self.shrink, "attributed": self.attributed,
+            "study_heldout_rmse_after_pct": self.study_heldout_rmse_after_pct,
+            "heldout_per_case_pct": {k: list(v) for k, v in self.heldout_per_case_pct.items()},
+            "heldout_magnitudes": {k: list(v) for k, v in self.heldout_magnitudes.items()},
+        }
+
+
+class _Model:
+    """Additive prediction model of a set of effects over dense magnitude grids (one per effect)."""
+
+    def __init__(self, surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray) -> None:
+        self.surfaces = list(surfaces)
+        self.base = base_vec
+        self.dense = []
+        self.delta = []  # (t_e, n) change from the baseline at each dense magnitude
+        for s in self.surfaces:
+            mat = s.matrix(obs)
+            d = _dense(s.grid, s.effect.discrete)
+            vals = mat if s.effect.discrete else _interp_rows(s.grid, mat, d)
+            self.dense.append(d)
+            self.delta.append(vals - base_vec[None, :])
+
+    def predict(self, idx: Sequence[int]) -> NDArray:
+        out = self.base.copy()
+        for e, k in enumerate(idx):
+            out = out + self.delta[e][k]
+        return out
+
+    def neutral_index(self) -> list[int]:
+        return [int(np.argmin(np.abs(d - s.effect.neutral))) for d, s in zip(self.dense, self.surfaces, strict=True)]
+
+    def fit(self, obs: Observations, rows: NDArray, base_ok: NDArray, passes: int = 3) -> tuple[list[int], float]:
+        """Coordinate descent over the dense grids (exact for one effect)."""
+        idx = self.neutral_index()
+        best = math.inf
+        for _ in range(passes if len(self.surfaces) > 1 else 1):
+            for e in range(len(self.surfaces)):
+                others = self.predict([k if j != e else self.neutral_index()[e] for j, k in enumerate(idx)])
+                cand = others[None, :] + self.delta[e] - self.delta[e][self.neutral_index()[e]][None, :]
+                obj = _objective(cand, obs.value, obs.sd, base_ok, rows)
+                idx[e] = int(np.nanargmin(obj))
+                best = float(obj[idx[e]])
+        return idx, best
+
+    def values(self, idx: Sequence[int]) -> tuple[float, ...]:
+        return tuple(float(d[k]) for d, k in zip(self.dense, idx, strict=True))
+
+
+def _rel(pred: NDArray, obs: Observations) -> NDArray:
+    return 100.0 * (pred - obs.value) / np.abs(obs.value)
+
+
+def _rmse(x: NDArray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+def _maxabs(x: NDArray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.max(np.abs(x))) if x.size else math.nan
+
+
+def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray, *,
+                n_bootstrap: int = 100, seed: int = 0) -> EffectFit:
+    """Fit one effect or an additive combination; held-out (leave-one-case-out) gap; bootstrap magnitudes."""
+    model = _Model(surfaces, obs, base_vec)
+    n = len(obs)
+    all_rows = np.arange(n)
+    base_ok = np.isfinite(base_vec)
+    chi2_base = float(_objective(base_vec[None], obs.value, obs.sd, base_ok, all_rows)[0])
+    idx, chi2 = model.fit(obs, all_rows, base_ok)
+    mags = model.values(idx)
+    # flat objective: for each effect the range of the 1-D objective with the others at their fit
+    flat = []
+    for e in range(len(surfaces)):
+        others = model.predict([k if j != e else model.neutral_index()[e] for j, k in enumerate(idx)])
+        cand = others[None, :] + model.delta[e] - model.delta[e][model.neutral_index()[e]][None, :]
+        obj = _objective(cand, obs.value, obs.sd, base_ok, all_rows)
+        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
+    # held-out: leave one load case out
+    cases = np.array(obs.case)
+    before = _rel(base_vec, obs)
+    after = np.full(n, np.nan)
+    held_mags = {}
+    for c in dict.fromkeys(obs.case):
+        test = cases == c
+        train = np.flatnonzero(~test)
+        if train.size == 0:
+            continue
+        k, _ = model.fit(obs, train, base_ok)
+        after[test] = _rel(model.predict(k), obs)[test]
+        held_mags[str(c)] = model.values(k)
+    per_case = {str(c): (float(np.nanmean(before[cases == c])), float(np.nanmean(after[cases == c])))
+                for c in dict.fromkeys(obs.case)}
+    studies = np.array(obs.study)
+    study_rmse = math.nan
+    if len(set(obs.study)) > 1:
+        after_s = np.full(n, np.nan)
+        for s in dict.fromkeys(obs.study):
+            test = studies == s
+            k, _ = model.fit(obs, np.flatnonzero(~test), base_ok)
+            after_s[test] = _rel(model.predict(k), obs)[test]
+        study_rmse = _rmse(after_s)
+    # bootstrap over observations
+    rng = np.random.default_rng(seed)
+    boot = []
+    for _ in range(n_bootstrap):
+        rows = rng.integers(0, n, n)
+        k, _ = model.fit(obs, rows, base_ok)
+        boot.append(model.values(k))
+    boot = np.array(boot) if boot else np.array(mags)[None]
+    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(len(surfaces)))
+    sd = tuple(float(np.std(boot[:, e])) for e in range(len(surfaces)))
+    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
+    return EffectFit(
+        names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
+        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
+        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
+        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
+        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse, heldout_magnitudes=held_mags,
+    )
+
+
+def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) -> list[tuple[str, str, float]]:
+    """Effect pairs whose standardised sensitivities (prediction change across the grid / sd) are collinear."""
+    vecs = {}
+    for name, s in surfaces.items():
+        mat = s.matrix(obs)
+        d = (mat[-1] - mat[0]) / obs.sd
+        d = np.where(np.isfinite(d), d, 0.0)
+        if np.linalg.norm(d) > 0:
+            vecs[name] = d / np.linalg.norm(d)
+    names = list(vecs)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            c = float(vecs[a] @ vecs[b])
+            if abs(c) > COLLINEAR_COS:
+                out.append((a, b, c))
+    return out
+
+
+def rank_effects(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray, *,
+                 n_bootstrap: int = 100, seed: int = 0) -> list[EffectFit]:
+    """Single-effect fits ranked by held-out RMSE shrinkage (largest first)."""
+    fits = [fit_effects([s], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed) for s in surfaces.values()]
+    fits.sort(key=lambda f: (-f.shrink if np.isfinite(f.shrink) else math.inf))
+    return fits
+
+
+def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray,
+                       ranking: Sequence[EffectFit], *, max_effects: int = 3, n_bootstrap: int = 50,
+                       seed: int = 0) -> list[EffectFit]:
+    """Greedy forward selection under the same held-out scoring; returns the accepted steps (may be empty)."""
+    if not ranking or not ranking[0].attributed:
+        return []
+    chosen = [ranking[0].names[0]]
+    steps = [ranking[0]]
+    current = ranking[0].heldout_rmse_after_pct
+    while len(chosen) < max_effects:
+        best = None
+        for name in surfaces:
+            if name in chosen:
+                continue
+            f = fit_effects([surfaces[n] for n in (*chosen, name)], obs, base_vec, n_bootstrap=0, seed=seed)
+            if best is None or f.heldout_rmse_after_pct < best.heldout_rmse_after_pct:
+                best = f
+        if best is None or not best.heldout_rmse_after_pct < (1 - MIN_COMBINATION_GAIN) * current:
+            break
+        best = fit_effects([surfaces[n] for n in best.names], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
+        chosen = list(best.names)
+        steps.append(best)
+        current = best.heldout_rmse_after_pct
+    return steps
+
+
+def apply_combination(base: Variant, surfaces: Mapping[str, ResponseSurface], fit: EffectFit) -> Variant:
+    """The base variant with every effect of ``fit`` applied at its fitted magnitude (real model)."""
+    v = base
+    for name, m in zip(fit.names, fit.magnitude, strict=True):
+        v = surfaces[name].effect.apply(v, m)
+    return v

@@ -1,0 +1,210 @@
+"""``diagnose``: localisation, single-effect ranking, greedy combination and the real-model check of the
+chosen combination; ``write_report`` writes gap_report.md, gap_report.json and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from diagnosis.attribution import (
+    EffectFit,
+    apply_combination,
+    collinear_pairs,
+    greedy_combination,
+    rank_effects,
+    response_surfaces,
+)
+from diagnosis.effects import NOT_IMPLEMENTED, Effect
+from diagnosis.localise import Localisation, case_features, localise, plot_features
+from diagnosis.measurements import Measurements
+from diagnosis.model import Variant, observations, predict, prediction_vector, relative_residuals
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnosis:
+    """Result of one diagnosis (see ``write_report`` for the files)."""
+
+    localisation: Localisation
+    ranking: tuple[EffectFit, ...]
+    combination: tuple[EffectFit, ...]
+    collinear: tuple[tuple[str, str, float], ...]
+    baseline_rmse_pct: float
+    baseline_maxdev_pct: float
+    verified: dict = field(default_factory=dict)  # real-model run at the combination's fitted magnitudes
+    effects: tuple[Effect, ...] = ()
+    not_solved_cases: tuple[str, ...] = ()
+
+    @property
+    def top(self) -> tuple[str, ...]:
+        """Names of the effects ranked (best first)."""
+        return tuple(f.names[0] for f in self.ranking)
+
+    @property
+    def attributed(self) -> tuple[str, ...]:
+        """Effects of the accepted combination (empty: no effect explains the gap)."""
+        return self.combination[-1].names if self.combination else ()
+
+    def to_dict(self) -> dict:
+        return {
+            "baseline": {"rmse_pct": self.baseline_rmse_pct, "max_abs_deviation_pct": self.baseline_maxdev_pct},
+            "localisation": {"features": self.localisation.features, "levels": self.localisation.levels,
+                             "residuals": self.localisation.residuals.to_dict("records")},
+            "ranking": [f.to_dict() for f in self.ranking],
+            "combination": [f.to_dict() for f in self.combination],
+            "attributed": list(self.attributed),
+            "collinear": [list(c) for c in self.collinear],
+            "verified_combination": self.verified,
+            "effects": [e.describe() for e in self.effects],
+            "not_implemented_effects": list(NOT_IMPLEMENTED),
+            "not_solved_cases": list(self.not_solved_cases),
+        }
+
+
+def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect], *, surfaces=None,
+             baseline=None, n_bootstrap: int = 100, seed: int = 0, verify: bool = True, progress=None) -> Diagnosis:
+    """Diagnose the gap between ``base`` (the model) and ``measurements``.
+
+    ``surfaces`` / ``baseline`` may be precomputed (``response_surfaces``, ``predict``) for the same ``base``
+    and cases; the measurements then only enter the fits.
+    """
+    obs = observations(measurements)
+    baseline = predict(base) if baseline is None else baseline
+    if surfaces is None:
+        surfaces = response_surfaces(base, effects, baseline=baseline, progress=progress)
+    surfaces = {e.name: surfaces[e.name] for e in effects}
+    base_vec = prediction_vector(baseline, obs)
+    feats = case_features(base.pm.model, base.cases)
+    loc = localise(obs, base_vec, feats, seed=seed)
+    rel = 100.0 * relative_residuals(base_vec, obs)
+    finite = rel[np.isfinite(rel)]
+    ranking = rank_effects(surfaces, obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
+    combo = greedy_combination(surfaces, obs, base_vec, ranking, n_bootstrap=n_bootstrap, seed=seed)
+    verified = {}
+    if verify and combo:
+        v = apply_combination(base, surfaces, combo[-1])
+        vec = prediction_vector(predict(v), obs)
+        r = 100.0 * relative_residuals(vec, obs)
+        rf = r[np.isfinite(r)]
+        verified = {"effects": list(combo[-1].names), "magnitude": list(combo[-1].magnitude),
+                    "in_sample_rmse_pct": float(np.sqrt(np.mean(rf**2))) if rf.size else math.nan,
+                    "in_sample_max_abs_deviation_pct": float(np.max(np.abs(rf))) if rf.size else math.nan,
+                    "per_case_residual_pct": {c: float(np.nanmean(r[np.array(obs.case) == c])) for c in obs.cases}}
+    not_solved = tuple(c for c in obs.cases if not np.all(np.isfinite(base_vec[np.array(obs.case) == c])))
+    return Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
+                     float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan,
+                     float(np.max(np.abs(finite))) if finite.size else math.nan, verified, tuple(effects), not_solved)
+
+
+def _fmt(x, f=".1f") -> str:
+    return "nan" if x is None or not np.isfinite(x) else format(x, f)
+
+
+def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command: str = "") -> str:
+    """Markdown text of the report."""
+    L = [f"# {title}", ""]
+    if command:
+        L += [f"Command: `{command}`", ""]
+    L += ["## Where the gap lies", "",
+          f"Baseline (no effect): RMSE {_fmt(d.baseline_rmse_pct)}% and maximal |deviation| {_fmt(d.baseline_maxdev_pct)}% "
+          "of the measured values, in each measurement's own normalisation.", ""]
+    if d.not_solved_cases:
+        L += [f"Not solved by the baseline model (left out of the gap): {', '.join(d.not_solved_cases)}", ""]
+    L += ["| load case | level | quantity | measured | predicted | residual % | z |", "|---|---|---|---|---|---|---|"]
+    for r in d.localisation.residuals.itertuples(index=False):
+        L.append(f"| {r.load_case} | {r.level} | {r.quantity} | {r.measured:.3g} | {_fmt(r.predicted, '.3g')} | "
+                 f"{_fmt(r.residual_pct, '+.1f')} | {_fmt(r.z, '+.2f')} |")
+    L += ["", "Feature trends (slope of the residual, percent per unit, bootstrap 68% interval):", "",
+          "| feature | slope | 68% CI | Pearson r |", "|---|---|---|---|"]
+    for f, info in d.localisation.features.items():
+        if info["testable"]:
+            L.append(f"| {f} | {info['slope_pct_per_unit']:+.3f} | [{info['slope_ci68'][0]:+.3f}, {info['slope_ci68'][1]:+.3f}] "
+                     f"| {info['pearson_r']:+.2f} |")
+        else:
+            L.append(f"| {f} | not testable ({info['n_distinct']} distinct values) | | |")
+    L += ["", "Per level: " + "; ".join(f"{lv} mean {v['mean_residual_pct']:+.1f}% (n={v['n']})" for lv, v in d.localisation.levels.items()),
+          "", "## Which effect", "",
+          "Held-out = leave one load case out (fit on the others, score the held-out case).", "",
+          "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out max dev after % | shrink |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for i, f in enumerate(d.ranking, 1):
+        L.append(f"| {i} | {f.names[0]} | {f.magnitude[0]:.3g} | [{f.magnitude_ci[0][0]:.3g}, {f.magnitude_ci[0][1]:.3g}] | "
+                 f"{'yes' if f.plausible[0] else 'NO'} | {'yes' if f.identifiable[0] else 'no (flat objective)'} | "
+                 f"{_fmt(f.heldout_rmse_before_pct)} -> {_fmt(f.heldout_rmse_after_pct)} | {_fmt(f.heldout_maxdev_after_pct)} | "
+                 f"{100 * f.shrink:.0f}% |")
+    if d.collinear:
+        L += ["", "Collinear (the data cannot separate them): " + "; ".join(f"{a} ~ {b} (cos {c:+.2f})" for a, b, c in d.collinear)]
+    L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
+    if not d.combination:
+        L.append("No effect passes the attribution rule (held-out shrink >= 25% and in-sample chi2 drop >= 9, "
+                 "identifiable): the gap is not attributed to any effect of the library.")
+    for f in d.combination:
+        mags = ", ".join(f"{n} = {m:.3g} [{lo:.3g}, {hi:.3g}]" for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
+        L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}%, held-out max |dev| {_fmt(f.heldout_maxdev_after_pct)}%")
+    if d.verified:
+        v = d.verified
+        L += ["", f"Real-model run with {', '.join(v['effects'])} at the fitted magnitudes: in-sample RMSE "
+              f"{_fmt(v['in_sample_rmse_pct'])}%, max |dev| {_fmt(v['in_sample_max_abs_deviation_pct'])}%."]
+    L += ["", "## Effect library", ""]
+    for e in d.effects:
+        L.append(f"- **{e.name}** ({e.parameter}, off at {e.neutral:g}, literature {e.literature_range[0]:g}-{e.literature_range[1]:g}): "
+                 f"{e.description}. {e.citation}")
+    L.append(f"- not implemented: {', '.join(NOT_IMPLEMENTED)}")
+    return "\n".join(L) + "\n"
+
+
+def plot_ranking(d: Diagnosis, path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lumbarload.atomic import atomic_path
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = [f.names[0] for f in d.ranking]
+    x = np.arange(len(names))
+    ax.bar(x - 0.2, [f.heldout_rmse_before_pct for f in d.ranking], 0.4, label="before")
+    ax.bar(x + 0.2, [f.heldout_rmse_after_pct for f in d.ranking], 0.4, label="after (held-out)")
+    ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("RMSE of residuals (%)")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def write_report(d: Diagnosis, out_dir, *, command: str = "", figures: bool = True, extra: dict | None = None) -> dict[str, Path]:
+    """gap_report.md, gap_report.json and (optionally) residuals_vs_features.png, effect_ranking.png."""
+    from lumbarload.atomic import write_text_atomic
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = d.to_dict()
+    doc["command"] = command
+    if extra:
+        doc.update(extra)
+    files = {"gap_report.md": write_text_atomic(out / "gap_report.md", format_report(d, command=command)),
+             "gap_report.json": write_text_atomic(out / "gap_report.json", json.dumps(doc, indent=2, default=_json) + "\n")}
+    if figures:
+        files["residuals_vs_features.png"] = plot_features(d.localisation, out / "residuals_vs_features.png")
+        files["effect_ranking.png"] = plot_ranking(d, out / "effect_ranking.png")
+    return files
+
+
+def _json(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

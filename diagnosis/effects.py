@@ -1,0 +1,382 @@
+"""The effect library: named, physically modelled changes to the model that static optimisation leaves out.
+
+Each effect is a frozen dataclass with one parameter (``parameter``, unit in the name), the value at which
+the effect is off (``neutral``), a literature range with its citation, the grid on which a diagnosis
+evaluates the real model (``grid``), and ``apply(variant, value) -> Variant`` that changes model *inputs*
+(load-case posture, segment masses, muscle strengths, the criterion, or mechanics modifiers that add
+forces / bounds / passive stiffness inside the per-case computation of ``pipeline.mechanics``). No effect
+touches outputs.
+
+Effects that need the ``modifiers`` hook of ``pipeline.mechanics.solve_load_cases`` (intra-abdominal
+pressure, co-contraction, passive stiffness) report ``available() == False`` on a pipeline without it.
+Not implemented (named by the issue, left out for time): posterior shift of the centre of rotation and
+curved muscle paths; they are listed in ``NOT_IMPLEMENTED`` and in every report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagnosis.model import Variant
+
+log = logging.getLogger(__name__)
+
+#: Abdominal (antagonist in extension tasks) muscle groups of musclemodel.
+ABDOMINAL_GROUPS: tuple[str, ...] = ("rectus_abdominis", "internal_oblique", "external_oblique")
+#: Area of the diaphragm / pelvic-floor "piston" on which the intra-abdominal pressure acts, m2 (assumed
+#: transverse abdominal cross-section of an adult, the order of magnitude of the piston models cited by
+#: Arjmand & Shirazi-Adl 2006; recorded in every report as an assumption).
+IAP_AREA_M2 = 0.03
+#: Anterior offset of the IAP force's line of action from the T12/L1 joint centre, m (centre of the
+#: abdominal cross-section anterior of the spine; assumption).
+IAP_LEVER_M = 0.05
+#: Reference lever of the hand-load moment scaling (per 100 N m of external flexion moment at L4/L5).
+MOMENT_SCALE_N_M = 100.0
+HAND_MOMENT_LEVEL = "L4_L5"
+NOT_IMPLEMENTED: tuple[str, ...] = ("cor_posterior_shift", "curved_muscle_paths")
+
+
+def _has_modifier_hook() -> bool:
+    from pipeline.mechanics import solve_load_cases
+
+    return "modifiers" in inspect.signature(solve_load_cases).parameters
+
+
+@functools.lru_cache(maxsize=4096)
+def _flexion_required_n_m(model_id: int, model, case) -> float:
+    from musclemodel.dynamics import joint_loads_required
+    from musclemodel.posture import pose
+
+    posture = pose(model.chain, model.neutral, case)
+    req = joint_loads_required(model.chain, posture, case)
+    return float(req.moment_vector_n_m([f"{HAND_MOMENT_LEVEL}/flexion"])[0])
+
+
+def hand_load_moment_n_m(model, case) -> float:
+    """External flexion moment of the hand load about L4/L5 (N m, positive = flexing), from ``pin.rnea``:
+    required extensor moment of the case minus that of the same posture without the load."""
+    if case.hand_load_kg <= 0:
+        return 0.0
+    with_load = _flexion_required_n_m(id(model), model, case)
+    without = _flexion_required_n_m(id(model), model, dataclasses.replace(case, hand_load_kg=0.0))
+    return -(with_load - without)
+
+
+def external_flexion_moment_n_m(model, case) -> float:
+    """External (gravity + hand load) flexion moment about L4/L5 in the case's posture, N m (positive flexing)."""
+    return -_flexion_required_n_m(id(model), model, case)
+
+
+@dataclass(frozen=True)
+class Effect:
+    """Base of the effect library (see the module docstring)."""
+
+    name: str = ""
+    parameter: str = ""
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (0.0, 1.0)
+    grid: tuple[float, ...] = ()
+    citation: str = ""
+    description: str = ""
+    discrete: bool = False
+    needs_hook: bool = False
+
+    def available(self) -> bool:
+        """Whether this pipeline can apply the effect."""
+        return not self.needs_hook or _has_modifier_hook()
+
+    def apply(self, v: Variant, value: float) -> Variant:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def in_range(self, value: float) -> bool:
+        lo, hi = self.literature_range
+        return lo <= value <= hi
+
+    def describe(self) -> dict:
+        return {"name": self.name, "parameter": self.parameter, "neutral": self.neutral,
+                "literature_range": list(self.literature_range), "grid": list(self.grid),
+                "citation": self.citation, "description": self.description, "discrete": self.discrete}
+
+
+# --- load-case (posture) effects --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BackwardLean(Effect):
+    """Backward lean under anterior loads: the trunk extends by ``value`` deg per 10 N m of the hand load's
+    flexion moment about L4/L5 (pelvis and lumbar spine share it as in flexion), moving the upper-body COM
+    posteriorly."""
+
+    name: str = "backward_lean"
+    parameter: str = "lean_deg_per_10_n_m"
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (0.0, 1.0)
+    grid: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    citation: str = ("Lerchl 2022 discussion (subjects lean back holding loads away from the body; not modelled); "
+                     "range assumed: up to about 10-15 deg of extension for 20 kg at 55-60 cm (Wilke 2001 task)")
+    description: str = "extra trunk extension proportional to the anterior hand-load moment"
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        model = v.pm.model
+        cases = []
+        for c in v.cases:
+            m = hand_load_moment_n_m(model, c)
+            if m > 0 and value != 0:
+                lean = value * m / 10.0
+                c = dataclasses.replace(c, trunk_flexion_deg=max(-30.0, c.trunk_flexion_deg - lean))
+            cases.append(c)
+        return dataclasses.replace(v.with_cases(cases), label=f"{v.label}+{self.name}={value:g}")
+
+
+@dataclass(frozen=True)
+class LumbopelvicRhythm(Effect):
+    """Share of trunk flexion done by pelvic rotation (``LoadCase.pelvis_share``), Lerchl 2022 fixed it at 0.40."""
+
+    name: str = "lumbopelvic_rhythm"
+    parameter: str = "pelvis_share"
+    neutral: float = 0.40
+    literature_range: tuple[float, float] = (0.25, 0.60)
+    grid: tuple[float, ...] = (0.20, 0.30, 0.40, 0.50, 0.60)
+    citation: str = ("Lerchl 2022 (0.40 after Liu 2018, Wong 2006); lumbar/pelvic ratios vary between subjects "
+                     "and flexion angles (range assumed 0.25-0.60)")
+    description: str = "pelvic share of trunk flexion (the lumbar spine takes the rest)"
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        cases = [dataclasses.replace(c, pelvis_share=float(value)) if c.hip_flexion_deg is None else c for c in v.cases]
+        return dataclasses.replace(v.with_cases(cases), label=f"{v.label}+{self.name}={value:g}")
+
+
+# --- model effects ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MaxMuscleStress(Effect):
+    """Maximal muscle stress sigma_max (MPa): every fascicle's max force = sigma_max x PCSA."""
+
+    name: str = "sigma_max"
+    parameter: str = "sigma_max_mpa"
+    neutral: float = 1.0
+    literature_range: tuple[float, float] = (0.3, 1.5)
+    grid: tuple[float, ...] = (0.6, 0.8, 1.0, 1.25, 1.5)
+    citation: str = "Lerchl 2022 (0.6 then 1.0 MPa); 0.3-1.0 MPa in lumbar models (range assumed 0.3-1.5)"
+    description: str = "maximal muscle stress (upper bounds of the static optimisation)"
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        model = v.pm.model
+        f = float(value) / float(v.options.sigma_max_mpa)
+        muscles = tuple(dataclasses.replace(m, max_force_n=m.max_force_n * f) for m in model.muscles)
+        out = v.with_model(dataclasses.replace(model, muscles=muscles))
+        return dataclasses.replace(out, options=dataclasses.replace(v.options, sigma_max_mpa=float(value)),
+                                   label=f"{v.label}+{self.name}={value:g}")
+
+
+@dataclass(frozen=True)
+class CriterionExponent(Effect):
+    """Exponent p of the criterion sum (F/PCSA)^p (2 = sum of squares, 3 = Lerchl's cubic stress sum)."""
+
+    name: str = "criterion"
+    parameter: str = "criterion_exponent"
+    neutral: float = 3.0
+    literature_range: tuple[float, float] = (2.0, 3.0)
+    grid: tuple[float, ...] = (2.0, 3.0)
+    citation: str = "Crowninshield & Brand 1981 (p = 3); sum of squares common in OpenSim/AnyBody studies"
+    description: str = "optimisation criterion (the pipeline exposes p = 2 and 3 by name)"
+    discrete: bool = True
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        name = {2.0: "squares", 3.0: "cubic"}.get(float(value))
+        if name is None:
+            from diagnosis.attribution import DiagnosisError
+
+            raise DiagnosisError("criterion", f"exponent {value} not offered by pipeline.mechanics", "use 2 or 3")
+        return dataclasses.replace(v, options=dataclasses.replace(v.options, criterion=name),
+                                   label=f"{v.label}+{self.name}={value:g}")
+
+
+@dataclass(frozen=True)
+class UpperBodyMass(Effect):
+    """Scale of the mass of the upper body (T12 and above, head-neck, arms) at unchanged COM positions; the
+    chain and the neutral posture are rebuilt with the scaled masses (``musclemodel.model.build_model``)."""
+
+    name: str = "upper_body_mass"
+    parameter: str = "upper_body_mass_scale"
+    neutral: float = 1.0
+    literature_range: tuple[float, float] = (0.85, 1.15)
+    grid: tuple[float, ...] = (0.8, 0.9, 1.0, 1.1, 1.2)
+    citation: str = ("trunk 41.6% (Pearsall 1996) vs 46.8% (Plagenhoef 1983) of body mass: about +-12% between "
+                     "anthropometric tables (shared/data/README.md)")
+    description: str = "upper-body mass (gravity load above the lumbar spine)"
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        from musclemodel.chain import UPPER_BODY_SEGMENTS
+        from musclemodel.model import build_model
+
+        if float(value) == 1.0:
+            return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
+        pm = v.pm
+        scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
+        segs = tuple(
+            dataclasses.replace(s, mass_kg=s.mass_kg * float(value), inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * float(value))
+            if s.segment in scaled else s for s in pm.masses.segments
+        )
+        masses = dataclasses.replace(pm.masses, segments=segs)
+        model = build_model(pm.landmarks, masses, muscles=pm.model.muscles, ligaments=pm.model.ligaments)
+        out = dataclasses.replace(v, pm=dataclasses.replace(pm, masses=masses, model=model))
+        return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
+
+
+# --- mechanics-modifier effects (need the pipeline.mechanics ``modifiers`` hook) ------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class IAPModifier:
+    """Intra-abdominal pressure P = base + gain x (external L4/L5 flexion moment / 100 N m), kPa, acting on the
+    diaphragm (area ``IAP_AREA_M2``) as an upward force on the upper body along its superior axis, its line of
+    action ``IAP_LEVER_M`` anterior of the T12/L1 joint centre (extensor moment, unloading force); the
+    pelvic-floor reaction acts on the pelvis, below every lumbar joint."""
+
+    gain_kpa_per_100_n_m: float = 0.0
+    base_kpa: float = 0.0
+
+    def pressure_kpa(self, external_moment_n_m: float) -> float:
+        return max(0.0, self.base_kpa + self.gain_kpa_per_100_n_m * max(0.0, external_moment_n_m) / MOMENT_SCALE_N_M)
+
+    def required_loads(self, pm, case, posture, required):
+        k_top = required.index("T12_L1")
+        ext_flex = -float(required.moment_vector_n_m([f"{HAND_MOMENT_LEVEL}/flexion"])[0])
+        p_pa = 1000.0 * self.pressure_kpa(ext_flex)
+        if p_pa <= 0:
+            return required
+        rot_top = required.joint_rotation_world[k_top]
+        force_w = p_pa * IAP_AREA_M2 * rot_top[:, 2]
+        point_w = required.joint_origin_world_m[k_top] + IAP_LEVER_M * rot_top[:, 0]
+        m_w = np.array(required.required_moment_world_n_m, copy=True)
+        f_w = np.array(required.required_force_world_n, copy=True)
+        for k in range(len(required.joint_names)):
+            m_w[k] -= np.cross(point_w - required.joint_origin_world_m[k], force_w)
+            f_w[k] -= force_w
+        rots = required.joint_rotation_world
+        m_loc = np.einsum("kji,kj->ki", rots, m_w)
+        f_loc = np.einsum("kji,kj->ki", rots, f_w)
+        return dataclasses.replace(required, required_moment_world_n_m=m_w, required_force_world_n=f_w,
+                                   required_moment_local_n_m=m_loc, required_force_local_n=f_loc)
+
+
+@dataclass(frozen=True)
+class IntraAbdominalPressure(Effect):
+    """Intra-abdominal pressure rising with trunk load (see ``IAPModifier``)."""
+
+    name: str = "intra_abdominal_pressure"
+    parameter: str = "iap_gain_kpa_per_100_n_m"
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (0.0, 10.0)
+    grid: tuple[float, ...] = (0.0, 2.5, 5.0, 7.5, 10.0)
+    citation: str = ("Stokes 2010 (IAP 5-10 kPa in loaded tasks, 18-31% less compression from 5 to 10 kPa); "
+                     "Arjmand & Shirazi-Adl 2006 (about 19% less compression); gain range assumed")
+    description: str = "pressure on the diaphragm: extensor moment and unloading force on the upper body"
+    needs_hook: bool = True
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        mods = v.modifiers + ((IAPModifier(float(value)),) if value else ())
+        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+
+
+@dataclass(frozen=True, eq=False)
+class CoContractionModifier:
+    """Minimum activation of the abdominal groups: their forces a_min x Fmax are imposed (moments taken off the
+    required moment, forces added to the joint loads); the optimiser balances the rest."""
+
+    min_activation: float = 0.0
+
+    def muscle_force_floor_n(self, pm, case, posture):
+        groups = np.array([m.group in ABDOMINAL_GROUPS for m in pm.model.muscles])
+        fmax = np.array([m.max_force_n for m in pm.model.muscles])
+        return np.where(groups, self.min_activation * fmax, 0.0)
+
+
+@dataclass(frozen=True)
+class CoContraction(Effect):
+    """Antagonist co-contraction: abdominal minimum activation (static optimisation has none)."""
+
+    name: str = "co_contraction"
+    parameter: str = "abdominal_min_activation"
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (0.0, 0.10)
+    grid: tuple[float, ...] = (0.0, 0.025, 0.05, 0.075, 0.10)
+    citation: str = "Grenier & McGill 2007 (abdominal bracing: +15% compression); range assumed 0-10% activation"
+    description: str = "minimum activation of rectus abdominis and the obliques"
+    needs_hook: bool = True
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        mods = v.modifiers + ((CoContractionModifier(float(value)),) if value else ())
+        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+
+
+@dataclass(frozen=True, eq=False)
+class PassiveStiffnessModifier:
+    """Scale of the ligament force-length laws (eq. 1 stiffnesses) and of the disc moment-rotation laws."""
+
+    scale: float = 1.0
+
+    def ligament_laws(self, laws):
+        return tuple(dataclasses.replace(w, k_nl_n_per_m_e=w.k_nl_n_per_m_e * self.scale,
+                                         k_lin_n_per_m=w.k_lin_n_per_m * self.scale,
+                                         f_a_n=w.f_a_n * self.scale, f_b_n=w.f_b_n * self.scale) for w in laws)
+
+    def disc_moments(self, disc):
+        return {j: np.asarray(m) * self.scale for j, m in disc.items()}
+
+
+@dataclass(frozen=True)
+class PassiveStiffness(Effect):
+    """Passive-tissue stiffness: one scale on ligament and disc laws."""
+
+    name: str = "passive_stiffness"
+    parameter: str = "passive_stiffness_scale"
+    neutral: float = 1.0
+    literature_range: tuple[float, float] = (0.5, 2.0)
+    grid: tuple[float, ...] = (0.5, 0.75, 1.0, 1.5, 2.0)
+    citation: str = ("Pintar 1992 ligament stiffness (wide inter-specimen scatter); Arjmand & Shirazi-Adl 2006 "
+                     "(passive share of the flexion moment up to 77% at 40-65 deg); range assumed 0.5-2")
+    description: str = "ligament and disc stiffness"
+    needs_hook: bool = True
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        mods = v.modifiers + ((PassiveStiffnessModifier(float(value)),) if value != 1.0 else ())
+        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+
+
+LIBRARY: tuple[Effect, ...] = (
+    IntraAbdominalPressure(), CoContraction(), BackwardLean(), PassiveStiffness(), LumbopelvicRhythm(),
+    UpperBodyMass(), MaxMuscleStress(), CriterionExponent(),
+)
+
+
+def effect_by_name(name: str) -> Effect:
+    for e in LIBRARY:
+        if e.name == name:
+            return e
+    from diagnosis.attribution import DiagnosisError
+
+    raise DiagnosisError("--effects", f"unknown effect {name!r}", f"use all or names from {', '.join(e.name for e in LIBRARY)}")
+
+
+def select_effects(spec: str | None) -> tuple[Effect, ...]:
+    """``all`` / None: every available effect; else comma-separated names (unavailable ones refused)."""
+    if spec is None or spec.strip() in ("", "all"):
+        return tuple(e for e in LIBRARY if e.available())
+    out = []
+    for n in (s.strip() for s in spec.split(",") if s.strip()):
+        e = effect_by_name(n)
+        if not e.available():
+            from diagnosis.attribution import DiagnosisError
+
+            raise DiagnosisError("--effects", f"effect {n} needs the pipeline.mechanics modifiers hook", "update pipeline")
+        out.append(e)
+    return tuple(out)

@@ -1,0 +1,114 @@
+"""Where the gap lies: residuals per load case, level and quantity, and the load-case features they follow.
+
+Features of a load case (``case_features``): trunk flexion, the external flexion moment of the hand load about
+L4/L5 (``pin.rnea`` with and without the load), hand-load distance and mass, arm elevation, lateral bending,
+axial rotation. Per feature: the least-squares slope of the relative residual (percent) against the feature,
+Pearson r, and a bootstrap 68% interval of the slope (resampling observations, seeded); a feature with fewer
+than three distinct values is reported as not testable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagnosis.effects import hand_load_moment_n_m
+from diagnosis.model import Observations
+
+FEATURES: tuple[str, ...] = (
+    "trunk_flexion_deg", "hand_moment_L4_L5_n_m", "hand_load_distance_cm", "hand_load_kg", "arm_elevation_deg",
+    "lateral_bending_deg", "axial_rotation_deg",
+)
+
+
+def case_features(model, cases) -> dict[str, dict[str, float]]:
+    """``case name -> feature -> value`` for the given ``LoadCase`` objects on ``model`` (a SpineModel)."""
+    out = {}
+    for c in cases:
+        out[c.name] = {
+            "trunk_flexion_deg": c.trunk_flexion_deg, "hand_moment_L4_L5_n_m": hand_load_moment_n_m(model, c),
+            "hand_load_distance_cm": c.hand_load_distance_cm if c.hand_load_kg > 0 else 0.0,
+            "hand_load_kg": c.hand_load_kg, "arm_elevation_deg": c.arm_elevation_deg,
+            "lateral_bending_deg": abs(c.lateral_bending_deg), "axial_rotation_deg": abs(c.axial_rotation_deg),
+        }
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Localisation:
+    """Residual table (pandas) and per-feature / per-level summaries."""
+
+    residuals: object  # DataFrame: load_case, level, quantity, measured, predicted, residual_pct, z, features...
+    features: dict  # feature -> {slope_pct_per_unit, slope_ci68, pearson_r, n_distinct, testable}
+    levels: dict  # level -> {mean_residual_pct, rmse_pct, n}
+
+    def to_dict(self) -> dict:
+        return {"residuals": self.residuals.to_dict("records"), "features": self.features, "levels": self.levels}
+
+
+def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 200, seed: int = 0) -> Localisation:
+    """Residuals of the baseline prediction ``pred_vec`` against ``obs`` and their feature trends."""
+    import pandas as pd
+
+    rel = 100.0 * (pred_vec - obs.value) / np.abs(obs.value)
+    df = pd.DataFrame({
+        "load_case": list(obs.case), "level": [k[1] for k in obs.key], "quantity": list(obs.rows["quantity"]),
+        "measured": obs.value, "predicted": pred_vec, "residual_pct": rel, "z": (pred_vec - obs.value) / obs.sd,
+    })
+    for f in FEATURES:
+        df[f] = [features.get(c, {}).get(f, math.nan) for c in obs.case]
+    ok = df[np.isfinite(df["residual_pct"])]
+    rng = np.random.default_rng(seed)
+    feats = {}
+    for f in FEATURES:
+        x = ok[f].to_numpy(float)
+        y = ok["residual_pct"].to_numpy(float)
+        nd = len(np.unique(x[np.isfinite(x)]))
+        if nd < 3 or len(x) < 3:
+            feats[f] = {"testable": False, "n_distinct": nd, "slope_pct_per_unit": math.nan, "slope_ci68": [math.nan, math.nan],
+                        "pearson_r": math.nan}
+            continue
+        slope = float(np.polyfit(x, y, 1)[0])
+        boots = []
+        for _ in range(n_bootstrap):
+            i = rng.integers(0, len(x), len(x))
+            if len(np.unique(x[i])) >= 2:
+                boots.append(np.polyfit(x[i], y[i], 1)[0])
+        ci = [float(np.percentile(boots, 16)), float(np.percentile(boots, 84))] if boots else [math.nan, math.nan]
+        r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 else math.nan
+        feats[f] = {"testable": True, "n_distinct": nd, "slope_pct_per_unit": slope, "slope_ci68": ci, "pearson_r": r}
+    levels = {}
+    for lv, g in ok.groupby("level"):
+        r = g["residual_pct"].to_numpy(float)
+        levels[str(lv)] = {"mean_residual_pct": float(np.mean(r)), "rmse_pct": float(np.sqrt(np.mean(r**2))), "n": len(r)}
+    return Localisation(df, feats, levels)
+
+
+def plot_features(loc: Localisation, path) -> object:
+    """Figure: relative residual (percent) against each feature, one panel per feature."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lumbarload.atomic import atomic_path
+
+    fig, axes = plt.subplots(2, 4, figsize=(14, 6.5))
+    df = loc.residuals
+    for ax, f in zip(axes.ravel(), FEATURES, strict=False):
+        for lv, g in df.groupby("level"):
+            ax.plot(g[f], g["residual_pct"], "o", label=str(lv), alpha=0.8)
+        info = loc.features[f]
+        title = f if not info["testable"] else f"{f}\nslope {info['slope_pct_per_unit']:+.2f} %/unit, r={info['pearson_r']:+.2f}"
+        ax.set_title(title, fontsize=8)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_ylabel("residual (%)", fontsize=8)
+    axes.ravel()[-1].axis("off")
+    axes.ravel()[0].legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return path

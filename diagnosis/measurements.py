@@ -1,0 +1,203 @@
+"""Measurements file: the in-vivo (or synthetic) data a diagnosis compares the model with.
+
+One row per measurement, columns ``MEASUREMENT_COLUMNS``:
+
+subject_id, load_case, level, quantity, value, sd, normalisation, source
+
+- ``level``: a lumbar joint name of ``landmarks.labels.LUMBAR_JOINTS`` (``"L4_L5"``; ``"L4-L5"`` is accepted),
+  or ``"all"`` for activations.
+- ``quantity``: one of ``QUANTITIES`` or ``activation:<group>`` (a musclemodel group, e.g.
+  ``activation:longissimus``; the group's force-weighted mean activation F/Fmax).
+- ``normalisation``: ``"absolute"`` (compare the value as it is: compression_N, ap_shear_N,
+  implant_force_N in N, activation in 0-1) or ``"standing"`` (compare ``value / value(standing)`` of the
+  same subject, level and quantity with the model's ``prediction / prediction(standing)``;
+  ``ratio_to_standing`` rows are ratios already, ``value`` = 1 for standing). Intradiscal pressure
+  (``idp_MPa``) is proportional to disc compression (Nachemson 1960) and is compared normalised to standing;
+  an implant force (Rohlmann 2008 telemetric vertebral body replacement) likewise.
+- ``sd``: the measurement's standard deviation in its own units (> 0).
+
+The bundled in-vivo data (``BUNDLED_FILE``) are derived from ``pipeline/data/invivo_reference.csv`` (the
+one source of truth) by :func:`from_invivo_reference`; ``python -m diagnosis.measurements`` rewrites it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from landmarks.errors import BadInputError
+from landmarks.labels import LUMBAR_JOINTS
+
+log = logging.getLogger(__name__)
+
+MEASUREMENT_COLUMNS: tuple[str, ...] = (
+    "subject_id", "load_case", "level", "quantity", "value", "sd", "normalisation", "source",
+)
+QUANTITIES: tuple[str, ...] = (
+    "compression_N", "ap_shear_N", "lateral_shear_N", "idp_MPa", "implant_force_N", "ratio_to_standing",
+)
+ACTIVATION_PREFIX = "activation:"
+NORMALISATIONS: tuple[str, ...] = ("absolute", "standing")
+STANDING_CASE = "standing"
+ALL_LEVELS = "all"
+BUNDLED_FILE: Path = Path(__file__).parent / "data" / "invivo_measurements.csv"
+
+#: Standard deviations assumed for the bundled rows (the sources give none for this single subject):
+#: exact abstract values are rounded to 0.1 MPa (uniform rounding error sd = 0.1/sqrt(12) = 0.029 MPa,
+#: taken as 0.05 MPa with the day-to-day variation); values read from a figure get 10% of the value.
+SD_EXACT_IDP_MPA = 0.05
+SD_FIGURE_FRACTION = 0.10
+_REFERENCE_MEASURES = {"IDP_MPa": "idp_MPa", "ratio_to_standing_pct": "ratio_to_standing"}
+
+
+class MeasurementError(BadInputError):
+    """A measurements file or row the diagnosis refuses."""
+
+
+@dataclass(frozen=True, eq=False)
+class Measurements:
+    """A validated measurements table (``table``: pandas DataFrame with ``MEASUREMENT_COLUMNS``)."""
+
+    table: object
+    origin: str = "<memory>"
+
+    @property
+    def load_cases(self) -> tuple[str, ...]:
+        """Load-case names in first-appearance order, standing first when present."""
+        names = list(dict.fromkeys(self.table["load_case"]))
+        names.sort(key=lambda n: n != STANDING_CASE)
+        return tuple(names)
+
+    @property
+    def studies(self) -> tuple[str, ...]:
+        """Distinct sources (one study per source string)."""
+        return tuple(dict.fromkeys(self.table["source"]))
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+
+def _level(raw: object, src: str) -> str:
+    s = str(raw).strip().replace("-", "_").replace("/", "_")
+    if s == ALL_LEVELS or s in LUMBAR_JOINTS:
+        return s
+    raise MeasurementError(src, f"level {raw!r} is not a lumbar joint", f"use one of {', '.join(LUMBAR_JOINTS)} or 'all'")
+
+
+def validate_table(df, origin: str = "<memory>") -> Measurements:
+    """Check columns, quantities, levels, normalisations and numbers; return ``Measurements``.
+
+    Raises
+    ------
+    MeasurementError
+        Missing columns, unknown quantity/level/normalisation, non-finite value, sd <= 0, a standing-normalised
+        row without its standing row.
+    """
+    missing = [c for c in MEASUREMENT_COLUMNS if c not in df.columns]
+    if missing:
+        raise MeasurementError(origin, f"missing column(s) {', '.join(missing)}", f"give the columns {', '.join(MEASUREMENT_COLUMNS)}")
+    if len(df) == 0:
+        raise MeasurementError(origin, "no measurement rows", "add at least one row")
+    df = df.loc[:, list(MEASUREMENT_COLUMNS)].copy()
+    levels, values, sds = [], [], []
+    for i, r in enumerate(df.itertuples(index=False), start=2):
+        src = f"{origin}: row {i}"
+        q = str(r.quantity)
+        if q not in QUANTITIES and not (q.startswith(ACTIVATION_PREFIX) and len(q) > len(ACTIVATION_PREFIX)):
+            raise MeasurementError(src, f"quantity {q!r} unknown", f"use one of {', '.join(QUANTITIES)} or activation:<group>")
+        if str(r.normalisation) not in NORMALISATIONS:
+            raise MeasurementError(src, f"normalisation {r.normalisation!r} unknown", f"use one of {', '.join(NORMALISATIONS)}")
+        try:
+            v, s = float(r.value), float(r.sd)
+        except (TypeError, ValueError):
+            raise MeasurementError(src, f"value {r.value!r} / sd {r.sd!r} not numbers", "write numbers") from None
+        if not math.isfinite(v):
+            raise MeasurementError(src, f"value {r.value!r} is not finite", "give a finite value")
+        if not (math.isfinite(s) and s > 0):
+            raise MeasurementError(src, f"sd {r.sd!r} must be a positive number", "give the measurement's standard deviation")
+        if q == "ratio_to_standing" and r.normalisation != "standing":
+            raise MeasurementError(src, "ratio_to_standing rows must have normalisation 'standing'", "write standing")
+        levels.append(_level(r.level, src))
+        values.append(v)
+        sds.append(s)
+    df["level"] = levels
+    df["value"] = np.array(values)
+    df["sd"] = np.array(sds)
+    for col in ("subject_id", "load_case", "quantity", "normalisation", "source"):
+        df[col] = df[col].astype(str)
+    norm = df[(df["normalisation"] == "standing") & (df["quantity"] != "ratio_to_standing")]
+    for key, _ in norm.groupby(["subject_id", "level", "quantity"]):
+        sel = (df["subject_id"] == key[0]) & (df["level"] == key[1]) & (df["quantity"] == key[2])
+        if not (df.loc[sel, "load_case"] == STANDING_CASE).any():
+            raise MeasurementError(origin, f"{key[2]} at {key[1]} of {key[0]} is normalised to standing but has no standing row",
+                                   "add the standing measurement or use normalisation 'absolute'")
+    return Measurements(df.reset_index(drop=True), origin)
+
+
+def read_measurements(path: str | Path) -> Measurements:
+    """Read and validate a measurements CSV."""
+    import pandas as pd
+
+    path = Path(path)
+    try:
+        df = pd.read_csv(path, comment="#")
+    except FileNotFoundError:
+        raise MeasurementError(str(path), "file not found", "give an existing measurements CSV") from None
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise MeasurementError(str(path), f"cannot read the CSV ({exc})", "give a readable CSV with a header row") from None
+    return validate_table(df, str(path))
+
+
+def from_invivo_reference(reference=None) -> Measurements:
+    """The pipeline's in-vivo reference rows (``pipeline.validate.load_reference``) in the measurements format.
+
+    ``IDP_MPa`` rows become ``idp_MPa`` normalised to standing; ``ratio_to_standing_pct`` rows become
+    ``ratio_to_standing`` (percent / 100). sd: ``SD_EXACT_IDP_MPA`` for exact text, ``SD_FIGURE_FRACTION`` of
+    the value for figure readings (assumptions, see the module constants).
+    """
+    import pandas as pd
+
+    from pipeline.validate import load_reference
+
+    ref = load_reference() if reference is None else reference
+    rows = []
+    for r in ref.itertuples(index=False):
+        q = _REFERENCE_MEASURES.get(str(r.measure))
+        if q is None:
+            log.debug("reference measure %s has no measurements quantity; skipped", r.measure)
+            continue
+        value = float(r.value) / (100.0 if q == "ratio_to_standing" else 1.0)
+        sd = SD_EXACT_IDP_MPA if r.confidence == "exact_text" else SD_FIGURE_FRACTION * value
+        subject = "wilke1999_volunteer"
+        rows.append({
+            "subject_id": subject, "load_case": str(r.load_case), "level": str(r.level).replace("-", "_"),
+            "quantity": q, "value": value, "sd": round(sd, 4), "normalisation": "standing",
+            "source": f"{r.study} [{r.confidence}; pipeline/data/invivo_reference.csv {r.case_reference}]",
+        })
+    return validate_table(pd.DataFrame(rows, columns=list(MEASUREMENT_COLUMNS)), "pipeline/data/invivo_reference.csv")
+
+
+def bundled_measurements() -> Measurements:
+    """The bundled in-vivo measurements (``BUNDLED_FILE``)."""
+    return read_measurements(BUNDLED_FILE)
+
+
+def write_measurements(m: Measurements, path: str | Path, *, header: str = "") -> Path:
+    """Write a measurements table as CSV atomically (optional ``# header`` comment line)."""
+    from lumbarload.atomic import write_text_atomic
+
+    text = m.table.to_csv(index=False, float_format="%.6g")
+    if header:
+        text = f"# {header}\n{text}"
+    return write_text_atomic(Path(path), text)
+
+
+BUNDLED_HEADER = ("lumbarload in-vivo measurements, generated by `python -m diagnosis.measurements` from "
+                  "pipeline/data/invivo_reference.csv; do not edit by hand")
+
+if __name__ == "__main__":  # regenerate the bundled file
+    write_measurements(from_invivo_reference(), BUNDLED_FILE, header=BUNDLED_HEADER)

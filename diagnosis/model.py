@@ -1,0 +1,183 @@
+"""The model side of a diagnosis: a model variant (patient model + load cases + options + modifiers), its
+predictions, and the measurements mapped onto them in the measurement's own normalisation.
+
+A ``Variant`` is what an effect changes (``diagnosis.effects``): the ``PatientModel`` of ``pipeline.run``
+(its ``SpineModel`` elements and masses), the ``LoadCase`` fields, ``RunOptions`` (criterion). Predictions
+always come from ``pipeline.mechanics.solve_load_cases``: the real model, never a correction of outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diagnosis.measurements import (
+    ACTIVATION_PREFIX,
+    ALL_LEVELS,
+    STANDING_CASE,
+    MeasurementError,
+    Measurements,
+)
+
+log = logging.getLogger(__name__)
+
+#: Model quantity compared with each measured quantity (IDP and implant force are proportional to disc
+#: compression: Nachemson 1960; Rohlmann 2008 vertebral body replacement).
+MODEL_QUANTITY = {
+    "compression_N": "compression_N", "ap_shear_N": "ap_shear_N", "lateral_shear_N": "lateral_shear_N",
+    "idp_MPa": "compression_N", "implant_force_N": "compression_N", "ratio_to_standing": "compression_N",
+}
+#: Quantities that may be compared in absolute units.
+ABSOLUTE_OK = ("compression_N", "ap_shear_N", "lateral_shear_N", "implant_force_N")
+
+
+@dataclass(frozen=True, eq=False)
+class Variant:
+    """A model state to evaluate: patient model, load cases (catalogue order), options, mechanics modifiers."""
+
+    pm: object  # pipeline.run.PatientModel
+    cases: tuple  # musclemodel.types.LoadCase
+    options: object  # pipeline.run.RunOptions
+    modifiers: tuple = ()
+    label: str = "baseline"
+
+    def with_cases(self, cases) -> Variant:
+        return dataclasses.replace(self, cases=tuple(cases))
+
+    def with_model(self, model) -> Variant:
+        return dataclasses.replace(self, pm=dataclasses.replace(self.pm, model=model))
+
+
+def solve_variant(v: Variant):
+    """``pipeline.mechanics.solve_load_cases`` for a variant (modifiers passed when there are any)."""
+    from pipeline.mechanics import solve_load_cases
+
+    if v.modifiers:
+        return solve_load_cases(v.pm, v.cases, v.options, modifiers=v.modifiers)
+    return solve_load_cases(v.pm, v.cases, v.options)
+
+
+Predictions = dict  # (load_case, level, model_quantity) -> float (NaN: case not solved)
+
+
+def predict(v: Variant) -> Predictions:
+    """Per load case: compression/AP/lateral shear per level (N) and per-group mean activation (level 'all').
+
+    Case names are the *original* names of the variant's cases (effects keep names), so measurements match.
+    """
+    out: Predictions = {}
+    for res in solve_variant(v):
+        name = res.load_case.name
+        for jl in res.joints:
+            out[(name, jl.level, "compression_N")] = float(jl.compression_n)
+            out[(name, jl.level, "ap_shear_N")] = float(jl.ap_shear_n)
+            out[(name, jl.level, "lateral_shear_N")] = float(jl.lateral_shear_n)
+        groups: dict[str, list[float]] = {}
+        for m in res.muscles:
+            g = groups.setdefault(m.group, [0.0, 0.0])
+            g[0] += m.force_n
+            g[1] += m.max_force_n
+        for g, (f, fmax) in groups.items():
+            out[(name, ALL_LEVELS, ACTIVATION_PREFIX + g)] = f / fmax if fmax > 0 else math.nan
+        if not res.ok:
+            out[(name, "_status", "")] = math.nan
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """Measurement rows compared with the model (standing rows of standing-normalised data dropped).
+
+    ``value``/``sd`` in the measurement's normalisation (ratios for 'standing'); ``key`` the model entry
+    (load_case, level, model quantity); ``normalised`` whether to divide by the standing prediction.
+    """
+
+    rows: object  # pandas DataFrame of the rows used
+    value: NDArray[np.float64]
+    sd: NDArray[np.float64]
+    key: tuple
+    normalised: NDArray[np.bool_]
+    case: tuple[str, ...]
+    study: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.value)
+
+    @property
+    def cases(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(self.case))
+
+
+def observations(m: Measurements) -> Observations:
+    """Measured values in their own normalisation, one entry per comparable row."""
+    t = m.table
+    keep, vals, sds, keys, norm = [], [], [], [], []
+    for i, r in t.iterrows():
+        q = r["quantity"]
+        mq = q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]
+        if r["normalisation"] == "absolute":
+            if not (q in ABSOLUTE_OK or q.startswith(ACTIVATION_PREFIX)):
+                raise MeasurementError(m.origin, f"{q} cannot be compared in absolute units (no disc area in the model)",
+                                       "normalise it to standing")
+            v, s, n = r["value"], r["sd"], False
+        else:
+            if r["load_case"] == STANDING_CASE:
+                continue  # the normalisation reference itself (ratio 1 by construction)
+            if q == "ratio_to_standing":
+                v, s = r["value"], r["sd"]
+            else:
+                sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
+                        & (t["load_case"] == STANDING_CASE)]
+                ref = float(sel["value"].iloc[0])
+                if ref == 0:
+                    raise MeasurementError(m.origin, f"standing {q} at {r['level']} is 0", "fix the standing row")
+                v, s = r["value"] / ref, r["sd"] / abs(ref)
+            n = True
+        keep.append(i)
+        vals.append(float(v))
+        sds.append(float(s))
+        keys.append((r["load_case"], r["level"], mq))
+        norm.append(n)
+    if not keep:
+        raise MeasurementError(m.origin, "no row to compare (only standing rows of standing-normalised data)",
+                               "add measurements of other load cases")
+    rows = t.loc[keep].reset_index(drop=True)
+    return Observations(rows, np.array(vals), np.array(sds), tuple(keys), np.array(norm, dtype=bool),
+                        tuple(rows["load_case"]), tuple(rows["source"]))
+
+
+def prediction_vector(pred: Predictions, obs: Observations) -> NDArray[np.float64]:
+    """Model values matching ``obs`` (NaN where the case was not solved or the entry is missing)."""
+    out = np.empty(len(obs))
+    for k, (key, n) in enumerate(zip(obs.key, obs.normalised, strict=True)):
+        p = pred.get(key, math.nan)
+        if n:
+            s = pred.get((STANDING_CASE, key[1], key[2]), math.nan)
+            p = p / s if s and math.isfinite(s) else math.nan
+        out[k] = p
+    return out
+
+
+def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float64]:
+    """(prediction - measured) / |measured| per observation (fraction)."""
+    return (pred_vec - obs.value) / np.abs(obs.value)
+
+
+def required_cases(m: Measurements, names: Sequence[str] | None = None):
+    """The catalogue ``LoadCase`` objects the measurements need (standing first), from ``pipeline.loadcases``."""
+    from pipeline.loadcases import LoadCaseError, select_load_cases
+
+    wanted = list(m.load_cases) if names is None else list(names)
+    if STANDING_CASE not in wanted:
+        wanted.insert(0, STANDING_CASE)
+    try:
+        return select_load_cases(",".join(wanted))
+    except LoadCaseError as exc:
+        raise MeasurementError(m.origin, f"load case(s) not in the catalogue: {exc.problem}",
+                               "name catalogue cases (`lumbarload loadcases`)") from None

@@ -1,0 +1,19 @@
+"""Shared 3 mm reference subject for the diagnosis tests (built once per session)."""
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def blind_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("diag_blind")
+
+
+@pytest.fixture(scope="session")
+def reference_variant(blind_dir):
+    from diagnosis.blindcheck import blind_cases, build_subject
+    from diagnosis.model import Variant
+    from pipeline.run import RunOptions
+
+    options = RunOptions(individualise_muscles=False, figures=False)
+    pm = build_subject(-1, blind_dir / "subjects", voxel_mm=3.0, options=options)
+    return Variant(pm, blind_cases(), options)

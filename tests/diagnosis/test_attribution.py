@@ -1,0 +1,90 @@
+"""Fits, held-out scoring, bootstrap, identifiability and collinearity on analytic response surfaces."""
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+
+from diagnosis.attribution import (
+    ResponseSurface,
+    collinear_pairs,
+    fit_effects,
+    greedy_combination,
+    rank_effects,
+)
+from diagnosis.effects import Effect
+from diagnosis.model import Observations
+
+CASES = tuple(f"c{i}" for i in range(8))
+
+
+def _obs(values, sd):
+    n = len(values)
+    keys = tuple((c, "L4_L5", "compression_N") for c in CASES[:n])
+    return Observations(pd.DataFrame({"quantity": ["ratio_to_standing"] * n}), np.asarray(values, float),
+                        np.full(n, sd), keys, np.zeros(n, bool), CASES[:n], ("s",) * n)
+
+
+def _surface(name, grid, response):
+    """Predictions dicts at each grid point: value = response(theta) per case (absolute, one level)."""
+    e = Effect(name=name, parameter="x", neutral=float(grid[0]), literature_range=(float(grid[0]), float(grid[-1])),
+               grid=tuple(grid))
+    preds = tuple({(c, "L4_L5", "compression_N"): float(response(g)[i]) for i, c in enumerate(CASES)} for g in grid)
+    return ResponseSurface(e, np.array(grid, float), preds)
+
+
+def test_single_effect_recovered_and_heldout_gap_shrinks():
+    rng = np.random.default_rng(3)
+    feature = np.linspace(0, 1, 8)
+    resp = lambda t: 1.0 + 0.5 * feature * (1 - t)  # noqa: E731 - the effect removes a feature-proportional gap
+    true = 0.6
+    meas = resp(true) * (1 + 0.01 * rng.standard_normal(8))
+    obs = _obs(meas, 0.01)
+    s = _surface("a", np.linspace(0, 1, 5), resp)
+    base = np.array([s.predictions[0][k] for k in obs.key])
+    fit = fit_effects([s], obs, base, n_bootstrap=50, seed=1)
+    assert abs(fit.magnitude[0] - true) < 0.05
+    assert fit.magnitude_ci[0][0] <= fit.magnitude[0] <= fit.magnitude_ci[0][1]
+    assert fit.shrink > 0.8 and fit.attributed
+    assert fit.heldout_rmse_after_pct < fit.heldout_rmse_before_pct
+
+
+def test_flat_effect_is_not_identifiable_and_collinear_pair_found():
+    feature = np.linspace(0, 1, 8)
+    obs = _obs(1.0 + 0.2 * feature, 0.02)
+    flat = _surface("flat", [0.0, 1.0], lambda t: 1.0 + 0.0 * feature)
+    a = _surface("a", [0.0, 1.0], lambda t: 1.0 + 0.2 * feature * t)
+    b = _surface("b", [0.0, 2.0], lambda t: 1.0 + 0.1 * feature * t)
+    base = np.ones(8)
+    f = fit_effects([flat], obs, base, n_bootstrap=0)
+    assert f.flat == (True,) and not f.attributed
+    pairs = collinear_pairs({"a": a, "b": b, "flat": flat}, obs)
+    assert [(x, y) for x, y, _ in pairs] == [("a", "b")]
+
+
+def test_no_effect_in_the_data_is_not_attributed():
+    rng = np.random.default_rng(5)
+    feature = np.linspace(0, 1, 8)
+    obs = _obs(1.0 + 0.02 * rng.standard_normal(8), 0.02)
+    s = _surface("a", np.linspace(0, 1, 5), lambda t: 1.0 + 0.5 * feature * t)
+    ranking = rank_effects({"a": s}, obs, np.ones(8), n_bootstrap=10)
+    assert not ranking[0].attributed
+    assert greedy_combination({"a": s}, obs, np.ones(8), ranking) == []
+
+
+def test_greedy_adds_a_second_effect_only_when_it_helps_held_out():
+    rng = np.random.default_rng(7)
+    f1 = np.linspace(0, 1, 8)
+    f2 = np.array([0, 1, 0, 1, 0, 1, 0, 1], float)
+    a = _surface("a", np.linspace(0, 1, 5), lambda t: 1.0 + 0.5 * f1 * t)
+    b = _surface("b", np.linspace(0, 1, 5), lambda t: 1.0 + 0.3 * f2 * t)
+    c = _surface("c", np.linspace(0, 1, 5), lambda t: 1.0 + 0.3 * f1 * f1 * t)
+    meas = 1.0 + 0.5 * f1 * 0.8 + 0.3 * f2 * 0.5 + 0.005 * rng.standard_normal(8)
+    obs = _obs(meas, 0.01)
+    surf = {"a": a, "b": b, "c": c}
+    ranking = rank_effects(surf, obs, np.ones(8), n_bootstrap=10)
+    steps = greedy_combination(surf, obs, np.ones(8), ranking, n_bootstrap=10)
+    assert set(steps[-1].names) == {"a", "b"}
+    mags = dict(zip(steps[-1].names, steps[-1].magnitude, strict=True))
+    assert abs(mags["a"] - 0.8) < 0.1 and abs(mags["b"] - 0.5) < 0.1
+    assert dataclasses.is_dataclass(steps[-1])
