@@ -98,8 +98,8 @@ def generate_phantom(params: PhantomParams) -> Phantom:
     truth = build_truth(anatomy, vol, pockets)
     hu = vol.hu
     if params.noise_hu > 0:
-        hu = hu + rng.normal(0.0, params.noise_hu, size=hu.shape).astype(np.float32)
-    hu = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+        noisy = hu + rng.normal(0.0, params.noise_hu, size=hu.shape).astype(np.float32)
+        hu = np.asfortranarray(np.clip(np.rint(noisy), -1024, 3071).astype(np.int16))
     ornt = nio.ornt_transform(nio.axcodes2ornt(("R", "A", "S")), nio.axcodes2ornt(tuple(params.orientation)))
     shape_ras = vol.grid.shape
     affine = vol.grid.world_from_voxel @ nio.inv_ornt_aff(ornt, shape_ras)

@@ -53,25 +53,25 @@ DENSITY_KG_PER_M3: dict[Tissue, float] = {
     Tissue.TABLE: 0.0,
 }
 
-HU_AIR = -1000.0
-HU_LUNG = -850.0
-HU_FAT = -100.0
-HU_SKIN = 20.0
-HU_MUSCLE = 50.0
-HU_VISCERA = 40.0
-HU_GAS = -950.0
-HU_DISC = 90.0
-HU_CSF = 15.0
-HU_CANCELLOUS = 220.0
-HU_CORTICAL = 700.0
-HU_POSTERIOR_ELEMENTS = 450.0
-HU_SACRUM = 320.0
-HU_HIP = 380.0
-HU_FEMUR = 420.0
-HU_RIB = 420.0
-HU_ARM_BONE = 650.0
-HU_TABLE_SHELL = 500.0
-HU_TABLE_CORE = -850.0
+HU_AIR = -1000
+HU_LUNG = -850
+HU_FAT = -100
+HU_SKIN = 20
+HU_MUSCLE = 50
+HU_VISCERA = 40
+HU_GAS = -950
+HU_DISC = 90
+HU_CSF = 15
+HU_CANCELLOUS = 220
+HU_CORTICAL = 700
+HU_POSTERIOR_ELEMENTS = 450
+HU_SACRUM = 320
+HU_HIP = 380
+HU_FEMUR = 420
+HU_RIB = 420
+HU_ARM_BONE = 650
+HU_TABLE_SHELL = 500
+HU_TABLE_CORE = -850
 CORTICAL_SHELL_MM = 1.2
 
 
@@ -134,7 +134,7 @@ class Volumes:
     """Canonical-RAS voxel arrays of the phantom being painted."""
 
     grid: Grid
-    hu: NDArray[np.float32]
+    hu: NDArray[np.int16]  # integer HU (every tissue value is an integer)
     tissue: NDArray[np.uint8]
     region: NDArray[np.uint8]
     vertebra: NDArray[np.int16]
@@ -148,43 +148,47 @@ def _new_volumes(grid: Grid) -> Volumes:
     shp = grid.shape
     return Volumes(
         grid=grid,
-        hu=np.full(shp, HU_AIR, np.float32),
-        tissue=np.zeros(shp, np.uint8),
-        region=np.zeros(shp, np.uint8),
-        vertebra=np.zeros(shp, np.int16),
-        subregion=np.zeros(shp, np.int16),
-        structure=np.zeros(shp, np.uint8),
-        bone_owner=np.zeros(shp, np.int16),
+        hu=np.full(shp, HU_AIR, np.int16, order="F"),
+        tissue=np.zeros(shp, np.uint8, order="F"),
+        region=np.zeros(shp, np.uint8, order="F"),
+        vertebra=np.zeros(shp, np.int16, order="F"),
+        subregion=np.zeros(shp, np.int16, order="F"),
+        structure=np.zeros(shp, np.uint8, order="F"),
+        bone_owner=np.zeros(shp, np.int16, order="F"),
     )
 
 
 def _paint_torso(v: Volumes, an: Anatomy) -> None:
     g, t = v.grid, an.torso
-    x2 = (g.x_mm.astype(np.float32) ** 2)[:, None, None]
+    isl = slice(int(np.searchsorted(g.x_mm, -t.rx_mm)), int(np.searchsorted(g.x_mm, t.rx_mm, side="right")))
+    x = g.x_mm[isl]
+    x2 = (x.astype(np.float32) ** 2)[:, None, None]
     yc = t.center_a_mm(g.z_mm)
     dy = (g.y_mm[:, None] - yc[None, :]).astype(np.float32)  # (ny, nz)
     dy2 = (dy**2)[None, :, :]
+    region, tissue, hu = v.region[isl], v.tissue[isl], v.hu[isl]
 
     def inside(inset: float) -> NDArray[np.bool_]:
         rx, ry = t.rx_mm - inset, t.ry_mm - inset
-        return x2 * np.float32(1.0 / rx**2) + dy2 * np.float32(1.0 / ry**2) <= 1.0
+        val = np.add(x2 * np.float32(1.0 / rx**2), dy2 * np.float32(1.0 / ry**2), order="F")
+        return np.less_equal(val, np.float32(1.0), order="F")
 
     outer = inside(0.0)
-    v.region[outer] = Region.TORSO
-    v.tissue[outer] = Tissue.SOFT
-    v.hu[outer] = HU_SKIN
+    region[outer] = Region.TORSO
+    tissue[outer] = Tissue.SOFT
+    hu[outer] = HU_SKIN
     fat = inside(t.skin_mm)
-    v.tissue[fat] = Tissue.FAT
-    v.hu[fat] = HU_FAT
+    tissue[fat] = Tissue.FAT
+    hu[fat] = HU_FAT
     wall = inside(t.skin_mm + t.fat_mm)
-    v.tissue[wall] = Tissue.SOFT
-    v.hu[wall] = HU_MUSCLE
+    tissue[wall] = Tissue.SOFT
+    hu[wall] = HU_MUSCLE
     inner = inside(t.skin_mm + t.fat_mm + t.wall_mm)
-    v.hu[inner] = HU_VISCERA
+    hu[inner] = HU_VISCERA
     # rectus abdominis: the wall is 4 mm thicker paramedian anteriorly
-    rectus = ((np.abs(g.x_mm) < 60.0)[:, None, None] & (dy > 0.5 * t.ry_mm)[None, :, :] & inner
-              & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0))
-    v.hu[rectus] = HU_MUSCLE
+    rectus = np.logical_and((np.abs(x) < 60.0)[:, None, None] & (dy > 0.5 * t.ry_mm)[None, :, :],
+                            inner & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
+    hu[rectus] = HU_MUSCLE
 
 
 def _paint_table(v: Volumes, an: Anatomy) -> None:

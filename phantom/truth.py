@@ -326,7 +326,7 @@ def masses_truth(vol: Volumes, an: Anatomy, joints: list[dict], cut: set[str]) -
     q = column_thresholds(x, y, z, joints)
     bounds = np.concatenate([np.full((nx, ny, 1), nz), q, np.zeros((nx, ny, 1), dtype=np.int64)], axis=2)
     # per level and column: sums of m, m z, m z^2 and voxel counts, via cumulative sums along z
-    col = np.zeros((4, nlev, nx, ny))
+    col = np.zeros((3, nlev, nx, ny))
     zpow = (np.ones_like(z), z, z * z)
     for i0 in range(0, nx, 48):
         sl = slice(i0, min(nx, i0 + 48))
@@ -334,14 +334,14 @@ def masses_truth(vol: Volumes, an: Anatomy, joints: list[dict], cut: set[str]) -
         m = dens[vol.tissue[sl]] * voxel_m3 * torso
         hi_idx = bounds[sl, :, :-1]
         lo_idx = bounds[sl, :, 1:]
-        for p in range(4):
-            w = (m > 0).astype(np.float64) if p == 3 else m * zpow[p][None, None, :]
+        for p in range(3):
+            w = m * zpow[p][None, None, :]
             cs = np.concatenate([np.zeros((*w.shape[:2], 1)), np.cumsum(w, axis=2)], axis=2)
             col[p, :, sl] = np.moveaxis(np.take_along_axis(cs, hi_idx, axis=2)
                                         - np.take_along_axis(cs, lo_idx, axis=2), 2, 0)
     segs: dict[str, dict] = {}
     for lev, name in enumerate(names):
-        m0, mz1, mz2, cnt = col[0, lev], col[1, lev], col[2, lev], col[3, lev]
+        m0, mz1, mz2 = col[0, lev], col[1, lev], col[2, lev]
         mass = float(m0.sum())
         if mass <= 0.0:
             continue
@@ -356,7 +356,7 @@ def masses_truth(vol: Volumes, an: Anatomy, joints: list[dict], cut: set[str]) -
         jmax = int(np.nonzero(my > 0)[0].max())
         cx = m0[:, jmax]
         ant = [float(cx @ x / cx.sum()), float(y[jmax]), float(mz1[:, jmax].sum() / cx.sum())]
-        segs[name] = {**props, "n_voxels": round(float(cnt.sum())), "cut_by_fov": name in cut,
+        segs[name] = {**props, "cut_by_fov": name in cut,
                       "anterior_surface_mm": ant}
     for reg, name in ((Region.ARM_LEFT, "arm_left"), (Region.ARM_RIGHT, "arm_right")):
         ii, jj, kk = np.nonzero(vol.region == reg)
@@ -367,7 +367,7 @@ def masses_truth(vol: Volumes, an: Anatomy, joints: list[dict], cut: set[str]) -
         mass = float(m.sum())
         s1 = m @ pts
         s2 = (pts * m[:, None]).T @ pts
-        segs[name] = {**_moments_to_props(mass, s1, s2), "n_voxels": len(ii), "cut_by_fov": True,
+        segs[name] = {**_moments_to_props(mass, s1, s2), "cut_by_fov": True,
                       "anterior_surface_mm": None}
     return {"density_model": "lerchl", "densities_kg_per_m3": {t.name.lower(): d for t, d in
                                                              DENSITY_KG_PER_M3.items()},

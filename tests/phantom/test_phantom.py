@@ -31,13 +31,17 @@ def _centroids(ph) -> dict[str, np.ndarray]:
     """World centroid of every vertebra, vertebra subregion, structure and region not cut by the volume edge."""
     aff = ph.world_from_voxel
     shape = ph.shape
+    ijk = np.indices(shape, dtype=np.float64).reshape(3, -1)
     out = {}
 
     def add(prefix: str, labels: np.ndarray, names: dict[int, str]) -> None:
         ids = [i for i in names if i > 0]
+        flat = labels.ravel()
+        cnt = np.bincount(flat)
+        sums = [np.bincount(flat, weights=ijk[d]) for d in range(3)]
         boxes = ndimage.find_objects(labels.astype(np.int32))
-        coms = ndimage.center_of_mass(np.ones(shape), labels, ids)
-        for i, com in zip(ids, coms, strict=True):
+        for i in ids:
+            com = np.array([sums[d][i] / cnt[i] for d in range(3)])
             box = boxes[i - 1] if i - 1 < len(boxes) else None
             if box is None or any(sl.start == 0 or sl.stop == n for sl, n in zip(box, shape, strict=True)):
                 continue  # absent, or touching the volume edge (depends on where the lattice ends)
@@ -57,7 +61,7 @@ def _centroids(ph) -> dict[str, np.ndarray]:
 def test_orientations_and_voxel_sizes_give_the_same_world_centroids(coarse_phantoms):
     ref = _centroids(coarse_phantoms["RAS3"])
     assert {"L1", "L4/42", "S1", "hip_left", "iliopsoas_right", "rib_left_12"} <= set(ref)
-    for key in ("LPS3", "PIR3", "RAS2"):
+    for key in ("PIR3", "RAS2"):
         ph = coarse_phantoms[key]
         other = _centroids(ph)
         common = set(ref) & set(other)
@@ -69,9 +73,15 @@ def test_orientations_and_voxel_sizes_give_the_same_world_centroids(coarse_phant
     # grid orientation codes as asked; identical voxel sets for pure reorientations
     for key, codes in (("RAS3", ("R", "A", "S")), ("LPS3", ("L", "P", "S")), ("PIR3", ("P", "I", "R"))):
         assert nib.aff2axcodes(coarse_phantoms[key].world_from_voxel) == codes
-    ras, pir = coarse_phantoms["RAS3"], coarse_phantoms["PIR3"]
-    assert np.count_nonzero(ras.vertebra_labels) == np.count_nonzero(pir.vertebra_labels)
-    assert ras.truth["masses"] == pir.truth["masses"]
+    # LPS and PIR are pure reorientations of the same samples: back in RAS they are identical voxel by voxel
+    ras = coarse_phantoms["RAS3"]
+    for key in ("LPS3", "PIR3"):
+        ph = coarse_phantoms[key]
+        for name in ("ct_hu", "vertebra_labels", "subregion_labels", "structure_ids"):
+            img = nib.as_closest_canonical(nib.Nifti1Image(np.asarray(getattr(ph, name)), ph.world_from_voxel))
+            assert np.allclose(img.affine, ras.world_from_voxel, atol=1e-9), key
+            assert np.array_equal(np.asanyarray(img.dataobj), getattr(ras, name)), (key, name)
+        assert ph.truth["masses"] == ras.truth["masses"]
 
 
 def test_anisotropic_voxels_follow_the_array_axes():
@@ -133,14 +143,16 @@ def test_default_phantom_is_small_on_disk(default_files):
 def test_structures_are_single_connected_components_without_overlap(default_phantom):
     ph = default_phantom
     assert ph.truth["bone_overlaps_voxels"] == {}
-    for lab in np.unique(ph.vertebra_labels):
-        if lab == 0:
-            continue
-        _, n = ndimage.label(ph.vertebra_labels == lab)
-        assert n == 1, VertebraLevel(int(lab)).name
+    vert = np.asarray(ph.vertebra_labels)
+    for lab, box in enumerate(ndimage.find_objects(vert), start=1):
+        if box is not None:
+            _, n = ndimage.label(vert[box] == lab)
+            assert n == 1, VertebraLevel(lab).name
     for name in ("hip_left", "hip_right", "femur_left", "femur_right", "rib_left_12", "rib_right_11",
                  "autochthon_left", "iliopsoas_right"):
-        _, n = ndimage.label(ph.structures[name])
+        m = ph.structures[name]
+        (box,) = ndimage.find_objects(m.astype(np.uint8))
+        _, n = ndimage.label(m[box])
         assert n == 1, name
     # bone voxels are bone tissue; labels only inside the torso
     assert np.all(ph.tissue_class[ph.vertebra_labels > 0] == Tissue.BONE)
