@@ -18,7 +18,8 @@ def test_small_blindcheck_runs_and_scores(blind_dir):
     assert all("effects" in json.loads(p.read_text()) for p in sealed)
     assert (out / "confusion.csv").exists() and (out / "summary.json").exists()
     thr = s["detectability_thresholds"]
-    assert thr["upper_body_mass"] > 0 and np.isfinite(thr["criterion"])
+    assert all(v > 0 for v in thr.values())
+    assert np.isfinite(thr["upper_body_mass"])  # a 5-sigma signal within +-15% upper-body mass
 
 
 def test_summary_scoring_counts():
