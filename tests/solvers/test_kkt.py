@@ -10,10 +10,14 @@ from solvers.kkt import kkt_residuals
 from solvers.synthetic import random_batch
 
 
-@pytest.mark.parametrize("p", [3.0, 2.0, 2.5])
+@pytest.mark.parametrize("p", [3.0, 2.0, 2.5, 4.0])
 @pytest.mark.parametrize("n_axes", [2, 3])
 def test_fast_kkt_below_1e8_on_random_feasible_instances(p, n_axes):
-    """Every case of a 20-case batch is optimal with all four relative KKT residuals < 1e-8."""
+    """Every case of a 20-case batch is optimal with all four relative KKT residuals < 1e-8.
+
+    Regression (p = 4): Newton used to stall at max|A F - tau| ~ 4e-3 N m because the Armijo decrease of
+    the dual drowned in rounding; a full step that halves the residual is now accepted.
+    """
     b = random_batch(np.random.default_rng(100 + n_axes), n_axes=n_axes, n_cases=20)
     opt = StaticOptimizer(b.pcsa_mm2, b.max_force_n, n_rows=6 * n_axes, criterion=Criterion.power(p),
                           row_names=b.row_names)
