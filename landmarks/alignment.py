@@ -1,6 +1,7 @@
 """Spinal alignment from the landmarks (degrees), measured as a radiologist would on the CT.
 
-Endplate lines are the ones drawn clinically: in the sagittal plane the line from the posterior to the
+Endplate orientations come from the endplate normals when the caller has them (``landmarks.extract``
+passes the plane fits to the endplate surfaces), else from the lines drawn clinically: in the sagittal plane the line from the posterior to the
 anterior corner of the endplate (mid-sagittal rectangle corners), in the frontal plane the line from the
 right to the left edge midpoint of the endplate (the shifted rectangles' superior/inferior edge
 midpoints). Planes are the scanner's world planes: sagittal = (anterior, superior), frontal = (left,
@@ -23,6 +24,7 @@ anterior (sagittal) or left (frontal) axis.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,7 +69,7 @@ def frontal_inclination_deg(right_mm: NDArray[np.float64], left_mm: NDArray[np.f
     return math.degrees(math.atan2(float(e @ _S), float(e @ _L)))
 
 
-def _endplate_sagittal(lm: SpineLandmarks, level: str, superior: bool) -> float | None:
+def _endplate_sagittal_lines(lm: SpineLandmarks, level: str, superior: bool) -> float | None:
     a = _pos(lm, level, LN.ANTERIOR_SUPERIOR_CORNER if superior else LN.ANTERIOR_INFERIOR_CORNER)
     p = _pos(lm, level, LN.POSTERIOR_SUPERIOR_CORNER if superior else LN.POSTERIOR_INFERIOR_CORNER)
     if a is None or p is None:
@@ -75,7 +77,7 @@ def _endplate_sagittal(lm: SpineLandmarks, level: str, superior: bool) -> float 
     return sagittal_inclination_deg(p, a)
 
 
-def _endplate_frontal(lm: SpineLandmarks, level: str, superior: bool) -> float | None:
+def _endplate_frontal_lines(lm: SpineLandmarks, level: str, superior: bool) -> float | None:
     left = _pos(lm, level, LN.SUPERIOR_EDGE_MIDPOINT_LEFT if superior else LN.INFERIOR_EDGE_MIDPOINT_LEFT)
     right = _pos(lm, level, LN.SUPERIOR_EDGE_MIDPOINT_RIGHT if superior else LN.INFERIOR_EDGE_MIDPOINT_RIGHT)
     if left is None or right is None:
@@ -95,9 +97,35 @@ def kyphosis_levels(lm: SpineLandmarks) -> tuple[str, str] | None:
     return upper[0], "T12"
 
 
-def compute_alignment(lm: SpineLandmarks) -> Alignment:
-    """Lordosis L1-S1, sacral slope, Cobb, kyphosis and pelvic incidence (deg; NaN/None when not measurable)."""
+def _from_normal_sagittal(n: NDArray[np.float64]) -> float:
+    """Inclination of the endplate with unit normal ``n`` (pointing superior), same sign as the corner line."""
+    return -math.degrees(math.atan2(float(n @ _A), float(n @ _S)))
+
+
+def _from_normal_frontal(n: NDArray[np.float64]) -> float:
+    return -math.degrees(math.atan2(float(n @ _L), float(n @ _S)))
+
+
+def compute_alignment(
+    lm: SpineLandmarks, endplate_normals: Mapping[tuple[str, str], NDArray[np.float64]] | None = None
+) -> Alignment:
+    """Lordosis L1-S1, sacral slope, Cobb, kyphosis and pelvic incidence (deg; NaN/None when not measurable).
+
+    ``endplate_normals`` maps (level, "superior" | "inferior") to the endplate's unit normal (world RAS,
+    pointing superior), e.g. from plane fits to the endplate surfaces; where given it replaces the corner
+    and edge-midpoint lines (less sensitive to the rim shape). Otherwise the landmark lines are used.
+    """
     nan = float("nan")
+    normals = dict(endplate_normals or {})
+
+    def _endplate_sagittal(lm_: SpineLandmarks, level: str, superior: bool) -> float | None:
+        n = normals.get((level, "superior" if superior else "inferior"))
+        return _from_normal_sagittal(n) if n is not None else _endplate_sagittal_lines(lm_, level, superior)
+
+    def _endplate_frontal(lm_: SpineLandmarks, level: str, superior: bool) -> float | None:
+        n = normals.get((level, "superior" if superior else "inferior"))
+        return _from_normal_frontal(n) if n is not None else _endplate_frontal_lines(lm_, level, superior)
+
     l1 = _endplate_sagittal(lm, "L1", True)
     s1 = _endplate_sagittal(lm, "S1", True)
     lordosis = l1 - s1 if l1 is not None and s1 is not None else nan
@@ -123,12 +151,12 @@ def compute_alignment(lm: SpineLandmarks) -> Alignment:
         sacral_slope_deg=slope,
         cobb_deg=cobb,
         kyphosis_deg=kyph,
-        pelvic_incidence_deg=pelvic_incidence_deg(lm),
+        pelvic_incidence_deg=pelvic_incidence_deg(lm, normals.get(("S1", "superior"))),
     )
 
 
-def pelvic_incidence_deg(lm: SpineLandmarks) -> float | None:
-    """Pelvic incidence (deg) from segmented hip centres and the S1 endplate, else None."""
+def pelvic_incidence_deg(lm: SpineLandmarks, s1_normal: NDArray[np.float64] | None = None) -> float | None:
+    """Pelvic incidence (deg) from segmented hip centres and the S1 endplate (its normal if given), else None."""
     try:
         hl = lm.get("pelvis", LN.HIP_CENTER_LEFT)
         hr = lm.get("pelvis", LN.HIP_CENTER_RIGHT)
@@ -137,13 +165,18 @@ def pelvic_incidence_deg(lm: SpineLandmarks) -> float | None:
     if hl.is_fallback or hr.is_fallback:
         return None
     c = _pos(lm, "S1", LN.SUPERIOR_ENDPLATE_CENTER)
-    a = _pos(lm, "S1", LN.ANTERIOR_SUPERIOR_CORNER)
-    p = _pos(lm, "S1", LN.POSTERIOR_SUPERIOR_CORNER)
-    if c is None or a is None or p is None:
+    if c is None:
         return None
-    e = a - p
-    e2 = np.array([e @ _A, e @ _S])
-    inward = np.array([e2[1], -e2[0]])  # e rotated by -90 deg: points into the sacrum (inferior side)
+    if s1_normal is not None:
+        inward = -np.array([s1_normal @ _A, s1_normal @ _S])
+    else:
+        a = _pos(lm, "S1", LN.ANTERIOR_SUPERIOR_CORNER)
+        p = _pos(lm, "S1", LN.POSTERIOR_SUPERIOR_CORNER)
+        if a is None or p is None:
+            return None
+        e = a - p
+        e2 = np.array([e @ _A, e @ _S])
+        inward = np.array([e2[1], -e2[0]])  # e rotated by -90 deg: points into the sacrum (inferior side)
     h = 0.5 * (hl.position_mm + hr.position_mm) - c
     h2 = np.array([h @ _A, h @ _S])
     cosang = float(inward @ h2 / (np.linalg.norm(inward) * np.linalg.norm(h2)))

@@ -93,10 +93,12 @@ SPHERE_INLIER_MM = 1.5
 #: Padding of each vertebra's bounding-box crop, voxels.
 CROP_PAD_VOXELS = 2
 
-#: Documented fallback offsets (x anterior, y left, z superior) in units of the L5 body depth, from the
-#: S1 superior endplate centre in the S1 frame, for pelvis landmarks when hips are not segmented. Generic
-#: adult proportions (inter-hip distance ~5 L5 depths, hip axis ~3 depths below and ~0.7 anterior to the
-#: S1 endplate); not a validated regression: use only for muscle attachments, and see the flags.
+#: Documented fallback offsets (anterior, left, superior along the scanner's world A, L, S axes: the supine
+#: pelvis lies aligned with the table) in units of the L5 body depth, from the S1 superior endplate centre,
+#: for pelvis landmarks when hips are not segmented. Generic adult proportions (hip centres ~85 mm lateral,
+#: hip axis ~105 mm from the S1 endplate at a pelvic tilt of ~12 deg, i.e. ~3 depths below and ~0.7
+#: anterior; Legaye et al. 1998 pelvic incidence ~52 deg); not a validated regression: use only for muscle
+#: attachments, and see the flags.
 PELVIS_FALLBACK_OFFSETS_DEPTH: dict[LN, tuple[float, float, float]] = {
     LN.HIP_CENTER_LEFT: (0.7, 2.5, -3.0),
     LN.HIP_CENTER_RIGHT: (0.7, -2.5, -3.0),
@@ -281,7 +283,8 @@ def rectangle_points(
     if definitions == "tptbox":
         corners = {k: corner_search_mm(body, start, edges[k[0]], edges[k[1]], field=field) for k in ("AS", "PS", "AI", "PI")}
     else:
-        outline = section_outline_mm(body, start, x, z, n_rays=720, field=field)
+        reach = float(np.linalg.norm(edges["A"] - edges["P"]) + np.linalg.norm(edges["S"] - edges["I"]))
+        outline = section_outline_mm(body, start, x, z, n_rays=360, field=field, max_len_mm=reach)
         corners = {k: outline[np.argmax(outline @ (sign[k[0]] * x + sign[k[1]] * z))] for k in ("AS", "PS", "AI", "PI")}
     return edges, corners
 
@@ -467,38 +470,35 @@ def vertebra_landmarks(
             if all(sd is not None for sd in sides):
                 canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
 
-    # ligamentum flavum
+    # ligamentum flavum: in the mid-sagittal section, then shifted left and right (DESIGN 3.2)
     if posterior.is_empty():
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
     else:
         start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
         fshift = canal_hw / 2.0 if canal_hw is not None else shift
         ftext = "half the canal half-width" if canal_hw is not None else shift_text
-        for side, sgn in (("", 0.0), ("left", 1.0), ("right", -1.0)):
-            c = corner_by_side.get(side)
-            if c is None:
+        for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
+            if tpt:
+                p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
+                how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
+            else:
+                p = flavum_section_point(posterior, start0, rot, pfield, vertical)
+                how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
+            if p is None:
+                missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
                 continue
-            start = start0 + sgn * fshift * y
-            goal_shift = sgn * (fshift - shift) * y if side else 0.0
-            for name, goal_key in zip(_FLAVUM[side], ("AS", "PI"), strict=True):
-                goal = c[goal_key] + goal_shift
-                if tpt:
-                    p = flavum_point(posterior, start, goal, rot, pfield, 1.0)
-                else:
-                    p = flavum_section_point(posterior, start, rot, pfield, 1.0 if goal_key == "AS" else -1.0)
-                where = f"section shifted {side} by {ftext}" if side else "mid-sagittal section"
-                if p is None:
-                    missing.append(f"{lvl}/{name.value}: no arch in the {where}")
-                    continue
-                if tpt:
-                    how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
-                else:
-                    how = f"arch point furthest along +x {'+' if goal_key == 'AS' else '-'}z (lamina edge nearest the body)"
-                _add(pts, lvl, name, p, f"{how} in the {where}")
+            _add(pts, lvl, name, p, f"{how} in the mid-sagittal section")
+            for side_name, sgn in zip(_side_names(name), (1.0, -1.0), strict=True):
+                _add(pts, lvl, side_name, p + sgn * fshift * y, f"{name.value} shifted {'left' if sgn > 0 else 'right'} by {ftext}")
 
     sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
     inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
     return _VertebraResult(pts, missing, frame, sup_n, inf_n, depth)
+
+
+def _side_names(name: LN) -> tuple[LN, LN]:
+    """The left and right variants of a flavum landmark."""
+    return LN(f"{name.value}_left"), LN(f"{name.value}_right")
 
 
 def _extreme(region: MaskCrop, direction: NDArray[np.float64], voxel_centre: bool) -> NDArray[np.float64]:
@@ -644,6 +644,18 @@ def _structure_crop(mask: NDArray[np.bool_], world_from_voxel: NDArray[np.float6
     return MaskCrop(mask[sl], crop_affine(world_from_voxel, [s.start for s in sl]))
 
 
+def _part_z(crop: MaskCrop, z_mm: float, *, above: bool) -> MaskCrop | None:
+    """The voxels of ``crop`` above (or below) the world height ``z_mm``; None when there are none."""
+    if not np.isfinite(z_mm):
+        return crop
+    keep = crop.points_mm()[:, 2] > z_mm if above else crop.points_mm()[:, 2] < z_mm
+    if not keep.any():
+        return None
+    m = np.zeros_like(crop.mask)
+    m[tuple(crop.ijk[keep].T)] = True
+    return MaskCrop(m, crop.world_from_voxel)
+
+
 def hip_centre_mm(
     femur: MaskCrop | None, hip: MaskCrop | None, medial: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], str] | None:
@@ -703,33 +715,28 @@ def pelvis_landmarks(
             found[LN(f"hip_center_{side}")] = hc
         if hip is None or hip.is_empty():
             continue
-        hp = hip.points_mm()
-        ref_z = hc[0][2] if hc is not None else float(np.median(hp[:, 2]))
-        up_sel = hp[:, 2] > ref_z
-        if up_sel.any():
-            up = hp[up_sel]
-            found[LN(f"asis_{side}")] = (up[np.argmax(up @ world_a)], "most anterior (world A) hip-bone point above the hip centre")
-        found[LN(f"psis_{side}")] = (extreme_point_mm(hip, -world_a), "most posterior (world P) point of the hip bone")
-        found[LN(f"iliac_crest_top_{side}")] = (extreme_point_mm(hip, world_s), "most superior point of the hip bone (world S)")
+        ref_z = hc[0][2] if hc is not None else float(np.median(hip.points_mm()[:, 2]))
+        upper = _part_z(hip, ref_z, above=True)
+        if upper is not None:
+            found[LN(f"asis_{side}")] = (extreme_point_subvoxel_mm(upper, world_a), "most anterior (world A) hip-bone point above the hip centre")
+        found[LN(f"psis_{side}")] = (extreme_point_subvoxel_mm(hip, -world_a), "most posterior (world P) point of the hip bone")
+        found[LN(f"iliac_crest_top_{side}")] = (extreme_point_subvoxel_mm(hip, world_s), "most superior point of the hip bone (world S)")
     hl, hr = crops.get("hip_left"), crops.get("hip_right")
     if hl is not None and hr is not None and not hl.is_empty() and not hr.is_empty():
         zs = [found[n][0][2] for n in (LN.HIP_CENTER_LEFT, LN.HIP_CENTER_RIGHT) if n in found]
         zlim = min(zs) if zs else np.inf
         ends = []
         for crop, towards_mid in ((hl, -world_l), (hr, world_l)):
-            low = crop.mask.copy()
-            ijk = crop.ijk
-            low[tuple(ijk[crop.points_mm()[:, 2] >= zlim].T)] = False
-            part = MaskCrop(low, crop.world_from_voxel) if low.any() else crop
+            part = _part_z(crop, zlim, above=False) or crop
             ends.append(extreme_point_subvoxel_mm(part, towards_mid))
         found[LN.PUBIC_SYMPHYSIS] = (0.5 * (ends[0] + ends[1]), "midpoint of the most medial hip-bone points below the hip centres")
-    rot = s1_frame.rotation
+    rot = np.column_stack([world_a, world_l, world_s])  # the supine pelvis lies aligned with the table
     for name, off in PELVIS_FALLBACK_OFFSETS_DEPTH.items():
         if name in found:
             _add(pts, "pelvis", name, found[name][0], found[name][1])
         else:
             pos = s1_frame.origin_mm + rot @ (np.asarray(off) * l5_depth_mm)
-            _add(pts, "pelvis", name, pos, f"fallback: offset {off} x L5 body depth ({l5_depth_mm:.1f} mm) in the S1 frame", True)
+            _add(pts, "pelvis", name, pos, f"fallback: offset {off} x L5 body depth ({l5_depth_mm:.1f} mm) along world A, L, S from the S1 endplate centre", True)
             flags.append(f"pelvis/{name.value}: fallback (structure not segmented)")
     return pts, flags
 
@@ -937,7 +944,13 @@ def extract_landmarks(
         missing=tuple(missing),
         flags=tuple(flags),
     )
-    return dataclasses.replace(provisional, alignment=compute_alignment(provisional))
+    normals: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for n in names:
+        normals[(n, "superior")] = results[n].sup_normal
+        normals[(n, "inferior")] = results[n].inf_normal
+    if sacrum_res is not None:
+        normals[("S1", "superior")] = sacrum_res.normal
+    return dataclasses.replace(provisional, alignment=compute_alignment(provisional, normals))
 
 
 def _adjacent(upper: str, lower: str) -> bool:

@@ -127,12 +127,14 @@ def ray_exit_mm(
     directions: ArrayLike,
     *,
     field: NDArray[np.float32] | None = None,
-    step_fraction: float = 0.1,
+    step_fraction: float = 0.4,
+    max_len_mm: float | None = None,
 ) -> NDArray[np.float64]:
     """Where rays from ``start_mm`` along ``directions`` (unit, world RAS, shape (3,) or (n, 3)) leave ``region``.
 
     The region boundary is the 0.5 iso-surface of the trilinearly interpolated mask. The exit is the last
-    inside sample before the first outside sample, refined by bisection to 1% of a voxel. A ray that
+    inside sample (samples every ``step_fraction`` of the smallest voxel edge, up to ``max_len_mm`` or the
+    crop diagonal) before the first outside sample, refined by bisection to 0.1% of a voxel. A ray that
     starts outside returns ``start_mm``. Returns shape (3,) or (n, 3).
     """
     if field is None:
@@ -141,6 +143,8 @@ def ray_exit_mm(
     dirs = np.atleast_2d(np.asarray(directions, dtype=np.float64))
     step = float(region.spacing_mm.min()) * step_fraction
     max_len = float(np.linalg.norm(np.array(region.mask.shape) * region.spacing_mm)) + step
+    if max_len_mm is not None:
+        max_len = min(max_len, max_len_mm)
     t = np.arange(0.0, max_len, step)
     samples = start[None, None, :] + dirs[:, None, :] * t[None, :, None]  # (n, m, 3)
     inside = _inside(region, samples, field)
@@ -151,7 +155,7 @@ def ray_exit_mm(
     lo = np.where(first_out > 0, t[np.maximum(first_out - 1, 0)], 0.0)
     hi = t[first_out]
     starts_inside = inside[:, 0]
-    for _ in range(7):  # step/2^7 < 1% of a voxel
+    for _ in range(9):  # step/2^9 < 0.1% of a voxel
         mid = 0.5 * (lo + hi)
         ok = _inside(region, start[None, :] + dirs * mid[:, None], field)
         lo = np.where(ok, mid, lo)
@@ -200,6 +204,7 @@ def section_outline_mm(
     *,
     n_rays: int = 360,
     field: NDArray[np.float32] | None = None,
+    max_len_mm: float | None = None,
 ) -> NDArray[np.float64]:
     """Outline of ``region`` in the plane through ``centre_mm`` spanned by unit ``axis_u``, ``axis_v``.
 
@@ -210,7 +215,7 @@ def section_outline_mm(
     u = np.asarray(axis_u, dtype=np.float64)
     v = np.asarray(axis_v, dtype=np.float64)
     dirs = np.cos(ang)[:, None] * u[None, :] + np.sin(ang)[:, None] * v[None, :]
-    return ray_exit_mm(region, centre_mm, dirs, field=field)
+    return ray_exit_mm(region, centre_mm, dirs, field=field, max_len_mm=max_len_mm)
 
 
 def nearest_on_outline_mm(outline_mm: NDArray[np.float64], point_mm: ArrayLike) -> NDArray[np.float64]:

@@ -1,0 +1,164 @@
+"""Phantom truth: every landmark within one voxel diagonal of the analytic truth (phantom/truth.py).
+
+Grids: 1 mm isotropic and 0.8 x 0.8 x 2.5 mm, orientations RAS, LPS and PIR. Orientation only permutes
+and flips the array axes (phantom.generate does exactly that), so where the per-axis voxel sizes map to
+the same anatomical axes (all of 1 mm; RAS and LPS of 0.8 x 0.8 x 2.5) one generated phantom is
+reoriented here instead of generating it again. 0.8 x 0.8 x 2.5 in PIR puts 2.5 mm on the left-right
+axis: generated separately. The default run covers 1 mm RAS/LPS/PIR and 0.8 x 0.8 x 2.5 PIR; the
+remaining grids are ``slow``.
+
+Vertebrae cut by the field of view (the top one, by construction) must be flagged; their landmarks are
+not compared (the truth keeps only their points inside the volume, ours come from half a body).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import nibabel.orientations as nio
+import numpy as np
+import pytest
+
+from landmarks.alignment import BODY_CUT_FLAG
+from landmarks.extract import extract_landmarks
+from landmarks.types import CaseImages
+
+phantom = pytest.importorskip("phantom")
+from phantom.truth import truth_to_spine_landmarks  # noqa: E402
+
+
+#: Structures the landmark stage uses (pelvis and rib-12 landmarks); the others are dropped to save memory.
+USED_STRUCTURES = ("hip_left", "hip_right", "femur_left", "femur_right", "rib_left_12", "rib_right_12")
+
+
+@functools.lru_cache(maxsize=2)
+def _generated(voxel_size_mm: tuple[float, float, float], orientation: str):
+    """Generate once per grid; crop to the bones (the affine keeps world coordinates exact)."""
+    ph = phantom.generate_phantom(phantom.default_params().replace(voxel_size_mm=voxel_size_mm, orientation=orientation))
+    structures = {k: np.asarray(v) for k, v in ph.structures.items() if k in USED_STRUCTURES}
+    bone = np.asarray(ph.vertebra_labels) > 0
+    for m in structures.values():
+        bone |= m
+    idx = [np.flatnonzero(bone.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    sl = tuple(slice(max(int(i[0]) - 3, 0), int(i[-1]) + 4) for i in idx)
+    aff = np.asarray(ph.world_from_voxel).copy()
+    aff[:3, 3] = aff[:3, :3] @ np.array([s.start for s in sl], float) + aff[:3, 3]
+    return (
+        aff,
+        np.ascontiguousarray(np.asarray(ph.vertebra_labels)[sl]),
+        np.ascontiguousarray(np.asarray(ph.subregion_labels)[sl]),
+        {k: np.ascontiguousarray(v[sl]) for k, v in structures.items()},
+        ph.truth,
+    )
+
+
+def _reorient(arr: np.ndarray, src: str, dst: str) -> np.ndarray:
+    ornt = nio.ornt_transform(nio.axcodes2ornt(tuple(src)), nio.axcodes2ornt(tuple(dst)))
+    return np.ascontiguousarray(nio.apply_orientation(arr, ornt))
+
+
+@functools.lru_cache(maxsize=3)
+def _case(voxel_size_mm: tuple[float, float, float], generated_as: str, orientation: str):
+    aff, vert, sub, structures, truth = _generated(voxel_size_mm, generated_as)
+    if orientation != generated_as:
+        ornt = nio.ornt_transform(nio.axcodes2ornt(tuple(generated_as)), nio.axcodes2ornt(tuple(orientation)))
+        aff = aff @ nio.inv_ornt_aff(ornt, vert.shape)
+        vert = _reorient(vert, generated_as, orientation)
+        sub = _reorient(sub, generated_as, orientation)
+        structures = {k: _reorient(v, generated_as, orientation) for k, v in structures.items()}
+    assert "".join(nio.aff2axcodes(aff)) == orientation
+    images = CaseImages("phantom", aff, vert, subregion_labels=sub, structures=structures)
+    return images, extract_landmarks(images), truth
+
+
+ISO = (1.0, 1.0, 1.0)
+ANISO = (0.8, 0.8, 2.5)
+CASES = [
+    pytest.param(ISO, "RAS", "RAS", id="1mm-RAS"),
+    pytest.param(ISO, "RAS", "LPS", id="1mm-LPS"),
+    pytest.param(ISO, "RAS", "PIR", id="1mm-PIR"),
+    pytest.param(ANISO, "PIR", "PIR", id="0.8x0.8x2.5-PIR"),
+    pytest.param(ANISO, "RAS", "RAS", id="0.8x0.8x2.5-RAS", marks=pytest.mark.slow),
+    pytest.param(ANISO, "RAS", "LPS", id="0.8x0.8x2.5-LPS", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize(("voxel", "generated_as", "orientation"), CASES)
+def test_every_landmark_within_one_voxel_diagonal(voxel, generated_as, orientation):
+    images, lm, truth = _case(voxel, generated_as, orientation)
+    tol = float(np.linalg.norm(voxel))
+    cut = {name for name, v in truth["vertebrae"].items() if v["cut_by_fov"]}
+    assert cut, "the abdomen phantom's top vertebra is cut by construction"
+    for name in cut:
+        assert f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)" in lm.flags
+    ref = truth_to_spine_landmarks(truth)
+    ours = {(p.level, p.name): p for p in lm.points}
+    errors = []
+    compared = 0
+    for p in ref.points:
+        if p.level in cut:
+            continue
+        assert (p.level, p.name) in ours, f"{p.level}/{p.name.value} missing: {lm.missing}"
+        mine = ours[(p.level, p.name)]
+        assert not mine.is_fallback, f"{p.level}/{p.name.value} is a fallback although segmented"
+        d = float(np.linalg.norm(mine.position_mm - p.position_mm))
+        compared += 1
+        if d > tol:
+            errors.append(f"{p.level}/{p.name.value}: {d:.2f} mm")
+    assert compared >= 300
+    assert not errors, f"over one voxel diagonal ({tol:.2f} mm): {errors}"
+
+
+def _angle_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
+
+
+@pytest.mark.parametrize(("voxel", "generated_as", "orientation"), CASES[:1] + CASES[3:4])
+def test_frames_joints_and_alignment(voxel, generated_as, orientation):
+    images, lm, truth = _case(voxel, generated_as, orientation)
+    tol = float(np.linalg.norm(voxel))
+    ref = truth_to_spine_landmarks(truth)
+    cut = {name for name, v in truth["vertebrae"].items() if v["cut_by_fov"]}
+    assert lm.levels == ref.levels
+    for level, f in ref.vertebra_frames.items():
+        if level in cut:
+            continue
+        mine = lm.vertebra_frames[level]
+        assert np.linalg.norm(mine.origin_mm - f.origin_mm) <= 0.5 * tol, level
+        for k in range(3):
+            assert _angle_deg(mine.rotation[:, k], f.rotation[:, k]) <= 1.5, (level, k)
+    assert [j.name for j in lm.joints] == [j.name for j in ref.joints]
+    for j in ref.joints:
+        mine = lm.joint(j.name)
+        assert np.linalg.norm(mine.frame.origin_mm - j.frame.origin_mm) <= tol, j.name
+        assert abs(mine.disc_height_mm - j.disc_height_mm) <= tol, j.name
+        if j.upper in cut:
+            continue
+        assert _angle_deg(mine.frame.rotation[:, 2], j.frame.rotation[:, 2]) <= 1.5, j.name
+        assert _angle_deg(mine.disc_normal, j.disc_normal) <= 1.0, j.name
+    a, t = lm.alignment, ref.alignment
+    assert a.lordosis_l1_s1_deg == pytest.approx(t.lordosis_l1_s1_deg, abs=1.0)
+    assert a.sacral_slope_deg == pytest.approx(t.sacral_slope_deg, abs=1.0)
+    assert a.cobb_deg == pytest.approx(t.cobb_deg, abs=1.0)
+    assert a.pelvic_incidence_deg == pytest.approx(t.pelvic_incidence_deg, abs=1.0)
+    assert (a.kyphosis_deg is None) == (t.kyphosis_deg is None)
+
+
+def test_fallbacks_without_hips_and_ribs():
+    """The same phantom without hip, femur and rib masks: pelvis and rib landmarks become flagged fallbacks."""
+    images, lm_full, truth = _case(ISO, "RAS", "RAS")
+    bare = CaseImages("phantom", images.world_from_voxel, images.vertebra_labels, subregion_labels=images.subregion_labels)
+    lm = extract_landmarks(bare)
+    pelvis = [p for p in lm.points if p.level == "pelvis"]
+    ribs = [p for p in lm.points if p.level == "rib12"]
+    assert len(pelvis) == 9 and all(p.is_fallback and p.method.startswith("fallback") for p in pelvis)
+    assert len(ribs) == 2 and all(p.is_fallback for p in ribs)
+    assert any(f.startswith("pelvis/hip_center_left: fallback") for f in lm.flags)
+    assert lm.alignment.pelvic_incidence_deg is None
+    # fallbacks are rough but anatomically placed: hip centres within 40 mm of the truth, left on the left
+    for side in ("left", "right"):
+        fb = lm.position_mm("pelvis", next(p.name for p in pelvis if p.name.value == f"hip_center_{side}"))
+        assert np.linalg.norm(fb - np.asarray(truth["pelvis"][f"hip_center_{side}"])) < 40.0
+    assert lm.position_mm("pelvis", pelvis[0].name)[0] < 0  # hip_center_left at patient left (RAS -x)
+    # with the masks the same landmarks are measured, not fallbacks
+    assert not any(p.is_fallback for p in lm_full.points if p.level in ("pelvis", "rib12"))
