@@ -152,8 +152,22 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
     results = []
     for case, prep, sol in zip(cases, prepared, solutions, strict=True):
         if sol.status not in SOLVED_STATUSES or not np.all(np.isfinite(sol.force_n)):
+            # no tissue loads, but the inverse-dynamics moments are known: report them (disc frame)
+            frames = joint_contact_loads(
+                chain, prep.posture, prep.required, model.elements, np.zeros(len(model.muscles)),
+                np.zeros(len(model.ligaments)),
+            )
+            nan = float("nan")
+            joint_rows = [
+                JointLoad(jl.joint, nan, nan, nan,
+                          jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
+                          @ (-prep.required.required_moment_local_n_m[k]),
+                          muscle_force_resultant_n=nan, ligament_force_resultant_n=nan, residual_n_m=nan)
+                for k, jl in enumerate(frames)
+            ]
             results.append(
-                LoadCaseResult(case, sol.status, float("nan"), float("nan"), message=sol.message or sol.status)
+                LoadCaseResult(case, sol.status, nan, nan, tuple(joint_rows), message=sol.message or sol.status,
+                               solved=False)
             )
             if progress is not None:
                 progress(f"[load_cases] {case.name}: {sol.status}: {sol.message}")

@@ -99,7 +99,7 @@ def format_table(comment: str, columns: Sequence[tuple[str, str]], rows: Iterabl
 
 
 def loads_rows(patient_id: str, results: Sequence[LoadCaseResult], levels: Sequence[str]) -> list[dict]:
-    """Rows of loads.csv; a failed case gets one row per level with NaN loads and its status."""
+    """Rows of loads.csv; an unsolved case gets one row per level with NaN loads, its net moments and status."""
     rows = []
     nan = float("nan")
     for res in results:
@@ -116,6 +116,10 @@ def loads_rows(patient_id: str, results: Sequence[LoadCaseResult], levels: Seque
             }
             if j is None:
                 row.update({c: nan for c, spec in LOADS_COLUMNS if c not in row and spec != "s"})
+            elif not res.ok:
+                row.update({c: nan for c, spec in LOADS_COLUMNS if c not in row and spec != "s"})
+                row.update(net_moment_x_Nm=j.net_moment_n_m[0], net_moment_y_Nm=j.net_moment_n_m[1],
+                           net_moment_z_Nm=j.net_moment_n_m[2])
             else:
                 row.update(
                     compression_N=j.compression_n,

@@ -83,7 +83,11 @@ class LigamentResult:
 
 @dataclass(frozen=True)
 class LoadCaseResult:
-    """Everything computed for one load case; ``status`` is the solver status or ``failed:<ErrorClass>``."""
+    """Everything computed for one load case; ``status`` is the solver status.
+
+    An unsolved case (``solved=False``: infeasible, solver failure) keeps ``joints`` with NaN loads and the
+    inverse-dynamics ``net_moment_n_m`` only, and no muscles or ligaments.
+    """
 
     load_case: LoadCase
     status: str
@@ -93,8 +97,9 @@ class LoadCaseResult:
     muscles: tuple[MuscleResult, ...] = ()
     ligaments: tuple[LigamentResult, ...] = ()
     message: str = ""
+    solved: bool = True
 
     @property
     def ok(self) -> bool:
-        """True when the case produced joint loads."""
-        return bool(self.joints)
+        """True when the case produced joint loads (an unsolved case carries only its net moments)."""
+        return self.solved and bool(self.joints)

@@ -13,11 +13,16 @@ import pytest
 
 #: Coarse voxels for the default test run (the phantom default is 1.5 mm).
 TEST_VOXEL_MM = 3.0
-#: Cases the symmetric phantom runs: the issue's trends plus the validation set.
-E2E_CASES = (
-    "standing,flexion_10,flexion_20,flexion_30,standing_20kg_20cm,standing_20kg_55cm,arms_elevated,"
-    "lateral_bending_20,standing_flexed_40,lifting_20kg_round_back"
-)
+#: The symmetric phantom runs the whole catalogue plus this case: standing_20kg_20cm with the load 35 cm
+#: further forward (same arms), for the analytic check of the inverse-dynamics moments.
+EXTRA_CASES_TOML = """include_builtin = true
+[cases.standing_20kg_55cm_arms60]
+hand_load_kg = 20.0
+hand_load_distance_cm = 55.0
+hand_load_height = "chest"
+arm_elevation_deg = 60.0
+assumptions = ["as standing_20kg_20cm, load 35 cm further forward"]
+"""
 
 
 @dataclass(frozen=True)
@@ -57,9 +62,11 @@ def symmetric_phantom(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def symmetric_run(symmetric_phantom, tmp_path_factory) -> RunFixture:
-    """70 kg symmetric phantom, the issue's cases, figures on."""
-    out = tmp_path_factory.mktemp("sym_run") / "patient"
-    return run_fixture(symmetric_phantom, out, patient_id="sym", load_cases=E2E_CASES, figures=True)
+    """70 kg symmetric phantom, the whole catalogue plus one case, figures on."""
+    root = tmp_path_factory.mktemp("sym_run")
+    cases = root / "cases.toml"
+    cases.write_text(EXTRA_CASES_TOML)
+    return run_fixture(symmetric_phantom, root / "patient", patient_id="sym", load_cases=str(cases), figures=True)
 
 
 @pytest.fixture(scope="session")

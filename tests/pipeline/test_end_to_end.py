@@ -90,6 +90,20 @@ def test_issue_trends_hold_over_the_whole_catalogue_at_default_sigma_max(symmetr
     assert all(a < b for a, b in itertools.pairwise(hand)), hand
 
 
+def test_net_moments_follow_the_hand_load_lever_arm_in_every_case(symmetric_run):
+    """Moving 20 kg 35 cm further forward adds m g d = 68.65 N m of flexing moment at every level, whatever the
+    muscles can do (net moments are reported for unsolved cases too)."""
+    loads = symmetric_run.loads().set_index(["load_case", "level"])
+    near = loads.loc["standing_20kg_20cm"]
+    far = loads.loc["standing_20kg_55cm_arms60"]
+    expected = 20.0 * 9.80665 * 0.35
+    np.testing.assert_allclose(far.net_moment_y_Nm - near.net_moment_y_Nm, expected, rtol=0.01)
+    np.testing.assert_allclose(far.net_moment_x_Nm - near.net_moment_x_Nm, 0.0, atol=0.02 * expected)
+    assert loads.net_moment_y_Nm.notna().all()
+    flex = [loads.loc[(c, LEVEL), "net_moment_y_Nm"] for c in ("standing", "flexion_10", "flexion_20", "flexion_30")]
+    assert all(a < b for a, b in itertools.pairwise(flex)), flex
+
+
 def test_elevated_arms_load_the_spine_more_than_standing(symmetric_run):
     loads = symmetric_run.loads()
     assert _status(loads, "arms_elevated") in SOLVED_STATUSES
