@@ -19,13 +19,11 @@ import nibabel.orientations as nio
 import numpy as np
 import pytest
 
+import phantom
 from landmarks.alignment import BODY_CUT_FLAG
 from landmarks.extract import extract_landmarks
 from landmarks.types import CaseImages
-
-phantom = pytest.importorskip("phantom")
-from phantom.truth import truth_to_spine_landmarks  # noqa: E402
-
+from phantom.truth import truth_to_spine_landmarks
 
 #: Structures the landmark stage uses (pelvis and rib-12 landmarks); the others are dropped to save memory.
 USED_STRUCTURES = ("hip_left", "hip_right", "femur_left", "femur_right", "rib_left_12", "rib_right_12")
@@ -85,7 +83,7 @@ CASES = [
 
 @pytest.mark.parametrize(("voxel", "generated_as", "orientation"), CASES)
 def test_every_landmark_within_one_voxel_diagonal(voxel, generated_as, orientation):
-    images, lm, truth = _case(voxel, generated_as, orientation)
+    _images, lm, truth = _case(voxel, generated_as, orientation)
     tol = float(np.linalg.norm(voxel))
     cut = {name for name, v in truth["vertebrae"].items() if v["cut_by_fov"]}
     assert cut, "the abdomen phantom's top vertebra is cut by construction"
@@ -115,7 +113,7 @@ def _angle_deg(a, b) -> float:
 
 @pytest.mark.parametrize(("voxel", "generated_as", "orientation"), CASES[:1] + CASES[3:4])
 def test_frames_joints_and_alignment(voxel, generated_as, orientation):
-    images, lm, truth = _case(voxel, generated_as, orientation)
+    _images, lm, truth = _case(voxel, generated_as, orientation)
     tol = float(np.linalg.norm(voxel))
     ref = truth_to_spine_landmarks(truth)
     cut = {name for name, v in truth["vertebrae"].items() if v["cut_by_fov"]}
