@@ -160,18 +160,25 @@ def _affine(img: nib.Nifti1Image, path: Path, role: str) -> NDArray[np.float64]:
     return affine
 
 
-def _read_label_array(path: Path, role: str) -> tuple[NDArray[np.int16], NDArray[np.float64], nib.Nifti1Image]:
-    """Integer labels (int16) of a mask file; float masks must hold integers."""
+def _read_label_array(path: Path, role: str, *, keep_dtype: bool = False,
+                      ) -> tuple[NDArray[np.int16], NDArray[np.float64], nib.Nifti1Image]:
+    """Integer labels (int16, or the stored integer type with ``keep_dtype``) of a mask file.
+
+    Float masks must hold integers.
+    """
     img = _load_nifti(path, role)
     data = _read_data(img, path, role, scaled=False)
     if np.issubdtype(data.dtype, np.floating):
         validate.check_integer_labels(data, str(path))
     elif data.dtype == np.bool_:
         data = data.astype(np.uint8)
+    if keep_dtype and np.issubdtype(data.dtype, np.integer):
+        return data, _affine(img, path, role), img
     if data.size and (data.min() < 0 or data.max() > np.iinfo(np.int16).max):
         raise LabelError(str(path), f"labels range {data.min()}..{data.max()}, outside 0..32767",
                          "pass a label mask with non-negative integer labels")
-    return data.astype(np.int16, copy=False), _affine(img, path, role), img
+    # C order keeps the same (i, j, k) indices (no reorientation); NIfTI data arrive in Fortran order
+    return data.astype(np.int16, order="C", copy=False), _affine(img, path, role), img
 
 
 def read_ct(ct: Path) -> tuple[NDArray[np.float32], NDArray[np.float64], str]:
@@ -332,6 +339,18 @@ def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, st
     return lut[data], structures, flags
 
 
+def _bbox(arr: NDArray) -> tuple[slice, slice, slice] | None:
+    """Bounding box of the nonzero voxels (None when empty), by projections (fast in any memory order)."""
+    if not arr.any():
+        return None
+    out = []
+    for ax in range(3):
+        proj = arr.any(axis=tuple(a for a in range(3) if a != ax))
+        idx = np.flatnonzero(proj)
+        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
+    return tuple(out)  # type: ignore[return-value]
+
+
 def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.float64],
                                                   dict[str, NDArray[np.bool_]], list[str]]:
     """Read a TotalSegmentator per-class folder into VerSe vertebra labels and structures."""
@@ -352,7 +371,7 @@ def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.f
     for name, path in sorted(vertebra_files.items()) + sorted(
         (n, p) for n, p in files.items() if n in STRUCTURE_NAMES
     ):
-        arr, affine, _ = _read_label_array(path, f"TotalSegmentator {name}")
+        arr, affine, _ = _read_label_array(path, f"TotalSegmentator {name}", keep_dtype=True)
         if labels is None:
             labels = np.zeros(arr.shape, dtype=np.int16)
             ref_affine, ref_name = affine, str(path)
@@ -364,18 +383,26 @@ def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.f
                 f"{_grid_description(ref_name, labels.shape, ref_affine)}",
                 "pass one TotalSegmentator output folder; do not mix files of different runs",
             )
-        values = np.unique(arr)
-        if not set(values.tolist()) <= {0, 1}:
+        box = _bbox(arr)
+        if box is None:
+            continue  # TotalSegmentator writes every class; an empty file means "not found"
+        sub = arr[box]
+        if sub.min() < 0 or sub.max() > 1:
+            values = np.unique(sub)
             raise LabelError(str(path), f"a per-class file must be binary (0/1), found labels {values[:10].tolist()}",
                              "pass the TotalSegmentator per-class files unchanged")
+        inside = sub > 0
         if name in _TOTALSEG_LEVEL_BY_NAME:
             level = _TOTALSEG_LEVEL_BY_NAME[name]
-            overlap = (arr > 0) & (labels > 0) & (labels != level)
+            lab = labels[box]
+            overlap = inside & (lab > 0) & (lab != level)
             if np.any(overlap):
                 flags.append(f"{name} overlaps another vertebra in {int(overlap.sum())} voxels; kept the first")
-            labels[(arr > 0) & (labels == 0)] = int(level)
+            lab[inside & (lab == 0)] = int(level)
         else:
-            structures[name] = arr > 0
+            m = np.zeros(arr.shape, dtype=bool)
+            m[box] = inside
+            structures[name] = m
     if labels is None or ref_affine is None:
         raise ConventionError(str(folder), "no readable vertebra file in the folder", "pass the TotalSegmentator folder")
     return labels, ref_affine, structures, flags

@@ -330,11 +330,12 @@ def _check_left_right(labels, affine, present, centroids, subregion_labels, stru
         partner = name.replace("_left", "_right")
         if partner not in structures or name in TISSUE_TYPES_IDS.values():
             continue
-        ml, mr = structures[name], structures[partner]
-        if not ml.any() or not mr.any():
+        bl = ndimage.find_objects(structures[name].view(np.uint8))
+        br = ndimage.find_objects(structures[partner].view(np.uint8))
+        if not bl or not br or bl[0] is None or br[0] is None:
             continue
-        xl = _centroid_mm(ml, (0, 0, 0), affine)[0]
-        xr = _centroid_mm(mr, (0, 0, 0), affine)[0]
+        xl = _centroid_mm(structures[name][bl[0]], [s.start for s in bl[0]], affine)[0]
+        xr = _centroid_mm(structures[partner][br[0]], [s.start for s in br[0]], affine)[0]
         if xl >= xr:
             raise LabelError(
                 source,
