@@ -1,56 +1,92 @@
-"""``lumbarload landmarks`` in-process: outputs, geometry-only mode, refusal of an unwritable folder."""
+"""``lumbarload landmarks`` in-process on the default phantom written to disk (phantom.write_default_phantom).
+
+Checks the five outputs, the geometry-only mode, the TotalSegmentator-folder input (no subregions: derived
+and flagged; hips segmented: measured pelvis landmarks), and refusal of an unwritable output folder.
+"""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import phantom
 from lumbarload.cli import main
 
-SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
-CT = SAMPLE / "sub-ct_label-22_ct.nii.gz"
-VERT = SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz"
-SUBREG = SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz"
+
+@pytest.fixture(scope="module")
+def phantom_files(tmp_path_factory):
+    return phantom.write_default_phantom(tmp_path_factory.mktemp("lmb_cli_phantom"))
 
 
 def _run(argv, capsys):
-    code = main(argv)
+    code = main([str(a) for a in argv])
     cap = capsys.readouterr()
     return code, cap.out, cap.err
 
 
-def test_geometry_only_writes_four_outputs(tmp_path, capsys):
+def test_all_five_outputs(phantom_files, tmp_path, capsys):
+    f = phantom_files
     out = tmp_path / "out"
-    code, stdout, stderr = _run(["landmarks", "--masks", str(VERT), "--subregions", str(SUBREG), "--out", str(out)], capsys)
-    if code == 2 and "L1" in stderr:
-        pytest.skip(f"the input checks refuse the L2-L4 crop (required L1-L5/sacrum): {stderr.strip()[:200]}")
+    code, stdout, stderr = _run(
+        ["landmarks", "--ct", f.ct, "--masks", f.verse_vertebrae, "--subregions", f.verse_subregions, "--record", f.record, "--out", out],
+        capsys,
+    )
     assert code == 0, stderr
-    for name in ("landmarks.json", "landmarks.mrk.json", "alignment.json", "qc.png"):
+    for name in ("landmarks.json", "landmarks.mrk.json", "alignment.json", "masses.csv", "qc.png"):
         assert (out / name).is_file(), name
-        assert str(out / name) in stdout
-    assert not (out / "masses.csv").exists()
+        assert str(out / name) in stdout  # the command says where it wrote
     doc = json.loads((out / "landmarks.json").read_text())
-    assert [v["label"] for v in doc["vertebrae"]] == ["L2", "L3", "L4"]
+    truth = json.loads(Path(f.truth).read_text())
+    assert doc["levels"] == truth["levels"]
+    assert [j["name"] for j in doc["joints"]] == list(truth["joints"])
+    l4 = next(v for v in doc["vertebrae"] if v["label"] == "L4")
+    c = next(p for p in l4["landmarks"] if p["name"] == "body_centroid")["position_mm"]
+    assert np.linalg.norm(np.array(c) - truth["vertebrae"]["L4"]["frame"]["origin_mm"]) < 1.5
+    rows = list(csv.DictReader((out / "masses.csv").read_text().splitlines()))
+    segs = {r["segment"] for r in rows}
+    assert {"L1", "L2", "L3", "L4", "L5", "pelvis"} <= segs
+    assert all(float(r["mass_kg"]) > 0 for r in rows)
+    al = json.loads((out / "alignment.json").read_text())
+    assert al["lordosis_l1_s1_deg"] == pytest.approx(truth["alignment"]["lordosis_l1_s1_deg"], abs=2.0)
+    mrk = json.loads((out / "landmarks.mrk.json").read_text())
+    assert all(m["coordinateSystem"] == "RAS" for m in mrk["markups"])
 
 
-def test_unwritable_output_folder_exit_2(tmp_path, capsys):
+def test_geometry_only_and_totalseg_folder(phantom_files, tmp_path, capsys):
+    f = phantom_files
+    out = tmp_path / "geo"
+    code, stdout, stderr = _run(["landmarks", "--masks", f.totalseg_dir, "--out", out], capsys)
+    assert code == 0, stderr
+    assert not (out / "masses.csv").exists() and "masses.csv not written" in stdout
+    doc = json.loads((out / "landmarks.json").read_text())
+    assert "subregions derived from whole-vertebra masks" in doc["flags"]
+    pelvis = next(s for s in doc["structures"] if s["label"] == "pelvis")
+    hip = next(p for p in pelvis["landmarks"] if p["name"] == "hip_center_left")
+    assert hip["is_fallback"] is False
+    truth = json.loads(Path(f.truth).read_text())
+    assert np.linalg.norm(np.array(hip["position_mm"]) - truth["pelvis"]["hip_center_left"]) < 3.0
+
+
+def test_unwritable_output_folder_exit_2(phantom_files, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    code, _, stderr = _run(["landmarks", "--masks", str(VERT), "--out", str(blocker / "sub")], capsys)
+    code, _, stderr = _run(["landmarks", "--masks", phantom_files.verse_vertebrae, "--out", blocker / "sub"], capsys)
     assert code == 2
     assert "output" in stderr and "--out" in stderr
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root ignores folder permissions")
-def test_readonly_output_folder_exit_2(tmp_path, capsys):
+def test_readonly_output_folder_exit_2(phantom_files, tmp_path, capsys):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
     try:
-        code, _, stderr = _run(["landmarks", "--masks", str(VERT), "--out", str(ro)], capsys)
+        code, _, stderr = _run(["landmarks", "--masks", phantom_files.verse_vertebrae, "--out", ro], capsys)
     finally:
         ro.chmod(0o700)
     assert code == 2 and "not writable" in stderr
