@@ -128,6 +128,9 @@ def plot_validation(result, path: str | Path) -> Path:
     a1.set_ylabel(f"predicted compression at {result.level}, % of standing")
     a1.set_title(f"r = {result.pearson_r:.3f}")
     a2.barh(t["load_case"], t["deviation_pct"], color=np.where(t["deviation_pct"] > 0, "tab:red", "tab:blue"))
+    for k, (_, r) in enumerate(t.iterrows()):
+        if not np.isfinite(r["deviation_pct"]):
+            a2.text(0, k, "  not solved (no prediction)", va="center", fontsize=8, color="grey")
     a2.axvline(0, color="k", lw=0.8)
     for v in (-35, 35):
         a2.axvline(v, color="grey", ls=":", lw=0.8)
