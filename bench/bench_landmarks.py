@@ -1,0 +1,125 @@
+"""Benchmark of the landmark stage on a 512 x 512 x 400 CT at 0.8 mm (T12-L5 and sacrum, phantom).
+
+The case is made by ``phantom.generate_phantom`` at 0.8 mm (top vertebra T11, cut by the field of view, so
+T12 is whole), cropped / padded to 512 x 512 x 400 around the spine (air -1000 HU, labels 0 in the pad)
+and written as NIfTI by a child process, so that the generator's memory does not count towards this
+process's peak. Then, in this process: ``load`` (landmarks.io.load_inputs with the VerSe masks and the
+subregion mask), ``extract`` (extract_landmarks with the given subregions), ``derive_subregions``
+(landmarks.subregions on the whole-vertebra labels), ``extract_derived`` (extract_landmarks without the
+subregion mask, derivation included) and ``masses`` (compute_segment_masses). Targets: extract + masses
+<= 8 s and peak memory <= 2 GB. ``quick`` uses 1.6 mm voxels and a 256 x 256 x 200 grid.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import tempfile
+import time
+from pathlib import Path
+
+TARGET_S = 8.0
+TARGET_PEAK_MB = 2048.0
+
+
+def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> None:
+    """Child process: generate, crop/pad to ``shape`` around the spine, write ct / vert / subreg NIfTI."""
+    import nibabel as nib
+    import numpy as np
+
+    import phantom
+
+    params = phantom.default_params().replace(voxel_size_mm=(voxel_mm,) * 3, top_vertebra="T11")
+    ph = phantom.generate_phantom(params)
+    vert = np.asarray(ph.vertebra_labels)
+    spine = np.argwhere(vert > 0)
+    lo, hi = spine.min(axis=0), spine.max(axis=0)
+    centre = (lo + hi) // 2
+    # keep the top of the spine, crop below if the volume is shorter than the spine + pelvis
+    start = np.array([c - n // 2 for c, n in zip(centre, shape, strict=True)])
+    start[2] = hi[2] + 8 - shape[2]
+    src_lo = np.maximum(start, 0)
+    src_hi = np.minimum(start + np.array(shape), np.array(vert.shape))
+    dst_lo = src_lo - start
+    dst_hi = dst_lo + (src_hi - src_lo)
+    src = tuple(slice(int(a), int(b)) for a, b in zip(src_lo, src_hi, strict=True))
+    dst = tuple(slice(int(a), int(b)) for a, b in zip(dst_lo, dst_hi, strict=True))
+    aff = np.asarray(ph.world_from_voxel).copy()
+    aff[:3, 3] = aff[:3, :3] @ start.astype(float) + aff[:3, 3]
+    out = Path(out_dir)
+    for name, arr, fill, dtype in (
+        ("ct.nii.gz", ph.ct_hu, -1000, np.int16),
+        ("vert.nii.gz", ph.vertebra_labels, 0, np.int16),
+        ("subreg.nii.gz", ph.subregion_labels, 0, np.int16),
+    ):
+        full = np.full(shape, fill, dtype=dtype)
+        full[dst] = np.asarray(arr)[src]
+        nib.save(nib.Nifti1Image(full, aff), out / name)
+    levels = sorted({int(v) for v in np.unique(vert[src]) if v > 0})
+    (out / "levels.txt").write_text(" ".join(map(str, levels)))
+    (out / "record.toml").write_text('sex = "male"\nheight_m = 1.75\nbody_mass_kg = 70.0\n')
+
+
+def run(quick: bool) -> dict:
+    """Per-stage times (s) and peak memory (MB); see the module docstring."""
+    from bench.harness import peak_rss_mb
+    from landmarks.extract import extract_landmarks
+    from landmarks.io import load_inputs, load_record
+    from landmarks.labels import VertebraLevel
+    from landmarks.mass import compute_segment_masses
+    from landmarks.subregions import derive_subregions
+
+    voxel, shape = (1.6, (256, 256, 200)) if quick else (0.8, (512, 512, 400))
+    with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
+        ctx = mp.get_context("spawn")
+        proc = ctx.Process(target=_make_case, args=(tmp, voxel, shape))
+        t0 = time.perf_counter()
+        proc.start()
+        proc.join()
+        if proc.exitcode != 0:
+            raise RuntimeError(f"phantom generation failed (exit {proc.exitcode})")
+        make_s = time.perf_counter() - t0
+        d = Path(tmp)
+        levels = [VertebraLevel(int(v)).name for v in (d / "levels.txt").read_text().split()]
+        rss_before = peak_rss_mb()
+        times: dict[str, float] = {}
+
+        t = time.perf_counter()
+        images = load_inputs(d / "ct.nii.gz", d / "vert.nii.gz", subregions=d / "subreg.nii.gz", case_id="bench")
+        record = load_record(d / "record.toml")
+        times["load_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        lm = extract_landmarks(images)
+        times["extract_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        derive_subregions(images.vertebra_labels, images.world_from_voxel)
+        times["derive_subregions_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        extract_landmarks(images.__class__(images.case_id, images.world_from_voxel, images.vertebra_labels, ct_hu=None))
+        times["extract_with_derived_subregions_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        masses = compute_segment_masses(images, lm, record=record, density_model="lerchl")
+        times["masses_s"] = time.perf_counter() - t
+
+        peak = peak_rss_mb()
+    total = times["extract_s"] + times["masses_s"]
+    return {
+        "grid_shape": list(shape),
+        "voxel_mm": voxel,
+        "levels_in_volume": levels,
+        "n_landmarks": len(lm.points),
+        "n_segments": len(masses.segments),
+        "make_case_s (child process, not timed against the target)": make_s,
+        **times,
+        "extract_plus_masses_s": total,
+        "extract_derived_plus_masses_s": times["extract_with_derived_subregions_s"] + times["masses_s"],
+        "target_extract_plus_masses_s": TARGET_S,
+        "meets_time_target": bool(total <= TARGET_S),
+        "peak_rss_mb_before_load": rss_before,
+        "peak_rss_mb": peak,
+        "target_peak_rss_mb": TARGET_PEAK_MB,
+        "meets_memory_target": bool(peak <= TARGET_PEAK_MB),
+    }
