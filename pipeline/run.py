@@ -10,6 +10,11 @@ Per-patient atomicity: everything is written into a temporary sibling folder whi
 ``out_dir`` (replacing an old run), so a killed run leaves no half-written patient. ``provenance.json`` is
 written last and holds ``input_fingerprint``; ``is_complete(out_dir, fingerprint)`` tells a resume whether
 the folder is a finished run of the same inputs and parameters.
+
+A stage function that is not available (its module or function missing) raises ``StageUnavailableError``
+(a ``NotImplementedError``), which becomes ``PatientFailure(stage, "StageUnavailableError", ...)`` with
+exit code 1: never a fake result. The optional landmark writers (``pipeline.landmark_outputs``) and model
+exports (``musclemodel.export``) are flagged in provenance.json when missing instead.
 """
 
 from __future__ import annotations
