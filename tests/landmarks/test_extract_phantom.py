@@ -160,3 +160,14 @@ def test_fallbacks_without_hips_and_ribs():
     assert lm.position_mm("pelvis", pelvis[0].name)[0] < 0  # hip_center_left at patient left (RAS -x)
     # with the masks the same landmarks are measured, not fallbacks
     assert not any(p.is_fallback for p in lm_full.points if p.level in ("pelvis", "rib12"))
+
+
+def test_levels_restriction_keeps_the_same_lumbar_landmarks():
+    images, lm_all, _ = _case(ISO, "RAS", "RAS")
+    lm = extract_landmarks(images, levels=["L3", "L4", "L5", "S1"])
+    assert lm.levels == ("L3", "L4", "L5", "S1")
+    assert [j.name for j in lm.joints] == ["L3_L4", "L4_L5", "L5_S1"]
+    full = {(p.level, p.name): p.position_mm for p in lm_all.points}
+    # the spline has fewer points, so frames may turn slightly: points stay within a millimetre or two
+    d = [np.linalg.norm(p.position_mm - full[(p.level, p.name)]) for p in lm.points if p.level in ("L4", "L5")]
+    assert np.median(d) < 0.5 and max(d) < 3.0
