@@ -1,30 +1,35 @@
 """The landmark set of DESIGN 3.2 from vertebra (and subregion) masks, in world RAS millimetres.
 
-Per presacral vertebra (T-levels present, L1-L5, L6/T13 when present), each found by a small strategy:
+Default definitions (``definitions="design"``: DESIGN 3.2 and the phantom truth of ``phantom/truth.py``),
+per presacral vertebra (T-levels present, L1-L5, L6/T13 when present), each a small strategy:
 
 - body centroid: mean of the vertebral-body voxels (subregions 49 + 50), TPTBox 50;
-- vertebra frame: z = tangent of the smoothing spline through the body centroids (superior), x = anterior:
-  from the centroid of the posterior elements (arch + spinous process) within 15 mm of the plane through
-  the body centroid normal to z, towards the body centroid, made orthogonal to z; y = z x x (left);
-- edge midpoints (TPTBox 105-108): exit of the rays from the body centroid along +z, -x, -z, +x through
-  the body; endplate centres: the superior/inferior ones of those (the ray along the vertebra axis);
-- rectangle corners (TPTBox 101-104): the corner of the rectangle spanned by the edge midpoints in the
-  mid-sagittal section, projected to the nearest point of the body outline in that section;
-- the same in the parasagittal sections shifted left/right (TPTBox 109-124) by one third of the distance
-  between the superior articular processes (TPTBox's shift; half the inferior articular distance, or a
-  quarter of the body width, when those are missing);
-- lateral body points (TPTBox 84/85): exit of the rays from the centroid along +y / -y;
-- extreme points along the vertebra's own axes (TPTBox 81-89): spinous tip = most posterior spinous voxel
-  with a 0.2 inferior weight, transverse tips = extreme along posterior + lateral, superior/inferior
-  articular = most superior/inferior voxel of the process;
-- ligamentum-flavum points (TPTBox 125/127): in the mid-sagittal section through the spinous-process
-  centroid, the posterior-element point (connected to that centroid, anterior and superior of it)
-  nearest to the body's anterior-superior (125) / posterior-inferior (127) corner: the minimal distance
-  between arch and body; the left/right variants in the shifted sections.
+- vertebra frame: z = tangent of the spline through the body centroids (``landmarks.spine_curve``,
+  superior; bodies cut by the field of view are left out of the spline), x = anterior: from the centroid of
+  the posterior elements (arch + spinous) within 15 mm of the plane through the body centroid normal to z,
+  towards the body centroid, made orthogonal to z; y = z x x (left);
+- edge midpoints (TPTBox 105-108): exits of the rays from the body centroid along +z, -x, -z, +x (0.5
+  iso-surface of the trilinear mask); endplate centres = the exits along +-z;
+- rectangle corners (TPTBox 101-104): the points of the mid-sagittal body outline furthest along the
+  diagonals +-x +-z, where the rectangle fitted to the section touches it;
+- the same in the sagittal sections shifted left/right (TPTBox 109-124) by a third of the body's largest
+  half-width; lateral body points (84/85): exits of the rays from the centroid along +-y;
+- extreme points along the vertebra's own axes (TPTBox 81-89, sub-voxel): spinous tip = most posterior,
+  transverse tips = most lateral, superior / inferior articular = most superior / inferior point;
+- spinal canal centre: midpoint between the body's posterior surface and the arch along -x;
+- ligamentum flavum (TPTBox 125/127): in the mid-sagittal section through the spinous-process centroid,
+  the arch point furthest along +x +z / +x -z (the lamina's anterior-superior / anterior-inferior edge,
+  where the arch comes nearest to the body); then shifted left / right by half the canal half-width.
 
-Sacrum: S1 superior endplate centre where the L5 axis, cast from the L5 inferior endplate centre, enters the
-sacrum; endplate normal from a plane fit to the sacral surface around it; anterior/posterior superior
-corners from the mid-sagittal outline. Joints, pelvis, rib-12 tips and fallbacks: see the functions below.
+``definitions="tptbox"`` reproduces TPTBox's ``Location`` strategies where they differ: spinous tip along
+-x - 0.2 z and transverse tips along -x +- y (voxel centres), corners by TPTBox's shrink-and-push search,
+sections shifted by a third of the superior-articular distance, flavum points by TPTBox's walk.
+
+Sacrum (S1): with a sacral body subregion, frame origin = its centroid, z = normal of a plane fit to the
+superior endplate, endplate centre, superior corners and edge midpoints as for a vertebra, superior
+articular points; without one, the endplate centre is where the L5 axis enters the sacrum. Joints, pelvis
+(hip centres by sphere fit, ASIS/PSIS/crest/pubis as world-axis extremes), rib-12 tips and the documented
+fallbacks: see the functions below. Bad geometry is reported in ``missing`` and ``flags``, never hidden.
 """
 
 from __future__ import annotations
