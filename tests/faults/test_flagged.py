@@ -1,0 +1,64 @@
+"""Transitional anatomy (L6, T13, sacralised L5) is not an error: the run completes and the flag says so."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.faults.conftest import FAULT_VOXEL_MM
+from tests.faults.test_property import _write_minimal
+
+CASES = "standing"
+MAX_RESIDUAL_N_M = 1e-6
+
+
+def _phantom_inputs(tmp_path, transitional: str):
+    import phantom
+
+    params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, transitional=transitional)
+    return _write_minimal(phantom.generate_phantom(params), tmp_path / "input")
+
+
+def _run_and_check(tmp_path, transitional: str, flag_words: str) -> None:
+    from pipeline.outputs import read_table
+    from pipeline.run import RunOptions, run_patient
+
+    result = run_patient(_phantom_inputs(tmp_path, transitional), tmp_path / "out",
+                         options=RunOptions(load_cases=CASES, figures=False))
+    assert any(flag_words in f for f in result.flags), result.flags
+    loads = read_table(tmp_path / "out" / "loads.csv")
+    assert set(loads["solver_status"]) <= {"optimal", "optimal_inaccurate"}
+    assert (loads["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all()
+
+
+@pytest.mark.xfail(strict=True, reason="finding P1: a phantom with six lumbar vertebrae (L6) is refused in the "
+                   "model stage: ChainInputError 'joint L5_S1 is missing (have ... L5_L6, L6_S1 ...)' "
+                   "(musclemodel.chain needs L5_S1); transitional anatomy must be handled and flagged")
+def test_six_lumbar_vertebrae_run_and_are_flagged(tmp_path):
+    _run_and_check(tmp_path, "L6", "L6 present")
+
+
+@pytest.mark.xfail(strict=True, reason="finding P3: at 3 mm voxels the phantom's sacralised L5 (thin L5/S1 disc, "
+                   "enlarged transverse processes) is not flagged: the L5-sacrum contact stays below "
+                   "landmarks.validate.SACRALISATION_CONTACT_MM2 = 300 mm^2")
+def test_sacralised_l5_is_flagged_at_coarse_voxels(tmp_path):
+    from landmarks.io import load_inputs
+
+    inputs = _phantom_inputs(tmp_path, "sacralized_L5")
+    images = load_inputs(inputs.ct, inputs.masks, subregions=inputs.subregions)
+    assert any("sacralised L5" in f for f in images.flags), images.flags
+
+
+@pytest.mark.slow
+def test_thirteen_thoracic_vertebrae_run_and_are_flagged(tmp_path):
+    _run_and_check(tmp_path, "T13", "T13 present")
+
+
+@pytest.mark.slow
+def test_sacralised_l5_runs(tmp_path):
+    from pipeline.outputs import read_table
+    from pipeline.run import RunOptions, run_patient
+
+    run_patient(_phantom_inputs(tmp_path, "sacralized_L5"), tmp_path / "out",
+                options=RunOptions(load_cases=CASES, figures=False))
+    loads = read_table(tmp_path / "out" / "loads.csv")
+    assert (loads["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all()
