@@ -18,7 +18,8 @@ Refused (``BadInputError`` subclasses, exit code 2), each message naming file, p
   the symptom of a mask whose affine/orientation is wrong.
 
 Flagged, not refused (strings returned into ``CaseImages.flags``): transitional anatomy (L6, T13, L5
-fused to the sacrum: contact area above ``SACRALISATION_CONTACT_MM2``), a vertebra cut by the field of view
+fused to the sacrum: face contact above ``SACRALISATION_CONTACT_MM2`` = 300 mm^2, or more than
+``SACRALISATION_NEAR_MM2`` = 400 mm^2 of L5 within ``SACRALISATION_GAP_MM`` = 3 mm of the sacrum), a vertebra cut by the field of view
 (labelled voxels on the grid border), a missing level between present ones, metal (at least
 ``METAL_MIN_VOXELS`` voxels above ``METAL_HU`` = 2500 HU inside a vertebra).
 """
@@ -53,6 +54,10 @@ METAL_HU = 2500.0
 METAL_MIN_VOXELS = 5
 #: Contact (shared face area) between L5 and the sacrum above which L5 counts as fused (sacralised).
 SACRALISATION_CONTACT_MM2 = 300.0
+#: ... or L5 surface closer than ``SACRALISATION_GAP_MM`` to the sacrum over more than this area (a normal
+#: L5/S1 disc keeps the bodies about 10 mm apart; the facet joints alone stay below it).
+SACRALISATION_GAP_MM = 3.0
+SACRALISATION_NEAR_MM2 = 400.0
 
 #: Plausible whole-vertebra volume in cm^3 by region (lumbar range scaled; sacrum includes S1-S5 and may
 #: include the coccyx). Typical adult L3 is about 50-90 cm^3 including the posterior elements.
@@ -264,8 +269,10 @@ def validate_case(
     if VertebraLevel.T13 in present:
         flags.append("transitional anatomy: T13 present (thirteen thoracic vertebrae)")
     contact = _contact_area_mm2(labels, VertebraLevel.L5, VertebraLevel.S1, present, world_from_voxel)
-    if contact > SACRALISATION_CONTACT_MM2:
-        flags.append(f"transitional anatomy: L5 fused to the sacrum (contact {contact:.0f} mm^2, sacralised L5)")
+    near = _near_area_mm2(labels, VertebraLevel.L5, VertebraLevel.S1, present, world_from_voxel)
+    if contact > SACRALISATION_CONTACT_MM2 or near > SACRALISATION_NEAR_MM2:
+        flags.append(f"transitional anatomy: L5 fused to the sacrum (sacralised L5: contact {contact:.0f} mm^2, "
+                     f"{near:.0f} mm^2 of L5 within {SACRALISATION_GAP_MM:g} mm of the sacrum)")
     order = [lvl for lvl in SPINE_ORDER if lvl in present]
     presacral = [lvl for lvl in order if lvl != VertebraLevel.S1]
     for a, b in itertools.pairwise(presacral):
@@ -298,6 +305,25 @@ def validate_case(
                 "check that masks and CT belong together and that both headers (affines) are right",
             )
     return flags
+
+
+def _near_area_mm2(labels, a: VertebraLevel, b: VertebraLevel, present, affine) -> float:
+    """Surface-like area of label ``a`` within ``SACRALISATION_GAP_MM`` of label ``b``.
+
+    Voxels of ``a`` closer than the gap to ``b`` (Euclidean, mm) times the mean voxel face area.
+    """
+    if a not in present or b not in present:
+        return 0.0
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    pad = [int(np.ceil(SACRALISATION_GAP_MM / s)) + 1 for s in spacing]
+    sa = present[a]
+    sl = tuple(slice(max(x.start - p, 0), x.stop + p) for x, p in zip(sa, pad, strict=True))
+    sub = labels[sl]
+    if not np.any(sub == int(b)):
+        return 0.0
+    dist = ndimage.distance_transform_edt(sub != int(b), sampling=spacing)
+    n = int(np.count_nonzero((sub == int(a)) & (dist <= SACRALISATION_GAP_MM)))
+    return n * float(np.prod(spacing)) ** (2.0 / 3.0)
 
 
 def _contact_area_mm2(labels, a: VertebraLevel, b: VertebraLevel, present, affine) -> float:

@@ -7,6 +7,7 @@ import pytest
 
 from landmarks.io import load_inputs, load_record
 from landmarks.labels import VertebraLevel
+from landmarks.validate import validate_case
 
 gen = pytest.importorskip("phantom.generate")
 write = pytest.importorskip("phantom.write")
@@ -43,9 +44,14 @@ def test_three_conventions_agree_on_phantom_files(files):
 
 
 @pytest.mark.parametrize(("transitional", "flag"), [("L6", "L6 present"), ("T13", "T13 present")])
-def test_transitional_phantoms_are_flagged(tmp_path, transitional, flag):
-    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(2.5, 2.5, 2.5), transitional=transitional))
-    f = write.write_phantom(ph, tmp_path)
+def test_transitional_phantoms_are_flagged(transitional, flag):
+    ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(2.0, 2.0, 2.0), transitional=transitional))
+    flags = validate_case(ph.vertebra_labels, ph.world_from_voxel, hu=ph.ct_hu.astype(np.float32))
+    assert any(flag in fl for fl in flags)
+    assert int(VertebraLevel[transitional]) in np.unique(ph.vertebra_labels)
+
+
+def test_normal_phantom_is_not_flagged_transitional(files):
+    _, f = files
     images = load_inputs(f.ct, f.verse_vertebrae)
-    assert any(flag in fl for fl in images.flags)
-    assert int(VertebraLevel[transitional]) in np.unique(images.vertebra_labels)
+    assert not any("transitional" in fl for fl in images.flags)

@@ -213,6 +213,22 @@ def test_sacralised_l5_is_flagged(case, tmp_path):
     assert any("L5 fused to the sacrum" in f for f in load().flags)
 
 
+def test_l5_close_to_the_sacrum_is_flagged(tmp_path):
+    """1 mm grid, L5 grown down to 2 mm above the sacrum over its endplate: near contact, no face contact."""
+    case = make_box_spine(spacing_mm=1.0, shape=(100, 90, 240), with_autochthon=False)
+    lab = case.labels.copy()
+    k5 = np.argwhere(lab == int(L.L5))[:, 2].min()
+    ks = np.argwhere(lab == int(L.S1))[:, 2].max()
+    body = (lab == int(L.L5))[:, :, k5]
+    for k in range(ks + 3, k5):
+        lab[:, :, k][body] = int(L.L5)
+    ct = case.ct_hu.copy()
+    ct[lab > 0] = BONE_HU
+    _, _, load = _load(case, tmp_path, lab, ct=ct)
+    flags = load().flags
+    assert any("L5 fused to the sacrum" in f and "contact 0 mm^2" in f for f in flags)
+
+
 def test_gap_between_labels_is_flagged(tmp_path):
     case = make_box_spine(levels=(L.T10, L.L1, L.L2, L.L3, L.L4, L.L5))
     _, _, load = _load(case, tmp_path)
