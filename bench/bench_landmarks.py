@@ -82,27 +82,33 @@ def run(quick: bool) -> dict:
         levels = [VertebraLevel(int(v)).name for v in (d / "levels.txt").read_text().split()]
         rss_before = peak_rss_mb()
         times: dict[str, float] = {}
+        peaks: dict[str, float] = {}  # ru_maxrss is monotonic: the stage that raises it is the culprit
 
         t = time.perf_counter()
         images = load_inputs(d / "ct.nii.gz", d / "vert.nii.gz", subregions=d / "subreg.nii.gz", case_id="bench")
         record = load_record(d / "record.toml")
         times["load_s"] = time.perf_counter() - t
+        peaks["peak_rss_mb_after_load"] = peak_rss_mb()
 
         t = time.perf_counter()
         lm = extract_landmarks(images)
         times["extract_s"] = time.perf_counter() - t
+        peaks["peak_rss_mb_after_extract"] = peak_rss_mb()
 
         t = time.perf_counter()
         derive_subregions(images.vertebra_labels, images.world_from_voxel)
         times["derive_subregions_s"] = time.perf_counter() - t
+        peaks["peak_rss_mb_after_derive_subregions"] = peak_rss_mb()
 
         t = time.perf_counter()
         extract_landmarks(images.__class__(images.case_id, images.world_from_voxel, images.vertebra_labels, ct_hu=None))
         times["extract_with_derived_subregions_s"] = time.perf_counter() - t
+        peaks["peak_rss_mb_after_extract_with_derived_subregions"] = peak_rss_mb()
 
         t = time.perf_counter()
         masses = compute_segment_masses(images, lm, record=record, density_model="lerchl")
         times["masses_s"] = time.perf_counter() - t
+        peaks["peak_rss_mb_after_masses"] = peak_rss_mb()
 
         peak = peak_rss_mb()
     total = times["extract_s"] + times["masses_s"]
@@ -119,6 +125,7 @@ def run(quick: bool) -> dict:
         "target_extract_plus_masses_s": TARGET_S,
         "meets_time_target": bool(total <= TARGET_S),
         "peak_rss_mb_before_load": rss_before,
+        **peaks,
         "peak_rss_mb": peak,
         "target_peak_rss_mb": TARGET_PEAK_MB,
         "meets_memory_target": bool(peak <= TARGET_PEAK_MB),
