@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+# The machine is shared: the 1-minute load average is recorded with every run; with other work running, the
+# speed-up of 2 workers over 1 understates what an idle 2-core machine gives.
 PROJECTED_PATIENTS = 1000
 TARGET_SPEEDUP = 1.7
 TARGET_HOURS = 4.0
@@ -47,7 +49,12 @@ def run(quick: bool) -> dict:
     figures = os.environ.get("LUMBARLOAD_BENCH_COHORT_FIGURES", "0") == "1"
     options = RunOptions(figures=figures)
     root = Path(tempfile.mkdtemp(prefix="bench_cohorts_"))
-    results: dict = {"n_patients": n, "load_cases": "all (catalogue)", "patient_figures": figures}
+    results: dict = {
+        "n_patients": n,
+        "load_cases": "all (catalogue)",
+        "patient_figures": figures,
+        "load_average_1min_at_start": os.getloadavg()[0],
+    }
     try:
         manifest = read_manifest(_write_manifest(root, n))
         configs = [
@@ -64,6 +71,7 @@ def run(quick: bool) -> dict:
             key = f"{name}_w{workers}"
             durations = [o.duration_s for o in res.outcomes if o.status == "done"]
             results[key] = {
+                "load_average_1min_after": os.getloadavg()[0],
                 "wall_s": wall,
                 "patients_per_min": 60.0 * n / wall,
                 "n_done": res.count("done"),
