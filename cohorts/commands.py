@@ -21,8 +21,11 @@ def options_from_args(args: argparse.Namespace):
     """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
     from pipeline.run import RunOptions
 
+    load_cases = args.load_cases
+    if load_cases is not None and Path(load_cases).is_file():
+        load_cases = str(Path(load_cases).resolve())  # workers may run in another folder (make, Dask)
     given = {
-        "load_cases": args.load_cases,
+        "load_cases": load_cases,
         "sigma_max_mpa": args.sigma_max_mpa,
         "criterion": args.criterion,
         "figures": False if args.no_figures else None,
@@ -106,7 +109,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "manifest", type=Path, help="CSV/TSV: patient_id, ct, masks[, subregions, record, sex, ...]"
     )
-    p.add_argument("--out", type=Path, required=True, help="cohort output folder")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="cohort output folder")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument(
         "--dask",
@@ -126,7 +129,7 @@ def register(subparsers) -> None:
     )
     one.add_argument("manifest", type=Path)
     one.add_argument("patient_id")
-    one.add_argument("--out", type=Path, required=True, help="cohort output folder")
+    one.add_argument("--out", type=Path, required=True, metavar="DIR", help="cohort output folder")
     _add_run_options(one)
     one.set_defaults(handler=_cmd_cohort_one)
 

@@ -13,12 +13,14 @@ whole cohort is ``slow`` (the same check runs by default on the test double, tes
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import nibabel as nib
@@ -76,6 +78,17 @@ def _write_phantom(folder: Path, **params) -> Path:
     return folder
 
 
+def _write_phantom_job(job: tuple[Path, dict]) -> Path:
+    return _write_phantom(job[0], **job[1])
+
+
+def _write_phantoms(jobs: list[tuple[Path, dict]]) -> None:
+    """Write the phantoms two at a time (the machine has 2 cores)."""
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as ex:
+        list(ex.map(_write_phantom_job, jobs))
+
+
 def _verse(folder: Path) -> tuple[Path, Path, Path | None]:
     sub = folder / "verse" / "seg-subreg_msk.nii.gz"
     return folder / "ct.nii.gz", folder / "verse" / "seg-vert_msk.nii.gz", sub if sub.exists() else None
@@ -114,8 +127,11 @@ def cohort(tmp_path_factory):
     """The 12-patient manifest and one uninterrupted run of it (local pool, 2 workers)."""
     root = tmp_path_factory.mktemp("cohort12")
     rows = ["patient_id,ct,masks,subregions,record,sex,height_m,body_mass_kg"]
+    _write_phantoms(
+        [(root / g[0], g[2]) for g in GOOD] + [(root / pid, {"lordosis_deg": 40.0}) for pid in BROKEN]
+    )
     for pid, convention, params, record_in_manifest in GOOD:
-        folder = _write_phantom(root / pid, **params)
+        folder = root / pid
         if convention == "verse":
             ct, masks, sub = _verse(folder)
         else:
@@ -136,7 +152,7 @@ def cohort(tmp_path_factory):
         ]
         rows.append(",".join(str(c) for c in cells))
     for pid in BROKEN:
-        folder = _write_phantom(root / pid, lordosis_deg=40.0)
+        folder = root / pid
         ct, masks, sub = _verse(folder)
         if pid == "x_no_L3":
             _remove_label(masks, int(VertebraLevel.L3))
