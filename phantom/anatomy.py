@@ -1,10 +1,15 @@
 """Continuous anatomy of the phantom in world RAS mm: spine curve, vertebrae, sacrum, pelvis, ribs, torso.
 
 Everything here is geometry only (no voxels). The spine is laid out along a smooth curve starting at the
-S1 superior endplate centre (arc length s = 0) and running superiorly: a constant-curvature lordotic part
-from S1 to the L1 body centroid (tangent turning by ``lordosis_deg``), a straight thoracolumbar part to the
-T12 centroid, and a kyphotic part above (tangent turning back by ``kyphosis_deg`` up to T1). The optional
-frontal curve tilts the tangent laterally by ``phi(s) = cobb/2 sin(2 pi s / s_L1)`` over the lumbar part.
+S1 superior endplate centre (arc length s = 0) and running superiorly: a lordotic part from S1 to the
+L1 body centroid (tangent turning back by ``lordosis_deg``, curvature falling linearly toward L1, so the
+lordosis is concentrated caudally as in vivo), a straight thoracolumbar part to the T12 centroid, and a
+kyphotic part above (tangent turning by ``kyphosis_deg`` up to T1). The start angle (the sacral slope in
+the scanner frame) is chosen so that the T12 centroid lies at the S1 endplate's anterior coordinate: the
+supine spine lies along the table. The optional frontal S-curve tilts the tangent laterally by
+``phi(s) = cobb/2 sin(pi s / s_L1)`` up to twice the L1 arc length (lumbar curve and thoracolumbar
+counter-curve, vertical at both ends). The pelvis (hip bones and femora) is laid out at a reference
+sacral slope and tilted rigidly with the sacrum, keeping the pelvic incidence.
 Each vertebra is a rigid solid whose body centroid lies on the curve, with the local frame of
 ``landmarks.types`` (z = curve tangent at the centroid, x = world anterior projected perpendicular to z,
 y = z x x = left).
@@ -39,6 +44,11 @@ from phantom.shapes import (
 
 #: World RAS mm position of the S1 superior endplate centre (arbitrary scanner origin offset).
 S1_ENDPLATE_WORLD_MM = np.array([0.0, 30.0, -250.0])
+#: The torso cross-section is an ellipse anteriorly and a flatter superellipse (this exponent) posteriorly.
+TORSO_POSTERIOR_EXPONENT = 4.0
+#: Area of the torso cross-section / (rx ry): half ellipse (pi/2) + half superellipse of exponent 4
+#: (2 Gamma(5/4)^2 / Gamma(3/2)).
+_TORSO_AREA_FACTOR = math.pi / 2.0 + 2.0 * math.gamma(1.25) ** 2 / math.gamma(1.5)
 #: Pelvic incidence used to place the hip centres (typical adult value ~52 deg, Legaye et al. 1998).
 PELVIC_INCIDENCE_DEG = 52.0
 #: Distance from the S1 endplate centre to the hip axis midpoint (typical adult ~105 mm).
@@ -148,11 +158,17 @@ def frame_from_tangent(t: NDArray) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, eq=False)
 class Torso:
-    """Elliptic torso outline per height: centre A(z), semi-axes; plus layer thicknesses (mm)."""
+    """Torso outline per height: centre A(z), semi-axes rx(z), ry(z); plus layer thicknesses (mm).
 
-    rx_mm: float
+    Inside: ``(|x|/rx)^p + (|a - A(z)|/ry)^p <= 1`` with p = 2 anterior of the centre and
+    p = ``TORSO_POSTERIOR_EXPONENT`` posterior of it (a flat back).
+    """
+
+    rx_mm: float  # waist semi-axes from body mass and height
     ry_mm: float
     z_knots_mm: NDArray[np.float64]
+    rx_knots_mm: NDArray[np.float64]  # per-height semi-axes (wider where the pelvis needs it)
+    ry_knots_mm: NDArray[np.float64]
     a_center_knots_mm: NDArray[np.float64]
     x_spine_knots_mm: NDArray[np.float64]
     a_spine_knots_mm: NDArray[np.float64]
@@ -161,6 +177,14 @@ class Torso:
     wall_mm: float
     back_depth_mm: float
     table_top_a_mm: float
+
+    def rx_at(self, z: NDArray) -> NDArray:
+        """Lateral semi-axis (mm) of the torso ellipse at heights ``z``."""
+        return np.interp(z, self.z_knots_mm, self.rx_knots_mm)
+
+    def ry_at(self, z: NDArray) -> NDArray:
+        """Anteroposterior semi-axis (mm) of the torso ellipse at heights ``z``."""
+        return np.interp(z, self.z_knots_mm, self.ry_knots_mm)
 
     def center_a_mm(self, z: NDArray) -> NDArray:
         """World A coordinate of the torso ellipse centre at heights ``z``."""
@@ -278,8 +302,10 @@ def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str,
                   theta0: float) -> tuple[NDArray, NDArray]:
     """Sagittal angle theta(s) (from +S toward +A) and frontal angle phi(s) (toward +R), radians.
 
-    Lordosis is concentrated caudally as in vivo (curvature falling linearly to zero at the L1 centroid):
-    theta = theta0 - LL (1 - (1 - s/s_L1)^2); straight to the T12 centroid; kyphosis above, linear in s.
+    Lordosis is concentrated caudally as in vivo (curvature falling linearly from 1.5x to 0.5x its mean
+    between S1 and the L1 centroid): theta = theta0 - LL (1.5 u - 0.5 u^2), u = s/s_L1; straight to the T12
+    centroid; kyphosis above, linear in s. For LL = 40 deg this gives segmental angles of ~11 deg at
+    L5/S1 falling to ~5 deg at L1/L2, of the order reported in vivo.
     """
     lumbar = [n for n in levels if n.startswith("L")]
     s_l1 = arc[lumbar[0]]
@@ -287,8 +313,11 @@ def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str,
     s_t1 = arc["T1"]
     ll, ky = math.radians(params.lordosis_deg), math.radians(params.kyphosis_deg)
     u = np.clip(s_grid / s_l1, 0.0, 1.0)
-    theta = theta0 - ll * (1.0 - (1.0 - u) ** 2) + ky * np.clip((s_grid - s_t12) / (s_t1 - s_t12), 0.0, None)
-    phi = np.where(s_grid <= s_l1, 0.5 * math.radians(params.cobb_deg) * np.sin(2 * np.pi * s_grid / s_l1), 0.0)
+    theta = theta0 - ll * (1.5 * u - 0.5 * u**2) + ky * np.clip((s_grid - s_t12) / (s_t1 - s_t12), 0.0, None)
+    # frontal S-curve over the lumbar and lower thoracic spine (two L1-lengths): vertical at both ends, the
+    # lumbar part tilting one way and the thoracolumbar part the other, endplate tilts spanning cobb_deg
+    s_end = 2.0 * s_l1
+    phi = np.where(s_grid <= s_end, 0.5 * math.radians(params.cobb_deg) * np.sin(2 * np.pi * s_grid / s_end), 0.0)
     return theta, phi
 
 
@@ -340,7 +369,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     x_la = -a * (1.0 - waist) - canal_depth  # lamina anterior face at y = 0, z = 0
     lam_t = (7.0 if lumbar else 6.0) * g
     lam_hy = canal_hw + 4.0 * g
-    lam_hh = (0.32 if lumbar else 0.35) * d["height"]
+    lam_hh = (0.28 if lumbar else 0.35) * d["height"]
     beta = math.radians(15.0 if lumbar else 20.0)
     ux = np.array([math.cos(beta), 0.0, -math.sin(beta)])  # lamina thickness axis (anterior face normal)
     uz = np.array([math.sin(beta), 0.0, math.cos(beta)])  # lamina height axis (upper edge more anterior)
@@ -375,9 +404,8 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     tp_rz = 5.5 * g
     tp_z = z_p
     if params.transitional == "sacralized_L5" and name == "L5":
-        tp_tip = 50.0 * k
-        tp_rz = 9.0 * k
-        tp_z = z_p - 6.0 * k
+        tp_tip = 50.0 * k  # broad "butterfly" processes reaching toward the sacral alae
+        tp_rz = 7.0 * k
     tp_x_tip = x_la + 4.0 * g if lumbar else x_la - 10.0 * g
     y_sap = canal_hw + 8.5 * g
     y_iap = canal_hw - 1.0 * g
@@ -395,7 +423,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
         sap[side] = EllipticCapsule(w([x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
                                     w([x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
         iap[side] = EllipticCapsule(w([x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
-                                    w([x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 4.0 * g]), rot,
+                                    w([x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 0.5 * g]), rot,
                                     np.full(3, r_art))
         parts += [Part(f"tp_{side}", tp_sub, tp[side]), Part(f"sap_{side}", sap_sub, sap[side]),
                   Part(f"iap_{side}", iap_sub, iap[side])]
@@ -454,50 +482,105 @@ def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
     )
 
 
-def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float) -> Pelvis:
-    pt = math.radians(PELVIC_INCIDENCE_DEG - sacral_slope_deg)
-    L = SACRO_FEMORAL_DISTANCE_MM
+#: Sacral slope at which the pelvis parts are laid out; other slopes rotate the pelvis rigidly with the sacrum.
+_SS_REFERENCE_DEG = 29.0
+
+
+def _rigid(solid, rot: NDArray, origin: NDArray, shift: NDArray | None = None):
+    """``solid`` rotated by ``rot`` about the point ``origin`` then shifted by ``shift`` (world RAS mm)."""
+    sh = np.zeros(3) if shift is None else np.asarray(shift, float)
+
+    def pt(p: NDArray) -> NDArray:
+        return origin + rot @ (np.asarray(p, float) - origin) + sh
+
+    if isinstance(solid, EllipticCapsule):
+        return EllipticCapsule(pt(solid.p0_mm), pt(solid.p1_mm), rot @ solid.axes, solid.radii_mm)
+    if isinstance(solid, Ellipsoid):
+        return Ellipsoid(pt(solid.center_mm), rot @ solid.rotation, solid.semi_mm)
+    if isinstance(solid, SphereShell):
+        return SphereShell(pt(solid.center_mm), solid.inner_mm, solid.outer_mm, rot @ solid.axis, solid.cos_limit)
+    if isinstance(solid, Sphere):
+        return Sphere(pt(solid.center_mm), solid.radius_mm)
+    raise TypeError(f"cannot move {type(solid).__name__}")
+
+
+def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float, k: float, k_lat: float = 1.0) -> Pelvis:
+    """Hip bones and femora laid out at the reference sacral slope, then tilted with the sacrum.
+
+    Offsets from the S1 endplate centre are typical adult values scaled by ``k`` (vertebra_scale), the
+    lateral ones (hip width, iliac flare, trochanters) also by ``k_lat`` (body build); the hip centres sit
+    at the pelvic incidence ``PELVIC_INCIDENCE_DEG`` (pelvic tilt = incidence - sacral slope).
+    """
+    pt = math.radians(PELVIC_INCIDENCE_DEG - _SS_REFERENCE_DEG)
+    L = SACRO_FEMORAL_DISTANCE_MM * k
+    delta = math.radians(sacral_slope_deg - _SS_REFERENCE_DEG)
+    ca, sa = math.cos(-delta), math.sin(-delta)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
     hips, hip_parts, femur_parts, ilium, pubis = {}, {}, {}, {}, {}
     for side, sgn in (("left", -1.0), ("right", 1.0)):  # RAS: left = -x
         lateral = np.array([sgn, 0.0, 0.0])
-        h = s1_mm + np.array([sgn * HIP_HALF_WIDTH_MM, L * math.sin(pt), -L * math.cos(pt)])
-        hips[side] = h
+        h = s1_mm + np.array([sgn * HIP_HALF_WIDTH_MM * k * k_lat, L * math.sin(pt), -L * math.cos(pt)])
         a_s1 = s1_mm[1]
-        psis_c = np.array([sgn * 47.0, a_s1 - 42.0, s1_mm[2] - 5.0])
-        asis_c = np.array([sgn * 115.0, h[1] + 45.0, h[2] + 80.0])
+        psis_c = np.array([sgn * 47.0 * k, a_s1 - 42.0 * k, s1_mm[2] - 5.0 * k])
+        asis_c = np.array([sgn * (47.0 + 68.0 * k_lat) * k, h[1] + 45.0 * k, h[2] + 80.0 * k])
         e1 = (asis_c - psis_c) / np.linalg.norm(asis_c - psis_c)
         e2 = WORLD_SUPERIOR + 0.2 * lateral
         e2 = e2 - (e2 @ e1) * e1
         e2 /= np.linalg.norm(e2)
         e3 = np.cross(e1, e2)
-        mid = 0.5 * (asis_c + psis_c) + np.array([0.0, 0.0, 8.0])
+        mid = 0.5 * (asis_c + psis_c) + np.array([0.0, 0.0, 8.0 * k])
         il = Ellipsoid(mid, np.column_stack([e1, e2, e3]),
-                       np.array([0.5 * np.linalg.norm(asis_c - psis_c) * 1.02, 66.0, 6.0]))
-        ilium[side] = il
+                       np.array([0.5 * np.linalg.norm(asis_c - psis_c) * 1.02, 66.0 * k, 6.0 * k]))
         medial = -lateral
         axis = 0.5 * medial + 0.8 * WORLD_SUPERIOR
         axis /= np.linalg.norm(axis)
-        acet = SphereShell(h, FEMORAL_HEAD_RADIUS_MM + 2.0, FEMORAL_HEAD_RADIUS_MM + 10.0, axis, -0.45)
-        pub_start = h + 35.0 * _unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
-        pub_r = 8.0
-        pub_end = np.array([-sgn * 0.0 + sgn * (1.5 + pub_r), h[1] + 38.0, h[2] - 38.0])
+        r_head = FEMORAL_HEAD_RADIUS_MM * k
+        acet = SphereShell(h, r_head + 2.0, r_head + 10.0 * k, axis, -0.45)
+        pub_r = 8.0 * k
+        pub_start = h + (r_head + 11.0 * k) * _unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
+        pub_end = np.array([sgn * (1.5 + pub_r), h[1] + 38.0 * k, h[2] - 38.0 * k])
         pub = capsule(pub_start, pub_end, pub_r)
-        pubis[side] = pub
-        isc = capsule(h + 37.0 * _unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
-                      h + np.array([-sgn * 10.0, -12.0, -62.0]), 10.0)
-        ram = capsule(isc.p1_mm, pub_end + np.array([0.0, -8.0, -12.0]), 6.0)
-        hip_parts[side] = (il, acet, pub, isc, ram)
-        head = Sphere(h, FEMORAL_HEAD_RADIUS_MM)
-        troch = h + np.array([sgn * 48.0, -6.0, -32.0])
-        neck = capsule(h, troch, 15.0)
-        shaft = capsule(troch, troch + np.array([-sgn * 12.0, 4.0, -220.0]), 14.0)
-        gt = Ellipsoid(troch + np.array([sgn * 4.0, -6.0, 8.0]), np.eye(3), np.array([12.0, 14.0, 18.0]))
-        femur_parts[side] = (head, neck, shaft, gt)
+        isc = capsule(h + (r_head + 13.0 * k) * _unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
+                      h + k * np.array([-sgn * 10.0, -12.0, -62.0]), 10.0 * k)
+        ram = capsule(isc.p1_mm, pub_end + k * np.array([0.0, -8.0, -12.0]), 6.0 * k)
+        head = Sphere(h, r_head)
+        troch = h + k * np.array([sgn * 48.0 * k_lat, -6.0, -32.0])
+        neck = capsule(h, troch, 15.0 * k)
+        shaft = capsule(troch, troch + k * np.array([-sgn * 12.0, 4.0, -220.0]), 14.0 * k)
+        gt = Ellipsoid(troch + k * np.array([sgn * 4.0, -6.0, 8.0]), np.eye(3), k * np.array([12.0, 14.0, 18.0]))
+        hips[side] = s1_mm + tilt @ (h - s1_mm)
+        moved = [_rigid(sol, tilt, s1_mm) for sol in (il, acet, pub, isc, ram)]
+        ilium[side], pubis[side] = moved[0], moved[2]
+        hip_parts[side] = tuple(moved)
+        # the femur turns with the pelvis (hip flexion), so the acetabulum keeps its fit around the neck
+        femur_parts[side] = tuple(_rigid(sol, tilt, s1_mm) for sol in (head, neck, shaft, gt))
     return Pelvis(hips, hip_parts, femur_parts, ilium, pubis)
 
 
 def _unit(v: NDArray) -> NDArray:
     return v / np.linalg.norm(v)
+
+
+def _sample_solids(solids, step_mm: float) -> NDArray[np.float64]:
+    """Points of a ``step_mm`` lattice inside any of ``solids`` (world RAS mm, shape (n, 3))."""
+    out = []
+    for sol in solids:
+        lo, hi = sol.bounds_mm()
+        axes = [np.arange(lo[i], hi[i] + step_mm, step_mm) for i in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        out.append(pts[sol.contains(pts)])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def _smooth_max(z: NDArray, req: NDArray, width_mm: float) -> NDArray:
+    """Running maximum over +-width_mm followed by a running mean over the same window (a smooth envelope)."""
+    out = np.empty_like(req)
+    for i, zi in enumerate(z):
+        out[i] = np.max(req[np.abs(z - zi) <= width_mm])
+    sm = np.empty_like(out)
+    for i, zi in enumerate(z):
+        sm[i] = np.mean(out[np.abs(z - zi) <= width_mm])
+    return np.maximum(sm, req)
 
 
 def _fat_thickness_mm(rx: float, ry: float, fat_fraction: float) -> float:
@@ -528,12 +611,15 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
             mid, rot, a, b, lo.superior_endplate_mm, lo.rotation[:, 2], e_u, up.rotation[:, 2],
             0.5 * np.linalg.norm(e_u - e_l) + 6.0)))
     s1 = curve.at(0.0)[0]
-    pelvis = _build_pelvis(s1, sacral_slope)
-
     # --- torso ---------------------------------------------------------------------------------------
-    area_mm2 = 0.45 * params.body_mass_kg / 1.0e-6 / (0.30 * params.height_m * 1000.0)  # 1.0 g/cm3 trunk
-    ry = math.sqrt(area_mm2 / (math.pi * 1.45))
+    # trunk = 45 % of body mass at ~1.0 g/cm3 over 30 % of the height, width/depth 1.45
+    area_mm2 = 0.45 * params.body_mass_kg / 1.0e-6 / (0.30 * params.height_m * 1000.0)
+    ry = math.sqrt(area_mm2 / (_TORSO_AREA_FACTOR * 1.45))
     rx = 1.45 * ry
+    # pelvic breadth follows the body build weakly (square root of the torso width, 70 kg / 1.75 m = 1)
+    rx_ref = 1.45 * math.sqrt(0.45 * 70.0 / 1.0e-6 / (0.30 * 1750.0) / (_TORSO_AREA_FACTOR * 1.45))
+    k_lat = float(np.clip(math.sqrt(rx / rx_ref), 0.85, 1.15))
+    pelvis = _build_pelvis(s1, sacral_slope, params.vertebra_scale, k_lat)
     fat = _fat_thickness_mm(rx, ry, params.fat_fraction)
     skin = 2.0
     l4 = next((v for v in verts if v.name == "L4"), verts[-1])
@@ -566,12 +652,28 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
     bone_a_min = min(float(sol.bounds_mm()[0][1]) for sol in
                      [p.solid for p in sacrum.parts] + [q for side in pelvis.hip_parts.values() for q in side])
     table_top = min(float(np.min((a_kn - back_depth - lift)[spine_zone])), bone_a_min - fat - skin - 12.0)
-    a_center = table_top + lift + ry
+    # the torso must hold every bone with room for skin, fat and a little muscle: widen it where needed,
+    # judged on points sampled inside the bone solids (4 mm lattice)
+    margin = fat + skin + 4.0
+    bones = [p.solid for vt in allv for p in vt.parts]
+    bones += [q for side in (*pelvis.hip_parts.values(), *pelvis.femur_parts.values()) for q in side]
+    bp = _sample_solids(bones, 4.0)
+    kz = np.clip(np.searchsorted(z_kn, bp[:, 2]), 0, len(z_kn) - 1)
+    front_req = np.full_like(z_kn, table_top + 2.0 * ry)
+    np.maximum.at(front_req, kz, bp[:, 1] + margin)
+    ry_kn = _smooth_max(z_kn, np.maximum(ry, 0.5 * (front_req - table_top - lift)), 25.0)
+    a_center = table_top + lift + ry_kn
+    dy = bp[:, 1] - a_center[kz]
+    p_exp = np.where(dy < 0.0, TORSO_POSTERIOR_EXPONENT, 2.0)
+    q = np.clip(1.0 - (np.abs(dy) / (ry_kn[kz] - margin)) ** p_exp, 0.2, 1.0)
+    rx_req = np.full_like(z_kn, rx)
+    np.maximum.at(rx_req, kz, margin + np.abs(bp[:, 0]) / q ** (1.0 / p_exp))
+    rx_kn = _smooth_max(z_kn, rx_req, 25.0)
 
     # --- field of view (x, y) ------------------------------------------------------------------------
     arm_upper, arm_lower = 42.0, 34.0
-    x_half = rx + (2.0 * arm_upper if params.arms == "sides" else 0.0) + 8.0
-    a_front = float(np.max(a_center[in_fov])) + ry + 8.0
+    x_half = float(np.max(rx_kn[in_fov])) + (2.0 * arm_upper if params.arms == "sides" else 0.0) + 8.0
+    a_front = float(np.max((a_center + ry_kn)[in_fov])) + 8.0
     fov_lo = np.array([-x_half, table_top - 50.0 - 5.0, z_lo])
     fov_hi = np.array([x_half, a_front, z_hi])
 
@@ -589,8 +691,8 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
             start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
             zc0 = start[2]
             ac0 = float(np.interp(zc0, z_kn, a_center))
-            rx_in = rx - fat - skin - 18.0
-            ry_in = ry - fat - skin - 18.0
+            rx_in = float(np.interp(zc0, z_kn, rx_kn)) - fat - skin - 18.0
+            ry_in = float(np.interp(zc0, z_kn, ry_kn)) - fat - skin - 18.0
             s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
             psi0 = math.asin(s0)
             psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
@@ -613,7 +715,7 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
                                       np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
     return Anatomy(
         params=params, curve=curve, presacral=levels, vertebrae=allv, discs=tuple(discs),
-        torso=Torso(rx, ry, z_kn, a_center, x_kn, a_kn, skin, fat, wall, back_depth, table_top),
+        torso=Torso(rx, ry, z_kn, rx_kn, ry_kn, a_center, x_kn, a_kn, skin, fat, wall, back_depth, table_top),
         pelvis=pelvis, ribs=tuple(ribs), sacral_slope_deg=sacral_slope, fov_lo_mm=fov_lo, fov_hi_mm=fov_hi,
         arm_radius_upper_mm=arm_upper, arm_radius_lower_mm=arm_lower,
         elbow_z_mm=float(curve.at(arc["L1"])[0][2]), shoulder_z_mm=float(curve.at(arc["T1"])[0][2] + 10.0),

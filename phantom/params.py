@@ -37,11 +37,11 @@ class PhantomParams:
         Three nibabel axis codes, the direction each array axis increases toward (``"RAS"``, ``"LPS"``,
         ``"PIR"``...). Orientation and voxel size change only the sampling, never the anatomy.
     lordosis_deg
-        Lumbar lordosis L1-S1: angle between the L1 superior and S1 superior endplates (0-80).
+        Lumbar lordosis L1-S1: angle between the L1 superior and S1 superior endplates (0-70).
     cobb_deg
-        Frontal-plane (lateral) curve of the lumbar spine, angle between the most tilted endplates (0-60).
+        Frontal-plane S-curve (lumbar and thoracolumbar), angle between the most tilted endplates (0-40).
     kyphosis_deg
-        Thoracic kyphosis T1-T12 (0-80), only visible with ``top_vertebra`` high enough.
+        Thoracic kyphosis T1-T12 (0-60), only visible with ``top_vertebra`` high enough.
     vertebra_scale
         Size factor of all vertebrae, discs and sacrum (0.7-1.3).
     body_mass_kg, height_m, sex, age
@@ -101,9 +101,9 @@ class PhantomParams:
                 "orientation", f"{self.orientation!r} is not three axis codes with one each of R/L, A/P, S/I",
                 "use e.g. RAS, LPS, PIR")
         object.__setattr__(self, "orientation", codes)
-        _check_range("lordosis_deg", self.lordosis_deg, 0.0, 80.0)
-        _check_range("cobb_deg", self.cobb_deg, 0.0, 60.0)
-        _check_range("kyphosis_deg", self.kyphosis_deg, 0.0, 80.0)
+        _check_range("lordosis_deg", self.lordosis_deg, 0.0, 70.0)
+        _check_range("cobb_deg", self.cobb_deg, 0.0, 40.0)
+        _check_range("kyphosis_deg", self.kyphosis_deg, 0.0, 60.0)
         _check_range("vertebra_scale", self.vertebra_scale, 0.7, 1.3)
         _check_range("body_mass_kg", self.body_mass_kg, 35.0, 160.0)
         _check_range("height_m", self.height_m, 1.4, 2.1)

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from landmarks.labels import TOTALSEG_ID_BY_NAME, Subregion
-from phantom.anatomy import Anatomy
+from phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +142,7 @@ class Volumes:
     structure: NDArray[np.uint8]  # TotalSegmentator ``total`` id of non-vertebra structures
     bone_owner: NDArray[np.int16]  # which bone owns each bone voxel (for overlap checks)
     overlaps: dict[str, int] = field(default_factory=dict)
+    clipped: dict[str, int] = field(default_factory=dict)  # bone voxels outside the torso (not painted)
 
 
 def _new_volumes(grid: Grid) -> Volumes:
@@ -160,7 +161,9 @@ def _new_volumes(grid: Grid) -> Volumes:
 
 def _paint_torso(v: Volumes, an: Anatomy) -> None:
     g, t = v.grid, an.torso
-    isl = slice(int(np.searchsorted(g.x_mm, -t.rx_mm)), int(np.searchsorted(g.x_mm, t.rx_mm, side="right")))
+    rxz, ryz = t.rx_at(g.z_mm), t.ry_at(g.z_mm)
+    rmax = float(np.max(rxz))
+    isl = slice(int(np.searchsorted(g.x_mm, -rmax)), int(np.searchsorted(g.x_mm, rmax, side="right")))
     x = g.x_mm[isl]
     x2 = (x.astype(np.float32) ** 2)[:, None, None]
     yc = t.center_a_mm(g.z_mm)
@@ -168,10 +171,16 @@ def _paint_torso(v: Volumes, an: Anatomy) -> None:
     dy2 = (dy**2)[None, :, :]
     region, tissue, hu = v.region[isl], v.tissue[isl], v.hu[isl]
 
+    post = (dy < 0)[None, :, :]
+
     def inside(inset: float) -> NDArray[np.bool_]:
-        rx, ry = t.rx_mm - inset, t.ry_mm - inset
-        val = np.add(x2 * np.float32(1.0 / rx**2), dy2 * np.float32(1.0 / ry**2), order="F")
-        return np.less_equal(val, np.float32(1.0), order="F")
+        ax = (1.0 / (rxz - inset) ** 2).astype(np.float32)[None, None, :]
+        ay = (1.0 / (ryz - inset) ** 2).astype(np.float32)[None, None, :]
+        u, w = x2 * ax, dy2 * ay  # squared normalised coordinates
+        val = np.add(u, w, order="F")
+        # flat back: exponent 4 posteriorly (u^2 + w^2 = (|x|/rx)^4 + (|dy|/ry)^4)
+        val_post = np.add(u * u, w * w, order="F")
+        return np.less_equal(np.where(post, val_post, val), np.float32(1.0), order="F")
 
     outer = inside(0.0)
     region[outer] = Region.TORSO
@@ -186,7 +195,7 @@ def _paint_torso(v: Volumes, an: Anatomy) -> None:
     inner = inside(t.skin_mm + t.fat_mm + t.wall_mm)
     hu[inner] = HU_VISCERA
     # rectus abdominis: the wall is 4 mm thicker paramedian anteriorly
-    rectus = np.logical_and((np.abs(x) < 60.0)[:, None, None] & (dy > 0.5 * t.ry_mm)[None, :, :],
+    rectus = np.logical_and((np.abs(x) < 60.0)[:, None, None] & (dy > 0.5 * ryz[None, :])[None, :, :],
                             inner & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
     hu[rectus] = HU_MUSCLE
 
@@ -209,7 +218,7 @@ def arm_center_a_mm(an: Anatomy, z_mm: NDArray) -> NDArray:
     """World A of the arm axes at heights ``z_mm``: on the table, or beside the torso where it is higher."""
     r = np.where(z_mm > an.elbow_z_mm, an.arm_radius_upper_mm, an.arm_radius_lower_mm)
     yc = an.torso.center_a_mm(z_mm)
-    return np.maximum(an.torso.table_top_a_mm + r + 1.0, yc - 0.3 * an.torso.ry_mm)
+    return np.maximum(an.torso.table_top_a_mm + r + 1.0, yc - 0.3 * an.torso.ry_at(z_mm))
 
 
 def _paint_arms(v: Volumes, an: Anatomy) -> None:
@@ -222,8 +231,10 @@ def _paint_arms(v: Volumes, an: Anatomy) -> None:
     yc = t.center_a_mm(zz)
     ya = arm_center_a_mm(an, zz)
     # torso half width at the arm's A level, so that the arm touches the torso in every slice
-    q = np.clip(1.0 - ((ya - yc) / t.ry_mm) ** 2, 0.0, 1.0)
-    half = t.rx_mm * np.sqrt(q)
+    dya = ya - yc
+    p_exp = np.where(dya < 0, TORSO_POSTERIOR_EXPONENT, 2.0)
+    q = np.clip(1.0 - (np.abs(dya) / t.ry_at(zz)) ** p_exp, 0.0, 1.0)
+    half = t.rx_at(zz) * q ** (1.0 / p_exp)
     y = g.y_mm[None, :, None].astype(np.float32)
     bone_r = np.where(zz > an.elbow_z_mm, 11.0, 9.0)[None, None, :]
     for region, sgn in ((Region.ARM_LEFT, -1.0), (Region.ARM_RIGHT, 1.0)):
@@ -271,7 +282,11 @@ def _paint_bone(v: Volumes, solid, owner: int, owner_name: str, hu: float, *, ve
     sl = v.grid.index_range(lo, hi)
     if sl is None:
         return None
-    m = solid.contains(v.grid.points(sl)) & (v.region[sl] == Region.TORSO)
+    inside = solid.contains(v.grid.points(sl))
+    m = inside & (v.region[sl] == Region.TORSO)
+    n_clip = int(np.count_nonzero(inside & ~m))
+    if n_clip:
+        v.clipped[owner_name] = v.clipped.get(owner_name, 0) + n_clip
     other = v.bone_owner[sl][m]
     n_over = int(np.count_nonzero((other != 0) & (other != owner)))
     if n_over:
@@ -400,9 +415,9 @@ def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
         z = float(rng.uniform(z_lo, z_hi))
         yc = float(t.center_a_mm(z))
         a_min = float(t.spine_a_mm(z)) + 55.0
-        a_max = yc + 0.55 * t.ry_mm
+        a_max = yc + 0.55 * float(t.ry_at(z))
         y = float(rng.uniform(a_min, max(a_min + 1.0, a_max)))
-        x = float(rng.uniform(-0.5, 0.5) * t.rx_mm)
+        x = float(rng.uniform(-0.5, 0.5) * float(t.rx_at(z)))
         r = float(rng.uniform(8.0, 18.0))
         ell = Ellipsoid(np.array([x, y, z]), np.eye(3), np.array([r, 0.8 * r, 1.3 * r]))
         res = _paint(v, ell, tissue=Tissue.GAS, hu=HU_GAS)
@@ -460,6 +475,30 @@ def _paint_pelvis_ribs(v: Volumes, an: Anatomy) -> None:
             _paint_bone(v, seg, owner, name, HU_RIB, structure=TOTALSEG_ID_BY_NAME[name])
 
 
+def _keep_largest_muscle_parts(v: Volumes) -> None:
+    """Muscle labels cut into pieces by bones painted over them keep only their largest piece.
+
+    The voxels of the smaller pieces stay muscle tissue; only their TotalSegmentator label is removed, as a
+    segmentation would label one connected muscle.
+    """
+    from scipy import ndimage
+
+    for name in ("autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right"):
+        sid = TOTALSEG_ID_BY_NAME[name]
+        m = v.structure == sid
+        boxes = ndimage.find_objects(m.astype(np.uint8))
+        if not boxes or boxes[0] is None:
+            continue
+        box = boxes[0]
+        lab, n = ndimage.label(m[box])
+        if n <= 1:
+            continue
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        drop = (lab != int(np.argmax(sizes))) & (lab > 0)
+        v.structure[box][drop] = 0
+
+
 def rasterize(an: Anatomy, spacing_ras_mm: NDArray, rng: np.random.Generator) -> tuple[Volumes, list[dict]]:
     """Paint every structure of ``an`` on the canonical grid; returns the volumes and the gas pockets."""
     grid = make_grid(an.fov_lo_mm, an.fov_hi_mm, spacing_ras_mm)
@@ -472,6 +511,7 @@ def rasterize(an: Anatomy, spacing_ras_mm: NDArray, rng: np.random.Generator) ->
     _paint_muscles(v, an)
     _paint_spine(v, an)
     _paint_pelvis_ribs(v, an)
+    _keep_largest_muscle_parts(v)
     if v.overlaps:
         log.warning("phantom bones overlap (voxels painted over another bone): %s", v.overlaps)
     return v, pockets

@@ -98,7 +98,7 @@ from landmarks.types import (
     SegmentMasses,
     SpineLandmarks,
 )
-from phantom.anatomy import Anatomy, VertebraAnatomy, frame_from_tangent
+from phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy, VertebraAnatomy, frame_from_tangent
 from phantom.raster import DENSITY_KG_PER_M3, Region, Volumes, arm_center_a_mm
 
 N = LandmarkName
@@ -408,7 +408,11 @@ def build_truth(an: Anatomy, vol: Volumes, gas_pockets: list[dict]) -> dict:
     arm_a = float(arm_center_a_mm(an, np.array([an.elbow_z_mm + 1.0]))[0])
     if an.params.arms == "sides":
         yc = float(t.center_a_mm(np.array([an.elbow_z_mm]))[0])
-        half = t.rx_mm * math.sqrt(max(0.0, 1.0 - ((arm_a - yc) / t.ry_mm) ** 2))
+        ez = np.array([an.elbow_z_mm])
+        dya = arm_a - yc
+        p_exp = TORSO_POSTERIOR_EXPONENT if dya < 0 else 2.0
+        q = max(0.0, 1.0 - (abs(dya) / float(t.ry_at(ez)[0])) ** p_exp)
+        half = float(t.rx_at(ez)[0]) * q ** (1.0 / p_exp)
         arm_x = {"left": -(half + an.arm_radius_upper_mm - 2.0), "right": half + an.arm_radius_upper_mm - 2.0}
     truth = {
         "frame": "world_ras_mm",
@@ -432,6 +436,7 @@ def build_truth(an: Anatomy, vol: Volumes, gas_pockets: list[dict]) -> dict:
         },
         "flags": [f"{n}: cut by the field of view" for n in sorted(cut)],
         "bone_overlaps_voxels": dict(vol.overlaps),
+        "bone_outside_torso_voxels": dict(vol.clipped),
     }
     return truth
 

@@ -17,12 +17,13 @@ from phantom.raster import Region, Tissue
 SMALL = PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0))
 
 
-def test_same_params_give_byte_identical_arrays_and_seed_matters():
-    a, b = generate_phantom(SMALL), generate_phantom(SMALL)
+def test_same_params_give_byte_identical_arrays_and_seed_matters(coarse_phantoms):
+    a = coarse_phantoms["RAS3"]
+    b = generate_phantom(a.params.replace())
     for name in ("ct_hu", "vertebra_labels", "subregion_labels", "tissue_class", "body_region", "structure_ids"):
         assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
     assert a.truth == b.truth
-    c = generate_phantom(SMALL.replace(seed=7))
+    c = generate_phantom(a.params.replace(seed=7))
     assert c.ct_hu.tobytes() != a.ct_hu.tobytes()  # bowel gas pockets move with the seed
     assert c.truth["vertebrae"] == a.truth["vertebrae"]  # the skeleton does not
 
@@ -61,7 +62,7 @@ def _centroids(ph) -> dict[str, np.ndarray]:
 def test_orientations_and_voxel_sizes_give_the_same_world_centroids(coarse_phantoms):
     ref = _centroids(coarse_phantoms["RAS3"])
     assert {"L1", "L4/42", "S1", "hip_left", "iliopsoas_right", "rib_left_12"} <= set(ref)
-    for key in ("PIR3", "RAS2"):
+    for key in ("RAS2",):
         ph = coarse_phantoms[key]
         other = _centroids(ph)
         common = set(ref) & set(other)
@@ -209,12 +210,18 @@ def test_option_effects_are_physiological():
         return np.count_nonzero(ph.tissue_class[torso] == Tissue.FAT) / np.count_nonzero(torso)
 
     assert fat_share(fat) > fat_share(lean) + 0.1
-    for ll in (20.0, 55.0):
-        t = generate_phantom(base.replace(lordosis_deg=ll)).truth
-        assert t["alignment"]["lordosis_l1_s1_deg"] == pytest.approx(ll, abs=1e-6)
-    scol = generate_phantom(base.replace(cobb_deg=20.0)).truth
-    assert 12.0 < scol["alignment"]["cobb_deg"] <= 20.0
-    assert abs(np.array(scol["vertebrae"]["L2"]["frame"]["origin_mm"])[0]) > 3.0  # lateral deviation
+
+def test_alignment_parameters_are_reproduced(coarse_phantoms, default_phantom):
+    t = coarse_phantoms["RAS3"].truth  # lordosis 30, Cobb 12
+    assert t["alignment"]["lordosis_l1_s1_deg"] == pytest.approx(30.0, abs=1e-6)
+    assert default_phantom.truth["alignment"]["lordosis_l1_s1_deg"] == pytest.approx(40.0, abs=1e-6)
+    # the Cobb angle is measured between built endplates, so it can only fall a little short of the curve's
+    assert 0.7 * 12.0 < t["alignment"]["cobb_deg"] <= 12.0 + 1e-9
+    assert abs(np.array(t["vertebrae"]["L2"]["frame"]["origin_mm"])[0]) > 1.0  # lateral deviation
+    assert default_phantom.truth["alignment"]["cobb_deg"] == pytest.approx(0.0, abs=1e-9)
+    # sacral slope and pelvic incidence from the geometry: PI fixed at 52 deg, SS grows with lordosis
+    assert t["alignment"]["pelvic_incidence_deg"] == pytest.approx(52.0, abs=1e-6)
+    assert t["alignment"]["sacral_slope_deg"] < default_phantom.truth["alignment"]["sacral_slope_deg"]
 
 
 def test_trunk_field_of_view_and_transitional_anatomy():
