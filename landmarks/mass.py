@@ -189,40 +189,78 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     The section's Euclidean distance map is thresholded at ``ARM_SPLIT_RADII_MM`` in turn; at the first
     radius that splits the section into two or more cores (each at least ``_MIN_CORE_MM2``), every pixel
     goes to its nearest core and the spine's core is kept. Sections that never split keep the 2D
-    component containing the spine point.
+    component containing the spine point. All sections are screened at once (2D labelling and distance
+    maps as one 3D call with in-plane connectivity); only the sections that split are handled one by one.
     """
-    out = np.zeros_like(filled)
+    plane = _in_plane_structure(axis)
     other = [a for a in range(3) if a != axis]
+    n_sec = filled.shape[axis]
     min_core_px = _MIN_CORE_MM2 / (pixel_mm[0] * pixel_mm[1])
-    for s in range(filled.shape[axis]):
+    lab3, _ = ndimage.label(filled, structure=plane)
+    pix = np.clip(np.round(spine[:, other]).astype(int), 0, np.array([filled.shape[a] for a in other]) - 1)
+
+    def section(arr: NDArray, s: int) -> NDArray:
         idx = [slice(None)] * 3
         idx[axis] = s
-        sec = filled[tuple(idx)]
-        if not sec.any():
-            continue
-        p = np.clip(np.round(spine[s, other]).astype(int), 0, np.asarray(sec.shape) - 1)
-        comp, _ = ndimage.label(sec)
-        keep = comp == _label_near(comp, p)
-        dist = ndimage.distance_transform_edt(keep, sampling=pixel_mm)
-        for r in ARM_SPLIT_RADII_MM:
-            lab, n = ndimage.label(dist > r)
-            if n < 2:
-                if n == 0:
-                    break
+        return arr[tuple(idx)]
+
+    spine_labels = np.zeros(n_sec, dtype=lab3.dtype)
+    for s in range(n_sec):
+        sec = section(lab3, s)
+        v = sec[pix[s, 0], pix[s, 1]]
+        spine_labels[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
+    keep3 = np.isin(lab3, spine_labels[spine_labels > 0])
+    sampling = [1e6, 1e6, 1e6]
+    sampling[other[0]], sampling[other[1]] = pixel_mm
+    dist3 = ndimage.distance_transform_edt(keep3, sampling=sampling)
+    split_r = np.full(n_sec, np.nan)
+    undecided = np.ones(n_sec, dtype=bool)
+    for r in ARM_SPLIT_RADII_MM:
+        labc, nc = ndimage.label(dist3 > r, structure=plane)
+        sizes = np.bincount(labc.ravel(), minlength=nc + 1)
+        objs = ndimage.find_objects(labc)
+        n_any = np.zeros(n_sec, dtype=int)
+        n_big = np.zeros(n_sec, dtype=int)
+        for c, sl in enumerate(objs, start=1):
+            if sl is None:
                 continue
-            sizes = np.bincount(lab.ravel())
-            big = np.nonzero(sizes[1:] >= min_core_px)[0] + 1
-            if big.size < 2:
-                continue
-            lab = np.where(np.isin(lab, big), lab, 0)
-            _, (ii, jj) = ndimage.distance_transform_edt(lab == 0, sampling=pixel_mm, return_indices=True)
-            target = _label_near(lab, p)
-            part = keep & (lab[ii, jj] == target)
-            pc, _ = ndimage.label(part)
-            keep = pc == _label_near(pc, p)
+            s = sl[axis].start
+            n_any[s] += 1
+            n_big[s] += sizes[c] >= min_core_px
+        newly = undecided & (n_big >= 2)
+        split_r[newly] = r
+        undecided &= ~newly & (n_any > 0)
+        if not undecided.any():
             break
-        out[tuple(idx)] = keep
-    return out
+    split = np.isfinite(split_r)
+    if not split.any():
+        return keep3
+    # the split sections, all at once: cores at each section's radius, every pixel to its nearest core
+    shape_thr = [1, 1, 1]
+    shape_thr[axis] = n_sec
+    thr = np.where(split, split_r, np.inf).reshape(shape_thr)
+    labc, nc = ndimage.label(dist3 > thr, structure=plane)
+    sizes = np.bincount(labc.ravel(), minlength=nc + 1)
+    small = sizes < min_core_px
+    small[0] = False
+    labc[small[labc]] = 0
+    idx = ndimage.distance_transform_edt(labc == 0, sampling=sampling, return_distances=False,
+                                         return_indices=True)
+    nearest = labc[tuple(idx)]
+    del idx
+    target = np.zeros(n_sec, dtype=nearest.dtype)
+    for s in np.nonzero(split)[0]:
+        target[s] = section(nearest, s)[pix[s, 0], pix[s, 1]]
+    part = keep3 & (nearest == target.reshape(shape_thr))
+    # keep the 2D component of the part that contains the spine point
+    labp, _ = ndimage.label(part, structure=plane)
+    keep_lab = np.zeros(n_sec, dtype=labp.dtype)
+    for s in np.nonzero(split)[0]:
+        sec = section(labp, s)
+        v = sec[pix[s, 0], pix[s, 1]]
+        keep_lab[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
+    split_b = split.reshape(shape_thr)
+    return np.where(split_b, np.isin(labp, keep_lab[keep_lab > 0]), keep3)
 
 
 def _label_near(lab: NDArray[np.int32], p: NDArray[np.int64]) -> int:
