@@ -88,3 +88,15 @@ def test_cli_without_command_prints_help_and_exits_2(capsys):
 
     assert main([]) == 2
     assert "usage: lumbarload" in capsys.readouterr().out
+
+
+def test_atomic_write_gives_ordinary_permissions(tmp_path):
+    """Regression: mkstemp's 0600 leaked into every output file, unreadable for group members."""
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        path = write_text_atomic(tmp_path / "x.csv", "a\n")
+    finally:
+        os.umask(mask)
+    assert (path.stat().st_mode & 0o777) == 0o644
