@@ -70,6 +70,7 @@ def run(quick: bool) -> dict:
             wall = time.perf_counter() - t0
             key = f"{name}_w{workers}"
             durations = [o.duration_s for o in res.outcomes if o.status == "done"]
+            cpu = [o.cpu_s for o in res.outcomes if o.status == "done"]
             results[key] = {
                 "load_average_1min_after": os.getloadavg()[0],
                 "wall_s": wall,
@@ -77,6 +78,7 @@ def run(quick: bool) -> dict:
                 "n_done": res.count("done"),
                 "n_failed": res.n_failed,
                 "median_patient_s": statistics.median(durations) if durations else None,
+                "median_patient_cpu_s": statistics.median(cpu) if cpu else None,
                 "aggregate_included": True,
             }
             shutil.rmtree(out, ignore_errors=True)
@@ -89,6 +91,18 @@ def run(quick: bool) -> dict:
             results[f"{name}_projected_hours_{PROJECTED_PATIENTS}_patients_2_cores"] = hours
             results[f"{name}_meets_speedup_target_{TARGET_SPEEDUP}"] = speedup >= TARGET_SPEEDUP
             results[f"{name}_meets_time_target_{TARGET_HOURS}h"] = hours <= TARGET_HOURS
+        # What an idle 2-core machine gives: single-threaded workers need median_patient_cpu_s each.
+        cpu_s = statistics.median(
+            results[f"{name}_w1"]["median_patient_cpu_s"] for name in ("pool", "dask_local")
+        )
+        idle_ppm = 2 * 60.0 / cpu_s
+        results["idle_2_core_projection"] = {
+            "median_patient_cpu_s": cpu_s,
+            "patients_per_min": idle_ppm,
+            f"hours_{PROJECTED_PATIENTS}_patients": PROJECTED_PATIENTS / idle_ppm / 60.0,
+            "note": "assumes 2 single-threaded workers each get a whole core (no other load); the measured "
+            "wall-clock numbers above include whatever else ran on the machine",
+        }
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return results

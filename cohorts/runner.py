@@ -39,7 +39,7 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -109,7 +109,11 @@ class PatientFunctions:
 
 @dataclass(frozen=True)
 class PatientOutcome:
-    """What happened to one patient: ``done`` (computed), ``skipped`` (complete already) or ``failed``."""
+    """What happened to one patient: ``done`` (computed), ``skipped`` (complete already) or ``failed``.
+
+    ``duration_s`` is the wall time, ``cpu_s`` the CPU time of the worker process for this patient (the
+    workers are single-threaded, so ``cpu_s`` is the patient's cost on an idle core).
+    """
 
     patient_id: str
     status: Status
@@ -117,6 +121,7 @@ class PatientOutcome:
     error_class: str | None = None
     message: str | None = None
     duration_s: float = 0.0
+    cpu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -226,6 +231,7 @@ def process_patient(
     pid = entry.patient_id
     target = patient_dir(out_dir, pid)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     with _patient_log(log_path(out_dir, pid), pid):
         inputs = fns.make_inputs(entry)
         try:
@@ -251,10 +257,11 @@ def process_patient(
                     outcome = _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
                 else:
                     outcome = PatientOutcome(pid, "done", duration_s=time.perf_counter() - t0)
+        outcome = replace(outcome, cpu_s=time.process_time() - c0)
         if outcome.status == "failed":
             logger.error("FAILED at stage %s: %s: %s", outcome.stage, outcome.error_class, outcome.message)
         else:
-            logger.info("%s in %.2f s", outcome.status, outcome.duration_s)
+            logger.info("%s in %.2f s (%.2f s CPU)", outcome.status, outcome.duration_s, outcome.cpu_s)
     record_outcome(out_dir, outcome)
     return outcome
 

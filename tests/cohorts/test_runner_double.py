@@ -227,6 +227,8 @@ def test_worker_crash_is_isolated(tmp_path):
     )
     status = {o.patient_id: (o.status, o.stage, o.error_class) for o in result.outcomes}
     assert status["p_exit"] == ("failed", "internal", "BrokenProcessPool")
+    done = [o for o in result.outcomes if o.status == "done"]
+    assert all(o.duration_s >= 0.3 > o.cpu_s for o in done)  # the double sleeps 0.3 s: CPU time is not wall time
     assert all(status[p][0] == "done" for p in _good_specs(3))
 
 
