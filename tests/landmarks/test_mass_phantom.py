@@ -66,3 +66,20 @@ def test_arms_raised_or_at_the_sides_give_the_same_torso_masses(sides):
             continue
         assert raised.get(s.segment).mass_kg == pytest.approx(s.mass_kg, rel=0.01), s.segment
         assert np.linalg.norm(raised.get(s.segment).com_mm - s.com_mm) <= 1.0, s.segment
+
+
+@pytest.mark.slow
+def test_estimated_body_mass_grows_with_the_true_body_mass():
+    """Without a record the body mass comes from the visible torso: monotonic in the true body mass.
+
+    (Its level is only as good as the Pearsall fractions: the phantom's slabs are heavier than Pearsall's
+    shares, so the estimate runs about 40 % high on it; see the report.)
+    """
+    est = []
+    for bm in (55.0, 95.0):
+        ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0), body_mass_kg=bm))
+        images = CaseImages("p", ph.world_from_voxel, ph.vertebra_labels, ph.ct_hu.astype(np.float32))
+        sm = compute_segment_masses(images, truth_mod.truth_to_spine_landmarks(ph.truth))
+        assert sm.body_mass_source == "estimated_from_ct"
+        est.append(sm.body_mass_kg)
+    assert est[1] / est[0] == pytest.approx(95.0 / 55.0, rel=0.15)
