@@ -332,7 +332,7 @@ def flavum_section_point(
     """Anterior-superior (``vertical`` = +1) or anterior-inferior (-1) corner of the arch section.
 
     The section is the sagittal plane (local x-z) through ``start``, sampled on a grid of half the smallest
-    voxel edge within ``reach_mm``; the arch + spinous point furthest along ``x + vertical z`` is where the
+    voxel edge within ``reach_mm``; the arch (lamina) point furthest along ``x + vertical z`` is where the
     lamina comes nearest to the body at its upper / lower edge (the ligamentum-flavum attachment). The
     nearest point to a body corner is ill-conditioned here (the distance barely changes along the lamina's
     anterior face), the diagonal extreme is not. None when the section holds no arch.
@@ -480,6 +480,11 @@ def vertebra_landmarks(
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
     else:
         start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
+        # the flavum attaches to the laminae (arch, 41), not to the spinous process
+        arch = regions.region((Subregion.VERTEBRAL_ARCH,))
+        if arch.is_empty():
+            arch = posterior
+        afield = arch.mask.astype(np.float32)
         fshift = canal_hw / 2.0 if canal_hw is not None else shift
         ftext = "half the canal half-width" if canal_hw is not None else shift_text
         for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
@@ -487,7 +492,7 @@ def vertebra_landmarks(
                 p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
                 how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
             else:
-                p = flavum_section_point(posterior, start0, rot, pfield, vertical)
+                p = flavum_section_point(arch, start0, rot, afield, vertical)
                 how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
             if p is None:
                 missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
