@@ -36,6 +36,7 @@ from phantom.shapes import (
     Ellipsoid,
     EllipticCapsule,
     HalfSpaceSlab,
+    RoundedBox,
     Sphere,
     SphereShell,
     WaistedBody,
@@ -111,7 +112,7 @@ class VertebraAnatomy:
     rotation: NDArray[np.float64]
     body: WaistedBody
     parts: tuple[Part, ...]
-    lamina: Box | None
+    lamina: RoundedBox | None
     spinous: EllipticCapsule | None
     tp: dict[str, EllipticCapsule]
     sap: dict[str, EllipticCapsule]
@@ -379,7 +380,8 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     def w(q: NDArray) -> NDArray:
         return c + rot @ np.asarray(q, float)
 
-    lamina = Box(w(lam_c_local), rot @ lam_rot_local, np.array([lam_t / 2.0, lam_hy, lam_hh]))
+    r_lam = 1.5 * g  # rounded edges: the flavum points are smooth extreme points, robust to voxelisation
+    lamina = RoundedBox(w(lam_c_local), rot @ lam_rot_local, np.array([lam_t / 2.0, lam_hy, lam_hh]) - r_lam, r_lam)
     z_p = 0.25 * hh
     parts: list[Part] = [Part("lamina", Subregion.VERTEBRAL_ARCH, lamina)]
     for side, sgn in (("left", 1.0), ("right", -1.0)):

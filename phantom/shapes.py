@@ -99,6 +99,51 @@ class Box:
 
 
 @dataclass(frozen=True, eq=False)
+class RoundedBox:
+    """Box with rounded edges: points within ``radius_mm`` of an inner box (half extents ``inner_half_mm``).
+
+    The outer half extents are ``inner_half_mm + radius_mm``. ``rotation`` columns are the box axes in
+    world RAS. Its extreme point along a direction is unique wherever the direction has no zero
+    component in the box frame, and otherwise (a zero component) the centre of the extreme edge or face.
+    """
+
+    center_mm: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+    inner_half_mm: NDArray[np.float64]
+    radius_mm: float
+
+    def local(self, pts: NDArray) -> NDArray:
+        """Box-local coordinates of world points."""
+        return (pts - self.center_mm) @ np.asarray(self.rotation)
+
+    def contains(self, pts: NDArray) -> NDArray[np.bool_]:
+        """Inside test for world RAS mm points ``(..., 3)``."""
+        q = np.maximum(np.abs(self.local(pts)) - self.inner_half_mm, 0.0)
+        return np.einsum("...i,...i->...", q, q) <= self.radius_mm**2
+
+    def extreme_point_mm(self, direction: NDArray) -> NDArray[np.float64]:
+        """Point furthest along ``direction``: the inner box's extreme vertex (edge/face centre) + r u."""
+        u = _unit(direction)
+        d = np.asarray(self.rotation).T @ u
+        corner = np.sign(np.where(np.abs(d) < 1e-12, 0.0, d)) * self.inner_half_mm
+        return np.asarray(self.center_mm) + np.asarray(self.rotation) @ corner + self.radius_mm * u
+
+    def point_mm(self, local_mm: NDArray) -> NDArray[np.float64]:
+        """World position of a box-local point."""
+        return np.asarray(self.center_mm) + np.asarray(self.rotation) @ np.asarray(local_mm, float)
+
+    @property
+    def half_mm(self) -> NDArray[np.float64]:
+        """Outer half extents."""
+        return np.asarray(self.inner_half_mm) + self.radius_mm
+
+    def bounds_mm(self) -> tuple[NDArray, NDArray]:
+        """Axis-aligned world box enclosing the solid."""
+        half = np.abs(np.asarray(self.rotation)) @ self.half_mm
+        return self.center_mm - half, self.center_mm + half
+
+
+@dataclass(frozen=True, eq=False)
 class WaistedBody:
     """Vertebral body: elliptic cylinder with a concave waist and flat endplates.
 

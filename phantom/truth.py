@@ -36,11 +36,13 @@ Posterior elements (extreme points along the vertebra's own axes, each of its ow
 - ``superior_articular_left`` / ``_right``: most superior (+z) point of the superior articular process
   (45 / 46); ``inferior_articular_left`` / ``_right``: most inferior (-z) point of the inferior articular
   process (47 / 48).
-- Ligamentum flavum (lamina = a box in the arch, subregion 41, tilted about local y so that its upper edge
-  is more anterior): ``flavum_superior`` / ``flavum_inferior`` = the lamina's anterior-superior /
-  anterior-inferior edge in the mid-sagittal plane (the arch points nearest the body at the superior /
-  inferior edge of the arch); ``flavum_*_left`` / ``_right`` = the same edge points shifted along local y by
-  +- half the canal half-width (``canal_half_width_mm / 2``, given per vertebra in ``geometry``).
+- Ligamentum flavum (lamina = a box with edges rounded to 1.5 mm in the arch, subregion 41, tilted about
+  local y so that its upper edge is more anterior): ``flavum_superior`` / ``flavum_inferior`` = the point
+  of the lamina's mid-sagittal section (local y = 0) furthest along local +x+z / +x-z, i.e. its
+  anterior-superior / anterior-inferior edge, where the arch comes nearest to the body at the superior /
+  inferior edge of the arch (no other part of the arch or the spinous process reaches further along
+  those diagonals); ``flavum_*_left`` / ``_right`` = those points shifted along local y by +- half the
+  canal half-width (``canal_half_width_mm / 2``, given per vertebra in ``geometry``).
 
 Sacrum (``"S1"``): the S1 body is an elliptic cylinder below the S1 superior endplate (no waist) whose
 centroid is the S1 frame origin; it has ``body_centroid``, ``superior_endplate_center`` (the curve's
@@ -169,15 +171,16 @@ def vertebra_landmarks(v: VertebraAnatomy) -> dict[LandmarkName, NDArray]:
     out[N.INFERIOR_ARTICULAR_LEFT] = v.iap["left"].extreme_point_mm(-z)
     out[N.INFERIOR_ARTICULAR_RIGHT] = v.iap["right"].extreme_point_mm(-z)
     lam = v.lamina
-    t2, hl = lam.half_mm[0], lam.half_mm[2]
-    # lamina axes (box-local): 0 = thickness (anterior face at +t2), 1 = local y, 2 = height
+    t2 = lam.half_mm[0]
     sh = v.flavum_shift_mm
-    out[N.FLAVUM_SUPERIOR] = lam.point_mm([t2, 0.0, hl])
-    out[N.FLAVUM_INFERIOR] = lam.point_mm([t2, 0.0, -hl])
-    out[N.FLAVUM_SUPERIOR_LEFT] = lam.point_mm([t2, sh, hl])
-    out[N.FLAVUM_SUPERIOR_RIGHT] = lam.point_mm([t2, -sh, hl])
-    out[N.FLAVUM_INFERIOR_LEFT] = lam.point_mm([t2, sh, -hl])
-    out[N.FLAVUM_INFERIOR_RIGHT] = lam.point_mm([t2, -sh, -hl])
+    sup = lam.extreme_point_mm(x + z)  # y component 0: the centre of the edge, in the mid-sagittal plane
+    inf = lam.extreme_point_mm(x - z)
+    out[N.FLAVUM_SUPERIOR] = sup
+    out[N.FLAVUM_INFERIOR] = inf
+    out[N.FLAVUM_SUPERIOR_LEFT] = sup + sh * y
+    out[N.FLAVUM_SUPERIOR_RIGHT] = sup - sh * y
+    out[N.FLAVUM_INFERIOR_LEFT] = inf + sh * y
+    out[N.FLAVUM_INFERIOR_RIGHT] = inf - sh * y
     # lamina anterior face crossing the local x axis: solve ux . (q - lam_c) = t2 along x
     ux_w = lam.rotation[:, 0]
     s_face = (t2 + ux_w @ (lam.center_mm - v.center_mm)) / (ux_w @ x)
