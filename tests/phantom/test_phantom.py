@@ -26,6 +26,12 @@ def test_same_params_give_byte_identical_arrays_and_seed_matters(coarse_phantoms
     c = generate_phantom(a.params.replace(seed=7))
     assert c.ct_hu.tobytes() != a.ct_hu.tobytes()  # bowel gas pockets move with the seed
     assert c.truth["vertebrae"] == a.truth["vertebrae"]  # the skeleton does not
+    n1 = generate_phantom(a.params.replace(noise_hu=10.0))
+    n2 = generate_phantom(a.params.replace(noise_hu=10.0))
+    assert n1.ct_hu.tobytes() == n2.ct_hu.tobytes()
+    diff = n1.ct_hu.astype(float) - a.ct_hu
+    assert 8.0 < diff[a.body_region == Region.TORSO].std() < 12.0
+    assert np.array_equal(n1.vertebra_labels, a.vertebra_labels)
 
 
 def _centroids(ph) -> dict[str, np.ndarray]:
@@ -222,6 +228,19 @@ def test_alignment_parameters_are_reproduced(coarse_phantoms, default_phantom):
     # sacral slope and pelvic incidence from the geometry: PI fixed at 52 deg, SS grows with lordosis
     assert t["alignment"]["pelvic_incidence_deg"] == pytest.approx(52.0, abs=1e-6)
     assert t["alignment"]["sacral_slope_deg"] < default_phantom.truth["alignment"]["sacral_slope_deg"]
+
+
+def test_sacralized_l5_has_broad_transverse_processes_and_a_thin_disc():
+    base = generate_phantom(SMALL).truth
+    sac = generate_phantom(SMALL.replace(transitional="sacralized_L5")).truth
+    assert sac["bone_overlaps_voxels"] == {}
+    assert sac["joints"]["L5_S1"]["disc_height_mm"] < base["joints"]["L5_S1"]["disc_height_mm"] - 3.0
+
+    def tp_span(t):
+        lm = t["vertebrae"]["L5"]["landmarks"]
+        return np.linalg.norm(np.subtract(lm["transverse_process_tip_left"], lm["transverse_process_tip_right"]))
+
+    assert tp_span(sac) > tp_span(base) + 10.0
 
 
 def test_trunk_field_of_view_and_transitional_anatomy():

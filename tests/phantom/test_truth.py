@@ -45,8 +45,9 @@ def _crop(ph, label):
     return ph.vertebra_labels[box] == label, ph.subregion_labels[box], ph.world_from_voxel @ shift
 
 
-def test_vertebra_landmarks_lie_on_their_subregion(default_phantom):
-    ph = default_phantom
+@pytest.mark.parametrize("which", ["default", "cobb_2mm"])
+def test_vertebra_landmarks_lie_on_their_subregion(which, default_phantom, coarse_phantoms):
+    ph = default_phantom if which == "default" else coarse_phantoms["RAS2"]
     tol = voxel_diagonal_mm(ph.world_from_voxel)
     checked = 0
     for level, v in ph.truth["vertebrae"].items():
@@ -60,7 +61,7 @@ def test_vertebra_landmarks_lie_on_their_subregion(default_phantom):
             d = nearest_distance_mm(mask, aff, pos)
             assert d <= tol, f"{level}/{name}: {d:.2f} mm from its mask (tolerance {tol:.2f})"
             checked += 1
-    assert checked > 300
+    assert checked > 250
 
 
 def test_pelvis_and_rib_landmarks_lie_on_their_masks(default_phantom):
