@@ -79,8 +79,9 @@ def test_compression_rises_with_flexion_among_solved_cases(symmetric_run):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: with the current fascicle set the muscles cannot carry 30 deg flexion or 20 kg held in "
-    "front at sigma_max = 1 MPa (solver status 'infeasible', Farkas-certified); see the pipeline report",
+    reason="known gap (musclemodel): with the current fascicle set the muscles cannot balance every joint at "
+    "once for 30 deg flexion or 20 kg held in front (solver status 'infeasible', Farkas-certified, even at "
+    "3 MPa and with flexion rows only; the T12/L1 extension row is the bottleneck); see the pipeline report",
 )
 def test_issue_trends_hold_over_the_whole_catalogue_at_default_sigma_max(symmetric_run):
     loads = symmetric_run.loads()
