@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diagnosis.effects import Effect
-from diagnosis.model import Observations, Predictions, Variant, predict, prediction_vector
+from diagnosis.model import Observations, Predictions, Variant, predict, prediction_vector, residual_scale
 from landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
@@ -38,8 +38,9 @@ MIN_SHRINK = 0.25
 MIN_DELTA_CHI2 = 9.0
 #: A further effect joins a combination when it lowers the held-out RMSE by at least this fraction.
 MIN_COMBINATION_GAIN = 0.10
-#: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved.
-UNSOLVED_PENALTY = 100.0
+#: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
+#: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
+UNSOLVED_PENALTY = 9.0
 
 
 class DiagnosisError(BadInputError):
@@ -81,23 +82,46 @@ def response_surfaces(base: Variant, effects: Sequence[Effect], *, baseline: Pre
 
 
 def _dense(grid: NDArray, discrete: bool) -> NDArray:
-    return grid.copy() if discrete else np.linspace(grid[0], grid[-1], FIT_POINTS)
+    """The magnitudes a fit tries: the grid (discrete) or a fine linspace that contains every grid point."""
+    return grid.copy() if discrete else np.union1d(np.linspace(grid[0], grid[-1], FIT_POINTS), grid)
 
 
 def _interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
     """Linear interpolation of each column of ``mat`` (n_grid, n) at ``thetas`` (t,) -> (t, n)."""
     idx = np.clip(np.searchsorted(grid, thetas, side="right") - 1, 0, len(grid) - 2)
-    w = (thetas - grid[idx]) / (grid[idx + 1] - grid[idx])
-    return mat[idx] * (1 - w)[:, None] + mat[idx + 1] * w[:, None]
+    w = ((thetas - grid[idx]) / (grid[idx + 1] - grid[idx]))[:, None]
+    lo, hi = mat[idx], mat[idx + 1]
+    out = lo * (1 - w) + hi * w
+    # at a grid point the neighbour's value does not matter (an unsolved neighbour must not give NaN)
+    out = np.where(w == 0.0, lo, out)
+    return np.where(w == 1.0, hi, out)
 
 
-def _objective(pred: NDArray, obs_value: NDArray, obs_sd: NDArray, base_ok: NDArray, rows: NDArray) -> NDArray:
-    """sum z^2 over ``rows`` for each prediction row (t, n); unsolved rows the baseline solved are penalised."""
-    z = (pred[:, rows] - obs_value[rows]) / obs_sd[rows]
-    bad = ~np.isfinite(z)
-    z = np.where(bad, 0.0, z)
-    pen = (bad & base_ok[rows]).sum(axis=1) * UNSOLVED_PENALTY
-    return (z**2).sum(axis=1) + pen
+def _weights(obs: Observations, rows: NDArray) -> NDArray:
+    """Inverse residual covariance of ``rows``: diag(sd^2) (+ anatomy @ anatomy.T when given)."""
+    cov = np.diag(obs.sd[rows] ** 2)
+    if obs.anatomy is not None:
+        u = obs.anatomy[rows]
+        cov = cov + u @ u.T
+    return np.linalg.inv(cov)
+
+
+def unsolved_penalty(base_vec: NDArray, obs: Observations) -> NDArray:
+    """Per observation, the cost of a magnitude that leaves it unsolved: never less than the baseline's own
+    z^2 there (an unsolved case must not look better than the baseline), at least ``UNSOLVED_PENALTY``; 0 where
+    the baseline itself is unsolved (those rows take no part)."""
+    zb = ((base_vec - obs.value) / obs.sd) ** 2
+    return np.where(np.isfinite(zb), np.maximum(UNSOLVED_PENALTY, zb), 0.0)
+
+
+def _objective(pred: NDArray, obs: Observations, penalty: NDArray, rows: NDArray, w: NDArray | None = None) -> NDArray:
+    """Generalised sum z^2 over ``rows`` for each prediction row (t, n), plus ``penalty`` for unsolved rows."""
+    w = _weights(obs, rows) if w is None else w
+    r = pred[:, rows] - obs.value[rows]
+    bad = ~np.isfinite(r)
+    r = np.where(bad, 0.0, r)
+    pen = (bad * penalty[rows]).sum(axis=1)
+    return np.einsum("ti,ij,tj->t", r, w, r) + pen
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +144,8 @@ class EffectFit:
     heldout_per_case_pct: Mapping[str, tuple[float, float]]  # case -> (before, after) mean relative residual
     study_heldout_rmse_after_pct: float = math.nan
     heldout_magnitudes: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
+    heldout_prediction: NDArray[np.float64] | None = None  # (n_obs,) leave-one-case-out predictions
+    heldout_unsolved: int = 0  # held-out rows the fitted magnitude leaves unsolved (scored at their baseline)
 
     @property
     def shrink(self) -> float:
@@ -141,7 +167,7 @@ class EffectFit:
             "chi2_baseline": self.chi2_baseline, "chi2_fit": self.chi2_fit,
             "heldout_rmse_before_pct": self.heldout_rmse_before_pct, "heldout_rmse_after_pct": self.heldout_rmse_after_pct,
             "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
-            "heldout_shrink": self.shrink, "attributed": self.attributed,
+            "heldout_shrink": self.shrink, "attributed": self.attributed, "heldout_unsolved": self.heldout_unsolved,
             "study_heldout_rmse_after_pct": self.study_heldout_rmse_after_pct,
             "heldout_per_case_pct": {k: list(v) for k, v in self.heldout_per_case_pct.items()},
             "heldout_magnitudes": {k: list(v) for k, v in self.heldout_magnitudes.items()},
@@ -172,15 +198,16 @@ class _Model:
     def neutral_index(self) -> list[int]:
         return [int(np.argmin(np.abs(d - s.effect.neutral))) for d, s in zip(self.dense, self.surfaces, strict=True)]
 
-    def fit(self, obs: Observations, rows: NDArray, base_ok: NDArray, passes: int = 3) -> tuple[list[int], float]:
+    def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[int], float]:
         """Coordinate descent over the dense grids (exact for one effect)."""
         idx = self.neutral_index()
+        w = _weights(obs, rows)
         best = math.inf
         for _ in range(passes if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
                 others = self.predict([k if j != e else self.neutral_index()[e] for j, k in enumerate(idx)])
                 cand = others[None, :] + self.delta[e] - self.delta[e][self.neutral_index()[e]][None, :]
-                obj = _objective(cand, obs.value, obs.sd, base_ok, rows)
+                obj = _objective(cand, obs, penalty, rows, w)
                 idx[e] = int(np.nanargmin(obj))
                 best = float(obj[idx[e]])
         return idx, best
@@ -190,12 +217,18 @@ class _Model:
 
 
 def _rel(pred: NDArray, obs: Observations) -> NDArray:
-    return 100.0 * (pred - obs.value) / np.abs(obs.value)
+    """Residuals in percent of each measurement's own scale (``diagnosis.model.residual_scale``)."""
+    return 100.0 * (pred - obs.value) / residual_scale(obs)
 
 
 def _rmse(x: NDArray) -> float:
     x = x[np.isfinite(x)]
     return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+def _mean(x: NDArray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if x.size else math.nan
 
 
 def _maxabs(x: NDArray) -> float:
@@ -209,47 +242,53 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     model = _Model(surfaces, obs, base_vec)
     n = len(obs)
     all_rows = np.arange(n)
-    base_ok = np.isfinite(base_vec)
-    chi2_base = float(_objective(base_vec[None], obs.value, obs.sd, base_ok, all_rows)[0])
-    idx, chi2 = model.fit(obs, all_rows, base_ok)
+    penalty = unsolved_penalty(base_vec, obs)
+    chi2_base = float(_objective(base_vec[None], obs, penalty, all_rows)[0])
+    idx, chi2 = model.fit(obs, all_rows, penalty)
     mags = model.values(idx)
     # flat objective: for each effect the range of the 1-D objective with the others at their fit
     flat = []
     for e in range(len(surfaces)):
         others = model.predict([k if j != e else model.neutral_index()[e] for j, k in enumerate(idx)])
         cand = others[None, :] + model.delta[e] - model.delta[e][model.neutral_index()[e]][None, :]
-        obj = _objective(cand, obs.value, obs.sd, base_ok, all_rows)
+        obj = _objective(cand, obs, penalty, all_rows)
         flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
     # held-out: leave one load case out
     cases = np.array(obs.case)
     before = _rel(base_vec, obs)
     after = np.full(n, np.nan)
+    held_pred = np.full(n, np.nan)
     held_mags = {}
+    unsolved = 0
     for c in dict.fromkeys(obs.case):
         test = cases == c
         train = np.flatnonzero(~test)
         if train.size == 0:
             continue
-        k, _ = model.fit(obs, train, base_ok)
-        after[test] = _rel(model.predict(k), obs)[test]
+        k, _ = model.fit(obs, train, penalty)
+        p = model.predict(k)
+        after[test] = _rel(p, obs)[test]
+        unsolved += int(np.sum(test & ~np.isfinite(p) & np.isfinite(base_vec)))
+        held_pred[test] = p[test]
         held_mags[str(c)] = model.values(k)
-    per_case = {str(c): (float(np.nanmean(before[cases == c])), float(np.nanmean(after[cases == c])))
-                for c in dict.fromkeys(obs.case)}
+    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
+    after = np.where(np.isfinite(after), after, before)
+    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
     studies = np.array(obs.study)
     study_rmse = math.nan
     if len(set(obs.study)) > 1:
         after_s = np.full(n, np.nan)
         for s in dict.fromkeys(obs.study):
             test = studies == s
-            k, _ = model.fit(obs, np.flatnonzero(~test), base_ok)
+            k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
             after_s[test] = _rel(model.predict(k), obs)[test]
-        study_rmse = _rmse(after_s)
+        study_rmse = _rmse(np.where(np.isfinite(after_s), after_s, before))
     # bootstrap over observations
     rng = np.random.default_rng(seed)
     boot = []
     for _ in range(n_bootstrap):
         rows = rng.integers(0, n, n)
-        k, _ = model.fit(obs, rows, base_ok)
+        k, _ = model.fit(obs, rows, penalty)
         boot.append(model.values(k))
     boot = np.array(boot) if boot else np.array(mags)[None]
     ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(len(surfaces)))
@@ -261,6 +300,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
         heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
         heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse, heldout_magnitudes=held_mags,
+        heldout_prediction=held_pred, heldout_unsolved=unsolved,
     )
 
 
@@ -278,6 +318,8 @@ def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) 
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             c = float(vecs[a] @ vecs[b])
+            if np.count_nonzero((vecs[a] != 0) & (vecs[b] != 0)) < 3:
+                continue  # too few common rows to call two effects collinear
             if abs(c) > COLLINEAR_COS:
                 out.append((a, b, c))
     return out
@@ -311,6 +353,9 @@ def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observation
         if best is None or not best.heldout_rmse_after_pct < (1 - MIN_COMBINATION_GAIN) * current:
             break
         best = fit_effects([surfaces[n] for n in best.names], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
+        added = surfaces[best.names[-1]].effect
+        if best.magnitude[-1] == added.neutral:
+            break  # the all-data fit leaves the added effect off: it explains nothing
         chosen = list(best.names)
         steps.append(best)
         current = best.heldout_rmse_after_pct

@@ -5,7 +5,7 @@ Per blind case: an effect (or none, or two together) at a magnitude drawn unifor
 range; a subject from a pool of generated phantoms (other lordosis, size, mass, fat; muscle strengths
 perturbed per group, lognormal sd ``STRENGTH_SD``) that differs from the diagnosis subject (the reference
 phantom); measurement noise (relative sd ``NOISE_REL``) on compression normalised to standing at
-``BLIND_LEVELS`` for the ``BLIND_CASES``. The real model is run at every hidden magnitude; the diagnosis
+``BLIND_LEVELS`` and on erector-spinae (longissimus) activation as an EMG stand-in, for ``blind_cases()``. The real model is run at every hidden magnitude; the diagnosis
 uses the reference subject's response surfaces only.
 
 Detectability threshold of an effect (stated in the summary): the smallest departure from the neutral
@@ -29,8 +29,14 @@ import numpy as np
 from diagnosis.attribution import response_surfaces
 from diagnosis.diagnose import diagnose
 from diagnosis.effects import Effect
-from diagnosis.measurements import MEASUREMENT_COLUMNS, STANDING_CASE, validate_table
-from diagnosis.model import Variant, observations, predict, prediction_vector
+from diagnosis.measurements import (
+    ACTIVATION_PREFIX,
+    MEASUREMENT_COLUMNS,
+    STANDING_CASE,
+    MeasurementError,
+    validate_table,
+)
+from diagnosis.model import Variant, observations, predict, prediction_vector, residual_scale, with_anatomy
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +44,9 @@ NOISE_REL = 0.03
 STRENGTH_SD = 0.10
 DETECT_CHI2 = 25.0
 BLIND_LEVELS: tuple[str, ...] = ("L5_S1", "L4_L5", "L3_L4", "L2_L3")
+#: Erector spinae EMG (normalised activation of longissimus) per case, sd max(EMG_SD_MIN, 9% of the value).
+EMG_GROUP = "longissimus"
+EMG_SD_MIN = 0.01
 P_NONE = 0.15
 P_PAIR = 0.15
 
@@ -105,6 +114,12 @@ def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
             rows.append({"subject_id": subject_id, "load_case": c.name, "level": lv, "quantity": "ratio_to_standing",
                          "value": ratio, "sd": noise_rel * max(ratio, 1e-6), "normalisation": "standing",
                          "source": "blindcheck synthetic"})
+        a = pred.get((c.name, "all", ACTIVATION_PREFIX + EMG_GROUP), math.nan)
+        if np.isfinite(a):
+            sd = max(EMG_SD_MIN, NOISE_REL * 3 * a)
+            rows.append({"subject_id": subject_id, "load_case": c.name, "level": "all",
+                         "quantity": ACTIVATION_PREFIX + EMG_GROUP, "value": a + sd * rng.standard_normal(), "sd": sd,
+                         "normalisation": "absolute", "source": "blindcheck synthetic EMG"})
     return validate_table(pd.DataFrame(rows, columns=list(MEASUREMENT_COLUMNS)), f"blindcheck {subject_id}")
 
 
@@ -127,14 +142,22 @@ def detectability(surfaces, base_vec, obs_like) -> dict[str, float]:
         vals = _interp_rows(s.grid, mat, np.sort(dense))
         if direction < 0:
             vals = vals[::-1]
-        chi = np.nansum(((vals - base_vec[None]) / obs_like.sd[None]) ** 2, axis=1)
+        from diagnosis.attribution import _weights
+
+        dv = np.where(np.isfinite(vals - base_vec[None]), vals - base_vec[None], 0.0)
+        w = _weights(obs_like, np.arange(len(obs_like)))
+        chi = np.einsum("ti,ij,tj->t", dv, w, dv)
         hit = np.flatnonzero(chi >= DETECT_CHI2)
         out[name] = float(abs(dense[hit[0]] - e.neutral)) if hit.size else math.inf
     return out
 
 
+#: Pool subjects of the diagnosis (subject-variability covariance) are numbered from here: never blind subjects.
+ANATOMY_POOL_OFFSET = 100
+
+
 def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, ...] | None = None, n_subjects: int = 3,
-                   voxel_mm: float = 3.0, n_bootstrap: int = 20, progress=None) -> dict:
+                   n_anatomy: int = 4, voxel_mm: float = 3.0, n_bootstrap: int = 20, progress=None) -> dict:
     """Run ``n_cases`` blind cases; writes sealed/, cases.csv, summary.json, confusion.csv/png into ``out_dir``."""
     from diagnosis.effects import select_effects
     from lumbarload.atomic import write_text_atomic
@@ -152,12 +175,16 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     pool = [Variant(build_subject(k, out / "subjects", voxel_mm=voxel_mm, options=options), cases, options)
             for k in range(n_subjects)]
     pool_pred = [predict(v) for v in pool]
+    anatomy_pred = [predict(Variant(build_subject(ANATOMY_POOL_OFFSET + k, out / "subjects", voxel_mm=voxel_mm,
+                                                  options=options), cases, options)) for k in range(n_anatomy)]
     if progress is not None:
         progress(f"[blindcheck] reference + {n_subjects} subjects built; {len(effects)} effects")
     # detectability on the reference subject's noise-free measurements
     ref_meas = synthetic_measurements(ref_pred, cases, NOISE_REL, np.random.default_rng(0), "reference")
-    obs_ref = dataclasses.replace(observations(ref_meas))
-    thresholds = detectability(surfaces, prediction_vector(ref_pred, obs_ref), obs_ref)
+    obs_ref = observations(ref_meas)
+    ref_vec = prediction_vector(ref_pred, obs_ref)
+    obs_ref = with_anatomy(obs_ref, ref_vec, [prediction_vector(p, obs_ref) for p in anatomy_pred])
+    thresholds = detectability(surfaces, ref_vec, obs_ref)
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_cases):
@@ -178,18 +205,30 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
             truth.append({"effect": e.name, "magnitude": m})
             v = e.apply(v, m)
         pred = pool_pred[k] if not chosen else predict(v)
-        meas = synthetic_measurements(pred, cases, NOISE_REL, rng, f"blind_{i:04d}")
+        try:
+            meas = synthetic_measurements(pred, cases, NOISE_REL, rng, f"blind_{i:04d}")
+        except MeasurementError:  # the subject cannot stand with this effect: no data to diagnose
+            rows.append({"case": i, "subject": k, "true_effects": "+".join(t["effect"] for t in truth) or "none",
+                         "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth), "predicted": "unsolvable",
+                         "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
+                         "gap_shrink": math.nan})
+            continue
         sealed = out / "sealed" / f"case_{i:04d}.json"
         write_text_atomic(sealed, json.dumps({"subject": k, "effects": truth}) + "\n")
         del truth  # the diagnosis below sees only ``meas``
-        d = diagnose(meas, ref_base, effects, surfaces=surfaces, baseline=ref_pred, n_bootstrap=n_bootstrap,
+        d = diagnose(meas, ref_base, effects, surfaces=surfaces, baseline=ref_pred, pool_predictions=anatomy_pred,
+                     n_bootstrap=n_bootstrap,
                      seed=seed + i, verify=False)
         truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
-        rows.append(_score(i, k, truth, d, effects, thresholds))
+        row = _score(i, k, truth, d, effects, thresholds)
+        obs = observations(meas)
+        row["effect_gap_closed"] = _effect_gap_closed(d, obs, prediction_vector(ref_pred, obs),
+                                                      prediction_vector(pool_pred[k], obs)) if chosen else math.nan
+        rows.append(row)
         if progress is not None and (i + 1) % 25 == 0:
             progress(f"[blindcheck] {i + 1}/{n_cases} cases")
     summary = summarise(rows, effects, thresholds)
-    summary.update({"n_cases": n_cases, "seed": seed, "n_subjects": n_subjects, "voxel_mm": voxel_mm,
+    summary.update({"n_cases": n_cases, "seed": seed, "n_subjects": n_subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
                     "noise_rel": NOISE_REL, "strength_sd": STRENGTH_SD, "detect_chi2": DETECT_CHI2,
                     "load_cases": [c.name for c in cases], "levels": list(BLIND_LEVELS)})
     import pandas as pd
@@ -199,6 +238,22 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
     _write_confusion(table, effects, out)
     return summary
+
+
+def _effect_gap_closed(d, obs, ref_vec, subject_vec) -> float:
+    """Share of the hidden effect's own change that the attributed model reproduces held out (truth-aware score):
+    1 - RMSE(model change - true change) / RMSE(true change); model change = held-out prediction - reference
+    baseline, true change = measured - the same subject without the effect (its anatomy part removed)."""
+    if not d.combination or d.combination[-1].heldout_prediction is None:
+        return 0.0
+    scale = residual_scale(obs)
+    true_change = (obs.value - subject_vec) / scale
+    model_change = (d.combination[-1].heldout_prediction - ref_vec) / scale
+    ok = np.isfinite(true_change) & np.isfinite(model_change)
+    den = float(np.sqrt(np.mean(true_change[ok] ** 2))) if ok.any() else 0.0
+    if den == 0:
+        return math.nan
+    return 1.0 - float(np.sqrt(np.mean((model_change[ok] - true_change[ok]) ** 2))) / den
 
 
 def _score(i, k, truth, d, effects, thresholds) -> dict:
@@ -211,6 +266,10 @@ def _score(i, k, truth, d, effects, thresholds) -> dict:
            "rank2": d.top[1] if len(d.top) > 1 else "", "above_threshold": False, "top1": False, "top2": False,
            "magnitude_error": math.nan, "gap_shrink": d.combination[-1].shrink if d.combination else 0.0,
            "baseline_rmse_pct": d.baseline_rmse_pct}
+    if d.ranking:
+        f = d.ranking[0]
+        row.update({"rank1_shrink": f.shrink, "rank1_delta_chi2": f.chi2_baseline - f.chi2_fit,
+                    "rank1_identifiable": all(f.identifiable), "rank1_magnitude": f.magnitude[0]})
     if len(truth) == 1:
         t = truth[0]
         row["above_threshold"] = bool(abs(t["magnitude"] - neutral[t["effect"]]) >= thresholds[t["effect"]])
@@ -232,6 +291,8 @@ def summarise(rows, effects, thresholds) -> dict:
         x = [v for v in x if np.isfinite(v)]
         return float(np.median(x)) if x else math.nan
 
+    unsolvable = [r for r in rows if r["predicted"] == "unsolvable"]
+    rows = [r for r in rows if r["predicted"] != "unsolvable"]
     singles = [r for r in rows if "+" not in r["true_effects"] and r["true_effects"] != "none"]
     above = [r for r in singles if r["above_threshold"]]
     nones = [r for r in rows if r["true_effects"] == "none"]
@@ -244,14 +305,16 @@ def summarise(rows, effects, thresholds) -> dict:
                     "n_above_threshold": len(rs), "top1_accuracy": float(np.mean([r["top1"] for r in rs])) if rs else math.nan,
                     "top2_accuracy": float(np.mean([r["top2"] for r in rs])) if rs else math.nan,
                     "magnitude_error_median": med([r["magnitude_error"] for r in rs]),
-                    "gap_shrink_median": med([r["gap_shrink"] for r in rs])})
+                    "gap_shrink_median": med([r["gap_shrink"] for r in rs]),
+                    "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in rs])})
     return {
         "top1_accuracy": float(np.mean([r["top1"] for r in above])) if above else math.nan,
         "top2_accuracy": float(np.mean([r["top2"] for r in above])) if above else math.nan,
         "magnitude_error_median": med([r["magnitude_error"] for r in above]),
         "gap_shrink_median": med([r["gap_shrink"] for r in above]),
+        "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
         "false_positive_rate": float(np.mean([r["predicted"] != "none" for r in nones])) if nones else math.nan,
-        "n_above_threshold": len(above), "n_single": len(singles), "n_none": len(nones), "n_pairs": len(pairs),
+        "n_unsolvable": len(unsolvable), "n_above_threshold": len(above), "n_single": len(singles), "n_none": len(nones), "n_pairs": len(pairs),
         "pair_both_attributed_rate": float(np.mean([r["top1"] for r in pairs])) if pairs else math.nan,
         "pair_both_in_top2_rate": float(np.mean([r["top2"] for r in pairs])) if pairs else math.nan,
         "top1_accuracy_all_single": float(np.mean([r["top1"] for r in singles])) if singles else math.nan,

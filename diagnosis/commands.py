@@ -44,7 +44,7 @@ def _progress(msg: str) -> None:
 
 def _diagnose(args: argparse.Namespace) -> int:
     from diagnosis.diagnose import diagnose, write_report
-    from diagnosis.effects import select_effects
+    from diagnosis.effects import MaxMuscleStress, select_effects
     from diagnosis.measurements import bundled_measurements, read_measurements
     from diagnosis.model import Variant, required_cases
     from landmarks.errors import BadInputError
@@ -52,6 +52,9 @@ def _diagnose(args: argparse.Namespace) -> int:
 
     m = bundled_measurements() if args.measurements is None else read_measurements(args.measurements)
     effects = select_effects(args.effects)
+    if args.sigma_max_mpa != MaxMuscleStress().neutral:
+        # the sigma_max effect is defined around the default 1 MPa; another base stress would shift its neutral
+        effects = tuple(e for e in effects if e.name != "sigma_max")
     options = RunOptions(sigma_max_mpa=args.sigma_max_mpa, figures=False)
     if args.patient is not None:
         ct, masks = args.patient / "ct.nii.gz", args.patient / "masks"

@@ -24,7 +24,14 @@ from diagnosis.attribution import (
 from diagnosis.effects import NOT_IMPLEMENTED, Effect
 from diagnosis.localise import Localisation, case_features, localise, plot_features
 from diagnosis.measurements import Measurements
-from diagnosis.model import Variant, observations, predict, prediction_vector, relative_residuals
+from diagnosis.model import (
+    Variant,
+    observations,
+    predict,
+    prediction_vector,
+    relative_residuals,
+    with_anatomy,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,11 +77,14 @@ class Diagnosis:
 
 
 def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect], *, surfaces=None,
-             baseline=None, n_bootstrap: int = 100, seed: int = 0, verify: bool = True, progress=None) -> Diagnosis:
+             baseline=None, pool_predictions: Sequence = (), n_bootstrap: int = 100, seed: int = 0,
+             verify: bool = True, progress=None) -> Diagnosis:
     """Diagnose the gap between ``base`` (the model) and ``measurements``.
 
     ``surfaces`` / ``baseline`` may be precomputed (``response_surfaces``, ``predict``) for the same ``base``
-    and cases; the measurements then only enter the fits.
+    and cases; the measurements then only enter the fits. ``pool_predictions``: baseline predictions of other
+    subjects (same cases); their spread enters the fits as subject-variability covariance
+    (``diagnosis.model.with_anatomy``).
     """
     obs = observations(measurements)
     baseline = predict(base) if baseline is None else baseline
@@ -82,6 +92,7 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
         surfaces = response_surfaces(base, effects, baseline=baseline, progress=progress)
     surfaces = {e.name: surfaces[e.name] for e in effects}
     base_vec = prediction_vector(baseline, obs)
+    obs = with_anatomy(obs, base_vec, [prediction_vector(p, obs) for p in pool_predictions])
     feats = case_features(base.pm.model, base.cases)
     loc = localise(obs, base_vec, feats, seed=seed)
     rel = 100.0 * relative_residuals(base_vec, obs)

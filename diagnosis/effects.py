@@ -162,9 +162,10 @@ class MaxMuscleStress(Effect):
     name: str = "sigma_max"
     parameter: str = "sigma_max_mpa"
     neutral: float = 1.0
-    literature_range: tuple[float, float] = (0.3, 1.5)
+    literature_range: tuple[float, float] = (0.6, 1.5)
     grid: tuple[float, ...] = (0.6, 0.8, 1.0, 1.25, 1.5)
-    citation: str = "Lerchl 2022 (0.6 then 1.0 MPa); 0.3-1.0 MPa in lumbar models (range assumed 0.3-1.5)"
+    citation: str = ("Lerchl 2022 (0.6 then 1.0 MPa); values down to 0.3 MPa appear in lumbar models but leave this "
+                     "model unable to carry standing, so the range used is 0.6-1.5")
     description: str = "maximal muscle stress (upper bounds of the static optimisation)"
 
     def apply(self, v: Variant, value: float) -> Variant:
@@ -307,9 +308,10 @@ class CoContraction(Effect):
     name: str = "co_contraction"
     parameter: str = "abdominal_min_activation"
     neutral: float = 0.0
-    literature_range: tuple[float, float] = (0.0, 0.10)
-    grid: tuple[float, ...] = (0.0, 0.025, 0.05, 0.075, 0.10)
-    citation: str = "Grenier & McGill 2007 (abdominal bracing: +15% compression); range assumed 0-10% activation"
+    literature_range: tuple[float, float] = (0.0, 0.05)
+    grid: tuple[float, ...] = (0.0, 0.0125, 0.025, 0.0375, 0.05)
+    citation: str = ("Grenier & McGill 2007 (abdominal bracing: +15% compression); range 0-5% abdominal activation "
+                     "assumed (this model carries standing up to about 5-10%)")
     description: str = "minimum activation of rectus abdominis and the obliques"
     needs_hook: bool = True
 

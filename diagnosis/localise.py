@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagnosis.effects import hand_load_moment_n_m
-from diagnosis.model import Observations
+from diagnosis.model import Observations, relative_residuals
 
 FEATURES: tuple[str, ...] = (
     "trunk_flexion_deg", "hand_moment_L4_L5_n_m", "hand_load_distance_cm", "hand_load_kg", "arm_elevation_deg",
@@ -52,7 +52,7 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
     """Residuals of the baseline prediction ``pred_vec`` against ``obs`` and their feature trends."""
     import pandas as pd
 
-    rel = 100.0 * (pred_vec - obs.value) / np.abs(obs.value)
+    rel = 100.0 * relative_residuals(pred_vec, obs)
     df = pd.DataFrame({
         "load_case": list(obs.case), "level": [k[1] for k in obs.key], "quantity": list(obs.rows["quantity"]),
         "measured": obs.value, "predicted": pred_vec, "residual_pct": rel, "z": (pred_vec - obs.value) / obs.sd,

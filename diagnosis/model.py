@@ -105,6 +105,7 @@ class Observations:
     normalised: NDArray[np.bool_]
     case: tuple[str, ...]
     study: tuple[str, ...]
+    anatomy: NDArray[np.float64] | None = None  # (n, K): subject-variability directions (see with_anatomy)
 
     def __len__(self) -> int:
         return len(self.value)
@@ -152,6 +153,18 @@ def observations(m: Measurements) -> Observations:
                         tuple(rows["load_case"]), tuple(rows["source"]))
 
 
+def with_anatomy(obs: Observations, base_vec: NDArray, pool_vecs: Sequence[NDArray]) -> Observations:
+    """Observations whose model uncertainty includes subject variability: ``anatomy`` columns are the
+    deviations of other subjects' predictions (in the measurement normalisation) from the diagnosed subject's,
+    over sqrt(K), so that the residual covariance is ``diag(sd^2) + anatomy @ anatomy.T`` (fits are then
+    generalised least squares: directions in which subjects differ count less)."""
+    if not pool_vecs:
+        return obs
+    u = np.stack([np.asarray(p, dtype=np.float64) - base_vec for p in pool_vecs], axis=1) / math.sqrt(len(pool_vecs))
+    u = np.where(np.isfinite(u), u, 0.0)
+    return dataclasses.replace(obs, anatomy=u)
+
+
 def prediction_vector(pred: Predictions, obs: Observations) -> NDArray[np.float64]:
     """Model values matching ``obs`` (NaN where the case was not solved or the entry is missing)."""
     out = np.empty(len(obs))
@@ -164,9 +177,16 @@ def prediction_vector(pred: Predictions, obs: Observations) -> NDArray[np.float6
     return out
 
 
+def residual_scale(obs: Observations) -> NDArray[np.float64]:
+    """Scale of each observation's residual: |measured| for forces, pressures and ratios (relative residual),
+    1 for activations (residual in units of maximal activation: x 100 = percentage points of MVC)."""
+    act = np.array([k[2].startswith(ACTIVATION_PREFIX) for k in obs.key], dtype=bool)
+    return np.where(act, 1.0, np.abs(obs.value))
+
+
 def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float64]:
-    """(prediction - measured) / |measured| per observation (fraction)."""
-    return (pred_vec - obs.value) / np.abs(obs.value)
+    """(prediction - measured) / scale per observation (fraction; ``residual_scale``)."""
+    return (pred_vec - obs.value) / residual_scale(obs)
 
 
 def required_cases(m: Measurements, names: Sequence[str] | None = None):

@@ -88,3 +88,20 @@ def test_greedy_adds_a_second_effect_only_when_it_helps_held_out():
     mags = dict(zip(steps[-1].names, steps[-1].magnitude, strict=True))
     assert abs(mags["a"] - 0.8) < 0.1 and abs(mags["b"] - 0.5) < 0.1
     assert dataclasses.is_dataclass(steps[-1])
+
+
+def test_subject_variability_covariance_blocks_an_effect_that_mimics_anatomy():
+    """A gap along a direction in which subjects differ is not attributed once that covariance is known."""
+    from diagnosis.model import with_anatomy
+
+    feature = np.linspace(0, 1, 8)
+    gap = 0.15 * feature
+    obs = _obs(1.0 + gap, 0.01)
+    s = _surface("a", np.linspace(0, 1, 5), lambda t: 1.0 + 0.3 * feature * t)
+    base = np.ones(8)
+    assert fit_effects([s], obs, base, n_bootstrap=0).attributed
+    pool = [base + 0.2 * feature, base - 0.1 * feature, base + 0.15 * feature]
+    obs_u = with_anatomy(obs, base, pool)
+    fit = fit_effects([s], obs_u, base, n_bootstrap=0)
+    assert not fit.attributed
+    assert fit.chi2_baseline < fit_effects([s], obs, base, n_bootstrap=0).chi2_baseline

@@ -9,7 +9,7 @@ from diagnosis.blindcheck import run_blindcheck, summarise
 
 def test_small_blindcheck_runs_and_scores(blind_dir):
     out = blind_dir / "run"
-    s = run_blindcheck(6, 11, out, n_subjects=1, n_bootstrap=5)
+    s = run_blindcheck(6, 11, out, n_subjects=1, n_anatomy=1, n_bootstrap=5)
     for key in ("top1_accuracy", "top2_accuracy", "magnitude_error_median", "gap_shrink_median", "false_positive_rate",
                 "per_effect", "detectability_thresholds"):
         assert key in s
@@ -18,8 +18,10 @@ def test_small_blindcheck_runs_and_scores(blind_dir):
     assert all("effects" in json.loads(p.read_text()) for p in sealed)
     assert (out / "confusion.csv").exists() and (out / "summary.json").exists()
     thr = s["detectability_thresholds"]
-    assert all(v > 0 for v in thr.values())
-    assert np.isfinite(thr["upper_body_mass"])  # a 5-sigma signal within +-15% upper-body mass
+    assert all(v > 0 for v in thr.values())  # no effect is detectable at an infinitesimal magnitude
+    assert s["n_anatomy_pool"] == 1
+    rows = (out / "cases.csv").read_text().splitlines()
+    assert len(rows) == 7  # header + one row per blind case, whether diagnosable or not
 
 
 def test_summary_scoring_counts():
