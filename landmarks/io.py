@@ -320,7 +320,7 @@ def detect_convention(masks: Path, present_labels: NDArray | None = None,
 def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, str], source: str,
                                  ) -> tuple[NDArray[np.int16], dict[str, NDArray[np.bool_]], list[str]]:
     """TotalSegmentator multilabel ids -> VerSe vertebra ids and named structures."""
-    present = np.unique(data)
+    present = validate.present_labels(data)
     lut = np.zeros(int(present.max()) + 1, dtype=np.int16)
     structures: dict[str, NDArray[np.bool_]] = {}
     ignored = []
@@ -430,7 +430,7 @@ def _read_tissue_masks(path: Path) -> tuple[dict[str, NDArray], NDArray[np.float
             out[name] = arr
         return out, affine, shape
     arr, affine, _ = _read_label_array(path, "tissue mask")
-    values = {int(v) for v in np.unique(arr)} - {0}
+    values = {int(v) for v in validate.present_labels(arr)} - {0}
     unknown = sorted(values - set(TISSUE_TYPES_IDS))
     if unknown:
         raise LabelError(str(path), f"unknown tissue_types labels {unknown}; expected "
@@ -523,7 +523,7 @@ def load_inputs(
         flags += more
     else:
         labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
-        present = np.unique(labels)
+        present = validate.present_labels(labels)
         table = read_label_table(img)
         detected, why = detect_convention(masks, present, table)
         if convention is not None and convention != detected:

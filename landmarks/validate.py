@@ -111,6 +111,16 @@ def check_ct_intensities(hu: NDArray, source: str) -> None:
         )
 
 
+def present_labels(labels: NDArray) -> NDArray[np.int64]:
+    """Sorted distinct values of a label array: one ``np.bincount`` pass for small non-negative integers (the
+    usual case; no sort and no sorted copy of a 100 M-voxel volume), ``np.unique`` otherwise."""
+    if labels.size and np.issubdtype(labels.dtype, np.integer):
+        lo, hi = int(labels.min()), int(labels.max())
+        if lo >= 0 and hi < 1 << 16:
+            return np.flatnonzero(np.bincount(labels.ravel(), minlength=hi + 1)).astype(np.int64)
+    return np.unique(labels).astype(np.int64)
+
+
 def check_integer_labels(data: NDArray, source: str) -> None:
     """Refuse a float mask whose values are not integers (probabilities, interpolated labels)."""
     if not np.all(np.isfinite(data)):
@@ -128,7 +138,7 @@ def check_integer_labels(data: NDArray, source: str) -> None:
 
 def strip_verse_extras(labels: NDArray[np.int16], source: str) -> tuple[NDArray[np.int16], list[str]]:
     """Drop SPINEPS disc (100+X) and endplate (200+X) labels; refuse any other unknown id."""
-    present = {int(v) for v in np.unique(labels)} - {0}
+    present = {int(v) for v in present_labels(labels)} - {0}
     disc = {v for v in present if v - SPINEPS_DISC_OFFSET in _VERSE_IDS}
     endplate = {v for v in present if v - SPINEPS_ENDPLATE_OFFSET in _VERSE_IDS}
     unknown = sorted(present - _VERSE_IDS - disc - endplate)
@@ -149,7 +159,7 @@ def strip_verse_extras(labels: NDArray[np.int16], source: str) -> tuple[NDArray[
 
 def check_subregion_labels(sub: NDArray[np.int16], source: str) -> tuple[NDArray[np.int16], list[str]]:
     """Subregion mask: ids 41-50; SPINEPS extras dropped; vertebra ids or anything else refused."""
-    present = {int(v) for v in np.unique(sub)} - {0}
+    present = {int(v) for v in present_labels(sub)} - {0}
     vertebra_like = present - _SPINEPS_SEMANTIC_EXTRAS
     if vertebra_like and vertebra_like <= _VERSE_IDS:
         raise ConventionError(source, f"the subregion mask holds vertebra ids {sorted(present)[:10]}",
