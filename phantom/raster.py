@@ -483,14 +483,13 @@ def _keep_largest_muscle_parts(v: Volumes) -> None:
     """
     from scipy import ndimage
 
+    boxes = ndimage.find_objects(v.structure)
     for name in ("autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right"):
         sid = TOTALSEG_ID_BY_NAME[name]
-        m = v.structure == sid
-        boxes = ndimage.find_objects(m.astype(np.uint8))
-        if not boxes or boxes[0] is None:
+        box = boxes[sid - 1] if sid - 1 < len(boxes) else None
+        if box is None:
             continue
-        box = boxes[0]
-        lab, n = ndimage.label(m[box])
+        lab, n = ndimage.label(v.structure[box] == sid)
         if n <= 1:
             continue
         sizes = np.bincount(lab.ravel())
