@@ -1,1 +1,17 @@
-"""lumbarload diagnosis package."""
+"""lumbarload diagnosis: where the sim-to-real gap lies, which unmodelled effect causes it, how far it shrinks.
+
+Modules
+-------
+measurements  the measurements file format, validation, the bundled in-vivo data (derived from
+              pipeline/data/invivo_reference.csv)
+model         ``Variant`` (patient model + load cases + options + mechanics modifiers), predictions from
+              ``pipeline.mechanics.solve_load_cases``, observations in the measurement's normalisation,
+              subject-variability covariance
+effects       the effect library (frozen dataclasses with ``apply(variant, value)``)
+localise      residuals per case/level/quantity, feature trends with bootstrap intervals, the figure
+attribution   response surfaces, fits, leave-one-case(study)-out scoring, bootstrap, identifiability,
+              collinearity, greedy combinations
+diagnose      orchestration and the gap report (gap_report.md / .json, figures)
+blindcheck    the withheld-effect check (sealed truths, scoring, confusion matrix)
+commands      ``lumbarload diagnose`` and ``lumbarload blindcheck``
+"""

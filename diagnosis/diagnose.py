@@ -143,12 +143,17 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
             L.append(f"| {f} | not testable ({info['n_distinct']} distinct values) | | |")
     L += ["", "Per level: " + "; ".join(f"{lv} mean {v['mean_residual_pct']:+.1f}% (n={v['n']})" for lv, v in d.localisation.levels.items()),
           "", "## Which effect", "",
-          "Held-out = leave one load case out (fit on the others, score the held-out case).", "",
+          "Held-out = leave one load case out (fit on the others, score the held-out case); a held-out case the "
+          "fitted magnitude leaves unsolved keeps its baseline residual.", "",
           "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out max dev after % | shrink |",
           "|---|---|---|---|---|---|---|---|---|"]
+    by_name = {e.name: e for e in d.effects}
     for i, f in enumerate(d.ranking, 1):
+        e = by_name.get(f.names[0])
+        at_bound = e is not None and not e.discrete and f.magnitude[0] in (min(e.grid), max(e.grid))
+        plaus = ("yes" if f.plausible[0] else "NO") + (" (at the grid bound)" if at_bound and f.magnitude[0] != e.neutral else "")
         L.append(f"| {i} | {f.names[0]} | {f.magnitude[0]:.3g} | [{f.magnitude_ci[0][0]:.3g}, {f.magnitude_ci[0][1]:.3g}] | "
-                 f"{'yes' if f.plausible[0] else 'NO'} | {'yes' if f.identifiable[0] else 'no (flat objective)'} | "
+                 f"{plaus} | {'yes' if f.identifiable[0] else 'no (flat objective)'} | "
                  f"{_fmt(f.heldout_rmse_before_pct)} -> {_fmt(f.heldout_rmse_after_pct)} | {_fmt(f.heldout_maxdev_after_pct)} | "
                  f"{100 * f.shrink:.0f}% |")
     if d.collinear:

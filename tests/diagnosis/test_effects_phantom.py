@@ -44,22 +44,53 @@ def test_higher_sigma_max_lowers_peak_activation_and_keeps_unsaturated_cases(ref
 
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
-def test_iap_unloads_the_spine_within_stokes_range(reference_variant, base_pred):
+def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pred):
     import dataclasses
 
-    case = "flexion_15_5kg_chest"
     v5 = dataclasses.replace(reference_variant, modifiers=(fx.IAPModifier(0.0, 5.0),))
     v10 = dataclasses.replace(reference_variant, modifiers=(fx.IAPModifier(0.0, 10.0),))
-    c0, c5, c10 = _c(base_pred, case), _c(predict(v5), case), _c(predict(v10), case)
-    assert c10 < c5 < c0
-    drop = 1 - c10 / c5
-    # Stokes 2010: 18-31% less compression from 5 to 10 kPa; this piston model is checked against a wider band
-    assert 0.05 < drop < 0.6
+    p5, p10 = predict(v5), predict(v10)
+    loaded = [c for c in ("flexion_15_5kg_chest", "chest_5kg_20cm", "flexion_10_10kg", "flexion_20", "arms_elevated")
+              if np.isfinite(_c(base_pred, c)) and np.isfinite(_c(p5, c)) and np.isfinite(_c(p10, c))]
+    assert len(loaded) >= 2, "fewer than two loaded cases solved on the reference subject"
+    for case in loaded:
+        assert _c(p10, case) < _c(p5, case) < _c(base_pred, case)
+    # Stokes 2010: 18-31% less compression from 5 to 10 kPa; the median over the loaded cases must lie in that band
+    # widened by half its width (this piston model has no abdominal-wall tension)
+    drops = [1 - _c(p10, c) / _c(p5, c) for c in loaded]
+    assert 0.125 < float(np.median(drops)) < 0.375
 
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
-def test_co_contraction_and_stiffness_directions(reference_variant, base_pred):
-    braced = predict(fx.CoContraction().apply(reference_variant, 0.1))
-    assert _c(braced, "standing") > _c(base_pred, "standing")
-    stiff = predict(fx.PassiveStiffness().apply(reference_variant, 2.0))
-    assert np.isfinite(_c(stiff, "flexion_20"))
+def test_gain_scaled_iap_unloads_with_the_load(reference_variant, base_pred):
+    p = predict(fx.IntraAbdominalPressure().apply(reference_variant, 5.0))
+    drop = {c: 1 - _c(p, c) / _c(base_pred, c) for c in ("standing", "flexion_10", "flexion_10_10kg")}
+    assert drop["standing"] < drop["flexion_10"] < drop["flexion_10_10kg"]
+
+
+@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
+def test_co_contraction_raises_compression_and_bracing_size_is_in_range(reference_variant, base_pred):
+    eff = fx.CoContraction()
+    c = [_c(predict(eff.apply(reference_variant, a)), "standing") for a in (0.0025, 0.005, 0.01)]
+    c0 = _c(base_pred, "standing")
+    assert c0 < c[0] < c[1] < c[2]
+    # Grenier & McGill 2007: bracing +15% compression; reached within the effect's range
+    assert c[2] / c0 - 1 > 0.15
+    braced = predict(eff.apply(reference_variant, 0.01))
+    groups = [m.group for m in reference_variant.pm.model.muscles]
+    assert "rectus_abdominis" in groups
+    assert braced[("standing", "all", "activation:rectus_abdominis")] >= 0.01 - 1e-9
+
+
+@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
+def test_passive_stiffness_raises_the_passive_share_of_the_flexion_moment(reference_variant):
+    from diagnosis.model import solve_variant
+
+    def passive_share(v):
+        res = next(r for r in solve_variant(v) if r.load_case.name == "flexion_10")
+        jl = next(j for j in res.joints if j.level == "L4_L5")
+        return jl.ligament_moment_share + jl.disc_moment_share
+
+    eff = fx.PassiveStiffness()
+    shares = [passive_share(eff.apply(reference_variant, k)) for k in (0.5, 1.0, 2.0)]
+    assert shares[0] < shares[1] < shares[2]
