@@ -327,3 +327,48 @@ def test_file_shorter_than_a_header_is_unreadable(tmp_path, content, suffix):
         read_ct(p)
     with pytest.raises(UnreadableImageError, match=str(p)):
         load_inputs(None, p)
+
+
+def _header_with_offset(vox_offset: float) -> bytes:
+    hdr = bytearray(_HEADER)
+    hdr[_OFF_VOX_OFFSET:_OFF_VOX_OFFSET + 4] = struct.pack("<f", vox_offset)
+    return bytes(hdr) + b"\0\0\0\0" + _DATA
+
+
+@pytest.mark.xfail(strict=True, reason="finding F4: a vox_offset of 4e23 makes numpy's memmap raise OverflowError "
+                   "in landmarks.io (fix after 12:50)")
+@pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
+def test_absurd_data_offset_is_truncated(tmp_path, suffix):
+    from landmarks.errors import UnreadableImageError
+    from landmarks.io import load_inputs, read_ct
+
+    raw = _header_with_offset(4.1556825e23)
+    p = tmp_path / f"offset{suffix}"
+    p.write_bytes(gzip.compress(raw) if suffix == ".nii.gz" else raw)
+    for load in (read_ct, lambda q: load_inputs(None, q)):
+        with pytest.raises(UnreadableImageError, match="truncated or corrupt"):
+            load(p)
+
+
+@pytest.mark.xfail(strict=True, reason="finding F5: an image with a zero dimension crashes read_ct with numpy's "
+                   "'zero-size array' ValueError and load_inputs with an IndexError (fix after 12:50)")
+def test_image_without_voxels_is_refused(tmp_path):
+    from landmarks.errors import UnreadableImageError
+    from landmarks.io import load_inputs, read_ct
+
+    p = tmp_path / "empty_grid.nii"
+    p.write_bytes(_header_with(dims=(4, 0, 6)))
+    for load in (read_ct, lambda q: load_inputs(None, q)):
+        with pytest.raises(UnreadableImageError, match="no voxels"):
+            load(p)
+
+
+@pytest.mark.xfail(strict=True, reason="finding F6: a manifest path '~nosuchuser/...' raises RuntimeError "
+                   "('Could not determine home directory') in cohorts.manifest (fix after 12:50)")
+def test_manifest_path_of_an_unknown_user_is_a_listed_problem(tmp_path):
+    from cohorts.manifest import ManifestError, read_manifest
+
+    m = tmp_path / "cohort.csv"
+    m.write_text("patient_id,ct,masks\np1,~nosuchuser_lumbarload/ct.nii.gz,masks.nii.gz\n")
+    with pytest.raises(ManifestError, match="nosuchuser_lumbarload"):
+        read_manifest(m)

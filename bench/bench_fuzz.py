@@ -1,0 +1,131 @@
+"""Longer fuzz and property runs of issue 9 (tests/faults), reporting statistics instead of stopping.
+
+For each file loader: hypothesis-generated inputs (the strategies of ``tests/faults/test_fuzz.py``,
+derandomised), the number of cases tried, the time, the outcome counts (``ok`` or the ``BadInputError``
+class) and the crashes (any other exception or a hang) with one example message each. Then random phantoms
+(``tests/faults/test_property.py``): outcome counts, failures of the property (residual above 1e-6 N m or an
+undocumented error) and the time per phantom.
+"""
+
+from __future__ import annotations
+
+import gzip
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+FUZZ_CASES = {"quick": 200, "full": 2000}
+PHANTOM_CASES = {"quick": 3, "full": 20}
+
+
+def _collect(strategy, body, n: int) -> dict:
+    """Run ``body`` on ``n`` generated values; count outcomes and crashes without stopping."""
+    outcomes: Counter[str] = Counter()
+    crashes: Counter[str] = Counter()
+    examples: dict[str, str] = {}
+
+    @settings(max_examples=n, derandomize=True, deadline=None, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(strategy)
+    def run(value):
+        try:
+            outcomes[body(value)] += 1
+        except Exception as exc:  # a benchmark counting crashes, not library code
+            key = type(exc).__name__
+            crashes[key] += 1
+            examples.setdefault(key, str(exc)[:300])
+
+    t0 = time.perf_counter()
+    run()
+    total = sum(outcomes.values()) + sum(crashes.values())
+    return {"cases": total, "time_s": time.perf_counter() - t0, "outcomes": dict(outcomes),
+            "crashes": dict(crashes), "crash_examples": examples}
+
+
+def _text_body(suffix: str, loader):
+    from tests.faults.test_fuzz import _call
+
+    def body(text: str) -> str:
+        with tempfile.TemporaryDirectory() as d:
+            p = Path(d) / f"fuzz{suffix}"
+            p.write_bytes(text.encode("utf-8", errors="replace"))
+            return _call(loader, p)
+
+    return body
+
+
+def _nifti_body(blob_suffix) -> str:
+    from landmarks.io import load_inputs, read_ct
+    from tests.faults.test_fuzz import _call
+
+    blob, suffix = blob_suffix
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / f"fuzz{suffix}"
+        p.write_bytes(blob)
+        return f"{_call(read_ct, p)}|{_call(load_inputs, None, p)}"
+
+
+def _dicom_body(blobs) -> str:
+    from landmarks.io import read_ct
+    from tests.faults.test_fuzz import _call
+
+    with tempfile.TemporaryDirectory() as d:
+        for i, b in enumerate(blobs):
+            (Path(d) / f"slice_{i:03d}.dcm").write_bytes(bytes(128) + b"DICM" + b)
+        return _call(read_ct, Path(d))
+
+
+def _phantoms(n: int) -> dict:
+    from tests.faults.test_property import check_one_phantom, phantom_params
+
+    outcomes: Counter[str] = Counter()
+    failures: list[str] = []
+    times: list[float] = []
+
+    @settings(max_examples=n, derandomize=True, deadline=None, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(phantom_params())
+    def run(params):
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as d:
+            try:
+                outcomes[check_one_phantom(params, Path(d))] += 1
+            except Exception as exc:  # counting property failures
+                outcomes["FAILED"] += 1
+                failures.append(f"{type(exc).__name__}: {str(exc)[:400]}")
+        times.append(time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    run()
+    return {"cases": len(times), "time_s": time.perf_counter() - t0,
+            "median_s_per_phantom": sorted(times)[len(times) // 2] if times else None,
+            "outcomes": dict(outcomes), "failures": failures}
+
+
+def run(quick: bool) -> dict:
+    """Fuzz statistics per loader and the random-phantom property statistics."""
+    from cohorts.manifest import read_manifest
+    from landmarks.io import load_record
+    from pipeline.loadcases import load_catalogue
+    from tests.faults.test_fuzz import csv_documents, nifti_files, toml_documents
+
+    n = FUZZ_CASES["quick" if quick else "full"]
+    out = {
+        "nifti_headers": _collect(nifti_files(), _nifti_body, n),
+        "nifti_arbitrary_bytes": _collect(
+            st.tuples(st.binary(max_size=2048), st.booleans()).map(
+                lambda bg: (gzip.compress(bg[0], mtime=0), ".nii.gz") if bg[1] else (bg[0], ".nii")),
+            _nifti_body, n),
+        "record_toml": _collect(toml_documents(), _text_body(".toml", load_record), n),
+        "record_csv": _collect(csv_documents(), _text_body(".csv", load_record), n),
+        "load_case_catalogue": _collect(toml_documents(), _text_body(".toml", load_catalogue), n),
+        "cohort_manifest": _collect(csv_documents(), _text_body(".csv", read_manifest), n),
+        "dicom_folder": _collect(st.lists(st.binary(max_size=600), min_size=1, max_size=3), _dicom_body,
+                                 max(n // 10, 20)),
+    }
+    out["random_phantoms"] = _phantoms(PHANTOM_CASES["quick" if quick else "full"])
+    return out
