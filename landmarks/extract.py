@@ -69,8 +69,8 @@ from landmarks.geometry import (
     unit,
 )
 from landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
+from landmarks.names import TPTBOX_ID, tptbox_id
 from landmarks.names import LandmarkName as LN  # noqa: N817
-from landmarks.names import tptbox_id
 from landmarks.spine_curve import SpineCurve, fit_spine_curve
 from landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
 
@@ -174,6 +174,28 @@ SUBREGIONS_DERIVED_FLAG = "subregions derived from whole-vertebra masks"
 #: along -x +- y, sections shifted by a third of the superior-articular distance, flavum points by TPTBox's
 #: walk (superior and anterior for both). Everything else is the same in both.
 Definitions = Literal["design", "tptbox"]
+
+#: Landmarks whose ``"design"`` definition differs from TPTBox's ``Location`` strategy. With
+#: ``definitions="design"`` they carry ``tptbox_id=None`` (a TPTBox id would promise TPTBox's point), and
+#: their method text names the TPTBox id; ``definitions="tptbox"`` gives them their ids.
+TPTBOX_DEFINITION_DIFFERS: frozenset[LN] = frozenset(
+    name
+    for name, tid in TPTBOX_ID.items()
+    if tid in (81, 82, 83, 125, 127) or 101 <= tid <= 104 or 109 <= tid <= 124
+)
+
+
+def _tptbox_ids_for(points: Iterable[Landmark], definitions: Definitions) -> list[Landmark]:
+    """Drop the TPTBox id of every landmark whose definition is not TPTBox's (``"design"`` mode)."""
+    if definitions == "tptbox":
+        return list(points)
+    return [
+        dataclasses.replace(p, tptbox_id=None, method=f"{p.method}; TPTBox {p.tptbox_id} is defined differently "
+                            "(definitions='tptbox' gives it)")
+        if p.name in TPTBOX_DEFINITION_DIFFERS and p.tptbox_id is not None
+        else p
+        for p in points
+    ]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -947,7 +969,7 @@ def extract_landmarks(
     provisional = SpineLandmarks(
         case_id=images.case_id,
         levels=tuple(level_names),
-        points=tuple(points),
+        points=tuple(_tptbox_ids_for(points, definitions)),
         vertebra_frames=frames,
         joints=tuple(joints),
         alignment=Alignment(float("nan"), float("nan"), float("nan")),

@@ -26,7 +26,7 @@ import pytest
 
 from landmarks.extract import extract_landmarks
 from landmarks.labels import VertebraLevel
-from landmarks.names import LandmarkName
+from landmarks.names import TPTBOX_ID, LandmarkName
 from landmarks.types import CaseImages
 
 SAMPLE = Path(__file__).resolve().parents[3] / "shared" / "data" / "tptbox_sample_ct"
@@ -81,15 +81,20 @@ def tptbox_world(ours):
     return out
 
 
-def peer_table(ours, tptbox_world) -> list[tuple[str, str, int, float]]:
-    """(level, landmark, tptbox id, distance mm) for every comparable landmark."""
+def peer_table(ours, tptbox_world, *, by_name: bool = False) -> list[tuple[str, str, int, float]]:
+    """(level, landmark, tptbox id, distance mm) for every comparable landmark.
+
+    ``by_name=False`` compares the landmarks that carry a ``tptbox_id`` (what the output promises);
+    ``by_name=True`` pairs every landmark with its TPTBox namesake, even where the definition differs.
+    """
     rows = []
     for p in ours.points:
-        if p.tptbox_id is None or p.tptbox_id in EXCLUDED_IDS or p.level not in VertebraLevel.__members__:
+        tid = TPTBOX_ID.get(p.name) if by_name else p.tptbox_id
+        if tid is None or tid in EXCLUDED_IDS or p.level not in VertebraLevel.__members__:
             continue
-        key = (VertebraLevel[p.level].value, p.tptbox_id)
+        key = (VertebraLevel[p.level].value, tid)
         if key in tptbox_world:
-            rows.append((p.level, p.name.value, p.tptbox_id, float(np.linalg.norm(tptbox_world[key] - p.position_mm))))
+            rows.append((p.level, p.name.value, tid, float(np.linalg.norm(tptbox_world[key] - p.position_mm))))
     return rows
 
 
@@ -116,9 +121,13 @@ SHARED_IDS = {50, 84, 85, 86, 87, 88, 89, 105, 106, 107, 108}
 
 
 def test_design_definitions_against_tptbox(ours_design, tptbox_world, capsys):
-    rows = peer_table(ours_design, tptbox_world)
+    """Default output: every landmark that carries a TPTBox id meets the peer criteria; the others carry
+    none because their DESIGN 3.2 definition differs (printed for the record)."""
+    promised = peer_table(ours_design, tptbox_world)
+    assert {r[2] for r in promised} == SHARED_IDS, "design mode must give TPTBox ids exactly where definitions agree"
+    rows = peer_table(ours_design, tptbox_world, by_name=True)
     d = np.array([r[3] for r in rows])
-    shared = np.array([r[3] for r in rows if r[2] in SHARED_IDS])
+    shared = np.array([r[3] for r in promised])
     by_id: dict[tuple[int, str], list[float]] = collections.defaultdict(list)
     for _lvl, name, tid, dist in rows:
         by_id[(tid, name)].append(dist)
