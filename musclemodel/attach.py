@@ -11,6 +11,13 @@ joint-centre polyline T12/L1 ... L5/S1, patient over reference, ``scale_from="lu
 translated onto the patient's T12/L1 joint centre and, when the patient's T12 axis is visible (T11/T12
 joint or T12 body centroid), rotated by the smallest rotation that aligns the reference T12 axis with it.
 
+Sacral attachments (``SACRUM``): the pelvis fit rests on the reference's approximate pelvic points (muscle
+sites standing in for the crest top and PSIS, see ``data/reference_bone_points.csv``) and leaves ~20 mm RMS
+on the phantom, with the reference L5/S1 joint centre mapped 41 mm above the patient's, which turned the
+sacral multifidus origins (20-110 mm from that joint) into flexors at L5/S1. Points on the sacrum are
+therefore mapped by ``sacrum_transform``: the pelvis fit's scale and rotation, translated so that the
+reference L5/S1 joint centre lands on the patient's (the landmark both models locate alike, the disc centre).
+
 Lumbar bones are fitted to their two joint centres and the midpoint of their transverse-process tips
 (``MERGE_TRANSVERSE_TIPS``): the reference's tip points are muscle attachment sites medial of the bony
 tips, so only their posterior offset is comparable with the CT's.
@@ -82,12 +89,18 @@ class SimilarityTransform:
 
 
 def fit_similarity(
-    source_mm: ArrayLike, target_mm: ArrayLike, *, weights: ArrayLike | None = None, what: str = "points"
+    source_mm: ArrayLike,
+    target_mm: ArrayLike,
+    *,
+    weights: ArrayLike | None = None,
+    what: str = "points",
+    fixed_scale: float | None = None,
 ) -> SimilarityTransform:
     """Least-squares similarity transform taking ``source_mm`` (n, 3) onto ``target_mm`` (n, 3).
 
     Minimises ``sum_i w_i |s R a_i + t - b_i|^2`` over s > 0, R in SO(3) (no reflection) and t, in closed
-    form (Umeyama 1991). Raises ``AttachmentError`` for fewer than 3 pairs or collinear points.
+    form (Umeyama 1991); with ``fixed_scale`` s is given and only R and t are fitted (the optimal R does not
+    depend on s). Raises ``AttachmentError`` for fewer than 3 pairs or collinear points.
     """
     a = np.asarray(source_mm, dtype=np.float64)
     b = np.asarray(target_mm, dtype=np.float64)
@@ -120,7 +133,7 @@ def fit_similarity(
         e[2, 2] = -1.0
     rot = u @ e @ vt
     var_a = float(np.sum(w * np.sum(da**2, axis=1)))
-    scale = float(np.sum(d * np.diag(e)) / var_a)
+    scale = float(np.sum(d * np.diag(e)) / var_a) if fixed_scale is None else float(fixed_scale)
     trans = mu_b - scale * rot @ mu_a
     resid = scale * a @ rot.T + trans - b
     rms = float(np.sqrt(np.mean(np.sum(resid**2, axis=1))))
@@ -172,9 +185,14 @@ def patient_point_mm(landmarks: SpineLandmarks, bone: str, point: str) -> NDArra
 
 
 def fit_bone(
-    landmarks: SpineLandmarks, bone: str, reference: tuple[ReferenceBonePoint, ...]
+    landmarks: SpineLandmarks,
+    bone: str,
+    reference: tuple[ReferenceBonePoint, ...],
+    *,
+    fixed_scale: float | None = None,
 ) -> SimilarityTransform:
-    """Similarity transform of one bone from its reference points onto the patient's available landmarks."""
+    """Similarity transform of one bone from its reference points onto the patient's available landmarks
+    (scale fitted too unless ``fixed_scale`` is given)."""
     src, dst, names, weights = [], [], [], []
     for rp in reference:
         if rp.bone != bone:
@@ -199,7 +217,10 @@ def fit_bone(
         np.array(dst).reshape(-1, 3),
         weights=np.array(weights) if weights else None,
         what=f"{landmarks.case_id}: bone {bone}",
+        fixed_scale=fixed_scale,
     )
+    if fixed_scale is not None:
+        names.append("scale: lumbar length T12/L1-L5/S1")
     return SimilarityTransform(
         t.scale, t.rotation, t.translation, t.rms_residual_mm, t.n_points, tuple(names)
     )
@@ -260,6 +281,33 @@ def upper_body_transform(
     return SimilarityTransform(scale, rot, trans, 0.0, len(names), tuple(names))
 
 
+#: Key of the sacral mapping in ``bone_transforms`` (points on the pelvis body near the lumbosacral joint).
+SACRUM = "sacrum"
+
+
+def sacrum_transform(
+    landmarks: SpineLandmarks, pelvis: SimilarityTransform, reference: tuple[ReferenceBonePoint, ...]
+) -> SimilarityTransform:
+    """The pelvis fit's scale and rotation, pinned at the L5/S1 joint centre (reference onto patient).
+
+    Falls back to ``pelvis`` itself (flagged in ``points``) when the patient has no L5/S1 joint centre.
+    """
+    ref = [np.array(rp.position_mm) for rp in reference if rp.bone == "pelvis" and rp.point == "joint:L5_S1"]
+    pat = patient_point_mm(landmarks, "pelvis", "joint:L5_S1")
+    if not ref or pat is None:
+        note = "fallback: the pelvis fit (no L5/S1 joint centre)"
+        log.warning("%s: sacrum: %s", landmarks.case_id, note)
+        return SimilarityTransform(
+            pelvis.scale,
+            pelvis.rotation,
+            pelvis.translation,
+            pelvis.rms_residual_mm,
+            pelvis.n_points,
+            (note,),
+        )
+    return _pinned(pelvis, ref, [pat], "pelvis scale and rotation, pinned at joint:L5_S1")
+
+
 LUMBAR_CHAIN_JOINTS: tuple[str, ...] = ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")
 
 
@@ -290,9 +338,23 @@ def _pinned(template: SimilarityTransform, ref_pts: list[np.ndarray], pat_pts: l
 
 
 def bone_transforms(
-    landmarks: SpineLandmarks, reference: tuple[ReferenceBonePoint, ...] | None = None
+    landmarks: SpineLandmarks,
+    reference: tuple[ReferenceBonePoint, ...] | None = None,
+    *,
+    lumbar_scale: Literal["lumbar_length", "per_bone"] = "lumbar_length",
 ) -> Mapping[str, SimilarityTransform]:
-    """Similarity transforms of ``pelvis``, ``L5`` ... ``L1`` and ``upper_body`` for one patient.
+    """Similarity transforms of ``pelvis``, ``L5`` ... ``L1``, ``upper_body`` and ``sacrum`` for one patient.
+
+    ``sacrum`` (not a chain body) maps points of the pelvis body that lie on the sacrum, see
+    ``sacrum_transform``.
+
+    ``lumbar_scale="lumbar_length"`` (default) gives L1 ... L5 and the upper body one scale, the lumbar
+    length ratio (``lumbar_length_ratio``, from the joint centres, which both models locate alike), and
+    fits only their rotation and translation; ``"per_bone"`` fits each bone's scale from its three points
+    (two joint centres and the transverse-process midpoint, a muscle site in the reference): on the default
+    phantom that gave L1 0.85 ... L5 1.18 for vertebrae of one size (lumbar length ratio 1.13), and the
+    erector spinae moment arms at T12/L1 shrank with L1's 0.85. Without all lumbar joint centres the
+    per-bone scales are used.
 
     A bone with fewer than three usable landmarks falls back to the scale and rotation of the nearest
     fitted lumbar bone, translated onto the joint centres it does have; the transform's ``points`` then
@@ -303,9 +365,10 @@ def bone_transforms(
     order = ("L5", "L4", "L3", "L2", "L1")
     out: dict[str, SimilarityTransform] = {}
     failed: dict[str, AttachmentError] = {}
+    ratio = lumbar_length_ratio(landmarks, reference) if lumbar_scale == "lumbar_length" else None
     for bone in ("pelvis", *order):
         try:
-            out[bone] = fit_bone(landmarks, bone, reference)
+            out[bone] = fit_bone(landmarks, bone, reference, fixed_scale=None if bone == "pelvis" else ratio)
         except AttachmentError as err:
             failed[bone] = err
     fitted = [b for b in order if b in out]
@@ -326,5 +389,8 @@ def bone_transforms(
         note = f"fallback: scale and rotation of {donor}, pinned at {len(ref_pts)} joint centre(s) ({err.problem})"
         log.warning("%s: bone %s: %s", landmarks.case_id, bone, note)
         out[bone] = _pinned(out[donor], ref_pts, pat_pts, note)
-    out["upper_body"] = upper_body_transform(landmarks, out["L1"], reference)
+    out["upper_body"] = upper_body_transform(
+        landmarks, out["L1"], reference, scale_from="lumbar_length" if ratio is not None else "L1"
+    )
+    out[SACRUM] = sacrum_transform(landmarks, out["pelvis"], reference)
     return out

@@ -11,6 +11,12 @@ Placement (world RAS mm, CT pose): a point whose ``*_attach`` names a landmark (
 level) takes that landmark's position; every other point (``mapped``, and via points) is mapped from the
 reference neutral frame by its bone's similarity transform (``musclemodel.attach``). When a named landmark
 is missing the point falls back to the mapped reference coordinate, and ``PathElement.attachment`` says so.
+Pelvis points of the groups in ``SACRAL_GROUPS`` (the erector spinae: multifidus, longissimus and
+iliocostalis arise from the dorsal sacrum, the sacral spinous processes and the medial iliac crest next to
+the PSIS, Bogduk 1980/1992) and quadratus lumborum (iliolumbar ligament and posterior iliac crest), all
+within ~70 mm of the lumbosacral joint, are mapped by the ``sacrum`` transform of ``musclemodel.attach`` (pelvis scale and
+rotation pinned at the L5/S1 joint centre): the plain pelvis fit put them up to 41 mm too high on the
+phantom, which made some multifidus fascicles flexors at L5/S1.
 
 Strength: ``max_force_n = sigma_max_mpa * pcsa_mm2`` (1 MPa = 1 N/mm2), PCSA from the table (reference
 F_max / 0.46 N/mm2), optionally scaled per side by the patient's muscle cross-sections
@@ -30,7 +36,7 @@ import numpy as np
 from landmarks.errors import BadInputError
 from landmarks.names import LandmarkName
 from landmarks.types import CaseImages, SpineLandmarks
-from musclemodel.attach import SimilarityTransform, bone_transforms
+from musclemodel.attach import SACRUM, SimilarityTransform, bone_transforms
 from musclemodel.individualise import individualise_pcsa
 from musclemodel.types import BODY_NAMES, PathElement, PathPoint
 
@@ -52,6 +58,8 @@ MUSCLE_GROUPS: tuple[str, ...] = (
 )
 SIDES: tuple[str, ...] = ("left", "right", "midline")
 MAPPED = "mapped"
+#: Groups whose pelvis points lie on the sacrum and are mapped by the ``sacrum`` transform.
+SACRAL_GROUPS: tuple[str, ...] = ("multifidus", "longissimus", "iliocostalis", "quadratus_lumborum")
 #: Levels a landmark-attached end may name.
 LANDMARK_LEVELS: tuple[str, ...] = ("T11", "T12", "L1", "L2", "L3", "L4", "L5", "S1", "pelvis", "rib12")
 TABLE_COLUMNS: tuple[str, ...] = (
@@ -288,13 +296,14 @@ def build_muscles(
         skip = False
         for i, (body, ref) in enumerate(zip(row.bodies, row.ref_points_mm, strict=True)):
             end = row.origin if i == 0 else row.insertion if i == n - 1 else None
+            frame = SACRUM if body == "pelvis" and row.group in SACRAL_GROUPS else body
             try:
-                pos, how = _place_point(landmarks, transforms, body, end, ref, row.name)
+                pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name)
             except KeyError as err:
                 log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
                 skip = True
                 break
-            points.append(PathPoint(body, pos))
+            points.append(PathPoint(body, pos))  # the chain body, also for sacrum-mapped points
             if i in (0, n - 1):
                 notes.append(("origin: " if i == 0 else "insertion: ") + how)
         if skip:

@@ -11,6 +11,15 @@ right, median when the shifted points are missing); ISL between the spinous-proc
 spinous tips; optionally ITL between the transverse-process tips (left, right). Elements whose landmarks
 are absent are left out (logged).
 
+S1 posterior fallback (``s1_posterior_fallback_mm``, flagged): the landmark set has no posterior sacral
+points (flavum, spinous tubercle), so without it LF, ISL and SSL of L5/S1 would be missing, although they
+carry a large part of the passive extension moment in flexion. When S1's superior endplate corners are
+known, L5's own superior flavum points and spinous tip are carried onto S1 by the rigid motion that takes
+L5's superior endplate (centre, posterior-to-anterior corner direction, lateral axis) onto S1's: the
+sacrum's first segment is taken to have L5's posterior elements relative to its endplate. This
+overestimates the median sacral crest's height (it is lower than the L5 spinous process), so the ISL/SSL
+lever arms at L5/S1 are upper estimates. Such elements say ``fallback`` in ``attachment``.
+
 Force-length law (Lerchl 2022 eq. 1, ``lerchl_eq1``)
 ---------------------------------------------------
     F(l) = 0                                 for l <= l0            (slack)
@@ -124,11 +133,68 @@ def _pos(landmarks: SpineLandmarks, level: str, name: Lm) -> NDArray[np.float64]
         return None
 
 
+#: S1 points the fallback constructs, from L5's point of the same name.
+S1_FALLBACK_POINTS: tuple[Lm, ...] = (
+    Lm.FLAVUM_SUPERIOR,
+    Lm.FLAVUM_SUPERIOR_LEFT,
+    Lm.FLAVUM_SUPERIOR_RIGHT,
+    Lm.SPINOUS_PROCESS_TIP,
+)
+
+
+def _endplate_frame(
+    landmarks: SpineLandmarks, level: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Origin (superior endplate centre) and rotation (columns: anterior, left, superior) of a level's superior
+    endplate, from its centre and its anterior and posterior superior corners (world RAS mm)."""
+    c = _pos(landmarks, level, Lm.SUPERIOR_ENDPLATE_CENTER)
+    a = _pos(landmarks, level, Lm.ANTERIOR_SUPERIOR_CORNER)
+    b = _pos(landmarks, level, Lm.POSTERIOR_SUPERIOR_CORNER)
+    if c is None or a is None or b is None:
+        return None
+    x = a - b
+    if np.linalg.norm(x) < 1e-6:
+        return None
+    x = x / np.linalg.norm(x)
+    left = np.array([-1.0, 0.0, 0.0])  # world RAS left; made orthogonal to the AP direction
+    left = left - (left @ x) * x
+    if np.linalg.norm(left) < 1e-6:
+        return None
+    y = left / np.linalg.norm(left)
+    return c, np.column_stack([x, y, np.cross(x, y)])
+
+
+def s1_posterior_fallback_mm(landmarks: SpineLandmarks) -> dict[Lm, NDArray[np.float64]]:
+    """S1 flavum and spinous points constructed from L5's (see the module docstring), world RAS mm.
+
+    Empty when S1 or L5's superior endplate, or L5's posterior points, are missing. Points S1 already has
+    are not returned.
+    """
+    f5 = _endplate_frame(landmarks, "L5")
+    f1 = _endplate_frame(landmarks, "S1") if "S1" in landmarks.levels else None
+    if f5 is None or f1 is None:
+        return {}
+    (c5, r5), (c1, r1) = f5, f1
+    out = {}
+    for name in S1_FALLBACK_POINTS:
+        if _pos(landmarks, "S1", name) is not None:
+            continue
+        p5 = _pos(landmarks, "L5", name)
+        if p5 is not None:
+            out[name] = c1 + r1 @ (r5.T @ (p5 - c5))
+    return out
+
+
 def _ligament_point_pairs(
     landmarks: SpineLandmarks, upper: str, lower: str, include_itl: bool
 ) -> list[tuple[str, str, NDArray[np.float64] | None, NDArray[np.float64] | None]]:
     """(type, side, lower point, upper point) for every ligament part of one joint."""
-    p = lambda lv, n: _pos(landmarks, lv, n)  # noqa: E731
+    fallback = s1_posterior_fallback_mm(landmarks) if lower == "S1" else {}
+
+    def p(lv: str, n: Lm) -> NDArray[np.float64] | None:
+        q = _pos(landmarks, lv, n)
+        return fallback.get(n) if q is None and lv == "S1" else q
+
     out = []
     for side, suffix in (("midline", ""), ("left", "_LEFT"), ("right", "_RIGHT")):
         out.append(
@@ -178,6 +244,7 @@ def build_ligaments(landmarks: SpineLandmarks, *, include_itl: bool = True) -> t
     Joints whose vertebrae are absent, and parts whose landmarks are missing, are left out (logged).
     """
     out = []
+    s1_fallback = s1_posterior_fallback_mm(landmarks)
     for joint, (upper, lower) in LIGAMENT_JOINTS.items():
         if upper not in landmarks.levels or lower not in landmarks.levels:
             log.info("%s: joint %s not in the field of view, no ligaments", landmarks.case_id, joint)
@@ -185,8 +252,12 @@ def build_ligaments(landmarks: SpineLandmarks, *, include_itl: bool = True) -> t
         for typ, side, lo, up in _ligament_point_pairs(landmarks, upper, lower, include_itl):
             if lo is None or up is None:
                 if lower == "S1" and typ in ("LF", "ISL", "SSL"):
-                    log.info(
-                        "%s: %s %s: no posterior sacral landmarks, left out", landmarks.case_id, typ, joint
+                    log.warning(
+                        "%s: %s %s: no posterior sacral landmarks and no S1/L5 endplates for the fallback, "
+                        "left out",
+                        landmarks.case_id,
+                        typ,
+                        joint,
                     )
                     continue
                 log.warning(
@@ -201,7 +272,14 @@ def build_ligaments(landmarks: SpineLandmarks, *, include_itl: bool = True) -> t
                     kind="ligament",  # type: ignore[arg-type]
                     points=(PathPoint(LEVEL_BODY[lower], lo), PathPoint(LEVEL_BODY[upper], up)),
                     source="CT landmarks (musclemodel.passive.build_ligaments)",
-                    attachment=f"{lower} to {upper} landmarks",
+                    attachment=(
+                        f"{lower} to {upper} landmarks"
+                        + (
+                            "; fallback: S1 posterior points carried from L5 by the endplate motion"
+                            if lower == "S1" and typ in ("LF", "ISL", "SSL") and s1_fallback
+                            else ""
+                        )
+                    ),
                     level=joint,
                 )
             )

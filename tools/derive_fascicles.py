@@ -36,10 +36,19 @@ How the fascicle table is made
   5 middle, multifidus 25, longissimus pars lumborum 5, iliocostalis pars lumborum 4, per side).
 * Global muscles, one actuator per side as Lerchl et al. 2022: rectus abdominis, external oblique, internal
   oblique, and the fascicles of longissimus thoracis pars thoracis, iliocostalis lumborum pars thoracis and
-  quadratus lumborum anterior that run from the pelvis to the ribcage. The path is the largest-force
-  reference fascicle of the set that spans pelvis to ribcage (with its via points); PCSA is the sum over all
-  fascicles of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are
-  represented by this actuator).
+  quadratus lumborum anterior that run from the pelvis to the ribcage. PCSA is the sum over all fascicles
+  of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are represented
+  by this actuator). Rectus abdominis, EO and IO keep the path of the set's largest spanning fascicle. The
+  erector and quadratus lumborum global paths
+  are the set's force-weighted mean line (``mean_global_path``): at every joint T12/L1 ... L5/S1 a via
+  point on the joint's upper body, at the force-weighted mean of the points where the members' crossing
+  segments (the segment from the last point below the joint to the first above it, as for the moment arm)
+  meet the joint's transverse plane (normal along the joint-centre polyline); origin = force-weighted mean
+  of the members' pelvis origins, insertion = force-weighted mean of the members' first ribcage points
+  above the T12/L1 plane. The global actuator then has, at every joint, about the force-weighted mean
+  moment arm of the fascicles it stands for (the old choice, the path of the largest fascicle, gave the
+  thoracic iliocostalis half the reference arm at T12/L1: IL_R12 inserts below that joint), and the via
+  points on each vertebra keep the line parallel to the spine in flexion, as the erector spinae runs.
 * Psoas fascicles from L1-L4 get a via point on L5 (not in the reference): the point where the reference's
   straight line crosses the L5 mid-body plane (normal along the L5 joint-to-joint axis). It lies on the
   reference line, so the reference geometry is unchanged; on a patient it keeps the psoas against the
@@ -59,6 +68,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import itertools
 import json
 import re
 import xml.etree.ElementTree as ET
@@ -83,6 +93,28 @@ BODY_MAP = {
     "Abdomen": "abdomen",
 }
 BODY_RANK = {"pelvis": 0, "L5": 1, "L4": 2, "L3": 3, "L2": 4, "L1": 5, "upper_body": 6}
+#: Chain rank of MyoTorso's abdominal-wall body for the crossing test (it moves with lumbar5, as in the
+#: reference-arm computation of tests/musclemodel/test_muscles.py).
+CROSSING_RANK = {**BODY_RANK, "abdomen": 1}
+#: Joints of the chain, lowest first, with the bodies below and above each (the body above carries the
+#: global via point on the joint plane: it moves with that vertebra, and at L5/S1 its placement does not
+#: depend on the pelvis fit, which rests on approximate reference points).
+CHAIN_JOINTS = (
+    ("L5_S1", "pelvis", "L5"),
+    ("L4_L5", "L5", "L4"),
+    ("L3_L4", "L4", "L3"),
+    ("L2_L3", "L3", "L2"),
+    ("L1_L2", "L2", "L1"),
+    ("T12_L1", "L1", "upper_body"),
+)
+#: Global sets whose path is the force-weighted mean line (rectus abdominis keeps its single fascicle).
+#: EO and IO keep the largest fascicle's path too: their members run in the abdominal wall, 60-120 mm
+#: from the spine, where via points carried by single vertebrae would swing with each vertebra's fit.
+MEAN_PATH_GLOBALS = (
+    "longissimus_thoracic",
+    "iliocostalis_thoracic",
+    "quadratus_lumborum_ribcage",
+)
 GROUP_MAP = {
     "psoas_major": "psoas_major",
     "quadratus_lumborum": "quadratus_lumborum",
@@ -229,7 +261,93 @@ def psoas_via_l5(points, l5_centre_mm: np.ndarray, l5_axis: np.ndarray):
     return [(b0, p), ("L5", p + t * (q - p)), (b1, q)]
 
 
-def build_rows(fascicles, l5_centre_mm: np.ndarray, l5_axis: np.ndarray) -> list[dict]:
+def joint_planes(poses, meshes) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Centre and unit normal (along the joint-centre polyline, central difference) of every chain joint,
+    reference neutral frame (RAS mm)."""
+    centres = {
+        "L5_S1": to_ras_mm(poses["lumbar5"][1]),
+        "L4_L5": to_ras_mm(poses["lumbar4"][1]),
+        "L3_L4": to_ras_mm(poses["lumbar3"][1]),
+        "L2_L3": to_ras_mm(poses["lumbar2"][1]),
+        "L1_L2": to_ras_mm(poses["lumbar1"][1]),
+        "T12_L1": to_ras_mm(meshes["T12"]),
+        "T11_T12": to_ras_mm(meshes["T11"]),
+    }
+    order = [j for j, _, _ in CHAIN_JOINTS] + ["T11_T12"]
+    out = {}
+    for k, j in enumerate(order[:-1]):
+        lo = centres[order[max(k - 1, 0)]]
+        hi = centres[order[k + 1]]
+        n = hi - lo
+        out[j] = (centres[j], n / np.linalg.norm(n))
+    return out
+
+
+def _crossing_point(points, plane, lower_rank: int):
+    """Where the segment of ``points`` crossing the joint above ``lower_rank`` meets the joint plane, and
+    whether the segment itself reaches the plane (False: only its extension does), or None."""
+    centre, normal = plane
+    for (b0, p0), (b1, p1) in itertools.pairwise(points):
+        r0, r1 = CROSSING_RANK[b0], CROSSING_RANK[b1]
+        if min(r0, r1) <= lower_rank < max(r0, r1):
+            d = p1 - p0
+            denom = float(d @ normal)
+            if abs(denom) < 1e-9:
+                return None
+            t = float((centre - p0) @ normal) / denom
+            return p0 + t * d, 0.0 <= t <= 1.0
+    return None
+
+
+#: A joint gets a via point when the crossing segments of at least this share of the set's force reach
+#: the joint plane (EO and IO insert on the lower ribs below the T12/L1 plane: no via point there).
+MIN_REACHING_FORCE_SHARE = 0.5
+#: A via point closer than this to the previous path point is dropped (quadratus lumborum arises from the
+#: iliac crest at the L5/S1 level: a via point there would only carry L5's mapping onto the crest).
+MIN_VIA_SPACING_MM = 15.0
+
+
+def mean_global_path(fascicles, members, planes):
+    """Force-weighted mean line of a set of fascicles: pelvis origin, a via point per joint (on the joint's
+    lower body) that the members reach, ribcage insertion (see the module docstring). RAS mm, inferior end
+    first."""
+    pts = {}
+    for n in members:
+        p = fascicles[n]["points"]
+        pts[n] = list(reversed(p)) if CROSSING_RANK[p[0][0]] > CROSSING_RANK[p[-1][0]] else list(p)
+    f = {n: fascicles[n]["fmax_n"] for n in members}
+
+    def wmean(pairs):
+        w = np.array([x for x, _ in pairs])
+        return (w[:, None] * np.array([p for _, p in pairs])).sum(axis=0) / w.sum()
+
+    origin = wmean([(f[n], p[0][1]) for n, p in pts.items() if p[0][0] == "pelvis"])
+    path = [("pelvis", origin)]
+    for joint, below, above in CHAIN_JOINTS:
+        hits, reached = [], 0.0
+        for n, p in pts.items():
+            x = _crossing_point(p, planes[joint], CROSSING_RANK[below])
+            if x is not None:
+                hits.append((f[n], x[0]))
+                reached += f[n] if x[1] else 0.0
+        if hits and reached >= MIN_REACHING_FORCE_SHARE * sum(w for w, _ in hits):
+            via = wmean(hits)
+            if np.linalg.norm(via - path[-1][1]) >= MIN_VIA_SPACING_MM:
+                path.append((above, via))
+    centre, normal = planes["T12_L1"]
+    tops, firsts = [], []
+    for n, p in pts.items():
+        ribs = [q for b, q in p if b == "upper_body"]
+        above = [q for q in ribs if float((q - centre) @ normal) > 0]
+        if above:
+            tops.append((f[n], above[0]))
+        if ribs:
+            firsts.append((f[n], ribs[0]))
+    path.append(("upper_body", wmean(tops if path[-1][0] == "upper_body" else firsts)))
+    return path
+
+
+def build_rows(fascicles, l5_centre_mm: np.ndarray, l5_axis: np.ndarray, planes=None) -> list[dict]:
     rows = []
     global_sets = {
         "rectus_abdominis": lambda n, f: f["ref_group"] == "rectus_abdominis",
@@ -256,12 +374,19 @@ def build_rows(fascicles, l5_centre_mm: np.ndarray, l5_axis: np.ndarray) -> list
                 + (f"; {', '.join(fixes)}" if fixes else "")
             )
             group = fascicles[rep]["group"]
+            path = fascicles[rep]["points"]
+            if planes is not None and gname in MEAN_PATH_GLOBALS:
+                path = mean_global_path(fascicles, members, planes)
+                note = (
+                    f"global actuator (Lerchl 2022): force-weighted mean line of {len(members)} fascicles "
+                    "(via point per joint), PCSA = sum over them" + (f"; {', '.join(fixes)}" if fixes else "")
+                )
             rows.append(
                 _row(
                     f"{gname}_global_{side[0]}",
                     group,
                     side,
-                    fascicles[rep]["points"],
+                    path,
                     fmax / SIGMA_REF_N_PER_MM2,
                     fmax,
                     [rep] if group == "rectus_abdominis" else members,
@@ -423,7 +548,7 @@ def main() -> None:
     j5 = to_ras_mm(poses["lumbar5"][1])
     j4 = to_ras_mm(poses["lumbar4"][1])
     axis5 = (j4 - j5) / np.linalg.norm(j4 - j5)
-    rows = build_rows(fascicles, (j4 + j5) / 2, axis5)
+    rows = build_rows(fascicles, (j4 + j5) / 2, axis5, joint_planes(poses, meshes))
     comment = (
         "Lumbar muscle fascicles of lumbarload, derived by tools/derive_fascicles.py from Christophy et al. 2012\n"
         "(Lumbar_C_210) as converted by MyoTorso (MyoHub/myo_sim, Apache-2.0, see NOTICE).\n"

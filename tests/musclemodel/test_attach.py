@@ -208,7 +208,7 @@ def test_bone_transforms_recover_the_moving_transform():
     known = SimilarityTransform(1.13, random_rotation(rng), np.array([12.0, -240.0, 800.0]))
     lm = reference_spine_landmarks(known)
     tf = bone_transforms(lm)
-    assert set(tf) == {"pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body"}
+    assert set(tf) == {"pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body", "sacrum"}
     for bone, t in tf.items():
         assert t.scale == pytest.approx(known.scale, rel=1e-9), bone
         np.testing.assert_allclose(t.rotation, known.rotation, atol=1e-9)
@@ -271,3 +271,60 @@ def test_upper_body_without_t12_l1_joint_uses_l1():
     assert tf["upper_body"].points[0].startswith("fallback")
     np.testing.assert_allclose(tf["upper_body"].rotation, tf["L1"].rotation)
     np.testing.assert_allclose(tf["upper_body"].translation, tf["L1"].translation)
+
+
+def test_fixed_scale_fit_recovers_the_rotation_for_any_given_scale():
+    """With the scale given, R and t are the least-squares ones: exact R for the true scale and for others."""
+    rng = np.random.default_rng(RNG_SEED + 21)
+    src = rng.normal(size=(6, 3)) * 30.0
+    known = SimilarityTransform(1.2, random_rotation(rng), np.array([5.0, -7.0, 90.0]))
+    dst = known.apply(src)
+    exact = fit_similarity(src, dst, fixed_scale=1.2)
+    np.testing.assert_allclose(exact.rotation, known.rotation, atol=1e-9)
+    np.testing.assert_allclose(exact.translation, known.translation, atol=1e-6)
+    other = fit_similarity(src, dst, fixed_scale=0.9)
+    assert other.scale == 0.9
+    np.testing.assert_allclose(other.rotation, known.rotation, atol=1e-9)
+    # the centroid still maps onto the target centroid
+    np.testing.assert_allclose(other.apply(src.mean(axis=0)), dst.mean(axis=0), atol=1e-9)
+
+
+def test_lumbar_bones_share_the_lumbar_length_scale():
+    """A bone whose transverse tips sit farther out gets its own scale per bone, the lumbar ratio by default."""
+    rng = np.random.default_rng(RNG_SEED + 22)
+    known = SimilarityTransform(1.1, random_rotation(rng), np.array([3.0, 4.0, -50.0]))
+    lm = reference_spine_landmarks(known)
+    centre = lm.position_mm("L1", Lm.BODY_CENTROID)
+    moved = tuple(
+        Landmark(p.level, p.name, centre + 1.3 * (p.position_mm - centre), p.tptbox_id, p.method)
+        if p.level == "L1" and p.name.value.startswith("transverse_process_tip")
+        else p
+        for p in lm.points
+    )
+    lm2 = SpineLandmarks(lm.case_id, lm.levels, moved, lm.vertebra_frames, lm.joints, lm.alignment)
+    per_bone = bone_transforms(lm2, lumbar_scale="per_bone")
+    shared = bone_transforms(lm2)
+    assert abs(per_bone["L1"].scale - 1.1) > 0.05
+    for bone in ("L1", "L2", "L3", "L4", "L5", "upper_body"):
+        assert shared[bone].scale == pytest.approx(1.1, rel=1e-9), bone
+    assert "scale: lumbar length T12/L1-L5/S1" in shared["L1"].points
+
+
+def test_sacrum_transform_pins_the_lumbosacral_joint():
+    """Pelvic landmarks displaced 40 mm upward move the pelvis fit off the L5/S1 joint; the sacrum map
+    still takes the reference joint centre onto the patient's, with the pelvis fit's scale and rotation."""
+    ref = {(p.bone, p.point): np.array(p.position_mm) for p in load_reference_bone_points()}
+    lm = reference_spine_landmarks()
+    up = np.array([0.0, 0.0, 40.0])
+    moved = tuple(
+        Landmark(p.level, p.name, p.position_mm + up, p.tptbox_id, p.method) if p.level == "pelvis" else p
+        for p in lm.points
+    )
+    lm2 = SpineLandmarks(lm.case_id, lm.levels, moved, lm.vertebra_frames, lm.joints, lm.alignment)
+    tf = bone_transforms(lm2)
+    joint_ref = ref[("pelvis", "joint:L5_S1")]
+    joint_pat = lm2.joint("L5_S1").frame.origin_mm
+    assert np.linalg.norm(tf["pelvis"].apply(joint_ref) - joint_pat) > 10.0
+    np.testing.assert_allclose(tf["sacrum"].apply(joint_ref), joint_pat, atol=1e-9)
+    assert tf["sacrum"].scale == tf["pelvis"].scale
+    np.testing.assert_allclose(tf["sacrum"].rotation, tf["pelvis"].rotation)

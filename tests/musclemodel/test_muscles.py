@@ -250,7 +250,9 @@ def test_sigma_max_must_be_positive():
 
 
 #: Largest distance (mm) of a fascicle point from the nearest landmark of its bone.
-NEAR_BONE_MM = {"L5": 35.0, "L4": 35.0, "L3": 35.0, "L2": 35.0, "L1": 35.0, "pelvis": 80.0}
+#: Pelvis: the lowest sacral multifidus origins (MF_m3t/m4t, S3-S4 level) lie ~95 mm below the S1 endplate,
+#: and the phantom has no landmark on the sacrum below the S1 endplate and the PSIS.
+NEAR_BONE_MM = {"L5": 35.0, "L4": 35.0, "L3": 35.0, "L2": 35.0, "L1": 35.0, "pelvis": 110.0}
 #: Ribcage points: at most this far from an upper-body landmark and above the L2/L3 joint plane (the lower
 #: ribs' tips hang down to about the L2 level).
 NEAR_RIBCAGE_MM = 200.0
@@ -305,11 +307,16 @@ def phantom_landmarks(phantom_case):
 
 
 def test_phantom_moment_arms_within_25_percent_of_reference(phantom_landmarks, capsys):
+    """Phantom arms divided by its size relative to the reference (lumbar joint-centre polyline length,
+    1.13 on the default phantom, the scale the lumbar bones are mapped with)."""
+    from musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
+
     lm = phantom_landmarks
     muscles = build_muscles(lm)
-    table = compare_moment_arms(muscles, lm)
+    scale = lumbar_length_ratio(lm, load_reference_bone_points())
+    table = compare_moment_arms(muscles, lm, scale=scale)
     with capsys.disabled():
-        print("\nL4/L5 flexion moment arms (mm), mean over the same fascicles crossing L4/L5")
+        print(f"\nL4/L5 flexion moment arms (mm) / {scale:.3f}, mean over the same fascicles crossing L4/L5")
         print(f"{'group':18s} {'phantom':>9s} {'Christophy':>11s} {'ratio':>6s}  n")
         for group, ours, ref, n in table:
             print(f"{group:18s} {1e3 * ours:9.1f} {1e3 * ref:11.1f} {ours / ref:6.2f}  {n}")

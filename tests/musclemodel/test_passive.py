@@ -150,3 +150,59 @@ def test_passive_joint_moments_sum_ligaments_and_discs():
     np.testing.assert_allclose(out, expect)
     with pytest.raises(PassiveTissueError):
         passive_joint_moments_n_m(forces, arms, disc, ["L4_L5:twist"] * 4)
+
+
+S1_POSTERIOR = ("spinous_process_tip", "flavum_superior", "flavum_superior_left", "flavum_superior_right")
+
+
+def _s1_as_moved_l5(angle_deg: float, shift_mm: np.ndarray, drop_endplate: bool = False):
+    """Reference landmarks whose S1 endplate is L5's superior endplate moved by a known sagittal rigid
+    motion (rotation about the world left axis, then a shift), with no posterior S1 points."""
+    from landmarks.names import LandmarkName as Lm
+    from landmarks.types import Landmark, SpineLandmarks
+
+    lm = reference_spine_landmarks()
+    a = np.radians(angle_deg)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    pivot = lm.position_mm("L5", Lm.SUPERIOR_ENDPLATE_CENTER)
+
+    def move(x):
+        return pivot + rot @ (x - pivot) + shift_mm
+
+    endplate = (Lm.SUPERIOR_ENDPLATE_CENTER, Lm.ANTERIOR_SUPERIOR_CORNER, Lm.POSTERIOR_SUPERIOR_CORNER)
+    pts = []
+    for p in lm.points:
+        if p.level == "S1" and (p.name.value in S1_POSTERIOR or p.name in endplate):
+            continue
+        pts.append(p)
+    if not drop_endplate:
+        for n in endplate:
+            pts.append(Landmark("S1", n, move(lm.position_mm("L5", n)), None, "test: moved L5"))
+    out = SpineLandmarks(lm.case_id, lm.levels, tuple(pts), lm.vertebra_frames, lm.joints, lm.alignment)
+    return lm, out, move
+
+
+def test_s1_posterior_fallback_carries_l5_points_by_the_endplate_motion():
+    from landmarks.names import LandmarkName as Lm
+    from musclemodel.passive import s1_posterior_fallback_mm
+
+    lm, cut, move = _s1_as_moved_l5(-25.0, np.array([0.0, -8.0, -38.0]))
+    fb = s1_posterior_fallback_mm(cut)
+    assert {n.value for n in fb} == set(S1_POSTERIOR)
+    for name, pos in fb.items():
+        np.testing.assert_allclose(pos, move(lm.position_mm("L5", name)), atol=1e-9)
+    ligs = {e.name: e for e in build_ligaments(cut) if e.level == "L5_S1"}
+    for name in ("LF_L5_S1_left", "LF_L5_S1_right", "ISL_L5_S1_midline", "SSL_L5_S1_midline"):
+        assert "fallback" in ligs[name].attachment
+    np.testing.assert_allclose(ligs["SSL_L5_S1_midline"].points[0].position_mm, fb[Lm.SPINOUS_PROCESS_TIP])
+    assert "fallback" not in ligs["ALL_L5_S1_midline"].attachment
+    # the flagged ligaments still lengthen in flexion of L5/S1 (posterior of the joint)
+    base = path_lengths_m(list(ligs.values()))
+    flexed = _rotate_upper(list(ligs.values()), cut, "L5_S1", np.radians(5.0), 1)
+    for k, name in enumerate(ligs):
+        if name.split("_")[0] in ("LF", "ISL", "SSL"):
+            assert flexed[k] > base[k], name
+    # without S1's endplate there is nothing to carry the points with: left out, as before
+    _, bare, _ = _s1_as_moved_l5(-25.0, np.zeros(3), drop_endplate=True)
+    assert s1_posterior_fallback_mm(bare) == {}
+    assert not any(e.level == "L5_S1" and e.group in ("LF", "ISL", "SSL") for e in build_ligaments(bare))

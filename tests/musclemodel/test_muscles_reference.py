@@ -1,0 +1,207 @@
+"""Muscle geometry against the reference model at every lumbar joint, and the extensors' sign in standing.
+
+Reference arms are computed independently from the shared Christophy/MyoTorso file (``test_muscles``'
+``reference_world_points``: MyoTorso body poses composed here, not by ``tools/derive_fascicles.py``). The
+comparison is force-weighted per group (``sum F r / sum F``, reference F for the reference, the table's
+PCSA for the model), because the global actuators stand for many reference fascicles at once.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+
+import numpy as np
+import pytest
+
+from musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
+from musclemodel.muscles import build_muscles, load_fascicle_table
+from tests.musclemodel.test_muscles import (
+    RANK,
+    REF_RANK,
+    REFERENCE_DIR,
+    flexion_moment_arm,
+    reference_world_points,
+)
+
+log = logging.getLogger(__name__)
+
+#: (joint, reference body above, reference body below, model body above, model body below).
+JOINTS = (
+    ("T12_L1", "torso", "lumbar1", "upper_body", "L1"),
+    ("L1_L2", "lumbar1", "lumbar2", "L1", "L2"),
+    ("L2_L3", "lumbar2", "lumbar3", "L2", "L3"),
+    ("L3_L4", "lumbar3", "lumbar4", "L3", "L4"),
+    ("L4_L5", "lumbar4", "lumbar5", "L4", "L5"),
+    ("L5_S1", "lumbar5", "sacrum", "L5", "pelvis"),
+)
+#: Groups compared per joint (within TOLERANCE where the reference arm exceeds MIN_REFERENCE_ARM_M).
+#: External and internal oblique are printed only: their global actuators keep the path of one reference
+#: fascicle, while the group mean includes the abdominal-wall members (see tools/derive_fascicles.py).
+CHECKED_GROUPS = (
+    "multifidus",
+    "longissimus",
+    "iliocostalis",
+    "quadratus_lumborum",
+    "psoas_major",
+    "rectus_abdominis",
+)
+PRINTED_GROUPS = ("external_oblique", "internal_oblique")
+TOLERANCE = 0.25
+MIN_REFERENCE_ARM_M = 0.010
+EXTENSOR_GROUPS = ("multifidus", "longissimus", "iliocostalis")
+#: Reference flexion axis: MyoTorso z is lateral right for every body (rotations are about z only).
+REF_FLEXION_AXIS = np.array([0.0, 0.0, -1.0])
+
+
+def _group(ref_group: str) -> str:
+    for g in ("longissimus", "iliocostalis"):
+        if ref_group.startswith(g):
+            return g
+    return ref_group
+
+
+def _reference_joint_centres_m() -> dict[str, np.ndarray]:
+    """Joint centres in MyoTorso axes (x anterior, y superior, z right), metres, from the bone-point file."""
+    out = {}
+    for rp in load_reference_bone_points():
+        if rp.point.startswith("joint:"):
+            r, a, s = rp.position_mm
+            out[rp.point.split(":", 1)[1]] = np.array([a, s, r]) / 1000.0
+    return out
+
+
+def reference_group_arms_m() -> dict[tuple[str, str], tuple[float, float]]:
+    """(group, joint) -> (force-weighted mean flexion arm m, sum of F) of the reference fascicles crossing."""
+    fasc, _ = reference_world_points()
+    with open(REFERENCE_DIR / "christophy2012_fascicles_from_myotorso.csv", encoding="utf-8") as fh:
+        fmax = {r["fascicle"]: float(r["max_isometric_force_N"]) for r in csv.DictReader(fh)}
+    centres = _reference_joint_centres_m()
+    acc: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for name, (group, _, pts) in fasc.items():
+        for joint, up, lo, _, _ in JOINTS:
+            a = flexion_moment_arm(
+                pts, REF_RANK, centres[joint], REF_FLEXION_AXIS, REF_RANK[up], REF_RANK[lo]
+            )
+            if a is not None:
+                acc.setdefault((_group(group), joint), []).append((fmax[name], a))
+    return {
+        k: (sum(f * a for f, a in v) / sum(f for f, _ in v), sum(f for f, _ in v)) for k, v in acc.items()
+    }
+
+
+def model_group_arms_m(muscles, landmarks) -> dict[tuple[str, str], float]:
+    """(group, joint) -> force-weighted mean flexion arm (m) of the model's fascicles, CT pose."""
+    acc: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for joint, _, _, up, lo in JOINTS:
+        jf = landmarks.joint(joint).frame
+        for m in muscles:
+            pts = [(p.body, p.position_mm / 1000.0) for p in m.points]
+            a = flexion_moment_arm(pts, RANK, jf.origin_mm / 1000.0, jf.rotation[:, 1], RANK[up], RANK[lo])
+            if a is not None:
+                acc.setdefault((m.group, joint), []).append((m.max_force_n, a))
+    return {k: sum(f * a for f, a in v) / sum(f for f, _ in v) for k, v in acc.items()}
+
+
+# --- reference frame: the global actuators' paths -------------------------------------------------------
+
+
+def test_global_erector_paths_carry_the_mean_arm_of_their_fascicles():
+    """In the reference frame, each erector/QL global actuator's arm at every joint is the force-weighted
+    mean arm of the reference fascicles it stands for (within 10% or 2 mm)."""
+    fasc, _ = reference_world_points()
+    with open(REFERENCE_DIR / "christophy2012_fascicles_from_myotorso.csv", encoding="utf-8") as fh:
+        fmax = {r["fascicle"]: float(r["max_isometric_force_N"]) for r in csv.DictReader(fh)}
+    centres = _reference_joint_centres_m()
+    rows = [
+        r
+        for r in load_fascicle_table()
+        if r.name.split("_global")[0]
+        in ("longissimus_thoracic", "iliocostalis_thoracic", "quadratus_lumborum_ribcage")
+    ]
+    assert len(rows) == 6
+    for row in rows:
+        pts = [
+            (b, np.array([p[1], p[2], p[0]]) / 1000.0)
+            for b, p in zip(row.bodies, row.ref_points_mm, strict=True)
+        ]
+        for joint, up, lo, mup, mlo in JOINTS:
+            ours = flexion_moment_arm(pts, RANK, centres[joint], REF_FLEXION_AXIS, RANK[mup], RANK[mlo])
+            members = []
+            for n in row.reference_fascicles:
+                a = flexion_moment_arm(
+                    fasc[n][2], REF_RANK, centres[joint], REF_FLEXION_AXIS, REF_RANK[up], REF_RANK[lo]
+                )
+                if a is not None:
+                    members.append((fmax[n], a))
+            mean = sum(f * a for f, a in members) / sum(f for f, _ in members)
+            assert ours is not None, (row.name, joint)
+            assert abs(ours - mean) <= max(0.10 * abs(mean), 0.002), (row.name, joint, ours, mean)
+
+
+# --- on the default phantom -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def phantom_case():
+    truth_mod = pytest.importorskip("phantom.truth")
+    generate = pytest.importorskip("phantom.generate")
+    params = pytest.importorskip("phantom.params")
+    truth = generate.generate_phantom(params.default_params()).truth
+    return truth_mod.truth_to_spine_landmarks(truth), truth_mod.truth_to_segment_masses(truth)
+
+
+def test_phantom_group_arms_at_every_lumbar_joint_match_the_reference(phantom_case, capsys):
+    """Force-weighted group arms, phantom / lumbar-length ratio vs reference, at T12/L1 ... L5/S1."""
+    lm, _ = phantom_case
+    ratio = lumbar_length_ratio(lm, load_reference_bone_points())
+    assert ratio is not None
+    ref = reference_group_arms_m()
+    ours = model_group_arms_m(build_muscles(lm), lm)
+    failures = []
+    with capsys.disabled():
+        print(
+            f"\nflexion moment arms (mm, force-weighted), phantom / {ratio:.3f} (lumbar length) vs Christophy"
+        )
+        print(f"{'group':20s} " + " ".join(f"{j:>15s}" for j, *_ in JOINTS))
+        for group in CHECKED_GROUPS + PRINTED_GROUPS:
+            cells = []
+            for joint, *_ in JOINTS:
+                if (group, joint) not in ref:
+                    cells.append(f"{'-':>15s}")
+                    continue
+                r = ref[(group, joint)][0]
+                o = ours.get((group, joint), float("nan")) / ratio
+                cells.append(f"{1e3 * o:7.1f}/{1e3 * r:7.1f}")
+                checked = group in CHECKED_GROUPS and abs(r) > MIN_REFERENCE_ARM_M
+                if checked and not abs(o - r) <= TOLERANCE * abs(r):
+                    failures.append((group, joint, round(1e3 * o, 1), round(1e3 * r, 1)))
+            print(f"{group:20s} " + " ".join(cells))
+    assert not failures, failures
+
+
+def test_no_erector_fascicle_flexes_a_joint_it_crosses_in_standing(phantom_case):
+    """Multifidus, longissimus and iliocostalis are extensors at every joint they cross (standing pose)."""
+    model_mod = pytest.importorskip("musclemodel.model")
+    from musclemodel.geometry import moment_arm_matrix_m
+    from musclemodel.posture import pose
+    from musclemodel.types import LoadCase
+
+    lm, masses = phantom_case
+    model = model_mod.build_model(lm, masses)
+    posture = pose(model.chain, model.neutral, LoadCase("standing"))
+    arms = moment_arm_matrix_m(model.chain, posture.q, model.muscle_paths, axes=("flexion",))
+    groups = {m.name: m.group for m in model.muscles}
+    flexors = []
+    for k, row in enumerate(arms.row_names):
+        for name, a in zip(arms.element_names, arms.matrix_m[k], strict=True):
+            if groups[name] in EXTENSOR_GROUPS and a > 1e-4:
+                flexors.append((name, row, round(1e3 * a, 1)))
+    assert not flexors, flexors
+    # and the extensors reach every lumbar joint
+    for joint, *_ in JOINTS:
+        k = arms.row_names.index(f"{joint}/flexion")
+        assert any(
+            groups[n] in EXTENSOR_GROUPS and a < -0.02
+            for n, a in zip(arms.element_names, arms.matrix_m[k], strict=True)
+        ), joint
