@@ -36,8 +36,9 @@ How the fascicle table is made
   5 middle, multifidus 25, longissimus pars lumborum 5, iliocostalis pars lumborum 4, per side).
 * Global muscles, one actuator per side as Lerchl et al. 2022: rectus abdominis, external oblique, internal
   oblique, and the fascicles of longissimus thoracis pars thoracis, iliocostalis lumborum pars thoracis and
-  quadratus lumborum anterior that run from the pelvis to the ribcage. PCSA is the sum over all fascicles
-  of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are represented
+  quadratus lumborum anterior that run from the pelvis to the ribcage (the longissimus pars thoracis
+  fascicles arising from L1-L5 stay local fascicles, vertebra to ribcage). PCSA is the sum over the
+  fascicles of the set (the abdominal-wall parts of EO/IO, attached to MyoTorso's ``Abdomen`` body, are represented
   by this actuator). Rectus abdominis, EO and IO keep the path of the set's largest spanning fascicle. The
   erector and quadratus lumborum global paths
   are the set's force-weighted mean line (``mean_global_path``): at every joint T12/L1 ... L5/S1 a via
@@ -108,6 +109,10 @@ CHAIN_JOINTS = (
     ("T12_L1", "L1", "upper_body"),
 )
 #: Global sets whose path is the force-weighted mean line (rectus abdominis keeps its single fascicle).
+#: Global sets that lump only their pelvis-to-ribcage fascicles; the longissimus pars thoracis fascicles
+#: arising from L1-L5 (LTpT_T1-T6, R4-R6 in Christophy 2012) stay local: lumped, their force acted at the
+#: joints below their origin too, and the T12/L1 row lacked muscles that extend it more than L1/L2.
+SPANNING_ONLY_GLOBALS = ("longissimus_thoracic", "iliocostalis_thoracic", "quadratus_lumborum_ribcage")
 #: EO and IO keep the largest fascicle's path too: their members run in the abdominal wall, 60-120 mm
 #: from the spine, where via points carried by single vertebrae would swing with each vertebra's fit.
 MEAN_PATH_GLOBALS = (
@@ -367,6 +372,8 @@ def build_rows(fascicles, l5_centre_mm: np.ndarray, l5_axis: np.ndarray, planes=
                 if {fascicles[n]["points"][0][0], fascicles[n]["points"][-1][0]} == {"pelvis", "upper_body"}
             ]
             rep = max(spanning, key=lambda n: fascicles[n]["fmax_n"])
+            if gname in SPANNING_ONLY_GLOBALS:
+                members = spanning
             fmax = sum(fascicles[n]["fmax_n"] for n in members)
             fixes = [f"{n}: {x}" for n in members for x in fascicles[n]["fixes"]]
             note = (

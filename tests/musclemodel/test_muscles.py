@@ -255,7 +255,9 @@ def test_sigma_max_must_be_positive():
 NEAR_BONE_MM = {"L5": 35.0, "L4": 35.0, "L3": 35.0, "L2": 35.0, "L1": 35.0, "pelvis": 110.0}
 #: Ribcage points: at most this far from an upper-body landmark and above the L2/L3 joint plane (the lower
 #: ribs' tips hang down to about the L2 level).
-NEAR_RIBCAGE_MM = 200.0
+#: The local longissimus pars thoracis fascicles (LTpT_T1 ...) insert up to the upper thoracic ribs and
+#: transverse processes, ~280 mm above T12/L1 in the reference, while the landmarks stop at T11/T12.
+NEAR_RIBCAGE_MM = 320.0
 BONE_LEVELS = {
     "pelvis": ("pelvis", "S1"),
     "L5": ("L5",),
