@@ -7,16 +7,15 @@ both runs is compared. Requirement: median distance <= 3 mm.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import nibabel as nib
 import numpy as np
 import pytest
 
 from landmarks.extract import SUBREGIONS_DERIVED_FLAG, extract_landmarks
 from landmarks.types import CaseImages
+from tests.shared_data import TPTBOX_SAMPLE
 
-SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+SAMPLE = TPTBOX_SAMPLE
 
 
 @pytest.fixture(scope="module")

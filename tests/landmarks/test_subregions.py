@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import nibabel as nib
 import numpy as np
 import pytest
 
 from landmarks.labels import Subregion, VertebraLevel
 from landmarks.subregions import derive_subregions
+from tests.shared_data import TPTBOX_SAMPLE
 
-SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+SAMPLE = TPTBOX_SAMPLE
 BODY = (int(Subregion.VERTEBRAL_BODY_BORDER), int(Subregion.VERTEBRAL_BODY))
 SPINOUS = (int(Subregion.SPINOUS_PROCESS),)
 

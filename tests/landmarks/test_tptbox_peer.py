@@ -18,7 +18,6 @@ Run with ``-s`` to see the per-landmark table.
 from __future__ import annotations
 
 import collections
-from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -28,10 +27,9 @@ from landmarks.extract import extract_landmarks
 from landmarks.labels import VertebraLevel
 from landmarks.names import TPTBOX_ID, LandmarkName
 from landmarks.types import CaseImages
+from tests.shared_data import TPTBOX_SAMPLE
 
-SAMPLE = Path(__file__).resolve().parents[3] / "shared" / "data" / "tptbox_sample_ct"
-if not SAMPLE.exists():
-    SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+SAMPLE = TPTBOX_SAMPLE
 VERT = SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz"
 SUBREG = SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz"
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -21,8 +20,9 @@ from pipeline.landmark_outputs import (
     write_markups_json,
     write_masses_csv,
 )
+from tests.shared_data import TPTBOX_SAMPLE
 
-SAMPLE = Path("/work/shared/data/tptbox_sample_ct")
+SAMPLE = TPTBOX_SAMPLE
 
 
 @pytest.fixture(scope="module")
