@@ -32,9 +32,10 @@ FIT_POINTS = 121
 FLAT_CHI2 = 1.0
 #: Two effects whose standardised sensitivity vectors have |cosine| above this are collinear.
 COLLINEAR_COS = 0.95
-#: An effect is attributed when its held-out RMSE shrinks by at least MIN_SHRINK and its in-sample fit
-#: lowers sum z^2 by at least MIN_DELTA_CHI2 (a likelihood-ratio test at about p = 0.003 for one parameter).
-MIN_SHRINK = 0.25
+#: An effect is attributed when its held-out and in-sample generalised sum z^2 both drop by at least
+#: MIN_DELTA_CHI2 (a likelihood-ratio test at about p = 0.003 for one parameter) and its held-out RMSE shrinks
+#: by at least MIN_SHRINK.
+MIN_SHRINK = 0.10
 MIN_DELTA_CHI2 = 9.0
 #: A further effect joins a combination when it lowers the held-out RMSE by at least this fraction.
 MIN_COMBINATION_GAIN = 0.10
@@ -146,6 +147,8 @@ class EffectFit:
     heldout_magnitudes: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
     heldout_prediction: NDArray[np.float64] | None = None  # (n_obs,) leave-one-case-out predictions
     heldout_unsolved: int = 0  # held-out rows the fitted magnitude leaves unsolved (scored at their baseline)
+    heldout_chi2_before: float = math.nan  # generalised sum z^2 of the baseline residuals (all rows)
+    heldout_chi2_after: float = math.nan  # the same of the leave-one-case-out residuals
 
     @property
     def shrink(self) -> float:
@@ -155,9 +158,16 @@ class EffectFit:
         return 1.0 - self.heldout_rmse_after_pct / self.heldout_rmse_before_pct
 
     @property
+    def heldout_chi2_drop(self) -> float:
+        """Held-out evidence: generalised sum z^2 of the baseline minus that of the held-out predictions."""
+        return self.heldout_chi2_before - self.heldout_chi2_after
+
+    @property
     def attributed(self) -> bool:
-        return (self.shrink >= MIN_SHRINK and self.chi2_baseline - self.chi2_fit >= MIN_DELTA_CHI2
-                and all(self.identifiable))
+        """The effect explains the gap: held-out and in-sample generalised chi^2 both drop by at least
+        ``MIN_DELTA_CHI2``, the held-out RMSE shrinks by at least ``MIN_SHRINK``, and it is identifiable."""
+        return (self.heldout_chi2_drop >= MIN_DELTA_CHI2 and self.chi2_baseline - self.chi2_fit >= MIN_DELTA_CHI2
+                and self.shrink >= MIN_SHRINK and all(self.identifiable))
 
     def to_dict(self) -> dict:
         return {
@@ -168,6 +178,7 @@ class EffectFit:
             "heldout_rmse_before_pct": self.heldout_rmse_before_pct, "heldout_rmse_after_pct": self.heldout_rmse_after_pct,
             "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
             "heldout_shrink": self.shrink, "attributed": self.attributed, "heldout_unsolved": self.heldout_unsolved,
+            "heldout_chi2_before": self.heldout_chi2_before, "heldout_chi2_after": self.heldout_chi2_after,
             "study_heldout_rmse_after_pct": self.study_heldout_rmse_after_pct,
             "heldout_per_case_pct": {k: list(v) for k, v in self.heldout_per_case_pct.items()},
             "heldout_magnitudes": {k: list(v) for k, v in self.heldout_magnitudes.items()},
@@ -273,6 +284,10 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         held_mags[str(c)] = model.values(k)
     # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
     after = np.where(np.isfinite(after), after, before)
+    w_all = _weights(obs, all_rows)
+    r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
+    r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
+    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
     per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
     studies = np.array(obs.study)
     study_rmse = math.nan
@@ -300,7 +315,8 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
         heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
         heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse, heldout_magnitudes=held_mags,
-        heldout_prediction=held_pred, heldout_unsolved=unsolved,
+        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
+        heldout_chi2_after=chi2_held_after,
     )
 
 
@@ -327,9 +343,10 @@ def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) 
 
 def rank_effects(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray, *,
                  n_bootstrap: int = 100, seed: int = 0) -> list[EffectFit]:
-    """Single-effect fits ranked by held-out RMSE shrinkage (largest first)."""
+    """Single-effect fits ranked by held-out evidence (generalised chi^2 drop of the leave-one-case-out
+    predictions, largest first)."""
     fits = [fit_effects([s], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed) for s in surfaces.values()]
-    fits.sort(key=lambda f: (-f.shrink if np.isfinite(f.shrink) else math.inf))
+    fits.sort(key=lambda f: (-f.heldout_chi2_drop if np.isfinite(f.heldout_chi2_drop) else math.inf))
     return fits
 
 

@@ -145,8 +145,8 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
           "", "## Which effect", "",
           "Held-out = leave one load case out (fit on the others, score the held-out case); a held-out case the "
           "fitted magnitude leaves unsolved keeps its baseline residual.", "",
-          "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out max dev after % | shrink |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out max dev after % | shrink | held-out chi2 drop |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     by_name = {e.name: e for e in d.effects}
     for i, f in enumerate(d.ranking, 1):
         e = by_name.get(f.names[0])
@@ -155,13 +155,13 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         L.append(f"| {i} | {f.names[0]} | {f.magnitude[0]:.3g} | [{f.magnitude_ci[0][0]:.3g}, {f.magnitude_ci[0][1]:.3g}] | "
                  f"{plaus} | {'yes' if f.identifiable[0] else 'no (flat objective)'} | "
                  f"{_fmt(f.heldout_rmse_before_pct)} -> {_fmt(f.heldout_rmse_after_pct)} | {_fmt(f.heldout_maxdev_after_pct)} | "
-                 f"{100 * f.shrink:.0f}% |")
+                 f"{100 * f.shrink:.0f}% | {f.heldout_chi2_drop:.1f} |")
     if d.collinear:
         L += ["", "Collinear (the data cannot separate them): " + "; ".join(f"{a} ~ {b} (cos {c:+.2f})" for a, b, c in d.collinear)]
     L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
     if not d.combination:
-        L.append("No effect passes the attribution rule (held-out shrink >= 25% and in-sample chi2 drop >= 9, "
-                 "identifiable): the gap is not attributed to any effect of the library.")
+        L.append("No effect passes the attribution rule (held-out and in-sample generalised chi2 drops >= 9, held-out "
+                 "RMSE shrink >= 10%, identifiable): the gap is not attributed to any effect of the library.")
     for f in d.combination:
         mags = ", ".join(f"{n} = {m:.3g} [{lo:.3g}, {hi:.3g}]" for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
         L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}%, held-out max |dev| {_fmt(f.heldout_maxdev_after_pct)}%")
