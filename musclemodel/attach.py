@@ -5,9 +5,10 @@ Each bone of the reference model (Christophy 2012 via MyoTorso, neutral posture,
 transverse-process tips, pelvic landmarks. ``fit_similarity`` finds the least-squares ``s R p + t``
 (Umeyama 1991, IEEE TPAMI 13:376) taking those points onto the patient's landmarks of the same meaning
 (world RAS mm); ``bone_transforms`` does this for every body of ``musclemodel.types.BODY_NAMES`` that muscles
-attach to. The upper body (T12 and above, welded to L1 in the reference model) takes L1's rotation and scale (as
-the reference's torso is one rigid body with L1; optionally the ratio of the lumbar spine lengths, the
-joint-centre polyline T12/L1 ... L5/S1, patient over reference, ``scale_from="lumbar_length"``), is
+attach to. The lumbar bones share one scale, the ratio of the lumbar spine lengths (joint-centre polyline
+T12/L1 ... L5/S1, patient over reference; ``bone_transforms(lumbar_scale=...)``). The upper body (T12 and
+above, welded to L1 in the reference model) takes L1's rotation and that scale (as the reference's torso is
+one rigid body with L1; ``upper_body_transform(scale_from="L1")`` keeps L1's own scale), is
 translated onto the patient's T12/L1 joint centre and, when the patient's T12 axis is visible (T11/T12
 joint or T12 body centroid), rotated by the smallest rotation that aligns the reference T12 axis with it.
 
