@@ -37,6 +37,9 @@ COLLINEAR_COS = 0.95
 #: by at least MIN_SHRINK.
 MIN_SHRINK = 0.10
 MIN_DELTA_CHI2 = 9.0
+#: An attributed effect's fitted change must itself be a 5-sigma signal: (change)^T C^-1 (change) >= this, with
+#: C the residual covariance (the same criterion defines the blind check's detectability threshold).
+MIN_SIGNAL_CHI2 = 25.0
 #: A further effect joins a combination when it lowers the held-out RMSE by at least this fraction.
 MIN_COMBINATION_GAIN = 0.10
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
@@ -149,6 +152,7 @@ class EffectFit:
     heldout_unsolved: int = 0  # held-out rows the fitted magnitude leaves unsolved (scored at their baseline)
     heldout_chi2_before: float = math.nan  # generalised sum z^2 of the baseline residuals (all rows)
     heldout_chi2_after: float = math.nan  # the same of the leave-one-case-out residuals
+    signal_chi2: float = math.nan  # generalised size of the fitted change of the predictions
 
     @property
     def shrink(self) -> float:
@@ -167,7 +171,7 @@ class EffectFit:
         """The effect explains the gap: held-out and in-sample generalised chi^2 both drop by at least
         ``MIN_DELTA_CHI2``, the held-out RMSE shrinks by at least ``MIN_SHRINK``, and it is identifiable."""
         return (self.heldout_chi2_drop >= MIN_DELTA_CHI2 and self.chi2_baseline - self.chi2_fit >= MIN_DELTA_CHI2
-                and self.shrink >= MIN_SHRINK and all(self.identifiable))
+                and self.shrink >= MIN_SHRINK and self.signal_chi2 >= MIN_SIGNAL_CHI2 and all(self.identifiable))
 
     def to_dict(self) -> dict:
         return {
@@ -179,6 +183,7 @@ class EffectFit:
             "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
             "heldout_shrink": self.shrink, "attributed": self.attributed, "heldout_unsolved": self.heldout_unsolved,
             "heldout_chi2_before": self.heldout_chi2_before, "heldout_chi2_after": self.heldout_chi2_after,
+            "signal_chi2": self.signal_chi2,
             "study_heldout_rmse_after_pct": self.study_heldout_rmse_after_pct,
             "heldout_per_case_pct": {k: list(v) for k, v in self.heldout_per_case_pct.items()},
             "heldout_magnitudes": {k: list(v) for k, v in self.heldout_magnitudes.items()},
@@ -288,6 +293,9 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
     r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
     chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
+    change = model.predict(idx) - base_vec
+    change = np.where(np.isfinite(change), change, 0.0)
+    signal = float(change @ w_all @ change)
     per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
     studies = np.array(obs.study)
     study_rmse = math.nan
@@ -316,7 +324,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
         heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse, heldout_magnitudes=held_mags,
         heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
-        heldout_chi2_after=chi2_held_after,
+        heldout_chi2_after=chi2_held_after, signal_chi2=signal,
     )
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagnosis.attribution import response_surfaces
+from diagnosis.attribution import MIN_SIGNAL_CHI2, response_surfaces
 from diagnosis.diagnose import diagnose
 from diagnosis.effects import Effect
 from diagnosis.measurements import (
@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 NOISE_REL = 0.03
 STRENGTH_SD = 0.10
-DETECT_CHI2 = 25.0
+DETECT_CHI2 = MIN_SIGNAL_CHI2
 BLIND_LEVELS: tuple[str, ...] = ("L5_S1", "L4_L5", "L3_L4", "L2_L3")
 #: Erector spinae EMG (normalised activation of longissimus) per case, sd max(EMG_SD_MIN, 9% of the value).
 EMG_GROUP = "longissimus"
