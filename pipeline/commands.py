@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--generic", action="store_true",
                    help="use the population-average geometry scaled to the patient's height and mass")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-reserve", action="store_true",
+                   help="report a case the muscles cannot balance as infeasible (NaN loads) instead of solving it "
+                        "with penalised reserve moments (OpenSim style, sizes in loads.csv reserve_moment_Nm)")
     p.add_argument("--quiet", action="store_true", help="no progress messages (batch use)")
     p.set_defaults(handler=_run)
 
@@ -92,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
                               "body_mass_kg": args.body_mass_kg})
     options = RunOptions(
         load_cases=args.load_cases, sigma_max_mpa=args.sigma_max_mpa, density_model=args.density_model,
-        generic=args.generic, figures=not args.no_figures,
+        generic=args.generic, figures=not args.no_figures, reserve_actuators=not args.no_reserve,
     )
     try:
         result = run_patient(inputs, out, options=options, progress=say)
@@ -100,11 +103,15 @@ def _run(args: argparse.Namespace) -> int:
         print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
               file=sys.stderr)
         return exc.exit_code
-    from pipeline.mechanics import SOLVED_STATUSES
+    from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
 
-    failed = [k for k, v in result.statuses.items() if v not in SOLVED_STATUSES]
+    failed = [k for k, v in result.statuses.items() if v not in FORCE_STATUSES]
+    reserve = [k for k, v in result.statuses.items() if v == RESERVE_STATUS]
     print(f"{pid}: {result.n_load_cases - len(failed)}/{result.n_load_cases} load cases solved; "
           f"outputs in {result.out_dir}")
+    for name in reserve:
+        print(f"  needed reserve actuators: {name} (the muscles alone cannot balance it; sizes per level in "
+              "loads.csv reserve_moment_Nm)", file=sys.stderr)
     for name in failed:
         print(f"  not solved: {name}: {result.statuses[name]} (NaN loads in loads.csv)", file=sys.stderr)
     return 0

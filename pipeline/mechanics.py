@@ -45,8 +45,14 @@ DISC_LAW = "schmidt1998_linear"
 #: (musclemodel.dynamics.AXIS_DIRECTIONS: flexion = +y, lateral_bending = -x, axial_rotation = +z).
 _AXIS_COMPONENT = {"flexion": (1, 1.0), "lateral_bending": (0, -1.0), "axial_rotation": (2, 1.0)}
 _CRITERIA = ("cubic", "squares", "minmax")
-#: Solver statuses whose forces are reported (``solvers.types``); any other status gives NaN loads.
+#: Solver statuses of a muscle-only optimum (``solvers.types``).
 SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
+#: Status of a case the muscles alone cannot balance, solved with heavily penalised reserve moments
+#: (OpenSim-style reserve actuators, ``RunOptions.reserve_actuators``); its reserve moment per level is
+#: reported in loads.csv (``reserve_moment_Nm``) and the loads are those of the muscles, ligaments and discs.
+RESERVE_STATUS = "infeasible_reserve"
+#: Statuses whose forces are reported; any other status gives NaN loads.
+FORCE_STATUSES: tuple[str, ...] = (*SOLVED_STATUSES, RESERVE_STATUS)
 
 
 def build_patient_spine_model(images, landmarks, masses, options):
@@ -100,6 +106,18 @@ def _shares(req: NDArray, parts: Sequence[NDArray], mask: NDArray) -> list[float
     return [float((p * mask) @ r) / n2 for p in parts]
 
 
+def _reserve_local(reserve_n_m, rows: Sequence[str], joints: Sequence[str]) -> dict[str, NDArray[np.float64]]:
+    """Reserve moments per solver row ``joint/axis`` -> joint-frame vectors (zero without reserves)."""
+    out = {j: np.zeros(3) for j in joints}
+    if reserve_n_m is None:
+        return out
+    for row, value in zip(rows, np.asarray(reserve_n_m, dtype=np.float64), strict=True):
+        joint, axis = row.split("/")
+        component, sign = _AXIS_COMPONENT[axis]
+        out[joint][component] += sign * value
+    return out
+
+
 def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResult, ...]:
     """Every load case of one patient -> ``LoadCaseResult`` (infeasible cases recorded, not raised)."""
     from musclemodel.contact import joint_contact_loads
@@ -146,12 +164,13 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
     if progress is not None:
         progress(f"[load_cases] solving {len(prepared)} cases x {len(rows)} moment rows x {len(pcsa)} fascicles")
     solutions = optimizer.solve_batch(
-        np.stack([c.arms_m for c in prepared]), np.stack([c.tau_n_m for c in prepared]), on_infeasible="return"
+        np.stack([c.arms_m for c in prepared]), np.stack([c.tau_n_m for c in prepared]),
+        reserve=options.reserve_actuators, on_infeasible="return",
     )
 
     results = []
     for case, prep, sol in zip(cases, prepared, solutions, strict=True):
-        if sol.status not in SOLVED_STATUSES or not np.all(np.isfinite(sol.force_n)):
+        if sol.status not in FORCE_STATUSES or not np.all(np.isfinite(sol.force_n)):
             # no tissue loads, but the inverse-dynamics moments are known: report them (disc frame)
             frames = joint_contact_loads(
                 chain, prep.posture, prep.required, model.elements, np.zeros(len(model.muscles)),
@@ -176,12 +195,15 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
             chain, prep.posture, prep.required, model.elements, sol.force_n, prep.ligament_forces_n,
             disc_moments_n_m=prep.disc_moments_local,
         )
+        reserve_local = _reserve_local(sol.reserve_n_m, rows, joints)
         joint_rows = []
         residual = 0.0
         for k, jl in enumerate(loads):
             req_local = prep.required.required_moment_local_n_m[k]
             disc_local = prep.disc_moments_local[jl.joint]
-            residual = max(residual, float(np.max(np.abs(jl.residual_moment_local_n_m * mask))))
+            # the tissues plus the reserve moment (zero for a muscle-only optimum) balance the required moment
+            res_local = (jl.residual_moment_local_n_m + reserve_local[jl.joint]) * mask
+            residual = max(residual, float(np.max(np.abs(res_local))))
             # net external moment (= -required) from the joint frame into the posed disc frame
             to_disc = jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
             s_mus, s_lig, s_disc = _shares(
@@ -199,7 +221,8 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
                     disc_moment_share=s_disc,
                     muscle_force_resultant_n=float(np.linalg.norm(jl.muscle_force_world_n)),
                     ligament_force_resultant_n=float(np.linalg.norm(jl.ligament_force_world_n)),
-                    residual_n_m=float(np.max(np.abs(jl.residual_moment_local_n_m * mask))),
+                    residual_n_m=float(np.max(np.abs(res_local))),
+                    reserve_moment_n_m=float(np.linalg.norm(reserve_local[jl.joint])),
                 )
             )
         muscles = tuple(

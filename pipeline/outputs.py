@@ -38,6 +38,7 @@ LOADS_COLUMNS: tuple[tuple[str, str], ...] = (
     ("ligament_force_resultant_N", ".3f"),
     ("max_activation", ".5f"),
     ("solver_status", "s"),
+    ("reserve_moment_Nm", ".4f"),
     ("equilibrium_residual_Nm", ".3e"),
 )
 MUSCLES_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -133,6 +134,7 @@ def loads_rows(patient_id: str, results: Sequence[LoadCaseResult], levels: Seque
                     disc_moment_share=j.disc_moment_share,
                     muscle_force_resultant_N=j.muscle_force_resultant_n,
                     ligament_force_resultant_N=j.ligament_force_resultant_n,
+                    reserve_moment_Nm=j.reserve_moment_n_m,
                 )
             rows.append(row)
     return rows

@@ -31,7 +31,9 @@ class JointLoad:
     ``*_moment_share``: share of the required moment (-net moment) on the solved axes carried by the
     muscles, ligaments and disc, ``(M_tissue . M_req) / |M_req|^2`` (NaN when |M_req| < 1 N m, ``mechanics.MIN_SHARE_MOMENT_N_M``); they sum to
     one in equilibrium. ``*_force_resultant_n``: magnitude of the resultant of the muscle (ligament) forces
-    on the upper body. ``residual_n_m``: largest moment-equilibrium residual on the solved axes.
+    on the upper body. ``residual_n_m``: largest moment-equilibrium residual on the solved axes (tissues
+    plus reserve). ``reserve_moment_n_m``: magnitude of the reserve moment at this joint on the solved axes
+    (0 unless the case needed reserve actuators, status ``infeasible_reserve``).
     """
 
     level: str
@@ -45,6 +47,7 @@ class JointLoad:
     muscle_force_resultant_n: float = 0.0
     ligament_force_resultant_n: float = 0.0
     residual_n_m: float = 0.0
+    reserve_moment_n_m: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "net_moment_n_m", _vec3(self.net_moment_n_m))

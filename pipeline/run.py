@@ -20,6 +20,7 @@ exports (``musclemodel.export``) are flagged in provenance.json when missing ins
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -87,6 +88,7 @@ class RunOptions:
     criterion: str = "cubic"
     generic_voxel_mm: float | None = None  # voxel size of the generic phantom (None: phantom default 1.5 mm)
     individualise_muscles: bool = True  # scale ES/psoas PCSA by the CT cross-sections when the masks exist
+    reserve_actuators: bool = True  # infeasible cases: penalised reserve moments, reported per level
 
 
 @dataclass(frozen=True)
@@ -187,7 +189,25 @@ def input_fingerprint(inputs: PatientInputs, options: RunOptions) -> dict:
         "options": asdict(options),
         "load_cases": cases,
         "versions": library_versions(),
+        "code_sha256": code_fingerprint(),
     }
+
+
+#: Packages whose source and data decide the results (a resume after a code change recomputes).
+_CODE_PACKAGES: tuple[str, ...] = ("landmarks", "musclemodel", "solvers", "pipeline", "phantom")
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """sha256 over the project's own source and data files (``.py``, ``.csv``, ``.toml``), in sorted order."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in _CODE_PACKAGES:
+        for f in sorted((root / pkg).rglob("*")):
+            if f.suffix in (".py", ".csv", ".toml") and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _canonical(obj: object) -> str:

@@ -82,7 +82,8 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
 
     ref = load_reference() if reference is None else reference
     ref = ref[ref["measure"] == RATIO_MEASURE]
-    at = loads[loads["level"] == level].set_index("load_case")["compression_N"]
+    at_level = loads[loads["level"] == level].set_index("load_case")
+    at = at_level["compression_N"]
     if STANDING_CASE not in at.index or not np.isfinite(at[STANDING_CASE]) or at[STANDING_CASE] <= 0:
         raise ValidationError(
             "validation", f"no positive standing compression at {level}", "include the 'standing' case"
@@ -101,6 +102,10 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
                 "measured_pct": meas,
                 "predicted_pct": pred,
                 "deviation_pct": 100.0 * (pred - meas) / meas,
+                "solver_status": at_level["solver_status"].get(r["load_case"], "")
+                if "solver_status" in at_level else "",
+                "reserve_moment_Nm": float(at_level["reserve_moment_Nm"].get(r["load_case"], math.nan))
+                if "reserve_moment_Nm" in at_level else math.nan,
                 "confidence": r["confidence"],
                 "study": r["study"],
             }
@@ -138,11 +143,12 @@ def format_validation(result: ValidationResult) -> str:
     """Plain-text table plus the summary numbers."""
     t = result.table
     lines = [f"In-vivo validation at {result.level}: compression normalised to standing (% of standing)"]
-    lines.append(f"{'case':28s} {'measured':>9s} {'predicted':>10s} {'deviation':>10s}  source")
+    lines.append(f"{'case':28s} {'measured':>9s} {'predicted':>10s} {'deviation':>10s}  {'status':18s} "
+                 f"{'reserve':>8s}  source")
     for _, r in t.iterrows():
         lines.append(
             f"{r['load_case']:28s} {r['measured_pct']:9.1f} {r['predicted_pct']:10.1f} "
-            f"{r['deviation_pct']:+9.1f}%  {r['confidence']}"
+            f"{r['deviation_pct']:+9.1f}%  {r['solver_status']:18s} {r['reserve_moment_Nm']:8.2f}  {r['confidence']}"
         )
     lines.append(
         f"Pearson r = {result.pearson_r:.3f} (without standing: {result.pearson_r_without_standing:.3f}); "
@@ -167,6 +173,8 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
         ("measured_pct", ".2f"),
         ("predicted_pct", ".2f"),
         ("deviation_pct", ".2f"),
+        ("solver_status", "s"),
+        ("reserve_moment_Nm", ".3f"),
         ("confidence", "s"),
         ("study", "s"),
     )

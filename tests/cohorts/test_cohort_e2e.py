@@ -31,6 +31,7 @@ import pytest
 from cohorts.manifest import read_manifest
 from cohorts.runner import run_cohort
 from landmarks.labels import VertebraLevel
+from pipeline.mechanics import FORCE_STATUSES
 
 REPO = Path(__file__).resolve().parents[2]
 LOAD_CASES = "standing,standing_10kg"
@@ -229,7 +230,7 @@ def test_cohort_tables_are_tidy_and_physiological(cohort):
     rank_corr = pd.Series(gen).rank().corr(measured.rank())
     assert rank_corr > 0.8
     # the solver status is carried per row; a load case that did not solve leaves NaN loads
-    solved_rows = loads["solver_status"] == "optimal"
+    solved_rows = loads["solver_status"].isin(FORCE_STATUSES)
     assert loads.loc[~solved_rows, "compression_N"].isna().all()
     assert (loads.loc[solved_rows, "compression_N"] > 0).all()
     # 10 kg in the hanging hands raises the compression at every level where both cases solved

@@ -91,7 +91,7 @@ def _write_minimal(ph, folder: Path):
 def check_one_phantom(params, folder: Path) -> str:
     """Run one phantom; returns the outcome ("ok", "ok+unsolved" or "refused:<ErrorClass>") or fails."""
     import phantom
-    from pipeline.mechanics import SOLVED_STATUSES
+    from pipeline.mechanics import FORCE_STATUSES
     from pipeline.run import PatientFailure, RunOptions, run_patient
 
     inputs = _write_minimal(phantom.generate_phantom(params), folder / "input")
@@ -104,11 +104,11 @@ def check_one_phantom(params, folder: Path) -> str:
         assert not out.exists()
         return f"refused:{exc.error_class}"
     loads = pd.read_csv(out / "loads.csv", comment="#")
-    solved = loads[loads["solver_status"].isin(SOLVED_STATUSES)]
+    solved = loads[loads["solver_status"].isin(FORCE_STATUSES)]
     assert (solved["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all(), \
         f"{params}: residual {solved['equilibrium_residual_Nm'].max():.3g} N m"
     assert np.isfinite(solved["compression_N"]).all()
-    unsolved = loads[~loads["solver_status"].isin(SOLVED_STATUSES)]
+    unsolved = loads[~loads["solver_status"].isin(FORCE_STATUSES)]
     assert unsolved["compression_N"].isna().all()
     return "ok" if unsolved.empty else "ok+unsolved"
 

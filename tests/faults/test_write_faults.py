@@ -60,12 +60,32 @@ def _siblings(out: Path) -> list[str]:
     return sorted(p.name for p in out.parent.iterdir() if p.name != out.name)
 
 
-def test_load_case_too_heavy_is_reported_for_that_case_and_the_others_go_on(faults_phantom, cached_model,
-                                                                              tmp_path, capsys):
+def test_load_case_too_heavy_gets_reserve_actuators_reported_per_level(faults_phantom, cached_model, tmp_path,
+                                                                         capsys):
+    """Default: the case the muscles cannot carry is solved with penalised reserve moments (OpenSim style),
+    its status and the reserve size per level say so, and the other cases are untouched."""
     cases = tmp_path / "cases.toml"
     cases.write_text(HEAVY_CASES)
     out = tmp_path / "run" / "patient"
     assert main(_args(faults_phantom, out, "--load-cases", str(cases))) == 0
+    captured = capsys.readouterr()
+    assert "3/3 load cases solved" in captured.out
+    assert "needed reserve actuators: too_heavy" in captured.err
+    loads = pd.read_csv(out / "loads.csv", comment="#")
+    heavy = loads[loads.load_case == "too_heavy"]
+    assert (heavy["solver_status"] == "infeasible_reserve").all()
+    assert heavy["reserve_moment_Nm"].max() > 1.0
+    assert (loads[loads.load_case != "too_heavy"]["reserve_moment_Nm"] == 0).all()
+    assert (loads["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all()
+
+
+def test_load_case_too_heavy_is_reported_for_that_case_and_the_others_go_on(faults_phantom, cached_model,
+                                                                              tmp_path, capsys):
+    """``--no-reserve``: the case is reported infeasible with NaN loads, the others go on."""
+    cases = tmp_path / "cases.toml"
+    cases.write_text(HEAVY_CASES)
+    out = tmp_path / "run" / "patient"
+    assert main(_args(faults_phantom, out, "--load-cases", str(cases), "--no-reserve")) == 0
     captured = capsys.readouterr()
     assert "2/3 load cases solved" in captured.out
     assert "not solved: too_heavy: infeasible" in captured.err

@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from landmarks.labels import TOTALSEG_TOTAL_IDS
-from pipeline.mechanics import LEVELS, SOLVED_STATUSES
+from pipeline.mechanics import LEVELS, RESERVE_STATUS, SOLVED_STATUSES
 from pipeline.outputs import read_table
 from tests.pipeline.conftest import run_fixture
 
@@ -77,18 +77,21 @@ def test_compression_rises_with_flexion_among_solved_cases(symmetric_run):
     assert all(a < b for a, b in itertools.pairwise(values)), dict(zip(solved, values, strict=True))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known gap (musclemodel): with the current fascicle set the muscles cannot balance every joint at "
-    "once for 30 deg flexion or 20 kg held in front (solver status 'infeasible', Farkas-certified, even at "
-    "3 MPa and with flexion rows only; the T12/L1 extension row is the bottleneck); see the pipeline report",
-)
 def test_issue_trends_hold_over_the_whole_catalogue_at_default_sigma_max(symmetric_run):
+    """Compression rises with flexion 0 < 10 < 20 < 30 deg and with hand-load distance none < 20 < 55 cm.
+
+    Cases the muscles alone cannot balance (30 deg flexion and 20 kg at 55 cm on this phantom, a known model
+    gap) are solved with penalised reserve moments: their status says so and the reserve is reported per level.
+    """
     loads = symmetric_run.loads()
     flex = [_compression(loads, c) for c in ("standing", "flexion_10", "flexion_20", "flexion_30")]
     hand = [_compression(loads, c) for c in ("standing", "standing_20kg_20cm", "standing_20kg_55cm")]
     assert all(a < b for a, b in itertools.pairwise(flex)), flex
     assert all(a < b for a, b in itertools.pairwise(hand)), hand
+    reserve = loads[loads.solver_status == RESERVE_STATUS]
+    assert (reserve.reserve_moment_Nm.groupby(reserve.load_case).max() > 0).all()
+    assert (loads[loads.solver_status.isin(SOLVED_STATUSES)].reserve_moment_Nm == 0).all()
+    assert (loads.equilibrium_residual_Nm < 1e-6).all()
 
 
 def test_net_moments_follow_the_hand_load_lever_arm_in_every_case(symmetric_run):

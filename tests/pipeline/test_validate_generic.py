@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.mechanics import SOLVED_STATUSES
+from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
 from pipeline.outputs import read_table
 from pipeline.validate import load_reference, run_validation
 from tests.pipeline.conftest import TEST_VOXEL_MM, run_fixture
@@ -32,8 +32,10 @@ def test_validation_table_matches_reference_and_subject_loads(validation):
     standing = at.loc["standing", "compression_N"]
     for case, row in table.iterrows():
         expect = 100.0 * at.loc[case, "compression_N"] / standing
-        if at.loc[case, "solver_status"] in SOLVED_STATUSES:
+        assert row.solver_status == at.loc[case, "solver_status"]
+        if at.loc[case, "solver_status"] in FORCE_STATUSES:
             assert row.predicted_pct == pytest.approx(expect)
+            assert (row.reserve_moment_Nm > 0) == (row.solver_status == RESERVE_STATUS)
         else:
             assert case in res.not_solved
     assert table.loc["standing", "predicted_pct"] == pytest.approx(100.0)
