@@ -83,6 +83,13 @@ _TOTALSEG_LEVEL_BY_NAME: dict[str, VertebraLevel] = {
 _TOTALSEG_ONLY_MIN, _TOTALSEG_ONLY_MAX = 29, 99
 
 _NIFTI_SUFFIXES = (".nii.gz", ".nii")
+#: Size of a NIfTI-1 header; a shorter file cannot be an image.
+_NIFTI1_HEADER_BYTES = 348
+#: numpy kinds of voxel types read as images: bool, signed and unsigned integers, floats.
+_SCALAR_KINDS = frozenset("biuf")
+#: What nibabel raises on a file it cannot parse (WrapStructError: header block of the wrong size).
+_NIBABEL_READ_ERRORS = (nib.filebasedimages.ImageFileError, nib.spatialimages.HeaderDataError,
+                        nib.wrapstruct.WrapStructError, OSError, EOFError, ValueError, TypeError)
 
 
 # --- reading images ---------------------------------------------------------------------------------
@@ -121,19 +128,44 @@ def _load_nifti(path: Path, role: str) -> nib.Nifti1Image:
         except (OSError, EOFError, zlib.error) as exc:
             raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
                                        "copy or export the file again") from exc
+    if len(raw) < _NIFTI1_HEADER_BYTES:
+        raise UnreadableImageError(str(path), f"the {role} file holds {len(raw)} bytes, less than a NIfTI header "
+                                   f"({_NIFTI1_HEADER_BYTES} bytes)", "copy or export the file again")
     try:
         img = nib.Nifti1Image.from_bytes(raw)
-    except (nib.filebasedimages.ImageFileError, nib.spatialimages.HeaderDataError, OSError, EOFError,
-            ValueError, TypeError) as exc:
+    except _NIBABEL_READ_ERRORS as exc:
         try:
             img = nib.Nifti2Image.from_bytes(raw)
-        except (nib.filebasedimages.ImageFileError, nib.spatialimages.HeaderDataError, OSError, EOFError,
-                ValueError, TypeError):
+        except _NIBABEL_READ_ERRORS:
             raise UnreadableImageError(str(path), f"the {role} file is not a readable NIfTI image ({exc})",
                                        "check that the file is complete and really a NIfTI image") from exc
     if len(img.shape) != 3 and not (len(img.shape) == 4 and img.shape[3] == 1):
         raise UnreadableImageError(str(path), f"the {role} image has shape {img.shape}, a 3D volume was expected",
                                    "pass a 3D image")
+    if any(int(n) <= 0 for n in img.shape):
+        raise UnreadableImageError(str(path), f"the {role} image has shape {img.shape}: no voxels",
+                                   "copy or export the file again")
+    dtype = img.get_data_dtype()
+    if dtype.kind not in _SCALAR_KINDS:
+        raise UnreadableImageError(str(path), f"the {role} voxel data type {dtype} (NIfTI datatype "
+                                   f"{int(img.header['datatype'])}) is not supported: RGB, complex and "
+                                   "structured voxels are not images of intensities or labels",
+                                   "convert the image to a scalar integer or float data type")
+    # the header's size against the bytes present, before any array is allocated (a corrupt dim field may
+    # declare terabytes); Python ints, no overflow
+    n_voxels = 1
+    for n in img.shape:
+        n_voxels *= int(n)
+    # the proxy's offset: nibabel may "fix" the header copy's vox_offset but reads at the original one
+    offset = int(getattr(img.dataobj, "offset", img.header.get_data_offset()))
+    needed = offset + n_voxels * dtype.itemsize
+    if offset < 0:
+        raise UnreadableImageError(str(path), f"the {role} header holds a negative data offset (vox_offset = {offset})",
+                                   "copy or export the file again")
+    if needed > len(raw):
+        raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt: the header declares shape "
+                                   f"{img.shape} of {dtype} from byte {offset} on ({needed} bytes in all), the file holds "
+                                   f"{len(raw)} bytes", "copy or export the file again")
     return img
 
 
@@ -144,7 +176,7 @@ def _read_data(img: nib.Nifti1Image, path: Path, role: str, *, scaled: bool) -> 
             data = img.get_fdata(dtype=np.float32)
         else:
             data = np.asanyarray(img.dataobj)
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, OverflowError) as exc:
         raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
                                    "copy or export the file again") from exc
     if data.ndim == 4:
@@ -593,6 +625,7 @@ def load_inputs(
 
     flags += validate.validate_case(
         labels, ref_affine, hu=hu, subregion_labels=sub_labels, structures=structures, source=str(masks),
+        subregion_source=str(subregions) if subregions is not None else None,
     )
     images = CaseImages(
         case_id=case_id or _default_case_id(Path(ct) if ct is not None else None, masks),
@@ -643,6 +676,16 @@ def _record_value(field: str, raw: object, source: str) -> object:
                             f"give {field} in its unit ({field.rsplit('_', 1)[-1] if '_' in field else 'years'})"
                             f" within {lo:g}..{hi:g}")
     return value
+
+
+def check_record_field(field: str, value: object, source: str) -> object:
+    """One patient-record value checked as ``load_record`` checks it (``RECORD_RANGES``, sex spellings).
+
+    ``source`` names where the value came from (e.g. ``"--height-m"``); returns the normalised value.
+    """
+    if field not in _RECORD_FIELDS:
+        raise BadInputError(source, f"unknown record field {field!r}", f"use one of {', '.join(_RECORD_FIELDS)}")
+    return _record_value(field, value, source)
 
 
 def load_record(path: Path) -> PatientRecord:

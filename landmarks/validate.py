@@ -210,10 +210,12 @@ def validate_case(
     subregion_labels: NDArray[np.int16] | None = None,
     structures: Mapping[str, NDArray[np.bool_]] | None = None,
     source: str = "masks",
+    subregion_source: str | None = None,
 ) -> list[str]:
     """Run the geometry and label checks (module docstring) on labels already on the reference grid.
 
-    Returns the flags; raises ``LabelError``/``GridMismatchError`` subclasses of ``BadInputError``.
+    ``source`` names the vertebra masks in messages, ``subregion_source`` the subregion mask (default
+    ``source``). Returns the flags; raises ``LabelError``/``GridMismatchError`` subclasses of ``BadInputError``.
     """
     flags: list[str] = []
     voxel_mm3 = float(abs(np.linalg.det(world_from_voxel[:3, :3])))
@@ -302,7 +304,8 @@ def validate_case(
                 "check the vertebra labelling (swapped ids) and the orientation in the header",
             )
 
-    _check_left_right(labels, world_from_voxel, present, centroids, subregion_labels, structures or {}, source)
+    _check_left_right(labels, world_from_voxel, present, centroids, subregion_labels, structures or {}, source,
+                      subregion_source or source)
 
     if hu is not None:
         inside = labels > 0
@@ -358,7 +361,8 @@ def _contact_area_mm2(labels, a: VertebraLevel, b: VertebraLevel, present, affin
     return area
 
 
-def _check_left_right(labels, affine, present, centroids, subregion_labels, structures, source) -> None:
+def _check_left_right(labels, affine, present, centroids, subregion_labels, structures, source,
+                      subregion_source) -> None:
     """Refuse left/right swapped structures and subregions (patient's left = lower world RAS x)."""
     for name in structures:
         if not name.endswith("_left") and "_left_" not in name:
@@ -395,7 +399,7 @@ def _check_left_right(labels, affine, present, centroids, subregion_labels, stru
             xr = _centroid_mm(mr, offset, affine)[0]
             if xl >= xr:
                 raise LabelError(
-                    source,
+                    subregion_source,
                     f"left/right swapped in the subregion mask at {lvl.name}: {left.name} (R = {xl:.1f} mm) lies "
                     f"to the right of {right.name} (R = {xr:.1f} mm)",
                     "check the subregion mask's left-right orientation (header affine)",

@@ -25,8 +25,6 @@ OPEN: dict[str, str] = {
                           "whole computation; fix after 12:50",
     "out_is_file": "an --out that is an existing regular file is silently replaced by the output folder "
                    "(exit 0); fix after 12:50",
-    "subregions_left_right": "the left/right-swapped subregion message names the vertebra mask file, not the "
-                             "subregion file at fault (landmarks.validate); fix after 12:50",
 }
 
 

@@ -144,16 +144,10 @@ def _fuzz_nifti(blob_suffix) -> None:
         _call(load_inputs, None, p)
 
 
-#: Open findings of the generated NIfTI cases (F1-F3 below); the two fuzz tests are strict xfails until fixed.
-_OPEN_FINDINGS = pytest.mark.xfail(strict=True, reason="findings F1-F3 (MemoryError, numpy dtype errors, "
-                                   "nibabel WrapStructError escape landmarks.io); fix after 12:50")
-
-
 def _nifti_strategy():
     return nifti_files()
 
 
-@_OPEN_FINDINGS
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(blob_suffix=_nifti_strategy())
 def test_fuzz_nifti_headers_and_bytes(blob_suffix):
@@ -161,14 +155,12 @@ def test_fuzz_nifti_headers_and_bytes(blob_suffix):
 
 
 @pytest.mark.slow
-@_OPEN_FINDINGS
 @settings(max_examples=FUZZ_EXAMPLES_SLOW, **_SETTINGS)
 @given(blob_suffix=_nifti_strategy())
 def test_fuzz_nifti_headers_and_bytes_long(blob_suffix):
     _fuzz_nifti(blob_suffix)
 
 
-@_OPEN_FINDINGS
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(blob=st.binary(max_size=2048), gz=st.booleans())
 def test_fuzz_nifti_arbitrary_bytes(blob, gz):
@@ -284,8 +276,6 @@ def _header_with(dims=None, datatype=None, bitpix=None) -> bytes:
     return bytes(hdr) + b"\0\0\0\0" + _DATA
 
 
-@pytest.mark.xfail(strict=True, reason="finding F1: a header declaring 32767^3 voxels over 240 bytes of data "
-                   "raises MemoryError in landmarks.io instead of UnreadableImageError (fix after 12:50)")
 @pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
 def test_header_declaring_more_voxels_than_the_file_holds_is_truncated(tmp_path, suffix):
     from landmarks.errors import UnreadableImageError
@@ -298,8 +288,6 @@ def test_header_declaring_more_voxels_than_the_file_holds_is_truncated(tmp_path,
         read_ct(p)
 
 
-@pytest.mark.xfail(strict=True, reason="finding F2: an RGB/complex/void datatype crashes with a numpy "
-                   "DTypePromotionError/UFuncTypeError instead of UnreadableImageError (fix after 12:50)")
 @pytest.mark.parametrize(("datatype", "bitpix"), [(128, 24), (32, 64), (1792, 128), (2304, 32)])
 def test_unsupported_voxel_type_is_refused(tmp_path, datatype, bitpix):
     from landmarks.errors import UnreadableImageError
@@ -313,8 +301,6 @@ def test_unsupported_voxel_type_is_refused(tmp_path, datatype, bitpix):
         load_inputs(None, p)
 
 
-@pytest.mark.xfail(strict=True, reason="finding F3: a file shorter than a NIfTI header (or an empty .nii.gz) "
-                   "raises nibabel's WrapStructError from the NIfTI-2 fallback in landmarks.io (fix after 12:50)")
 @pytest.mark.parametrize(("content", "suffix"), [(gzip.compress(b""), ".nii.gz"), (b"\x5c\x01" + bytes(100), ".nii"),
                                                  (_HEADER[:200], ".nii")])
 def test_file_shorter_than_a_header_is_unreadable(tmp_path, content, suffix):
@@ -335,8 +321,6 @@ def _header_with_offset(vox_offset: float) -> bytes:
     return bytes(hdr) + b"\0\0\0\0" + _DATA
 
 
-@pytest.mark.xfail(strict=True, reason="finding F4: a vox_offset of 4e23 makes numpy's memmap raise OverflowError "
-                   "in landmarks.io (fix after 12:50)")
 @pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
 def test_absurd_data_offset_is_truncated(tmp_path, suffix):
     from landmarks.errors import UnreadableImageError
@@ -350,8 +334,6 @@ def test_absurd_data_offset_is_truncated(tmp_path, suffix):
             load(p)
 
 
-@pytest.mark.xfail(strict=True, reason="finding F5: an image with a zero dimension crashes read_ct with numpy's "
-                   "'zero-size array' ValueError and load_inputs with an IndexError (fix after 12:50)")
 def test_image_without_voxels_is_refused(tmp_path):
     from landmarks.errors import UnreadableImageError
     from landmarks.io import load_inputs, read_ct

@@ -155,7 +155,7 @@ def test_left_right_swapped_subregions(case, tmp_path):
     sp = save(sub, case.affine, tmp_path / "sub.nii.gz")
     with pytest.raises(LabelError) as e:
         load_inputs(ctp, mp, subregions=sp)
-    _check(e, mp, "left/right swapped in the subregion mask at L3")
+    _check(e, sp, "left/right swapped in the subregion mask at L3")  # names the subregion file at fault
 
 
 def test_masks_not_on_bone(case, tmp_path):
