@@ -20,12 +20,15 @@ exports (``musclemodel.export``) are flagged in provenance.json when missing ins
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
+import glob
 import hashlib
 import importlib.metadata
 import json
 import logging
 import os
+import re
 import shutil
 import time
 import uuid
@@ -58,6 +61,20 @@ _VERSIONED = ("numpy", "scipy", "nibabel", "SimpleITK", "scikit-image", "pin", "
 
 class StageUnavailableError(NotImplementedError):
     """A stage package is not installed or not yet implemented (the message names the missing function)."""
+
+
+class OutputFolderError(BadInputError):
+    """An output folder that cannot be created or written (a file in the way, a parent that is a file)."""
+
+
+class OutputSpaceError(RuntimeError):
+    """The disk filled up while writing a patient's outputs (exit code 1; the message says what to free)."""
+
+
+#: errno values of a full disk or an exhausted quota.
+_NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: Lower bound of the space one patient's outputs need, MB (figures included), for the full-disk message.
+MIN_OUTPUT_SPACE_MB = 20.0
 
 
 @dataclass(frozen=True)
@@ -268,7 +285,9 @@ def resolve_record(inputs: PatientInputs):
     if inputs.record is not None:
         record = _require("landmarks.io", "load_record")(inputs.record)
     overrides = {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")}
-    overrides = {k: v for k, v in overrides.items() if v is not None}
+    check = _require("landmarks.io", "check_record_field")
+    overrides = {k: check(k, v, "record override (--height-m etc. or the manifest)") for k, v in overrides.items()
+                 if v is not None}
     return replace(record, **overrides) if overrides else record
 
 
@@ -314,6 +333,93 @@ def build_patient_model(
                         flags=tuple(dict.fromkeys(flags)), extras={"parameters": params})
 
 
+def check_output_folder(out_dir: Path) -> None:
+    """Refuse an output folder that cannot be created or written, before anything is computed.
+
+    Raises ``OutputFolderError`` when ``out_dir`` is an existing file, when its nearest existing parent is
+    not a folder (a path below a regular file: unwritable even for root) or not writable.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputFolderError(str(out_dir), "the output path exists and is not a folder (a file is in the way)",
+                                "give another --out, or move the file away")
+    ancestor = out_dir.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputFolderError(str(out_dir), f"the output folder cannot be created: {ancestor} is not a folder",
+                                "give an --out whose parent folders are folders (not files)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputFolderError(str(out_dir), f"the output folder cannot be created: {ancestor} is not writable",
+                                "choose a writable --out or change the folder's permissions")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(out_dir: Path) -> list[Path]:
+    """Remove what a killed run of ``out_dir`` left beside it; returns the paths removed.
+
+    ``.<name>.tmp-<pid>-<id>`` folders of processes no longer alive on this host are deleted. A killed
+    folder swap (``.<name>.old-<id>``, the previous complete run moved aside) is restored onto ``out_dir``
+    when ``out_dir`` is missing, else deleted.
+    """
+    out_dir = Path(out_dir)
+    parent = out_dir.parent
+    if not parent.is_dir():
+        return []
+    removed: list[Path] = []
+    pattern = re.compile(rf"\.{re.escape(out_dir.name)}\.tmp-(\d+)-[0-9a-f]+")
+    for p in parent.glob(f".{glob.escape(out_dir.name)}.tmp-*"):
+        m = pattern.fullmatch(p.name)
+        if m is None or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    for old in sorted(parent.glob(f".{glob.escape(out_dir.name)}.old-*")):
+        if not out_dir.exists() and old.is_dir() and (old / "provenance.json").exists():
+            os.replace(old, out_dir)
+            log.warning("%s: restored the previous run from %s (a run was killed while swapping folders)",
+                        out_dir, old.name)
+            continue
+        if old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink(missing_ok=True)
+        removed.append(old)
+    if removed:
+        log.info("%s: removed %d temporaries of a killed run", out_dir, len(removed))
+    return removed
+
+
+def _no_space_error(out_dir: Path, tmp: Path, exc: OSError) -> OutputSpaceError:
+    """The full-disk message: the folder, what was written, what is free and what to free."""
+    def size_mb(folder: Path) -> float:
+        if not folder.is_dir():
+            return 0.0
+        return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) / 1e6
+
+    written = size_mb(tmp)
+    try:
+        free = shutil.disk_usage(out_dir.parent).free / 1e6
+    except OSError:
+        free = float("nan")
+    need = max(2.0 * written, size_mb(out_dir), MIN_OUTPUT_SPACE_MB)
+    return OutputSpaceError(
+        f"{out_dir.parent}: {exc.strerror or 'no space left'} while writing the outputs of {out_dir.name} "
+        f"({written:.1f} MB written before the disk filled up, {free:.1f} MB free); nothing was changed in "
+        f"{out_dir}. Fix: free at least {need:.0f} MB on the disk holding {out_dir.parent}, or choose another "
+        "--out, and run again"
+    )
+
+
 def _replace_dir(tmp: Path, out_dir: Path) -> None:
     """Rename ``tmp`` onto ``out_dir``; an old ``out_dir`` is replaced, keeping ``KEPT_SUBFOLDERS``."""
     if out_dir.exists():
@@ -348,6 +454,9 @@ def run_patient(
     out_dir = Path(out_dir).resolve()
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    with _stage("write", timings, None, ""):
+        check_output_folder(out_dir)
+    remove_stale_temporaries(out_dir)
     with _stage("load_cases", timings, None, ""):
         cases = select_load_cases(options.load_cases)
     with _stage("load_inputs", timings, None, ""):
@@ -365,12 +474,18 @@ def run_patient(
 
         results = solve_load_cases(pm, cases, options, progress=progress)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
     try:
         with _stage("write", timings, progress, f"writing outputs to {out_dir}"):
-            flags = _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start)
+            try:
+                check_output_folder(out_dir)
+                out_dir.parent.mkdir(parents=True, exist_ok=True)
+                tmp.mkdir()
+                flags = _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start)
+            except OSError as exc:
+                if exc.errno in _NO_SPACE_ERRNOS:
+                    raise _no_space_error(out_dir, tmp, exc) from exc
+                raise
         _replace_dir(tmp, out_dir)
     finally:
         if tmp.exists():

@@ -17,14 +17,6 @@ from tests.faults.badinputs import CATALOGUE, BadInput
 
 #: Entries that do not yet behave as the catalogue says (strict xfail: they must start passing when fixed).
 OPEN: dict[str, str] = {
-    "override_height": "--height-m 17.5 is accepted without a range check (pipeline.run.resolve_record "
-                       "applies overrides unvalidated); fix after 12:50",
-    "override_mass": "--body-mass-kg -70 fails later in the model stage with a segment-mass message that "
-                     "does not name --body-mass-kg; fix after 12:50",
-    "out_parent_is_file": "an --out under a regular file raises FileExistsError (traceback, exit 1) after the "
-                          "whole computation; fix after 12:50",
-    "out_is_file": "an --out that is an existing regular file is silently replaced by the output folder "
-                   "(exit 0); fix after 12:50",
 }
 
 

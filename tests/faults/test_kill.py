@@ -123,6 +123,8 @@ def _kill_sequence(files, out: Path, n_random: int, n_write: int, seed: int, max
     proc = subprocess.run(_command(files, out), cwd=REPO, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert proc.returncode == 0, proc.stderr
     assert assert_absent_or_complete(out, fingerprint) == "complete"
+    litter = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+    assert not litter, f"temporaries of the killed runs left beside {out}: {litter}"
     return seen
 
 
@@ -145,8 +147,6 @@ def test_many_kills_then_rerun_equals_an_uninterrupted_run(faults_phantom, tmp_p
     assert (out / "muscles.csv").read_bytes() == (ref / "muscles.csv").read_bytes()
 
 
-@pytest.mark.xfail(strict=True, reason="a SIGKILLed run leaves its hidden '.<out>.tmp-<pid>-*' folder beside "
-                   "the output and a rerun of `lumbarload run` does not remove it (cohorts do); fix after 12:50")
 def test_rerun_removes_the_temporary_folder_of_a_killed_run(faults_phantom, patient_model, patient_inputs,
                                                            tmp_path, monkeypatch):
     import pipeline.run

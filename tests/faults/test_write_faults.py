@@ -138,8 +138,6 @@ def test_full_disk_keeps_the_old_run_and_leaves_no_partial_files(faults_phantom,
     assert _siblings(out) == []  # no temporary folder left beside it
 
 
-@pytest.mark.xfail(strict=True, reason="a full disk is reported as 'stage write: OSError: [Errno 28] No space "
-                   "left on device' without the folder or what to free; fix after 12:50 (pipeline.run)")
 def test_full_disk_message_names_the_folder_and_what_to_free(faults_phantom, cached_model, tmp_path,
                                                              monkeypatch, capsys):
     out = tmp_path / "run" / "patient"
