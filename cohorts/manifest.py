@@ -207,7 +207,10 @@ def _canonical_columns(header: Sequence[str], problems: list[str]) -> dict[str, 
 
 
 def _resolve(base: Path, cell: str) -> Path:
-    p = Path(cell).expanduser()
+    try:
+        p = Path(cell).expanduser()
+    except RuntimeError:  # "~name" of a user that does not exist: keep the cell as written (reported missing)
+        p = Path(cell)
     return p if p.is_absolute() else (base / p)
 
 

@@ -345,8 +345,6 @@ def test_image_without_voxels_is_refused(tmp_path):
             load(p)
 
 
-@pytest.mark.xfail(strict=True, reason="finding F6: a manifest path '~nosuchuser/...' raises RuntimeError "
-                   "('Could not determine home directory') in cohorts.manifest (fix after 12:50)")
 def test_manifest_path_of_an_unknown_user_is_a_listed_problem(tmp_path):
     from cohorts.manifest import ManifestError, read_manifest
 
