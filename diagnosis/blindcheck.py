@@ -166,7 +166,7 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     out = Path(out_dir)
     (out / "sealed").mkdir(parents=True, exist_ok=True)
     effects = select_effects(None) if effects is None else effects
-    options = RunOptions(individualise_muscles=False, figures=False)
+    options = RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False)
     cases = blind_cases()
     ref = build_subject(-1, out / "subjects", voxel_mm=voxel_mm, options=options)
     ref_base = Variant(ref, cases, options)

@@ -55,7 +55,8 @@ def _diagnose(args: argparse.Namespace) -> int:
     if args.sigma_max_mpa != MaxMuscleStress().neutral:
         # the sigma_max effect is defined around the default 1 MPa; another base stress would shift its neutral
         effects = tuple(e for e in effects if e.name != "sigma_max")
-    options = RunOptions(sigma_max_mpa=args.sigma_max_mpa, figures=False)
+    # a case the muscles cannot carry stays unsolved for the diagnosis (no reserve moments)
+    options = RunOptions(sigma_max_mpa=args.sigma_max_mpa, figures=False, reserve_actuators=False)
     if args.patient is not None:
         ct, masks = args.patient / "ct.nii.gz", args.patient / "masks"
         if not masks.exists():

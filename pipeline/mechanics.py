@@ -86,6 +86,7 @@ class _Case:
     ligament_forces_n: NDArray[np.float64]
     ligament_lengths_m: NDArray[np.float64]
     disc_moments_local: dict
+    force_floor_n: NDArray[np.float64] | None = None
 
 
 def _joint_vector(components: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -118,8 +119,15 @@ def _reserve_local(reserve_n_m, rows: Sequence[str], joints: Sequence[str]) -> d
     return out
 
 
-def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResult, ...]:
-    """Every load case of one patient -> ``LoadCaseResult`` (infeasible cases recorded, not raised)."""
+def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tuple[LoadCaseResult, ...]:
+    """Every load case of one patient -> ``LoadCaseResult`` (infeasible cases recorded, not raised).
+
+    ``modifiers`` (default none: today's computation) change the per-case computation at named points; each
+    may define any of ``ligament_laws(laws) -> laws``, ``required_loads(pm, case, posture, required) ->
+    RequiredLoads`` (e.g. an added external force), ``disc_moments(disc) -> disc`` and
+    ``muscle_force_floor_n(pm, case, posture) -> (n_muscles,)`` (forces imposed on the muscles: their moments
+    are taken off the required moment and they are added to the solved forces). Used by ``diagnosis.effects``.
+    """
     from musclemodel.contact import joint_contact_loads
     from musclemodel.dynamics import joint_loads_required
     from musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
@@ -141,6 +149,7 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
     for a in SOLVED_AXES:
         mask[_AXIS_COMPONENT[a][0]] = 1.0
     laws = ligament_laws(model.ligaments, element_lengths_m(chain, model.neutral.q, model.ligament_paths))
+    laws = _apply_hooks(modifiers, "ligament_laws", laws)
     disc_laws = load_disc_laws(joints, law=DISC_LAW)
     pcsa = np.array([m.pcsa_mm2 for m in model.muscles])
     fmax = np.array([m.max_force_n for m in model.muscles])
@@ -150,16 +159,27 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
     for case in cases:
         posture = pose(chain, model.neutral, case)
         required = joint_loads_required(chain, posture, case)
+        for mod in modifiers:
+            if hasattr(mod, "required_loads"):
+                required = mod.required_loads(pm, case, posture, required)
         arms = moment_arm_matrix_m(chain, posture.q, model.muscle_paths, axes=SOLVED_AXES).matrix_m
         lig_len = element_lengths_m(chain, posture.q, model.ligament_paths)
         f_lig = ligament_forces_n(laws, lig_len)
         lig_arms = moment_arm_matrix_m(chain, posture.q, model.ligament_paths, axes=SOLVED_AXES).matrix_m
         angles = {j: np.radians(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))) for j in joints}
-        disc = disc_moments_n_m(disc_laws, angles)
+        disc = _apply_hooks(modifiers, "disc_moments", disc_moments_n_m(disc_laws, angles))
         # passive_joint_moments_n_m reads rows "joint/axis"; its lateral axis is the row's lateral_bending
         passive = passive_joint_moments_n_m(f_lig, lig_arms, disc, rows)
         tau = required.moment_vector_n_m(rows) - passive
-        prepared.append(_Case(posture, required, arms, tau, f_lig, lig_len, {j: _joint_vector(disc[j]) for j in joints}))
+        floor = None
+        for mod in modifiers:
+            if hasattr(mod, "muscle_force_floor_n"):
+                f = np.asarray(mod.muscle_force_floor_n(pm, case, posture), dtype=np.float64)
+                floor = f if floor is None else floor + f
+        if floor is not None:
+            tau = tau - arms @ floor
+        prepared.append(_Case(posture, required, arms, tau, f_lig, lig_len, {j: _joint_vector(disc[j]) for j in joints},
+                              floor))
 
     if progress is not None:
         progress(f"[load_cases] solving {len(prepared)} cases x {len(rows)} moment rows x {len(pcsa)} fascicles")
@@ -191,8 +211,10 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
             if progress is not None:
                 progress(f"[load_cases] {case.name}: {sol.status}: {sol.message}")
             continue
+        force_n = sol.force_n if prep.force_floor_n is None else sol.force_n + prep.force_floor_n
+        activation = sol.activation if prep.force_floor_n is None else force_n / fmax
         loads = joint_contact_loads(
-            chain, prep.posture, prep.required, model.elements, sol.force_n, prep.ligament_forces_n,
+            chain, prep.posture, prep.required, model.elements, force_n, prep.ligament_forces_n,
             disc_moments_n_m=prep.disc_moments_local,
         )
         reserve_local = _reserve_local(sol.reserve_n_m, rows, joints)
@@ -227,7 +249,7 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
             )
         muscles = tuple(
             MuscleResult(m.name, m.group, m.side, float(f), float(a), float(m.max_force_n), float(m.pcsa_mm2))
-            for m, f, a in zip(model.muscles, sol.force_n, sol.activation, strict=True)
+            for m, f, a in zip(model.muscles, force_n, activation, strict=True)
         )
         ligaments = tuple(
             LigamentResult(g.name, g.group, g.level, float(length), float((length - w.l0_m) / w.l0_m), float(f),
@@ -242,6 +264,15 @@ def solve_load_cases(pm, cases, options, *, progress=None) -> tuple[LoadCaseResu
             )
         )
     return tuple(results)
+
+
+def _apply_hooks(modifiers, name: str, value):
+    """``value`` passed through every modifier's ``name`` method (those that have one), in order."""
+    for mod in modifiers:
+        hook = getattr(mod, name, None)
+        if hook is not None:
+            value = hook(value)
+    return value
 
 
 def write_model_files(out_dir: str | Path, pm) -> list[str]:

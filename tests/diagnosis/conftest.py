@@ -14,6 +14,6 @@ def reference_variant(blind_dir):
     from diagnosis.model import Variant
     from pipeline.run import RunOptions
 
-    options = RunOptions(individualise_muscles=False, figures=False)
+    options = RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False)
     pm = build_subject(-1, blind_dir / "subjects", voxel_mm=3.0, options=options)
     return Variant(pm, blind_cases(), options)
