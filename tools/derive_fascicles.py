@@ -546,6 +546,28 @@ def _write_csv(path: Path, rows: list[dict], header_comment: str) -> None:
     path.write_text(buf.getvalue(), encoding="utf-8")
 
 
+def symmetrise_pcsa(rows: list[dict]) -> list[dict]:
+    """Give each left/right pair of fascicles the mean of their PCSA.
+
+    Christophy et al. 2012 is bilaterally symmetric; the MyoConverter re-fit of the maximal forces made the
+    two sides differ (e.g. IL_L1 142.9 vs 123.5 mm2), which turned a symmetric patient into an asymmetric
+    model (nonzero lateral moments in symmetric load cases). Unpaired rows are kept as they are.
+    """
+    by_name = {r["name"]: r for r in rows}
+    out = []
+    for r in rows:
+        name = r["name"]
+        twin_name = name[:-2] + ("_l" if name.endswith("_r") else "_r") if name.endswith(("_r", "_l")) else None
+        twin = by_name.get(twin_name) if twin_name else None
+        if twin is None:
+            out.append(r)
+            continue
+        mean = 0.5 * (float(r["pcsa_mm2"]) + float(twin["pcsa_mm2"]))
+        out.append({**r, "pcsa_mm2": f"{mean:.1f}",
+                    "source": r["source"] + "; PCSA averaged over left and right (symmetric model)"})
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
@@ -555,7 +577,7 @@ def main() -> None:
     j5 = to_ras_mm(poses["lumbar5"][1])
     j4 = to_ras_mm(poses["lumbar4"][1])
     axis5 = (j4 - j5) / np.linalg.norm(j4 - j5)
-    rows = build_rows(fascicles, (j4 + j5) / 2, axis5, joint_planes(poses, meshes))
+    rows = symmetrise_pcsa(build_rows(fascicles, (j4 + j5) / 2, axis5, joint_planes(poses, meshes)))
     comment = (
         "Lumbar muscle fascicles of lumbarload, derived by tools/derive_fascicles.py from Christophy et al. 2012\n"
         "(Lumbar_C_210) as converted by MyoTorso (MyoHub/myo_sim, Apache-2.0, see NOTICE).\n"
