@@ -293,24 +293,17 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
     return loads
 
 
+#: Columns of cohort_summary.csv, in order.
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "load_case", "level", "quantity", "n", "n_missing", "mean", "sd", "min", *(q for q, _ in QUANTILES), "max",
+)
+
+
 def summarize(loads: pd.DataFrame) -> pd.DataFrame:
     """Statistics per load case x level x quantity (load cases and levels in first-seen order)."""
     rows = []
     if loads.empty:
-        return pd.DataFrame(
-            columns=[
-                "load_case",
-                "level",
-                "quantity",
-                "n",
-                "n_missing",
-                "mean",
-                "sd",
-                "min",
-                *(q for q, _ in QUANTILES),
-                "max",
-            ]
-        )
+        return pd.DataFrame(columns=list(SUMMARY_COLUMNS))
     for (case, level), group in loads.groupby(["load_case", "level"], sort=False):
         for qty in SUMMARY_QUANTITIES:
             if qty not in group:
@@ -342,19 +335,7 @@ def summarize(loads: pd.DataFrame) -> pd.DataFrame:
                     **{name: math.nan for name, _ in QUANTILES},
                 )
             rows.append(row)
-    cols = [
-        "load_case",
-        "level",
-        "quantity",
-        "n",
-        "n_missing",
-        "mean",
-        "sd",
-        "min",
-        *(q for q, _ in QUANTILES),
-        "max",
-    ]
-    return pd.DataFrame(rows, columns=cols)
+    return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
 
 
 def _last_error_line(log_file: Path) -> str:

@@ -98,6 +98,11 @@ class Effect:
         lo, hi = self.literature_range
         return lo <= value <= hi
 
+    def _with_modifier(self, v: Variant, value: float, modifier: type) -> Variant:
+        """``v`` with ``modifier(value)`` appended to its mechanics modifiers (none at the neutral value)."""
+        mods = v.modifiers + ((modifier(float(value)),) if value != self.neutral else ())
+        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+
     def describe(self) -> dict:
         return {"name": self.name, "parameter": self.parameter, "neutral": self.neutral,
                 "literature_range": list(self.literature_range), "grid": list(self.grid),
@@ -284,8 +289,7 @@ class IntraAbdominalPressure(Effect):
     needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
-        mods = v.modifiers + ((IAPModifier(float(value)),) if value else ())
-        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+        return self._with_modifier(v, value, IAPModifier)
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,8 +320,7 @@ class CoContraction(Effect):
     needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
-        mods = v.modifiers + ((CoContractionModifier(float(value)),) if value else ())
-        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+        return self._with_modifier(v, value, CoContractionModifier)
 
 
 @dataclass(frozen=True, eq=False)
@@ -350,8 +353,7 @@ class PassiveStiffness(Effect):
     needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
-        mods = v.modifiers + ((PassiveStiffnessModifier(float(value)),) if value != 1.0 else ())
-        return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
+        return self._with_modifier(v, value, PassiveStiffnessModifier)
 
 
 LIBRARY: tuple[Effect, ...] = (
