@@ -324,6 +324,90 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
     return tuple(results)
 
 
+@dataclass(frozen=True)
+class CompressionRange:
+    """Disc compression (N) at one level of one load case over every force set that balances it.
+
+    ``minimum_n``/``maximum_n``: the LP range over ``0 <= F <= Fmax`` with equilibrium on the solved rows
+    (least reserve for a case the muscles cannot carry: ``reserve_l1_n_m`` > 0), i.e. whatever criterion or
+    co-contraction shares the forces; ``predicted_n``: the criterion's own solution (``solve_load_cases``);
+    ``passive_n``: the compression with no muscle force (gravity, hand loads, ligaments).
+    """
+
+    load_case: str
+    level: str
+    minimum_n: float
+    maximum_n: float
+    predicted_n: float
+    passive_n: float
+    reserve_l1_n_m: float
+
+
+def compression_coefficients(pm, case, *, level: str, modifiers=()) -> tuple[float, NDArray[np.float64]]:
+    """Disc compression at ``level`` as an affine function of the muscle tensions: ``(offset_n, per_newton)``.
+
+    ``compression = offset_n + per_newton @ F`` exactly (prescribed posture of ``case``; ``joint_contact_loads``
+    is linear in the tensions at a fixed posture): ``offset_n`` is the compression with no muscle force beyond
+    any modifier's imposed floor (gravity, hand loads, ligaments), ``per_newton[i]`` the compression added by one
+    newton of muscle i (disc frame, N/N).
+    """
+    from landmarks.errors import BadInputError
+    from musclemodel.contact import joint_contact_loads
+
+    setup = _setup(pm, modifiers)
+    if level not in setup.joints:
+        raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
+    return _compression_coefficients(pm, setup.prepare(case), setup.joints.index(level), joint_contact_loads)
+
+
+def _compression_coefficients(pm, prep: _Case, k: int, contact) -> tuple[float, NDArray[np.float64]]:
+    model = pm.model
+    chain = model.chain
+    data = chain.model.createData()
+    base_f = np.zeros(len(model.muscles)) if prep.force_floor_n is None else np.asarray(prep.force_floor_n)
+
+    def compression(f):
+        return contact(chain, prep.posture, prep.required, model.elements, f, prep.ligament_forces_n,
+                       data=data)[k].compression_n
+
+    c0 = compression(base_f)
+    per_n = np.empty(len(model.muscles))
+    for i in range(len(model.muscles)):
+        f = base_f.copy()
+        f[i] += 1.0
+        per_n[i] = compression(f) - c0
+    return float(c0), per_n
+
+
+def compression_ranges(pm, cases, options, *, level: str, modifiers=()) -> tuple[CompressionRange, ...]:
+    """``CompressionRange`` of every case at ``level`` (prescribed kinematics, ``options`` criterion).
+
+    The compression is affine in the muscle tensions (``compression_coefficients``), so its range over every
+    force set that balances the case is an LP (``solvers.feasibility.linear_load_range``). Tells whether a
+    measured load is reachable by any force sharing of this model at all, or only by a different posture,
+    geometry or external load.
+    """
+    from landmarks.errors import BadInputError
+    from musclemodel.contact import joint_contact_loads
+    from solvers.feasibility import linear_load_range
+
+    setup = _setup(pm, modifiers)
+    if level not in setup.joints:
+        raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
+    k = setup.joints.index(level)
+    results = solve_load_cases(pm, cases, options, modifiers=modifiers)
+    out = []
+    for case, res in zip(cases, results, strict=True):
+        prep = setup.prepare(case)
+        c0, per_n = _compression_coefficients(pm, prep, k, joint_contact_loads)
+        floor = np.zeros_like(per_n) if prep.force_floor_n is None else np.asarray(prep.force_floor_n)
+        rng = linear_load_range(prep.arms_m, prep.tau_n_m, setup.max_force_n - floor, per_n, offset=c0)
+        predicted = {j.level: j.compression_n for j in res.joints}[level]
+        out.append(CompressionRange(case.name, level, rng.minimum, rng.maximum, float(predicted), c0,
+                                    rng.reserve_l1_n_m))
+    return tuple(out)
+
+
 def _joint_angles(posture, offset_deg: Mapping[str, float] | None, joint: str) -> dict[str, float]:
     """``JointLoad`` angle fields: ``joint``'s flexion in ``posture`` (from neutral) and its settled offset, deg."""
     return {"flexion_deg": float(posture.angles.spine_deg.get(joint, (0.0, 0.0, 0.0))[0]),

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linprog
 
 from solvers.dual_newton import farkas_margin
+from solvers.errors import SolverInputError
 from solvers.types import FarkasCertificate, RowShortfall
 
 
@@ -127,3 +128,68 @@ def describe_rows(rows: Sequence[RowShortfall]) -> str:
                     f"{r.lower_n_m:.1f}..{r.upper_n_m:.1f} N m but cannot be balanced together with the other rows")
         parts.append(f"{r.row}: {what}; minimal reserve {abs(r.shortfall_n_m):.3g} N m")
     return "; ".join(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class LinearRange:
+    """Range of a linear load ``offset + c . F`` over every force set that balances a case.
+
+    ``minimum``/``maximum`` (the load's unit, e.g. N), the forces that reach them (N), and the L1 reserve
+    moment allowed (N m): 0 for a case the muscles can carry, else the case's minimal reserve
+    (``analyse_feasibility``), so an infeasible case is bounded over its least-reserve force sets.
+    NaN when the LP fails.
+    """
+
+    minimum: float
+    maximum: float
+    force_min_n: NDArray[np.float64]
+    force_max_n: NDArray[np.float64]
+    reserve_l1_n_m: float
+
+
+#: Relative slack on the minimal reserve when an infeasible case is bounded (LP round-off).
+RESERVE_SLACK = 1e-7
+
+
+def linear_load_range(
+    moment_arms_m: NDArray[np.float64],
+    tau_n_m: NDArray[np.float64],
+    max_force_n: NDArray[np.float64],
+    load_per_force: NDArray[np.float64],
+    offset: float = 0.0,
+) -> LinearRange:
+    """Smallest and largest ``offset + c . F`` over ``{A F + r = tau, 0 <= F <= Fmax, |r|_1 <= r_min}`` (LP).
+
+    ``c`` = ``load_per_force`` (n,), e.g. the disc compression per newton of each muscle (affine loads are
+    exact: compression is linear in the tensions). ``r_min`` is the minimal L1 reserve of the case (0 when
+    the muscles can balance it), so the range covers every force distribution any criterion could pick
+    (cubic, squares, min-max, co-contraction with equilibrium): a measured load outside it cannot be
+    reached by changing the force-sharing alone.
+    """
+    A = np.asarray(moment_arms_m, dtype=np.float64)
+    tau = np.asarray(tau_n_m, dtype=np.float64)
+    U = np.asarray(max_force_n, dtype=np.float64)
+    c = np.asarray(load_per_force, dtype=np.float64)
+    m, n = A.shape
+    if c.shape != (n,):
+        raise SolverInputError(f"load_per_force has shape {c.shape}, expected ({n},)")
+    report = analyse_feasibility(A, tau, U, [str(k) for k in range(m)])
+    r_min = report.total_shortfall_n_m
+    if not np.isfinite(r_min):
+        nan = np.full(n, np.nan)
+        return LinearRange(float("nan"), float("nan"), nan, nan, float("nan"))
+    a_eq = np.hstack([A, np.eye(m), -np.eye(m)])
+    a_ub = np.concatenate([np.zeros(n), np.ones(2 * m)])[None, :]
+    b_ub = [r_min * (1.0 + RESERVE_SLACK) + 1e-9]
+    bounds = [(0.0, float(u)) for u in U] + [(0.0, None)] * (2 * m)
+    out = []
+    for sign in (1.0, -1.0):
+        cost = np.concatenate([sign * c, np.zeros(2 * m)])
+        res = linprog(cost, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=tau, bounds=bounds, method="highs")
+        if res.status != 0:
+            out.append((float("nan"), np.full(n, np.nan)))
+            continue
+        f = np.clip(res.x[:n], 0.0, U)
+        out.append((float(offset + c @ f), f))
+    (lo, f_lo), (hi, f_hi) = out
+    return LinearRange(lo, hi, f_lo, f_hi, float(r_min))

@@ -78,3 +78,13 @@ def scoliotic_phantom(tmp_path_factory):
 def scoliotic_run(scoliotic_phantom, tmp_path_factory) -> RunFixture:
     out = tmp_path_factory.mktemp("scol_run") / "patient"
     return run_fixture(scoliotic_phantom, out, patient_id="scol", load_cases="standing", figures=False)
+
+
+@pytest.fixture(scope="session")
+def phantom_patient_model(tmp_path_factory):
+    """``PatientModel`` of the 3 mm default phantom (no run, no outputs): for tests that solve cases directly."""
+    from pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
+
+    files = write_test_phantom(tmp_path_factory.mktemp("patient_model") / "input")
+    inputs = _inputs_from_phantom_files(files, "phantom_model")
+    return build_patient_model(inputs, RunOptions(), timings={})

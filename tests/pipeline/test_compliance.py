@@ -1,6 +1,6 @@
 """Posture compliance (issue 6): per-level flexion settles within a bound, lumbar total kept.
 
-One 3 mm default phantom model (module fixture, ~5 s); the solves take about a second per setting.
+One 3 mm default phantom model (session fixture ``phantom_patient_model``, ~5 s); the solves take about a second per setting.
 Checks: equilibrium at the settled posture (moment check by cross products, independent of the Jacobian
 arms), sum of deviations 0 and each within the bound, the fixed point converged, option 0 identical to
 the prescribed kinematics, a case infeasible with prescribed angles becomes feasible, and the cubic muscle
@@ -23,15 +23,10 @@ BOUND_DEG = 3.0
 
 
 @pytest.fixture(scope="module")
-def patient(tmp_path_factory):
+def patient(phantom_patient_model):
     from pipeline.loadcases import select_load_cases
-    from pipeline.run import _inputs_from_phantom_files, build_patient_model
-    from tests.pipeline.conftest import write_test_phantom
 
-    files = write_test_phantom(tmp_path_factory.mktemp("compliance") / "input")
-    inputs = _inputs_from_phantom_files(files, "compliance")
-    pm = build_patient_model(inputs, RunOptions(), timings={})
-    return pm, select_load_cases(",".join(CASES))
+    return phantom_patient_model, select_load_cases(",".join(CASES))
 
 
 @pytest.fixture(scope="module")

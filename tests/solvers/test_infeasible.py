@@ -139,3 +139,51 @@ def test_max_feasible_scale_sees_the_coupling_of_rows():
     # each row alone could carry far more: capacities 40 and 23 N m
     assert (arms.clip(min=0) @ fmax).min() > 2 * tau.max()
     assert max_feasible_scale(arms, np.zeros(2), fmax)[0] == float("inf")
+
+
+def test_linear_load_range_single_row_is_force_over_longest_and_shortest_arm():
+    """One row, two extensors (arms 0.05 and 0.03 m) and the total force as load: the least total force puts
+    everything on the longer arm (tau / 0.05), the most on the shorter one (tau / 0.03), within capacity."""
+    from solvers.feasibility import linear_load_range
+
+    arms = np.array([[0.05, 0.03]])
+    fmax = np.array([1000.0, 1000.0])
+    rng = linear_load_range(arms, np.array([20.0]), fmax, np.ones(2), offset=100.0)
+    assert rng.reserve_l1_n_m == pytest.approx(0.0, abs=1e-9)
+    assert rng.minimum == pytest.approx(100.0 + 20.0 / 0.05)
+    assert rng.maximum == pytest.approx(100.0 + 20.0 / 0.03)
+    for f in (rng.force_min_n, rng.force_max_n):
+        assert arms @ f == pytest.approx([20.0])
+    # capacity binds: with 300 N on the short arm at most, the rest goes to the long arm
+    capped = linear_load_range(arms, np.array([20.0]), np.array([1000.0, 300.0]), np.ones(2))
+    assert capped.maximum == pytest.approx(300.0 + (20.0 - 0.03 * 300.0) / 0.05)
+
+
+def test_linear_load_range_of_an_infeasible_case_spans_its_least_reserve_forces():
+    """Demand beyond capacity: every least-reserve solution has both muscles at their maximum, so the range
+    collapses to the load at full force and the reserve is the shortfall."""
+    from solvers.feasibility import linear_load_range
+
+    arms = np.array([[0.05, 0.03]])
+    fmax = np.array([100.0, 200.0])
+    rng = linear_load_range(arms, np.array([20.0]), fmax, np.array([1.0, 2.0]))
+    assert rng.reserve_l1_n_m == pytest.approx(20.0 - 11.0)
+    assert rng.minimum == pytest.approx(100.0 + 400.0, rel=1e-6)
+    assert rng.maximum == pytest.approx(rng.minimum, rel=1e-6)
+
+
+def test_linear_load_range_brackets_the_cubic_optimum():
+    """On a random coupled problem the cubic optimum's load lies inside the LP range."""
+    from solvers.feasibility import linear_load_range
+
+    gen = np.random.default_rng(7)
+    arms = gen.uniform(-0.01, 0.06, size=(3, 12))
+    pcsa = gen.uniform(100.0, 800.0, size=12)
+    fmax = pcsa * 1.0
+    f_true = gen.uniform(0.0, 0.3, size=12) * fmax
+    tau = arms @ f_true
+    c = gen.uniform(0.5, 1.0, size=12)
+    sol = StaticOptimizer(pcsa, fmax, n_rows=3).solve(arms, tau)
+    rng = linear_load_range(arms, tau, fmax, c)
+    assert rng.minimum - 1e-6 <= c @ sol.force_n <= rng.maximum + 1e-6
+    assert rng.minimum < rng.maximum
