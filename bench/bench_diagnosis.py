@@ -1,12 +1,20 @@
-"""Benchmark of the diagnosis (issue 8): the withheld-effect blind check at scale.
+"""Benchmark of the diagnosis (issue 8): the withheld-effect blind check at scale, in both blind modes.
 
-Full run: ``N_CASES`` blind cases split over ``N_WORKERS`` processes (seeds ``SEED + w``), each building the
-reference subject, ``N_SUBJECTS`` blind subjects and the diagnosis's subject-variability pool once; the rows
-are merged and scored with ``diagnosis.blindcheck.summarise``. Quick: 40 cases in one process.
-Targets (issue 8): top-1 >= 90% above the detectability threshold, magnitude error <= 25% (median), held-out
-gap shrink >= 70% (median), false positives <= 10%. Outputs (sealed truths, cases.csv) go to
-``$LUMBARLOAD_BENCH_DIR`` or a temporary folder (with the merged summary.md: definitions, detection curve,
-shrink ceilings, confusion); the summary is this benchmark's result.
+Modes (``diagnosis.blindcheck.MODES``): ``patient`` (headline: data from each pool subject's ground-truth model
+with perturbed strengths, diagnosis on the model the pipeline builds from that subject's CT and masks) and
+``reference`` (stress test: diagnosis on the reference subject, another anatomy). Both use the deep case set with
+posture compliance (``POSTURE_COMPLIANCE_DEG``, generation and diagnosis alike) and the same thresholds and scoring.
+
+Phase 1 computes every diagnosis side (a subject's model, response surfaces and uncertainty pool) once, in
+``N_WORKERS`` processes, into a shared cache; it also computes the reference subject's detection limits on the
+session-2 measurement set (shallow cases, no compliance) for the before/after comparison. Phase 2 runs the blind
+cases: headline ``N_CASES`` split over the workers by subject (each worker diagnoses its own subjects), stress
+``N_STRESS`` split by seed; rows are merged and scored with ``diagnosis.blindcheck.summarise`` per mode. Sizes can be
+overridden by ``LUMBARLOAD_BENCH_N`` / ``LUMBARLOAD_BENCH_N_STRESS`` / ``LUMBARLOAD_BENCH_SUBJECTS``. Quick: 12 + 6
+cases on one patient subject. Outputs (sealed truths, cases.csv, summary.md per mode, combined summary.md) go to
+``$LUMBARLOAD_BENCH_DIR`` or a temporary folder.
+Targets (issue 8): top-1 >= 90% above the detectability threshold, magnitude error <= 25% (median), held-out gap
+shrink >= 70% (median), false positives <= 10%.
 """
 
 from __future__ import annotations
@@ -18,51 +26,112 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 N_CASES = 1000
+N_STRESS = 300
 N_WORKERS = 2
-N_SUBJECTS = 3
+N_PATIENT_SUBJECTS = 4
+N_STRESS_SUBJECTS = 3
+N_POOL = 4
 SEED = 20261213
 
 
-def _one(args):
-    n, seed, out = args
+def _side(args):
+    mode, k, case_set, base = args
+    from diagnosis.blindcheck import blind_cases, blind_options, diagnosis_side
+    from diagnosis.effects import select_effects
+
+    t0 = time.perf_counter()
+    side = diagnosis_side(mode, k, base / "sides" / f"{mode}_{case_set}_{k}", cases=blind_cases(case_set),
+                          options=blind_options(case_set), effects=select_effects(None), n_pool=N_POOL, voxel_mm=3.0,
+                          cache_dir=base / "cache" / case_set)
+    return {"mode": mode, "subject": k, "case_set": case_set, "thresholds": side.thresholds,
+            "wall_s": time.perf_counter() - t0}
+
+
+def _cases(args):
+    mode, n, seed, subjects, out, cache = args
     from diagnosis.blindcheck import run_blindcheck
 
     t0 = time.perf_counter()
-    s = run_blindcheck(n, seed, out, n_subjects=N_SUBJECTS)
+    s = run_blindcheck(n, seed, out, mode=mode, subjects=subjects, n_anatomy=N_POOL, cache_dir=cache)
     return s, time.perf_counter() - t0
 
 
-def run(quick: bool) -> dict:
+def _merge(jobs, outs, mode):
     import pandas as pd
 
-    from diagnosis.blindcheck import summarise
+    from diagnosis.blindcheck import median_thresholds, summarise
     from diagnosis.effects import select_effects
 
-    base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_diagnosis_"))
-    n_cases, workers = (40, 1) if quick else (N_CASES, N_WORKERS)
-    per = [n_cases // workers + (1 if w < n_cases % workers else 0) for w in range(workers)]
-    jobs = [(per[w], SEED + w, base / f"worker_{w}") for w in range(workers)]
-    t0 = time.perf_counter()
-    if workers == 1:
-        outs = [_one(jobs[0])]
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            outs = list(pool.map(_one, jobs))
-    wall = time.perf_counter() - t0
-    rows = pd.concat([pd.read_csv(j[2] / "cases.csv") for j in jobs]).to_dict("records")
-    thresholds = outs[0][0]["detectability_thresholds"]
-    summary = summarise(rows, select_effects(None), thresholds)
+    rows = pd.concat([pd.read_csv(j[4] / "cases.csv") for j in jobs]).to_dict("records")
+    per = {}
+    for s, _ in outs:
+        per.update(s["detectability_thresholds_per_side"])
+    summary = summarise(rows, select_effects(None), median_thresholds(per))
+    first = outs[0][0]
     summary.update({
-        "n_cases": n_cases, "workers": workers, "seeds": [j[1] for j in jobs], "wall_s": wall,
-        "per_case_s": wall * workers / n_cases, "worker_s": [o[1] for o in outs], "out_dir": str(base),
-        "sensitivity_cosines": outs[0][0]["sensitivity_cosines"],
-        "targets": {"top1_accuracy": ">= 0.90", "magnitude_error_median": "<= 0.25", "gap_shrink_median": ">= 0.70",
-                    "false_positive_rate": "<= 0.10"},
-        "settings": {k: outs[0][0][k] for k in ("noise_rel", "strength_sd", "detect_chi2", "n_subjects", "n_anatomy_pool",
-                                                 "voxel_mm", "load_cases", "levels", "detect_chi2", "decision_chi2")},
+        "mode": mode, "case_set": first["case_set"], "posture_compliance_deg": first["posture_compliance_deg"],
+        "n_cases": sum(j[1] for j in jobs), "seeds": [j[2] for j in jobs], "subjects": sorted({k for j in jobs for k in j[3]}),
+        "detectability_thresholds_per_side": per, "worker_s": [o[1] for o in outs],
+        "sensitivity_cosines": first["sensitivity_cosines"],
+        "settings": {k: first[k] for k in ("noise_rel", "strength_sd", "detect_chi2", "decision_chi2", "n_anatomy_pool",
+                                           "voxel_mm", "load_cases", "levels")},
     })
+    return summary
+
+
+def run(quick: bool) -> dict:
     from diagnosis.blindcheck import format_summary
     from lumbarload.atomic import write_text_atomic
 
-    write_text_atomic(base / "summary.md", format_summary(summary))
-    return summary
+    base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_diagnosis_"))
+    n_main = 12 if quick else int(os.environ.get("LUMBARLOAD_BENCH_N", N_CASES))
+    n_stress = 6 if quick else int(os.environ.get("LUMBARLOAD_BENCH_N_STRESS", N_STRESS))
+    n_subj = 1 if quick else int(os.environ.get("LUMBARLOAD_BENCH_SUBJECTS", N_PATIENT_SUBJECTS))
+    workers = 1 if quick else N_WORKERS
+    patient_subjects = list(range(n_subj))
+    t0 = time.perf_counter()
+    side_jobs = [("patient", k, "deep", base) for k in patient_subjects]
+    side_jobs += [("reference", -1, "deep", base), ("reference", -1, "shallow", base)]
+    with ProcessPoolExecutor(workers) as pool:
+        sides = list(pool.map(_side, side_jobs))
+    t_sides = time.perf_counter() - t0
+    cache = base / "cache" / "deep"
+    jobs = {"patient": [], "reference": []}
+    for w in range(workers):
+        subs = patient_subjects[w::workers]
+        if subs:
+            n = round(n_main * len(subs) / len(patient_subjects))
+            jobs["patient"].append(("patient", n, SEED + w, subs, base / "patient" / f"worker_{w}", cache))
+        n = n_stress // workers + (1 if w < n_stress % workers else 0)
+        if n:
+            jobs["reference"].append(("reference", n, SEED + 100 + w, list(range(N_STRESS_SUBJECTS)),
+                                      base / "reference" / f"worker_{w}", cache))
+    t1 = time.perf_counter()
+    all_jobs = jobs["patient"] + jobs["reference"]
+    with ProcessPoolExecutor(workers) as pool:
+        outs = list(pool.map(_cases, all_jobs))
+    t_cases = time.perf_counter() - t1
+    np_ = len(jobs["patient"])
+    result = {}
+    md = []
+    for mode, js, os_ in (("patient", jobs["patient"], outs[:np_]), ("reference", jobs["reference"], outs[np_:])):
+        if not js:
+            continue
+        s = _merge(js, os_, mode)
+        result[mode] = s
+        write_text_atomic(base / mode / "summary.md", format_summary(s))
+        md.append(format_summary(s))
+    shallow = next(s for s in sides if s["case_set"] == "shallow")["thresholds"]
+    deep_ref = next(s for s in sides if s["case_set"] == "deep" and s["mode"] == "reference")["thresholds"]
+    result.update({
+        "headline_mode": "patient", "stress_mode": "reference",
+        "detection_limits_reference_subject": {"shallow_no_compliance": shallow, "deep_with_compliance": deep_ref},
+        "side_wall_s": {f"{s['mode']}_{s['case_set']}_{s['subject']}": s["wall_s"] for s in sides},
+        "phase1_sides_wall_s": t_sides, "phase2_cases_wall_s": t_cases, "wall_s": time.perf_counter() - t0,
+        "workers": workers, "out_dir": str(base),
+        "per_case_s": t_cases * workers / max(1, sum(j[1] for j in all_jobs)),
+        "targets": {"top1_accuracy": ">= 0.90", "magnitude_error_median": "<= 0.25", "gap_shrink_median": ">= 0.70",
+                    "false_positive_rate": "<= 0.10"},
+    })
+    write_text_atomic(base / "summary.md", "\n\n".join(md))
+    return result

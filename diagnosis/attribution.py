@@ -43,7 +43,8 @@ MIN_DELTA_CHI2 = 9.0
 #: An attributed effect's fitted change must itself be a 5-sigma signal: (change)^T C^-1 (change) >= this, with
 #: C the residual covariance (the same criterion defines the blind check's detectability threshold).
 MIN_SIGNAL_CHI2 = 25.0
-#: A further effect joins a combination when it lowers the held-out RMSE by at least this fraction.
+#: Session 2's rule for a further effect (held-out RMSE lower by this fraction); kept for reference only, the
+#: combination now uses ``accepts_addition``.
 MIN_COMBINATION_GAIN = 0.10
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
 #: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
@@ -401,6 +402,33 @@ def rank_effects(surfaces: Mapping[str, ResponseSurface], obs: Observations, bas
     return fits
 
 
+def marginal_signal_chi2(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray,
+                         magnitudes: Sequence[float], e: int) -> float:
+    """Generalised size (noise + subject-variability covariance) of the change effect ``e`` alone makes at its
+    fitted magnitude in an additive combination: the evidence that effect carries by itself."""
+    model = _Model(surfaces, obs, base_vec)
+    d = model.delta_at(e, float(magnitudes[e]))
+    d = np.where(np.isfinite(d), d, 0.0)
+    return float(d @ _weights(obs, np.arange(len(obs))) @ d)
+
+
+def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: float) -> bool:
+    """The rule by which a further effect joins a combination: the same evidence an effect alone needs
+    (``EffectFit.attributed``), measured against the combination so far. The held-out and the in-sample
+    generalised chi^2 both drop by at least ``MIN_DELTA_CHI2``, the added effect's own change is a 5-sigma
+    signal (``MIN_SIGNAL_CHI2``), and every effect is identifiable and credible. The held-out RMSE is reported, not
+    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one.
+
+    (Session 2 asked the held-out RMSE to drop by ``MIN_COMBINATION_GAIN`` = 10% instead. The RMSE weighs every
+    residual alike, so where the unknown subject or the noise dominates the residual after the first effect, a
+    well-determined second effect rarely moves it by 10%, while the generalised chi^2, which discounts the
+    directions in which subjects differ, sees it: both effects of a pair were attributed in 5% of the pairs.)
+    """
+    return (current.heldout_chi2_after - candidate.heldout_chi2_after >= MIN_DELTA_CHI2
+            and current.chi2_fit - candidate.chi2_fit >= MIN_DELTA_CHI2
+            and marginal_signal >= MIN_SIGNAL_CHI2 and all(candidate.identifiable) and all(candidate.credible))
+
+
 def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray,
                        ranking: Sequence[EffectFit], *, max_effects: int = 3, n_bootstrap: int = 50,
                        seed: int = 0) -> list[EffectFit]:
@@ -408,14 +436,16 @@ def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observation
 
     Starts from the best-ranked effect whose fit is credible (magnitude or 68% interval in the literature
     range) if it passes the attribution rule; an effect or combination that explains the data only at an
-    implausible magnitude is never accepted (it stays in the ranking, marked)."""
+    implausible magnitude is never accepted (it stays in the ranking, marked). Each step tries every other
+    effect with the chosen ones, takes the one with the lowest held-out generalised chi^2 and keeps it when
+    ``accepts_addition`` holds."""
     credible = [f for f in ranking if all(f.credible)]
     if not credible or not credible[0].attributed:
         return []
     first = credible[0]
     chosen = [first.names[0]]
     steps = [first]
-    current = first.heldout_rmse_after_pct
+    current = first
     while len(chosen) < max_effects:
         best = None
         for name in surfaces:
@@ -424,17 +454,20 @@ def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observation
             f = fit_effects([surfaces[n] for n in (*chosen, name)], obs, base_vec, n_bootstrap=0, seed=seed)
             if not all(f.credible):
                 continue
-            if best is None or f.heldout_rmse_after_pct < best.heldout_rmse_after_pct:
+            if best is None or f.heldout_chi2_after < best.heldout_chi2_after:
                 best = f
-        if best is None or not best.heldout_rmse_after_pct < (1 - MIN_COMBINATION_GAIN) * current:
+        if best is None:
             break
-        best = fit_effects([surfaces[n] for n in best.names], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
+        group = [surfaces[n] for n in best.names]
+        if not accepts_addition(current, best, marginal_signal_chi2(group, obs, base_vec, best.magnitude, len(group) - 1)):
+            break
+        best = fit_effects(group, obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
         added = surfaces[best.names[-1]].effect
         if abs(best.magnitude[-1] - added.neutral) <= 1e-4 * (max(added.grid) - min(added.grid)):
             break  # the all-data fit leaves the added effect off: it explains nothing
         chosen = list(best.names)
         steps.append(best)
-        current = best.heldout_rmse_after_pct
+        current = best
     return steps
 
 

@@ -1,30 +1,45 @@
 """Withheld-effect check: measurements generated with a hidden effect on a subject the diagnosis does not
-know, the truth sealed in a file the diagnosis never reads, then diagnosed and scored.
+fully know, the truth sealed in a file the diagnosis never reads, then diagnosed and scored.
 
 Per blind case: an effect (or none, or two together) at a magnitude drawn uniformly from its literature
-range; a subject from a pool of generated phantoms (other lordosis, size, mass, fat; muscle strengths
-perturbed per group, lognormal sd ``STRENGTH_SD``) that differs from the diagnosis subject (the reference
-phantom); measurement noise (relative sd ``NOISE_REL``) on compression normalised to standing at
-``BLIND_LEVELS`` and on erector-spinae (longissimus) activation as an EMG stand-in, for ``blind_cases()``. The real model is run at every hidden magnitude; the diagnosis
-uses the reference subject's response surfaces only.
+range; a subject from a pool of generated phantoms (other lordosis, size, mass, fat); measurement noise
+(relative sd ``NOISE_REL``) on compression normalised to standing at ``BLIND_LEVELS`` and on erector-spinae
+(longissimus) activation as an EMG stand-in, for ``blind_cases()``. Two modes (``MODES``), same thresholds and
+scoring:
+
+- ``patient`` (headline; what ``lumbarload diagnose --patient DIR`` does with real data): the measurements come
+  from the subject's *ground-truth* model (the phantom's analytic landmarks and masses, ``phantom.truth``, with
+  muscle strengths perturbed per group, lognormal sd ``STRENGTH_SD``); the diagnosis runs on the model the
+  normal pipeline builds from that subject's CT and masks, with nominal strengths. It cannot know the
+  strengths, the extraction error of the geometry and masses, nor the noise. Its uncertainty pool is strength
+  draws of its own model (the prior of the unknown strengths).
+- ``reference`` (stress test): the measurements come from the subject's CT-built model with perturbed strengths;
+  the diagnosis runs on the *reference* subject (another anatomy); its uncertainty pool is other subjects.
+
+The real model is run at every hidden magnitude; the diagnosis uses its own model's response surfaces
+(``diagnosis_side``, cached per subject). Every model run of both sides uses ``blind_options``: posture
+compliance ``POSTURE_COMPLIANCE_DEG`` (why that bound: the constant's comment), which lets the deeper flexion and
+hand-load cases of the catalogue into the measurement set without reserve moments.
 
 Detectability (stated in the summary). The diagnosis attributes an effect only when its fitted change is a
 5-sigma signal (``MIN_SIGNAL_CHI2`` = 25 in generalised sum z^2, noise plus subject-variability covariance):
 that is the *decision* threshold. The *detection limit* is the true signal at which that decision is taken
 with 95% probability against the noise (Currie 1968: sqrt(chi2_D) = sqrt(chi2_C) + 1.645, chi2_D = 44.2,
-``DETECT_CHI2``). Per blind case the truth's expected signal is computed from the reference subject's
+``DETECT_CHI2``). Per blind case the truth's expected signal is computed from the diagnosis model's
 response surfaces at the true magnitude(s) with that case's covariance; a case is above the threshold when
 it reaches ``DETECT_CHI2``. Per effect the departure from neutral at which the detection limit is reached is
-reported for both directions (below / above neutral; inf: never within the literature range). Scores over
+reported for both directions (below / above neutral; inf: never within the literature range); in the patient
+mode it is the median over the subjects' own models. Two-effect cases are also scored over the pairs whose two
+effects each reach the detection limit alone. Scores over
 single-effect cases above the threshold: top-1 (first attributed effect is the true one) / top-2 (true
 effect in the two best-ranked), magnitude error |fitted - true| / |true - neutral| (median), held-out gap
 shrinkage of the attributed model (median); false-positive rate: no-effect cases attributed to any effect.
 Top-1 is also given per signal band and at the decision threshold (chi2 >= 25), so the choice is visible.
 
-Gap-shrink floors (truth-aware, computed after unsealing): no model of the *reference* subject can remove
-the measurement noise nor the blind subject's other anatomy. ``noise_floor_max_shrink`` = 1 - RMSE(noise sd)
-/ baseline RMSE (relative residuals); ``oracle_max_shrink`` = 1 - RMSE(reference + true effect at the true
-magnitude - measured) / baseline RMSE (noise and anatomy). The shrink is reported raw and divided by each.
+Gap-shrink floors (truth-aware, computed after unsealing): no model the diagnosis can build removes the
+measurement noise nor what it does not know of the subject (strengths, geometry; in the stress mode its anatomy). ``noise_floor_max_shrink`` = 1 - RMSE(noise sd)
+/ baseline RMSE (relative residuals); ``oracle_max_shrink`` = 1 - RMSE(diagnosis model + true effect at the true
+magnitude - measured) / baseline RMSE (noise and the unknowns). The shrink is reported raw and divided by each.
 """
 
 from __future__ import annotations
@@ -34,6 +49,7 @@ import itertools
 import json
 import logging
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +71,15 @@ log = logging.getLogger(__name__)
 
 NOISE_REL = 0.03
 STRENGTH_SD = 0.10
+#: Per-level flexion freedom (deg) of the blind check's model runs, generation and diagnosis alike
+#: (``RunOptions.posture_compliance_deg``: linearised force-dependent kinematics). Measured on the 3 mm
+#: reference subject and pool subject 0 over the 15 catalogue cases (``python -m bench diagnosis``, settings):
+#: 0 deg carries 10 (flexion 30/40 deg and the 10 kg flexion 30 case need reserves), 1 deg 12 (the 20 kg chest
+#: case does not converge), 2, 3 and 4 deg carry 13 (never the 20 kg at 55 cm nor the round-back lift). 3 deg:
+#: one degree of margin over the smallest sufficient bound for subjects with weaker muscles and for effects
+#: that take muscle capacity away (sigma_max 0.6 MPa, co-contraction), so that deep cases are not dropped for
+#: most blind draws.
+POSTURE_COMPLIANCE_DEG = 3.0
 #: Decision threshold of the diagnosis (generalised chi^2 of the fitted change) and the detection limit
 #: (95% detection probability against the noise at that decision threshold, Currie 1968).
 DECISION_CHI2 = MIN_SIGNAL_CHI2
@@ -67,14 +92,30 @@ EMG_GROUP = "longissimus"
 EMG_SD_MIN = 0.01
 P_NONE = 0.15
 P_PAIR = 0.15
+#: Blind modes. ``patient`` (headline, what ``lumbarload diagnose --patient DIR`` does): the data come from the
+#: pool phantom's ground-truth model (analytic landmarks and masses of ``phantom.truth``, muscle strengths
+#: perturbed per group) and the diagnosis runs on the model the normal pipeline builds from that phantom's CT
+#: and masks with nominal strengths; what it cannot know is the strengths, the true geometry and masses, and
+#: the noise. ``reference`` (stress test): the data come from the pool phantom's CT-built model with perturbed
+#: strengths and the diagnosis runs on the *reference* subject (other anatomy).
+MODES: tuple[str, ...] = ("patient", "reference")
+HEADLINE_MODE = "patient"
+#: Case sets: ``deep`` (default, with posture compliance) adds the catalogue's deeper flexion and hand-load
+#: cases the muscles carry with ``POSTURE_COMPLIANCE_DEG``; ``shallow`` is the set of prescribed kinematics
+#: (session 2: every case muscle-only without compliance, flexion up to 20 deg).
+CASE_SETS: tuple[str, ...] = ("deep", "shallow")
+_SHALLOW_CATALOGUE = "standing,flexion_10,flexion_20,standing_10kg,flexion_10_10kg,arms_elevated,axial_rotation_20"
+_DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_10kg,flexion_30_10kg,lateral_bending_20"
 
 
-def blind_cases():
-    """The load cases of the blind check (moderate loads every subject's muscles can carry at 1 MPa)."""
+def blind_cases(case_set: str = "deep"):
+    """The load cases of the blind check (``CASE_SETS``; standing first)."""
     from musclemodel.types import LoadCase
     from pipeline.loadcases import select_load_cases
 
-    cat = select_load_cases("standing,flexion_10,flexion_20,standing_10kg,flexion_10_10kg,arms_elevated,axial_rotation_20")
+    if case_set not in CASE_SETS:
+        raise MeasurementError("case_set", f"unknown blind case set {case_set!r}", f"use one of {', '.join(CASE_SETS)}")
+    cat = select_load_cases(_SHALLOW_CATALOGUE)
     extra = (
         LoadCase("flexion_5", trunk_flexion_deg=5.0),
         LoadCase("chest_5kg_20cm", hand_load_kg=5.0, hand_load_distance_cm=20.0, arm_elevation_deg=60.0),
@@ -82,7 +123,17 @@ def blind_cases():
                  arm_elevation_deg=45.0),
         LoadCase("lateral_bending_10", lateral_bending_deg=10.0),
     )
-    return tuple(cat) + extra
+    deep = tuple(select_load_cases(_DEEP_CATALOGUE)) if case_set == "deep" else ()
+    return tuple(cat) + extra + deep
+
+
+def blind_options(case_set: str = "deep"):
+    """``RunOptions`` of every model run of the blind check (generation and diagnosis alike): no reserves, no
+    CT muscle individualisation, posture compliance ``POSTURE_COMPLIANCE_DEG`` for the deep set (0: shallow)."""
+    from pipeline.run import RunOptions
+
+    return RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False,
+                      posture_compliance_deg=POSTURE_COMPLIANCE_DEG if case_set == "deep" else 0.0)
 
 
 def subject_params(k: int, *, voxel_mm: float):
@@ -99,22 +150,54 @@ def subject_params(k: int, *, voxel_mm: float):
                         sex="male" if k % 2 == 0 else "female", seed=20240601 + k)
 
 
-def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options):
-    """Patient model of subject ``k`` (phantom written once into ``cache_dir``; muscle strengths perturbed)."""
+def perturb_strengths(pm, seed: int, sd: float = STRENGTH_SD):
+    """``pm`` with every muscle group's PCSA and maximal force scaled by one lognormal factor (sd ``sd``)."""
+    rng = np.random.default_rng(seed)
+    groups = sorted({m.group for m in pm.model.muscles})
+    f = dict(zip(groups, np.exp(rng.normal(0.0, sd, len(groups))), strict=True))
+    muscles = tuple(dataclasses.replace(m, pcsa_mm2=m.pcsa_mm2 * f[m.group], max_force_n=m.max_force_n * f[m.group])
+                    for m in pm.model.muscles)
+    return dataclasses.replace(pm, model=dataclasses.replace(pm.model, muscles=muscles))
+
+
+def _phantom(k: int, cache_dir: Path, voxel_mm: float):
     from phantom import generate_phantom, write_phantom
-    from pipeline.run import _inputs_from_phantom_files, build_patient_model
 
     d = Path(cache_dir) / ("reference" if k < 0 else f"subject_{k:02d}")
-    files = write_phantom(generate_phantom(subject_params(k, voxel_mm=voxel_mm)), d)
+    ph = generate_phantom(subject_params(k, voxel_mm=voxel_mm))
+    return ph, write_phantom(ph, d), d
+
+
+def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb: bool = True):
+    """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks (written once
+    into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle strengths unless ``perturb`` is False."""
+    from pipeline.run import _inputs_from_phantom_files, build_patient_model
+
+    _, files, d = _phantom(k, cache_dir, voxel_mm)
     pm = build_patient_model(_inputs_from_phantom_files(files, d.name), options, timings={})
-    if k >= 0:
-        rng = np.random.default_rng(2000 + k)
-        groups = sorted({m.group for m in pm.model.muscles})
-        f = dict(zip(groups, np.exp(rng.normal(0.0, STRENGTH_SD, len(groups))), strict=True))
-        muscles = tuple(dataclasses.replace(m, pcsa_mm2=m.pcsa_mm2 * f[m.group], max_force_n=m.max_force_n * f[m.group])
-                        for m in pm.model.muscles)
-        pm = dataclasses.replace(pm, model=dataclasses.replace(pm.model, muscles=muscles))
-    return pm
+    return perturb_strengths(pm, 2000 + k) if k >= 0 and perturb else pm
+
+
+def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct_pm=None):
+    """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses (``phantom.truth``)
+    instead of those extracted from its CT, muscle strengths perturbed per group (the same draw as
+    ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
+    from phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
+    from pipeline.mechanics import build_patient_spine_model
+    from pipeline.run import _inputs_from_phantom_files, build_patient_model
+
+    d = Path(cache_dir) / f"subject_{k:02d}"
+    if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
+        truth = load_truth(d / "truth.json")
+    else:
+        ph, files, d = _phantom(k, cache_dir, voxel_mm)
+        truth = ph.truth
+        ct_pm = build_patient_model(_inputs_from_phantom_files(files, d.name), options, timings={}, with_model=False)
+    lm = truth_to_spine_landmarks(truth, case_id=d.name)
+    masses = truth_to_segment_masses(truth)
+    model = build_patient_spine_model(ct_pm.images, lm, masses, options)
+    pm = dataclasses.replace(ct_pm, landmarks=lm, masses=masses, model=model, extras={})
+    return perturb_strengths(pm, 2000 + k)
 
 
 def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
@@ -219,43 +302,152 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
 
 #: Pool subjects of the diagnosis (subject-variability covariance) are numbered from here: never blind subjects.
 ANATOMY_POOL_OFFSET = 100
+#: Seeds of the strength draws of the patient mode's uncertainty pool (never a blind subject's own draw, 2000 + k).
+UNCERTAINTY_SEED = 50_000
+
+
+@dataclass(frozen=True, eq=False)
+class DiagnosisSide:
+    """What the diagnosis of a blind case works with: its model (``base``), that model's predictions, response
+    surfaces and uncertainty pool (predictions whose spread enters the residual covariance), and the detection
+    limits and sensitivity cosines of the effects on it."""
+
+    key: str
+    base: Variant
+    baseline: dict
+    surfaces: dict
+    pool_predictions: tuple
+    thresholds: dict
+    cosines: dict
+
+
+#: Packages whose sources decide a diagnosis side's predictions (the cache key of its surfaces includes their hash).
+_PHYSICS_PACKAGES: tuple[str, ...] = ("landmarks", "musclemodel", "solvers", "pipeline", "phantom")
+
+
+def physics_fingerprint() -> str:
+    """sha256 over the sources and data of ``_PHYSICS_PACKAGES`` (a surface cache is stale when the model changes)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in _PHYSICS_PACKAGES:
+        for f in sorted((root / pkg).rglob("*")):
+            if f.suffix in (".py", ".csv", ".toml") and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _side_key(mode: str, k: int, cases, options, effects, n_pool: int, voxel_mm: float) -> str:
+    return json.dumps({"physics": physics_fingerprint(), "mode": mode, "subject": k if mode == "patient" else -1, "voxel_mm": voxel_mm,
+                       "cases": [c.name for c in cases], "compliance_deg": float(options.posture_compliance_deg),
+                       "effects": [[e.name, list(e.grid)] for e in effects], "n_pool": n_pool}, sort_keys=True)
+
+
+def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, effects, n_pool: int, voxel_mm: float,
+                   cache_dir: Path | None = None, progress=None) -> DiagnosisSide:
+    """The diagnosis model of blind subject ``k`` in ``mode`` (``MODES``), with its response surfaces.
+
+    ``patient``: the model the normal pipeline builds from subject ``k``'s CT and masks, nominal strengths; its
+    uncertainty pool is ``n_pool`` strength draws of that model (lognormal sd ``STRENGTH_SD`` per group, the prior
+    of the unknown strengths). ``reference``: the reference subject; the pool is ``n_pool`` other subjects
+    (anatomy). Surfaces and pool predictions are cached in ``cache_dir`` (pickle, keyed by mode, subject, cases,
+    compliance, effect grids) so that parallel workers compute each subject once.
+    """
+    import pickle
+
+    from lumbarload.atomic import write_bytes_atomic
+
+    key = _side_key(mode, k, cases, options, effects, n_pool, voxel_mm)
+    if mode == "patient":
+        pm = build_subject(k, subjects_dir, voxel_mm=voxel_mm, options=options, perturb=False)
+    elif mode == "reference":
+        pm = build_subject(-1, subjects_dir, voxel_mm=voxel_mm, options=options)
+    else:
+        raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")
+    base = Variant(pm, tuple(cases), options)
+    path = None if cache_dir is None else Path(cache_dir) / f"side_{mode}_{k if mode == 'patient' else 'ref'}.pkl"
+    cached = None
+    if path is not None and path.exists():
+        cached = pickle.loads(path.read_bytes())
+        if cached.get("key") != key:
+            cached = None
+    if cached is None:
+        baseline = predict(base)
+        surfaces = response_surfaces(base, effects, baseline=baseline, progress=progress)
+        if mode == "patient":
+            pool = tuple(predict(Variant(perturb_strengths(pm, UNCERTAINTY_SEED + 100 * k + j), base.cases, options))
+                         for j in range(n_pool))
+        else:
+            pool = tuple(predict(Variant(build_subject(ANATOMY_POOL_OFFSET + j, subjects_dir, voxel_mm=voxel_mm,
+                                                       options=options), base.cases, options)) for j in range(n_pool))
+        cached = {"key": key, "baseline": baseline, "surfaces": surfaces, "pool": pool}
+        if path is not None:
+            write_bytes_atomic(path, pickle.dumps(cached))
+    baseline, surfaces, pool = cached["baseline"], cached["surfaces"], tuple(cached["pool"])
+    # detection limits on the diagnosis model's own (noise-level) measurements
+    like = observations(synthetic_measurements(baseline, cases, NOISE_REL, np.random.default_rng(0), "detect"))
+    vec = prediction_vector(baseline, like)
+    like = with_anatomy(like, vec, [prediction_vector(p, like) for p in pool])
+    return DiagnosisSide(key, base, baseline, surfaces, pool, detectability(surfaces, vec, like),
+                         sensitivity_cosines(surfaces, vec, like))
+
+
+def median_thresholds(per_subject: dict) -> dict:
+    """Per effect and direction the median detection limit over the diagnosis sides (inf when most never reach it)."""
+    sides = list(per_subject.values())
+    if len(sides) == 1:
+        return sides[0]
+    return {e: {d: float(np.median([s[e][d] for s in sides])) for d in sides[0][e]} for e in sides[0]}
 
 
 def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, ...] | None = None, n_subjects: int = 3,
-                   n_anatomy: int = 4, voxel_mm: float = 3.0, n_bootstrap: int = 20, progress=None) -> dict:
-    """Run ``n_cases`` blind cases; writes sealed/, cases.csv, summary.json, confusion.csv/png into ``out_dir``."""
+                   n_anatomy: int = 4, voxel_mm: float = 3.0, n_bootstrap: int = 20, mode: str = HEADLINE_MODE,
+                   case_set: str = "deep", subjects=None, cache_dir=None, progress=None) -> dict:
+    """Run ``n_cases`` blind cases; writes sealed/, cases.csv, summary.json/md, confusion.csv/png into ``out_dir``.
+
+    ``mode``: ``MODES`` (module docstring); ``subjects``: the pool subjects drawn from (default ``range(n_subjects)``);
+    ``n_anatomy``: size of the diagnosis's uncertainty pool (other subjects in ``reference`` mode, strength draws of
+    the diagnosed model in ``patient`` mode); ``cache_dir``: shared cache of the diagnosis sides' surfaces.
+    """
     from diagnosis.effects import select_effects
     from lumbarload.atomic import write_text_atomic
-    from pipeline.run import RunOptions
 
+    if mode not in MODES:
+        raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")
     out = Path(out_dir)
     (out / "sealed").mkdir(parents=True, exist_ok=True)
     effects = select_effects(None) if effects is None else effects
-    options = RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False)
-    cases = blind_cases()
-    ref = build_subject(-1, out / "subjects", voxel_mm=voxel_mm, options=options)
-    ref_base = Variant(ref, cases, options)
-    ref_pred = predict(ref_base)
-    surfaces = response_surfaces(ref_base, effects, baseline=ref_pred, progress=progress)
-    pool = [Variant(build_subject(k, out / "subjects", voxel_mm=voxel_mm, options=options), cases, options)
-            for k in range(n_subjects)]
-    pool_pred = [predict(v) for v in pool]
-    anatomy_pred = [predict(Variant(build_subject(ANATOMY_POOL_OFFSET + k, out / "subjects", voxel_mm=voxel_mm,
-                                                  options=options), cases, options)) for k in range(n_anatomy)]
+    options = blind_options(case_set)
+    cases = blind_cases(case_set)
+    subjects = list(range(n_subjects)) if subjects is None else [int(k) for k in subjects]
+    sdir = out / "subjects"
+    sides: dict[int, DiagnosisSide] = {}
+    for k in (subjects if mode == "patient" else subjects[:1]):
+        sides[k] = diagnosis_side(mode, k, sdir, cases=cases, options=options, effects=effects, n_pool=n_anatomy,
+                                  voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
+
+    def side_of(k: int) -> DiagnosisSide:
+        return sides[k] if mode == "patient" else sides[subjects[0]]
+
+    gen = {}
+    for k in subjects:
+        if mode == "patient":
+            ct_pm = side_of(k).base.pm
+            gen[k] = Variant(build_truth_subject(k, sdir, voxel_mm=voxel_mm, options=options, ct_pm=ct_pm), cases, options)
+        else:
+            gen[k] = Variant(build_subject(k, sdir, voxel_mm=voxel_mm, options=options), cases, options)
+    gen_pred = {k: predict(v) for k, v in gen.items()}
     if progress is not None:
-        progress(f"[blindcheck] reference + {n_subjects} subjects built; {len(effects)} effects")
-    # detectability on the reference subject's noise-free measurements
-    ref_meas = synthetic_measurements(ref_pred, cases, NOISE_REL, np.random.default_rng(0), "reference")
-    obs_ref = observations(ref_meas)
-    ref_vec = prediction_vector(ref_pred, obs_ref)
-    obs_ref = with_anatomy(obs_ref, ref_vec, [prediction_vector(p, obs_ref) for p in anatomy_pred])
-    thresholds = detectability(surfaces, ref_vec, obs_ref)
-    cosines = sensitivity_cosines(surfaces, ref_vec, obs_ref)
+        progress(f"[blindcheck] {mode} mode: {len(sides)} diagnosis side(s), {len(subjects)} subjects; {len(effects)} effects")
+    thresholds_per = {("ref" if mode == "reference" else str(k)): s.thresholds for k, s in sides.items()}
+    thresholds = median_thresholds(thresholds_per)
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_cases):
         u = rng.uniform()
-        k = int(rng.integers(0, n_subjects))
+        k = subjects[int(rng.integers(0, len(subjects)))]
         if u < P_NONE:
             chosen = []
         elif u < P_NONE + P_PAIR:
@@ -263,14 +455,14 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         else:
             chosen = [int(rng.integers(0, len(effects)))]
         truth = []
-        v = pool[k]
+        v = gen[k]
         for j in chosen:
             e = effects[j]
             lo, hi = e.literature_range
             m = float(rng.choice([g for g in e.grid if g != e.neutral])) if e.discrete else float(rng.uniform(lo, hi))
             truth.append({"effect": e.name, "magnitude": m})
             v = e.apply(v, m)
-        pred = pool_pred[k] if not chosen else predict(v)
+        pred = gen_pred[k] if not chosen else predict(v)
         try:
             meas = synthetic_measurements(pred, cases, NOISE_REL, rng, f"blind_{i:04d}")
         except MeasurementError:  # the subject cannot stand with this effect: no data to diagnose
@@ -281,22 +473,32 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
             continue
         sealed = out / "sealed" / f"case_{i:04d}.json"
         write_text_atomic(sealed, json.dumps({"subject": k, "effects": truth}) + "\n")
-        del truth  # the diagnosis below sees only ``meas``
-        d = diagnose(meas, ref_base, effects, surfaces=surfaces, baseline=ref_pred, pool_predictions=anatomy_pred,
-                     n_bootstrap=n_bootstrap,
-                     seed=seed + i, verify=False)
+        del truth  # the diagnosis below sees only ``meas`` and its own model
+        side = side_of(k)
+        d = diagnose(meas, side.base, effects, surfaces=side.surfaces, baseline=side.baseline,
+                     pool_predictions=side.pool_predictions, n_bootstrap=n_bootstrap, seed=seed + i, verify=False)
         truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
         obs = observations(meas)
-        ref_vec_i = prediction_vector(ref_pred, obs)
-        obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in anatomy_pred])
-        row = _score(i, k, truth, d, effects, thresholds, truth_scores(surfaces, truth, ref_vec_i, obs_u))
+        ref_vec_i = prediction_vector(side.baseline, obs)
+        obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
+        extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u)
+        extra["n_observations"] = len(obs)
+        if len(truth) == 2:
+            sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
+            extra["pair_signals_chi2"] = "+".join(f"{x:.4g}" for x in sig)
+            extra["pair_both_detectable"] = bool(min(sig) >= DETECT_CHI2)
+        row = _score(i, k, truth, d, effects, thresholds, extra)
         row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
-                                                      prediction_vector(pool_pred[k], obs)) if chosen else math.nan
+                                                      prediction_vector(gen_pred[k], obs)) if chosen else math.nan
         rows.append(row)
         if progress is not None and (i + 1) % 25 == 0:
             progress(f"[blindcheck] {i + 1}/{n_cases} cases")
     summary = summarise(rows, effects, thresholds)
-    summary.update({"sensitivity_cosines": cosines, "n_cases": n_cases, "seed": seed, "n_subjects": n_subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
+    cosines = next(iter(sides.values())).cosines
+    summary.update({"mode": mode, "case_set": case_set, "posture_compliance_deg": float(options.posture_compliance_deg),
+                    "detectability_thresholds_per_side": thresholds_per,
+                    "sensitivity_cosines": cosines, "n_cases": n_cases, "seed": seed, "n_subjects": len(subjects),
+                    "subjects": subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
                     "noise_rel": NOISE_REL, "strength_sd": STRENGTH_SD,
                     "load_cases": [c.name for c in cases], "levels": list(BLIND_LEVELS)})
     import pandas as pd
@@ -381,6 +583,19 @@ def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> di
     return row
 
 
+def _truthy(x) -> bool:
+    """A flag read back from cases.csv (bool, 'True'/'False', NaN for rows without it)."""
+    if isinstance(x, str):
+        return x.strip().lower() == "true"
+    return bool(x) and not (isinstance(x, float) and math.isnan(x))
+
+
+def _n_true_attributed(r) -> int:
+    """How many of a pair's true effects the diagnosis attributed."""
+    attributed = set(str(r["predicted"]).split("+"))
+    return len(set(str(r["true_effects"]).split("+")) & attributed)
+
+
 def _mean_of(rows, key: str) -> float:
     return float(np.mean([bool(r[key]) for r in rows])) if rows else math.nan
 
@@ -398,6 +613,7 @@ def summarise(rows, effects, thresholds) -> dict:
     nones = [r for r in rows if r["true_effects"] == "none"]
     pairs = [r for r in rows if "+" in r["true_effects"]]
     decided = [r for r in singles if r.get("above_decision", r["above_threshold"])]
+    pairs_det = [r for r in pairs if _truthy(r.get("pair_both_detectable", False))]
     bands = []
     for lo, hi in itertools.pairwise(SIGNAL_BANDS):
         rs = [r for r in singles if lo <= r.get("expected_signal_chi2", math.nan) < hi]
@@ -430,6 +646,11 @@ def summarise(rows, effects, thresholds) -> dict:
         "n_unsolvable": len(unsolvable), "n_above_threshold": len(above), "n_single": len(singles), "n_none": len(nones), "n_pairs": len(pairs),
         "pair_both_attributed_rate": float(np.mean([r["top1"] for r in pairs])) if pairs else math.nan,
         "pair_both_in_top2_rate": float(np.mean([r["top2"] for r in pairs])) if pairs else math.nan,
+        "n_pairs_both_detectable": len(pairs_det),
+        "pair_both_attributed_rate_both_detectable": _mean_of(pairs_det, "top1"),
+        "pair_both_in_top2_rate_both_detectable": _mean_of(pairs_det, "top2"),
+        "pair_one_attributed_rate_both_detectable": float(np.mean([_n_true_attributed(r) >= 1 for r in pairs_det])) if pairs_det else math.nan,
+        "single_extra_effect_rate": float(np.mean([str(r["predicted"]).count("+") >= 1 for r in above])) if above else math.nan,
         "top1_accuracy_all_single": float(np.mean([r["top1"] for r in singles])) if singles else math.nan,
         "detectability_thresholds": thresholds,
         "detect_chi2": DETECT_CHI2, "decision_chi2": DECISION_CHI2,
@@ -443,6 +664,14 @@ def summarise(rows, effects, thresholds) -> dict:
         "confusion_above_threshold": confusion,
         "per_effect": per,
     }
+
+
+MODE_TEXT = {
+    "patient": "headline: data from the subject's ground-truth model (analytic phantom geometry and masses, perturbed "
+               "strengths); diagnosis on the model the pipeline builds from that subject's CT and masks, nominal strengths",
+    "reference": "stress test: data from another subject's CT-built model with perturbed strengths; diagnosis on the "
+                 "reference subject",
+}
 
 
 def _f(x, fmt=".2f") -> str:
@@ -462,12 +691,14 @@ def format_summary(summary: dict) -> str:
     L = ["# lumbarload blind check", "",
          f"{s.get('n_cases', '?')} blind cases (seed {s.get('seed', s.get('seeds', '?'))}): {s['n_single']} single-effect, "
          f"{s['n_pairs']} two-effect, {s['n_none']} no-effect, {s['n_unsolvable']} unsolvable.", "",
+         f"Mode: **{s.get('mode', '?')}** ({MODE_TEXT.get(s.get('mode'), '?')}); case set {s.get('case_set', '?')}, "
+         f"posture compliance +-{_f(s.get('posture_compliance_deg'), 'g')} deg per level, generation and diagnosis alike.", "",
          "## Definitions", "",
          f"- Decision threshold (what the diagnosis uses to attribute): the fitted change is a 5-sigma signal, generalised "
          f"chi2 >= {_f(s['decision_chi2'], '.0f')} (noise + subject-variability covariance), besides held-out and in-sample "
          "chi2 drops >= 9 and held-out RMSE shrink >= 10%.",
-         f"- Detection limit (which cases count for top-1, magnitude and shrink): the truth's expected signal on the reference "
-         f"subject reaches chi2 >= {_f(s['detect_chi2'], '.1f')} = (5 + 1.645)^2, the signal detected with 95% probability "
+         f"- Detection limit (which cases count for top-1, magnitude and shrink): the truth's expected signal on the diagnosis "
+         f"model reaches chi2 >= {_f(s['detect_chi2'], '.1f')} = (5 + 1.645)^2, the signal detected with 95% probability "
          "against the noise at that decision threshold (Currie 1968). It is computed from the model and the noise, never "
          "from the diagnosis outcomes.",
          "- Per effect, the departure from neutral at which the limit is reached (below / above neutral; inf = never within "
@@ -492,7 +723,11 @@ def format_summary(summary: dict) -> str:
           f"| shrink / noise ceiling (median) | {_f(s.get('gap_shrink_relative_to_noise_floor_median'))} | |",
           f"| shrink / oracle ceiling (median) | {_f(s.get('gap_shrink_relative_to_oracle_median'))} | |",
           f"| two-effect cases: both attributed / both in top-2 | {_f(s['pair_both_attributed_rate'])} / "
-          f"{_f(s['pair_both_in_top2_rate'])} | |", "",
+          f"{_f(s['pair_both_in_top2_rate'])} (n={s['n_pairs']}) | |",
+          f"| two-effect cases with both effects above the detection limit: both / at least one attributed, both in top-2 | "
+          f"{_f(s.get('pair_both_attributed_rate_both_detectable'))} / {_f(s.get('pair_one_attributed_rate_both_detectable'))}, "
+          f"{_f(s.get('pair_both_in_top2_rate_both_detectable'))} (n={s.get('n_pairs_both_detectable', '?')}) | |",
+          f"| single-effect cases above the limit given a second (spurious) effect | {_f(s.get('single_extra_effect_rate'))} | |", "",
           "## Detection curve (single-effect cases by the truth's expected signal)", "",
           "| expected chi2 | n | top-1 | top-2 | attributed to any effect |", "|---|---|---|---|---|"]
     for b in s.get("top1_by_signal_band", []):

@@ -34,6 +34,12 @@ def register(subparsers) -> None:
     p.add_argument("--subjects", type=int, default=3)
     p.add_argument("--effects", default="all")
     p.add_argument("--voxel-mm", type=float, default=3.0)
+    p.add_argument("--mode", choices=("patient", "reference"), default="patient",
+                   help="patient (default): data from each subject's ground-truth model, diagnosis on its CT-built model; "
+                   "reference: diagnosis on the reference subject (stress test)")
+    p.add_argument("--case-set", choices=("deep", "shallow"), default="deep",
+                   help="deep (default): with the deeper flexion and hand-load cases and posture compliance; shallow: "
+                   "flexion up to 20 deg, prescribed kinematics")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(handler=_blindcheck)
 
@@ -83,7 +89,8 @@ def _blindcheck(args: argparse.Namespace) -> int:
     from diagnosis.effects import select_effects
 
     s = run_blindcheck(args.cases, args.seed, args.out, effects=select_effects(args.effects), n_subjects=args.subjects,
-                       voxel_mm=args.voxel_mm, progress=_progress)
+                       voxel_mm=args.voxel_mm, mode=args.mode, case_set=args.case_set, cache_dir=args.out / "cache",
+                       progress=_progress)
     print(f"blindcheck: top1 {s['top1_accuracy']:.2f}, top2 {s['top2_accuracy']:.2f}, magnitude error "
           f"{s['magnitude_error_median']:.2f}, gap shrink {s['gap_shrink_median']:.2f}, false positives "
           f"{s['false_positive_rate']:.2f}; {args.out / 'summary.json'}")

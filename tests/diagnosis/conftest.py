@@ -10,10 +10,10 @@ def blind_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def reference_variant(blind_dir):
-    from diagnosis.blindcheck import blind_cases, build_subject
+    from diagnosis.blindcheck import blind_cases, blind_options, build_subject
     from diagnosis.model import Variant
-    from pipeline.run import RunOptions
 
-    options = RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False)
+    # the effects' physical directions are checked on the shallow set with prescribed kinematics (faster)
+    options = blind_options("shallow")
     pm = build_subject(-1, blind_dir / "subjects", voxel_mm=3.0, options=options)
-    return Variant(pm, blind_cases(), options)
+    return Variant(pm, blind_cases("shallow"), options)

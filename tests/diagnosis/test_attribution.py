@@ -133,3 +133,33 @@ def test_every_library_grid_contains_the_neutral_value_and_covers_the_literature
         assert e.neutral in e.grid, e.name
         assert min(e.grid) <= e.literature_range[0] and max(e.grid) >= e.literature_range[1], e.name
         assert list(e.grid) == sorted(e.grid), e.name
+
+
+def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
+    """A precise second effect whose rows carry little of the RMSE (other rows have a large, unexplained scatter
+    with a large sd) joins by its chi^2 evidence; a pure-noise candidate does not."""
+    from diagnosis.attribution import accepts_addition, marginal_signal_chi2
+
+    rng = np.random.default_rng(11)
+    f1 = np.linspace(0, 1, 8)
+    f2 = np.array([0, 0, 0, 0, 1, 0, 1, 1], float)
+    noisy = np.array([1, 1, 1, 1, 0, 0, 0, 0], bool)
+    a = _surface("a", np.linspace(0, 1, 5), lambda t: 1.0 + 0.5 * f1 * t)
+    b = _surface("b", np.linspace(0, 1, 5), lambda t: 1.0 + 0.02 * f2 * t)
+    sd = np.where(noisy, 0.08, 0.002)
+    meas = 1.0 + 0.5 * f1 * 0.8 + 0.02 * f2 * 0.7 + np.where(noisy, 0.08, 0.002) * rng.standard_normal(8)
+    obs = dataclasses.replace(_obs(meas, 0.01), sd=sd)
+    surf = {"a": a, "b": b}
+    ranking = rank_effects(surf, obs, np.ones(8), n_bootstrap=10)
+    steps = greedy_combination(surf, obs, np.ones(8), ranking, n_bootstrap=10)
+    assert [s.names for s in steps] == [("a",), ("a", "b")]
+    first, pair = steps
+    # the RMSE gain alone (session 2's 10% rule) would have refused it
+    assert pair.heldout_rmse_after_pct > 0.9 * first.heldout_rmse_after_pct
+    assert marginal_signal_chi2([a, b], obs, np.ones(8), pair.magnitude, 1) >= 25
+    assert accepts_addition(first, pair, 25.0) and not accepts_addition(first, pair, 24.0)
+    # a candidate that only fits noise is refused
+    c = _surface("c", np.linspace(0, 1, 5), lambda t: 1.0 + 0.001 * np.cos(7 * f1) * t)
+    steps = greedy_combination({"a": a, "c": c}, obs, np.ones(8), rank_effects({"a": a, "c": c}, obs, np.ones(8),
+                                                                               n_bootstrap=10), n_bootstrap=10)
+    assert [s.names for s in steps] == [("a",)]

@@ -6,35 +6,64 @@ import json
 import numpy as np
 import pytest
 
-from diagnosis.blindcheck import run_blindcheck, summarise
+from diagnosis.blindcheck import POSTURE_COMPLIANCE_DEG, run_blindcheck, summarise
+
+
+def _coarse_effects():
+    from diagnosis.effects import effect_by_name
+
+    # two effects on coarse grids (3 real-model points each) keep the test short; the scoring is the benchmark's
+    coarse = {"intra_abdominal_pressure": (0.0, 7.5, 15.0), "cor_posterior_shift": (0.0, 0.375, 0.75)}
+    return tuple(dataclasses.replace(effect_by_name(n), grid=g) for n, g in coarse.items())
 
 
 def test_small_blindcheck_runs_and_scores(blind_dir):
+    """Headline (patient) mode on the deep case set with posture compliance: the data come from the subject's
+    ground-truth model, the diagnosis runs on its CT-built model; the truth is sealed before the diagnosis."""
     out = blind_dir / "run"
-    from diagnosis.effects import effect_by_name
-
-    # three effects on coarse grids (4 real-model points each) keep the test short; the scoring is the benchmark's
-    coarse = {"intra_abdominal_pressure": (0.0, 5.0, 10.0, 15.0), "co_contraction": (0.0, 0.025, 0.05, 0.075),
-              "cor_posterior_shift": (0.0, 0.25, 0.5, 0.75)}
-    effects = tuple(dataclasses.replace(effect_by_name(n), grid=g) for n, g in coarse.items())
-    s = run_blindcheck(6, 11, out, effects=effects, n_subjects=1, n_anatomy=1, n_bootstrap=5)
+    s = run_blindcheck(4, 11, out, effects=_coarse_effects(), n_subjects=1, n_anatomy=1, n_bootstrap=5)
     for key in ("top1_accuracy", "top2_accuracy", "magnitude_error_median", "gap_shrink_median", "false_positive_rate",
-                "per_effect", "detectability_thresholds"):
+                "per_effect", "detectability_thresholds", "pair_both_attributed_rate_both_detectable"):
         assert key in s
+    assert s["mode"] == "patient" and s["posture_compliance_deg"] == POSTURE_COMPLIANCE_DEG
+    assert {"flexion_30", "standing_flexed_40", "standing_20kg_20cm"} <= set(s["load_cases"])
     sealed = sorted((out / "sealed").glob("case_*.json"))
-    assert len(sealed) == 6
+    assert len(sealed) == 4
     assert all("effects" in json.loads(p.read_text()) for p in sealed)
     assert (out / "confusion.csv").exists() and (out / "summary.json").exists()
-    assert "Detection limit" in (out / "summary.md").read_text()
+    text = (out / "summary.md").read_text()
+    assert "Detection limit" in text and "Mode: **patient**" in text
     thr = s["detectability_thresholds"]
     # no effect is detectable at an infinitesimal magnitude; the CoR shift only moves joints (never below neutral)
     assert all(v > 0 for sides in thr.values() for v in sides.values())
     assert thr["cor_posterior_shift"]["below"] == float("inf")
+    # with the deep cases the CoR shift becomes detectable within its literature range (never on the shallow set)
+    assert thr["cor_posterior_shift"]["above"] <= 0.5
     bands = s["top1_by_signal_band"]
     assert sum(b["n"] for b in bands) == s["n_single"]
     assert s["n_anatomy_pool"] == 1
     rows = (out / "cases.csv").read_text().splitlines()
-    assert len(rows) == 7  # header + one row per blind case, whether diagnosable or not
+    assert len(rows) == 5  # header + one row per blind case, whether diagnosable or not
+
+
+def test_truth_subject_differs_from_the_ct_model_only_by_what_the_diagnosis_cannot_know(blind_dir):
+    """The generating model has the phantom's analytic geometry and masses and perturbed strengths; the diagnosed
+    model is the pipeline's from the same CT with nominal strengths: same muscles, other numbers."""
+    from diagnosis.blindcheck import blind_options, build_subject, build_truth_subject
+
+    options = blind_options("deep")
+    ct = build_subject(0, blind_dir / "run" / "subjects", voxel_mm=3.0, options=options, perturb=False)
+    truth = build_truth_subject(0, blind_dir / "run" / "subjects", voxel_mm=3.0, options=options, ct_pm=ct)
+    assert [m.name for m in ct.model.muscles] == [m.name for m in truth.model.muscles]
+    ratio = {}
+    for a, b in zip(ct.model.muscles, truth.model.muscles, strict=True):
+        ratio.setdefault(a.group, set()).add(round(b.max_force_n / a.max_force_n, 6) if a.max_force_n > 0 else 1.0)
+    assert any(abs(min(r) - 1.0) > 0.01 for r in ratio.values())  # strengths perturbed per group...
+    # ...and the extracted joint centres are not the analytic ones (within a few mm: the extraction error)
+    d = [np.linalg.norm(np.asarray(a.frame.origin_mm) - np.asarray(b.frame.origin_mm))
+         for a, b in zip(ct.landmarks.joints, truth.landmarks.joints, strict=True)]
+    assert 0.0 < max(d) < 6.0
+    assert truth.masses.segments != ct.masses.segments
 
 
 def test_summary_scoring_counts():
