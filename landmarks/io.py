@@ -107,8 +107,11 @@ def _stem(path: Path) -> str:
     return name
 
 
-def _load_nifti(path: Path, role: str) -> nib.Nifti1Image:
-    """Open a NIfTI file, refusing missing, empty, not-an-image and corrupt-header files."""
+def _load_nifti(path: Path, role: str) -> tuple[nib.Nifti1Image, bytes]:
+    """Open a NIfTI file, refusing missing, empty, not-an-image and corrupt-header files.
+
+    Returns the image and the file's (decompressed) bytes, which hold the voxel data (``_read_data``).
+    """
     path = Path(path)
     if not path.exists():
         raise UnreadableImageError(str(path), f"the {role} file does not exist", "check the path")
@@ -166,17 +169,39 @@ def _load_nifti(path: Path, role: str) -> nib.Nifti1Image:
         raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt: the header declares shape "
                                    f"{img.shape} of {dtype} from byte {offset} on ({needed} bytes in all), the file holds "
                                    f"{len(raw)} bytes", "copy or export the file again")
-    return img
+    return img, raw
 
 
-def _read_data(img: nib.Nifti1Image, path: Path, role: str, *, scaled: bool) -> NDArray:
-    """Read the voxel data, turning truncated/corrupt compressed data into ``UnreadableImageError``."""
+def _voxels(img: nib.Nifti1Image, raw: bytes, dtype: np.dtype | type | None) -> NDArray:
+    """The voxel data of ``img`` read from ``raw`` (the file's bytes), scaled as nibabel scales them.
+
+    The same values as ``img.get_fdata(dtype=dtype)`` (``dtype`` a float type) or ``np.asanyarray(img.dataobj)``
+    (``dtype`` None: the stored type, unless the header scales), computed by nibabel's own
+    ``apply_read_scaling`` with the casts of ``ArrayProxy._get_scaled`` (nibabel 5); but the stored voxels are
+    a read-only view of ``raw`` instead of nibabel's copy of them (a 512 x 512 x 400 int16 volume: 210 MB and
+    a pass less). An unscaled result may therefore be that read-only view.
+    """
+    proxy = img.dataobj
+    stored = np.ndarray(proxy.shape, dtype=proxy.dtype, buffer=raw, offset=int(proxy.offset), order=proxy.order)
+    slope, inter = np.asanyarray(proxy.slope), np.asanyarray(proxy.inter)
+    if dtype is not None:
+        if np.can_cast(slope, dtype):
+            slope = slope.astype(dtype)
+        if np.can_cast(inter, dtype):
+            inter = inter.astype(dtype)
+    data = nib.volumeutils.apply_read_scaling(stored, slope, inter)
+    if dtype is not None:
+        data = data.astype(np.promote_types(data.dtype, dtype), copy=False).astype(dtype, copy=False)
+        if not data.flags.writeable:  # a float file of ``dtype`` unscaled: the view itself; own it, as nibabel does
+            data = data.copy(order="K")
+    return data
+
+
+def _read_data(img: nib.Nifti1Image, raw: bytes, path: Path, role: str, *, scaled: bool) -> NDArray:
+    """Read the voxel data (``_voxels``; float32 HU with ``scaled``), errors as ``UnreadableImageError``."""
     try:
-        if scaled:
-            data = img.get_fdata(dtype=np.float32)
-        else:
-            data = np.asanyarray(img.dataobj)
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, OverflowError) as exc:
+        data = _voxels(img, raw, np.float32 if scaled else None)
+    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError, OverflowError, TypeError) as exc:
         raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
                                    "copy or export the file again") from exc
     if data.ndim == 4:
@@ -196,10 +221,12 @@ def _read_label_array(path: Path, role: str, *, keep_dtype: bool = False,
                       ) -> tuple[NDArray[np.int16], NDArray[np.float64], nib.Nifti1Image]:
     """Integer labels (int16, or the stored integer type with ``keep_dtype``) of a mask file.
 
-    Float masks must hold integers.
+    Float masks must hold integers. The int16 labels are a new writable C-ordered array; with ``keep_dtype``
+    the stored array may be a read-only view of the file's bytes (``_voxels``).
     """
-    img = _load_nifti(path, role)
-    data = _read_data(img, path, role, scaled=False)
+    img, raw = _load_nifti(path, role)
+    data = _read_data(img, raw, path, role, scaled=False)
+    del raw  # ``data`` (a view) and ``img`` hold it while they are needed
     if np.issubdtype(data.dtype, np.floating):
         validate.check_integer_labels(data, str(path))
     elif data.dtype == np.bool_:
@@ -210,7 +237,23 @@ def _read_label_array(path: Path, role: str, *, keep_dtype: bool = False,
         raise LabelError(str(path), f"labels range {data.min()}..{data.max()}, outside 0..32767",
                          "pass a label mask with non-negative integer labels")
     # C order keeps the same (i, j, k) indices (no reorientation); NIfTI data arrive in Fortran order
-    return data.astype(np.int16, order="C", copy=False), _affine(img, path, role), img
+    return _c_order(data, np.int16), _affine(img, path, role), img
+
+
+def _c_order(data: NDArray, dtype: np.dtype | type) -> NDArray:
+    """``data`` as a writable C-ordered array of ``dtype`` (``data`` itself when it already is one).
+
+    A Fortran-ordered 3D volume is transposed plane by plane along the middle axis: each (i, k) plane is a
+    cache-friendly 2D transpose, where one ``astype(order="C")`` of a 512 x 512 x 400 int16 mask strides
+    through the whole volume (1.5-1.9 s against 0.2 s here). Values are copied unchanged.
+    """
+    if data.ndim != 3 or data.flags.c_contiguous or not data.flags.f_contiguous:
+        out = data.astype(dtype, order="C", copy=False)
+        return out if out.flags.writeable else out.copy()
+    out = np.empty(data.shape, dtype=dtype, order="C")
+    for j in range(data.shape[1]):
+        out[:, j, :] = data[:, j, :]
+    return out
 
 
 def read_ct(ct: Path) -> tuple[NDArray[np.float32], NDArray[np.float64], str]:
@@ -223,8 +266,9 @@ def read_ct(ct: Path) -> tuple[NDArray[np.float32], NDArray[np.float64], str]:
         hu, affine = read_dicom_series(ct)
         how = "DICOM series (rescale slope/intercept applied)"
     else:
-        img = _load_nifti(ct, "CT")
-        hu = _read_data(img, ct, "CT", scaled=True)
+        img, raw = _load_nifti(ct, "CT")
+        hu = _read_data(img, raw, ct, "CT", scaled=True)
+        del raw
         affine = _affine(img, ct, "CT")
         how = "NIfTI (scl_slope/scl_inter applied)"
     validate.check_ct_intensities(hu, str(ct))
