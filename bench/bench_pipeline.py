@@ -5,12 +5,17 @@ Scenarios, each in a fresh spawned process so its peak memory is its own:
 2. ``ct512``: the default phantom resampled onto a 512 x 512 x 400 grid at 0.8 mm (CT linear, masks nearest)
    with 20 load cases (the catalogue plus generated flexion/load variants); target <= 15 s and <= 2 GB peak.
    Resampling happens before the clock starts. ``--quick`` runs a 256 x 256 x 200 grid at 1.6 mm instead.
-Per-stage times come from ``PatientResult.timings_s``.
+Per-stage wall times come from ``PatientResult.timings_s``, per-stage CPU times from ``PatientResult.cpu_s``
+(``time.process_time``, less sensitive to other jobs on the machine than wall time). Each scenario also records
+the load average before and after, its user/system CPU and page faults (``getrusage``) and the peak resident
+memory (``ru_maxrss`` of the spawned process). ``cpu_total_s`` is the best estimate of the wall time on a quiet
+machine: the run is single-threaded apart from short BLAS calls, so on an idle core wall ~= CPU.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -94,8 +99,15 @@ def _prepare(kind: str, quick: bool, tmp: str, queue) -> None:
     queue.put(spec)
 
 
+def _loadavg() -> list[float] | None:
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
 def _scenario(spec: dict, tmp: str, queue) -> None:
-    """Time one run_patient in a fresh process and report its wall time, peak memory and stage times."""
+    """Time one run_patient in a fresh process and report its wall and CPU times, peak memory and stages."""
     import resource
 
     from pipeline.run import PatientInputs, RunOptions, run_patient
@@ -105,18 +117,30 @@ def _scenario(spec: dict, tmp: str, queue) -> None:
 
     inputs = PatientInputs(spec["patient_id"], opt("ct"), Path(spec["masks"]), opt("subregions"), opt("record"))
     options = RunOptions(load_cases=spec["load_cases"])
-    base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    base_mb = r0.ru_maxrss / 1024.0
+    load_before = _loadavg()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     res = run_patient(inputs, Path(tmp) / "out", options=options)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
     queue.put(
         {
             "wall_s": wall,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "cpu_total_s": cpu,
+            "user_s": r1.ru_utime - r0.ru_utime,
+            "system_s": r1.ru_stime - r0.ru_stime,
+            "minor_page_faults": r1.ru_minflt - r0.ru_minflt,
+            "peak_rss_mb": r1.ru_maxrss / 1024.0,
             "peak_rss_before_run_mb": base_mb,
+            "loadavg_before": load_before,
+            "loadavg_after": _loadavg(),
             "n_load_cases": res.n_load_cases,
             "statuses": dict(res.statuses),
             "stage_s": dict(res.timings_s),
+            "stage_cpu_s": dict(res.cpu_s),
             "grid": spec["grid"],
         }
     )
@@ -143,8 +167,9 @@ def run(quick: bool) -> dict:
     """Both scenarios; targets checked on the 512^2 x 400 case (quick: a 1.6 mm grid, targets not checked)."""
     default = _in_child("default_patient", quick)
     big = _in_child("ct512", quick)
-    out = {"default_patient": default, "ct512_20_cases": big}
+    out = {"default_patient": default, "ct512_20_cases": big, "cores": os.cpu_count()}
     if not quick:
         out["ct512_meets_time_target_15s"] = big["wall_s"] <= TARGET_S
+        out["ct512_meets_time_target_15s_on_cpu_time"] = big["cpu_total_s"] <= TARGET_S
         out["ct512_meets_memory_target_2GB"] = big["peak_rss_mb"] <= TARGET_PEAK_MB
     return out

@@ -117,7 +117,11 @@ class RunOptions:
 
 @dataclass(frozen=True)
 class PatientResult:
-    """Summary of a finished patient run (the files are in ``out_dir``)."""
+    """Summary of a finished patient run (the files are in ``out_dir``).
+
+    ``timings_s`` holds each stage's wall time, ``cpu_s`` its CPU time (``time.process_time``: this process,
+    all threads), the cost of the stage on an idle machine.
+    """
 
     patient_id: str
     out_dir: Path
@@ -125,10 +129,12 @@ class PatientResult:
     statuses: Mapping[str, str]
     timings_s: Mapping[str, float]
     flags: tuple[str, ...] = ()
+    cpu_s: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "statuses", MappingProxyType(dict(self.statuses)))
         object.__setattr__(self, "timings_s", MappingProxyType(dict(self.timings_s)))
+        object.__setattr__(self, "cpu_s", MappingProxyType(dict(self.cpu_s)))
 
 
 class PatientFailure(Exception):  # noqa: N818 (name fixed by the cohorts contract)
@@ -251,11 +257,21 @@ def is_complete(out_dir: str | Path, fingerprint: dict) -> bool:
 # --- stages ---------------------------------------------------------------------------------------------
 
 
+class StageTimings(dict):
+    """Wall seconds per stage (the dict itself) and CPU seconds per stage (``cpu_s``), summed over entries."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cpu_s: dict[str, float] = {}
+
+
 @contextlib.contextmanager
 def _stage(name: str, timings: dict[str, float], progress: Progress | None, what: str) -> Iterator[None]:
+    """Run a stage: failures become ``PatientFailure(name)``; wall (and CPU, for ``StageTimings``) time added."""
     if progress is not None:
         progress(f"[{name}] {what}")
     t0 = time.perf_counter()
+    c0 = time.process_time()
     try:
         yield
     except PatientFailure:
@@ -266,6 +282,9 @@ def _stage(name: str, timings: dict[str, float], progress: Progress | None, what
         raise PatientFailure(name, type(exc).__name__, str(exc), exit_code=1) from exc
     finally:
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        cpu = getattr(timings, "cpu_s", None)
+        if cpu is not None:
+            cpu[name] = cpu.get(name, 0.0) + time.process_time() - c0
 
 
 def _require(module: str, attr: str):
@@ -507,7 +526,7 @@ def run_patient(
     from pipeline.loadcases import select_load_cases
 
     out_dir = Path(out_dir).resolve()
-    timings: dict[str, float] = {}
+    timings = StageTimings()
     t_start = time.perf_counter()
     with _stage("write", timings, None, ""):
         check_output_folder(out_dir)
@@ -557,6 +576,7 @@ def run_patient(
         statuses=statuses,
         timings_s=timings,
         flags=flags,
+        cpu_s=timings.cpu_s,
     )
 
 
@@ -603,6 +623,7 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
         "flags": flags,
         "parameters": pm.extras.get("parameters", {}),
         "timings_s": timings_now,
+        "cpu_s": dict(getattr(timings, "cpu_s", {})),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_text_atomic(tmp / "provenance.json", json.dumps(provenance, indent=2, sort_keys=True, default=str) + "\n")

@@ -83,6 +83,8 @@ def test_run_swaps_folder_atomically_keeps_input_and_supports_resume(files, tmp_
     assert not is_complete(out, input_fingerprint(files, RunOptions(load_cases="standing")))
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["posture_assumptions"]["flexion_30"]
+    assert set(res.cpu_s) == set(res.timings_s) >= {"load_inputs", "load_cases", "write"}  # wall and CPU
+    assert set(prov["cpu_s"]) == set(res.timings_s)
     first = (out / "loads.csv").read_bytes()
     prun.run_patient(files, out, options=opts)
     assert (out / "loads.csv").read_bytes() == first
@@ -129,3 +131,26 @@ def test_missing_input_file_fails_in_load_inputs(tmp_path):
         prun.run_patient(inputs, tmp_path / "o", options=RunOptions(load_cases="standing"))
     assert info.value.stage == "load_inputs" and info.value.exit_code == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_stage_timings_record_wall_and_cpu_time_separately():
+    """A sleeping stage costs wall time but no CPU; a busy stage costs both; repeated stages add up."""
+    import time
+
+    timings = prun.StageTimings()
+    with prun._stage("load_inputs", timings, None, ""):
+        time.sleep(0.2)
+    c0 = time.process_time()
+    with prun._stage("landmarks", timings, None, ""):
+        while time.process_time() - c0 < 0.2:
+            pass
+    with prun._stage("landmarks", timings, None, ""):
+        time.sleep(0.05)
+    assert timings["load_inputs"] >= 0.2
+    assert timings.cpu_s["load_inputs"] < 0.1
+    assert timings.cpu_s["landmarks"] >= 0.19
+    assert timings["landmarks"] >= 0.24  # 0.2 s busy on one thread, then 0.05 s asleep
+    plain: dict[str, float] = {}  # callers passing a plain dict get wall times only
+    with prun._stage("model", plain, None, ""):
+        pass
+    assert set(plain) == {"model"}
