@@ -83,8 +83,9 @@ def test_run_swaps_folder_atomically_keeps_input_and_supports_resume(files, tmp_
     assert not is_complete(out, input_fingerprint(files, RunOptions(load_cases="standing")))
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["posture_assumptions"]["flexion_30"]
-    assert set(res.cpu_s) == set(res.timings_s) >= {"load_inputs", "load_cases", "write"}  # wall and CPU
-    assert set(prov["cpu_s"]) == set(res.timings_s)
+    timed = {"load_inputs", "load_cases", "write"}  # the stages run_patient times itself (model faked)
+    assert timed <= set(res.cpu_s) <= set(res.timings_s)
+    assert set(prov["cpu_s"]) == set(res.cpu_s)
     first = (out / "loads.csv").read_bytes()
     prun.run_patient(files, out, options=opts)
     assert (out / "loads.csv").read_bytes() == first
