@@ -89,8 +89,9 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
                     ax.add_collection(LineCollection(lines, colors=color, linewidths=lw, alpha=0.6))
             jm = np.asarray(g["joints_m"])
             ax.plot(jm[:, i], jm[:, j], "o-", color="k", ms=3, lw=1.5)
-            for com in g.get("bodies_m", {}).values():
-                ax.plot(com[i], com[j], "s", color="tab:blue", ms=3)
+            coms = np.asarray(list(g.get("bodies_m", {}).values()), dtype=float).reshape(-1, 3)
+            if len(coms):  # one marker line per axes, not one artist per body (40 axes x 9 bodies)
+                ax.plot(coms[:, i], coms[:, j], "s", color="tab:blue", ms=3)
             if g.get("load_m") is not None:
                 ax.plot(g["load_m"][i], g["load_m"][j], "v", color="tab:purple", ms=7)
             ax.set_aspect("equal", adjustable="datalim")

@@ -316,8 +316,12 @@ def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Pa
         else:
             extent = (-hi[0], -hi[0] + nx * step, lo[2], lo[2] + nz * step)
         ax.imshow(img, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, extent=extent, interpolation="nearest")
+        groups: dict[tuple[str, bool], list] = {}  # one marker line per level and kind, not one per point
         for p in lm.points:
-            ax.plot(horiz(p.position_mm), p.position_mm[2], "x" if p.is_fallback else "o", ms=3, color=colors[p.level])
+            groups.setdefault((p.level, p.is_fallback), []).append(p.position_mm)
+        for (level, fallback), pos in groups.items():
+            pos = np.asarray(pos)
+            ax.plot([horiz(q) for q in pos], pos[:, 2], "x" if fallback else "o", ms=3, color=colors[level])
         for lv in lm.levels:
             if lv in lm.vertebra_frames:
                 o = lm.vertebra_frames[lv].origin_mm

@@ -509,6 +509,33 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
         os.replace(tmp, out_dir)
 
 
+#: Environment variable of numpy's transparent-huge-page advice; when the user sets it, run_patient leaves it.
+_HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
+
+
+@contextlib.contextmanager
+def _small_pages() -> Iterator[None]:
+    """Ask numpy not to advise transparent huge pages for new arrays during a run (restored afterwards).
+
+    A patient allocates several fresh 100-400 MB volumes; on this project's VM, the first touch of fresh
+    2 MB huge pages costs about 2.8 ms per MB of kernel time (measured: 1.1 s for a 400 MB array in a new
+    process, 0.13 s with 4 kB pages), which made 1.8 s of the 512 x 512 x 400 run's 3.6 s system time; later
+    runs in the same process reuse freed huge pages and gain nothing either way. Memory advice only: no value
+    changes. An explicit ``NUMPY_MADVISE_HUGEPAGE`` in the environment is respected.
+    """
+    import numpy as np
+
+    setter = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
+    if setter is None or _HUGEPAGE_ENV in os.environ:
+        yield
+        return
+    previous = setter(False)
+    try:
+        yield
+    finally:
+        setter(previous)
+
+
 def run_patient(
     inputs: PatientInputs,
     out_dir: str | Path,
@@ -523,6 +550,12 @@ def run_patient(
     PatientFailure
         When a stage fails (``.stage``, ``.error_class``, ``.message``, ``.exit_code``: 2 for bad input).
     """
+    with _small_pages():
+        return _run_patient(inputs, Path(out_dir), options=options, progress=progress)
+
+
+def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, progress: Progress | None,
+                 ) -> PatientResult:
     from pipeline.loadcases import select_load_cases
 
     out_dir = Path(out_dir).resolve()

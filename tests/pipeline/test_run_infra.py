@@ -155,3 +155,24 @@ def test_stage_timings_record_wall_and_cpu_time_separately():
     with prun._stage("model", plain, None, ""):
         pass
     assert set(plain) == {"model"}
+
+
+def _hugepage_advice() -> bool:
+    setter = np._core.multiarray._set_madvise_hugepage
+    state = setter(True)
+    setter(state)
+    return state
+
+
+def test_small_pages_is_scoped_to_the_run_and_respects_the_environment(monkeypatch):
+    monkeypatch.delenv(prun._HUGEPAGE_ENV, raising=False)
+    before = _hugepage_advice()
+    with prun._small_pages():
+        assert _hugepage_advice() is False
+    assert _hugepage_advice() is before
+    with pytest.raises(RuntimeError), prun._small_pages():  # restored after a failing stage too
+        raise RuntimeError("stage failed")
+    assert _hugepage_advice() is before
+    monkeypatch.setenv(prun._HUGEPAGE_ENV, "1")  # the user's explicit choice wins
+    with prun._small_pages():
+        assert _hugepage_advice() is before
