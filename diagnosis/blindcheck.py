@@ -321,28 +321,45 @@ class DiagnosisSide:
     cosines: dict
 
 
-#: Packages whose sources decide a diagnosis side's predictions (the cache key of its surfaces includes their hash).
-_PHYSICS_PACKAGES: tuple[str, ...] = ("landmarks", "musclemodel", "solvers", "pipeline", "phantom")
-
-
-def physics_fingerprint() -> str:
-    """sha256 over the sources and data of ``_PHYSICS_PACKAGES`` (a surface cache is stale when the model changes)."""
-    import hashlib
-
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for pkg in _PHYSICS_PACKAGES:
-        for f in sorted((root / pkg).rglob("*")):
-            if f.suffix in (".py", ".csv", ".toml") and "__pycache__" not in f.parts:
-                h.update(str(f.relative_to(root)).encode())
-                h.update(f.read_bytes())
-    return h.hexdigest()
-
-
 def _side_key(mode: str, k: int, cases, options, effects, n_pool: int, voxel_mm: float) -> str:
-    return json.dumps({"physics": physics_fingerprint(), "mode": mode, "subject": k if mode == "patient" else -1, "voxel_mm": voxel_mm,
+    return json.dumps({"mode": mode, "subject": k if mode == "patient" else -1, "voxel_mm": voxel_mm,
                        "cases": [c.name for c in cases], "compliance_deg": float(options.posture_compliance_deg),
                        "effects": [[e.name, list(e.grid)] for e in effects], "n_pool": n_pool}, sort_keys=True)
+
+
+def _same_key(a: str, b: str) -> bool:
+    da, db = json.loads(a), json.loads(b)
+    da.pop("physics", None)
+    db.pop("physics", None)
+    return da == db
+
+
+def _same_predictions(a: dict, b: dict) -> bool:
+    """Two prediction dicts equal to solver precision (NaN where either is NaN)."""
+    if a.keys() != b.keys():
+        return False
+    x = np.array([a[k] for k in a], dtype=np.float64)
+    y = np.array([b[k] for k in a], dtype=np.float64)
+    return bool(np.array_equal(np.isnan(x), np.isnan(y)) and np.allclose(x[~np.isnan(x)], y[~np.isnan(y)], rtol=1e-6, atol=1e-6))
+
+
+#: Effects re-evaluated at one grid point to check a cached side still matches the model (the mechanics hooks
+#: ``muscle_force_floor_n`` and ``required_loads`` besides the baseline).
+_CACHE_CHECK_EFFECTS: tuple[str, ...] = ("co_contraction", "intra_abdominal_pressure")
+
+
+def _cache_still_valid(cached: dict, base: Variant, effects) -> bool:
+    """A cached side is reused only when the model still gives its predictions: the baseline and one non-neutral
+    grid point of each of ``_CACHE_CHECK_EFFECTS`` are recomputed and compared (another engineer may have changed
+    the model physics since the cache was written)."""
+    if not _same_predictions(predict(base), cached["baseline"]):
+        return False
+    for e in effects:
+        if e.name in _CACHE_CHECK_EFFECTS:
+            g = next(i for i, x in enumerate(e.grid) if x != e.neutral)
+            if not _same_predictions(predict(e.apply(base, float(e.grid[g]))), cached["surfaces"][e.name].predictions[g]):
+                return False
+    return True
 
 
 def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, effects, n_pool: int, voxel_mm: float,
@@ -353,7 +370,8 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
     uncertainty pool is ``n_pool`` strength draws of that model (lognormal sd ``STRENGTH_SD`` per group, the prior
     of the unknown strengths). ``reference``: the reference subject; the pool is ``n_pool`` other subjects
     (anatomy). Surfaces and pool predictions are cached in ``cache_dir`` (pickle, keyed by mode, subject, cases,
-    compliance, effect grids) so that parallel workers compute each subject once.
+    compliance, effect grids; reused only when the model still reproduces its baseline and two hook-using
+    effects, ``_cache_still_valid``) so that parallel workers compute each subject once.
     """
     import pickle
 
@@ -371,7 +389,8 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
     cached = None
     if path is not None and path.exists():
         cached = pickle.loads(path.read_bytes())
-        if cached.get("key") != key:
+        if not _same_key(cached.get("key", "{}"), key) or not _cache_still_valid(cached, base, effects):
+            log.info("diagnosis side %s: cache stale, recomputed", path.name)
             cached = None
     if cached is None:
         baseline = predict(base)

@@ -22,6 +22,9 @@ def register(subparsers) -> None:
     p.add_argument("--effects", default="all", help="all or comma-separated effect names")
     p.add_argument("--voxel-mm", type=float, default=3.0, help="voxel size of the reference phantom (default 3 mm)")
     p.add_argument("--sigma-max-mpa", type=float, default=1.0)
+    p.add_argument("--posture-compliance-deg", type=float, default=0.0,
+                   help="per-level flexion freedom of every model run (RunOptions.posture_compliance_deg; the blind check "
+                   "validates the diagnosis at 3 deg); default 0 = prescribed kinematics")
     p.add_argument("--bootstrap", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
@@ -62,7 +65,8 @@ def _diagnose(args: argparse.Namespace) -> int:
         # the sigma_max effect is defined around the default 1 MPa; another base stress would shift its neutral
         effects = tuple(e for e in effects if e.name != "sigma_max")
     # a case the muscles cannot carry stays unsolved for the diagnosis (no reserve moments)
-    options = RunOptions(sigma_max_mpa=args.sigma_max_mpa, figures=False, reserve_actuators=False)
+    options = RunOptions(sigma_max_mpa=args.sigma_max_mpa, figures=False, reserve_actuators=False,
+                         posture_compliance_deg=args.posture_compliance_deg)
     if args.patient is not None:
         ct, masks = args.patient / "ct.nii.gz", args.patient / "masks"
         if not masks.exists():

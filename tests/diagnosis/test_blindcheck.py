@@ -121,3 +121,19 @@ def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
     assert out["oracle_max_shrink"] == pytest.approx(1.0)
     gap = (ref_vec - meas[1:]) / meas[1:]
     assert out["noise_floor_max_shrink"] == pytest.approx(1 - 0.02 / float(np.sqrt(np.mean(gap**2))))
+
+
+def test_a_cached_diagnosis_side_is_reused_only_while_the_model_reproduces_it(reference_variant):
+    from diagnosis.blindcheck import _cache_still_valid
+    from diagnosis.effects import effect_by_name
+    from diagnosis.model import predict
+
+    e = dataclasses.replace(effect_by_name("co_contraction"), grid=(0.0, 0.02))
+    base = predict(reference_variant)
+    surf = type("S", (), {"predictions": (base, predict(e.apply(reference_variant, 0.02)))})()
+    assert _cache_still_valid({"baseline": base, "surfaces": {e.name: surf}}, reference_variant, (e,))
+    k = next(k for k, v in base.items() if np.isfinite(v) and k[2] == "compression_N")
+    stale = {**base, k: base[k] * 1.01}  # the model moved by 1% at one level of one case
+    assert not _cache_still_valid({"baseline": stale, "surfaces": {e.name: surf}}, reference_variant, (e,))
+    moved = type("S", (), {"predictions": (base, stale)})()  # a hook-using effect whose response changed
+    assert not _cache_still_valid({"baseline": base, "surfaces": {e.name: moved}}, reference_variant, (e,))
