@@ -294,6 +294,28 @@ def _density_lut(model: str) -> NDArray[np.float32]:
     return np.array([DENSITY_GAS, DENSITY_LUNG, DENSITY_FAT, DENSITY_SOFT, DENSITY_BONE], dtype=np.float32)
 
 
+class _CropView:
+    """A structure stored as a bounding-box crop (``BoxedMasks.box``), seen in the transposed voxel order
+    ``perm``: ``chunk(box)`` is the full-grid mask's ``[box]`` as a C-ordered array, built from the crop alone
+    (the full grid mask is 100 MB at 512 x 512 x 400, one per structure)."""
+
+    def __init__(self, slices: tuple[slice, ...], crop: NDArray[np.bool_], perm: tuple[int, ...]):
+        self.slices = tuple(slices[a] for a in perm)
+        self.crop = crop.transpose(perm)
+
+    def chunk(self, box: tuple[slice, ...]) -> NDArray[np.bool_]:
+        out = np.zeros(tuple(b.stop - b.start for b in box), dtype=bool)
+        src, dst = [], []
+        for b, s in zip(box, self.slices, strict=True):
+            lo, hi = max(b.start, s.start), min(b.stop, s.stop)
+            if lo >= hi:
+                return out
+            src.append(slice(lo - s.start, hi - s.start))
+            dst.append(slice(lo - b.start, hi - b.start))
+        out[tuple(dst)] = self.crop[tuple(src)]
+        return out
+
+
 def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArray[np.bool_],
                 f: tuple[int, int, int], axis: int, planes: list[_Plane], segment_names: list[str], model: str,
                 ) -> dict[str, NDArray[np.float64]]:
@@ -319,8 +341,8 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
     thoracic = np.array([_is_thoracic(s) for s in segment_names])
     n_thoracic = int(np.argmin(thoracic)) if not thoracic.all() else len(thoracic)
 
-    def view(names: tuple[str, ...]) -> list[NDArray[np.bool_]]:
-        return [images.structures[n].transpose(perm) for n in names if n in images.structures]
+    def view(names: tuple[str, ...]) -> list[_CropView]:
+        return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
 
     lung_struct = view(_LUNG_STRUCTURES)
     fat_struct = view(_FAT_STRUCTURES)
@@ -380,14 +402,14 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
         low = sub < LUNG_OR_GAS_HU
         cls[low] = 0
         for m in fat_struct:
-            cls[np.ascontiguousarray(m[box])] = 2
+            cls[m.chunk(box)] = 2
         for m in musc_struct:
-            cls[np.ascontiguousarray(m[box])] = 3
+            cls[m.chunk(box)] = 3
         cls[(sub > BONE_MIN_HU) | (np.ascontiguousarray(labels[box]) > 0)] = 4
         if lung_struct:
             lung = np.zeros(sub.shape, dtype=bool)
             for m in lung_struct:
-                lung |= np.ascontiguousarray(m[box])
+                lung |= m.chunk(box)
             cls[low & lung] = 1
         elif thoracic.any():
             # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1

@@ -1,0 +1,38 @@
+"""landmarks.mass reads structures chunk by chunk from their bounding-box crops: each chunk must equal the
+full-grid mask's chunk, in every transposed voxel order and for chunks inside, across and outside the box."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from landmarks.mass import _CropView
+from landmarks.types import BoxedMasks
+
+
+def test_crop_chunks_equal_full_mask_chunks():
+    rng = np.random.default_rng(2024)
+    shape = (23, 17, 19)
+    full = np.zeros(shape, dtype=bool)
+    full[5:14, 3:11, 8:18] = rng.random((9, 8, 10)) < 0.4
+    masks = BoxedMasks(shape, {"lung_lower_lobe_left": ((slice(5, 14), slice(3, 11), slice(8, 18)),
+                                                        full[5:14, 3:11, 8:18])})
+    sl, crop = masks.box("lung_lower_lobe_left")
+    n_empty = 0
+    for perm in itertools.permutations(range(3)):
+        view = _CropView(sl, crop, perm)
+        full_t = full.transpose(perm)
+        for _ in range(40):
+            box = []
+            for n in full_t.shape:
+                a = int(rng.integers(0, n))
+                b = int(rng.integers(a + 1, n + 1))
+                box.append(slice(a, b))
+            box = tuple(box)
+            got = view.chunk(box)
+            want = np.ascontiguousarray(full_t[box])
+            assert got.flags.c_contiguous and got.dtype == np.bool_
+            assert np.array_equal(got, want), (perm, box)
+            n_empty += not want.any()
+    assert n_empty > 0  # some chunks missed the box entirely
