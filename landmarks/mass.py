@@ -213,7 +213,7 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     keep3 = np.isin(lab3, spine_labels[spine_labels > 0])
     sampling = [1e6, 1e6, 1e6]
     sampling[other[0]], sampling[other[1]] = pixel_mm
-    dist3 = ndimage.distance_transform_edt(keep3, sampling=sampling)
+    dist3 = _edt_mm(keep3, sampling)
     split_r = np.full(n_sec, np.nan)
     undecided = np.ones(n_sec, dtype=bool)
     for r in ARM_SPLIT_RADII_MM:
@@ -262,6 +262,30 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
         keep_lab[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
     split_b = split.reshape(shape_thr)
     return np.where(split_b, np.isin(labp, keep_lab[keep_lab > 0]), keep3)
+
+
+def _edt_mm(mask: NDArray[np.bool_], sampling: list[float]) -> NDArray[np.float64]:
+    """``scipy.ndimage.distance_transform_edt(mask, sampling=sampling)``, bit for bit, with less memory traffic.
+
+    scipy turns the feature transform into distances through a (3, n) float64 array and four passes over
+    it; here the same operations run one axis at a time: ``d = float64(feature - index) * sampling``,
+    summed as ``(d0^2 + d1^2) + d2^2``, square root (0.29 s instead of 0.36 s on a 191 x 97 x 145 grid, the
+    default phantom's coarse torso grid).
+    """
+    ft = ndimage.distance_transform_edt(mask, sampling=sampling, return_distances=False, return_indices=True)
+    step = np.asarray(sampling, dtype=np.float64)
+    total = None
+    for a in range(mask.ndim):
+        shape = [1] * mask.ndim
+        shape[a] = mask.shape[a]
+        d = (ft[a] - np.arange(mask.shape[a], dtype=ft.dtype).reshape(shape)).astype(np.float64)
+        d *= step[a]
+        d *= d
+        if total is None:
+            total = d
+        else:
+            total += d
+    return np.sqrt(total)
 
 
 def _label_near(lab: NDArray[np.int32], p: NDArray[np.int64]) -> int:

@@ -36,3 +36,18 @@ def test_crop_chunks_equal_full_mask_chunks():
             assert np.array_equal(got, want), (perm, box)
             n_empty += not want.any()
     assert n_empty > 0  # some chunks missed the box entirely
+
+
+def test_edt_equals_scipy_bit_for_bit():
+    from scipy import ndimage
+
+    from landmarks.mass import _edt_mm
+
+    rng = np.random.default_rng(77)
+    for sampling in ([1e6, 3.2, 3.2], [2.4, 1e6, 3.0], [3.0, 2.0, 1e6], [0.8, 0.8, 2.5]):
+        mask = ndimage.binary_dilation(rng.random((21, 18, 15)) < 0.05, iterations=2)
+        want = ndimage.distance_transform_edt(mask, sampling=sampling)
+        got = _edt_mm(mask, sampling)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert np.array_equal(got, want)  # exact: the masses must not change at round-off either
+        assert got.max() > 0
