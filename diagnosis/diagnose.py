@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from diagnosis.attribution import (
+    DiagnosisError,
     EffectFit,
     apply_combination,
     collinear_pairs,
@@ -35,6 +36,17 @@ from diagnosis.model import (
 
 log = logging.getLogger(__name__)
 
+#: A diagnosis is invalid when the baseline model leaves more than this share of the measured load cases
+#: unsolved (the gap would be judged on a minority of the data).
+MAX_UNSOLVED_FRACTION = 0.5
+UNSOLVED_FIX = ("let the model solve them: posture compliance (--posture-compliance-deg), a higher maximal muscle "
+                "stress (--sigma-max-mpa), or reserve actuators; or measure cases the model can carry")
+
+
+class UnsolvedCasesError(DiagnosisError):
+    """More than half of the measured load cases are not solved by the baseline model."""
+
+
 
 @dataclass(frozen=True, eq=False)
 class Diagnosis:
@@ -49,6 +61,30 @@ class Diagnosis:
     verified: dict = field(default_factory=dict)  # real-model run at the combination's fitted magnitudes
     effects: tuple[Effect, ...] = ()
     not_solved_cases: tuple[str, ...] = ()
+    measured_cases: tuple[str, ...] = ()
+    n_studies: int = 1
+    twins_dropped: tuple[str, ...] = ()
+
+    @property
+    def invalid_reason(self) -> str:
+        """Why the diagnosis must not be used ('' when it may): more than ``MAX_UNSOLVED_FRACTION`` of the
+        measured load cases unsolved by the baseline model."""
+        n = len(self.measured_cases)
+        if n and len(self.not_solved_cases) > MAX_UNSOLVED_FRACTION * n:
+            return (f"{len(self.not_solved_cases)} of {n} measured load cases are not solved by the baseline model "
+                    f"({', '.join(self.not_solved_cases)}): {UNSOLVED_FIX}")
+        return ""
+
+    @property
+    def valid(self) -> bool:
+        return not self.invalid_reason
+
+    def raise_if_invalid(self, source: str = "diagnose") -> None:
+        """Raise ``UnsolvedCasesError`` (a ``BadInputError``: CLI exit code 2) when the diagnosis is invalid."""
+        if not self.valid:
+            n = len(self.measured_cases)
+            raise UnsolvedCasesError(source, f"{len(self.not_solved_cases)} of {n} measured load cases not solved by "
+                                     f"the baseline model ({', '.join(self.not_solved_cases)})", UNSOLVED_FIX)
 
     @property
     def top(self) -> tuple[str, ...]:
@@ -62,6 +98,8 @@ class Diagnosis:
 
     def to_dict(self) -> dict:
         return {
+            "valid": self.valid,
+            "invalid_reason": self.invalid_reason,
             "baseline": {"rmse_pct": self.baseline_rmse_pct, "max_abs_deviation_pct": self.baseline_maxdev_pct},
             "localisation": {"features": self.localisation.features, "levels": self.localisation.levels,
                              "residuals": self.localisation.residuals.to_dict("records")},
@@ -73,6 +111,10 @@ class Diagnosis:
             "effects": [e.describe() for e in self.effects],
             "not_implemented_effects": list(NOT_IMPLEMENTED),
             "not_solved_cases": list(self.not_solved_cases),
+            "measured_cases": list(self.measured_cases),
+            "n_studies": self.n_studies,
+            "leave_one_study_out": "applicable" if self.n_studies > 1 else "one study: leave-one-study-out not applicable",
+            "measurements_left_out_as_twins": list(self.twins_dropped),
         }
 
 
@@ -110,9 +152,13 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
                     "in_sample_max_abs_deviation_pct": float(np.max(np.abs(rf))) if rf.size else math.nan,
                     "per_case_residual_pct": {c: float(np.nanmean(r[np.array(obs.case) == c])) for c in obs.cases}}
     not_solved = tuple(c for c in obs.cases if not np.all(np.isfinite(base_vec[np.array(obs.case) == c])))
-    return Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
-                     float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan,
-                     float(np.max(np.abs(finite))) if finite.size else math.nan, verified, tuple(effects), not_solved)
+    d = Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
+                  float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan,
+                  float(np.max(np.abs(finite))) if finite.size else math.nan, verified, tuple(effects), not_solved,
+                  measured_cases=tuple(obs.cases), n_studies=obs.n_studies, twins_dropped=obs.twins_dropped)
+    if not d.valid:
+        log.warning("diagnosis invalid: %s", d.invalid_reason)
+    return d
 
 
 def _fmt(x, f=".1f") -> str:
@@ -124,11 +170,17 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
     L = [f"# {title}", ""]
     if command:
         L += [f"Command: `{command}`", ""]
+    if not d.valid:
+        L += [f"**INVALID DIAGNOSIS**: {d.invalid_reason}. The ranking and attribution below rest on a minority of "
+              "the measured cases and must not be used.", ""]
     L += ["## Where the gap lies", "",
           f"Baseline (no effect): RMSE {_fmt(d.baseline_rmse_pct)}% and maximal |deviation| {_fmt(d.baseline_maxdev_pct)}% "
           "of the measured values, in each measurement's own normalisation.", ""]
     if d.not_solved_cases:
         L += [f"Not solved by the baseline model (left out of the gap): {', '.join(d.not_solved_cases)}", ""]
+    if d.twins_dropped:
+        L += ["Second readings of a trial already compared (left out, one observation per trial): "
+              + "; ".join(d.twins_dropped), ""]
     L += ["| load case | level | quantity | measured | predicted | residual % | z |", "|---|---|---|---|---|---|---|"]
     for r in d.localisation.residuals.itertuples(index=False):
         L.append(f"| {r.load_case} | {r.level} | {r.quantity} | {r.measured:.3g} | {_fmt(r.predicted, '.3g')} | "
@@ -159,6 +211,8 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
     if d.collinear:
         L += ["", "Collinear (the data cannot separate them): " + "; ".join(f"{a} ~ {b} (cos {c:+.2f})" for a, b, c in d.collinear)]
     L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
+    if d.n_studies <= 1:
+        L += ["One study: leave-one-study-out not applicable (held-out scores leave one load case out).", ""]
     if not d.combination:
         L.append("No effect passes the attribution rule (held-out and in-sample generalised chi2 drops >= 9, held-out "
                  "RMSE shrink >= 10%, fitted change a 5-sigma signal, identifiable, fitted magnitude or its 68% interval in the "

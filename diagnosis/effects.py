@@ -8,7 +8,7 @@ forces / bounds / passive stiffness inside the per-case computation of ``pipelin
 touches outputs.
 
 Effects that need the ``modifiers`` hook of ``pipeline.mechanics.solve_load_cases`` (intra-abdominal
-pressure, co-contraction, passive stiffness) report ``available() == False`` on a pipeline without it.
+pressure, co-contraction, passive stiffness, ligament pre-strain) report ``available() == False`` on a pipeline without it.
 The posterior shift of the centre of rotation and curved erector spinae paths change the geometry with the
 posture: they add per-load-case model transforms (``Variant.case_transforms``; each case is solved with its
 own rebuilt ``SpineModel``).
@@ -40,6 +40,11 @@ IAP_LEVER_M = 0.05
 #: Reference lever of the hand-load moment scaling (per 100 N m of external flexion moment at L4/L5).
 MOMENT_SCALE_N_M = 100.0
 HAND_MOMENT_LEVEL = "L4_L5"
+#: Muscle stress at maximal voluntary contraction that the literature's %MVC activation ranges refer to, MPa:
+#: the muscle model's default sigma_max (``musclemodel.muscles.build_muscles``), Lerchl 2022's final value
+#: (1.0 MPa). An activation floor a_min means the force a_min x REFERENCE_STRESS_MPA x PCSA whatever
+#: sigma_max a run uses (a floor of a_min x Fmax would triple with sigma_max = 3 MPa).
+REFERENCE_STRESS_MPA = 1.0
 NOT_IMPLEMENTED: tuple[str, ...] = ()
 
 
@@ -245,29 +250,89 @@ class UpperBodyMass(Effect):
 
     def apply(self, v: Variant, value: float) -> Variant:
         from musclemodel.chain import UPPER_BODY_SEGMENTS
-        from musclemodel.model import build_model
 
         if float(value) == 1.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
-        pm = v.pm
-        landmarks, model_masses = model_anatomy(pm)
         scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
+        f = float(value)
 
-        def scale(ms):
-            segs = tuple(
-                dataclasses.replace(s, mass_kg=s.mass_kg * float(value), inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * float(value))
-                if s.segment in scaled else s for s in ms.segments
-            )
-            return dataclasses.replace(ms, segments=segs)
+        def change(s):
+            return dataclasses.replace(s, mass_kg=s.mass_kg * f, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * f)
 
-        masses = scale(model_masses)
+        return dataclasses.replace(_with_segments(v, scaled, change), label=f"{v.label}+{self.name}={value:g}")
+
+
+def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) -> Variant:
+    """``v`` with ``change(SegmentMass) -> SegmentMass`` applied to the named segments of the model's (and the
+    patient's) masses; the chain and the neutral posture are rebuilt (``musclemodel.model.build_model``) with
+    the model's muscles and ligaments as they are (strength changes of other effects are kept).
+    ``keep_neutral``: only the chain is rebuilt, the neutral standing joint angles stay those of ``v``."""
+    from musclemodel.chain import build_chain
+    from musclemodel.model import build_model
+
+    pm = v.pm
+    landmarks, model_masses = model_anatomy(pm)
+
+    def apply_to(ms):
+        return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
+
+    masses = apply_to(model_masses)
+    if keep_neutral:
+        model = _with_chain(pm.model, build_chain(landmarks, masses))
+    else:
         model = build_model(landmarks, masses, muscles=pm.model.muscles, ligaments=pm.model.ligaments)
-        if model_masses is pm.masses:
-            new_pm = dataclasses.replace(pm, masses=masses, model=model)
-        else:  # transitional spine: the model's masses live in extras, the patient's are scaled alike
-            new_pm = dataclasses.replace(pm, masses=scale(pm.masses), model=model,
-                                         extras={**pm.extras, "model_masses": masses})
-        out = dataclasses.replace(v, pm=new_pm)
+    if model_masses is pm.masses:
+        new_pm = dataclasses.replace(pm, masses=masses, model=model)
+    else:  # transitional spine: the model's masses live in extras, the patient's are changed alike
+        new_pm = dataclasses.replace(pm, masses=apply_to(pm.masses), model=model,
+                                     extras={**pm.extras, "model_masses": masses})
+    return dataclasses.replace(v, pm=new_pm)
+
+
+#: Joint whose frame gives the upper body's anterior direction (landmarks joint frame: x anterior).
+COM_SHIFT_JOINT = "T12_L1"
+
+
+@dataclass(frozen=True)
+class UpperBodyCOMShift(Effect):
+    """Upper-body mass *distribution*: the centre of mass of every upper-body segment (T12 and above, head-neck;
+    arms excluded, their COM follows the arm posture) moved anteriorly by ``value`` mm along the anterior axis
+    of the T12/L1 joint frame (CT world RAS, supine), mass unchanged; the chain is rebuilt, the neutral standing
+    joint angles are kept (the subject's posture is what it is; re-balancing it would hide most of the shift in a
+    posture change within the neutral compensation limit).
+
+    Physics: the gravity lever of the upper body about every lumbar joint grows by ``value`` (x cos of the
+    trunk's flexion), so the external flexion moment grows by about m_ub g value and, where the extensors
+    carry it, disc compression grows by that moment over the extensor moment arm (a few cm)."""
+
+    name: str = "upper_body_com_shift"
+    parameter: str = "upper_body_com_anterior_mm"
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (-10.0, 20.0)
+    grid: tuple[float, ...] = _grid(-15.0, 30.0, 10)
+    citation: str = ("Pearsall et al. 1996 (CT: trunk segment COMs lie anterior of the vertebral bodies, position "
+                     "varying between subjects); de Leva 1996 (adjusted segment COM locations differ from older "
+                     "tables by several % of segment length); the model's COMs come from the CT with assumed "
+                     "densities and tabulated head/arm parts: range assumed -10 to +20 mm (anterior)")
+    description: str = "upper-body centre of mass moved anteriorly (mass unchanged)"
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        from musclemodel.chain import UPPER_BODY_SEGMENTS
+
+        if float(value) == 0.0:
+            return dataclasses.replace(v, label=f"{v.label}+{self.name}=0")
+        lm, _ = model_anatomy(v.pm)
+        jf = next((j for j in lm.joints if j.name == COM_SHIFT_JOINT), None)
+        if jf is None:
+            from diagnosis.attribution import DiagnosisError
+
+            raise DiagnosisError(self.name, f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
+        shift_mm = float(value) * np.asarray(jf.frame.rotation, float)[:, 0]
+
+        def change(s):
+            return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
+
+        out = _with_segments(v, set(UPPER_BODY_SEGMENTS), change, keep_neutral=True)
         return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
 
@@ -328,15 +393,18 @@ class IntraAbdominalPressure(Effect):
 
 @dataclass(frozen=True, eq=False)
 class CoContractionModifier:
-    """Minimum activation of the abdominal groups: their forces a_min x Fmax are imposed (moments taken off the
-    required moment, forces added to the joint loads); the optimiser balances the rest."""
+    """Minimum activation of the abdominal groups, as %MVC: their forces a_min x ``REFERENCE_STRESS_MPA`` x
+    PCSA (N; at most Fmax) are imposed (moments taken off the required moment, forces added to the joint
+    loads); the optimiser balances the rest. The floor force does not depend on the run's sigma_max."""
 
     min_activation: float = 0.0
 
     def muscle_force_floor_n(self, pm, case, posture):
         groups = np.array([m.group in ABDOMINAL_GROUPS for m in pm.model.muscles])
+        pcsa_mm2 = np.array([m.pcsa_mm2 for m in pm.model.muscles])
         fmax = np.array([m.max_force_n for m in pm.model.muscles])
-        return np.where(groups, self.min_activation * fmax, 0.0)
+        floor = np.minimum(self.min_activation * REFERENCE_STRESS_MPA * pcsa_mm2, fmax)
+        return np.where(groups, floor, 0.0)
 
 
 @dataclass(frozen=True)
@@ -349,8 +417,8 @@ class CoContraction(Effect):
     literature_range: tuple[float, float] = (0.0, 0.05)
     grid: tuple[float, ...] = _grid(0.0, 0.075, 25)
     citation: str = ("Grenier & McGill 2007 (abdominal bracing: +15% compression); range 0-5% abdominal activation "
-                     "assumed (this model carries standing up to about 5-10%)")
-    description: str = "minimum activation of rectus abdominis and the obliques"
+                     "(%MVC, force at 1 MPa x PCSA) assumed (this model carries standing up to about 5-10%)")
+    description: str = "minimum activation of rectus abdominis and the obliques (force a_min x 1 MPa x PCSA)"
     needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
@@ -388,6 +456,59 @@ class PassiveStiffness(Effect):
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, PassiveStiffnessModifier)
+
+
+@dataclass(frozen=True, eq=False)
+class LigamentPrestrainModifier:
+    """Every ligament's pre-strain raised by ``added_strain``: rest length l0 = neutral length / (1 + p + dp)
+    (``musclemodel.passive.law_from_parameters`` with p + dp), transition and failure points at the same
+    strains of the new l0, K_l kept and K_nl re-derived for continuity at A (the law's construction)."""
+
+    added_strain: float = 0.0
+
+    def ligament_laws(self, laws):
+        out = []
+        for w in laws:
+            p = float(w.prestrain)
+            q = p + self.added_strain
+            if not q > -1.0:
+                from diagnosis.attribution import DiagnosisError
+
+                raise DiagnosisError(w.name, f"pre-strain {q:g} (<= -1) has no rest length", "add a smaller slack")
+            l_neutral = w.l0_m * (1.0 + p)
+            l0 = l_neutral / (1.0 + q)
+            la = l0 * (w.l_a_m / w.l0_m)
+            lb = l0 * (w.l_b_m / w.l0_m)
+            e = w.exponent
+            k_nl = w.k_lin_n_per_m / (e * (la - l0) ** (e - 1.0))
+            f_a = k_nl * (la - l0) ** e
+            out.append(dataclasses.replace(w, l0_m=l0, l_a_m=la, l_b_m=lb, k_nl_n_per_m_e=k_nl, f_a_n=f_a,
+                                           f_b_n=f_a + w.k_lin_n_per_m * (lb - la), prestrain=q))
+        return tuple(out)
+
+
+@dataclass(frozen=True)
+class LigamentPrestrain(Effect):
+    """Ligament pre-strain in neutral standing: every ligament's rest length shortened (``LigamentPrestrainModifier``;
+    the model's pre-strains are ALL/PLL 10%, LF 5%, ISL/SSL/ITL 0).
+
+    Physics: shorter rest lengths tension the ligaments earlier (already in standing for the posterior ones that
+    were slack), so their share of the flexion moment rises and the compression they add grows."""
+
+    name: str = "ligament_prestrain"
+    parameter: str = "added_prestrain"
+    neutral: float = 0.0
+    literature_range: tuple[float, float] = (-0.03, 0.03)
+    grid: tuple[float, ...] = _grid(-0.045, 0.045, 7)
+    citation: str = ("Tkaczuk 1968 (ALL/PLL pre-strain about 10% in situ); Nachemson & Evans 1968 (ligamentum flavum "
+                     "pre-tensioned in situ; 5% in this model after Lerchl 2022); Robertson et al. 2013 (ISL/SSL slack "
+                     "in neutral); Pintar 1992 (failure strains 0.1-0.3 bound a pre-strain from above): added "
+                     "pre-strain range assumed -5% to +10%")
+    description: str = "ligament rest lengths shortened (pre-strain added to every ligament)"
+    needs_hook: bool = True
+
+    def apply(self, v: Variant, value: float) -> Variant:
+        return self._with_modifier(v, value, LigamentPrestrainModifier)
 
 
 # --- posture-dependent geometry effects (a model per load case: ``Variant.case_transforms``) -----------------
@@ -580,6 +701,7 @@ class CurvedMusclePaths(Effect):
 LIBRARY: tuple[Effect, ...] = (
     IntraAbdominalPressure(), CoContraction(), BackwardLean(), PassiveStiffness(), LumbopelvicRhythm(),
     UpperBodyMass(), MaxMuscleStress(), CriterionExponent(), CentreOfRotationShift(), CurvedMusclePaths(),
+    LigamentPrestrain(), UpperBodyCOMShift(),
 )
 
 

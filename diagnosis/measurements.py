@@ -15,6 +15,14 @@ subject_id, load_case, level, quantity, value, sd, normalisation, source
   (``idp_MPa``) is proportional to disc compression (Nachemson 1960) and is compared normalised to standing;
   an implant force (Rohlmann 2008 telemetric vertebral body replacement) likewise.
 - ``sd``: the measurement's standard deviation in its own units (> 0).
+- optional ``study_id``: the study (measurement campaign) a row belongs to; without it each subject is its
+  own study. The study key of leave-one-study-out scoring (``Measurements.study_keys``) is never ``source``,
+  which may name the figure or table of each row.
+
+Rows of the same subject, load case, level and model quantity are one trial measured or read more than once
+(Wilke 1999's IDP in the text and the same trial's ratio read from Wilke 2001's figure): the comparison keeps
+one observation per trial (``diagnosis.model.observations``), so twins neither leak across held-out folds
+nor count twice in fits, RMSE and bootstrap.
 
 The bundled in-vivo data (``BUNDLED_FILE``) are derived from ``pipeline/data/invivo_reference.csv`` (the
 one source of truth) by :func:`from_invivo_reference`; ``python -m diagnosis.measurements`` rewrites it.
@@ -40,6 +48,8 @@ MEASUREMENT_COLUMNS: tuple[str, ...] = (
 QUANTITIES: tuple[str, ...] = (
     "compression_N", "ap_shear_N", "lateral_shear_N", "idp_MPa", "implant_force_N", "ratio_to_standing",
 )
+#: Optional columns kept when present.
+OPTIONAL_COLUMNS: tuple[str, ...] = ("study_id",)
 ACTIVATION_PREFIX = "activation:"
 NORMALISATIONS: tuple[str, ...] = ("absolute", "standing")
 STANDING_CASE = "standing"
@@ -73,12 +83,30 @@ class Measurements:
         return tuple(names)
 
     @property
+    def study_keys(self) -> tuple[str, ...]:
+        """Study of each row: ``study_id`` when the table has it (blank cells fall back), else ``subject_id``."""
+        return study_keys(self.table)
+
+    @property
     def studies(self) -> tuple[str, ...]:
-        """Distinct sources (one study per source string)."""
-        return tuple(dict.fromkeys(self.table["source"]))
+        """Distinct studies (``study_keys``)."""
+        return tuple(dict.fromkeys(self.study_keys))
 
     def __len__(self) -> int:
         return len(self.table)
+
+
+def study_keys(table) -> tuple[str, ...]:
+    """Study key of each row of a measurements table: ``study_id`` if given and not blank, else ``subject_id``
+    (a subject's rows share one spine and one measurement campaign: they are never independent studies)."""
+    subjects = [str(x) for x in table["subject_id"]]
+    if "study_id" not in table.columns:
+        return tuple(subjects)
+    out = []
+    for sid, subj in zip(table["study_id"], subjects, strict=True):
+        s = "" if sid is None or (isinstance(sid, float) and math.isnan(sid)) else str(sid).strip()
+        out.append(s or subj)
+    return tuple(out)
 
 
 def _level(raw: object, src: str) -> str:
@@ -102,7 +130,7 @@ def validate_table(df, origin: str = "<memory>") -> Measurements:
         raise MeasurementError(origin, f"missing column(s) {', '.join(missing)}", f"give the columns {', '.join(MEASUREMENT_COLUMNS)}")
     if len(df) == 0:
         raise MeasurementError(origin, "no measurement rows", "add at least one row")
-    df = df.loc[:, list(MEASUREMENT_COLUMNS)].copy()
+    df = df.loc[:, list(MEASUREMENT_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in df.columns]].copy()
     levels, values, sds = [], [], []
     for i, r in enumerate(df.itertuples(index=False), start=2):
         src = f"{origin}: row {i}"
@@ -129,6 +157,8 @@ def validate_table(df, origin: str = "<memory>") -> Measurements:
     df["sd"] = np.array(sds)
     for col in ("subject_id", "load_case", "quantity", "normalisation", "source"):
         df[col] = df[col].astype(str)
+    if "study_id" in df.columns:
+        df["study_id"] = list(study_keys(df))
     norm = df[(df["normalisation"] == "standing") & (df["quantity"] != "ratio_to_standing")]
     for key, _ in norm.groupby(["subject_id", "level", "quantity"]):
         sel = (df["subject_id"] == key[0]) & (df["level"] == key[1]) & (df["quantity"] == key[2])

@@ -23,6 +23,7 @@ from diagnosis.measurements import (
     STANDING_CASE,
     MeasurementError,
     Measurements,
+    study_keys,
 )
 
 log = logging.getLogger(__name__)
@@ -117,10 +118,13 @@ def predict(v: Variant) -> Predictions:
 
 @dataclass(frozen=True, eq=False)
 class Observations:
-    """Measurement rows compared with the model (standing rows of standing-normalised data dropped).
+    """Measurement rows compared with the model (standing rows of standing-normalised data dropped; one row
+    per trial, see ``observations``).
 
     ``value``/``sd`` in the measurement's normalisation (ratios for 'standing'); ``key`` the model entry
-    (load_case, level, model quantity); ``normalised`` whether to divide by the standing prediction.
+    (load_case, level, model quantity); ``normalised`` whether to divide by the standing prediction;
+    ``study`` the study key of each row (``diagnosis.measurements.study_keys``: study_id, else subject_id);
+    ``twins_dropped`` the rows left out as second readings of a trial already compared.
     """
 
     rows: object  # pandas DataFrame of the rows used
@@ -131,6 +135,12 @@ class Observations:
     case: tuple[str, ...]
     study: tuple[str, ...]
     anatomy: NDArray[np.float64] | None = None  # (n, K): subject-variability directions (see with_anatomy)
+    twins_dropped: tuple[str, ...] = ()
+
+    @property
+    def n_studies(self) -> int:
+        """Number of distinct studies (leave-one-study-out needs at least two)."""
+        return len(set(self.study))
 
     def __len__(self) -> int:
         return len(self.value)
@@ -141,10 +151,17 @@ class Observations:
 
 
 def observations(m: Measurements) -> Observations:
-    """Measured values in their own normalisation, one entry per comparable row."""
+    """Measured values in their own normalisation, one entry per trial.
+
+    Rows of one subject with the same load case, level, model quantity and normalisation are readings of one
+    trial (e.g. an intradiscal pressure from a paper's text and the ratio read from a figure of the same
+    trial): the model predicts one number for them and they are not independent, so only the most precise
+    reading (smallest sd relative to the value) is compared; the others are listed in ``twins_dropped``.
+    """
     t = m.table
-    keep, vals, sds, keys, norm = [], [], [], [], []
-    for i, r in t.iterrows():
+    studies_all = study_keys(t)
+    keep, vals, sds, keys, norm, study = [], [], [], [], [], []
+    for pos, (i, r) in enumerate(t.iterrows()):
         q = r["quantity"]
         mq = q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]
         if r["normalisation"] == "absolute":
@@ -170,12 +187,26 @@ def observations(m: Measurements) -> Observations:
         sds.append(float(s))
         keys.append((r["load_case"], r["level"], mq))
         norm.append(n)
+        study.append((studies_all[pos], str(r["subject_id"])))
     if not keep:
         raise MeasurementError(m.origin, "no row to compare (only standing rows of standing-normalised data)",
                                "add measurements of other load cases")
-    rows = t.loc[keep].reset_index(drop=True)
-    return Observations(rows, np.array(vals), np.array(sds), tuple(keys), np.array(norm, dtype=bool),
-                        tuple(rows["load_case"]), tuple(rows["source"]))
+    best: dict[tuple, int] = {}
+    for k in range(len(keep)):
+        trial = (study[k][1], keys[k], norm[k])
+        j = best.get(trial)
+        if j is None or sds[k] / max(abs(vals[k]), 1e-300) < sds[j] / max(abs(vals[j]), 1e-300):
+            best[trial] = k
+    chosen = sorted(best.values())
+    dropped = []
+    for k in sorted(set(range(len(keep))) - set(chosen)):
+        dropped.append(f"{keys[k][0]} {keys[k][1]} {t.loc[keep[k], 'quantity']} of {study[k][1]} "
+                       f"(second reading of the trial; source {t.loc[keep[k], 'source']})")
+        log.info("measurement %s left out: %s", keep[k], dropped[-1])
+    rows = t.loc[[keep[k] for k in chosen]].reset_index(drop=True)
+    return Observations(rows, np.array([vals[k] for k in chosen]), np.array([sds[k] for k in chosen]),
+                        tuple(keys[k] for k in chosen), np.array([norm[k] for k in chosen], dtype=bool),
+                        tuple(rows["load_case"]), tuple(study[k][0] for k in chosen), twins_dropped=tuple(dropped))
 
 
 def with_anatomy(obs: Observations, base_vec: NDArray, pool_vecs: Sequence[NDArray]) -> Observations:
