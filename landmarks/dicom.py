@@ -15,7 +15,6 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import SimpleITK as sitk  # noqa: N813
 from numpy.typing import NDArray
 
 from landmarks.errors import UnreadableImageError
@@ -29,8 +28,15 @@ MISSING_SLICE_GAP_FACTOR = 1.5
 RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0])
 
 
+def _sitk():
+    """SimpleITK, imported on first use (0.08 s at start-up that NIfTI-only runs never need)."""
+    import SimpleITK as sitk  # noqa: N813
+
+    return sitk
+
+
 def _series_files(folder: Path) -> list[str]:
-    reader = sitk.ImageSeriesReader()
+    reader = _sitk().ImageSeriesReader()
     ids = list(reader.GetGDCMSeriesIDs(str(folder)))
     if not ids:
         raise UnreadableImageError(
@@ -56,7 +62,7 @@ def _check_slice_positions(folder: Path, files: list[str]) -> None:
     positions = []
     normal = None
     for f in files:
-        r = sitk.ImageFileReader()
+        r = _sitk().ImageFileReader()
         r.SetFileName(f)
         r.LoadPrivateTagsOff()
         try:
@@ -102,13 +108,13 @@ def read_dicom_series(folder: Path) -> tuple[NDArray[np.float32], NDArray[np.flo
     folder = Path(folder)
     files = _series_files(folder)
     _check_slice_positions(folder, files)
-    reader = sitk.ImageSeriesReader()
+    reader = _sitk().ImageSeriesReader()
     reader.SetFileNames(files)
     try:
         image = reader.Execute()
     except RuntimeError as exc:
         raise UnreadableImageError(str(folder), f"the DICOM series cannot be read ({exc})", "export it again") from exc
-    hu = np.ascontiguousarray(sitk.GetArrayFromImage(image).astype(np.float32).transpose(2, 1, 0))
+    hu = np.ascontiguousarray(_sitk().GetArrayFromImage(image).astype(np.float32).transpose(2, 1, 0))
     direction_lps = np.array(image.GetDirection(), dtype=np.float64).reshape(3, 3)
     spacing = np.array(image.GetSpacing(), dtype=np.float64)
     origin_lps = np.array(image.GetOrigin(), dtype=np.float64)

@@ -233,11 +233,21 @@ def _read_label_array(path: Path, role: str, *, keep_dtype: bool = False,
         data = data.astype(np.uint8)
     if keep_dtype and np.issubdtype(data.dtype, np.integer):
         return data, _affine(img, path, role), img
-    if data.size and (data.min() < 0 or data.max() > np.iinfo(np.int16).max):
+    if data.size and _outside_int16_labels(data):
         raise LabelError(str(path), f"labels range {data.min()}..{data.max()}, outside 0..32767",
                          "pass a label mask with non-negative integer labels")
     # C order keeps the same (i, j, k) indices (no reorientation); NIfTI data arrive in Fortran order
     return _c_order(data, np.int16), _affine(img, path, role), img
+
+
+def _outside_int16_labels(data: NDArray) -> bool:
+    """True when a label lies outside 0..32767; a bound the stored integer type cannot cross is not scanned
+    (int16: no maximum pass, uint8: none; each pass over a 512 x 512 x 400 mask is 0.05 s)."""
+    top = np.iinfo(np.int16).max
+    if np.issubdtype(data.dtype, np.integer):
+        info = np.iinfo(data.dtype)
+        return bool((info.min < 0 and data.min() < 0) or (info.max > top and data.max() > top))
+    return bool(data.min() < 0 or data.max() > top)
 
 
 def _c_order(data: NDArray, dtype: np.dtype | type) -> NDArray:

@@ -113,3 +113,23 @@ def test_c_order_copies_values_into_a_c_ordered_array(make):
     readonly = np.asfortranarray(src.astype(np.int16))
     readonly.setflags(write=False)
     assert _c_order(readonly, np.int16).flags.writeable
+
+
+@pytest.mark.parametrize(
+    ("values", "dtype", "outside"),
+    [
+        ([0, 5, 28], np.int16, False),
+        ([0, -1, 3], np.int16, True),
+        ([0, 255], np.uint8, False),
+        ([0, 40000], np.uint16, True),
+        ([0, 32767], np.uint16, False),
+        ([0, 70000], np.int32, True),
+        ([0, -2], np.int64, True),
+        ([0.0, 3.0], np.float32, False),
+        ([0.0, 40000.0], np.float32, True),
+    ],
+)
+def test_label_range_check_by_stored_type(values, dtype, outside):
+    from landmarks.io import _outside_int16_labels
+
+    assert _outside_int16_labels(np.array(values, dtype=dtype).reshape(1, 1, -1)) is outside
