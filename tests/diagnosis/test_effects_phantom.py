@@ -36,11 +36,36 @@ def test_hand_load_moment_matches_load_times_lever(reference_variant):
     assert 5 * 9.81 * 0.2 < m < 5 * 9.81 * 0.5
 
 
-def test_higher_sigma_max_lowers_peak_activation_and_keeps_unsaturated_cases(reference_variant, base_pred):
-    stronger = predict(fx.MaxMuscleStress().apply(reference_variant, 1.5))
-    # below saturation the cubic criterion does not depend on the upper bound
+def _results(v):
+    from diagnosis.model import solve_variant
+
+    return {r.load_case.name: r for r in solve_variant(v)}
+
+
+@pytest.fixture(scope="module")
+def base_res(reference_variant):
+    return _results(reference_variant)
+
+
+def _joint(res, level="L4_L5"):
+    return next(j for j in res.joints if j.level == level)
+
+
+def test_higher_sigma_max_lowers_peak_activation_and_keeps_unsaturated_cases(reference_variant, base_pred, base_res):
+    """Physics: Fmax = sigma_max x PCSA. Below saturation the cubic criterion sum (F/PCSA)^3 and the equilibrium do
+    not involve Fmax, so the forces stay and every activation F/Fmax falls exactly as 1/sigma_max; a case saturated
+    at the old bound (peak 1) gets room and its peak falls below 1."""
+    stronger_v = fx.MaxMuscleStress().apply(reference_variant, 1.5)
+    stronger, res = predict(stronger_v), _results(stronger_v)
     assert _c(stronger, "standing") == pytest.approx(_c(base_pred, "standing"), rel=1e-3)
     assert np.isfinite(_c(stronger, "chest_5kg_20cm"))
+    unsaturated = [c for c, r in base_res.items() if r.ok and r.max_activation < 0.95]
+    saturated = [c for c, r in base_res.items() if r.ok and r.max_activation > 0.999]
+    assert len(unsaturated) >= 5
+    for c in unsaturated:
+        assert res[c].max_activation == pytest.approx(base_res[c].max_activation / 1.5, rel=2e-3)
+    for c in saturated:
+        assert res[c].max_activation < 0.999
 
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
@@ -55,10 +80,16 @@ def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pr
     assert len(loaded) >= 2, "fewer than two loaded cases solved on the reference subject"
     for case in loaded:
         assert _c(p10, case) < _c(p5, case) < _c(base_pred, case)
-    # Stokes 2010: 18-31% less compression from 5 to 10 kPa; the median over the loaded cases must lie in that band
-    # widened by half its width (this piston model has no abdominal-wall tension)
-    drops = [1 - _c(p10, c) / _c(p5, c) for c in loaded]
-    assert 0.125 < float(np.median(drops)) < 0.375
+    # Stokes 2010: 5 -> 10 kPa lowers compression by 18-31% for 60 N m efforts (18 flexion, 21 extension, 29 lateral,
+    # 31 axial). The pressure force is fixed, so the relative drop depends on the moment: compare the case whose
+    # external flexion moment is nearest Stokes's 60 N m (it must be at least 45 N m to be comparable). Band: the
+    # span of Stokes's four directions, not widened (the piston model has no abdominal-wall tension; a model outside
+    # that span is a finding to report, not a tolerance to add).
+    moments = {c: fx.external_flexion_moment_n_m(reference_variant.pm.model, _case(reference_variant, c)) for c in loaded}
+    nearest = min(loaded, key=lambda c: abs(moments[c] - 60.0))
+    assert moments[nearest] >= 45.0, f"no loaded case near Stokes's 60 N m ({moments})"
+    drop = 1 - _c(p10, nearest) / _c(p5, nearest)
+    assert 0.18 <= drop <= 0.31, f"{nearest} ({moments[nearest]:.0f} N m): {100 * drop:.1f}% drop, Stokes 18-31%"
 
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
@@ -70,16 +101,46 @@ def test_gain_scaled_iap_unloads_with_the_load(reference_variant, base_pred):
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_co_contraction_raises_compression_and_bracing_size_is_in_range(reference_variant, base_pred):
+    """Physics: an imposed abdominal (flexor) force adds its own axial component and a flexion moment the extensors
+    must balance, so compression rises monotonically with the floor."""
     eff = fx.CoContraction()
-    c = [_c(predict(eff.apply(reference_variant, a)), "standing") for a in (0.0025, 0.005, 0.01)]
+    levels = (0.0025, 0.005, 0.01)
+    c = [_c(predict(eff.apply(reference_variant, a)), "standing") for a in levels]
     c0 = _c(base_pred, "standing")
     assert c0 < c[0] < c[1] < c[2]
-    # Grenier & McGill 2007: bracing +15% compression; reached within the effect's range
-    assert c[2] / c0 - 1 > 0.15
+    # Grenier & McGill 2007: abdominal bracing raises lumbar compression by 15% (one figure, 8 subjects; the
+    # shared data give no bracing activation). Two-sided check of the size: the floor at which the model reproduces
+    # +15% (linear interpolation of the monotonic response) must lie inside the effect's literature range of
+    # abdominal activation, above 0 and at most 5% MVC. (This model reaches +15% at about 0.6% MVC: the abdominals'
+    # long flexor lever makes the extensors' balancing force large; reported in the issue note.)
+    rise = np.array([0.0, *(ci / c0 - 1 for ci in c)])
+    a15 = float(np.interp(0.15, rise, np.array([0.0, *levels])))
+    lo, hi = eff.literature_range
+    assert rise[-1] > 0.15 and lo < a15 <= hi
     braced = predict(eff.apply(reference_variant, 0.01))
     groups = [m.group for m in reference_variant.pm.model.muscles]
     assert "rectus_abdominis" in groups
-    assert braced[("standing", "all", "activation:rectus_abdominis")] >= 0.01 - 1e-9
+    # activation F/Fmax of the floor force 0.01 x 1 MPa x PCSA at this run's sigma_max
+    floor_act = 0.01 * fx.REFERENCE_STRESS_MPA / reference_variant.options.sigma_max_mpa
+    assert braced[("standing", "all", "activation:rectus_abdominis")] >= floor_act - 1e-9
+
+
+def test_co_contraction_floor_is_force_per_pcsa_at_the_reference_stress_whatever_sigma_max(reference_variant):
+    """The floor a_min means a_min x 1 MPa x PCSA (literature %MVC), not a_min x Fmax: the same newtons at
+    sigma_max 1 and 3 MPa, zero on non-abdominal fascicles."""
+    pm = reference_variant.pm
+    strong = fx.MaxMuscleStress().apply(reference_variant, 3.0).pm
+    mod = fx.CoContractionModifier(0.02)
+    f1 = mod.muscle_force_floor_n(pm, None, None)
+    f3 = mod.muscle_force_floor_n(strong, None, None)
+    abd = np.array([m.group in fx.ABDOMINAL_GROUPS for m in pm.model.muscles])
+    pcsa = np.array([m.pcsa_mm2 for m in pm.model.muscles])
+    assert abd.sum() >= 6
+    np.testing.assert_allclose(f3, f1, rtol=1e-12)
+    np.testing.assert_allclose(f1[abd], 0.02 * 1.0 * pcsa[abd], rtol=1e-12)  # N = 1 MPa x mm2
+    assert np.all(f1[~abd] == 0.0)
+    fmax3 = np.array([m.max_force_n for m in strong.model.muscles])
+    assert np.all(f3[abd] / fmax3[abd] == pytest.approx(0.02 / 3.0))
 
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
@@ -158,3 +219,121 @@ def test_curved_paths_lower_compression_in_flexion(reference_variant, base_pred)
     p = predict(fx.CurvedMusclePaths().apply(reference_variant, 1.0))
     assert _c(p, "flexion_20") < _c(base_pred, "flexion_20")
     assert _c(p, "standing") == pytest.approx(_c(base_pred, "standing"), rel=1e-9)
+
+
+def test_lumbopelvic_rhythm_moves_flexion_between_pelvis_and_lumbar_spine(reference_variant, base_res):
+    """Physics (kinematics): the lumbar joints share (1 - pelvis_share) x trunk flexion, so a larger pelvic share
+    leaves the lumbar spine less flexed and its ligaments and discs less stretched: their share of the L4/L5 flexion
+    moment falls. Standing (no trunk flexion) is unchanged."""
+    eff = fx.LumbopelvicRhythm()
+    shares, passive = (0.25, 0.40, 0.60), []
+    for s in shares:
+        v = eff.apply(reference_variant, s)
+        case = _case(v, "flexion_20")
+        assert case.pelvis_share == s
+        lumbar = sum(fx._relative_flexion_deg(v.pm.model, case).values())
+        assert lumbar == pytest.approx((1 - s) * case.trunk_flexion_deg, abs=1e-6)
+        res = _results(v)
+        jl = _joint(res["flexion_10"])
+        passive.append(jl.ligament_moment_share + jl.disc_moment_share)
+        if s != 0.40:
+            assert _joint(res["standing"]).compression_n == pytest.approx(_joint(base_res["standing"]).compression_n, rel=1e-9)
+    assert passive[0] > passive[1] > passive[2]
+
+
+def _stress_sums(res, p):
+    return float(sum((m.force_n / m.pcsa_mm2) ** p for m in res.muscles))
+
+
+def test_criterion_exponent_solutions_are_each_optimal_for_their_own_criterion(reference_variant, base_res):
+    """Independent optimality check: the p = 2 forces have the smaller sum of squared stresses and the p = 3 forces
+    the smaller sum of cubed stresses (both balance the same required moments). Physics: a higher exponent punishes
+    the most stressed fascicle more and spreads the load (towards min-max), so the peak activation is lower with
+    p = 3 (Crowninshield & Brand 1981)."""
+    squares = _results(fx.CriterionExponent().apply(reference_variant, 2.0))
+    compared = 0
+    for name, r3 in base_res.items():
+        r2 = squares[name]
+        if not (r3.ok and r2.ok):
+            continue
+        compared += 1
+        assert _stress_sums(r2, 2) <= _stress_sums(r3, 2) * (1 + 1e-6)
+        assert _stress_sums(r3, 3) <= _stress_sums(r2, 3) * (1 + 1e-6)
+        assert r3.max_activation <= r2.max_activation + 1e-6
+        if r2.max_activation < 0.999:
+            assert r3.max_activation < r2.max_activation
+    assert compared >= 8
+
+
+@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
+def test_ligament_prestrain_law_is_the_data_law_with_the_added_prestrain(reference_variant):
+    """Independent construction: the modifier's laws equal musclemodel.passive.law_from_parameters with the table's
+    pre-strain + dp at the same neutral lengths."""
+    from musclemodel.geometry import element_lengths_m
+    from musclemodel.passive import law_from_parameters, ligament_laws, load_ligament_parameters
+
+    model = reference_variant.pm.model
+    lengths = element_lengths_m(model.chain, model.neutral.q, model.ligament_paths)
+    laws = ligament_laws(model.ligaments, lengths)
+    params = load_ligament_parameters()
+    dp = 0.02
+    changed = fx.LigamentPrestrainModifier(dp).ligament_laws(laws)
+    for lig, l_n, w in zip(model.ligaments, np.ravel(lengths), changed, strict=True):
+        import dataclasses
+
+        p = params[(lig.group, lig.level)]
+        ref = law_from_parameters(lig.name, lig.level, dataclasses.replace(p, prestrain=p.prestrain + dp), float(l_n))
+        for f in ("l0_m", "l_a_m", "l_b_m", "k_nl_n_per_m_e", "k_lin_n_per_m", "f_a_n", "f_b_n", "prestrain"):
+            assert getattr(w, f) == pytest.approx(getattr(ref, f), rel=1e-9)
+        assert w.l0_m < l_n / (1 + p.prestrain)  # rest length shortened
+
+
+@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
+def test_ligament_prestrain_tensions_ligaments_and_compresses_the_disc(reference_variant, base_res):
+    """Physics: shorter rest lengths tension the ligaments already in standing. Every ligament force acting across
+    L4/L5 runs nearly along the spine (compresses the disc) and its moment must be balanced by muscles, which
+    compress it further: the change of L4/L5 compression is at least the change of the L4/L5 ligament tension,
+    in both directions; and the passive share of the flexion moment rises with the pre-strain."""
+    eff = fx.LigamentPrestrain()
+    res = {dp: _results(eff.apply(reference_variant, dp)) for dp in (-0.03, 0.015)}
+    res[0.0] = base_res
+
+    def lig_n(r):
+        return sum(lg.force_n for lg in r["standing"].ligaments if lg.level == "L4_L5")
+
+    def comp(r):
+        return _joint(r["standing"]).compression_n
+
+    for dp in (-0.03, 0.015):
+        d_lig, d_c = lig_n(res[dp]) - lig_n(base_res), comp(res[dp]) - comp(base_res)
+        assert np.sign(d_lig) == np.sign(dp) and abs(d_lig) > 5.0
+        assert np.sign(d_c) == np.sign(dp) and abs(d_c) >= abs(d_lig)
+    passive = [_joint(res[dp]["flexion_10"]).ligament_moment_share + _joint(res[dp]["flexion_10"]).disc_moment_share
+               for dp in (-0.03, 0.0, 0.015)]
+    assert passive[0] < passive[1] < passive[2]
+
+
+def test_upper_body_com_shift_adds_its_gravity_moment_and_the_extensors_carry_it(reference_variant, base_pred):
+    """Physics: moving the upper-body COM d anteriorly (mass m) adds m g d x cos(tilt of the T12 anterior axis) to the
+    external flexion moment about L4/L5; in flexion the extensors carry it, so compression rises by that moment
+    over the effective extensor lever at L4/L5 (3-8 cm: erector spinae moment arms about 5-6 cm, Jorgensen 2001;
+    smaller multifidus arms and the disc's own lever bound the range)."""
+    from musclemodel.chain import UPPER_BODY_SEGMENTS
+
+    d_mm = 10.0
+    v = fx.UpperBodyCOMShift().apply(reference_variant, d_mm)
+    pm0 = reference_variant.pm
+    m_ub = sum(s.mass_kg for s in pm0.masses.segments if s.segment in UPPER_BODY_SEGMENTS)
+    moved = {s.segment: s for s in v.pm.masses.segments}
+    for s in pm0.masses.segments:  # every upper-body COM moved by d, other segments and all masses unchanged
+        shift = np.linalg.norm(np.asarray(moved[s.segment].com_mm) - np.asarray(s.com_mm))
+        assert shift == pytest.approx(d_mm if s.segment in UPPER_BODY_SEGMENTS else 0.0, abs=1e-9)
+        assert moved[s.segment].mass_kg == s.mass_kg
+    expected_n_m = m_ub * 9.81 * d_mm / 1000.0
+    pred = predict(v)
+    for name in ("flexion_10", "flexion_20", "flexion_10_10kg"):
+        case = _case(reference_variant, name)
+        d_m = fx.external_flexion_moment_n_m(v.pm.model, case) - fx.external_flexion_moment_n_m(pm0.model, case)
+        assert 0.90 * expected_n_m <= d_m <= 1.0001 * expected_n_m  # tilt of the anterior axis under 25 deg
+        d_c = _c(pred, name) - _c(base_pred, name)
+        assert 0.03 <= d_m / d_c <= 0.08

@@ -1,0 +1,52 @@
+"""diagnose() on the 3 mm reference subject: a diagnosis whose baseline leaves most measured cases unsolved is
+marked invalid (names the cases and the fix; ``raise_if_invalid`` refuses it); one study: no leave-one-study-out."""
+
+import pandas as pd
+import pytest
+
+from diagnosis import effects as fx
+from diagnosis.diagnose import UnsolvedCasesError, diagnose, format_report
+from diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
+from diagnosis.model import predict
+from landmarks.errors import BadInputError
+
+MEASURED = ("flexion_5", "standing_10kg", "flexion_10", "flexion_20", "flexion_10_10kg", "chest_5kg_20cm")
+
+
+def _measurements(pred):
+    """Absolute L4/L5 compressions 10% above the reference model's (one subject, one study)."""
+    rows = [{"subject_id": "ref", "load_case": c, "level": "L4_L5", "quantity": "compression_N",
+             "value": 1.1 * pred[(c, "L4_L5", "compression_N")], "sd": 20.0, "normalisation": "absolute",
+             "source": f"synthetic, figure {k}"} for k, c in enumerate(MEASURED)]
+    return validate_table(pd.DataFrame(rows, columns=list(MEASUREMENT_COLUMNS)), "synthetic")
+
+
+@pytest.fixture(scope="module")
+def measured(reference_variant):
+    return _measurements(predict(reference_variant))
+
+
+def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_applicable(reference_variant, measured):
+    d = diagnose(measured, reference_variant, (fx.CriterionExponent(),), n_bootstrap=5, verify=False)
+    assert d.valid and d.invalid_reason == "" and d.not_solved_cases == ()
+    assert d.n_studies == 1  # per-row source strings are not studies
+    d.raise_if_invalid()
+    text = format_report(d)
+    assert "One study: leave-one-study-out not applicable" in text and "INVALID" not in text
+    assert d.to_dict()["leave_one_study_out"].startswith("one study")
+
+
+def test_most_cases_unsolved_marks_the_diagnosis_invalid_naming_cases_and_fix(reference_variant, measured):
+    weak = fx.MaxMuscleStress().apply(reference_variant, 0.4)  # leaves 4 of the 6 measured cases unsolved
+    d = diagnose(measured, weak, (fx.CriterionExponent(),), n_bootstrap=5, verify=False)
+    assert len(d.not_solved_cases) > len(MEASURED) / 2
+    assert not d.valid
+    for c in d.not_solved_cases:
+        assert c in d.invalid_reason
+    assert "--sigma-max-mpa" in d.invalid_reason and "posture" in d.invalid_reason
+    text = format_report(d)
+    assert text.index("INVALID DIAGNOSIS") < text.index("## Where the gap lies")
+    assert d.to_dict()["valid"] is False
+    with pytest.raises(UnsolvedCasesError) as exc:
+        d.raise_if_invalid()
+    assert isinstance(exc.value, BadInputError)  # the CLI maps it to exit code 2
