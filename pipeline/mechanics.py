@@ -13,8 +13,11 @@ Per load case (all SI, standing world frame W of ``musclemodel.chain``):
    lateral bending, as Lerchl 2022); ``A`` = muscle moment arms ``-dL/dv``; ``tau`` = required - passive.
    One ``StaticOptimizer`` per patient; all load cases in one ``solve_batch`` call.
 4. ``joint_contact_loads``: compression / AP / lateral shear in the posed disc frame, and the moment check
-   (cross products, independent of the Jacobian moment arms) whose largest component on the solved axes is
-   ``equilibrium_residual_n_m``.
+   (cross products, independent of the Jacobian moment arms): the required moment minus what muscles,
+   ligaments and discs carry, on the solved axes. Its magnitude per joint is ``JointLoad.residual_n_m``; the
+   case's ``equilibrium_residual_n_m`` is the largest of them and of the solver rows' max|A F - tau|. Tissues
+   only: for a muscle-only optimum it is ~0 (< 1e-6 N m), for an ``infeasible_reserve`` case it equals the
+   largest reserve moment (``JointLoad.reserve_moment_n_m``), the moment no tissue carries.
 
 A case the muscles cannot carry is reported with the solver status (``infeasible``) and NaN loads; the
 other cases go on.
@@ -53,7 +56,8 @@ _CRITERIA = ("cubic", "squares", "minmax")
 SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
 #: Status of a case the muscles alone cannot balance, solved with heavily penalised reserve moments
 #: (OpenSim-style reserve actuators, ``RunOptions.reserve_actuators``); its reserve moment per level is
-#: reported in loads.csv (``reserve_moment_Nm``) and the loads are those of the muscles, ligaments and discs.
+#: reported in loads.csv (``reserve_moment_Nm``) and the loads are those of the muscles, ligaments and discs
+#: (without a force for the reserve: the equilibrium residual of such a case is the reserve it needed).
 RESERVE_STATUS = "infeasible_reserve"
 #: Statuses whose forces are reported; any other status gives NaN loads.
 FORCE_STATUSES: tuple[str, ...] = (*SOLVED_STATUSES, RESERVE_STATUS)
@@ -276,13 +280,15 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
         )
         reserve_local = _reserve_local(sol.reserve_n_m, rows, joints)
         joint_rows = []
-        residual = 0.0
+        # what the muscles leave unbalanced on the solver's rows (Jacobian moment arms; = the reserve, if any)
+        residual = float(np.max(np.abs(prep.arms_m @ sol.force_n - prep.tau_n_m))) if len(rows) else 0.0
         for k, jl in enumerate(loads):
             req_local = prep.required.required_moment_local_n_m[k]
             disc_local = prep.disc_moments_local[jl.joint]
-            # the tissues plus the reserve moment (zero for a muscle-only optimum) balance the required moment
-            res_local = (jl.residual_moment_local_n_m + reserve_local[jl.joint]) * mask
-            residual = max(residual, float(np.max(np.abs(res_local))))
+            # required minus what muscles, ligaments and discs carry (cross products, joint frame, solved
+            # axes): ~0 for a muscle-only optimum, ~the reserve moment for an infeasible_reserve case
+            res_local = -jl.residual_moment_local_n_m * mask
+            residual = max(residual, float(np.linalg.norm(res_local)))
             # net external moment (= -required) from the joint frame into the posed disc frame
             to_disc = jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
             s_mus, s_lig, s_disc = _shares(
@@ -300,7 +306,7 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
                     disc_moment_share=s_disc,
                     muscle_force_resultant_n=float(np.linalg.norm(jl.muscle_force_world_n)),
                     ligament_force_resultant_n=float(np.linalg.norm(jl.ligament_force_world_n)),
-                    residual_n_m=float(np.max(np.abs(res_local))),
+                    residual_n_m=float(np.linalg.norm(res_local)),
                     reserve_moment_n_m=float(np.linalg.norm(reserve_local[jl.joint])),
                     **_joint_angles(prep.posture, off, jl.joint),
                 )
@@ -317,7 +323,7 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
         )
         results.append(
             LoadCaseResult(
-                case, sol.status, float(sol.max_activation), max(residual, float(sol.equilibrium_residual_n_m)),
+                case, sol.status, float(sol.max_activation), residual,
                 tuple(joint_rows), muscles, ligaments, message=_join_message(sol.message, note),
             )
         )

@@ -31,9 +31,11 @@ class JointLoad:
     ``*_moment_share``: share of the required moment (-net moment) on the solved axes carried by the
     muscles, ligaments and disc, ``(M_tissue . M_req) / |M_req|^2`` (NaN when |M_req| < 1 N m, ``mechanics.MIN_SHARE_MOMENT_N_M``); they sum to
     one in equilibrium. ``*_force_resultant_n``: magnitude of the resultant of the muscle (ligament) forces
-    on the upper body. ``residual_n_m``: largest moment-equilibrium residual on the solved axes (tissues
-    plus reserve). ``reserve_moment_n_m``: magnitude of the reserve moment at this joint on the solved axes
-    (0 unless the case needed reserve actuators, status ``infeasible_reserve``). ``flexion_deg``: the joint's
+    on the upper body. ``residual_n_m``: magnitude on the solved axes of the required moment minus what the
+    muscles, ligaments and disc carry (cross products, tissues only: ~0 for a muscle-only optimum, equal to
+    ``reserve_moment_n_m`` otherwise). ``reserve_moment_n_m``: magnitude of the reserve moment at this joint on
+    the solved axes (0 unless the case needed reserve actuators, status ``infeasible_reserve``); no force stands
+    in for it in the loads. ``flexion_deg``: the joint's
     sagittal angle in this case's posture relative to neutral standing (deg, > 0 flexion; the load case's share
     plus ``flexion_offset_deg``, the part settled by posture compliance, 0 with prescribed kinematics).
     """
@@ -91,6 +93,10 @@ class LigamentResult:
 @dataclass(frozen=True)
 class LoadCaseResult:
     """Everything computed for one load case; ``status`` is the solver status.
+
+    ``equilibrium_residual_n_m``: the largest ``JointLoad.residual_n_m`` of the case (and of the solver rows'
+    max|A F - tau|), tissues only: < 1e-6 N m for a muscle-only optimum, the largest reserve moment for an
+    ``infeasible_reserve`` case.
 
     An unsolved case (``solved=False``: infeasible, solver failure) keeps ``joints`` with NaN loads and the
     inverse-dynamics ``net_moment_n_m`` only, and no muscles or ligaments.

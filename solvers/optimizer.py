@@ -298,7 +298,9 @@ class StaticOptimizer:
         return MuscleForceSolution(
             force_n=sol.force_n, activation=sol.activation, status=STATUS_INFEASIBLE_RESERVE,
             method_used=sol.method_used, criterion=self.criterion.label, objective=sol.objective,
-            max_activation=sol.max_activation, equilibrium_residual_n_m=sol.equilibrium_residual_n_m,
+            max_activation=sol.max_activation,
+            # what the muscles leave unbalanced (= the reserve), not the reserve solve's own residual
+            equilibrium_residual_n_m=float(np.abs(A @ sol.force_n - tau).max()),
             kkt=sol.kkt, solve_time_s=elapsed + time.perf_counter() - t0, iterations=iters + sol.iterations,
             multipliers=sol.multipliers, reserve_n_m=sol.reserve_n_m, infeasible_rows=rows,
             certificate=certificate, row_names=self.row_names,

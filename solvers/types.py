@@ -113,7 +113,9 @@ class MuscleForceSolution:
 
     ``force_n`` (n,) in N (NaN when infeasible without reserves); ``activation`` = F / Fmax;
     ``objective`` the criterion value (sum (F/PCSA)^p, or the max activation for min-max);
-    ``equilibrium_residual_n_m`` = max|A F (+ r) - tau|; ``multipliers`` the equality multipliers lambda
+    ``equilibrium_residual_n_m`` = max|A F - tau|, the moment the muscles leave unbalanced: ~0 for an optimum,
+    ~max|r| for ``infeasible_reserve`` (the reserve solve itself meets A F + r = tau, see ``kkt``), the LP's
+    least reserve for ``infeasible``; ``multipliers`` the equality multipliers lambda
     (m,) (d objective / d tau); ``reserve_n_m`` the reserve moments per row when reserves were used, else
     None; ``infeasible_rows`` the rows that cannot be balanced with their shortfall; ``certificate`` the
     Farkas proof of infeasibility (None when feasible). ``solve_time_s`` is wall time of this case

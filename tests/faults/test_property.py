@@ -105,8 +105,13 @@ def check_one_phantom(params, folder: Path) -> str:
         return f"refused:{exc.error_class}"
     loads = pd.read_csv(out / "loads.csv", comment="#")
     solved = loads[loads["solver_status"].isin(FORCE_STATUSES)]
-    assert (solved["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all(), \
-        f"{params}: residual {solved['equilibrium_residual_Nm'].max():.3g} N m"
+    # the residual counts tissues only: ~0 where the muscles balance alone, the reserve itself otherwise
+    muscle_only = solved[solved["solver_status"] != RESERVE_STATUS]
+    assert (muscle_only["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all(), \
+        f"{params}: residual {muscle_only['equilibrium_residual_Nm'].max():.3g} N m"
+    by_case = solved.groupby("load_case")
+    np.testing.assert_allclose(by_case["equilibrium_residual_Nm"].max(), by_case["reserve_moment_Nm"].max(),
+                               rtol=1e-3, atol=1e-4, err_msg=f"{params}: residual is not the reserve")
     assert np.isfinite(solved["compression_N"]).all()
     unsolved = loads[~loads["solver_status"].isin(FORCE_STATUSES)]
     assert unsolved["compression_N"].isna().all()

@@ -76,7 +76,9 @@ def test_load_case_too_heavy_gets_reserve_actuators_reported_per_level(faults_ph
     assert (heavy["solver_status"] == "infeasible_reserve").all()
     assert heavy["reserve_moment_Nm"].max() > 1.0
     assert (loads[loads.load_case != "too_heavy"]["reserve_moment_Nm"] == 0).all()
-    assert (loads["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all()
+    assert (loads[loads.load_case != "too_heavy"]["equilibrium_residual_Nm"] <= MAX_RESIDUAL_N_M).all()
+    # the residual counts tissues only: the heavy case leaves its largest reserve unbalanced
+    assert heavy["equilibrium_residual_Nm"].max() == pytest.approx(heavy["reserve_moment_Nm"].max(), rel=1e-3)
 
 
 def test_load_case_too_heavy_is_reported_for_that_case_and_the_others_go_on(faults_phantom, cached_model,

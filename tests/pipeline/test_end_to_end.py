@@ -3,7 +3,8 @@
 The trends are those of the issue: standing L4/L5 compression of a 70 kg subject in 350-900 N;
 compression rising with flexion and with hand-load distance; elevated arms above standing; lateral shear
 near zero for a symmetric phantom standing upright and not for a scoliotic one; the moment-equilibrium
-residual below 1e-6 N m in every solved case; identical results for the same phantom in three mask
+residual below 1e-6 N m in every case the muscles balance alone (a case solved with reserve moments leaves
+exactly its reserve unbalanced, and says so); identical results for the same phantom in three mask
 conventions; byte-identical CSVs on a rerun.
 """
 
@@ -58,11 +59,22 @@ def test_standing_compression_at_l4_l5_is_physiological(symmetric_run):
     assert 350.0 <= _compression(loads, "standing") <= 900.0
 
 
-def test_equilibrium_residual_below_1e6_in_every_solved_case(symmetric_run):
+#: Cases of the symmetric run the muscles balance alone, at least: of its 16 cases (catalogue + one) 10 are
+#: muscle-only (60 rows) and 6 need reserves (flexion_30, flexion_30_10kg, standing_flexed_40, both 20 kg at
+#: 55 cm, lifting_20kg_round_back; reserves 1.3-19 N m) on the 3 mm phantom at sigma_max 1 MPa.
+MIN_MUSCLE_ONLY_CASES = 10
+
+
+def test_equilibrium_residual_below_1e6_in_every_muscle_only_case(symmetric_run):
+    """The must-show residual bound holds where muscles, ligaments and discs carry the whole required moment:
+    every optimal / optimal_inaccurate row (the test names how many there are)."""
     loads = symmetric_run.loads()
     solved = loads[loads.solver_status.isin(SOLVED_STATUSES)]
-    assert len(solved) >= 3 * len(LEVELS)
-    assert solved.equilibrium_residual_Nm.max() < 1e-6
+    n_cases = solved.load_case.nunique()
+    assert n_cases >= MIN_MUSCLE_ONLY_CASES, f"only {n_cases} muscle-only cases"
+    assert len(solved) == n_cases * len(LEVELS)
+    worst = solved.equilibrium_residual_Nm.max()
+    assert worst < 1e-6, f"{n_cases} muscle-only cases ({len(solved)} rows): residual up to {worst:.3g} N m"
     shares = solved[["muscle_moment_share", "ligament_moment_share", "disc_moment_share"]].dropna()
     np.testing.assert_allclose(shares.sum(axis=1), 1.0, atol=2e-4)  # three values rounded to 1e-4
 
@@ -71,7 +83,7 @@ def test_compression_rises_with_flexion_among_solved_cases(symmetric_run):
     loads = symmetric_run.loads()
     cases = ["standing", "flexion_10", "flexion_20", "flexion_30"]
     solved = [c for c in cases if _status(loads, c) in SOLVED_STATUSES]
-    # the unsolved (infeasible) ones are the known gap of the xfail test below
+    # the cases that need reserves are checked over the whole catalogue below
     assert solved[:2] == cases[:2], f"flexion cases not solved: {set(cases) - set(solved)}"
     values = [_compression(loads, c) for c in solved]
     assert all(a < b for a, b in itertools.pairwise(values)), dict(zip(solved, values, strict=True))
@@ -91,7 +103,43 @@ def test_issue_trends_hold_over_the_whole_catalogue_at_default_sigma_max(symmetr
     reserve = loads[loads.solver_status == RESERVE_STATUS]
     assert (reserve.reserve_moment_Nm.groupby(reserve.load_case).max() > 0).all()
     assert (loads[loads.solver_status.isin(SOLVED_STATUSES)].reserve_moment_Nm == 0).all()
-    assert (loads.equilibrium_residual_Nm < 1e-6).all()
+
+
+def test_equilibrium_residual_is_the_reserve_no_tissue_carries(symmetric_run):
+    """The residual counts tissues only: in every case with loads it equals the largest reserve moment of the
+    case (0 for a muscle-only optimum), so a reserve case cannot report equilibrium it does not have.
+
+    loads.csv has one residual per case (all levels) and one reserve per level, both the norm on the solved
+    axes; the CSV rounds the reserve to 1e-4 N m and the residual to 4 significant digits (rtol 1e-3)."""
+    loads = symmetric_run.loads()
+    with_loads = loads[loads.compression_N.notna()]
+    per_case = with_loads.groupby("load_case").agg(residual=("equilibrium_residual_Nm", "max"),
+                                                   residual_min=("equilibrium_residual_Nm", "min"),
+                                                   reserve=("reserve_moment_Nm", "max"))
+    np.testing.assert_array_equal(per_case.residual, per_case.residual_min)  # one value per case
+    np.testing.assert_allclose(per_case.residual, per_case.reserve, rtol=1e-3, atol=1e-4)
+    reserve_cases = set(loads.load_case[loads.solver_status == RESERVE_STATUS])
+    assert reserve_cases, "the catalogue run should contain a case that needs reserve moments"
+    assert (per_case.loc[sorted(reserve_cases), "residual"] > 1e-3).all()  # far from the 1e-6 of equilibrium
+
+
+def test_joint_residual_equals_the_joint_reserve(phantom_patient_model):
+    """Per joint, unrounded: |required - muscles - ligaments - disc| (cross products) = |reserve| (solver rows),
+    for a muscle-only case (both ~0) and for one the muscles cannot carry (20 kg at 55 cm on this phantom)."""
+    from pipeline.loadcases import select_load_cases
+    from pipeline.mechanics import solve_load_cases
+    from pipeline.run import RunOptions
+
+    cases = select_load_cases("standing,standing_20kg_55cm")
+    results = solve_load_cases(phantom_patient_model, cases, RunOptions())
+    assert [r.status for r in results][0] in SOLVED_STATUSES
+    assert results[1].status == RESERVE_STATUS
+    for res in results:
+        for j in res.joints:
+            assert j.residual_n_m == pytest.approx(j.reserve_moment_n_m, abs=1e-6), (res.load_case.name, j.level)
+        assert res.equilibrium_residual_n_m == pytest.approx(max(j.reserve_moment_n_m for j in res.joints),
+                                                             abs=1e-6)
+    assert results[1].equilibrium_residual_n_m > 1.0
 
 
 def test_net_moments_follow_the_hand_load_lever_arm_in_every_case(symmetric_run):

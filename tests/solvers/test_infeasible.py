@@ -89,6 +89,9 @@ def test_reserve_actuators_balance_and_are_reported(over_demand, method):
     assert sol.reserve_n_m.shape == (12,)
     assert sol.kkt.max < 1e-8  # KKT of the problem with reserves (Clarabel + Newton polish)
     np.testing.assert_allclose(A @ sol.force_n + sol.reserve_n_m, tau, atol=1e-6)
+    # the reported residual is what the muscles leave unbalanced, i.e. the reserve, not ~0
+    assert sol.equilibrium_residual_n_m == pytest.approx(np.abs(sol.reserve_n_m).max(), abs=1e-6)
+    assert sol.equilibrium_residual_n_m >= tau[j] - row_ranges(A, b.max_force_n)[1][j] - 1e-6
     assert np.all(sol.force_n >= -1e-9) and np.all(sol.force_n <= b.max_force_n * (1 + 1e-9))
     # The heavy penalty puts the reserve on the over-demanded row, at least the single-row shortfall.
     upper = row_ranges(A, b.max_force_n)[1][j]
