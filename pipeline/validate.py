@@ -52,10 +52,18 @@ class ValidationResult:
     """Comparison of predicted and measured L4/L5 loads normalised to standing.
 
     ``table`` columns: load_case, case_reference, activity, measured_pct, predicted_pct, deviation_pct
-    (``(predicted - measured) / measured x 100``), confidence, study. ``pearson_r`` over every row
-    (standing included, as Lerchl 2022), ``pearson_r_without_standing`` without the trivial 100/100 point,
-    ``max_abs_deviation_pct`` over the non-standing rows; ``not_solved`` the cases without a prediction
-    (solver status not optimal), left out of r and the deviations.
+    (``(predicted - measured) / measured x 100``), solver_status, reserve_moment_Nm (largest over the levels),
+    muscles_only (True when muscles, ligaments and discs balance the case alone: status optimal or
+    optimal_inaccurate), confidence, study.
+
+    Headline (``pearson_r``, ``pearson_r_without_standing``, ``max_abs_deviation_pct``, ``worst_case``): every
+    case with a prediction, the cases solved with reserve moments included, since their loads are the model's
+    honest prediction (what muscles, ligaments and discs carry; the reserve is reported beside it). ``pearson_r``
+    includes standing (as Lerchl 2022), ``pearson_r_without_standing`` leaves out the trivial 100/100 point,
+    ``max_abs_deviation_pct`` is over the non-standing rows. The ``*_muscles_only`` fields are the same over the
+    ``muscles_only`` rows (standing included in r) and ``reserve_cases`` names the others. ``not_solved``: the
+    cases without a prediction (NaN compression: infeasible without reserves, solver failure), left out of
+    every number.
     """
 
     table: object  # pandas.DataFrame
@@ -65,6 +73,10 @@ class ValidationResult:
     worst_case: str
     level: str = VALIDATION_LEVEL
     not_solved: tuple[str, ...] = ()
+    pearson_r_muscles_only: float = math.nan
+    max_abs_deviation_pct_muscles_only: float = math.nan
+    worst_case_muscles_only: str = ""
+    reserve_cases: tuple[str, ...] = ()
 
 
 def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEVEL) -> ValidationResult:
@@ -104,8 +116,7 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
                 "deviation_pct": 100.0 * (pred - meas) / meas,
                 "solver_status": at_level["solver_status"].get(r["load_case"], "")
                 if "solver_status" in at_level else "",
-                "reserve_moment_Nm": float(at_level["reserve_moment_Nm"].get(r["load_case"], math.nan))
-                if "reserve_moment_Nm" in at_level else math.nan,
+                "reserve_moment_Nm": _largest_reserve(loads, r["load_case"]),
                 "confidence": r["confidence"],
                 "study": r["study"],
             }
@@ -113,21 +124,54 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
     table = pd.DataFrame(rows)
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
-    ok = table[np.isfinite(table["predicted_pct"])]
-    not_solved = tuple(table.loc[~np.isfinite(table["predicted_pct"]), "load_case"])
-    r_all = _pearson(ok["measured_pct"], ok["predicted_pct"])
-    rest = ok[ok["load_case"] != STANDING_CASE]
-    r_rest = _pearson(rest["measured_pct"], rest["predicted_pct"])
-    worst = rest.loc[rest["deviation_pct"].abs().idxmax()] if len(rest) else None
+    from pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
+
+    if "solver_status" in at_level:
+        table["muscles_only"] = table["solver_status"].isin(SOLVED_STATUSES)
+    else:  # a table without statuses: muscle-only unless a reserve is reported
+        table["muscles_only"] = ~(table["reserve_moment_Nm"] > 0)
+    predicted = np.isfinite(table["predicted_pct"])
+    ok = table[predicted]
+    not_solved = tuple(table.loc[~predicted, "load_case"])
+    r_all, r_rest, max_dev, worst = _summary(ok)
+    mus = ok[ok["muscles_only"]]
+    r_mus, _, max_dev_mus, worst_mus = _summary(mus)
+    reserve = ok[~ok["muscles_only"]]
+    if "solver_status" in reserve and not reserve["solver_status"].isin((RESERVE_STATUS,)).all():
+        log.warning("validation: cases with loads but neither muscle-only nor reserve status: %s",
+                    ", ".join(reserve.loc[reserve["solver_status"] != RESERVE_STATUS, "load_case"]))
     return ValidationResult(
         table=table,
         pearson_r=r_all,
         pearson_r_without_standing=r_rest,
-        max_abs_deviation_pct=float(abs(worst["deviation_pct"])) if worst is not None else math.nan,
-        worst_case=str(worst["load_case"]) if worst is not None else "",
+        max_abs_deviation_pct=max_dev,
+        worst_case=worst,
         level=level,
         not_solved=not_solved,
+        pearson_r_muscles_only=r_mus,
+        max_abs_deviation_pct_muscles_only=max_dev_mus,
+        worst_case_muscles_only=worst_mus,
+        reserve_cases=tuple(reserve["load_case"]),
     )
+
+
+def _largest_reserve(loads, case: str) -> float:
+    """Largest ``reserve_moment_Nm`` of ``case`` over its levels (NaN without the column or the case)."""
+    if "reserve_moment_Nm" not in loads:
+        return math.nan
+    values = loads.loc[loads["load_case"] == case, "reserve_moment_Nm"].to_numpy(dtype=np.float64)
+    return float(np.nanmax(values)) if values.size and np.isfinite(values).any() else math.nan
+
+
+def _summary(rows) -> tuple[float, float, float, str]:
+    """(r with standing, r without standing, max |deviation| without standing, its case) of table rows."""
+    r_all = _pearson(rows["measured_pct"], rows["predicted_pct"])
+    rest = rows[rows["load_case"] != STANDING_CASE]
+    r_rest = _pearson(rest["measured_pct"], rest["predicted_pct"])
+    if not len(rest):
+        return r_all, r_rest, math.nan, ""
+    worst = rest.loc[rest["deviation_pct"].abs().idxmax()]
+    return r_all, r_rest, float(abs(worst["deviation_pct"])), str(worst["load_case"])
 
 
 def _pearson(x, y) -> float:
@@ -144,18 +188,29 @@ def format_validation(result: ValidationResult) -> str:
     t = result.table
     lines = [f"In-vivo validation at {result.level}: compression normalised to standing (% of standing)"]
     lines.append(f"{'case':28s} {'measured':>9s} {'predicted':>10s} {'deviation':>10s}  {'status':18s} "
-                 f"{'reserve':>8s}  source")
+                 f"{'reserve':>8s}  {'muscles only':12s}  source")
     for _, r in t.iterrows():
         lines.append(
             f"{r['load_case']:28s} {r['measured_pct']:9.1f} {r['predicted_pct']:10.1f} "
-            f"{r['deviation_pct']:+9.1f}%  {r['solver_status']:18s} {r['reserve_moment_Nm']:8.2f}  {r['confidence']}"
+            f"{r['deviation_pct']:+9.1f}%  {r['solver_status']:18s} {r['reserve_moment_Nm']:8.2f}  "
+            f"{'yes' if r['muscles_only'] else 'no (reserve)':12s}  {r['confidence']}"
         )
+    n_pred = len(t) - len(result.not_solved)
     lines.append(
-        f"Pearson r = {result.pearson_r:.3f} (without standing: {result.pearson_r_without_standing:.3f}); "
-        f"max |deviation| = {result.max_abs_deviation_pct:.1f}% ({result.worst_case})"
+        f"Headline, all {n_pred} cases with a prediction (reserve cases included: their loads are the model's "
+        f"prediction without the reserve): Pearson r = {result.pearson_r:.3f} (without standing: "
+        f"{result.pearson_r_without_standing:.3f}); max |deviation| = {result.max_abs_deviation_pct:.1f}% "
+        f"({result.worst_case})"
     )
+    lines.append(
+        f"Muscle-only cases ({n_pred - len(result.reserve_cases)}, in equilibrium without reserves): "
+        f"Pearson r = {result.pearson_r_muscles_only:.3f}; max |deviation| = "
+        f"{result.max_abs_deviation_pct_muscles_only:.1f}% ({result.worst_case_muscles_only or '-'})"
+    )
+    if result.reserve_cases:
+        lines.append(f"needed reserve moments (muscles only = no): {', '.join(result.reserve_cases)}")
     if result.not_solved:
-        lines.append(f"not solved (left out of r and deviations): {', '.join(result.not_solved)}")
+        lines.append(f"not solved (left out of every number): {', '.join(result.not_solved)}")
     lines.append("Lerchl 2022 for orientation: r = 0.98, deviations up to 16% (flexion) and 33% (20 kg at 55 cm).")
     return "\n".join(lines)
 
@@ -175,6 +230,7 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
         ("deviation_pct", ".2f"),
         ("solver_status", "s"),
         ("reserve_moment_Nm", ".3f"),
+        ("muscles_only", "s"),
         ("confidence", "s"),
         ("study", "s"),
     )
@@ -196,6 +252,11 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
         "max_abs_deviation_pct": result.max_abs_deviation_pct,
         "worst_case": result.worst_case,
         "not_solved": list(result.not_solved),
+        "headline": "all cases with a prediction (reserve cases included)",
+        "pearson_r_muscles_only": result.pearson_r_muscles_only,
+        "max_abs_deviation_pct_muscles_only": result.max_abs_deviation_pct_muscles_only,
+        "worst_case_muscles_only": result.worst_case_muscles_only,
+        "reserve_cases": list(result.reserve_cases),
         "n_cases": len(result.table),
         "reference_subject": REFERENCE_SUBJECT,
         "lerchl_2022": {"pearson_r": 0.98, "max_under_pct": 16, "max_over_pct": 33},

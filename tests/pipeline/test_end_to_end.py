@@ -132,7 +132,7 @@ def test_joint_residual_equals_the_joint_reserve(phantom_patient_model):
 
     cases = select_load_cases("standing,standing_20kg_55cm")
     results = solve_load_cases(phantom_patient_model, cases, RunOptions())
-    assert [r.status for r in results][0] in SOLVED_STATUSES
+    assert results[0].status in SOLVED_STATUSES
     assert results[1].status == RESERVE_STATUS
     for res in results:
         for j in res.joints:

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
+from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS, SOLVED_STATUSES
 from pipeline.outputs import read_table
-from pipeline.validate import load_reference, run_validation
+from pipeline.validate import compare_with_reference, format_validation, load_reference, run_validation
 from tests.pipeline.conftest import TEST_VOXEL_MM, run_fixture
 
 
@@ -36,6 +36,10 @@ def test_validation_table_matches_reference_and_subject_loads(validation):
         if at.loc[case, "solver_status"] in FORCE_STATUSES:
             assert row.predicted_pct == pytest.approx(expect)
             assert (row.reserve_moment_Nm > 0) == (row.solver_status == RESERVE_STATUS)
+            assert row.muscles_only == (row.solver_status in SOLVED_STATUSES)
+            # the largest reserve over the levels, not only the validation level's
+            assert row.reserve_moment_Nm == pytest.approx(
+                loads.loc[loads.load_case == case, "reserve_moment_Nm"].max())
         else:
             assert case in res.not_solved
     assert table.loc["standing", "predicted_pct"] == pytest.approx(100.0)
@@ -50,9 +54,44 @@ def test_validation_writes_table_summary_and_figure(validation):
     csv = pd.read_csv(out / "validation.csv", comment="#")
     assert list(csv.columns[:6]) == ["load_case", "case_reference", "activity", "measured_pct", "predicted_pct",
                                      "deviation_pct"]
+    assert "muscles_only" in csv.columns
     summary = json.loads((out / "validation.json").read_text())
     assert summary["n_cases"] == len(res.table)
+    assert summary["reserve_cases"] == list(res.reserve_cases)
+    assert summary["headline"].startswith("all cases")
     assert (out / "validation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _statused_loads(rows, standing_n=500.0):
+    """loads.csv-like rows at L4/L5 (and one other level) from {case: (percent of standing, status, reserve)}."""
+    out = []
+    for case, (pct, status, reserve) in rows.items():
+        for level, scale in (("L4_L5", 1.0), ("L5_S1", 1.1)):
+            out.append({"load_case": case, "level": level, "compression_N": scale * standing_n * pct / 100.0,
+                        "solver_status": status, "reserve_moment_Nm": reserve * scale})
+    return pd.DataFrame(out)
+
+
+def test_reserve_cases_stay_in_the_headline_and_are_marked():
+    """A reserve case with a large deviation counts in the headline numbers (its loads are the prediction) but
+    not in the muscle-only ones; the table marks it and the text says which numbers are the headline."""
+    ref = load_reference()
+    measured = ref[ref.measure == "ratio_to_standing_pct"].set_index("load_case")["value"].to_dict()
+    rows = {case: (pct, "optimal", 0.0) for case, pct in measured.items()}
+    rows["standing_20kg_55cm"] = (1.5 * measured["standing_20kg_55cm"], RESERVE_STATUS, 12.0)
+    rows["standing_20kg_20cm"] = (1.1 * measured["standing_20kg_20cm"], "optimal", 0.0)
+    res = compare_with_reference(_statused_loads(rows))
+    table = res.table.set_index("load_case")
+    assert not table.loc["standing_20kg_55cm", "muscles_only"] and table.loc["standing_20kg_20cm", "muscles_only"]
+    assert table.loc["standing_20kg_55cm", "reserve_moment_Nm"] == pytest.approx(13.2)  # largest level
+    assert res.reserve_cases == ("standing_20kg_55cm",)
+    assert (res.max_abs_deviation_pct, res.worst_case) == (pytest.approx(50.0), "standing_20kg_55cm")
+    assert (res.max_abs_deviation_pct_muscles_only, res.worst_case_muscles_only) == (pytest.approx(10.0),
+                                                                                     "standing_20kg_20cm")
+    assert res.pearson_r < res.pearson_r_muscles_only < 1.0
+    text = format_validation(res)
+    assert "Headline, all 5 cases" in text and "Muscle-only cases (4" in text
+    assert "no (reserve)" in text
 
 
 def test_generic_geometry_removes_the_scoliosis(scoliotic_phantom, scoliotic_run, tmp_path):
