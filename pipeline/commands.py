@@ -7,6 +7,13 @@ import sys
 from pathlib import Path
 
 DEFAULT_OUTPUT = Path("lumbarload-output")
+#: Muscle-force criteria of ``--criterion`` (``RunOptions.criterion``): the ones ``pipeline.mechanics`` builds
+#: from ``solvers.Criterion`` (sum of cubed stresses, sum of squared stresses, min-max activation). Kept here,
+#: light to import, for the parsers of ``run`` and ``cohort``; a test checks it against ``pipeline.mechanics``.
+CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
+DEFAULT_CRITERION = "cubic"
+CRITERION_HELP = ("muscle-force criterion of the static optimisation: cubic = sum (F/PCSA)^3 (Lerchl 2022, "
+                  "default), squares = sum (F/PCSA)^2, minmax = least maximal activation")
 
 
 def register(subparsers) -> None:
@@ -32,6 +39,7 @@ def register(subparsers) -> None:
     p.add_argument("--body-mass-kg", type=float)
     p.add_argument("--sigma-max-mpa", type=float, default=1.0, help="maximal muscle stress (default 1.0 MPa)")
     p.add_argument("--density-model", choices=("lerchl", "uniform"), default="lerchl")
+    p.add_argument("--criterion", choices=CRITERIA, default=DEFAULT_CRITERION, help=CRITERION_HELP)
     p.add_argument("--generic", action="store_true",
                    help="use the population-average geometry scaled to the patient's height and mass")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -104,7 +112,7 @@ def _run(args: argparse.Namespace) -> int:
     options = RunOptions(
         load_cases=args.load_cases, sigma_max_mpa=args.sigma_max_mpa, density_model=args.density_model,
         generic=args.generic, figures=not args.no_figures, reserve_actuators=not args.no_reserve,
-        posture_compliance_deg=args.posture_compliance_deg,
+        posture_compliance_deg=args.posture_compliance_deg, criterion=args.criterion,
     )
     try:
         result = run_patient(inputs, out, options=options, progress=say)

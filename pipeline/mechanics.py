@@ -51,7 +51,10 @@ DISC_LAW = "schmidt1998_linear"
 #: Index of each row axis in a joint-frame vector, and the sign of the row direction along it
 #: (musclemodel.dynamics.AXIS_DIRECTIONS: flexion = +y, lateral_bending = -x, axial_rotation = +z).
 _AXIS_COMPONENT = {"flexion": (1, 1.0), "lateral_bending": (0, -1.0), "axial_rotation": (2, 1.0)}
-_CRITERIA = ("cubic", "squares", "minmax")
+#: Criteria ``RunOptions.criterion`` may name (``solvers.Criterion`` constructors; the CLI's ``--criterion``
+#: choices, ``pipeline.commands.CRITERIA``, must match).
+CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
+_CRITERIA = CRITERIA
 #: Solver statuses of a muscle-only optimum (``solvers.types``).
 SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
 #: Status of a case the muscles alone cannot balance, solved with heavily penalised reserve moments

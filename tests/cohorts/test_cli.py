@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from lumbarload.cli import build_parser, main
 
 
@@ -22,3 +24,49 @@ def test_bad_manifest_exits_2_listing_every_problem(tmp_path, capsys):
     assert code == 2
     assert "missing.nii" in err and "also_missing.nii" in err and "duplicate patient_id" in err
     assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_criterion_choices_are_the_ones_the_pipeline_builds():
+    """``--criterion`` offers exactly the names ``pipeline.mechanics`` turns into a ``solvers.Criterion``."""
+    from pipeline.commands import CRITERIA
+    from pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
+    from pipeline.mechanics import _criterion
+
+    assert CRITERIA == MECHANICS_CRITERIA
+    labels = {_criterion(name).label for name in CRITERIA}
+    assert len(labels) == len(CRITERIA)  # three different criteria, none an alias
+
+
+@pytest.mark.parametrize("command", [["run"], ["cohort", "m.csv", "--out", "o"], ["cohort-one", "m.csv", "p", "--out", "o"]])
+def test_bad_criterion_exits_2_at_once(command, tmp_path, capsys, monkeypatch):
+    """A typo is refused by the parser (exit 2, choices named) before any patient runs."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--criterion", "cubik"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'cubik'" in err and "cubic" in err and "minmax" in err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_criterion_reaches_run_options(tmp_path, monkeypatch):
+    """``run --criterion`` and ``cohort --criterion`` set ``RunOptions.criterion``; omitted: the pipeline default."""
+    import pipeline.run
+    from cohorts.commands import options_from_args
+    from pipeline.run import PatientResult, RunOptions
+
+    seen = []
+
+    def fake_run_patient(inputs, out, *, options, progress=None):
+        seen.append(options)
+        return PatientResult(inputs.patient_id, out, 0, {}, {})
+
+    monkeypatch.setattr(pipeline.run, "run_patient", fake_run_patient)
+    masks = tmp_path / "m.nii.gz"
+    assert main(["run", "--masks", str(masks), "--out", str(tmp_path / "o"), "--quiet", "--criterion", "minmax"]) == 0
+    assert main(["run", "--masks", str(masks), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    assert [o.criterion for o in seen] == ["minmax", RunOptions().criterion]
+    parser = build_parser()
+    assert options_from_args(parser.parse_args(["cohort", "m.csv", "--out", "o", "--criterion", "squares"])
+                             ).criterion == "squares"
+    assert options_from_args(parser.parse_args(["cohort", "m.csv", "--out", "o"])).criterion == RunOptions().criterion
