@@ -172,6 +172,65 @@ def test_lateral_shear_near_zero_for_symmetric_standing_not_for_scoliotic(symmet
     assert ratio > 0.05, f"scoliotic phantom: max |lateral shear| / compression = {ratio:.3f}"
 
 
+def test_l5_s1_ap_shear_is_anterior_in_standing(symmetric_run):
+    """Sign convention of ap_shear_N (> 0: the upper vertebra pushed anteriorly relative to the lower one).
+
+    Standing with lordosis, the sacral endplate slopes down anteriorly (sacral slope), so the L5/S1 disc plane,
+    and with it the disc frame's anterior axis x, descends anteriorly: the weight of everything above L5/S1 has
+    a component W sin(slope) along +x, the classic anterior shear at L5/S1. The back muscles that hold the
+    posture run close to the disc normal and mainly add compression, so the joint load L (= gravity + tensions
+    on the chain above, the force the upper vertebra transmits into the disc) points anteriorly: ap_shear_N > 0.
+    It is also the most inclined lumbar disc, so its anterior shear is the largest of the levels."""
+    loads = symmetric_run.loads()
+    standing = loads[loads.load_case == "standing"].set_index("level")
+    assert standing.loc["L5_S1", "ap_shear_N"] > 0.0, standing.ap_shear_N
+    assert standing.ap_shear_N.idxmax() == "L5_S1", standing.ap_shear_N
+
+
+def _mass_above_kg(masses, level: str) -> float:
+    """Mass of every segment above joint ``level`` (upper_lower): all but the pelvis and the lumbar vertebrae
+    from ``lower`` down (masses.csv of the run)."""
+    lumbar = ["L1", "L2", "L3", "L4", "L5"]
+    lower = level.split("_")[1]
+    below = {"pelvis", *(lumbar[lumbar.index(lower):] if lower in lumbar else [])}
+    return float(masses.loc[~masses.segment.isin(below), "mass_kg"].sum())
+
+
+def test_lateral_shear_points_to_the_side_bent_to(symmetric_run):
+    """Sign convention of lateral_shear_N (> 0: the upper vertebra pushed to the patient's left).
+
+    lateral_bending_20 bends the trunk 20 deg to the left, spread over the lumbar joints with the flexion shares
+    (``musclemodel.posture.LATERAL_BENDING_SHARE``), pelvis level. The disc frame of joint k (posed with half its
+    joint rotation) is tilted to the left by tilt_k = 20 deg x (shares of the joints below + half its own): its
+    left axis y descends to the left, so the weight W_k of everything above has the downhill component
+    W_k sin(tilt_k) > 0 along +y (W_k from masses.csv). The muscles and ligaments that hold the bend run close to
+    the disc normal across the upper joints and add their own, smaller lateral pull, so where the gravity part is
+    sizeable (> 40 N: L3/L4 and above, tilt 8-20 deg) the joint load follows it: lateral_shear_N > 0 and at least
+    half of W_k sin(tilt_k) (on this phantom 1.3-1.7 times it: the tissues add to it). At L4/L5 and L5/S1 the
+    tilt is 4 and 1 deg and the gravity part (< 30 N) is within what the right quadratus lumborum and
+    iliocostalis, pulling from the iliac crest further laterally, can reverse, so no sign is derived there.
+    """
+    from musclemodel.posture import LATERAL_BENDING_SHARE
+
+    loads = symmetric_run.loads()
+    masses = read_table(symmetric_run.out_dir / "masses.csv")
+    bent = loads[loads.load_case == "lateral_bending_20"].set_index("level")
+    assert (bent.solver_status.isin(SOLVED_STATUSES)).all()
+    order = ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1")  # inferior to superior
+    checked = []
+    for i, level in enumerate(order):
+        tilt_deg = 20.0 * (sum(LATERAL_BENDING_SHARE[j] for j in order[:i]) + 0.5 * LATERAL_BENDING_SHARE[level])
+        downhill_n = _mass_above_kg(masses, level) * 9.80665 * np.sin(np.radians(tilt_deg))
+        if downhill_n < 40.0:
+            continue
+        checked.append(level)
+        shear = bent.loc[level, "lateral_shear_N"]
+        assert shear > 0.5 * downhill_n, (level, tilt_deg, downhill_n, shear)
+    assert checked == ["L3_L4", "L2_L3", "L1_L2", "T12_L1"]
+    # the bend to the left is held by a moment tipping the upper body back to the right: net moment x < 0
+    assert (bent.net_moment_x_Nm < 0).all()
+
+
 def test_rerun_gives_byte_identical_tables(symmetric_phantom, symmetric_run, tmp_path):
     again = run_fixture(symmetric_phantom, tmp_path / "again", patient_id="sym",
                         load_cases="standing,flexion_10,arms_elevated", figures=False)
