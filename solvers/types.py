@@ -35,7 +35,8 @@ class SolverSettings:
     Verification (both paths): a solution is ``optimal`` when its relative KKT residuals are all below
     ``kkt_tol``; a fast solution that fails it is re-solved on the reference path.
     Reserve actuators (OpenSim style): cost (r_j / ``reserve_optimal_moment_n_m``)^p per row, a heavy penalty
-    against muscle stresses in MPa.
+    against muscle stresses in MPa, only at the rows the minimal-reserve LP needs; that restricted problem is
+    nearly an LP (the extensors saturated), so its Newton polish may take up to ``reserve_max_iter`` steps.
     """
 
     clarabel_tol: float = 1e-10
@@ -46,6 +47,7 @@ class SolverSettings:
     reference_kkt_tol: float = 1e-6
     feasibility_tol_n_m: float = 1e-7
     reserve_optimal_moment_n_m: float = 1.0
+    reserve_max_iter: int = 400
     minmax_slack_rel: float = 1e-7
 
 

@@ -1,0 +1,44 @@
+"""Reserve-actuator cases of a symmetric phantom stay symmetric.
+
+A sagittal load case on a left-right symmetric body has a symmetric optimum: strictly convex cost, mirrored
+moment arms. At the muscles' capacity limit the penalised reserve problem is ill-conditioned, so if reserves may
+sit on every row it buys lateral imbalance for a tiny cost (a 0.3 N m lateral reserve costs 0.03 in (r/R)^3) and
+the voxel-level asymmetries of the CT-built model (moment arms differing by up to ~1.5 mm left/right) were
+amplified into lateral shears of up to 93 N at L5/S1 in standing flexed 40 deg. Reserves only at the rows the
+minimal-reserve LP says the muscles cannot balance keep the lateral rows balanced by muscles alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _sagittal_cases(run) -> list[str]:
+    """The run's load cases (its catalogue file sits beside the output folder) without bending or rotation."""
+    from pipeline.loadcases import select_load_cases
+
+    cases = select_load_cases(run.out_dir.parent / "cases.toml")
+    return [c.name for c in cases if not c.lateral_bending_deg and not c.axial_rotation_deg]
+
+
+def test_symmetric_phantom_reserve_cases_have_no_lateral_shear(symmetric_run):
+    loads = symmetric_run.loads()
+    sagittal = loads[loads.load_case.isin(_sagittal_cases(symmetric_run))]
+    reserve = sagittal[sagittal.solver_status == "infeasible_reserve"]
+    assert len(reserve) > 0, "the symmetric phantom's catalogue should contain cases needing reserves"
+    ratio = (sagittal.lateral_shear_N.abs() / sagittal.compression_N).max()
+    # the same 5% criterion as symmetric standing (issue 6), here for every sagittal case incl. reserve ones
+    assert ratio < 0.05, sagittal.loc[sagittal.lateral_shear_N.abs().idxmax(), ["load_case", "level", "lateral_shear_N"]]
+
+
+def test_symmetric_phantom_mirrored_muscles_carry_equal_force(symmetric_run):
+    from pipeline.outputs import read_table
+
+    muscles = read_table(symmetric_run.out_dir / "muscles.csv")
+    muscles = muscles[muscles.load_case.isin(_sagittal_cases(symmetric_run)) & (muscles.side != "midline")]
+    muscles = muscles.assign(base=muscles.muscle.str.replace(r"_[rl]$", "", regex=True))
+    wide = muscles.pivot_table(index=["load_case", "base"], columns="side", values="force_N")
+    per_case_total = muscles.groupby("load_case").force_N.sum()
+    imbalance = (wide["left"] - wide["right"]).abs().groupby(level="load_case").sum() / per_case_total
+    # left-right differences in total below 2% of all muscle force in every sagittal case
+    assert float(np.nanmax(imbalance.to_numpy())) < 0.02, imbalance.sort_values().tail(3)
