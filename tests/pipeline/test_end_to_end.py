@@ -274,7 +274,8 @@ def test_three_mask_conventions_give_identical_loads(symmetric_phantom, tmp_path
 
     No subregion mask in any of them (TotalSegmentator has none), and the TotalSegmentator files reduced to the
     vertebrae and sacrum: their extra structures (autochthon, iliopsoas, hips, ribs, lungs) legitimately change
-    the model (PCSA individualisation, hip centres, rib tips), so they are compared separately.
+    the model (PCSA individualisation, hip centres, rib tips), so they are compared separately
+    (``test_three_mask_conventions_with_their_full_content``).
     """
     pytest.importorskip("landmarks.subregions", reason="derived subregions (landmarks engineer) not landed yet")
     from pipeline.run import PatientInputs, RunOptions, run_patient
@@ -289,3 +290,65 @@ def test_three_mask_conventions_give_identical_loads(symmetric_phantom, tmp_path
         tables[conv] = read_table(tmp_path / conv / "loads.csv")
     for conv, t in tables.items():
         pd.testing.assert_frame_equal(t, tables["verse"], obj=conv)
+
+
+#: Fascicle groups whose PCSA TotalSegmentator's tissue masks rescale (musclemodel.individualise: autochthon ->
+#: erector spinae and multifidus, iliopsoas -> psoas); the other groups keep the model's reference PCSA.
+TS_INDIVIDUALISED_GROUPS = frozenset({"multifidus", "longissimus", "iliocostalis", "psoas_major"})
+#: Tolerance of the full-content comparison, |compression change| / VerSe compression at any level: set from
+#: the measured change (up to 69% at L5/S1 in flexion_10, 20% at L4/L5 in standing) with margin. It is large on
+#: purpose: the conventions then carry different information (see the test), the loads are not expected equal.
+FULL_CONTENT_MAX_REL_CHANGE = 0.8
+FULL_CONTENT_CASES = ("standing", "flexion_10")
+
+
+def test_three_mask_conventions_with_their_full_content(symmetric_phantom, symmetric_run, tmp_path):
+    """The phantom as each convention writes it (VerSe: vertebrae + subregion mask; TotalSegmentator folder and
+    multilabel: vertebrae, sacrum and tissue masks, no subregions): same information -> identical results, more
+    information -> a different model, for stated reasons and within a stated tolerance.
+
+    TotalSegmentator's autochthon and iliopsoas masks individualise the erector spinae, multifidus and psoas
+    PCSA (on this phantom x0.41-0.45: its masks are much smaller than the reference cross-sections), its femur
+    and hip masks place the hip centres (VerSe: a fallback offset from S1, 47 mm away) and the pelvis and rib
+    landmarks, and its missing subregion mask makes the posterior-element subregions derived (the sacral body
+    centre moves 25 mm). So the loads differ, by up to FULL_CONTENT_MAX_REL_CHANGE of the compression, and with
+    weaker extensors the muscles work harder (max activation up; on this phantom even standing then needs reserve
+    moments)."""
+    cases = ",".join(FULL_CONTENT_CASES)
+    runs = {conv: run_fixture(symmetric_phantom, tmp_path / conv, patient_id="sym", convention=conv,
+                              load_cases=cases, figures=False)
+            for conv in ("totalseg_folder", "totalseg_multilabel")}
+    # the same information in two encodings: identical tables
+    for name in ("loads.csv", "muscles.csv", "ligaments.csv", "masses.csv"):
+        pd.testing.assert_frame_equal(read_table(runs["totalseg_multilabel"].out_dir / name),
+                                      read_table(runs["totalseg_folder"].out_dir / name), obj=name)
+    ts = runs["totalseg_folder"]
+
+    # reason 1: the tissue masks rescale exactly the groups they cover, nothing else
+    def pcsa(run):
+        m = read_table(run.out_dir / "muscles.csv")
+        return m[m.load_case == "standing"].set_index("muscle")[["group", "pcsa_mm2"]]
+
+    own, other = pcsa(symmetric_run), pcsa(ts)
+    ratio = other.pcsa_mm2 / own.pcsa_mm2.loc[other.index]
+    covered = other.group.isin(TS_INDIVIDUALISED_GROUPS)
+    np.testing.assert_allclose(ratio[~covered], 1.0, rtol=1e-6)
+    assert (ratio[covered] < 0.9).all() or (ratio[covered] > 1.1).all(), ratio[covered].describe()
+
+    # reason 2: hip centres from the segmented femur heads instead of the fallback offset
+    def hips(run):
+        lm = json.loads((run.out_dir / "landmarks.json").read_text())
+        return {p["name"]: np.array(p["position_mm"]) for s in lm["structures"] for p in s["landmarks"]
+                if p["name"].startswith("hip_center")}
+
+    moved = {k: float(np.linalg.norm(v - hips(symmetric_run)[k])) for k, v in hips(ts).items()}
+    assert len(moved) == 2 and min(moved.values()) > 5.0, moved
+
+    # consequence, within the stated tolerance
+    verse = symmetric_run.loads().set_index(["load_case", "level"]).loc[list(FULL_CONTENT_CASES)]
+    other_loads = ts.loads().set_index(["load_case", "level"]).loc[verse.index]
+    rel = (other_loads.compression_N - verse.compression_N).abs() / verse.compression_N
+    assert rel.max() <= FULL_CONTENT_MAX_REL_CHANGE, rel.sort_values().tail(3)
+    assert np.isfinite(other_loads.compression_N).all() and (other_loads.compression_N > 0).all()
+    by_case = lambda t: t.groupby(level="load_case").max_activation.max()  # noqa: E731
+    assert (by_case(other_loads) >= by_case(verse)).all(), (by_case(other_loads), by_case(verse))
