@@ -202,9 +202,10 @@ def format_validation(result: ValidationResult) -> str:
         f"{result.pearson_r_without_standing:.3f}); max |deviation| = {result.max_abs_deviation_pct:.1f}% "
         f"({result.worst_case})"
     )
+    r_mus = result.pearson_r_muscles_only
     lines.append(
         f"Muscle-only cases ({n_pred - len(result.reserve_cases)}, in equilibrium without reserves): "
-        f"Pearson r = {result.pearson_r_muscles_only:.3f}; max |deviation| = "
+        f"Pearson r = {'n/a (fewer than 3 cases)' if math.isnan(r_mus) else f'{r_mus:.3f}'}; max |deviation| = "
         f"{result.max_abs_deviation_pct_muscles_only:.1f}% ({result.worst_case_muscles_only or '-'})"
     )
     if result.reserve_cases:
