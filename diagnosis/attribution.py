@@ -43,6 +43,12 @@ MIN_DELTA_CHI2 = 9.0
 #: An attributed effect's fitted change must itself be a 5-sigma signal: (change)^T C^-1 (change) >= this, with
 #: C the residual covariance (the same criterion defines the blind check's detectability threshold).
 MIN_SIGNAL_CHI2 = 25.0
+#: A fit is credible when its magnitude or 68% interval meets the literature range widened by this fraction of the
+#: range's width on each side. The model the diagnosis runs on is never the subject's (CT-extracted geometry,
+#: nominal strengths), which biases fitted magnitudes by a few percent of the range: in the patient-mode blind
+#: check a co-contraction of 4.8% (range 0-5%) was fitted at 5.09% with a 68% interval of 5.05-5.13% and refused
+#: as implausible. A pelvic rhythm of 0.20 for the 0.25-0.60 range (the case the rule was made for) stays refused.
+CREDIBLE_MARGIN = 0.10
 #: Session 2's rule for a further effect (held-out RMSE lower by this fraction); kept for reference only, the
 #: combination now uses ``accepts_addition``.
 MIN_COMBINATION_GAIN = 0.10
@@ -294,6 +300,14 @@ def _maxabs(x: NDArray) -> float:
     return float(np.max(np.abs(x))) if x.size else math.nan
 
 
+def _credible(effect: Effect, magnitude: float, ci: tuple[float, float]) -> bool:
+    """The fitted magnitude or its 68% interval meets the literature range widened by ``CREDIBLE_MARGIN`` of its
+    width on each side."""
+    lo, hi = effect.literature_range
+    pad = CREDIBLE_MARGIN * (hi - lo)
+    return bool(lo - pad <= magnitude <= hi + pad or (ci[0] <= hi + pad and ci[1] >= lo - pad))
+
+
 def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray, *,
                 n_bootstrap: int = 100, seed: int = 0) -> EffectFit:
     """Fit one effect or an additive combination; held-out (leave-one-case-out) gap; bootstrap magnitudes."""
@@ -358,8 +372,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(len(surfaces)))
     sd = tuple(float(np.std(boot[:, e])) for e in range(len(surfaces)))
     plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
-    credible = tuple(p or (lo_ci <= s.effect.literature_range[1] and hi_ci >= s.effect.literature_range[0])
-                     for s, p, (lo_ci, hi_ci) in zip(surfaces, plausible, ci, strict=True))
+    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
     return EffectFit(
         names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
         plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
@@ -416,7 +429,8 @@ def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: 
     """The rule by which a further effect joins a combination: the same evidence an effect alone needs
     (``EffectFit.attributed``), measured against the combination so far. The held-out and the in-sample
     generalised chi^2 both drop by at least ``MIN_DELTA_CHI2``, the added effect's own change is a 5-sigma
-    signal (``MIN_SIGNAL_CHI2``), and every effect is identifiable and credible. The held-out RMSE is reported, not
+    signal (``MIN_SIGNAL_CHI2``), each in units of the residual the combination leaves
+    (``residual_scale_factor``), and every effect is identifiable and credible. The held-out RMSE is reported, not
     required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one.
 
     (Session 2 asked the held-out RMSE to drop by ``MIN_COMBINATION_GAIN`` = 10% instead. The RMSE weighs every
@@ -424,9 +438,20 @@ def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: 
     well-determined second effect rarely moves it by 10%, while the generalised chi^2, which discounts the
     directions in which subjects differ, sees it: both effects of a pair were attributed in 5% of the pairs.)
     """
-    return (current.heldout_chi2_after - candidate.heldout_chi2_after >= MIN_DELTA_CHI2
-            and current.chi2_fit - candidate.chi2_fit >= MIN_DELTA_CHI2
-            and marginal_signal >= MIN_SIGNAL_CHI2 and all(candidate.identifiable) and all(candidate.credible))
+    scale = residual_scale_factor(candidate)
+    return ((current.heldout_chi2_after - candidate.heldout_chi2_after) / scale >= MIN_DELTA_CHI2
+            and (current.chi2_fit - candidate.chi2_fit) / scale >= MIN_DELTA_CHI2
+            and marginal_signal / scale >= MIN_SIGNAL_CHI2 and all(candidate.identifiable) and all(candidate.credible))
+
+
+def residual_scale_factor(fit: EffectFit) -> float:
+    """max(1, chi^2 / degrees of freedom) of a fit's in-sample residuals (the Birge ratio squared): how much larger
+    than the stated covariance the residual the fit leaves is. A combination's evidence is divided by it, so that
+    when the model the diagnosis runs on cannot match the subject (geometry, strengths it does not know) a further
+    effect is not taken for absorbing a few chi^2 of that mismatch."""
+    n = 0 if fit.heldout_prediction is None else int(np.count_nonzero(np.isfinite(fit.heldout_prediction)))
+    dof = n - len(fit.names)
+    return max(1.0, fit.chi2_fit / dof) if dof > 0 else 1.0
 
 
 def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray,

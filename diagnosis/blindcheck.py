@@ -64,6 +64,7 @@ from diagnosis.measurements import (
     STANDING_CASE,
     MeasurementError,
     validate_table,
+    write_measurements,
 )
 from diagnosis.model import Variant, observations, predict, prediction_vector, residual_scale, with_anatomy
 
@@ -437,6 +438,7 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")
     out = Path(out_dir)
     (out / "sealed").mkdir(parents=True, exist_ok=True)
+    (out / "measurements").mkdir(parents=True, exist_ok=True)
     effects = select_effects(None) if effects is None else effects
     options = blind_options(case_set)
     cases = blind_cases(case_set)
@@ -490,6 +492,7 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
                          "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
                          "gap_shrink": math.nan})
             continue
+        write_measurements(meas, out / "measurements" / f"case_{i:04d}.csv", header=f"blind case {i} ({mode} mode)")
         sealed = out / "sealed" / f"case_{i:04d}.json"
         write_text_atomic(sealed, json.dumps({"subject": k, "effects": truth}) + "\n")
         del truth  # the diagnosis below sees only ``meas`` and its own model

@@ -145,9 +145,9 @@ def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
     f2 = np.array([0, 0, 0, 0, 1, 0, 1, 1], float)
     noisy = np.array([1, 1, 1, 1, 0, 0, 0, 0], bool)
     a = _surface("a", np.linspace(0, 1, 5), lambda t: 1.0 + 0.5 * f1 * t)
-    b = _surface("b", np.linspace(0, 1, 5), lambda t: 1.0 + 0.02 * f2 * t)
+    b = _surface("b", np.linspace(0, 1, 5), lambda t: 1.0 + 0.03 * f2 * t)
     sd = np.where(noisy, 0.08, 0.002)
-    meas = 1.0 + 0.5 * f1 * 0.8 + 0.02 * f2 * 0.7 + np.where(noisy, 0.08, 0.002) * rng.standard_normal(8)
+    meas = 1.0 + 0.5 * f1 * 0.8 + 0.03 * f2 * 0.7 + np.where(noisy, 0.08, 0.002) * rng.standard_normal(8)
     obs = dataclasses.replace(_obs(meas, 0.01), sd=sd)
     surf = {"a": a, "b": b}
     ranking = rank_effects(surf, obs, np.ones(8), n_bootstrap=10)
@@ -156,10 +156,26 @@ def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
     first, pair = steps
     # the RMSE gain alone (session 2's 10% rule) would have refused it
     assert pair.heldout_rmse_after_pct > 0.9 * first.heldout_rmse_after_pct
-    assert marginal_signal_chi2([a, b], obs, np.ones(8), pair.magnitude, 1) >= 25
-    assert accepts_addition(first, pair, 25.0) and not accepts_addition(first, pair, 24.0)
+    from diagnosis.attribution import residual_scale_factor
+
+    scale = residual_scale_factor(pair)
+    signal = marginal_signal_chi2([a, b], obs, np.ones(8), pair.magnitude, 1)
+    assert signal / scale >= 25
+    # the added effect's own signal, in units of the residual the pair leaves, decides at 25
+    assert accepts_addition(first, pair, 25.0 * scale) and not accepts_addition(first, pair, 24.0 * scale)
     # a candidate that only fits noise is refused
     c = _surface("c", np.linspace(0, 1, 5), lambda t: 1.0 + 0.001 * np.cos(7 * f1) * t)
     steps = greedy_combination({"a": a, "c": c}, obs, np.ones(8), rank_effects({"a": a, "c": c}, obs, np.ones(8),
                                                                                n_bootstrap=10), n_bootstrap=10)
     assert [s.names for s in steps] == [("a",)]
+
+
+def test_credibility_allows_the_bias_of_an_imperfect_model_but_not_an_implausible_magnitude():
+    from diagnosis.attribution import _credible
+    from diagnosis.effects import effect_by_name
+
+    cc, rhythm = effect_by_name("co_contraction"), effect_by_name("lumbopelvic_rhythm")
+    assert _credible(cc, 0.0509, (0.0505, 0.0513))  # 2% of the range above its 5% top (patient-mode blind case)
+    assert not _credible(cc, 0.07, (0.068, 0.072))
+    assert not _credible(rhythm, 0.20, (0.19, 0.21))  # below 0.25-0.60 by 14% of the range
+    assert _credible(rhythm, 0.20, (0.19, 0.26))  # its interval reaches the range
