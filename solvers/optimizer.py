@@ -332,39 +332,43 @@ class StaticOptimizer:
             crit = self.criterion if self.criterion.is_power else Criterion.cubic()
             self._reference_reserve = ReferenceProblem(self.pcsa_mm2, self.max_force_n, self.n_rows, crit,
                                                        self.settings, reserve=True)
+        iters = 0
+        needed = None
+        if reserve_guess is not None:
+            needed = np.abs(np.asarray(reserve_guess, dtype=np.float64)) > s.feasibility_tol_n_m
+            if not needed.any() or needed.all():
+                needed = None
+        if needed is not None:
+            res = self._reference_reserve.solve(A, tau, reserve_guess_n_m=reserve_guess, reserve_rows=needed)
+            iters += res.iterations
+            if res.force_n is not None:
+                u_rows = np.where(needed, np.inf, 0.0)
+                u_needed = np.concatenate([self.max_force_n, u_rows, u_rows])
+                raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_needed, p, tol_rel=s.fast_tol_rel,
+                                        max_iter=s.reserve_max_iter, lambda0=res.multipliers[None])
+                kkt_r = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_needed,
+                                            p)[0]
+                iters += int(raw.iterations[0])
+                if raw.converged[0] and kkt_r.max() <= s.kkt_tol:
+                    x = raw.force_n[0]
+                    r = x[n:n + m] - x[n + m:]
+                    return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_r,
+                                          time.perf_counter() - t0, iters, raw.multipliers[0], reserve=r,
+                                          message="reserves only at the rows the muscles cannot balance")
+            logger.warning("reserve solve restricted to the LP's rows failed; reserves on every row")
         res = self._reference_reserve.solve(A, tau, reserve_guess_n_m=reserve_guess)
+        iters += res.iterations
         if res.force_n is None:
             return self._solution(np.full(n, np.nan), STATUS_FAILED, "reference", A, tau, None,
-                                  time.perf_counter() - t0, res.iterations, None, reserve=np.full(m, np.nan))
+                                  time.perf_counter() - t0, iters, None, reserve=np.full(m, np.nan))
         # Polish: Newton on the dual warm-started at Clarabel's multipliers converges where a cold start
         # stalls, and fixes muscle forces that the interior point leaves undetermined (their cost is ~1e-10
         # of the reserve cost, below its relative gap tolerance).
-        # Newton on all rows first (it converges from Clarabel's multipliers), then, warm-started there, with
-        # the reserves restricted to the LP's rows.
         raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_aug, p, tol_rel=s.fast_tol_rel,
                                 max_iter=s.fast_max_iter, lambda0=res.multipliers[None])
         kkt_pol = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_aug, p)[0]
-        iters = res.iterations + int(raw.iterations[0])
-        polished = bool(raw.converged[0] and kkt_pol.max() <= s.kkt_tol)
-        if reserve_guess is not None:
-            needed = np.abs(np.asarray(reserve_guess, dtype=np.float64)) > s.feasibility_tol_n_m
-            if needed.any() and not needed.all():
-                u_rows = np.where(needed, np.inf, 0.0)
-                u_needed = np.concatenate([self.max_force_n, u_rows, u_rows])
-                start = raw.multipliers if polished else res.multipliers[None]
-                raw_r = solve_dual_newton(A_aug[None], tau[None], c_aug, u_needed, p, tol_rel=s.fast_tol_rel,
-                                          max_iter=s.reserve_max_iter, lambda0=start)
-                kkt_r = kkt_residuals_batch(A_aug[None], tau[None], raw_r.force_n, raw_r.multipliers, c_aug,
-                                            u_needed, p)[0]
-                iters += int(raw_r.iterations[0])
-                if raw_r.converged[0] and kkt_r.max() <= s.kkt_tol:
-                    x = raw_r.force_n[0]
-                    r = x[n:n + m] - x[n + m:]
-                    return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_r,
-                                          time.perf_counter() - t0, iters, raw_r.multipliers[0], reserve=r,
-                                          message="reserves only at the rows the muscles cannot balance")
-                logger.warning("reserve solve restricted to the LP's rows did not converge; reserves on every row")
-        if polished:
+        iters += int(raw.iterations[0])
+        if raw.converged[0] and kkt_pol.max() <= s.kkt_tol:
             x = raw.force_n[0]
             r = x[n:n + m] - x[n + m:]
             return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_pol, time.perf_counter() - t0,

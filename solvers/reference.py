@@ -30,6 +30,7 @@ SOLVER = cp.CLARABEL
 _INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
 
 
+
 @dataclass(frozen=True, eq=False)
 class ReferenceResult:
     """One reference solve: forces (n,), multipliers lambda (m,) of A F = tau for the unscaled objective."""
@@ -98,13 +99,15 @@ class ReferenceProblem:
                 # Reserve moments r = reserve_scale * (rho_pos - rho_neg), rho of order 1.
                 self.r_pos = cp.Variable(m, nonneg=True, name="reserve_pos")
                 self.r_neg = cp.Variable(m, nonneg=True, name="reserve_neg")
-                self.reserve_scale = cp.Parameter(nonneg=True, name="reserve_scale_n_m")
                 self.reserve_weight = cp.Parameter(nonneg=True, name="reserve_weight")
                 objective = objective + cp.sum(
                     cp.power(self.reserve_weight * self.r_pos, self.p, approx=False)
                     + cp.power(self.reserve_weight * self.r_neg, self.p, approx=False)
                 )
-                lhs = lhs + self.reserve_scale * (self.r_pos - self.r_neg)
+                # reserve_map = reserve_scale * diag(allowed rows): a row's reserve switched off leaves its
+                # variables without effect (the cost takes them to 0) and keeps the interior non-empty.
+                self.reserve_map = cp.Parameter((m, m), name="reserve_map_n_m")
+                lhs = lhs + self.reserve_map @ (self.r_pos - self.r_neg)
             else:
                 self.r_pos = self.r_neg = None
         self.equilibrium = lhs == self.tau
@@ -127,11 +130,13 @@ class ReferenceProblem:
                 return "solver_error"
         return self.problem.status
 
-    def solve(self, moment_arms_m, tau_n_m, *, x_max=None, reserve_guess_n_m=None) -> ReferenceResult:
+    def solve(self, moment_arms_m, tau_n_m, *, x_max=None, reserve_guess_n_m=None,
+              reserve_rows=None) -> ReferenceResult:
         """Solve one case; lambda is returned for the objective sum (F/PCSA)^p (+ reserve cost), unscaled.
 
         ``reserve_guess_n_m`` (m,): expected reserve moments (e.g. the minimal-L1 reserve) to scale the
         reserve variables and the objective; without it the muscle-only estimate is used.
+        ``reserve_rows`` (m,) bool: the rows that may carry a reserve (default: all).
         """
         t0 = time.perf_counter()
         A = np.asarray(moment_arms_m, dtype=np.float64)
@@ -154,7 +159,8 @@ class ReferenceProblem:
             self._r_scale = max(float(guess.max()), 1.0)
             reserve_cost = float(np.sum((guess / self.settings.reserve_optimal_moment_n_m) ** p))
             w = 1.0 / (1.0 / w + reserve_cost)
-            self.reserve_scale.value = self._r_scale
+            allowed = np.ones(len(tau), dtype=bool) if reserve_rows is None else np.asarray(reserve_rows, dtype=bool)
+            self.reserve_map.value = self._r_scale * np.diag(allowed.astype(np.float64))
         iters = 0
         for attempt in range(2):
             self._set_weight(w)
@@ -174,7 +180,7 @@ class ReferenceProblem:
         force = np.clip(self.x.value, 0.0, None) * self.max_force_n
         reserve = None
         if self.reserve:
-            reserve = self._r_scale * (self.r_pos.value - self.r_neg.value)
+            reserve = self.reserve_map.value @ (self.r_pos.value - self.r_neg.value)
         # cvxpy's dual of (lhs == tau) is -lambda in  L = f - lambda^T (A F - tau); undo the scale w.
         lam = -np.asarray(self.equilibrium.dual_value, dtype=np.float64) / w
         return ReferenceResult(status, force, reserve, lam, iters, elapsed)
@@ -189,7 +195,7 @@ class ReferenceProblem:
         f = np.clip(self.x.value, 0.0, None) * self.max_force_n
         total = float(np.sum((f / self.pcsa_mm2) ** self.p))
         if self.reserve and self.r_pos.value is not None:
-            r = self._r_scale * np.abs(self.r_pos.value - self.r_neg.value)
+            r = np.abs(self.reserve_map.value @ (self.r_pos.value - self.r_neg.value))
             total += float(np.sum((r / self.settings.reserve_optimal_moment_n_m) ** self.p))
         return total
 

@@ -56,10 +56,12 @@ def test_reserves_only_where_the_lp_needs_them(l5s1_fraction):
         arms, tau, reserve=True)
     assert sol.status == "infeasible_reserve"
     assert np.all(sol.reserve_n_m[~needed] == 0.0), dict(zip(np.array(ROWS)[~needed], sol.reserve_n_m[~needed], strict=True))
-    # the muscles alone balance every other row exactly, lateral bending included
+    # the muscles alone balance every other row, lateral bending included, to the solver's relative tolerance
+    # (SolverSettings.fast_tol_rel 1e-11 of max|tau|; 1e-10 here)
+    tol_n_m = 1e-10 * max(1.0, float(np.abs(tau).max()))
     muscle_moment = arms @ sol.force_n
-    assert np.abs(muscle_moment - tau)[~needed].max() < 1e-8
-    np.testing.assert_allclose(muscle_moment + sol.reserve_n_m, tau, atol=1e-8)
+    assert np.abs(muscle_moment - tau)[~needed].max() < tol_n_m
+    np.testing.assert_allclose(muscle_moment + sol.reserve_n_m, tau, rtol=0, atol=tol_n_m)
     # the reserve makes up a real shortfall: at least the LP's least reserve on the needed rows
     assert np.abs(sol.reserve_n_m[needed]).sum() >= np.abs(lp.reserve_n_m[needed]).sum() - 1e-6
     # every muscle within its bounds
