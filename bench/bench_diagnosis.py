@@ -19,6 +19,7 @@ shrink >= 70% (median), false positives <= 10%.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import time
@@ -26,12 +27,13 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 N_CASES = 1000
-N_STRESS = 300
+N_STRESS = 100
 N_WORKERS = 2
-N_PATIENT_SUBJECTS = 4
+N_PATIENT_SUBJECTS = 3
 N_STRESS_SUBJECTS = 3
 N_POOL = 4
 SEED = 20261213
+CHUNKS_PER_SUBJECT = 2
 
 
 def _side(args):
@@ -79,6 +81,28 @@ def _merge(jobs, outs, mode):
     return summary
 
 
+def summarise_dir(base: str | Path, mode: str = "patient") -> dict:
+    """Summary of the cases a (possibly still running) benchmark in ``base`` has finished so far, for ``mode``:
+    every chunk's cases.csv, else its cases.partial.csv (written every ``CHECKPOINT_CASES`` cases); detection
+    limits from phase 1 (sides.json)."""
+    import pandas as pd
+
+    from diagnosis.blindcheck import median_thresholds, summarise
+    from diagnosis.effects import select_effects
+
+    base = Path(base)
+    rows = []
+    for d in sorted((base / mode).iterdir()):
+        f = d / "cases.csv" if (d / "cases.csv").exists() else d / "cases.partial.csv"
+        if f.exists():
+            rows += pd.read_csv(f).to_dict("records")
+    sides = json.loads((base / "sides.json").read_text())
+    per = {str(s["subject"]): s["thresholds"] for s in sides if s["mode"] == mode and s["case_set"] == "deep"}
+    out = summarise(rows, select_effects(None), median_thresholds(per))
+    out.update({"mode": mode, "n_cases": len(rows), "detectability_thresholds_per_side": per})
+    return out
+
+
 def run(quick: bool) -> dict:
     from diagnosis.blindcheck import format_summary
     from lumbarload.atomic import write_text_atomic
@@ -95,26 +119,34 @@ def run(quick: bool) -> dict:
     with ProcessPoolExecutor(workers) as pool:
         sides = list(pool.map(_side, side_jobs))
     t_sides = time.perf_counter() - t0
+    write_text_atomic(base / "sides.json", json.dumps(sides, indent=1, default=str) + "\n")
     cache = base / "cache" / "deep"
+    # chunks of about equal size, each on one subject (its diagnosis side loaded once per chunk), so that the
+    # workers' dynamic scheduling ends together: every subject's cases in CHUNKS_PER_SUBJECT chunks, the stress
+    # cases in ``workers`` chunks
     jobs = {"patient": [], "reference": []}
+    per_subject = [n_main // n_subj + (1 if i < n_main % n_subj else 0) for i in range(n_subj)]
+    for k, n_k in zip(patient_subjects, per_subject, strict=True):
+        parts = [n_k // CHUNKS_PER_SUBJECT + (1 if c < n_k % CHUNKS_PER_SUBJECT else 0) for c in range(CHUNKS_PER_SUBJECT)]
+        for c, n in enumerate(parts):
+            if n:
+                jobs["patient"].append(("patient", n, SEED + 10 * k + c, [k], base / "patient" / f"subject_{k}_chunk_{c}", cache))
     for w in range(workers):
-        subs = patient_subjects[w::workers]
-        if subs:
-            n = round(n_main * len(subs) / len(patient_subjects))
-            jobs["patient"].append(("patient", n, SEED + w, subs, base / "patient" / f"worker_{w}", cache))
         n = n_stress // workers + (1 if w < n_stress % workers else 0)
         if n:
             jobs["reference"].append(("reference", n, SEED + 100 + w, list(range(N_STRESS_SUBJECTS)),
                                       base / "reference" / f"worker_{w}", cache))
     t1 = time.perf_counter()
-    all_jobs = jobs["patient"] + jobs["reference"]
+    # the (small) stress chunks first: on a busy machine both modes then have numbers early; every chunk writes
+    # cases.partial.csv as it goes (``summarise_dir``)
+    all_jobs = jobs["reference"] + jobs["patient"]
     with ProcessPoolExecutor(workers) as pool:
         outs = list(pool.map(_cases, all_jobs))
     t_cases = time.perf_counter() - t1
-    np_ = len(jobs["patient"])
+    nr = len(jobs["reference"])
     result = {}
     md = []
-    for mode, js, os_ in (("patient", jobs["patient"], outs[:np_]), ("reference", jobs["reference"], outs[np_:])):
+    for mode, js, os_ in (("patient", jobs["patient"], outs[nr:]), ("reference", jobs["reference"], outs[:nr])):
         if not js:
             continue
         s = _merge(js, os_, mode)

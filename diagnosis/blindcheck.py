@@ -513,8 +513,10 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
                                                       prediction_vector(gen_pred[k], obs)) if chosen else math.nan
         rows.append(row)
-        if progress is not None and (i + 1) % 25 == 0:
-            progress(f"[blindcheck] {i + 1}/{n_cases} cases")
+        if (i + 1) % CHECKPOINT_CASES == 0:
+            _write_rows(rows, out / "cases.partial.csv")
+            if progress is not None:
+                progress(f"[blindcheck] {i + 1}/{n_cases} cases")
     summary = summarise(rows, effects, thresholds)
     cosines = next(iter(sides.values())).cosines
     summary.update({"mode": mode, "case_set": case_set, "posture_compliance_deg": float(options.posture_compliance_deg),
@@ -531,6 +533,18 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     write_text_atomic(out / "summary.md", format_summary(summary))
     _write_confusion(table, effects, out)
     return summary
+
+
+#: The rows so far are written to cases.partial.csv every this many cases (a long run can be scored while it runs).
+CHECKPOINT_CASES = 25
+
+
+def _write_rows(rows, path: Path) -> None:
+    import pandas as pd
+
+    from lumbarload.atomic import write_text_atomic
+
+    write_text_atomic(path, pd.DataFrame(rows).to_csv(index=False))
 
 
 def _effect_gap_closed(d, obs, ref_vec, subject_vec) -> float:
