@@ -61,7 +61,7 @@ def test_standing_compression_at_l4_l5_is_physiological(symmetric_run):
 
 #: Cases of the symmetric run the muscles balance alone, at least: of its 16 cases (catalogue + one) 10 are
 #: muscle-only (60 rows) and 6 need reserves (flexion_30, flexion_30_10kg, standing_flexed_40, both 20 kg at
-#: 55 cm, lifting_20kg_round_back; reserves 1.3-19 N m) on the 3 mm phantom at sigma_max 1 MPa.
+#: 55 cm, lifting_20kg_round_back; largest reserve per case 2-52 N m) on the 3 mm phantom at sigma_max 1 MPa.
 MIN_MUSCLE_ONLY_CASES = 10
 
 
