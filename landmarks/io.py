@@ -403,10 +403,24 @@ def detect_convention(masks: Path, present_labels: NDArray | None = None,
     return "verse", "all labels <= 28 (or SPINEPS 100+/200+ offsets): VerSe/SPINEPS instance ids"
 
 
+def _present_labels(labels: NDArray[np.int16]) -> NDArray[np.int64]:
+    """``validate.present_labels`` of a non-negative int16 label volume by one ``ndimage.find_objects`` pass
+    (0.24 s on a 512 x 512 x 400 mask against 0.74 s for the chunked bincount) and a count of the zeros."""
+    max_label = int(labels.max()) if labels.size else 0
+    found = [i + 1 for i, sl in enumerate(ndimage.find_objects(labels, max_label=max_label)) if sl is not None]
+    zero = [0] if np.count_nonzero(labels) < labels.size else []
+    return np.asarray(zero + found, dtype=np.int64)
+
+
 def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, str], source: str,
+                                 present: NDArray | None = None,
                                  ) -> tuple[NDArray[np.int16], BoxedMasks, list[str]]:
-    """TotalSegmentator multilabel ids -> VerSe vertebra ids and named structures (cropped)."""
-    present = validate.present_labels(data)
+    """TotalSegmentator multilabel ids -> VerSe vertebra ids and named structures (cropped).
+
+    ``present``: the distinct labels of ``data`` when the caller has them already.
+    """
+    if present is None:
+        present = validate.present_labels(data)
     lut = np.zeros(int(present.max()) + 1, dtype=np.int16)
     structures: dict[str, tuple] = {}
     ignored = []
@@ -617,7 +631,7 @@ def load_inputs(
         flags += more
     else:
         labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
-        present = validate.present_labels(labels)
+        present = _present_labels(labels)  # int16, 0..32767 (checked by _read_label_array)
         table = read_label_table(img)
         del img  # it holds the decompressed file (200 MB for a 512 x 512 x 400 int16 mask)
         detected, why = detect_convention(masks, present, table)
@@ -634,7 +648,8 @@ def load_inputs(
                                       "VerSe ids", "drop convention= or pass the VerSe mask")
             detected, why = convention, "requested by the caller (convention=)"
         if detected == "totalseg_multilabel":
-            labels, structures, more = _convert_totalseg_multilabel(labels, table or TOTALSEG_TOTAL_IDS, str(masks))
+            labels, structures, more = _convert_totalseg_multilabel(labels, table or TOTALSEG_TOTAL_IDS, str(masks),
+                                                                    present)
             flags += more
             if table is None:
                 flags.append("totalseg_multilabel without a label table: ids read with the v2 'total' map "
