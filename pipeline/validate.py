@@ -262,8 +262,10 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
         "reference_subject": REFERENCE_SUBJECT,
         "lerchl_2022": {"pearson_r": 0.98, "max_under_pct": 16, "max_over_pct": 33},
     }
+    # JSON has no NaN: an undefined statistic (e.g. r over fewer than 3 cases) is written as null
+    summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}
     written["validation.json"] = write_text_atomic(
-        out_dir / "validation.json", json.dumps(summary, indent=2, sort_keys=True) + "\n"
+        out_dir / "validation.json", json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
     )
     if figure:
         from pipeline.figures import plot_validation

@@ -55,7 +55,10 @@ def test_validation_writes_table_summary_and_figure(validation):
     assert list(csv.columns[:6]) == ["load_case", "case_reference", "activity", "measured_pct", "predicted_pct",
                                      "deviation_pct"]
     assert "muscles_only" in csv.columns
-    summary = json.loads((out / "validation.json").read_text())
+    def no_nan(token):  # strict JSON: NaN/Infinity are not JSON, an undefined statistic is null
+        raise AssertionError(f"validation.json holds {token}")
+
+    summary = json.loads((out / "validation.json").read_text(), parse_constant=no_nan)
     assert summary["n_cases"] == len(res.table)
     assert summary["reserve_cases"] == list(res.reserve_cases)
     assert summary["headline"].startswith("all cases")
