@@ -126,7 +126,8 @@ class ReferenceProblem:
                     max_iter=self.settings.clarabel_max_iter,
                 )
             except cp.error.SolverError as exc:
-                logger.warning("Clarabel failed: %s", exc)
+                # solve() retries once with a rescaled objective; it warns if the case stays unsolved
+                logger.info("Clarabel failed: %s", exc)
                 return "solver_error"
         return self.problem.status
 
@@ -176,6 +177,8 @@ class ReferenceProblem:
                 break
         elapsed = time.perf_counter() - t0
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.x.value is None:
+            if status not in _INFEASIBLE:
+                logger.warning("Clarabel did not solve the case (status %s)", status)
             return ReferenceResult(status, None, None, None, iters, elapsed)
         force = np.clip(self.x.value, 0.0, None) * self.max_force_n
         reserve = None

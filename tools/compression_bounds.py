@@ -21,30 +21,23 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from feasibility_margins import _inputs  # same folder-input convention
+from feasibility_margins import validation_subject  # same folder-input convention
 
 
 def main() -> None:
-    from pipeline.loadcases import select_load_cases
     from pipeline.mechanics import compression_ranges
-    from pipeline.run import RunOptions, build_patient_model, write_reference_subject
-    from pipeline.validate import EXPLAIN_DEVIATION_PCT, RATIO_MEASURE, load_reference, validation_case_names
+    from pipeline.run import RunOptions
+    from pipeline.validate import EXPLAIN_DEVIATION_PCT
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None, help="subject folder (ct.nii.gz, verse/, record.toml)")
     ap.add_argument("--level", default="L4_L5")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs = write_reference_subject(Path(tmp) / "input") if args.input is None else _inputs(args.input)
-        pm = build_patient_model(inputs, RunOptions(), timings={})
-    ref = load_reference()
-    ref = ref[ref["measure"] == RATIO_MEASURE].drop_duplicates("load_case").set_index("load_case")["value"]
-    cases = select_load_cases(",".join(validation_case_names()))
+    pm, ref, cases = validation_subject(args.input)
     ranges = compression_ranges(pm, cases, RunOptions(), level=args.level)
     standing = next(r for r in ranges if r.load_case == "standing")
     print(f"{args.level} compression, N (and % of the predicted standing {standing.predicted_n:.0f} N)")

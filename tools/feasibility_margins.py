@@ -42,6 +42,23 @@ def _inputs(folder: Path):
     )
 
 
+def validation_subject(folder: Path | None):
+    """(PatientModel, measured % of standing per validation case, the validation load cases) of the subject in
+    ``folder`` (the layout above), or of the validation reference subject written to a temporary folder."""
+    import tempfile
+
+    from pipeline.loadcases import select_load_cases
+    from pipeline.run import RunOptions, build_patient_model, write_reference_subject
+    from pipeline.validate import RATIO_MEASURE, load_reference, validation_case_names
+
+    with tempfile.TemporaryDirectory() as tmp:
+        inputs = write_reference_subject(Path(tmp) / "input") if folder is None else _inputs(folder)
+        pm = build_patient_model(inputs, RunOptions(), timings={})
+    ref = load_reference()
+    ref = ref[ref["measure"] == RATIO_MEASURE].drop_duplicates("load_case").set_index("load_case")["value"]
+    return pm, ref, select_load_cases(",".join(validation_case_names()))
+
+
 def main() -> None:
     from musclemodel.dynamics import joint_loads_required
     from musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names

@@ -21,14 +21,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from feasibility_margins import _inputs  # same folder-input convention
+from feasibility_margins import validation_subject  # same folder-input convention
 
 LEVEL = "L4_L5"
 
@@ -132,19 +131,12 @@ def solve_candidate(pm, cases, kind, payload):
 
 
 def main() -> None:
-    from pipeline.loadcases import select_load_cases
-    from pipeline.run import RunOptions, build_patient_model, write_reference_subject
-    from pipeline.validate import RATIO_MEASURE, STANDING_CASE, load_reference, validation_case_names
+    from pipeline.validate import STANDING_CASE
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs = write_reference_subject(Path(tmp) / "input") if args.input is None else _inputs(args.input)
-        pm = build_patient_model(inputs, RunOptions(), timings={})
-    ref = load_reference()
-    ref = ref[ref["measure"] == RATIO_MEASURE].drop_duplicates("load_case").set_index("load_case")["value"]
-    cases = select_load_cases(",".join(validation_case_names()))
+    pm, ref, cases = validation_subject(args.input)
     names = [c.name for c in cases if c.name != STANDING_CASE]
     print(f"{LEVEL}: % of standing (deviation from measured); R = reserve moments needed")
     print(f"{'candidate':60s} {'standing':>14s} " + " ".join(f"{n[:22]:>24s}" for n in names) + "      r  max|dev|")
