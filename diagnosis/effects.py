@@ -503,7 +503,9 @@ class LigamentPrestrain(Effect):
     citation: str = ("Tkaczuk 1968 (ALL/PLL pre-strain about 10% in situ); Nachemson & Evans 1968 (ligamentum flavum "
                      "pre-tensioned in situ; 5% in this model after Lerchl 2022); Robertson et al. 2013 (ISL/SSL slack "
                      "in neutral); Pintar 1992 (failure strains 0.1-0.3 bound a pre-strain from above): added "
-                     "pre-strain range assumed -5% to +10%")
+                     "pre-strain range assumed -3% to +3% around the model's values: the literature's in-situ pre-strains span "
+                     "0-10% per ligament, but +3% added to every ligament already raises standing compression x1.27 "
+                     "and makes flexion_20 unsolvable on the 3 mm reference phantom")
     description: str = "ligament rest lengths shortened (pre-strain added to every ligament)"
     needs_hook: bool = True
 
