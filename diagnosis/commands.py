@@ -84,6 +84,8 @@ def _diagnose(args: argparse.Namespace) -> int:
     cmd = "lumbarload " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     files = write_report(d, args.out, command=cmd, figures=not args.no_figures,
                          extra={"subject": inputs.patient_id, "measurements": m.origin})
+    # an invalid diagnosis (most measured cases unsolved) keeps its report, marked INVALID, and exits 2
+    d.raise_if_invalid(args.measurements or "the bundled measurements")
     print(f"diagnose: attributed {', '.join(d.attributed) or 'no effect'}; report {files['gap_report.md']}")
     return 0
 

@@ -20,9 +20,16 @@ def test_diagnose_unknown_effect_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_diagnose_end_to_end_writes_the_report(tmp_path):
+def test_diagnose_end_to_end_writes_the_report(tmp_path, capsys):
+    # at the default 1 MPa most bundled Wilke cases need reserves (which the diagnosis never uses): the report is
+    # written, marked invalid, and the command exits 2 naming the fix
+    invalid = tmp_path / "invalid"
+    assert main(["diagnose", "--out", str(invalid), "--bootstrap", "10", "--effects", "backward_lean"]) == 2
+    assert "INVALID" in (invalid / "gap_report.md").read_text()
+    assert "--sigma-max-mpa" in capsys.readouterr().err
     out = tmp_path / "diag"
-    assert main(["diagnose", "--out", str(out), "--bootstrap", "10", "--effects", "backward_lean,upper_body_mass"]) == 0
+    assert main(["diagnose", "--out", str(out), "--bootstrap", "10", "--sigma-max-mpa", "3",
+                 "--effects", "backward_lean,upper_body_mass"]) == 0
     doc = json.loads((out / "gap_report.json").read_text())
     assert {"baseline", "localisation", "ranking", "combination", "attributed"} <= set(doc)
     assert (out / "gap_report.md").read_text().startswith("# lumbarload gap report")
