@@ -333,6 +333,23 @@ class StaticOptimizer:
             self._reference_reserve = ReferenceProblem(self.pcsa_mm2, self.max_force_n, self.n_rows, crit,
                                                        self.settings, reserve=True)
         iters = 0
+
+        def polish(res, u, max_iter: int, message: str) -> MuscleForceSolution | None:
+            """Newton on the dual warm-started at Clarabel's multipliers (it converges where a cold start stalls
+            and fixes muscle forces that the interior point leaves undetermined: their cost is ~1e-10 of the
+            reserve cost, below its relative gap tolerance); the KKT-verified solution, or None."""
+            nonlocal iters
+            raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u, p, tol_rel=s.fast_tol_rel, max_iter=max_iter,
+                                    lambda0=res.multipliers[None])
+            kkt = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u, p)[0]
+            iters += int(raw.iterations[0])
+            if not (raw.converged[0] and kkt.max() <= s.kkt_tol):
+                return None
+            x = raw.force_n[0]
+            r = x[n:n + m] - x[n + m:]
+            return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt, time.perf_counter() - t0,
+                                  iters, raw.multipliers[0], reserve=r, message=message)
+
         needed = None
         if reserve_guess is not None:
             needed = np.abs(np.asarray(reserve_guess, dtype=np.float64)) > s.feasibility_tol_n_m
@@ -343,37 +360,19 @@ class StaticOptimizer:
             iters += res.iterations
             if res.force_n is not None:
                 u_rows = np.where(needed, np.inf, 0.0)
-                u_needed = np.concatenate([self.max_force_n, u_rows, u_rows])
-                raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_needed, p, tol_rel=s.fast_tol_rel,
-                                        max_iter=s.reserve_max_iter, lambda0=res.multipliers[None])
-                kkt_r = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_needed,
-                                            p)[0]
-                iters += int(raw.iterations[0])
-                if raw.converged[0] and kkt_r.max() <= s.kkt_tol:
-                    x = raw.force_n[0]
-                    r = x[n:n + m] - x[n + m:]
-                    return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_r,
-                                          time.perf_counter() - t0, iters, raw.multipliers[0], reserve=r,
-                                          message="reserves only at the rows the muscles cannot balance")
+                sol = polish(res, np.concatenate([self.max_force_n, u_rows, u_rows]), s.reserve_max_iter,
+                             "reserves only at the rows the muscles cannot balance")
+                if sol is not None:
+                    return sol
             logger.warning("reserve solve restricted to the LP's rows failed; reserves on every row")
         res = self._reference_reserve.solve(A, tau, reserve_guess_n_m=reserve_guess)
         iters += res.iterations
         if res.force_n is None:
             return self._solution(np.full(n, np.nan), STATUS_FAILED, "reference", A, tau, None,
                                   time.perf_counter() - t0, iters, None, reserve=np.full(m, np.nan))
-        # Polish: Newton on the dual warm-started at Clarabel's multipliers converges where a cold start
-        # stalls, and fixes muscle forces that the interior point leaves undetermined (their cost is ~1e-10
-        # of the reserve cost, below its relative gap tolerance).
-        raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_aug, p, tol_rel=s.fast_tol_rel,
-                                max_iter=s.fast_max_iter, lambda0=res.multipliers[None])
-        kkt_pol = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_aug, p)[0]
-        iters += int(raw.iterations[0])
-        if raw.converged[0] and kkt_pol.max() <= s.kkt_tol:
-            x = raw.force_n[0]
-            r = x[n:n + m] - x[n + m:]
-            return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt_pol, time.perf_counter() - t0,
-                                  iters, raw.multipliers[0], reserve=r,
-                                  message="Clarabel solution polished by dual Newton")
+        sol = polish(res, u_aug, s.fast_max_iter, "Clarabel solution polished by dual Newton")
+        if sol is not None:
+            return sol
         x = np.concatenate([res.force_n, np.maximum(res.reserve_n_m, 0), np.maximum(-res.reserve_n_m, 0)])
         kkt = kkt_residuals_batch(A_aug[None], tau[None], x[None], res.multipliers[None], c_aug, u_aug, p)[0]
         status = STATUS_OPTIMAL if kkt.max() <= s.reference_kkt_tol else STATUS_OPTIMAL_INACCURATE

@@ -30,7 +30,6 @@ SOLVER = cp.CLARABEL
 _INFEASIBLE = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
 
 
-
 @dataclass(frozen=True, eq=False)
 class ReferenceResult:
     """One reference solve: forces (n,), multipliers lambda (m,) of A F = tau for the unscaled objective."""
@@ -96,7 +95,7 @@ class ReferenceProblem:
             self.stress_weight = cp.Parameter(n, nonneg=True, name="stress_weight")
             objective = cp.sum(cp.power(cp.multiply(self.stress_weight, self.x), self.p, approx=False))
             if reserve:
-                # Reserve moments r = reserve_scale * (rho_pos - rho_neg), rho of order 1.
+                # Reserve moments r = reserve_map (rho_pos - rho_neg), rho of order 1 (map below).
                 self.r_pos = cp.Variable(m, nonneg=True, name="reserve_pos")
                 self.r_neg = cp.Variable(m, nonneg=True, name="reserve_neg")
                 self.reserve_weight = cp.Parameter(nonneg=True, name="reserve_weight")
