@@ -54,7 +54,6 @@ _AXIS_COMPONENT = {"flexion": (1, 1.0), "lateral_bending": (0, -1.0), "axial_rot
 #: Criteria ``RunOptions.criterion`` may name (``solvers.Criterion`` constructors; the CLI's ``--criterion``
 #: choices, ``pipeline.commands.CRITERIA``, must match).
 CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
-_CRITERIA = CRITERIA
 #: Solver statuses of a muscle-only optimum (``solvers.types``).
 SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
 #: Status of a case the muscles alone cannot balance, solved with heavily penalised reserve moments
@@ -83,8 +82,8 @@ def _criterion(name: str):
     from landmarks.errors import BadInputError
     from solvers import Criterion
 
-    if name not in _CRITERIA:
-        raise BadInputError("criterion", f"unknown criterion {name!r}", f"use one of {', '.join(_CRITERIA)}")
+    if name not in CRITERIA:
+        raise BadInputError("criterion", f"unknown criterion {name!r}", f"use one of {', '.join(CRITERIA)}")
     return getattr(Criterion, name)()
 
 
@@ -360,13 +359,19 @@ def compression_coefficients(pm, case, *, level: str, modifiers=()) -> tuple[flo
     any modifier's imposed floor (gravity, hand loads, ligaments), ``per_newton[i]`` the compression added by one
     newton of muscle i (disc frame, N/N).
     """
-    from landmarks.errors import BadInputError
     from musclemodel.contact import joint_contact_loads
 
     setup = _setup(pm, modifiers)
+    return _compression_coefficients(pm, setup.prepare(case), _level_index(setup, level), joint_contact_loads)
+
+
+def _level_index(setup: _Setup, level: str) -> int:
+    """Index of ``level`` among the model's joints; an unknown level is refused."""
+    from landmarks.errors import BadInputError
+
     if level not in setup.joints:
         raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
-    return _compression_coefficients(pm, setup.prepare(case), setup.joints.index(level), joint_contact_loads)
+    return setup.joints.index(level)
 
 
 def _compression_coefficients(pm, prep: _Case, k: int, contact) -> tuple[float, NDArray[np.float64]]:
@@ -396,14 +401,11 @@ def compression_ranges(pm, cases, options, *, level: str, modifiers=()) -> tuple
     measured load is reachable by any force sharing of this model at all, or only by a different posture,
     geometry or external load.
     """
-    from landmarks.errors import BadInputError
     from musclemodel.contact import joint_contact_loads
     from solvers.feasibility import linear_load_range
 
     setup = _setup(pm, modifiers)
-    if level not in setup.joints:
-        raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
-    k = setup.joints.index(level)
+    k = _level_index(setup, level)
     results = solve_load_cases(pm, cases, options, modifiers=modifiers)
     out = []
     for case, res in zip(cases, results, strict=True):
