@@ -403,15 +403,6 @@ def detect_convention(masks: Path, present_labels: NDArray | None = None,
     return "verse", "all labels <= 28 (or SPINEPS 100+/200+ offsets): VerSe/SPINEPS instance ids"
 
 
-def _present_labels(labels: NDArray[np.int16]) -> NDArray[np.int64]:
-    """``validate.present_labels`` of a non-negative int16 label volume by one ``ndimage.find_objects`` pass
-    (0.24 s on a 512 x 512 x 400 mask against 0.74 s for the chunked bincount) and a count of the zeros."""
-    max_label = int(labels.max()) if labels.size else 0
-    found = [i + 1 for i, sl in enumerate(ndimage.find_objects(labels, max_label=max_label)) if sl is not None]
-    zero = [0] if np.count_nonzero(labels) < labels.size else []
-    return np.asarray(zero + found, dtype=np.int64)
-
-
 def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, str], source: str,
                                  present: NDArray | None = None,
                                  ) -> tuple[NDArray[np.int16], BoxedMasks, list[str]]:
@@ -631,7 +622,7 @@ def load_inputs(
         flags += more
     else:
         labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
-        present = _present_labels(labels)  # int16, 0..32767 (checked by _read_label_array)
+        present = validate.present_labels(labels)
         table = read_label_table(img)
         del img  # it holds the decompressed file (200 MB for a 512 x 512 x 400 int16 mask)
         detected, why = detect_convention(masks, present, table)

@@ -511,10 +511,9 @@ def test_case_images_share_read_only_arrays_and_copy_writable_ones():
 
 
 @pytest.mark.parametrize("order", ["C", "F"])
-def test_present_labels_in_chunks_equals_unique(order, monkeypatch):
+def test_present_labels_equals_unique(order):
     from landmarks import validate
 
-    monkeypatch.setattr(validate, "_BINCOUNT_CHUNK", 1000)  # many chunks, one partial
     rng = np.random.default_rng(20240601)
     labels = np.asarray(rng.choice([0, 3, 20, 24, 26, 228], size=(23, 19, 17)).astype(np.int16), order=order)
     np.testing.assert_array_equal(validate.present_labels(labels), np.unique(labels))

@@ -137,14 +137,12 @@ def test_label_range_check_by_stored_type(values, dtype, outside):
 
 @pytest.mark.parametrize("order", ["C", "F"])
 @pytest.mark.parametrize("labels", [[0, 20, 21, 26], [3, 3, 7], [0, 0], [5, 141, 250, 32767], [0]])
-def test_present_labels_by_find_objects_equals_validate(labels, order):
-    from landmarks.io import _present_labels
+def test_present_labels_by_find_objects_equals_unique(labels, order):
     from landmarks.validate import present_labels
 
     rng = np.random.default_rng(13)
     arr = np.asarray(rng.choice(labels, size=(7, 6, 5)), dtype=np.int16, order=order)
     arr.flat[: len(labels)] = labels  # every value present at least once
-    got = _present_labels(arr)
+    got = present_labels(arr)
     assert got.dtype == np.int64
-    assert np.array_equal(got, present_labels(arr))
     assert np.array_equal(got, np.unique(arr))
