@@ -102,6 +102,13 @@ SPHERE_INLIER_MM = 1.5
 #: Padding of each vertebra's bounding-box crop, voxels.
 CROP_PAD_VOXELS = 2
 
+#: The ASIS is searched in the iliac wing: hip-bone points above the hip centre by at least this fraction of the
+#: height from the hip centre to the crest top. Lower down, the acetabular rim, the anterior inferior iliac spine
+#: (~30 mm above the hip centre) and the superior pubic ramus can lie further anterior than the ASIS (~50-70 mm
+#: above it, crest top ~110-130 mm) once the pelvis is tilted; a search "above the hip centre" found the
+#: acetabulum 81 mm below the ASIS on a phantom with 10 deg more pelvic tilt.
+ASIS_MIN_RISE_FRACTION = 0.35
+
 #: Documented fallback offsets (anterior, left, superior along the scanner's world A, L, S axes: the supine
 #: pelvis lies aligned with the table) in units of the L5 body depth, from the S1 superior endplate centre,
 #: for pelvis landmarks when hips are not segmented. Generic adult proportions (hip centres ~85 mm lateral,
@@ -803,12 +810,16 @@ def pelvis_landmarks(
             found[LN(f"hip_center_{side}")] = hc
         if hip is None or hip.is_empty():
             continue
+        crest = extreme_point_subvoxel_mm(hip, world_s)
         ref_z = hc[0][2] if hc is not None else float(np.median(hip.points_mm()[:, 2]))
-        upper = _part_z(hip, ref_z, above=True)
-        if upper is not None:
-            found[LN(f"asis_{side}")] = (extreme_point_subvoxel_mm(upper, world_a), "most anterior (world A) hip-bone point above the hip centre")
+        wing_z = ref_z + ASIS_MIN_RISE_FRACTION * (crest[2] - ref_z)
+        wing = _part_z(hip, wing_z, above=True)
+        if wing is not None:
+            found[LN(f"asis_{side}")] = (extreme_point_subvoxel_mm(wing, world_a),
+                                         f"most anterior (world A) point of the iliac wing (hip bone above the hip centre "
+                                         f"by {ASIS_MIN_RISE_FRACTION:g} of the height to the crest top)")
         found[LN(f"psis_{side}")] = (extreme_point_subvoxel_mm(hip, -world_a), "most posterior (world P) point of the hip bone")
-        found[LN(f"iliac_crest_top_{side}")] = (extreme_point_subvoxel_mm(hip, world_s), "most superior point of the hip bone (world S)")
+        found[LN(f"iliac_crest_top_{side}")] = (crest, "most superior point of the hip bone (world S)")
     hl, hr = crops.get("hip_left"), crops.get("hip_right")
     if hl is not None and hr is not None and not hl.is_empty() and not hr.is_empty():
         zs = [found[n][0][2] for n in (LN.HIP_CENTER_LEFT, LN.HIP_CENTER_RIGHT) if n in found]

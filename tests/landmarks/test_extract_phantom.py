@@ -182,3 +182,21 @@ def test_levels_restriction_keeps_the_same_lumbar_landmarks():
     # the spline has fewer points, so frames may turn slightly: points stay within a millimetre or two
     d = [np.linalg.norm(p.position_mm - full[(p.level, p.name)]) for p in lm.points if p.level in ("L4", "L5")]
     assert np.median(d) < 0.5 and max(d) < 3.0
+
+
+@pytest.mark.parametrize("lordosis_deg", [25.0, 55.0], ids=["flat-lordosis-25", "deep-lordosis-55"])
+def test_pelvis_landmarks_follow_the_pelvic_tilt(lordosis_deg):
+    """The pelvis tilts with the sacral slope (lordosis): at both ends of the blind-check range every pelvis
+    landmark from the hip and femur masks stays within one voxel diagonal of the truth. At lordosis 25 deg the
+    acetabulum lies further anterior than the ASIS above the hip centre; a search there put the ASIS 81 mm low."""
+    voxel = (2.0, 2.0, 2.0)
+    ph = phantom.generate_phantom(phantom.default_params().replace(voxel_size_mm=voxel, lordosis_deg=lordosis_deg))
+    structures = {k: np.asarray(v) for k, v in ph.structures.items() if k in USED_STRUCTURES}
+    images = CaseImages("tilted", np.asarray(ph.world_from_voxel), np.asarray(ph.vertebra_labels),
+                        subregion_labels=np.asarray(ph.subregion_labels), structures=structures)
+    lm = extract_landmarks(images)
+    tol = float(np.linalg.norm(voxel))
+    for name, want in ph.truth["pelvis"].items():
+        got = next(p for p in lm.points if p.level == "pelvis" and p.name.value == name)
+        assert not got.is_fallback
+        assert np.linalg.norm(got.position_mm - np.asarray(want)) <= tol, f"{name}: {got.position_mm} vs {want}"
