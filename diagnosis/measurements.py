@@ -23,6 +23,14 @@ subject_id, load_case, level, quantity, value, sd, normalisation, source
   own study. The study key of leave-one-study-out scoring (``Measurements.study_keys``) is never ``source``,
   which may name the figure or table of each row.
 
+One row per measurement: two rows with the same ``REPEAT_KEY`` (study, subject, load case, level, quantity,
+normalisation and source) are refused, whether their values differ (repeated trials: combine them into one row,
+mean and sd) or not (a row written twice, or two trials that agree: the reader cannot tell which, and the sd of
+their mean is not the sd of either). ``source`` is part of the key: two studies, or two figures of one study,
+that measured the same trial are distinct rows (and one observation of the comparison, below). A subject's
+standing reading of a quantity whose other rows are normalised to it must be one value (and sd): the ratios of
+every source are formed with it, so two differing standing readings are refused whatever their sources.
+
 Rows of the same subject, load case, level and model quantity are one trial measured or read more than once
 (Wilke 1999's IDP in the text and the same trial's ratio read from Wilke 2001's figure): the comparison keeps
 one observation per trial (``diagnosis.model.observations``), so twins neither leak across held-out folds
@@ -60,6 +68,9 @@ ACTIVATION_PREFIX = "activation:"
 NORMALISATIONS: tuple[str, ...] = ("absolute", "standing")
 STANDING_CASE = "standing"
 ALL_LEVELS = "all"
+#: Columns that name one measurement: two rows agreeing on all of them are refused (``validate_table``); the
+#: optional ``study_id`` joins the key when the table has it.
+REPEAT_KEY: tuple[str, ...] = ("subject_id", "load_case", "level", "quantity", "normalisation", "source")
 BUNDLED_FILE: Path = Path(__file__).parent / "data" / "invivo_measurements.csv"
 
 #: Standard deviations assumed for the bundled rows (the sources give none for this single subject):
@@ -144,15 +155,15 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
     ------
     MeasurementError
         Missing columns, unknown quantity/level/normalisation, a level the quantity cannot have (``all`` on a
-        force, a joint on an activation), non-finite value, sd <= 0, a standing-normalised row without its
-        standing row.
+        force, a joint on an activation), non-finite value, sd <= 0, two rows of one ``REPEAT_KEY``, a
+        standing-normalised row without its standing row or with two differing standing readings.
     """
     missing = [c for c in MEASUREMENT_COLUMNS if c not in df.columns]
     if missing:
         raise MeasurementError(origin, f"missing column(s) {', '.join(missing)}", f"give the columns {', '.join(MEASUREMENT_COLUMNS)}")
     if len(df) == 0:
         raise MeasurementError(origin, "no measurement rows", "add at least one row")
-    df = df.loc[:, list(MEASUREMENT_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in df.columns]].copy()
+    df = df.loc[:, list(MEASUREMENT_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in df.columns]].reset_index(drop=True)
     lines = tuple(range(2, len(df) + 2)) if lines is None else tuple(int(n) for n in lines)
     if len(lines) != len(df):
         raise ValueError(f"{len(lines)} line numbers for {len(df)} rows")
@@ -191,13 +202,45 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
         df[col] = df[col].astype(str)
     if "study_id" in df.columns:
         df["study_id"] = list(study_keys(df))
+    _refuse_repeated_rows(df, origin, lines)
     norm = df[(df["normalisation"] == "standing") & (df["quantity"] != "ratio_to_standing")]
     for key, _ in norm.groupby(["subject_id", "level", "quantity"]):
         sel = (df["subject_id"] == key[0]) & (df["level"] == key[1]) & (df["quantity"] == key[2])
-        if not (df.loc[sel, "load_case"] == STANDING_CASE).any():
+        ref = df[sel & (df["load_case"] == STANDING_CASE)]
+        if ref.empty:
             raise MeasurementError(origin, f"{key[2]} at {key[1]} of {key[0]} is normalised to standing but has no standing row",
                                    "add the standing measurement or use normalisation 'absolute'")
-    return Measurements(df.reset_index(drop=True), origin, lines)
+        readings = ref.drop_duplicates(["value", "sd"])
+        if len(readings) > 1:  # diagnosis.model.observations would form every ratio with the first one
+            (i, a), (j, b) = list(readings.iterrows())[:2]
+            raise MeasurementError(
+                _row_source(origin, lines[j]),
+                f"a second standing reading of {key[2]} at {key[1]} of {key[0]} ({b['value']:g}, sd {b['sd']:g}; row "
+                f"{lines[i]}: {a['value']:g}, sd {a['sd']:g}, source {a['source']!r}): the rows normalised to standing "
+                "are divided by one standing reading, whatever their source",
+                "combine the standing readings into one row (mean, sd), or give each study its own subject_id "
+                "(its ratios are then formed with its own standing reading)")
+    return Measurements(df, origin, lines)
+
+
+def _refuse_repeated_rows(df, origin: str, lines: Sequence[int]) -> None:
+    """Refuse the second of two rows with the same ``REPEAT_KEY`` (and ``study_id``), naming both file lines."""
+    cols = list(REPEAT_KEY) + [c for c in OPTIONAL_COLUMNS if c in df.columns]
+    first: dict[tuple, int] = {}
+    for i, key in enumerate(zip(*(df[c] for c in cols), strict=True)):
+        j = first.setdefault(key, i)
+        if j == i:
+            continue
+        what = ", ".join(f"{c} {v!r}" for c, v in zip(cols, key, strict=True))
+        v, s, v0, s0 = df["value"][i], df["sd"][i], df["value"][j], df["sd"][j]
+        if (v, s) == (v0, s0):
+            raise MeasurementError(_row_source(origin, lines[i]), f"repeats row {lines[j]} exactly ({what}, value {v:g}, "
+                                   f"sd {s:g})", "delete one of the two rows, or, if they are two trials, combine them "
+                                   "into one row (mean, sd)")
+        raise MeasurementError(_row_source(origin, lines[i]), f"the measurement of row {lines[j]} ({what}) again, "
+                               f"with another reading: value {v:g}, sd {s:g} (row {lines[j]}: {v0:g}, sd {s0:g})",
+                               "combine repeated trials into one row (mean, sd) or give each study its own "
+                               "source/subject_id")
 
 
 def check_activation_groups(m: Measurements, groups: Collection[str]) -> None:
