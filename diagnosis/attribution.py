@@ -523,3 +523,140 @@ def apply_combination(base: Variant, surfaces: Mapping[str, ResponseSurface], fi
     for name, m in zip(fit.names, fit.magnitude, strict=True):
         v = surfaces[name].effect.apply(v, m)
     return v
+
+
+# --- adequacy: does an explanation account for the data up to the stated uncertainty? ---------------------------
+
+#: Significance level of the adequacy verdict (held-out chi^2 and, through ``sidak_bound``, the worst single
+#: observation). 1%, not 5%: under the hypothesis "this explanation accounts for the data" the held-out chi^2 is
+#: only approximately chi^2(n) (a leave-one-case-out prediction also carries its fit's parameter uncertainty, and
+#: the covariance is partly assumed: IDP conversion sd, a pool of a few draws), which inflates it a little even for
+#: the true explanation; a 1% test does not call that a miss, while a gap such as the Wilke standing IDP (one
+#: observation at several sigma) lies far beyond either level.
+ADEQUACY_ALPHA = 0.01
+
+
+def sidak_bound(n: int, alpha: float = ADEQUACY_ALPHA) -> float:
+    """Bound on max |z| of ``n`` standard normal residuals at family-wise level ``alpha`` (Sidak):
+    |z| <= Phi^-1(1 - a/2) with a = 1 - (1 - alpha)^(1/n). Sidak's inequality holds for correlated normal
+    residuals as well (the bound is then conservative). n = 1: the two-sided normal quantile."""
+    from scipy.stats import norm
+
+    if n < 1:
+        raise ValueError(f"sidak_bound needs at least one observation, got n = {n}")
+    a = -math.expm1(math.log1p(-alpha) / n)  # 1 - (1 - alpha)^(1/n) without cancellation
+    return float(norm.isf(a / 2.0))
+
+
+def residual_sd(obs: Observations) -> NDArray[np.float64]:
+    """Per row, the sd of the residual under the full covariance the fits use: sqrt of the diagonal of
+    diag(sd^2) + anatomy @ anatomy.T (measurement error, its shared columns and subject variability)."""
+    if obs.anatomy is None:
+        return obs.sd.copy()
+    return np.sqrt(obs.sd**2 + np.sum(obs.anatomy**2, axis=1))
+
+
+def observation_label(obs: Observations, i: int) -> tuple[str, str, str]:
+    """(load case, level, quantity) of row ``i``; the quantity as measured, with '(ratio to standing)' when it is
+    compared as a ratio."""
+    rows = obs.rows
+    q = str(rows["quantity"].iloc[i]) if rows is not None and "quantity" in rows else str(obs.key[i][2])
+    if obs.normalised[i] and q != "ratio_to_standing":
+        q += " (ratio to standing)"
+    return str(obs.case[i]), str(obs.key[i][1]), q
+
+
+@dataclass(frozen=True)
+class Adequacy:
+    """Goodness of fit of one explanation (the baseline model, or a combination's leave-one-case-out predictions)
+    against the measurements' full covariance C (measurement sd, shared measurement columns, subject variability).
+
+    ``chi2`` = r^T C^-1 r over the ``n`` rows the baseline solves, r the residuals (held-out ones for a
+    combination: each load case predicted from a fit to the others; all rows are whitened together, so residuals of
+    different cases that C correlates are not taken as independent). Under the hypothesis it is approximately
+    chi^2 with n degrees of freedom (exactly for the baseline, which fits nothing). ``z`` per row = r / sqrt(C_ii);
+    ``worst`` the row of the largest |z| (load case, level, quantity), ``z_bound`` the Sidak bound for n rows.
+    """
+
+    label: str
+    chi2: float
+    n: int
+    p_value: float
+    max_abs_z: float
+    worst: tuple[str, str, str]
+    worst_z: float
+    z_bound: float
+    alpha: float = ADEQUACY_ALPHA
+    heldout: bool = True
+
+    @property
+    def adequate(self) -> bool:
+        """p >= alpha and max |z| within the Sidak bound."""
+        return bool(self.p_value >= self.alpha and self.max_abs_z <= self.z_bound)
+
+    def describe(self) -> str:
+        """One clause: chi2 for n (p), the worst observation against the bound."""
+        kind = "held-out " if self.heldout else ""
+        return (f"{kind}chi2 {self.chi2:.1f} for n = {self.n} (p = {self.p_value:.2g}), largest {kind}|z| "
+                f"{abs(self.worst_z):.1f} at {' '.join(self.worst)} (z {self.worst_z:+.1f}; Sidak bound {self.z_bound:.2f} "
+                f"at alpha {self.alpha:g})")
+
+    def to_dict(self) -> dict:
+        return {"label": self.label, "chi2": self.chi2, "n": self.n, "dof": self.n, "p_value": self.p_value,
+                "max_abs_z": self.max_abs_z, "worst_z": self.worst_z,
+                "worst_observation": dict(zip(("load_case", "level", "quantity"), self.worst, strict=True)),
+                "z_bound_sidak": self.z_bound, "alpha": self.alpha, "heldout": self.heldout,
+                "adequate": self.adequate}
+
+
+def _as_residual(pred: NDArray, obs: Observations, fallback: NDArray | None = None) -> NDArray:
+    """pred - measured; where ``pred`` is not finite, ``fallback`` (else 0: the row takes no part)."""
+    r = pred - obs.value
+    return np.where(np.isfinite(r), r, 0.0 if fallback is None else fallback)
+
+
+def generalised_chi2(residual: NDArray, obs: Observations) -> float:
+    """r^T C^-1 r over all rows (C the full residual covariance; a row with residual 0 takes no part in the sum,
+    though C's correlations with it still condition the others: as ``fit_effects`` computes it)."""
+    r = np.where(np.isfinite(residual), residual, 0.0)
+    return float(r @ _weights(obs, np.arange(len(obs))) @ r)
+
+
+def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tuple[float, tuple[str, str, str], float]:
+    """(max |z|, its row's label, its signed z) over the boolean ``rows``; z = residual / ``residual_sd``."""
+    z = np.where(rows, residual / residual_sd(obs), 0.0)
+    i = int(np.argmax(np.abs(z)))
+    return float(abs(z[i])), observation_label(obs, i), float(z[i])
+
+
+def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float | None = None, label: str,
+           heldout: bool = True, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
+    """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, e.g.
+    ``EffectFit.heldout_chi2_after``; else ``generalised_chi2``)."""
+    from scipy.stats import chi2 as chi2_dist
+
+    n = int(np.count_nonzero(rows))
+    if n == 0:
+        return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, alpha, heldout)
+    r = np.where(rows, residual, 0.0)
+    c2 = generalised_chi2(r, obs) if chi2 is None else float(chi2)
+    zmax, worst, zw = worst_observation(r, obs, rows)
+    return Adequacy(label, c2, n, float(chi2_dist.sf(c2, n)), zmax, worst, zw, sidak_bound(n, alpha), alpha, heldout)
+
+
+def baseline_adequacy(obs: Observations, base_vec: NDArray, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
+    """Adequacy of the baseline model (no effect): residuals base - measured over the rows it solves; its chi2 is
+    ``EffectFit.heldout_chi2_before`` (nothing is fitted, so chi^2(n) holds exactly under the hypothesis)."""
+    rows = np.isfinite(base_vec)
+    return assess(_as_residual(base_vec, obs), obs, rows, label="baseline", heldout=False, alpha=alpha)
+
+
+def fit_adequacy(fit: EffectFit, obs: Observations, base_vec: NDArray, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
+    """Adequacy of a fit's leave-one-case-out predictions: the residuals ``fit_effects`` scores (a held-out row the
+    fitted magnitude leaves unsolved keeps its baseline residual), chi2 ``fit.heldout_chi2_after``, n the rows the
+    baseline solves."""
+    rows = np.isfinite(base_vec)
+    r_base = _as_residual(base_vec, obs)
+    held = fit.heldout_prediction if fit.heldout_prediction is not None else np.full(len(obs), np.nan)
+    return assess(_as_residual(held, obs, r_base), obs, rows, chi2=fit.heldout_chi2_after,
+                  label="+".join(fit.names), alpha=alpha)

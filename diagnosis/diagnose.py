@@ -13,11 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from diagnosis.attribution import (
+    ADEQUACY_ALPHA,
     COLLINEAR_COS,
+    Adequacy,
     DiagnosisError,
     EffectFit,
     apply_combination,
+    assess,
+    baseline_adequacy,
     collinear_pairs,
+    fit_adequacy,
     greedy_combination,
     rank_effects,
     response_surfaces,
@@ -66,6 +71,9 @@ class Diagnosis:
     twins_dropped: tuple[str, ...] = ()
     #: how the measurements were compared where it needs an assumption (absolute IDP through the disc area)
     notes: tuple[str, ...] = ()
+    #: goodness of fit of the baseline model and of each accepted greedy step (``diagnosis.attribution.Adequacy``)
+    baseline_adequacy: Adequacy | None = None
+    step_adequacy: tuple[Adequacy, ...] = ()
 
     @property
     def invalid_reason(self) -> str:
@@ -102,6 +110,48 @@ class Diagnosis:
         """Every effect of ``fit`` belongs to the accepted combination (``attributed``)."""
         return bool(self.attributed) and all(n in self.attributed for n in fit.names)
 
+    @property
+    def combination_adequacy(self) -> Adequacy | None:
+        """Adequacy of the accepted combination's held-out predictions (None: nothing attributed)."""
+        return self.step_adequacy[-1] if self.step_adequacy and self.combination else None
+
+    @property
+    def verdict(self) -> str:
+        """'explains the gap' / 'explains part of the gap' (the accepted combination), else 'the model is
+        consistent with the data' / 'the gap is unexplained' (the baseline); '' when not assessed."""
+        a = self.combination_adequacy
+        if a is not None:
+            return "explains the gap" if a.adequate else "explains part of the gap"
+        b = self.baseline_adequacy
+        if b is None or b.n == 0:
+            return ""
+        return "the model is consistent with the data" if b.adequate else "the gap is unexplained"
+
+    @property
+    def verdict_sentence(self) -> str:
+        """The verdict as one sentence with its numbers (chi2, n, p, the worst observation against the bound)."""
+        a, b = self.combination_adequacy, self.baseline_adequacy
+        if not self.verdict:
+            return ""
+        base = f"baseline {b.describe()}" if b is not None else ""
+        if a is None:
+            if b.adequate:
+                return f"The baseline model is consistent with the data ({base}); no effect is attributed."
+            return (f"No effect of the library is attributed and the baseline model misses the data ({base}): the gap "
+                    "is unexplained.")
+        names = " + ".join(a.label.split("+"))
+        real = ""
+        if self.verified and np.isfinite(self.verified.get("max_abs_z", math.nan)):
+            v = self.verified
+            within = v["max_abs_z"] <= v["z_bound_sidak"]
+            real = (f" The real-model run at the fitted magnitudes has its largest |z| {v['max_abs_z']:.1f} at "
+                    f"{' '.join(v['worst_observation'].values())} ({'within' if within else 'beyond'} the bound).")
+        if a.adequate:
+            return f"{names} explains the gap up to the stated uncertainty: {a.describe()}.{real}"
+        start = f"chi2 falls from {b.chi2:.1f} (baseline) to the " if b is not None and b.n else "the "
+        return (f"{names} explains part of the gap: {start}{a.describe()}; what remains exceeds the stated "
+                f"uncertainty.{real}")
+
     def inseparable(self, name: str) -> tuple[tuple[str, float], ...]:
         """Effects the data cannot separate from ``name`` (``collinear``: |cos| of the standardised sensitivities
         above ``diagnosis.attribution.COLLINEAR_COS``), with the cosine."""
@@ -120,6 +170,10 @@ class Diagnosis:
             "collinear": [list(c) for c in self.collinear],
             "not_separable_from_attributed": {n: [[o, c] for o, c in self.inseparable(n)] for n in self.attributed},
             "verified_combination": self.verified,
+            "adequacy": {"alpha": ADEQUACY_ALPHA, "verdict": self.verdict, "sentence": self.verdict_sentence,
+                         "baseline": self.baseline_adequacy.to_dict() if self.baseline_adequacy else None,
+                         "combination": self.combination_adequacy.to_dict() if self.combination_adequacy else None,
+                         "steps": [a.to_dict() for a in self.step_adequacy]},
             "effects": [e.describe() for e in self.effects],
             "not_implemented_effects": list(NOT_IMPLEMENTED),
             "not_solved_cases": list(self.not_solved_cases),
@@ -164,12 +218,20 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
                     "in_sample_rmse_pct": float(np.sqrt(np.mean(rf**2))) if rf.size else math.nan,
                     "in_sample_max_abs_deviation_pct": float(np.max(np.abs(rf))) if rf.size else math.nan,
                     "per_case_residual_pct": {c: float(np.nanmean(r[np.array(obs.case) == c])) for c in obs.cases}}
+        # in-sample (fitted on all rows): its largest |z| against the same Sidak bound as the held-out verdict
+        solved = np.isfinite(vec) & np.isfinite(base_vec)
+        real = assess(np.where(solved, vec - obs.value, 0.0), obs, solved, label="+".join(combo[-1].names), heldout=False)
+        verified.update({"max_abs_z": real.max_abs_z, "worst_z": real.worst_z,
+                         "worst_observation": dict(zip(("load_case", "level", "quantity"), real.worst, strict=True)),
+                         "z_bound_sidak": real.z_bound, "n_compared": real.n,
+                         "unsolved": int(np.count_nonzero(np.isfinite(base_vec) & ~np.isfinite(vec)))})
     not_solved = tuple(c for c in obs.cases if not np.all(np.isfinite(base_vec[np.array(obs.case) == c])))
     d = Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
                   float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan,
                   float(np.max(np.abs(finite))) if finite.size else math.nan, verified, tuple(effects), not_solved,
                   measured_cases=tuple(obs.cases), n_studies=obs.n_studies, twins_dropped=obs.twins_dropped,
-                  notes=comparison_notes(obs))
+                  notes=comparison_notes(obs), baseline_adequacy=baseline_adequacy(obs, base_vec),
+                  step_adequacy=tuple(fit_adequacy(f, obs, base_vec) for f in combo))
     if not d.valid:
         log.warning("diagnosis invalid: %s", d.invalid_reason)
     return d
@@ -205,6 +267,10 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
     L = [f"# {title}", ""]
     if command:
         L += [f"Command: `{command}`", ""]
+    if d.verdict:
+        att = ", ".join(f"{n} = {m:.3g}" for n, m in zip(d.attributed, d.combination[-1].magnitude, strict=True)) \
+            if d.combination else "none"
+        L += [f"**Verdict: {d.verdict}** (attributed: {att}). {d.verdict_sentence}", ""]
     if not d.valid:
         L += [f"**INVALID DIAGNOSIS**: {d.invalid_reason}. The ranking and attribution below rest on a minority of "
               "the measured cases and must not be used.", ""]
@@ -230,7 +296,7 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
                      f"| {info['pearson_r']:+.2f} |")
         else:
             L.append(f"| {f} | not testable ({info['n_distinct']} distinct values) | | |")
-    L += ["", "Per level: " + "; ".join(f"{lv} mean {v['mean_residual_pct']:+.1f}% (n={v['n']})" for lv, v in d.localisation.levels.items()),
+    L += ["", "Per level (mean residual, bootstrap 68% interval over load cases): " + d.localisation.levels_text(),
           "", "## Which effect", "",
           "Held-out = leave one load case out (fit on the others, score the held-out case); a held-out case the "
           "fitted magnitude leaves unsolved keeps its baseline residual.", "",
