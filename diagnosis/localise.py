@@ -5,6 +5,11 @@ L4/L5 (``pin.rnea`` with and without the load), hand-load distance and mass, arm
 axial rotation. Per feature: the least-squares slope of the relative residual (percent) against the feature,
 Pearson r, and a bootstrap 68% interval of the slope (resampling observations, seeded); a feature with fewer
 than three distinct values is reported as not testable.
+
+Per level: the mean relative residual (percent) and RMSE over the level's observations, with a bootstrap 68%
+interval of the mean that resamples load cases (a case's observations at a level share its posture, load and
+muscle solution, so they are not independent: resampling them one by one would narrow the interval); a level
+measured in fewer than two load cases has no interval.
 """
 
 from __future__ import annotations
@@ -42,15 +47,20 @@ class Localisation:
 
     residuals: object  # DataFrame: load_case, level, quantity, measured, predicted, residual_pct, z, features...
     features: dict  # feature -> {slope_pct_per_unit, slope_ci68, pearson_r, n_distinct, testable}
-    levels: dict  # level -> {mean_residual_pct, rmse_pct, n}
+    levels: dict  # level -> {mean_residual_pct, mean_residual_ci68, rmse_pct, n, n_cases}
 
     def to_dict(self) -> dict:
         return {"residuals": self.residuals.to_dict("records"), "features": self.features, "levels": self.levels}
 
+    def levels_text(self) -> str:
+        """The report's per-level summary: ``format_level`` of each level, joined by '; '."""
+        return "; ".join(format_level(lv, v) for lv, v in self.levels.items())
+
 
 def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 200, seed: int = 0) -> Localisation:
-    """Residuals of the baseline prediction ``pred_vec`` against ``obs`` and their feature trends (``z``: residual
-    over the measurement's sd with its shared parts, ``Observations.measurement_sd``)."""
+    """Residuals of the baseline prediction ``pred_vec`` against ``obs``, their feature trends and level summaries
+    (``z``: residual over the measurement's sd with its shared parts, ``Observations.measurement_sd``). Both
+    bootstraps draw ``n_bootstrap`` resamples from one generator seeded with ``seed`` (features first)."""
     import pandas as pd
 
     rel = 100.0 * relative_residuals(pred_vec, obs)
@@ -81,11 +91,38 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
         ci = [float(np.percentile(boots, 16)), float(np.percentile(boots, 84))] if boots else [math.nan, math.nan]
         r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 else math.nan
         feats[f] = {"testable": True, "n_distinct": nd, "slope_pct_per_unit": slope, "slope_ci68": ci, "pearson_r": r}
-    levels = {}
-    for lv, g in ok.groupby("level"):
-        r = g["residual_pct"].to_numpy(float)
-        levels[str(lv)] = {"mean_residual_pct": float(np.mean(r)), "rmse_pct": float(np.sqrt(np.mean(r**2))), "n": len(r)}
-    return Localisation(df, feats, levels)
+    return Localisation(df, feats, level_summaries(ok, rng, n_bootstrap))
+
+
+def level_summaries(residuals, rng: np.random.Generator, n_bootstrap: int) -> dict:
+    """``level -> {mean_residual_pct, mean_residual_ci68, rmse_pct, n, n_cases}`` of a residual table (columns
+    load_case, level, residual_pct; finite residuals). The 68% interval (16th-84th percentile) is of the mean over
+    the observations of ``n_cases`` load cases drawn with replacement from the level's cases; NaN with fewer than
+    two cases or no resamples."""
+    case_code = np.unique(residuals["load_case"].to_numpy(str), return_inverse=True)[1]
+    level = residuals["level"].to_numpy(str)
+    res = residuals["residual_pct"].to_numpy(float)
+    out = {}
+    for lv in np.unique(level):
+        at = level == lv
+        r = res[at]
+        case_of_obs = np.unique(case_code[at], return_inverse=True)[1]
+        case_sum, case_n = np.bincount(case_of_obs, weights=r), np.bincount(case_of_obs).astype(float)
+        ci = [math.nan, math.nan]
+        if len(case_sum) >= 2 and n_bootstrap > 0:
+            draw = rng.integers(0, len(case_sum), (n_bootstrap, len(case_sum)))
+            means = case_sum[draw].sum(axis=1) / case_n[draw].sum(axis=1)
+            ci = [float(np.percentile(means, 16)), float(np.percentile(means, 84))]
+        out[str(lv)] = {"mean_residual_pct": float(np.mean(r)), "mean_residual_ci68": ci,
+                        "rmse_pct": float(np.sqrt(np.mean(r**2))), "n": len(r), "n_cases": len(case_sum)}
+    return out
+
+
+def format_level(level: str, summary: dict) -> str:
+    """One level of the report's "Per level:" line: mean residual, its 68% interval, observations and cases."""
+    lo, hi = summary["mean_residual_ci68"]
+    ci = f"68% CI [{lo:+.1f}, {hi:+.1f}]" if np.isfinite(lo) and np.isfinite(hi) else "no CI"
+    return f"{level} mean {summary['mean_residual_pct']:+.1f}% ({ci}; n={summary['n']} in {summary['n_cases']} case{'s' if summary['n_cases'] != 1 else ''})"
 
 
 def plot_features(loc: Localisation, path) -> object:
