@@ -178,13 +178,27 @@ def strength_seed(k: int) -> int:
     return 2000 + k
 
 
+def subject_inputs(files, patient_id: str):
+    """What a blind subject's segmentation gives the pipeline: TotalSegmentator's folder (vertebrae, hip bones,
+    femora, ribs, autochthon and iliopsoas) with SPINEPS subregions, the usual pair for a lumbar CT. Without
+    hip and rib masks the pelvis landmarks are fallbacks 30-50 mm off (``landmarks.extract``), the largest
+    extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
+    import dataclasses as dc
+
+    from pipeline.run import _inputs_from_phantom_files
+
+    inputs = _inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
+    return dc.replace(inputs, subregions=Path(files.verse_subregions))
+
+
 def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb: bool = True):
-    """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks (written once
-    into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle strengths unless ``perturb`` is False."""
-    from pipeline.run import _inputs_from_phantom_files, build_patient_model
+    """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks
+    (``subject_inputs``, written once into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle
+    strengths unless ``perturb`` is False."""
+    from pipeline.run import build_patient_model
 
     _, files, d = _phantom(k, cache_dir, voxel_mm)
-    pm = build_patient_model(_inputs_from_phantom_files(files, d.name), options, timings={})
+    pm = build_patient_model(subject_inputs(files, d.name), options, timings={})
     return perturb_strengths(pm, strength_seed(k)) if k >= 0 and perturb else pm
 
 
@@ -194,7 +208,7 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
     from phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
     from pipeline.mechanics import build_patient_spine_model
-    from pipeline.run import _inputs_from_phantom_files, build_patient_model
+    from pipeline.run import build_patient_model
 
     d = Path(cache_dir) / f"subject_{k:02d}"
     if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
@@ -202,7 +216,7 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     else:
         ph, files, d = _phantom(k, cache_dir, voxel_mm)
         truth = ph.truth
-        ct_pm = build_patient_model(_inputs_from_phantom_files(files, d.name), options, timings={}, with_model=False)
+        ct_pm = build_patient_model(subject_inputs(files, d.name), options, timings={}, with_model=False)
     lm = truth_to_spine_landmarks(truth, case_id=d.name)
     masses = truth_to_segment_masses(truth)
     model = build_patient_spine_model(ct_pm.images, lm, masses, options)

@@ -421,8 +421,9 @@ class CoContraction(Effect):
     grid: tuple[float, ...] = _grid(0.0, 0.075, 25)
     citation: str = ("Grenier & McGill 2007 (abdominal bracing: +15% lumbar compression; shared/data/invivo). Range "
                      "0-5% abdominal activation (%MVC, force at 1 MPa x PCSA) assumed, not from the shared data: in "
-                     "this model a floor of 0.6% already gives Grenier & McGill's +15% in standing and 4.8% raises "
-                     "standing L4/L5 compression 3.5-fold (440 -> 1548 N, 3 mm reference subject, 3 MPa), so "
+                     "this model a floor of 0.7% already gives Grenier & McGill's +15% in standing and 4.8% raises "
+                     "standing L4/L5 compression 3.4-fold (446 -> 1521 N, 3 mm reference subject, blind-check "
+                     "options), so "
                      "the upper part of the range is a brace well beyond theirs; abdominal EMG in relaxed standing "
                      "is reported at a few %MVC at most (not in the shared data: verify before narrowing the range)")
     description: str = "minimum activation of rectus abdominis and the obliques (force a_min x 1 MPa x PCSA)"

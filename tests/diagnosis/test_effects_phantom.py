@@ -102,9 +102,11 @@ def test_gain_scaled_iap_unloads_with_the_load(reference_variant, base_pred):
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_co_contraction_raises_compression_and_bracing_size_is_in_range(reference_variant, base_pred):
     """Physics: an imposed abdominal (flexor) force adds its own axial component and a flexion moment the extensors
-    must balance, so compression rises monotonically with the floor."""
+    must balance, so compression rises monotonically with the floor once the floor exceeds the abdominal activation
+    the optimiser already chooses in standing (here up to 0.6%: below that the floor only redistributes, -0.6% at
+    0.25%)."""
     eff = fx.CoContraction()
-    levels = (0.0025, 0.005, 0.01)
+    levels = (0.0075, 0.01, 0.02)
     c = [_c(predict(eff.apply(reference_variant, a)), "standing") for a in levels]
     c0 = _c(base_pred, "standing")
     assert c0 < c[0] < c[1] < c[2]
