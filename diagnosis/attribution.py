@@ -10,7 +10,10 @@ such an effect is ranked and reported but never attributed (``greedy_combination
 load case out (and one study out when the data hold several): fit on the rest, predict the held-out rows.
 The gap is the RMSE and maximal absolute value of the relative residuals (prediction - measured)/measured
 in percent. Combinations assume the effects' changes add (first order); the chosen combination is then
-re-run on the real model with all effects applied together and that run's gap is reported as well.
+re-run on the real model with all effects applied together and that run's gap is reported as well. Whether
+the baseline or the accepted combination explains the data up to the stated uncertainty is a separate verdict
+(``Adequacy``: held-out chi^2 against chi^2(n), the worst observation against a Sidak bound); it does not enter
+which effects are attributed.
 """
 
 from __future__ import annotations

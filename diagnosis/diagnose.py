@@ -1,5 +1,6 @@
-"""``diagnose``: localisation, single-effect ranking, greedy combination and the real-model check of the
-chosen combination; ``write_report`` writes gap_report.md, gap_report.json and the figures.
+"""``diagnose``: localisation, single-effect ranking, greedy combination, the real-model check of the
+chosen combination and the verdict whether it explains the data (``diagnosis.attribution.Adequacy``);
+``write_report`` writes gap_report.md, gap_report.json and the figures.
 """
 
 from __future__ import annotations
@@ -123,8 +124,8 @@ class Diagnosis:
         if a is not None:
             return "explains the gap" if a.adequate else "explains part of the gap"
         b = self.baseline_adequacy
-        if b is None or b.n == 0:
-            return ""
+        if self.combination or b is None or b.n == 0:
+            return ""  # not assessed
         return "the model is consistent with the data" if b.adequate else "the gap is unexplained"
 
     @property
@@ -327,8 +328,11 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         mags = ", ".join(f"{n} = {m:.3g} [{lo:.3g}, {hi:.3g}]" for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
         study = (f"; leave-one-study-out RMSE {_fmt(f.study_heldout_rmse_after_pct)}%, max |dev| "
                  f"{_fmt(f.study_heldout_maxdev_after_pct)}%" if np.isfinite(f.study_heldout_rmse_after_pct) else "")
+        fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)
+        chi2 = (f"; held-out chi2 {fit_a.chi2:.1f} for n = {fit_a.n} (p = {fit_a.p_value:.2g}), largest |z| "
+                f"{fit_a.max_abs_z:.1f} at {' '.join(fit_a.worst)}" if fit_a is not None and fit_a.n else "")
         L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}%, held-out max |dev| "
-                 f"{_fmt(f.heldout_maxdev_after_pct)}%{study}")
+                 f"{_fmt(f.heldout_maxdev_after_pct)}%{study}{chi2}")
     for n in d.attributed:
         others = d.inseparable(n)
         L.append(f"- {n}: the data cannot separate it from " + ", ".join(f"{o} (cos {c:+.2f})" for o, c in others)

@@ -123,6 +123,8 @@ def test_report_states_the_verdict_next_to_the_attributed_effects_in_strict_json
     verdict = next(i for i, li in enumerate(lines) if li.startswith("**Verdict: explains part of the gap** (attributed: a = "))
     assert verdict < lines.index("## Where the gap lies")
     assert "c2 L4_L5 ratio_to_standing" in lines[verdict]
+    step = next(li for li in lines if li.startswith("- a = "))
+    assert f"held-out chi2 {d.combination_adequacy.chi2:.1f} for n = 8" in step
     write_report(d, tmp_path, figures=False)
 
     def refuse(x):
@@ -134,3 +136,25 @@ def test_report_states_the_verdict_next_to_the_attributed_effects_in_strict_json
     assert ad["combination"]["worst_observation"]["load_case"] == "c2" and ad["combination"]["adequate"] is False
     assert ad["combination"]["dof"] == 8 and ad["baseline"]["chi2"] > ad["combination"]["chi2"]
     assert ad["steps"][-1] == ad["combination"]
+
+
+def test_without_an_attributed_effect_the_verdict_is_the_baseline_one():
+    """Noise only: nothing attributed and the baseline model is consistent with the data; a gap at one case that no
+    effect can produce: nothing attributed and the gap is unexplained, worst at that case. A hand-built Diagnosis
+    with a combination but no adequacy is not assessed (never a baseline verdict next to attributed effects)."""
+    from diagnosis.diagnose import Diagnosis
+    from diagnosis.localise import localise
+
+    rng = np.random.default_rng(5)
+    for offset, verdict in ((0.0, "the model is consistent with the data"), (8.0, "the gap is unexplained")):
+        meas = 1.0 + SD * rng.standard_normal(8)
+        meas[5] += offset * SD
+        obs, base, steps = _diagnosed(meas, {"a": _effect_a()})
+        assert steps == []
+        b = baseline_adequacy(obs, base)
+        d = Diagnosis(localise(obs, base, {}), (), (), (), 1.0, 2.0, baseline_adequacy=b)
+        assert d.verdict == verdict and d.combination_adequacy is None
+        if offset:
+            assert b.worst[0] == "c5" and "the gap is unexplained" in d.verdict_sentence
+    fit = rank_effects({"a": _effect_a()}, obs, base, n_bootstrap=0)[0]
+    assert Diagnosis(localise(obs, base, {}), (fit,), (fit,), (), 1.0, 2.0, baseline_adequacy=b).verdict == ""
