@@ -571,6 +571,8 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         row = _score(i, k, truth, d, effects, thresholds, extra)
         row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
                                                       prediction_vector(gen_pred[k], obs)) if chosen else math.nan
+        oracle_vec = expected_signal(side.surfaces, truth, ref_vec_i, obs_u)[1] if truth else ref_vec_i
+        row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), oracle_vec))
         rows.append(row)
         if (i + 1) % CHECKPOINT_CASES == 0:
             _write_rows(rows, out / "cases.partial.csv")
@@ -622,6 +624,28 @@ def _effect_gap_closed(d, obs, ref_vec, subject_vec) -> float:
     if den == 0:
         return math.nan
     return 1.0 - float(np.sqrt(np.mean((model_change[ok] - true_change[ok]) ** 2))) / den
+
+
+def noise_free_shrinks(d, obs, ref_vec, clean_vec, oracle_vec) -> dict:
+    """Held-out gap shrink against the noise-free data (truth-aware): the same 1 - RMSE after / RMSE before as
+    ``gap_shrink``, but the gap is taken to the sealed truth's predictions before the measurement noise
+    (``clean_vec``, in the observations' normalisation), so that what remains after the right effect is the model's
+    own error (CT extraction, strengths), not the noise no model can remove. Residuals relative to the clean value
+    (activations absolute); a held-out row left unsolved keeps its baseline residual; nothing attributed: 0. Also the
+    oracle's (the truth's effects at their true magnitudes on the diagnosed model)."""
+    act = np.array([k[2].startswith(ACTIVATION_PREFIX) for k in obs.key], dtype=bool)
+    scale = np.where(act, 1.0, np.abs(clean_vec))
+    before = (ref_vec - clean_vec) / scale
+    ok = np.isfinite(before)
+    rmse_before = float(np.sqrt(np.mean(before[ok] ** 2))) if ok.any() else math.nan
+
+    def shrink(vec) -> float:
+        r = np.where(np.isfinite(vec), (vec - clean_vec) / scale, before)
+        return 1.0 - float(np.sqrt(np.mean(r[ok] ** 2))) / rmse_before if rmse_before > 0 else math.nan
+
+    held = d.combination[-1].heldout_prediction if d.combination else None
+    return {"gap_shrink_noise_free": shrink(held) if held is not None else 0.0,
+            "oracle_max_shrink_noise_free": shrink(oracle_vec)}
 
 
 def truth_scores(surfaces, truth, ref_vec, obs) -> dict:
@@ -755,6 +779,8 @@ def summarise(rows, effects, thresholds) -> dict:
         "magnitude_error_true_fit_median": med([r.get("magnitude_error_true_fit", math.nan) for r in above]),
         "gap_shrink_median": med([r["gap_shrink"] for r in above]),
         "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
+        "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in above]),
+        "oracle_max_shrink_noise_free_median": med([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
         "false_positive_rate": float(np.mean([r["predicted"] != "none" for r in nones])) if nones else math.nan,
         "n_unsolvable": len(unsolvable), "n_above_threshold": len(above), "n_single": len(singles), "n_none": len(nones), "n_pairs": len(pairs),
         "pair_both_attributed_rate": float(np.mean([r["top1"] for r in pairs])) if pairs else math.nan,
@@ -838,6 +864,8 @@ def format_summary(summary: dict) -> str:
           f"| top-1 over all single-effect cases | {_f(s['top1_accuracy_all_single'])} | |",
           f"| ceiling of the shrink set by the noise (median) | {_f(s.get('noise_floor_max_shrink_median'))} | |",
           f"| ceiling set by noise + the blind subject's anatomy (oracle, median) | {_f(s.get('oracle_max_shrink_median'))} | |",
+          f"| held-out gap shrink to the noise-free data (median; truth-aware) | {_f(s.get('gap_shrink_noise_free_median'))} | |",
+          f"| oracle ceiling of that (median) | {_f(s.get('oracle_max_shrink_noise_free_median'))} | |",
           f"| shrink / noise ceiling (median) | {_f(s.get('gap_shrink_relative_to_noise_floor_median'))} | |",
           f"| shrink / oracle ceiling (median) | {_f(s.get('gap_shrink_relative_to_oracle_median'))} | |",
           f"| two-effect cases: both attributed / both in top-2 | {_f(s['pair_both_attributed_rate'])} / "

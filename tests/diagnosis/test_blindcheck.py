@@ -157,3 +157,25 @@ def test_extraction_error_is_carried_as_a_ratio_for_loads_and_a_shift_for_activa
     assert ratio == pytest.approx((1000 / 400) * (1500 / 550) / (1200 / 500))
     assert out[("flexion_20", "all", act)] == pytest.approx(0.15)
     assert math.isnan(out[("flexion_30", "L4_L5", "compression_N")])
+
+
+def test_noise_free_shrink_is_the_held_out_gap_to_the_clean_data():
+    """Hand computation: two ratio rows and one activation row. Baseline residuals to the clean data are
+    (+10%, -20%, +0.05), held-out ones (+1%, NaN -> keeps -20%, 0); shrink = 1 - RMSE after / RMSE before. The
+    oracle matches the clean data exactly (shrink 1); nothing attributed gives 0."""
+    from types import SimpleNamespace
+
+    from diagnosis.blindcheck import noise_free_shrinks
+
+    obs = SimpleNamespace(key=[("a", "L4_L5", "ratio_to_standing"), ("b", "L4_L5", "ratio_to_standing"),
+                               ("a", "all", "activation:longissimus")])
+    clean = np.array([2.0, 4.0, 0.10])
+    ref = np.array([2.2, 3.2, 0.15])
+    held = np.array([2.02, np.nan, 0.10])
+    d = SimpleNamespace(combination=[SimpleNamespace(heldout_prediction=held)])
+    out = noise_free_shrinks(d, obs, ref, clean, clean.copy())
+    before = np.sqrt(np.mean(np.array([0.1, -0.2, 0.05]) ** 2))
+    after = np.sqrt(np.mean(np.array([0.01, -0.2, 0.0]) ** 2))
+    assert out["gap_shrink_noise_free"] == pytest.approx(1 - after / before, rel=1e-12)
+    assert out["oracle_max_shrink_noise_free"] == pytest.approx(1.0)
+    assert noise_free_shrinks(SimpleNamespace(combination=[]), obs, ref, clean, ref)["gap_shrink_noise_free"] == 0.0
