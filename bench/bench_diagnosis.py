@@ -33,7 +33,7 @@ N_STRESS = 1000
 N_WORKERS = 2
 N_PATIENT_SUBJECTS = 3
 N_STRESS_SUBJECTS = 3
-SEED = 20261214  # session 4: fresh draws (session 3 developed on 20261213)
+SEED = 20261215  # session 5: fresh draws (session 3 developed on 20261213, session 4 reported 20261214)
 CHUNKS_PER_SUBJECT = 2
 
 
