@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnosis.attribution import MIN_SIGNAL_CHI2, response_surfaces
+from diagnosis.attribution import ADEQUACY_ALPHA, MIN_SIGNAL_CHI2, response_surfaces
 from diagnosis.diagnose import diagnose
 from diagnosis.effects import Effect
 from diagnosis.measurements import (
@@ -687,6 +687,10 @@ def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> di
            "magnitude_error": math.nan, "gap_shrink": d.combination[-1].shrink if d.combination else 0.0,
            "baseline_rmse_pct": d.baseline_rmse_pct}
     row.update(extra or {})
+    # the goodness-of-fit verdict (diagnose's adequacy) and its p-values: calibration of the stated covariance
+    b, a = getattr(d, "baseline_adequacy", None), getattr(d, "combination_adequacy", None)
+    row.update({"verdict": getattr(d, "verdict", ""), "baseline_p": b.p_value if b is not None else math.nan,
+                "combination_p": a.p_value if a is not None else math.nan})
     signal = row.get("expected_signal_chi2", math.nan)
     if d.ranking:
         f = d.ranking[0]
@@ -730,6 +734,11 @@ def _n_true_attributed(r) -> int:
     """How many of a pair's true effects the diagnosis attributed."""
     attributed = set(str(r["predicted"]).split("+"))
     return len(set(str(r["true_effects"]).split("+")) & attributed)
+
+
+def _rate(rows, pred) -> float:
+    """Share of ``rows`` for which ``pred`` holds (NaN without rows)."""
+    return float(np.mean([bool(pred(r)) for r in rows])) if rows else math.nan
 
 
 def _mean_of(rows, key: str) -> float:
@@ -781,6 +790,12 @@ def summarise(rows, effects, thresholds) -> dict:
         "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
         "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in above]),
         "oracle_max_shrink_noise_free_median": med([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
+        # calibration of the verdict (diagnosis.attribution.Adequacy, alpha ADEQUACY_ALPHA): with a right covariance
+        # about alpha of the no-effect baselines and of the identified cases' combinations are judged inadequate
+        "none_baseline_inadequate_rate": _rate([r for r in nones if np.isfinite(r.get("baseline_p", math.nan))],
+                                               lambda r: r["baseline_p"] < ADEQUACY_ALPHA),
+        "identified_explains_rate": _rate([r for r in above if _truthy(r["top1"])],
+                                          lambda r: r.get("verdict") == "explains the gap"),
         "false_positive_rate": float(np.mean([r["predicted"] != "none" for r in nones])) if nones else math.nan,
         "n_unsolvable": len(unsolvable), "n_above_threshold": len(above), "n_single": len(singles), "n_none": len(nones), "n_pairs": len(pairs),
         "pair_both_attributed_rate": float(np.mean([r["top1"] for r in pairs])) if pairs else math.nan,
@@ -866,6 +881,8 @@ def format_summary(summary: dict) -> str:
           f"| ceiling set by noise + the blind subject's anatomy (oracle, median) | {_f(s.get('oracle_max_shrink_median'))} | |",
           f"| held-out gap shrink to the noise-free data (median; truth-aware) | {_f(s.get('gap_shrink_noise_free_median'))} | |",
           f"| oracle ceiling of that (median) | {_f(s.get('oracle_max_shrink_noise_free_median'))} | |",
+          f"| no-effect cases whose baseline the verdict rejects (p < {ADEQUACY_ALPHA:g}) | {_f(s.get('none_baseline_inadequate_rate'))} | ~{ADEQUACY_ALPHA:g} if calibrated |",
+          f"| identified cases judged 'explains the gap' | {_f(s.get('identified_explains_rate'))} | ~{1 - ADEQUACY_ALPHA:g} if calibrated |",
           f"| shrink / noise ceiling (median) | {_f(s.get('gap_shrink_relative_to_noise_floor_median'))} | |",
           f"| shrink / oracle ceiling (median) | {_f(s.get('gap_shrink_relative_to_oracle_median'))} | |",
           f"| two-effect cases: both attributed / both in top-2 | {_f(s['pair_both_attributed_rate'])} / "

@@ -85,6 +85,13 @@ def test_summary_scoring_counts():
     assert s["top1_accuracy"] == 0.5 and s["top2_accuracy"] == 1.0
     assert s["magnitude_error_median"] == 0.2 and s["gap_shrink_median"] == 0.7
     assert s["false_positive_rate"] == 0.5 and s["n_above_threshold"] == 2
+    # verdict calibration: rows without a verdict give NaN rates; with p-values and verdicts, the shares
+    assert np.isnan(s["none_baseline_inadequate_rate"])
+    rows[0].update(verdict="explains the gap")
+    rows[3].update(baseline_p=0.004)
+    rows[4].update(baseline_p=0.5)
+    s = summarise(rows, (_E(),), {"a": {"below": 0.1, "above": 0.1}})
+    assert s["none_baseline_inadequate_rate"] == 0.5 and s["identified_explains_rate"] == 1.0
 
 
 def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
