@@ -10,7 +10,8 @@ scoring:
 - ``patient`` (headline; what ``lumbarload diagnose --patient DIR`` does with real data): the measurements come
   from the subject's *ground-truth* model (the phantom's analytic landmarks and masses, ``phantom.truth``, with
   muscle strengths perturbed per group, lognormal sd ``STRENGTH_SD``); the diagnosis runs on the model the
-  normal pipeline builds from that subject's CT and masks, with nominal strengths. It cannot know the
+  normal pipeline builds from that subject's CT and masks (``subject_inputs``: TotalSegmentator's folder with
+  SPINEPS subregions), with nominal strengths. It cannot know the
   strengths, the extraction error of the geometry and masses, nor the noise. Its uncertainty pool is strength
   draws of its own model (the prior of the unknown strengths), each carrying the extraction error (ground-truth
   minus CT-built model) of one other phantom, so that its covariance knows how much the pipeline gets wrong.
@@ -43,6 +44,12 @@ Gap-shrink floors (truth-aware, computed after unsealing): no model the diagnosi
 measurement noise nor what it does not know of the subject (strengths, geometry; in the stress mode its anatomy). ``noise_floor_max_shrink`` = 1 - RMSE(noise sd)
 / baseline RMSE (relative residuals); ``oracle_max_shrink`` = 1 - RMSE(diagnosis model + true effect at the true
 magnitude - measured) / baseline RMSE (noise and the unknowns). The shrink is reported raw and divided by each.
+``gap_shrink_noise_free`` scores the same held-out predictions against the sealed truth's noise-free data
+(``noise_free_shrinks``), with its oracle ceiling: what is left there is the model's own error, not the noise.
+
+Verdict calibration: each case keeps diagnose's goodness-of-fit verdict and p-values; the summary gives the share of
+no-effect baselines rejected at ``ADEQUACY_ALPHA`` and of identified cases judged to explain the gap (about alpha and
+1 - alpha when the stated covariance is right).
 """
 
 from __future__ import annotations
