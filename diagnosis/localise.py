@@ -3,8 +3,11 @@
 Features of a load case (``case_features``): trunk flexion, the external flexion moment of the hand load about
 L4/L5 (``pin.rnea`` with and without the load), hand-load distance and mass, arm elevation, lateral bending,
 axial rotation. Per feature: the least-squares slope of the relative residual (percent) against the feature,
-Pearson r, and a bootstrap 68% interval of the slope (resampling observations, seeded); a feature with fewer
-than three distinct values is reported as not testable.
+Pearson r, and a bootstrap 68% interval of the slope that resamples load cases (seeded); a feature with fewer
+than three distinct values is reported as not testable. A case's observations (its levels and quantities) share
+its posture, load and muscle solution, so their residuals are not independent: resampling them one by one
+would narrow the intervals (on 300 synthetic data sets of 40 cases with six observations each, the slope's 68%
+interval covered the true slope in 0.27 of them; resampling cases, 0.63: tests/diagnosis/test_localise_features.py).
 
 Per level: the mean relative residual (percent) and RMSE over the level's observations, with a bootstrap 68%
 interval of the mean that resamples load cases (a case's observations at a level share its posture, load and
@@ -60,7 +63,8 @@ class Localisation:
 def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 200, seed: int = 0) -> Localisation:
     """Residuals of the baseline prediction ``pred_vec`` against ``obs``, their feature trends and level summaries
     (``z``: residual over the measurement's sd with its shared parts, ``Observations.measurement_sd``). Both
-    bootstraps draw ``n_bootstrap`` resamples from one generator seeded with ``seed`` (features first)."""
+    bootstraps resample load cases, ``n_bootstrap`` times, from one generator seeded with ``seed`` (the features
+    first, in ``FEATURES`` order, then the levels)."""
     import pandas as pd
 
     rel = 100.0 * relative_residuals(pred_vec, obs)
@@ -73,25 +77,43 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
         df[f] = [features.get(c, {}).get(f, math.nan) for c in obs.case]
     ok = df[np.isfinite(df["residual_pct"])]
     rng = np.random.default_rng(seed)
-    feats = {}
-    for f in FEATURES:
-        x = ok[f].to_numpy(float)
-        y = ok["residual_pct"].to_numpy(float)
-        nd = len(np.unique(x[np.isfinite(x)]))
-        if nd < 3 or len(x) < 3:
-            feats[f] = {"testable": False, "n_distinct": nd, "slope_pct_per_unit": math.nan, "slope_ci68": [math.nan, math.nan],
-                        "pearson_r": math.nan}
-            continue
-        slope = float(np.polyfit(x, y, 1)[0])
-        boots = []
-        for _ in range(n_bootstrap):
-            i = rng.integers(0, len(x), len(x))
-            if len(np.unique(x[i])) >= 2:
-                boots.append(np.polyfit(x[i], y[i], 1)[0])
-        ci = [float(np.percentile(boots, 16)), float(np.percentile(boots, 84))] if boots else [math.nan, math.nan]
-        r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 else math.nan
-        feats[f] = {"testable": True, "n_distinct": nd, "slope_pct_per_unit": slope, "slope_ci68": ci, "pearson_r": r}
+    case = ok["load_case"].to_numpy(str)
+    y = ok["residual_pct"].to_numpy(float)
+    feats = {f: feature_trend(ok[f].to_numpy(float), y, case, rng, n_bootstrap) for f in FEATURES}
     return Localisation(df, feats, level_summaries(ok, rng, n_bootstrap))
+
+
+def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dict:
+    """``{testable, n_distinct, slope_pct_per_unit, slope_ci68, pearson_r}`` of residuals ``y`` (percent) against
+    one feature ``x`` (rows with a finite ``x``), ``case`` the load case of each row. The 68% interval (16th-84th
+    percentile) is of the least-squares slope over the observations of as many load cases as there are, drawn with
+    replacement (``n_bootstrap`` draws; draws holding a single feature value are skipped); NaN without resamples.
+    Not testable with fewer than three distinct feature values."""
+    at = np.isfinite(x)
+    x, y, case = x[at], y[at], case[at]
+    nd = len(np.unique(x))
+    if nd < 3 or len(x) < 3:
+        return {"testable": False, "n_distinct": nd, "slope_pct_per_unit": math.nan, "slope_ci68": [math.nan, math.nan],
+                "pearson_r": math.nan}
+    slope = float(np.polyfit(x, y, 1)[0])
+    # per-case sums of the least-squares normal equations (x centred); a resample adds them with its case counts
+    code = np.unique(case, return_inverse=True)[1]
+    n_cases = int(code.max()) + 1
+    xc = x - x.mean()
+    sums = np.stack([np.bincount(code, weights=w, minlength=n_cases) for w in (np.ones_like(xc), xc, y, xc * xc, xc * y)], axis=1)
+    x_min, x_max = np.full(n_cases, np.inf), np.full(n_cases, -np.inf)
+    np.minimum.at(x_min, code, x)
+    np.maximum.at(x_max, code, x)
+    draw = rng.integers(0, n_cases, (n_bootstrap, n_cases))
+    counts = np.bincount((draw + n_cases * np.arange(n_bootstrap)[:, None]).ravel(), minlength=n_bootstrap * n_cases)
+    counts = counts.reshape(n_bootstrap, n_cases).astype(float)
+    n, sx, sy, sxx, sxy = (counts @ sums).T
+    drawn = counts > 0
+    spread = np.where(drawn, x_max, -np.inf).max(axis=1) > np.where(drawn, x_min, np.inf).min(axis=1)
+    boots = ((n * sxy - sx * sy) / np.where(spread, n * sxx - sx**2, 1.0))[spread]
+    ci = [float(np.percentile(boots, 16)), float(np.percentile(boots, 84))] if len(boots) else [math.nan, math.nan]
+    r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 else math.nan
+    return {"testable": True, "n_distinct": nd, "slope_pct_per_unit": slope, "slope_ci68": ci, "pearson_r": r}
 
 
 def level_summaries(residuals, rng: np.random.Generator, n_bootstrap: int) -> dict:
