@@ -19,9 +19,13 @@ subject_id, load_case, level, quantity, value, sd, normalisation, source
 - ``sd``: the measurement's standard deviation in its own units (> 0).
 - lines starting with ``#`` are comments (anywhere in the file); a ``#`` inside a field (a URL's
   ``#fragment`` in ``source``) is data. Row numbers in error messages are the file's line numbers.
-- optional ``study_id``: the study (measurement campaign) a row belongs to; without it each subject is its
-  own study. The study key of leave-one-study-out scoring (``Measurements.study_keys``) is never ``source``,
-  which may name the figure or table of each row.
+- every text column above must be filled: a blank cell (empty, or spaces only) is refused, naming the row and
+  the column (``FILL_FIX``). ``source`` too: it is part of a row's identity (below) and is shown in messages and reports, so a
+  blank one would make rows of unknown origin count as one source. Only an empty cell is blank: ``NA``,
+  ``n/a`` or ``nan`` are read as the text written (pandas' default missing-value strings are not applied).
+- optional ``study_id``: the study (measurement campaign) a row belongs to; without it, or where its cell is
+  blank, the row's subject is its study. The study key of leave-one-study-out scoring
+  (``Measurements.study_keys``) is never ``source``, which may name the figure or table of each row.
 
 One row per measurement: two rows with the same ``REPEAT_KEY`` (study, subject, load case, level, quantity,
 normalisation and source) are refused, whether their values differ (repeated trials: combine them into one row,
@@ -68,6 +72,17 @@ ACTIVATION_PREFIX = "activation:"
 NORMALISATIONS: tuple[str, ...] = ("absolute", "standing")
 STANDING_CASE = "standing"
 ALL_LEVELS = "all"
+#: The text columns every row must fill, with the fix ``validate_table`` prints for a blank cell (a blank value or
+#: sd is refused as not a finite number).
+FILL_FIX: dict[str, str] = {
+    "subject_id": "name the subject (one name for all rows of one person)",
+    "load_case": "name the load case (a catalogue case: lumbarload loadcases)",
+    "level": f"give the joint ({', '.join(LUMBAR_JOINTS)}) or 'all' for activations",
+    "quantity": f"use one of {', '.join(QUANTITIES)} or activation:<group>",
+    "normalisation": f"write one of {', '.join(NORMALISATIONS)}",
+    "source": "say where the row comes from (study and figure or table, or e.g. 'own lab 2026'): the source is "
+              "part of the row's identity and is shown in the report",
+}
 #: Columns that name one measurement: two rows agreeing on all of them are refused (``validate_table``); the
 #: optional ``study_id`` joins the key when the table has it.
 REPEAT_KEY: tuple[str, ...] = ("subject_id", "load_case", "level", "quantity", "normalisation", "source")
@@ -127,11 +142,15 @@ def study_keys(table) -> tuple[str, ...]:
     subjects = [str(x) for x in table["subject_id"]]
     if "study_id" not in table.columns:
         return tuple(subjects)
-    out = []
-    for sid, subj in zip(table["study_id"], subjects, strict=True):
-        s = "" if sid is None or (isinstance(sid, float) and math.isnan(sid)) else str(sid).strip()
-        out.append(s or subj)
-    return tuple(out)
+    return tuple(subj if is_blank(sid) else str(sid).strip()
+                 for sid, subj in zip(table["study_id"], subjects, strict=True))
+
+
+def is_blank(cell: object) -> bool:
+    """A cell with nothing in it: None, NaN (pandas' empty cell) or text of spaces only."""
+    if cell is None or (isinstance(cell, float) and math.isnan(cell)):
+        return True
+    return isinstance(cell, str) and not cell.strip()
 
 
 def _level(raw: object, src: str) -> str:
@@ -154,8 +173,8 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
     Raises
     ------
     MeasurementError
-        Missing columns, unknown quantity/level/normalisation, a level the quantity cannot have (``all`` on a
-        force, a joint on an activation), non-finite value, sd <= 0, two rows of one ``REPEAT_KEY``, a
+        Missing columns, a blank cell (``FILL_FIX``), unknown quantity/level/normalisation, a level the
+        quantity cannot have (``all`` on a force, a joint on an activation), non-finite value, sd <= 0, two rows of one ``REPEAT_KEY``, a
         standing-normalised row without its standing row or with two differing standing readings.
     """
     missing = [c for c in MEASUREMENT_COLUMNS if c not in df.columns]
@@ -170,6 +189,9 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
     levels, values, sds = [], [], []
     for line, r in zip(lines, df.itertuples(index=False), strict=True):
         src = _row_source(origin, line)
+        for col, fix in FILL_FIX.items():
+            if is_blank(getattr(r, col)):
+                raise MeasurementError(src, f"{col} is blank", fix)
         q = str(r.quantity)
         if q not in QUANTITIES and not (q.startswith(ACTIVATION_PREFIX) and len(q) > len(ACTIVATION_PREFIX)):
             raise MeasurementError(src, f"quantity {q!r} unknown", f"use one of {', '.join(QUANTITIES)} or activation:<group>")
@@ -286,7 +308,7 @@ def read_measurements(path: str | Path) -> Measurements:
         raise MeasurementError(str(path), f"cannot read the file ({exc.strerror or exc})", "give a readable CSV") from None
     body, numbers = _data_lines(text)
     try:
-        df = pd.read_csv(io.StringIO(body))
+        df = pd.read_csv(io.StringIO(body), keep_default_na=False, na_values=[""])  # only an empty cell is blank
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         raise MeasurementError(str(path), f"cannot read the CSV ({exc})", "give a readable CSV with a header row") from None
     lines = numbers[1:1 + len(df)]
