@@ -10,7 +10,8 @@ Phase 1 computes every diagnosis side (a subject's model, response surfaces and 
 session-2 measurement set (shallow cases, no compliance) for the before/after comparison. Phase 2 runs the blind
 cases: headline ``N_CASES`` split over the workers by subject (each worker diagnoses its own subjects), stress
 ``N_STRESS`` split by seed; rows are merged and scored with ``diagnosis.blindcheck.summarise`` per mode. Sizes can be
-overridden by ``LUMBARLOAD_BENCH_N`` / ``LUMBARLOAD_BENCH_N_STRESS`` / ``LUMBARLOAD_BENCH_SUBJECTS``. Quick: 12 + 6
+overridden by ``LUMBARLOAD_BENCH_N`` / ``LUMBARLOAD_BENCH_N_STRESS`` / ``LUMBARLOAD_BENCH_SUBJECTS``, and
+``LUMBARLOAD_BENCH_MODES=reference`` (or ``patient``) runs one mode only, ``LUMBARLOAD_BENCH_SEED`` replaces ``SEED``. Pool sizes: ``pool_size(mode)``. Quick: 12 + 6
 cases on one patient subject. Outputs (sealed truths, cases.csv, summary.md per mode, combined summary.md) go to
 ``$LUMBARLOAD_BENCH_DIR`` or a temporary folder.
 Targets (issue 8): top-1 >= 90% above the detectability threshold, magnitude error <= 25% (median), held-out gap
@@ -26,8 +27,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from diagnosis.blindcheck import N_UNCERTAINTY_POOL as N_POOL
-
 N_CASES = 1000
 N_STRESS = 1000
 N_WORKERS = 2
@@ -39,12 +38,12 @@ CHUNKS_PER_SUBJECT = 2
 
 def _side(args):
     mode, k, case_set, base = args
-    from diagnosis.blindcheck import blind_cases, blind_options, diagnosis_side
+    from diagnosis.blindcheck import blind_cases, blind_options, diagnosis_side, pool_size
     from diagnosis.effects import select_effects
 
     t0 = time.perf_counter()
     side = diagnosis_side(mode, k, base / "sides" / f"{mode}_{case_set}_{k}", cases=blind_cases(case_set),
-                          options=blind_options(case_set), effects=select_effects(None), n_pool=N_POOL, voxel_mm=3.0,
+                          options=blind_options(case_set), effects=select_effects(None), n_pool=pool_size(mode), voxel_mm=3.0,
                           cache_dir=base / "cache" / case_set)
     return {"mode": mode, "subject": k, "case_set": case_set, "thresholds": side.thresholds,
             "wall_s": time.perf_counter() - t0}
@@ -55,7 +54,7 @@ def _cases(args):
     from diagnosis.blindcheck import run_blindcheck
 
     t0 = time.perf_counter()
-    s = run_blindcheck(n, seed, out, mode=mode, subjects=subjects, n_anatomy=N_POOL, cache_dir=cache)
+    s = run_blindcheck(n, seed, out, mode=mode, subjects=subjects, cache_dir=cache)  # the mode's pool_size
     return s, time.perf_counter() - t0
 
 
@@ -115,6 +114,12 @@ def run(quick: bool) -> dict:
     workers = 1 if quick else N_WORKERS
     patient_subjects = list(range(n_subj))
     t0 = time.perf_counter()
+    modes = os.environ.get("LUMBARLOAD_BENCH_MODES", "patient,reference").split(",")
+    seed = int(os.environ.get("LUMBARLOAD_BENCH_SEED", SEED))
+    if "patient" not in modes:
+        n_main, patient_subjects, n_subj = 0, [], 0
+    if "reference" not in modes:
+        n_stress = 0
     side_jobs = [("patient", k, "deep", base) for k in patient_subjects]
     side_jobs += [("reference", -1, "deep", base), ("reference", -1, "shallow", base)]
     with ProcessPoolExecutor(workers) as pool:
@@ -131,11 +136,11 @@ def run(quick: bool) -> dict:
         parts = [n_k // CHUNKS_PER_SUBJECT + (1 if c < n_k % CHUNKS_PER_SUBJECT else 0) for c in range(CHUNKS_PER_SUBJECT)]
         for c, n in enumerate(parts):
             if n:
-                jobs["patient"].append(("patient", n, SEED + 10 * k + c, [k], base / "patient" / f"subject_{k}_chunk_{c}", cache))
+                jobs["patient"].append(("patient", n, seed + 10 * k + c, [k], base / "patient" / f"subject_{k}_chunk_{c}", cache))
     for w in range(workers):
         n = n_stress // workers + (1 if w < n_stress % workers else 0)
         if n:
-            jobs["reference"].append(("reference", n, SEED + 100 + w, list(range(N_STRESS_SUBJECTS)),
+            jobs["reference"].append(("reference", n, seed + 100 + w, list(range(N_STRESS_SUBJECTS)),
                                       base / "reference" / f"worker_{w}", cache))
     t1 = time.perf_counter()
     # the (small) stress chunks first: on a busy machine both modes then have numbers early; every chunk writes

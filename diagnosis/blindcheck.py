@@ -335,6 +335,17 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
 #: errors (patient mode) or other subjects (reference mode). 8: session 3's 4 left the extraction error out and gave
 #: a rank-4 covariance for 81 observations; 8 phantoms x 2 models cost about a minute per diagnosis side.
 N_UNCERTAINTY_POOL = 8
+#: Size of the reference mode's pool (other subjects' models, the anatomy covariance). 8 subjects left the
+#: covariance short of the anatomy variation: the no-effect cases of blind subject 1 (lordosis 25 deg, the
+#: reference 40 deg; with lordosis 40 it is not mistaken) were attributed passive stiffness in 41 of 45 (bench
+#: seed 20261215). Re-diagnosed with 24 subjects, the same cases gave 0 of 147 no-effect cases attributed and top-1
+#: 101 of 118 (92 with 8). One diagnosis side only, so the 16 extra subjects cost about 10 minutes once.
+N_ANATOMY_POOL = 24
+
+
+def pool_size(mode: str) -> int:
+    """Default size of a blind mode's uncertainty pool (``N_UNCERTAINTY_POOL`` / ``N_ANATOMY_POOL``)."""
+    return N_ANATOMY_POOL if mode == "reference" else N_UNCERTAINTY_POOL
 #: Pool subjects of the diagnosis (subject-variability covariance) are numbered from here: never blind subjects.
 ANATOMY_POOL_OFFSET = 100
 #: Seeds of the strength draws of the patient mode's uncertainty pool (never a blind subject's own draw, ``strength_seed``).
@@ -488,12 +499,12 @@ def median_thresholds(per_subject: dict) -> dict:
 
 
 def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, ...] | None = None, n_subjects: int = 3,
-                   n_anatomy: int = N_UNCERTAINTY_POOL, voxel_mm: float = 3.0, n_bootstrap: int = 20, mode: str = HEADLINE_MODE,
+                   n_anatomy: int | None = None, voxel_mm: float = 3.0, n_bootstrap: int = 20, mode: str = HEADLINE_MODE,
                    case_set: str = "deep", subjects=None, cache_dir=None, progress=None) -> dict:
     """Run ``n_cases`` blind cases; writes sealed/, cases.csv, summary.json/md, confusion.csv/png into ``out_dir``.
 
     ``mode``: ``MODES`` (module docstring); ``subjects``: the pool subjects drawn from (default ``range(n_subjects)``);
-    ``n_anatomy``: size of the diagnosis's uncertainty pool (other subjects in ``reference`` mode, strength draws of
+    ``n_anatomy``: size of the diagnosis's uncertainty pool (None: ``pool_size(mode)``; other subjects in ``reference`` mode, strength draws of
     the diagnosed model, each with one pool phantom's extraction error, in ``patient`` mode); ``cache_dir``: shared
     cache of the diagnosis sides' surfaces.
     """
@@ -506,6 +517,7 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     (out / "sealed").mkdir(parents=True, exist_ok=True)
     (out / "measurements").mkdir(parents=True, exist_ok=True)
     effects = select_effects(None) if effects is None else effects
+    n_anatomy = pool_size(mode) if n_anatomy is None else int(n_anatomy)
     options = blind_options(case_set)
     cases = blind_cases(case_set)
     subjects = list(range(n_subjects)) if subjects is None else [int(k) for k in subjects]
