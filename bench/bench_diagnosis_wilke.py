@@ -73,6 +73,7 @@ def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
         "baseline_rmse_pct": d.baseline_rmse_pct, "baseline_max_abs_deviation_pct": d.baseline_maxdev_pct,
         "baseline_residual_pct": {f"{r.load_case} {r.quantity}": r.residual_pct for r in d.localisation.residuals.itertuples()},
         "attributed": list(d.attributed),
+        "verdict": d.verdict, "verdict_sentence": d.verdict_sentence,
         "magnitudes": list(last.magnitude) if last else [],
         "magnitude_ci68": [list(c) for c in last.magnitude_ci] if last else [],
         "plausible": list(last.plausible) if last else [],
