@@ -83,6 +83,14 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
     return Localisation(df, feats, level_summaries(ok, rng, n_bootstrap))
 
 
+def case_counts(rng: np.random.Generator, n_cases: int, n_bootstrap: int) -> np.ndarray:
+    """(n_bootstrap, n_cases): how often each load case is drawn in each of ``n_bootstrap`` resamples of
+    ``n_cases`` cases with replacement (the one bootstrap of features and levels)."""
+    draw = rng.integers(0, n_cases, (n_bootstrap, n_cases))
+    counts = np.bincount((draw + n_cases * np.arange(n_bootstrap)[:, None]).ravel(), minlength=n_bootstrap * n_cases)
+    return counts.reshape(n_bootstrap, n_cases).astype(float)
+
+
 def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dict:
     """``{testable, n_distinct, slope_pct_per_unit, slope_ci68, pearson_r}`` of residuals ``y`` (percent) against
     one feature ``x`` (rows with a finite ``x``), ``case`` the load case of each row. The 68% interval (16th-84th
@@ -104,9 +112,7 @@ def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dic
     x_min, x_max = np.full(n_cases, np.inf), np.full(n_cases, -np.inf)
     np.minimum.at(x_min, code, x)
     np.maximum.at(x_max, code, x)
-    draw = rng.integers(0, n_cases, (n_bootstrap, n_cases))
-    counts = np.bincount((draw + n_cases * np.arange(n_bootstrap)[:, None]).ravel(), minlength=n_bootstrap * n_cases)
-    counts = counts.reshape(n_bootstrap, n_cases).astype(float)
+    counts = case_counts(rng, n_cases, n_bootstrap)
     n, sx, sy, sxx, sxy = (counts @ sums).T
     drawn = counts > 0
     spread = np.where(drawn, x_max, -np.inf).max(axis=1) > np.where(drawn, x_min, np.inf).min(axis=1)
@@ -132,8 +138,8 @@ def level_summaries(residuals, rng: np.random.Generator, n_bootstrap: int) -> di
         case_sum, case_n = np.bincount(case_of_obs, weights=r), np.bincount(case_of_obs).astype(float)
         ci = [math.nan, math.nan]
         if len(case_sum) >= 2 and n_bootstrap > 0:
-            draw = rng.integers(0, len(case_sum), (n_bootstrap, len(case_sum)))
-            means = case_sum[draw].sum(axis=1) / case_n[draw].sum(axis=1)
+            counts = case_counts(rng, len(case_sum), n_bootstrap)
+            means = (counts @ case_sum) / (counts @ case_n)
             ci = [float(np.percentile(means, 16)), float(np.percentile(means, 84))]
         out[str(lv)] = {"mean_residual_pct": float(np.mean(r)), "mean_residual_ci68": ci,
                         "rmse_pct": float(np.sqrt(np.mean(r**2))), "n": len(r), "n_cases": len(case_sum)}
