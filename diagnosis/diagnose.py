@@ -221,10 +221,10 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
                     "per_case_residual_pct": {c: float(np.nanmean(r[np.array(obs.case) == c])) for c in obs.cases}}
         # in-sample (fitted on all rows): its largest |z| against the same Sidak bound as the held-out verdict
         solved = np.isfinite(vec) & np.isfinite(base_vec)
-        real = assess(np.where(solved, vec - obs.value, 0.0), obs, solved, label="+".join(combo[-1].names), heldout=False)
-        verified.update({"max_abs_z": real.max_abs_z, "worst_z": real.worst_z,
-                         "worst_observation": dict(zip(("load_case", "level", "quantity"), real.worst, strict=True)),
-                         "z_bound_sidak": real.z_bound, "n_compared": real.n,
+        real = assess(np.where(solved, vec - obs.value, 0.0), obs, solved, label="+".join(combo[-1].names),
+                      heldout=False).to_dict()
+        verified.update({k: real[k] for k in ("max_abs_z", "worst_z", "worst_observation", "z_bound_sidak")})
+        verified.update({"n_compared": real["n"],
                          "unsolved": int(np.count_nonzero(np.isfinite(base_vec) & ~np.isfinite(vec)))})
     not_solved = tuple(c for c in obs.cases if not np.all(np.isfinite(base_vec[np.array(obs.case) == c])))
     d = Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
