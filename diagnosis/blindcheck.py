@@ -346,6 +346,8 @@ N_ANATOMY_POOL = 24
 def pool_size(mode: str) -> int:
     """Default size of a blind mode's uncertainty pool (``N_UNCERTAINTY_POOL`` / ``N_ANATOMY_POOL``)."""
     return N_ANATOMY_POOL if mode == "reference" else N_UNCERTAINTY_POOL
+
+
 #: Pool subjects of the diagnosis (subject-variability covariance) are numbered from here: never blind subjects.
 ANATOMY_POOL_OFFSET = 100
 #: Seeds of the strength draws of the patient mode's uncertainty pool (never a blind subject's own draw, ``strength_seed``).
@@ -581,7 +583,8 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         obs = observations(meas)
         ref_vec_i = prediction_vector(side.baseline, obs)
         obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
-        extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u)
+        expected = expected_signal(side.surfaces, truth, ref_vec_i, obs_u) if truth else (0.0, ref_vec_i)
+        extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u, expected=expected)
         extra["n_observations"] = len(obs)
         if len(truth) == 2:
             sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
@@ -590,8 +593,7 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
         row = _score(i, k, truth, d, effects, thresholds, extra)
         row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
                                                       prediction_vector(gen_pred[k], obs)) if chosen else math.nan
-        oracle_vec = expected_signal(side.surfaces, truth, ref_vec_i, obs_u)[1] if truth else ref_vec_i
-        row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), oracle_vec))
+        row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), expected[1]))
         rows.append(row)
         if (i + 1) % CHECKPOINT_CASES == 0:
             _write_rows(rows, out / "cases.partial.csv")
@@ -667,15 +669,18 @@ def noise_free_shrinks(d, obs, ref_vec, clean_vec, oracle_vec) -> dict:
             "oracle_max_shrink_noise_free": shrink(oracle_vec)}
 
 
-def truth_scores(surfaces, truth, ref_vec, obs) -> dict:
+def truth_scores(surfaces, truth, ref_vec, obs, expected: tuple[float, NDArray] | None = None) -> dict:
     """Truth-aware numbers of one blind case: the truth's expected signal (chi^2) on the reference subject,
-    and the gap-shrink ceilings set by the noise alone and by noise + the blind subject's anatomy (oracle)."""
+    and the gap-shrink ceilings set by the noise alone and by noise + the blind subject's anatomy (oracle).
+    ``expected``: ``expected_signal``'s (signal, oracle prediction) when the caller has it."""
     scale = residual_scale(obs)
     before = (ref_vec - obs.value) / scale
     ok = np.isfinite(before)
     rmse_before = float(np.sqrt(np.mean(before[ok] ** 2))) if ok.any() else math.nan
     rmse_noise = float(np.sqrt(np.mean((obs.sd[ok] / scale[ok]) ** 2))) if ok.any() else math.nan
-    signal, oracle = expected_signal(surfaces, truth, ref_vec, obs) if truth else (0.0, ref_vec)
+    if expected is None:
+        expected = expected_signal(surfaces, truth, ref_vec, obs) if truth else (0.0, ref_vec)
+    signal, oracle = expected
     r_or = (oracle - obs.value) / scale
     r_or = np.where(np.isfinite(r_or), r_or, before)
     rmse_oracle = float(np.sqrt(np.mean(r_or[ok] ** 2))) if ok.any() else math.nan
@@ -707,8 +712,8 @@ def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> di
            "baseline_rmse_pct": d.baseline_rmse_pct}
     row.update(extra or {})
     # the goodness-of-fit verdict (diagnose's adequacy) and its p-values: calibration of the stated covariance
-    b, a = getattr(d, "baseline_adequacy", None), getattr(d, "combination_adequacy", None)
-    row.update({"verdict": getattr(d, "verdict", ""), "baseline_p": b.p_value if b is not None else math.nan,
+    b, a = d.baseline_adequacy, d.combination_adequacy
+    row.update({"verdict": d.verdict, "baseline_p": b.p_value if b is not None else math.nan,
                 "combination_p": a.p_value if a is not None else math.nan})
     signal = row.get("expected_signal_chi2", math.nan)
     if d.ranking:
@@ -761,7 +766,8 @@ def _rate(rows, pred) -> float:
 
 
 def _mean_of(rows, key: str) -> float:
-    return float(np.mean([bool(r[key]) for r in rows])) if rows else math.nan
+    """Share of ``rows`` whose flag ``key`` is set (NaN without rows)."""
+    return _rate(rows, lambda r: r[key])
 
 
 def summarise(rows, effects, thresholds) -> dict:
