@@ -358,10 +358,16 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 #: Share of the pool's per-observation variance added once more as independent (diagonal) variance in
 #: ``with_anatomy``. K pool draws span at most K of the n directions (K = 8, n = 81 in the blind check), while the
 #: diagnosed subject's own deviation has parts in every direction: a factor model, pool covariance (correlated part)
-#: + its diagonal (independent part, an upper bound). Measured on session 3's blind cases (360 patient-mode cases,
-#: 3 subjects): with 0 the subject whose extraction error is largest gave top-1 0.58 above the detection limit; the
-#: marginal-preserving shrinkage 0.5 S + 0.5 diag(S) also 0.58; S + diag(S) 0.82 (the others 1.00 and 1.00).
-POOL_INDEPENDENT_VARIANCE = 1.0
+#: + a share of its diagonal (independent part). Session 3 (360 patient-mode cases): with 0 the subject whose
+#: extraction error is largest gave top-1 0.58 above the detection limit, with 1 0.82. Calibrated by
+#: ``python -m bench diagnosis_calibration`` (each pool phantom as the patient, covariance from the others; 8 x 25
+#: no-effect data sets): chi^2/n median 1.25 / 1.02 / 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 31% / 5% /
+#: 1.5% / 0% for 0 / 0.25 / 0.5 / 1. 0.5: the adequacy check rejects about alpha of the no-effect subjects (1 was
+#: 1.4 times too wide, so the verdict never rejected and the detection limits were pessimistic). Session 5's saved
+#: blind cases re-diagnosed with 0.5 (1 in brackets): patient mode top-1 0.974 [0.986] of 235 [219] cases above the
+#: limit, no-effect cases attributed 0/144 [0/144] and rejected 0.7% [0%]; reference mode top-1 0.909 [0.915] of
+#: 121 [94], 0/139 [0/139] attributed.
+POOL_INDEPENDENT_VARIANCE = 0.5
 
 
 def with_anatomy(obs: Observations, base_vec: NDArray, pool_vecs: Sequence[NDArray],

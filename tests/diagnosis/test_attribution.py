@@ -110,9 +110,10 @@ def test_subject_variability_covariance_blocks_an_effect_that_mimics_anatomy():
 
 def test_the_pool_covariance_carries_its_diagonal_again_as_independent_variance():
     """Residual covariance with a pool of K draws: diag(sd^2) + S + independent x diag(S), S = D D^T / K. A gap
-    orthogonal to every pool direction is then weighed by 1 / (sd^2 + diag S) per observation, not by 1 / sd^2."""
+    orthogonal to every pool direction is then weighed by 1 / (sd^2 + independent x diag S) per observation, not by
+    1 / sd^2."""
     from diagnosis.attribution import _weights
-    from diagnosis.model import with_anatomy
+    from diagnosis.model import POOL_INDEPENDENT_VARIANCE, with_anatomy
 
     feature = np.linspace(0, 1, 8)
     obs = _obs(np.ones(8), 0.01)
@@ -127,7 +128,8 @@ def test_the_pool_covariance_carries_its_diagonal_again_as_independent_variance(
     g[[3, 4]] = (1.0, -1.0)  # orthogonal to the pool's one direction (feature) only if weighted equally: project out
     g -= (g @ feature) / (feature @ feature) * feature
     w = _weights(with_anatomy(obs, base, pool), np.arange(8))
-    v = 1e-4 + np.diag(s)
+    v = 1e-4 + POOL_INDEPENDENT_VARIANCE * np.diag(s)
+    assert POOL_INDEPENDENT_VARIANCE > 0
     assert g @ w @ g == pytest.approx(float(np.sum(g**2 / v)), rel=0.2)
     assert g @ w @ g < float(np.sum(g**2 / 1e-4))
 
