@@ -21,7 +21,9 @@ compression and IDP it predicts), the collinear pairs, the ranking (``passes_rul
 ``in_combination``: chosen). Run twice: with the default prescribed kinematics (``posture_compliance_deg`` 0) and
 with the posture compliance the blind check validates the diagnosis with
 (``diagnosis.blindcheck.POSTURE_COMPLIANCE_DEG``); the first is the headline result (the pipeline's default model),
-the second is under ``with_posture_compliance``. Quick: 20 bootstrap resamples instead of 200.
+the second is under ``with_posture_compliance``. ``moment_check``: per trial the model's external L4/L5 flexion moment
+and compression against the compression the measured ratio implies (``_moment_check``). Quick: 20 bootstrap
+resamples instead of 200.
 """
 
 from __future__ import annotations
@@ -63,6 +65,36 @@ def _standing(base, baseline: dict, surfaces, d) -> dict:
     return {"disc_area_L4_L5_mm2": area, "measured_idp_MPa": 0.5,
             **{f"{k}_compression_N": f for k, f in force.items()},
             **{f"{k}_idp_MPa": f / (IDP_FORCE_FACTOR * area) for k, f in force.items()}}
+
+
+def _moment_check(base, baseline: dict) -> dict:
+    """Where the Wilke gap sits in physical terms, per bundled trial: the model's external (gravity + hand load)
+    flexion moment about L4/L5 and its L4/L5 compression, against the compression the measured ratio implies on the
+    model's own standing value (ratio x model standing). ``model_/implied_n_per_n_m``: the compression added per
+    N m of external moment over standing; its inverse is the effective extensor lever arm of the model and of the
+    data (a moment carried by muscles at lever r adds about M / r of compression)."""
+    from diagnosis.effects import external_flexion_moment_n_m
+    from diagnosis.measurements import bundled_measurements
+
+    t = bundled_measurements().table
+    ratios = t[(t["quantity"] == "ratio_to_standing") & (t["level"] == "L4_L5")]
+    standing = baseline.get(("standing", "L4_L5", "compression_N"), float("nan"))
+    m_stand = external_flexion_moment_n_m(base.pm.model, next(c for c in base.cases if c.name == "standing"))
+    out = {}
+    for case in base.cases:
+        rows = ratios[ratios["load_case"] == case.name]
+        if case.name == "standing" or rows.empty:
+            continue
+        measured = float(rows["value"].iloc[0])
+        moment = external_flexion_moment_n_m(base.pm.model, case)
+        model = baseline.get((case.name, "L4_L5", "compression_N"), float("nan"))
+        implied = measured * standing
+        dm = moment - m_stand
+        out[case.name] = {"external_flexion_moment_n_m": moment, "model_compression_n": model,
+                          "model_ratio": model / standing, "measured_ratio": measured, "implied_compression_n": implied,
+                          "model_n_per_n_m": (model - standing) / dm if dm > 0 else float("nan"),
+                          "implied_n_per_n_m": (implied - standing) / dm if dm > 0 else float("nan")}
+    return {"standing_compression_n": standing, "standing_external_flexion_moment_n_m": m_stand, "cases": out}
 
 
 def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
@@ -118,7 +150,7 @@ def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
     surfaces = response_surfaces(base, effects, baseline=baseline)
     setup_s = time.perf_counter() - t0
     result = {"sigma_max_mpa": SIGMA_MAX_MPA, "voxel_mm": VOXEL_MM, "posture_compliance_deg": compliance_deg,
-              "out_dir": str(out), "setup_wall_s": setup_s, "tables": {}}
+              "out_dir": str(out), "setup_wall_s": setup_s, "moment_check": _moment_check(base, baseline), "tables": {}}
     for name in TABLES:
         t1 = time.perf_counter()
         d = diagnose(_table(name), base, effects, surfaces=surfaces, baseline=baseline,
