@@ -438,6 +438,20 @@ def with_extraction_error(pred: dict, ct_pred: dict, truth_pred: dict) -> dict:
     return out
 
 
+def uncertainty_pool(pm, cases, options, *, n: int, seed: int, subjects_dir: Path | None = None,
+                     voxel_mm: float = 3.0) -> tuple[dict, ...]:
+    """Predictions of a patient model's uncertainty pool (the blind check's patient mode, and ``lumbarload
+    diagnose``): ``n`` strength draws of ``pm`` (``perturb_strengths``, seeds ``seed`` .. ``seed + n - 1``: the
+    prior of the unknown strengths), each carrying the extraction error of one pool phantom (``extraction_errors``,
+    written into ``subjects_dir``: what the pipeline gets wrong from CT and masks); strength draws only when
+    ``subjects_dir`` is None."""
+    draws = [predict(Variant(perturb_strengths(pm, seed + j), cases, options)) for j in range(n)]
+    if subjects_dir is None:
+        return tuple(draws)
+    errors = extraction_errors(n, subjects_dir, cases=cases, options=options, voxel_mm=voxel_mm)
+    return tuple(with_extraction_error(p, *e) for p, e in zip(draws, errors, strict=True))
+
+
 def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, effects, n_pool: int, voxel_mm: float,
                    cache_dir: Path | None = None, progress=None) -> DiagnosisSide:
     """The diagnosis model of blind subject ``k`` in ``mode`` (``MODES``), with its response surfaces.
@@ -473,10 +487,8 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
         baseline = predict(base)
         surfaces = response_surfaces(base, effects, baseline=baseline, progress=progress)
         if mode == "patient":
-            errors = extraction_errors(n_pool, subjects_dir, cases=base.cases, options=options, voxel_mm=voxel_mm)
-            pool = tuple(with_extraction_error(
-                predict(Variant(perturb_strengths(pm, UNCERTAINTY_SEED + 100 * k + j), base.cases, options)), *errors[j])
-                for j in range(n_pool))
+            pool = uncertainty_pool(pm, base.cases, options, n=n_pool, seed=UNCERTAINTY_SEED + 100 * k,
+                                    subjects_dir=subjects_dir, voxel_mm=voxel_mm)
         else:
             pool = tuple(predict(Variant(build_subject(ANATOMY_POOL_OFFSET + j, subjects_dir, voxel_mm=voxel_mm,
                                                        options=options), base.cases, options)) for j in range(n_pool))

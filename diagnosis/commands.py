@@ -35,6 +35,13 @@ def register(subparsers) -> None:
     p.add_argument("--posture-compliance-deg", type=float, default=0.0,
                    help="per-level flexion freedom of every model run (RunOptions.posture_compliance_deg; the blind check "
                    "validates the diagnosis at 3 deg); default 0 = prescribed kinematics")
+    p.add_argument("--model-uncertainty", choices=MODEL_UNCERTAINTY_CHOICES, default="full",
+                   help="what the model itself may get wrong, added to the measurements' sd in every fit and in the "
+                   "verdict: full (default, as the blind check validates it) = --uncertainty-draws strength draws of the "
+                   "subject's model, each with the CT-extraction error of one pool phantom (a few minutes: the phantoms "
+                   "are built); strengths = the strength draws only; none = the measurements' sd only")
+    p.add_argument("--uncertainty-draws", type=int, default=None,
+                   help="size of the uncertainty pool (default 8, the blind check's)")
     p.add_argument("--bootstrap", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
@@ -196,6 +203,8 @@ def check_report_folder(out: Path) -> None:
 #: (``diagnosis.model.with_absolute_idp``). Default all: on the bundled Wilke data the ratios alone attribute
 #: co-contraction at 4.6%, which puts the standing IDP at 1.98 MPa against the measured 0.5 (bench diagnosis_wilke).
 ABSOLUTE_IDP_CHOICES = ("all", "standing", "none")
+#: ``diagnose --model-uncertainty``: the residual covariance beyond the measurements' sd (``model_uncertainty_pool``).
+MODEL_UNCERTAINTY_CHOICES = ("full", "strengths", "none")
 
 
 def with_absolute_readings(m, which: str):
@@ -212,9 +221,25 @@ def with_absolute_readings(m, which: str):
     return with_absolute_idp(m, (STANDING_CASE,) if which == "standing" else None)
 
 
+def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int) -> tuple[dict, ...]:
+    """The ``--model-uncertainty`` pool of ``diagnose`` (``diagnosis.blindcheck.uncertainty_pool``); the pool
+    phantoms of ``full`` are built in a temporary folder that is removed afterwards."""
+    import tempfile
+
+    from diagnosis.blindcheck import UNCERTAINTY_SEED, uncertainty_pool
+
+    if kind == "none":
+        return ()
+    if kind == "strengths":
+        return uncertainty_pool(pm, cases, options, n=n, seed=UNCERTAINTY_SEED + seed)
+    with tempfile.TemporaryDirectory(prefix="lumbarload_uncertainty_") as work:
+        return uncertainty_pool(pm, cases, options, n=n, seed=UNCERTAINTY_SEED + seed, subjects_dir=Path(work))
+
+
 def _diagnose(args: argparse.Namespace) -> int:
     import shutil
 
+    from diagnosis.blindcheck import N_UNCERTAINTY_POOL, STRENGTH_SD
     from diagnosis.diagnose import diagnose, write_report
     from diagnosis.measurements import bundled_measurements, check_activation_groups, read_measurements
     from diagnosis.model import Variant, required_cases
@@ -234,6 +259,9 @@ def _diagnose(args: argparse.Namespace) -> int:
     _check_number("--sigma-max-mpa", args.sigma_max_mpa, 0.0, MAX_PLAUSIBLE_SIGMA_MAX_MPA, lo_open=True)
     _check_number("--posture-compliance-deg", args.posture_compliance_deg, 0.0, MAX_POSTURE_COMPLIANCE_DEG)
     _check_number("--bootstrap", args.bootstrap, 0, math.inf, fix="give a number of bootstrap resamples >= 0")
+    n_draws = N_UNCERTAINTY_POOL if args.uncertainty_draws is None else args.uncertainty_draws
+    if args.model_uncertainty != "none":
+        _check_number("--uncertainty-draws", n_draws, 2, 64, fix="give 2-64 draws, or --model-uncertainty none")
     inputs = diagnose_subject(args)
     if inputs is None:
         _check_number("--voxel-mm", args.voxel_mm, 0.5, 3.0, fix="give the reference phantom's voxel size in mm, 0.5-3")
@@ -263,11 +291,17 @@ def _diagnose(args: argparse.Namespace) -> int:
                   f"{exc.message}", file=sys.stderr)
             return exc.exit_code
         check_activation_groups(m, {mu.group for mu in pm.model.muscles})
-        d = diagnose(m, Variant(pm, cases, options), effects, n_bootstrap=args.bootstrap, seed=args.seed,
-                     progress=_progress)
+        if args.model_uncertainty != "none":
+            _progress(f"model uncertainty ({args.model_uncertainty}): {n_draws} draws")
+        pool = model_uncertainty_pool(pm, cases, options, args.model_uncertainty, n_draws, args.seed)
+        d = diagnose(m, Variant(pm, cases, options), effects, pool_predictions=pool, n_bootstrap=args.bootstrap,
+                     seed=args.seed, progress=_progress)
         cmd = "lumbarload " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        uncertainty = {"kind": args.model_uncertainty, "draws": len(pool), "strength_sd": STRENGTH_SD,
+                       "extraction_error_phantoms": len(pool) if args.model_uncertainty == "full" else 0}
         files = write_report(d, tmp, command=cmd, figures=not args.no_figures,
-                             extra={"subject": inputs.patient_id, "measurements": m.origin})
+                             extra={"subject": inputs.patient_id, "measurements": m.origin,
+                                    "model_uncertainty": uncertainty})
         replace_dir(tmp, out, kept=())  # the report is replaced as a whole
     finally:
         if tmp.exists():

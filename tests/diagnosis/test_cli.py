@@ -25,7 +25,8 @@ def test_diagnose_end_to_end_writes_the_report(tmp_path, capsys):
     # at the default 1 MPa most bundled Wilke cases need reserves (which the diagnosis never uses): the report is
     # written, marked invalid, and the command exits 2 naming the fix
     invalid = tmp_path / "invalid"
-    assert main(["diagnose", "--out", str(invalid), "--bootstrap", "10", "--effects", "backward_lean"]) == 2
+    assert main(["diagnose", "--out", str(invalid), "--bootstrap", "10", "--effects", "backward_lean",
+                 "--model-uncertainty", "none"]) == 2
     assert "INVALID" in (invalid / "gap_report.md").read_text()
     assert "--sigma-max-mpa" in capsys.readouterr().err
     out = tmp_path / "diag"
@@ -33,6 +34,8 @@ def test_diagnose_end_to_end_writes_the_report(tmp_path, capsys):
                  "--effects", "backward_lean,upper_body_mass"]) == 0
     doc = json.loads((out / "gap_report.json").read_text())
     assert {"baseline", "localisation", "ranking", "combination", "attributed"} <= set(doc)
+    # the default model uncertainty: 8 strength draws, each with one pool phantom's extraction error
+    assert doc["model_uncertainty"] == {"kind": "full", "draws": 8, "strength_sd": 0.10, "extraction_error_phantoms": 8}
     assert (out / "gap_report.md").read_text().startswith("# lumbarload gap report")
     assert (out / "residuals_vs_features.png").stat().st_size > 0
 
@@ -114,13 +117,22 @@ def test_diagnose_on_a_phantom_folder_end_to_end(phantom_dir, tmp_path, capsys):
     m = _csv(tmp_path / "m.csv", "s,standing,L4_L5,ratio_to_standing,1.0,0.05,standing,a",
              "s,flexion_10,L4_L5,ratio_to_standing,1.3,0.05,standing,a",
              "s,flexion_20,L4_L5,ratio_to_standing,1.6,0.05,standing,a")
-    out = tmp_path / "o"
-    assert main(["diagnose", "--patient", str(phantom_dir), "--measurements", str(m), "--effects", "backward_lean",
-                 "--bootstrap", "0", "--no-figures", "--out", str(out)]) == 0
+    out, bare = tmp_path / "o", tmp_path / "bare"
+    common = ["diagnose", "--patient", str(phantom_dir), "--measurements", str(m), "--effects", "backward_lean",
+              "--bootstrap", "0", "--no-figures"]
+    assert main([*common, "--model-uncertainty", "strengths", "--uncertainty-draws", "3", "--out", str(out)]) == 0
     doc = json.loads((out / "gap_report.json").read_text())
     assert doc["subject"] == "ph90" and doc["valid"]
     assert doc["baseline"]["rmse_pct"] > 0  # the model's flexion ratios are not the made-up ones
     assert sorted(p.name for p in out.iterdir()) == ["gap_report.json", "gap_report.md"]
+    assert doc["model_uncertainty"] == {"kind": "strengths", "draws": 3, "strength_sd": 0.10, "extraction_error_phantoms": 0}
+    # the strength draws widen the covariance: the same residuals weigh less than against the measurements' sd alone
+    assert main([*common, "--model-uncertainty", "none", "--out", str(bare)]) == 0
+    without = json.loads((bare / "gap_report.json").read_text())
+    assert without["model_uncertainty"]["draws"] == 0
+    assert without["baseline"]["rmse_pct"] == pytest.approx(doc["baseline"]["rmse_pct"])
+    chi2 = doc["adequacy"]["baseline"]["chi2"]
+    assert 0 < chi2 < without["adequacy"]["baseline"]["chi2"]
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -187,7 +199,8 @@ def test_invalid_diagnosis_replaces_the_report_and_no_figures_leaves_no_stale_pn
     out.mkdir()
     for name in ("gap_report.md", "residuals_vs_features.png", "effect_ranking.png"):
         (out / name).write_text("earlier\n")
-    assert main(["diagnose", "--out", str(out), "--bootstrap", "0", "--effects", "backward_lean", "--no-figures"]) == 2
+    assert main(["diagnose", "--out", str(out), "--bootstrap", "0", "--effects", "backward_lean", "--no-figures",
+                 "--model-uncertainty", "none"]) == 2
     assert "3 of 5 measured load cases not solved" in capsys.readouterr().err
     assert "INVALID" in (out / "gap_report.md").read_text()
     assert sorted(p.name for p in out.iterdir()) == ["gap_report.json", "gap_report.md", "input"]
@@ -220,6 +233,7 @@ def test_sigma_max_left_out_of_all_at_another_base_stress():
     (["--bootstrap", "-5"], "--bootstrap: -5"),
     (["--voxel-mm", "0"], "--voxel-mm: 0 is outside [0.5, 3]"),
     (["--effects", ","], "no effect named"),
+    (["--uncertainty-draws", "1"], "--uncertainty-draws: 1 is outside [2, 64]"),
 ])
 def test_bad_diagnose_numbers_refused_at_once(tmp_path, capsys, argv, message):
     out = tmp_path / "o"
