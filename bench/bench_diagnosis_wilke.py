@@ -1,6 +1,7 @@
 """Benchmark of the diagnosis on the bundled in-vivo data (issue 8): the Wilke 1999/2001 volunteer on the reference
 subject, as ``lumbarload diagnose --sigma-max-mpa 3`` does it (3 MPa: the heavy Wilke cases are not carried at
-1 MPa without reserve moments).
+1 MPa without reserve moments), with its default model uncertainty (``MODEL_UNCERTAINTY``: strength draws, each with
+one pool phantom's CT-extraction error).
 
 Three comparisons of the same trials (``TABLES``), on one set of response surfaces per kinematics mode:
 
@@ -34,6 +35,8 @@ import time
 from pathlib import Path
 
 SIGMA_MAX_MPA = 3.0
+#: The model uncertainty of every comparison: ``lumbarload diagnose``'s default (``--model-uncertainty``).
+MODEL_UNCERTAINTY = "full"
 VOXEL_MM = 3.0
 HEADLINE = "absolute_all"
 TABLES = ("ratios", "absolute_standing", "absolute_all")
@@ -133,6 +136,8 @@ def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
 
 def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
     from diagnosis.attribution import response_surfaces
+    from diagnosis.blindcheck import N_UNCERTAINTY_POOL
+    from diagnosis.commands import model_uncertainty_pool
     from diagnosis.diagnose import diagnose, write_report
     from diagnosis.effects import select_effects
     from diagnosis.measurements import bundled_measurements
@@ -148,12 +153,14 @@ def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
     base = Variant(pm, tuple(required_cases(bundled_measurements())), options)
     baseline = predict(base)
     surfaces = response_surfaces(base, effects, baseline=baseline)
+    pool = model_uncertainty_pool(pm, base.cases, options, MODEL_UNCERTAINTY, N_UNCERTAINTY_POOL, 0)
     setup_s = time.perf_counter() - t0
     result = {"sigma_max_mpa": SIGMA_MAX_MPA, "voxel_mm": VOXEL_MM, "posture_compliance_deg": compliance_deg,
-              "out_dir": str(out), "setup_wall_s": setup_s, "moment_check": _moment_check(base, baseline), "tables": {}}
+              "out_dir": str(out), "setup_wall_s": setup_s, "moment_check": _moment_check(base, baseline),
+              "model_uncertainty": {"kind": MODEL_UNCERTAINTY, "draws": len(pool)}, "tables": {}}
     for name in TABLES:
         t1 = time.perf_counter()
-        d = diagnose(_table(name), base, effects, surfaces=surfaces, baseline=baseline,
+        d = diagnose(_table(name), base, effects, surfaces=surfaces, baseline=baseline, pool_predictions=pool,
                      n_bootstrap=20 if quick else 200, seed=0)
         write_report(d, out / name, command=f"bench diagnosis_wilke ({name}; sigma_max {SIGMA_MAX_MPA} MPa, posture "
                      f"compliance {compliance_deg:g} deg)", figures=False)
