@@ -299,7 +299,11 @@ def _diagnose(args: argparse.Namespace) -> int:
         cmd = "lumbarload " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         uncertainty = {"kind": args.model_uncertainty, "draws": len(pool), "strength_sd": STRENGTH_SD,
                        "extraction_error_phantoms": len(pool) if args.model_uncertainty == "full" else 0}
-        files = write_report(d, tmp, command=cmd, figures=not args.no_figures,
+        said = {"full": f"{len(pool)} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group), each with "
+                        "the CT-extraction error of one pool phantom",
+                "strengths": f"{len(pool)} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)",
+                "none": "none (the measurements' sd only)"}[args.model_uncertainty]
+        files = write_report(d, tmp, command=cmd, figures=not args.no_figures, uncertainty=said,
                              extra={"subject": inputs.patient_id, "measurements": m.origin,
                                     "model_uncertainty": uncertainty})
         replace_dir(tmp, out, kept=())  # the report is replaced as a whole

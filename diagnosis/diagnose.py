@@ -263,11 +263,13 @@ def _fmt(x, f=".1f") -> str:
     return "nan" if x is None or not np.isfinite(x) else format(x, f)
 
 
-def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command: str = "") -> str:
-    """Markdown text of the report."""
+def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command: str = "", uncertainty: str = "") -> str:
+    """Markdown text of the report; ``uncertainty``: what the residual covariance holds beyond the measurements' sd."""
     L = [f"# {title}", ""]
     if command:
         L += [f"Command: `{command}`", ""]
+    if uncertainty:
+        L += [f"Model uncertainty in every fit and in the verdict: {uncertainty}.", ""]
     if d.verdict:
         att = ", ".join(f"{n} = {m:.3g}" for n, m in zip(d.attributed, d.combination[-1].magnitude, strict=True)) \
             if d.combination else "none"
@@ -374,8 +376,10 @@ def plot_ranking(d: Diagnosis, path) -> Path:
     return Path(path)
 
 
-def write_report(d: Diagnosis, out_dir, *, command: str = "", figures: bool = True, extra: dict | None = None) -> dict[str, Path]:
-    """gap_report.md, gap_report.json and (optionally) residuals_vs_features.png, effect_ranking.png."""
+def write_report(d: Diagnosis, out_dir, *, command: str = "", figures: bool = True, extra: dict | None = None,
+                 uncertainty: str = "") -> dict[str, Path]:
+    """gap_report.md, gap_report.json and (optionally) residuals_vs_features.png, effect_ranking.png;
+    ``uncertainty``: ``format_report``'s sentence on the model uncertainty."""
     from lumbarload.atomic import strict_json, write_text_atomic
 
     out = Path(out_dir)
@@ -384,7 +388,7 @@ def write_report(d: Diagnosis, out_dir, *, command: str = "", figures: bool = Tr
     doc["command"] = command
     if extra:
         doc.update(extra)
-    files = {"gap_report.md": write_text_atomic(out / "gap_report.md", format_report(d, command=command)),
+    files = {"gap_report.md": write_text_atomic(out / "gap_report.md", format_report(d, command=command, uncertainty=uncertainty)),
              "gap_report.json": write_text_atomic(out / "gap_report.json", strict_json(doc, default=_json))}
     if figures:
         files["residuals_vs_features.png"] = plot_features(d.localisation, out / "residuals_vs_features.png")

@@ -366,7 +366,8 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 #: 1.4 times too wide, so the verdict never rejected and the detection limits were pessimistic). Session 5's saved
 #: blind cases re-diagnosed with 0.5 (1 in brackets): patient mode top-1 0.974 [0.986] of 235 [219] cases above the
 #: limit, no-effect cases attributed 0/144 [0/144] and rejected 0.7% [0%]; reference mode top-1 0.909 [0.915] of
-#: 121 [94], 0/139 [0/139] attributed.
+#: 121 [94], 0/139 [0/139] attributed. Fresh bench run (seed 20261217): patient top-1 0.983 of 239, 0/154 attributed,
+#: 0/154 rejected (baseline p median 0.78); reference top-1 0.903 of 134, 0/140 attributed.
 POOL_INDEPENDENT_VARIANCE = 0.5
 
 

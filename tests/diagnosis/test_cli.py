@@ -126,6 +126,7 @@ def test_diagnose_on_a_phantom_folder_end_to_end(phantom_dir, tmp_path, capsys):
     assert doc["baseline"]["rmse_pct"] > 0  # the model's flexion ratios are not the made-up ones
     assert sorted(p.name for p in out.iterdir()) == ["gap_report.json", "gap_report.md"]
     assert doc["model_uncertainty"] == {"kind": "strengths", "draws": 3, "strength_sd": 0.10, "extraction_error_phantoms": 0}
+    assert "Model uncertainty in every fit and in the verdict: 3 draws of the muscle strengths" in (out / "gap_report.md").read_text()
     # the strength draws widen the covariance: the same residuals weigh less than against the measurements' sd alone
     assert main([*common, "--model-uncertainty", "none", "--out", str(bare)]) == 0
     without = json.loads((bare / "gap_report.json").read_text())
