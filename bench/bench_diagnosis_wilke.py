@@ -72,7 +72,8 @@ def _standing(base, baseline: dict, surfaces, d) -> dict:
 
 def _moment_check(base, baseline: dict) -> dict:
     """Where the Wilke gap sits in physical terms, per bundled trial: the model's external (gravity + hand load)
-    flexion moment about L4/L5 and its L4/L5 compression, against the compression the measured ratio implies on the
+    flexion moment about L4/L5 (in the prescribed posture, in both kinematics modes: the compliant posture's own
+    moment is not computed here) and its L4/L5 compression, against the compression the measured ratio implies on the
     model's own standing value (ratio x model standing). ``model_/implied_n_per_n_m``: the compression added per
     N m of external moment over standing; its inverse is the effective extensor lever arm of the model and of the
     data (a moment carried by muscles at lever r adds about M / r of compression)."""
