@@ -1,4 +1,4 @@
-"""Calibration of the patient-mode residual covariance (issue 8): is ``diag(sd^2) + pool`` the size of what a
+"""Calibration of the blind check's residual covariance (issue 8): is ``diag(sd^2) + pool`` the size of what a
 no-effect subject's data actually scatter by?
 
 The blind check's patient mode builds the diagnosis's uncertainty from ``N_UNCERTAINTY_POOL`` strength draws of the
@@ -10,9 +10,11 @@ no-effect baseline's generalised chi^2 follows chi^2(n): chi^2 / n near 1 and th
 Checked on the pool phantoms themselves, never on the blind subjects: leave one pool phantom out, treat it as the
 patient (its ground-truth model with its own strength draw makes the data, with the blind check's measurement noise;
 its CT-built model with nominal strengths is diagnosed), and build its covariance from the other pool phantoms'
-extraction errors, exactly as ``diagnosis_side`` does for a blind subject (one pool member fewer). Per weight of the
-diagonal term (``WEIGHTS``): median and mean chi^2 / n, the share rejected by the generalised chi^2 and by the Sidak
-max-|z| bound. Quick: 3 phantoms, 5 noise draws.
+extraction errors, exactly as ``diagnosis_side`` does for a blind subject (one pool member fewer). The reference mode
+likewise: each of its ``N_ANATOMY_POOL`` subjects' CT-built model makes the data, the reference subject is diagnosed,
+the other subjects are the pool. Per mode and weight of the diagonal term (``WEIGHTS``): median and mean chi^2 / n,
+the p-value median, the share rejected by the generalised chi^2 and by the Sidak max-|z| bound. 25 noise draws per
+patient-mode phantom, 5 per reference-mode subject. Quick: 3 of each, 2 noise draws.
 """
 
 from __future__ import annotations
@@ -52,40 +54,22 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
     }
 
 
-def run(quick: bool) -> dict:
+def _score(samples, rng, cases, n_noise: int) -> tuple[list[dict], dict]:
+    """No-effect data sets of every sample (name, data predictions, diagnosed predictions, pool predictions) with the
+    blind check's noise, their baseline adequacy per weight (``WEIGHTS``), and the summary per weight."""
     from diagnosis.attribution import ADEQUACY_ALPHA, baseline_adequacy
-    from diagnosis.blindcheck import (
-        ANATOMY_POOL_OFFSET,
-        N_UNCERTAINTY_POOL,
-        NOISE_REL,
-        blind_cases,
-        blind_options,
-        synthetic_measurements,
-        with_extraction_error,
-    )
-    from diagnosis.model import POOL_INDEPENDENT_VARIANCE, observations, prediction_vector, with_anatomy
+    from diagnosis.blindcheck import NOISE_REL, synthetic_measurements
+    from diagnosis.model import observations, prediction_vector, with_anatomy
 
-    t0 = time.perf_counter()
-    n_pool = 3 if quick else N_UNCERTAINTY_POOL
-    n_noise = 5 if quick else N_NOISE_DRAWS
-    cases, options = tuple(blind_cases("deep")), blind_options("deep")
-    base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_calibration_"))
-    phantoms = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
-    preds = {m: _predictions(m, base / "subjects", cases, options, n_pool - 1) for m in phantoms}
-    rng = np.random.default_rng(20261218)
     rows = []
-    for m in phantoms:
-        others = [o for o in phantoms if o != m]
-        p = preds[m]
-        pool = [with_extraction_error(d, preds[o]["own"], preds[o]["truth"]) for d, o in zip(p["draws"], others, strict=True)]
+    for name, data, diagnosed, pool in samples:
         for r in range(n_noise):
-            meas = synthetic_measurements(p["truth"], cases, NOISE_REL, rng, f"pool_{m}_{r}")
-            obs = observations(meas)
-            vec = prediction_vector(p["nominal"], obs)
+            obs = observations(synthetic_measurements(data, cases, NOISE_REL, rng, f"{name}_{r}"))
+            vec = prediction_vector(diagnosed, obs)
             pool_vecs = [prediction_vector(q, obs) for q in pool]
             for w in WEIGHTS:
                 a = baseline_adequacy(with_anatomy(obs, vec, pool_vecs, independent=w), vec)
-                rows.append({"phantom": m, "draw": r, "weight": w, "chi2": a.chi2, "n": a.n, "p_value": a.p_value,
+                rows.append({"sample": name, "draw": r, "weight": w, "chi2": a.chi2, "n": a.n, "p_value": a.p_value,
                              "max_abs_z": a.max_abs_z, "z_bound": a.z_bound})
     per_weight = {}
     for w in WEIGHTS:
@@ -93,11 +77,61 @@ def run(quick: bool) -> dict:
         ratio = np.array([x["chi2"] / x["n"] for x in sel])
         per_weight[f"{w:g}"] = {
             "chi2_per_n_median": float(np.median(ratio)), "chi2_per_n_mean": float(np.mean(ratio)),
-            "chi2_per_n_by_phantom": {str(m): float(np.median([x["chi2"] / x["n"] for x in sel if x["phantom"] == m]))
-                                      for m in phantoms},
+            "p_value_median": float(np.median([x["p_value"] for x in sel])),
+            "chi2_per_n_by_sample": {str(n): float(np.median([x["chi2"] / x["n"] for x in sel if x["sample"] == n]))
+                                     for n, *_ in samples},
             "rejected_chi2": float(np.mean([x["p_value"] < ADEQUACY_ALPHA for x in sel])),
             "rejected_max_z": float(np.mean([x["max_abs_z"] > x["z_bound"] for x in sel])),
         }
-    return {"pool_phantoms": phantoms, "covariance_pool_size": n_pool - 1, "noise_draws": n_noise,
-            "weights": list(WEIGHTS), "current_weight": POOL_INDEPENDENT_VARIANCE, "alpha": ADEQUACY_ALPHA,
-            "per_weight": per_weight, "out_dir": str(base), "wall_s": time.perf_counter() - t0}
+    return rows, per_weight
+
+
+def _patient_samples(n_pool: int, sdir: Path, cases, options):
+    """Patient mode: each pool phantom's truth data against its CT-built model, pool from the other phantoms."""
+    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, with_extraction_error
+
+    phantoms = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
+    preds = {m: _predictions(m, sdir, cases, options, n_pool - 1) for m in phantoms}
+    out = []
+    for m in phantoms:
+        others = [o for o in phantoms if o != m]
+        p = preds[m]
+        pool = [with_extraction_error(d, preds[o]["own"], preds[o]["truth"]) for d, o in zip(p["draws"], others, strict=True)]
+        out.append((m, p["truth"], p["nominal"], pool))
+    return out
+
+
+def _reference_samples(n_pool: int, sdir: Path, cases, options):
+    """Reference mode: each pool subject's CT-built model (perturbed strengths, as the blind check's reference-mode
+    data) against the reference subject, pool from the other subjects, as ``diagnosis_side`` builds it."""
+    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, build_subject
+    from diagnosis.model import Variant, predict
+
+    reference = predict(Variant(build_subject(-1, sdir, voxel_mm=VOXEL_MM, options=options), cases, options))
+    subjects = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
+    preds = {m: predict(Variant(build_subject(m, sdir, voxel_mm=VOXEL_MM, options=options), cases, options))
+             for m in subjects}
+    return [(m, preds[m], reference, [preds[o] for o in subjects if o != m]) for m in subjects]
+
+
+def run(quick: bool) -> dict:
+    from diagnosis.attribution import ADEQUACY_ALPHA
+    from diagnosis.blindcheck import blind_cases, blind_options, pool_size
+    from diagnosis.model import POOL_INDEPENDENT_VARIANCE
+
+    t0 = time.perf_counter()
+    cases, options = tuple(blind_cases("deep")), blind_options("deep")
+    base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_calibration_"))
+    rng = np.random.default_rng(20261218)
+    result = {"weights": list(WEIGHTS), "current_weight": POOL_INDEPENDENT_VARIANCE, "alpha": ADEQUACY_ALPHA,
+              "out_dir": str(base)}
+    for mode, build, noise in (("patient", _patient_samples, N_NOISE_DRAWS), ("reference", _reference_samples, 5)):
+        t1 = time.perf_counter()
+        n_pool = 3 if quick else pool_size(mode)
+        n_noise = 2 if quick else noise
+        samples = build(n_pool, base / "subjects", cases, options)
+        _, per_weight = _score(samples, rng, cases, n_noise)
+        result[mode] = {"samples": [s[0] for s in samples], "covariance_pool_size": n_pool - 1, "noise_draws": n_noise,
+                        "per_weight": per_weight, "wall_s": time.perf_counter() - t1}
+    result["wall_s"] = time.perf_counter() - t0
+    return result

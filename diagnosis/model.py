@@ -367,7 +367,9 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 #: blind cases re-diagnosed with 0.5 (1 in brackets): patient mode top-1 0.974 [0.986] of 235 [219] cases above the
 #: limit, no-effect cases attributed 0/144 [0/144] and rejected 0.7% [0%]; reference mode top-1 0.909 [0.915] of
 #: 121 [94], 0/139 [0/139] attributed. Fresh bench run (seed 20261217): patient top-1 0.983 of 239, 0/154 attributed,
-#: 0/154 rejected (baseline p median 0.78); reference top-1 0.903 of 134, 0/140 attributed.
+#: 0/154 rejected (baseline p median 0.78); reference top-1 0.903 of 134, 0/140 attributed. The reference mode's pool
+#: (24 other subjects) needs no diagonal for its chi^2 (same bench: chi^2/n 1.10 at 0, 0.55 at 0.5), but with 0 its
+#: saved cases gave top-1 0.80 of 227 above the limit (weak cases confused by the anatomy): one weight for both.
 POOL_INDEPENDENT_VARIANCE = 0.5
 
 
