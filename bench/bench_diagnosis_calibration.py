@@ -40,6 +40,7 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
         build_truth_subject,
         perturb_strengths,
         strength_seed,
+        uncertainty_pool,
     )
     from diagnosis.model import Variant, predict
 
@@ -49,8 +50,7 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
         "nominal": predict(Variant(ct, cases, options)),
         "own": predict(Variant(perturb_strengths(ct, strength_seed(m)), cases, options)),
         "truth": predict(Variant(truth, cases, options)),
-        "draws": [predict(Variant(perturb_strengths(ct, UNCERTAINTY_SEED + 100 * m + j), cases, options))
-                  for j in range(n_draws)],
+        "draws": uncertainty_pool(ct, cases, options, n=n_draws, seed=UNCERTAINTY_SEED + 100 * m),
     }
 
 
@@ -104,14 +104,13 @@ def _patient_samples(n_pool: int, sdir: Path, cases, options):
 def _reference_samples(n_pool: int, sdir: Path, cases, options):
     """Reference mode: each pool subject's CT-built model (perturbed strengths, as the blind check's reference-mode
     data) against the reference subject, pool from the other subjects, as ``diagnosis_side`` builds it."""
-    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, build_subject
+    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, anatomy_pool, build_subject
     from diagnosis.model import Variant, predict
 
     reference = predict(Variant(build_subject(-1, sdir, voxel_mm=VOXEL_MM, options=options), cases, options))
-    subjects = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
-    preds = {m: predict(Variant(build_subject(m, sdir, voxel_mm=VOXEL_MM, options=options), cases, options))
-             for m in subjects}
-    return [(m, preds[m], reference, [preds[o] for o in subjects if o != m]) for m in subjects]
+    preds = anatomy_pool(n_pool, sdir, cases=cases, options=options, voxel_mm=VOXEL_MM)
+    return [(ANATOMY_POOL_OFFSET + j, p, reference, [q for i, q in enumerate(preds) if i != j])
+            for j, p in enumerate(preds)]
 
 
 def run(quick: bool) -> dict:

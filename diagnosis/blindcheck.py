@@ -452,6 +452,13 @@ def uncertainty_pool(pm, cases, options, *, n: int, seed: int, subjects_dir: Pat
     return tuple(with_extraction_error(p, *e) for p, e in zip(draws, errors, strict=True))
 
 
+def anatomy_pool(n: int, subjects_dir: Path, *, cases, options, voxel_mm: float) -> tuple[dict, ...]:
+    """Predictions of the reference mode's pool: the CT-built models of pool subjects ``ANATOMY_POOL_OFFSET`` ..
+    ``+ n - 1`` (other anatomy, perturbed strengths), written into ``subjects_dir``."""
+    return tuple(predict(Variant(build_subject(ANATOMY_POOL_OFFSET + j, subjects_dir, voxel_mm=voxel_mm, options=options),
+                                 cases, options)) for j in range(n))
+
+
 def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, effects, n_pool: int, voxel_mm: float,
                    cache_dir: Path | None = None, progress=None) -> DiagnosisSide:
     """The diagnosis model of blind subject ``k`` in ``mode`` (``MODES``), with its response surfaces.
@@ -490,8 +497,7 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
             pool = uncertainty_pool(pm, base.cases, options, n=n_pool, seed=UNCERTAINTY_SEED + 100 * k,
                                     subjects_dir=subjects_dir, voxel_mm=voxel_mm)
         else:
-            pool = tuple(predict(Variant(build_subject(ANATOMY_POOL_OFFSET + j, subjects_dir, voxel_mm=voxel_mm,
-                                                       options=options), base.cases, options)) for j in range(n_pool))
+            pool = anatomy_pool(n_pool, subjects_dir, cases=base.cases, options=options, voxel_mm=voxel_mm)
         cached = {"key": key, "baseline": baseline, "surfaces": surfaces, "pool": pool}
         if path is not None:
             write_bytes_atomic(path, pickle.dumps(cached))
