@@ -236,10 +236,22 @@ def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int) -> 
         return uncertainty_pool(pm, cases, options, n=n, seed=UNCERTAINTY_SEED + seed, subjects_dir=Path(work))
 
 
+def describe_model_uncertainty(kind: str, n_draws: int) -> tuple[dict, str]:
+    """The ``--model-uncertainty`` a report carries: its JSON fields and the sentence of gap_report.md."""
+    from diagnosis.blindcheck import STRENGTH_SD
+
+    strengths = f"{n_draws} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)"
+    sentence = {"full": f"{strengths}, each with the CT-extraction error of one pool phantom", "strengths": strengths,
+                "none": "none (the measurements' sd only)"}[kind]
+    fields = {"kind": kind, "draws": n_draws, "strength_sd": STRENGTH_SD,
+              "extraction_error_phantoms": n_draws if kind == "full" else 0}
+    return fields, sentence
+
+
 def _diagnose(args: argparse.Namespace) -> int:
     import shutil
 
-    from diagnosis.blindcheck import N_UNCERTAINTY_POOL, STRENGTH_SD
+    from diagnosis.blindcheck import N_UNCERTAINTY_POOL
     from diagnosis.diagnose import diagnose, write_report
     from diagnosis.measurements import bundled_measurements, check_activation_groups, read_measurements
     from diagnosis.model import Variant, required_cases
@@ -297,12 +309,7 @@ def _diagnose(args: argparse.Namespace) -> int:
         d = diagnose(m, Variant(pm, cases, options), effects, pool_predictions=pool, n_bootstrap=args.bootstrap,
                      seed=args.seed, progress=_progress)
         cmd = "lumbarload " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        uncertainty = {"kind": args.model_uncertainty, "draws": len(pool), "strength_sd": STRENGTH_SD,
-                       "extraction_error_phantoms": len(pool) if args.model_uncertainty == "full" else 0}
-        said = {"full": f"{len(pool)} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group), each with "
-                        "the CT-extraction error of one pool phantom",
-                "strengths": f"{len(pool)} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)",
-                "none": "none (the measurements' sd only)"}[args.model_uncertainty]
+        uncertainty, said = describe_model_uncertainty(args.model_uncertainty, len(pool))
         files = write_report(d, tmp, command=cmd, figures=not args.no_figures, uncertainty=said,
                              extra={"subject": inputs.patient_id, "measurements": m.origin,
                                     "model_uncertainty": uncertainty})
