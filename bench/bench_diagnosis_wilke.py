@@ -78,16 +78,16 @@ def _moment_check(base, baseline: dict) -> dict:
     N m of external moment over standing; its inverse is the effective extensor lever arm of the model and of the
     data (a moment carried by muscles at lever r adds about M / r of compression)."""
     from diagnosis.effects import external_flexion_moment_n_m
-    from diagnosis.measurements import bundled_measurements
+    from diagnosis.measurements import STANDING_CASE, bundled_measurements
 
     t = bundled_measurements().table
     ratios = t[(t["quantity"] == "ratio_to_standing") & (t["level"] == "L4_L5")]
-    standing = baseline.get(("standing", "L4_L5", "compression_N"), float("nan"))
-    m_stand = external_flexion_moment_n_m(base.pm.model, next(c for c in base.cases if c.name == "standing"))
+    standing = baseline.get((STANDING_CASE, "L4_L5", "compression_N"), float("nan"))
+    m_stand = external_flexion_moment_n_m(base.pm.model, next(c for c in base.cases if c.name == STANDING_CASE))
     out = {}
     for case in base.cases:
         rows = ratios[ratios["load_case"] == case.name]
-        if case.name == "standing" or rows.empty:
+        if case.name == STANDING_CASE or rows.empty:
             continue
         measured = float(rows["value"].iloc[0])
         moment = external_flexion_moment_n_m(base.pm.model, case)
