@@ -9,7 +9,9 @@ literature range where the model allows, so that a fit can say the data want an 
 such an effect is ranked and reported but never attributed (``greedy_combination``). Held-out scoring: leave one
 load case out (and one study out when the data hold several): fit on the rest, predict the held-out rows.
 The gap is the RMSE and maximal absolute value of the relative residuals (prediction - measured)/measured
-in percent. Combinations assume the effects' changes add (first order); the chosen combination is then
+in percent. Against noisy measurements that RMSE also holds the measurement noise, which no model removes; the
+sim-to-real gap proper is its part above the noise (``noise_removed_rms``), and the gap shrink the diagnosis reports
+(``EffectFit.gap_shrink``) is that part's held-out reduction. Combinations assume the effects' changes add (first order); the chosen combination is then
 re-run on the real model with all effects applied together and that run's gap is reported as well. Whether
 the baseline or the accepted combination explains the data up to the stated uncertainty is a separate verdict
 (``Adequacy``: held-out chi^2 against chi^2(n), the worst observation against a Sidak bound); it does not enter
@@ -187,13 +189,36 @@ class EffectFit:
     #: per effect: the fitted magnitude or its 68% bootstrap interval lies in the literature range (an effect
     #: the data want only at an implausible magnitude is reported but never taken as the explanation)
     credible: tuple[bool, ...] = ()
+    #: RMS of the measurement uncertainty over the scored rows (percent of each measurement's scale): its own sd and
+    #: the measurement errors it shares with other rows (``measurement_variance``)
+    heldout_noise_rms_pct: float = math.nan
 
     @property
     def shrink(self) -> float:
-        """Held-out RMSE reduction 1 - after/before (fraction)."""
+        """Held-out RMSE reduction 1 - after/before (fraction), the measurement noise included."""
         if not self.heldout_rmse_before_pct > 0:
             return 0.0
         return 1.0 - self.heldout_rmse_after_pct / self.heldout_rmse_before_pct
+
+    @property
+    def heldout_gap_before_pct(self) -> float:
+        """The baseline's sim-to-real gap over the scored rows with the measurement noise taken out (percent)."""
+        return noise_removed_rms(self.heldout_rmse_before_pct, self.heldout_noise_rms_pct)
+
+    @property
+    def heldout_gap_after_pct(self) -> float:
+        """The held-out predictions' gap with the measurement noise taken out (percent)."""
+        return noise_removed_rms(self.heldout_rmse_after_pct, self.heldout_noise_rms_pct)
+
+    @property
+    def gap_shrink(self) -> float:
+        """Held-out reduction of the sim-to-real gap, 1 - gap after / gap before (fraction; the gaps with the
+        measurement noise taken out, ``noise_removed_rms``): 1 when the held-out predictions are off by no more than
+        the noise. NaN when the baseline itself is within the noise (there is no gap to shrink)."""
+        before = self.heldout_gap_before_pct
+        if not before > 0:
+            return math.nan
+        return 1.0 - self.heldout_gap_after_pct / before
 
     @property
     def heldout_chi2_drop(self) -> float:
@@ -218,7 +243,9 @@ class EffectFit:
             "chi2_baseline": self.chi2_baseline, "chi2_fit": self.chi2_fit,
             "heldout_rmse_before_pct": self.heldout_rmse_before_pct, "heldout_rmse_after_pct": self.heldout_rmse_after_pct,
             "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
-            "heldout_shrink": self.shrink, "passes_rule": self.attributed, "in_combination": bool(in_combination),
+            "heldout_shrink": self.shrink, "heldout_noise_rms_pct": self.heldout_noise_rms_pct,
+            "heldout_gap_before_pct": self.heldout_gap_before_pct, "heldout_gap_after_pct": self.heldout_gap_after_pct,
+            "heldout_gap_shrink": self.gap_shrink, "passes_rule": self.attributed, "in_combination": bool(in_combination),
             "heldout_unsolved": self.heldout_unsolved,
             "heldout_chi2_before": self.heldout_chi2_before, "heldout_chi2_after": self.heldout_chi2_after,
             "signal_chi2": self.signal_chi2, "credible": list(self.credible),
@@ -309,6 +336,26 @@ def _rel(pred: NDArray, obs: Observations) -> NDArray:
     return 100.0 * (pred - obs.value) / residual_scale(obs)
 
 
+def noise_removed_rms(rms_pct: float, noise_rms_pct: float) -> float:
+    """The part of a residual RMS above the measurement noise: sqrt(max(RMS^2 - noise RMS^2, 0)).
+
+    A residual against a measurement is (model - truth) + noise; on held-out rows the noise is independent of the
+    fit, so E[RMS^2] = gap^2 + noise^2 and RMS^2 - noise^2 estimates the squared gap without the noise's bias
+    (clipped at 0: a residual within the noise is no gap). Without a noise estimate (NaN) the RMS itself."""
+    if not math.isfinite(noise_rms_pct):
+        return rms_pct
+    return math.sqrt(max(rms_pct**2 - noise_rms_pct**2, 0.0))
+
+
+def measurement_variance(obs: Observations) -> NDArray[np.float64]:
+    """Per observation, the variance of its measurement error (its sd^2 plus the shared measurement-error columns
+    of ``obs.anatomy``; the subject-variability columns are not measurement error), in its normalisation."""
+    var = obs.sd**2
+    if obs.anatomy is not None and obs.n_measurement_columns:
+        var = var + np.sum(obs.anatomy[:, : obs.n_measurement_columns] ** 2, axis=1)
+    return var
+
+
 def _rmse(x: NDArray) -> float:
     x = x[np.isfinite(x)]
     return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
@@ -375,6 +422,8 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     change = np.where(np.isfinite(change), change, 0.0)
     signal = float(change @ w_all @ change)
     per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
+    noise = 100.0 * np.sqrt(measurement_variance(obs)) / residual_scale(obs)
+    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
     studies = np.array(obs.study)
     study_rmse = study_maxdev = math.nan
     if len(set(obs.study)) > 1:
@@ -405,7 +454,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
         study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
         heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
-        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible,
+        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
     )
 
 

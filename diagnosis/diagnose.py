@@ -25,6 +25,7 @@ from diagnosis.attribution import (
     collinear_pairs,
     fit_adequacy,
     greedy_combination,
+    noise_removed_rms,
     rank_effects,
     response_surfaces,
 )
@@ -153,6 +154,12 @@ class Diagnosis:
         return (f"{names} explains part of the gap: {start}{a.describe()}; what remains exceeds the stated "
                 f"uncertainty.{real}")
 
+    @property
+    def noise_rms_pct(self) -> float:
+        """RMS of the measurements' stated uncertainty over the scored rows (percent of each scale; NaN without a
+        ranked effect, which is where it is computed)."""
+        return self.ranking[0].heldout_noise_rms_pct if self.ranking else math.nan
+
     def inseparable(self, name: str) -> tuple[tuple[str, float], ...]:
         """Effects the data cannot separate from ``name`` (``collinear``: |cos| of the standardised sensitivities
         above ``diagnosis.attribution.COLLINEAR_COS``), with the cosine."""
@@ -162,7 +169,9 @@ class Diagnosis:
         return {
             "valid": self.valid,
             "invalid_reason": self.invalid_reason,
-            "baseline": {"rmse_pct": self.baseline_rmse_pct, "max_abs_deviation_pct": self.baseline_maxdev_pct},
+            "baseline": {"rmse_pct": self.baseline_rmse_pct, "max_abs_deviation_pct": self.baseline_maxdev_pct,
+                         "noise_rms_pct": self.noise_rms_pct,
+                         "gap_pct": noise_removed_rms(self.baseline_rmse_pct, self.noise_rms_pct)},
             "localisation": {"features": self.localisation.features, "levels": self.localisation.levels,
                              "residuals": self.localisation.residuals.to_dict("records")},
             "ranking": [f.to_dict(in_combination=self.in_combination(f)) for f in self.ranking],
@@ -263,6 +272,11 @@ def _fmt(x, f=".1f") -> str:
     return "nan" if x is None or not np.isfinite(x) else format(x, f)
 
 
+def _pct(fraction) -> str:
+    """A fraction as a whole percentage; n/a when undefined (a gap shrink whose baseline is within the noise)."""
+    return "n/a" if fraction is None or not np.isfinite(fraction) else f"{100 * fraction:.0f}%"
+
+
 def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command: str = "", uncertainty: str = "") -> str:
     """Markdown text of the report; ``uncertainty``: what the residual covariance holds beyond the measurements' sd."""
     L = [f"# {title}", ""]
@@ -279,7 +293,9 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
               "the measured cases and must not be used.", ""]
     L += ["## Where the gap lies", "",
           f"Baseline (no effect): RMSE {_fmt(d.baseline_rmse_pct)}% and maximal |deviation| {_fmt(d.baseline_maxdev_pct)}% "
-          "of the measured values, in each measurement's own normalisation.", ""]
+          "of the measured values, in each measurement's own normalisation; the measurements' stated noise is "
+          f"{_fmt(d.noise_rms_pct)}% RMS, so the gap above the noise is "
+          f"{_fmt(noise_removed_rms(d.baseline_rmse_pct, d.noise_rms_pct))}% (sqrt(RMSE^2 - noise^2)).", ""]
     if d.not_solved_cases:
         L += [f"Not solved by the baseline model (left out of the gap): {', '.join(d.not_solved_cases)}", ""]
     for note in d.notes:
@@ -305,8 +321,12 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
           "fitted magnitude leaves unsolved keeps its baseline residual.", "",
           "'passes rule': the attribution rule alone (evidence, shrink, signal, identifiable; credibility not checked); "
           "'chosen': a member of the accepted combination below.", "",
-          "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out max dev after % | shrink | held-out chi2 drop | passes rule | chosen |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "'RMSE shrink': 1 - held-out RMSE after / before, the measurement noise included (what the attribution rule "
+          "asks >= 10% of); 'gap': the held-out RMSE with the measurement noise taken out (sqrt(RMSE^2 - noise RMS^2), "
+          "noise RMS = the stated sd's), the sim-to-real gap proper; 'gap shrink' its reduction (n/a: the baseline is "
+          "within the noise).", "",
+          "| rank | effect | fitted | 68% CI | plausible | identifiable | held-out RMSE before -> after % | held-out gap before -> after % | held-out max dev after % | RMSE shrink | gap shrink | held-out chi2 drop | passes rule | chosen |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by_name = {e.name: e for e in d.effects}
     for i, f in enumerate(d.ranking, 1):
         e = by_name.get(f.names[0])
@@ -314,8 +334,9 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         plaus = ("yes" if f.plausible[0] else "NO") + (" (at the grid bound)" if at_bound and f.magnitude[0] != e.neutral else "")
         L.append(f"| {i} | {f.names[0]} | {f.magnitude[0]:.3g} | [{f.magnitude_ci[0][0]:.3g}, {f.magnitude_ci[0][1]:.3g}] | "
                  f"{plaus} | {'yes' if f.identifiable[0] else 'no (flat objective)'} | "
-                 f"{_fmt(f.heldout_rmse_before_pct)} -> {_fmt(f.heldout_rmse_after_pct)} | {_fmt(f.heldout_maxdev_after_pct)} | "
-                 f"{100 * f.shrink:.0f}% | {f.heldout_chi2_drop:.1f} | {'yes' if f.attributed else 'no'} | "
+                 f"{_fmt(f.heldout_rmse_before_pct)} -> {_fmt(f.heldout_rmse_after_pct)} | "
+                 f"{_fmt(f.heldout_gap_before_pct)} -> {_fmt(f.heldout_gap_after_pct)} | {_fmt(f.heldout_maxdev_after_pct)} | "
+                 f"{100 * f.shrink:.0f}% | {_pct(f.gap_shrink)} | {f.heldout_chi2_drop:.1f} | {'yes' if f.attributed else 'no'} | "
                  f"{'yes' if d.in_combination(f) else 'no'} |")
     if d.collinear:
         L += ["", "Collinear (the data cannot separate them): " + "; ".join(f"{a} ~ {b} (cos {c:+.2f})" for a, b, c in d.collinear)]
@@ -333,7 +354,8 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)
         chi2 = (f"; held-out chi2 {fit_a.chi2:.1f} for n = {fit_a.n} (p = {fit_a.p_value:.2g}), largest |z| "
                 f"{fit_a.max_abs_z:.1f} at {' '.join(fit_a.worst)}" if fit_a is not None and fit_a.n else "")
-        L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}%, held-out max |dev| "
+        L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}% (gap without the noise "
+                 f"{_fmt(f.heldout_gap_before_pct)}% -> {_fmt(f.heldout_gap_after_pct)}%, shrink {_pct(f.gap_shrink)}), held-out max |dev| "
                  f"{_fmt(f.heldout_maxdev_after_pct)}%{study}{chi2}")
     for n in d.attributed:
         others = d.inseparable(n)

@@ -11,6 +11,8 @@ from diagnosis.attribution import (
     collinear_pairs,
     fit_effects,
     greedy_combination,
+    measurement_variance,
+    noise_removed_rms,
     rank_effects,
 )
 from diagnosis.effects import Effect
@@ -48,6 +50,52 @@ def test_single_effect_recovered_and_heldout_gap_shrinks():
     assert fit.magnitude_ci[0][0] <= fit.magnitude[0] <= fit.magnitude_ci[0][1]
     assert fit.shrink > 0.8 and fit.attributed
     assert fit.heldout_rmse_after_pct < fit.heldout_rmse_before_pct
+
+
+def test_noise_removed_rms_is_an_unbiased_estimate_of_the_gap_without_the_noise():
+    rng = np.random.default_rng(11)
+    gap = 3.0 * rng.standard_normal(200_000)  # model - truth, percent
+    noise_sd = 4.0
+    residual = gap + noise_sd * rng.standard_normal(gap.size)  # model - measured
+    rms = float(np.sqrt(np.mean(residual**2)))
+    assert rms == pytest.approx(5.0, rel=0.01)  # sqrt(3^2 + 4^2): the noise inflates the raw RMS
+    assert noise_removed_rms(rms, noise_sd) == pytest.approx(3.0, rel=0.02)
+    assert noise_removed_rms(3.0, 4.0) == 0.0  # within the noise: no gap
+    assert noise_removed_rms(3.0, float("nan")) == 3.0  # no noise estimate: the RMS itself
+
+
+def test_measurement_variance_adds_shared_measurement_errors_but_not_subject_variability():
+    obs = dataclasses.replace(_obs([1.0, 1.0, 1.0], 0.03), anatomy=np.array([[0.04, 1.0], [0.0, 1.0], [0.04, 1.0]]),
+                              n_measurement_columns=1)
+    assert measurement_variance(obs) == pytest.approx([0.03**2 + 0.04**2, 0.03**2, 0.03**2 + 0.04**2])
+
+
+def test_gap_shrink_takes_the_noise_out_of_the_held_out_rmse():
+    """The right effect with 3% measurement noise, 40 noise draws: the held-out raw RMSE shrink stays well below 1
+    (the noise stays in), the noise-removed gap shrink matches the shrink against the noise-free data in the median
+    (the blind check's headline is a median), and the noise RMS is the stated sd's."""
+    n, noise = 8, 0.03
+    feature = np.linspace(0, 1, n)
+    resp = lambda t: 1.0 + 0.3 * feature * (1 - t)  # noqa: E731 - the effect removes a feature-proportional gap
+    s = _surface("a", np.linspace(0, 1, 11), resp)
+    clean = resp(0.5)
+    raw, gap, noise_free = [], [], []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        obs = _obs(clean * (1 + noise * rng.standard_normal(n)), 0.0)
+        obs = dataclasses.replace(obs, sd=noise * obs.value)
+        base = np.array([s.predictions[0][k] for k in obs.key])
+        fit = fit_effects([s], obs, base, n_bootstrap=0)
+        assert fit.heldout_noise_rms_pct == pytest.approx(100 * noise)
+        assert fit.heldout_gap_before_pct == pytest.approx(np.sqrt(fit.heldout_rmse_before_pct**2 - (100 * noise) ** 2))
+        assert fit.to_dict()["heldout_gap_shrink"] == fit.gap_shrink
+        raw.append(fit.shrink)
+        gap.append(fit.gap_shrink)
+        rel = lambda p: np.sqrt(np.mean(((p - clean) / clean) ** 2))  # noqa: E731 - RMS to the noise-free data
+        noise_free.append(1 - rel(fit.heldout_prediction) / rel(base))
+    assert np.median(raw) < 0.75
+    assert np.median(noise_free) > 0.85
+    assert np.median(gap) == pytest.approx(np.median(noise_free), abs=0.08)
 
 
 def test_flat_effect_is_not_identifiable_and_collinear_pair_found():

@@ -42,6 +42,13 @@ def test_small_blindcheck_runs_and_scores(blind_dir):
     assert s["n_anatomy_pool"] == 1
     rows = (out / "cases.csv").read_text().splitlines()
     assert len(rows) == 5  # header + one row per blind case, whether diagnosable or not
+    import pandas as pd
+
+    cases = pd.read_csv(out / "cases.csv").dropna(subset=["gap_shrink", "gap_shrink_raw"])
+    # taking the noise out of both RMSEs widens a shrink and deepens a growth, never flips its sign
+    assert (np.sign(cases.gap_shrink.round(12)) == np.sign(cases.gap_shrink_raw.round(12))).all()
+    assert ((cases.gap_shrink - cases.gap_shrink_raw) * np.sign(cases.gap_shrink_raw) >= -1e-12).all()
+    assert "noise taken out" in text and "raw held-out RMSE shrink" in text
 
 
 def test_truth_subject_differs_from_the_ct_model_only_by_what_the_diagnosis_cannot_know(blind_dir):
@@ -92,6 +99,13 @@ def test_summary_scoring_counts():
     rows[4].update(baseline_p=0.5)
     s = summarise(rows, (_E(),), {"a": {"below": 0.1, "above": 0.1}})
     assert s["none_baseline_inadequate_rate"] == 0.5 and s["identified_explains_rate"] == 1.0
+    # the headline shrink has the noise taken out; the raw one and the truth-aware noise-free one stand beside it
+    rows[0].update(gap_shrink_raw=0.6, gap_shrink_noise_free=0.8)
+    rows[1].update(gap_shrink_raw=0.2, gap_shrink_noise_free=0.6, gap_shrink=np.nan)
+    s = summarise(rows, (_E(),), {"a": {"below": 0.1, "above": 0.1}})
+    assert s["gap_shrink_median"] == 0.9 and s["n_gap_shrink_undefined"] == 1
+    assert s["gap_shrink_raw_median"] == pytest.approx(0.4) and s["gap_shrink_noise_free_median"] == pytest.approx(0.7)
+    assert s["gap_shrink_minus_noise_free_median"] == pytest.approx(0.1)
 
 
 def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
