@@ -733,6 +733,16 @@ def shortlist(d) -> list[str]:
     return out
 
 
+def _gap_shrink(d) -> float:
+    """The held-out gap shrink (measurement noise taken out) of the accepted combination; 0 when nothing is
+    attributed, and 0 too when the baseline is already within the noise (undefined there; counted as no shrink,
+    so that the median runs over the same cases as the other scores)."""
+    if not d.combination:
+        return 0.0
+    g = d.combination[-1].gap_shrink
+    return g if math.isfinite(g) else 0.0
+
+
 def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> dict:
     neutral = {e.name: e.neutral for e in effects}
     names = [t["effect"] for t in truth]
@@ -742,9 +752,9 @@ def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> di
            "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth),
            "predicted": "+".join(attributed) or "none", "rank1": cands[0] if cands else "",
            "rank2": cands[1] if len(cands) > 1 else "", "above_threshold": False, "top1": False, "top2": False,
-           "magnitude_error": math.nan, "gap_shrink": d.combination[-1].gap_shrink if d.combination else 0.0,
-           "gap_shrink_raw": d.combination[-1].shrink if d.combination else 0.0,
-           "baseline_rmse_pct": d.baseline_rmse_pct, "noise_rms_pct": d.noise_rms_pct}
+           "magnitude_error": math.nan, "gap_shrink": _gap_shrink(d), "gap_shrink_raw": d.combination[-1].shrink if d.combination else 0.0,
+           "baseline_rmse_pct": d.baseline_rmse_pct, "noise_rms_pct": d.noise_rms_pct,
+           "baseline_within_noise": bool(d.baseline_rmse_pct <= d.noise_rms_pct)}
     row.update(extra or {})
     # the goodness-of-fit verdict (diagnose's adequacy) and its p-values: calibration of the stated covariance
     b, a = d.baseline_adequacy, d.combination_adequacy
@@ -850,7 +860,7 @@ def summarise(rows, effects, thresholds) -> dict:
         "magnitude_error_median": med([r["magnitude_error"] for r in above]),
         "magnitude_error_true_fit_median": med([r.get("magnitude_error_true_fit", math.nan) for r in above]),
         "gap_shrink_median": med([r["gap_shrink"] for r in above]),
-        "n_gap_shrink_undefined": int(sum(not np.isfinite(r["gap_shrink"]) for r in above)),
+        "n_baseline_within_noise": int(sum(_truthy(r.get("baseline_within_noise", False)) for r in above)),
         "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in above]),
         # per case, the noise-removed shrink minus the noise-free one: the check that taking the noise out is unbiased
         "gap_shrink_minus_noise_free_median": med([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),

@@ -45,6 +45,7 @@ def test_small_blindcheck_runs_and_scores(blind_dir):
     import pandas as pd
 
     cases = pd.read_csv(out / "cases.csv").dropna(subset=["gap_shrink", "gap_shrink_raw"])
+    cases = cases[~cases.baseline_within_noise.astype(bool)]  # scored as no shrink (the gap is undefined there)
     # taking the noise out of both RMSEs widens a shrink and deepens a growth, never flips its sign
     assert (np.sign(cases.gap_shrink.round(12)) == np.sign(cases.gap_shrink_raw.round(12))).all()
     assert ((cases.gap_shrink - cases.gap_shrink_raw) * np.sign(cases.gap_shrink_raw) >= -1e-12).all()
@@ -101,11 +102,11 @@ def test_summary_scoring_counts():
     assert s["none_baseline_inadequate_rate"] == 0.5 and s["identified_explains_rate"] == 1.0
     # the headline shrink has the noise taken out; the raw one and the truth-aware noise-free one stand beside it
     rows[0].update(gap_shrink_raw=0.6, gap_shrink_noise_free=0.8)
-    rows[1].update(gap_shrink_raw=0.2, gap_shrink_noise_free=0.6, gap_shrink=np.nan)
+    rows[1].update(gap_shrink_raw=0.2, gap_shrink_noise_free=0.6, gap_shrink=0.0, baseline_within_noise=True)
     s = summarise(rows, (_E(),), {"a": {"below": 0.1, "above": 0.1}})
-    assert s["gap_shrink_median"] == 0.9 and s["n_gap_shrink_undefined"] == 1
+    assert s["gap_shrink_median"] == pytest.approx(0.45) and s["n_baseline_within_noise"] == 1
     assert s["gap_shrink_raw_median"] == pytest.approx(0.4) and s["gap_shrink_noise_free_median"] == pytest.approx(0.7)
-    assert s["gap_shrink_minus_noise_free_median"] == pytest.approx(0.1)
+    assert s["gap_shrink_minus_noise_free_median"] == pytest.approx(-0.25)
 
 
 def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
