@@ -16,7 +16,7 @@ Three comparisons of the same trials (``TABLES``), on one set of response surfac
   It uses every exact value once and keeps the absolute level, which a ratio loses.
 
 Results per comparison: baseline RMSE / maximal deviation, the attributed effects with fitted magnitudes, 68%
-intervals and plausibility, the held-out (leave-one-case-out) RMSE and maximal deviation after them per case
+intervals and plausibility, the held-out (leave-one-case-out) RMSE, gap without the noise and maximal deviation after them per case
 (goal: held-out maximal deviation <= 10%), the real-model check of the combination (with the standing L4/L5
 compression and IDP it predicts), the collinear pairs, the ranking (``passes_rule``: the attribution rule alone;
 ``in_combination``: chosen). Run twice: with the default prescribed kinematics (``posture_compliance_deg`` 0) and
@@ -115,6 +115,11 @@ def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
         "plausible": list(last.plausible) if last else [],
         "heldout_loco_rmse_pct": last.heldout_rmse_after_pct if last else d.baseline_rmse_pct,
         "heldout_loco_max_abs_deviation_pct": last.heldout_maxdev_after_pct if last else d.baseline_maxdev_pct,
+        # the held-out RMSE with the measurements' stated noise taken out (diagnosis.attribution.noise_removed_rms)
+        "noise_rms_pct": d.noise_rms_pct,
+        "heldout_loco_gap_before_pct": last.heldout_gap_before_pct if last else float("nan"),
+        "heldout_loco_gap_after_pct": last.heldout_gap_after_pct if last else float("nan"),
+        "heldout_loco_gap_shrink": last.gap_shrink if last else 0.0,
         "heldout_per_case_pct": {k: list(v) for k, v in last.heldout_per_case_pct.items()} if last else {},
         "heldout_study_rmse_pct": last.study_heldout_rmse_after_pct if last else float("nan"),
         "heldout_study_max_abs_deviation_pct": last.study_heldout_maxdev_after_pct if last else float("nan"),
