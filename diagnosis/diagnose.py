@@ -388,6 +388,8 @@ def plot_ranking(d: Diagnosis, path) -> Path:
     x = np.arange(len(names))
     ax.bar(x - 0.2, [f.heldout_rmse_before_pct for f in d.ranking], 0.4, label="before")
     ax.bar(x + 0.2, [f.heldout_rmse_after_pct for f in d.ranking], 0.4, label="after (held-out)")
+    if np.isfinite(d.noise_rms_pct):  # the part of the RMSE no model removes
+        ax.axhline(d.noise_rms_pct, color="0.3", ls="--", lw=1, label=f"measurement noise ({d.noise_rms_pct:.1f}% RMS)")
     ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("RMSE of residuals (%)")
     ax.legend()

@@ -1,11 +1,12 @@
 """diagnose() on the 3 mm reference subject: a diagnosis whose baseline leaves most measured cases unsolved is
 marked invalid (names the cases and the fix; ``raise_if_invalid`` refuses it); one study: no leave-one-study-out."""
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from diagnosis import effects as fx
-from diagnosis.diagnose import UnsolvedCasesError, diagnose, format_report
+from diagnosis.diagnose import UnsolvedCasesError, diagnose, format_report, plot_ranking
 from diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
 from diagnosis.model import predict
 from landmarks.errors import BadInputError
@@ -26,7 +27,7 @@ def measured(reference_variant):
     return _measurements(predict(reference_variant))
 
 
-def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_applicable(reference_variant, measured):
+def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_applicable(reference_variant, measured, tmp_path):
     d = diagnose(measured, reference_variant, (fx.CriterionExponent(),), n_bootstrap=5, verify=False)
     assert d.valid and d.invalid_reason == "" and d.not_solved_cases == ()
     assert d.n_studies == 1  # per-row source strings are not studies
@@ -34,6 +35,14 @@ def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_appli
     text = format_report(d)
     assert "One study: leave-one-study-out not applicable" in text and "INVALID" not in text
     assert d.to_dict()["leave_one_study_out"].startswith("one study")
+    # the measurements' stated noise (sd 20 N) and the gap above it, as the report states them
+    noise = 100 * 20.0 / measured.table["value"].to_numpy()
+    assert d.noise_rms_pct == pytest.approx(float(np.sqrt(np.mean(noise**2))))
+    base = d.to_dict()["baseline"]
+    assert base["gap_pct"] == pytest.approx(np.sqrt(d.baseline_rmse_pct**2 - d.noise_rms_pct**2))
+    assert base["gap_pct"] < d.baseline_rmse_pct
+    assert f"the gap above the noise is {base['gap_pct']:.1f}%" in text
+    assert plot_ranking(d, tmp_path / "ranking.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_most_cases_unsolved_marks_the_diagnosis_invalid_naming_cases_and_fix(reference_variant, measured):
