@@ -58,6 +58,9 @@ CREDIBLE_MARGIN = 0.10
 #: Session 2's rule for a further effect (held-out RMSE lower by this fraction); kept for reference only, the
 #: combination now uses ``accepts_addition``.
 MIN_COMBINATION_GAIN = 0.10
+#: The gap report gives the gap shrink also for a stated sd this fraction smaller and larger (its sensitivity to the
+#: stated noise, ``EffectFit.gap_shrink_if_noise_were``).
+NOISE_SD_SENSITIVITY = 0.2
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
 #: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
 UNSOLVED_PENALTY = 9.0
@@ -215,10 +218,16 @@ class EffectFit:
         """Held-out reduction of the sim-to-real gap, 1 - gap after / gap before (fraction; the gaps with the
         measurement noise taken out, ``noise_removed_rms``): 1 when the held-out predictions are off by no more than
         the noise. NaN when the baseline itself is within the noise (there is no gap to shrink)."""
-        before = self.heldout_gap_before_pct
+        return self.gap_shrink_if_noise_were(1.0)
+
+    def gap_shrink_if_noise_were(self, factor: float) -> float:
+        """``gap_shrink`` had the measurements' stated sd been ``factor`` times what it is: the estimate is only as
+        good as the stated noise (an overstated sd hides gap, an understated one leaves noise in it)."""
+        noise = factor * self.heldout_noise_rms_pct
+        before = noise_removed_rms(self.heldout_rmse_before_pct, noise)
         if not before > 0:
             return math.nan
-        return 1.0 - self.heldout_gap_after_pct / before
+        return 1.0 - noise_removed_rms(self.heldout_rmse_after_pct, noise) / before
 
     @property
     def heldout_chi2_drop(self) -> float:
@@ -245,7 +254,10 @@ class EffectFit:
             "heldout_maxdev_before_pct": self.heldout_maxdev_before_pct, "heldout_maxdev_after_pct": self.heldout_maxdev_after_pct,
             "heldout_shrink": self.shrink, "heldout_noise_rms_pct": self.heldout_noise_rms_pct,
             "heldout_gap_before_pct": self.heldout_gap_before_pct, "heldout_gap_after_pct": self.heldout_gap_after_pct,
-            "heldout_gap_shrink": self.gap_shrink, "passes_rule": self.attributed, "in_combination": bool(in_combination),
+            "heldout_gap_shrink": self.gap_shrink,
+            "heldout_gap_shrink_sd_smaller_larger": [self.gap_shrink_if_noise_were(1.0 - NOISE_SD_SENSITIVITY),
+                                                     self.gap_shrink_if_noise_were(1.0 + NOISE_SD_SENSITIVITY)],
+            "passes_rule": self.attributed, "in_combination": bool(in_combination),
             "heldout_unsolved": self.heldout_unsolved,
             "heldout_chi2_before": self.heldout_chi2_before, "heldout_chi2_after": self.heldout_chi2_after,
             "signal_chi2": self.signal_chi2, "credible": list(self.credible),

@@ -55,7 +55,9 @@ included. The raw one has ceilings no diagnosis can pass (computed after unseali
 = 1 - RMSE(noise sd) / baseline RMSE, and ``oracle_max_shrink`` = 1 - RMSE(diagnosis model + true effect at the
 true magnitude - measured) / baseline RMSE (noise and the unknowns: strengths, geometry; in the stress mode the
 anatomy); near the detection limit the noise alone holds the raw median below 0.7, which is why the headline
-takes the noise out. The raw shrink is also given divided by each ceiling.
+takes the noise out. The raw shrink is also given divided by each ceiling. Taking the noise out is only as good
+as the stated sd (exact here by construction; on real data it is the user's): the summary also gives the headline
+had the stated sd been ``NOISE_SD_SENSITIVITY`` smaller or larger than the noise drawn.
 
 Verdict calibration: each case keeps diagnose's goodness-of-fit verdict and p-values; the summary gives the share of
 no-effect baselines rejected at ``ADEQUACY_ALPHA`` and of identified cases judged to explain the gap (about alpha and
@@ -75,7 +77,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnosis.attribution import ADEQUACY_ALPHA, MIN_SIGNAL_CHI2, response_surfaces
+from diagnosis.attribution import ADEQUACY_ALPHA, MIN_SIGNAL_CHI2, NOISE_SD_SENSITIVITY, response_surfaces
 from diagnosis.diagnose import diagnose
 from diagnosis.effects import Effect
 from diagnosis.measurements import (
@@ -733,13 +735,13 @@ def shortlist(d) -> list[str]:
     return out
 
 
-def _gap_shrink(d) -> float:
-    """The held-out gap shrink (measurement noise taken out) of the accepted combination; 0 when nothing is
-    attributed, and 0 too when the baseline is already within the noise (undefined there; counted as no shrink,
-    so that the median runs over the same cases as the other scores)."""
+def _gap_shrink(d, noise_factor: float = 1.0) -> float:
+    """The held-out gap shrink (measurement noise taken out; the stated sd times ``noise_factor``) of the accepted
+    combination; 0 when nothing is attributed, and 0 too when the baseline is already within the noise (undefined
+    there; counted as no shrink, so that the median runs over the same cases as the other scores)."""
     if not d.combination:
         return 0.0
-    g = d.combination[-1].gap_shrink
+    g = d.combination[-1].gap_shrink_if_noise_were(noise_factor)
     return g if math.isfinite(g) else 0.0
 
 
@@ -753,6 +755,8 @@ def _score(i, k, truth, d, effects, thresholds, extra: dict | None = None) -> di
            "predicted": "+".join(attributed) or "none", "rank1": cands[0] if cands else "",
            "rank2": cands[1] if len(cands) > 1 else "", "above_threshold": False, "top1": False, "top2": False,
            "magnitude_error": math.nan, "gap_shrink": _gap_shrink(d), "gap_shrink_raw": d.combination[-1].shrink if d.combination else 0.0,
+           "gap_shrink_sd_smaller": _gap_shrink(d, 1.0 - NOISE_SD_SENSITIVITY),
+           "gap_shrink_sd_larger": _gap_shrink(d, 1.0 + NOISE_SD_SENSITIVITY),
            "baseline_rmse_pct": d.baseline_rmse_pct, "noise_rms_pct": d.noise_rms_pct,
            "baseline_within_noise": bool(d.baseline_rmse_pct <= d.noise_rms_pct)}
     row.update(extra or {})
@@ -862,6 +866,9 @@ def summarise(rows, effects, thresholds) -> dict:
         "gap_shrink_median": med([r["gap_shrink"] for r in above]),
         "n_baseline_within_noise": int(sum(_truthy(r.get("baseline_within_noise", False)) for r in above)),
         "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in above]),
+        # what the headline would be had the stated sd been NOISE_SD_SENSITIVITY smaller / larger than the true noise
+        "gap_shrink_sd_smaller_median": med([r.get("gap_shrink_sd_smaller", math.nan) for r in above]),
+        "gap_shrink_sd_larger_median": med([r.get("gap_shrink_sd_larger", math.nan) for r in above]),
         # per case, the noise-removed shrink minus the noise-free one: the check that taking the noise out is unbiased
         "gap_shrink_minus_noise_free_median": med([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),
         "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
@@ -959,6 +966,8 @@ def format_summary(summary: dict) -> str:
           f"| its oracle ceiling (true effect at the true magnitude, median) | {_f(s.get('oracle_max_shrink_noise_free_median'))} | |",
           f"| per case, noise-removed minus noise-free shrink (median; 0 when unbiased) | "
           f"{_f(s.get('gap_shrink_minus_noise_free_median'), '+.3f')} | |",
+          f"| the headline had the stated sd been {100 * NOISE_SD_SENSITIVITY:.0f}% smaller / larger than the noise (median) | "
+          f"{_f(s.get('gap_shrink_sd_smaller_median'))} / {_f(s.get('gap_shrink_sd_larger_median'))} | |",
           f"| raw held-out RMSE shrink against the noisy measurements, noise included (median) | "
           f"{_f(s.get('gap_shrink_raw_median'))} | |",
           f"| ceiling of the raw shrink set by the noise (median) | {_f(s.get('noise_floor_max_shrink_median'))} | |",

@@ -16,6 +16,7 @@ import numpy as np
 from diagnosis.attribution import (
     ADEQUACY_ALPHA,
     COLLINEAR_COS,
+    NOISE_SD_SENSITIVITY,
     Adequacy,
     DiagnosisError,
     EffectFit,
@@ -354,8 +355,10 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)
         chi2 = (f"; held-out chi2 {fit_a.chi2:.1f} for n = {fit_a.n} (p = {fit_a.p_value:.2g}), largest |z| "
                 f"{fit_a.max_abs_z:.1f} at {' '.join(fit_a.worst)}" if fit_a is not None and fit_a.n else "")
+        lo, hi = (f.gap_shrink_if_noise_were(1.0 + k * NOISE_SD_SENSITIVITY) for k in (-1, 1))
         L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}% (gap without the noise "
-                 f"{_fmt(f.heldout_gap_before_pct)}% -> {_fmt(f.heldout_gap_after_pct)}%, shrink {_pct(f.gap_shrink)}), held-out max |dev| "
+                 f"{_fmt(f.heldout_gap_before_pct)}% -> {_fmt(f.heldout_gap_after_pct)}%, shrink {_pct(f.gap_shrink)}; "
+                 f"{_pct(lo)} / {_pct(hi)} were the stated sd {100 * NOISE_SD_SENSITIVITY:.0f}% smaller / larger), held-out max |dev| "
                  f"{_fmt(f.heldout_maxdev_after_pct)}%{study}{chi2}")
     for n in d.attributed:
         others = d.inseparable(n)

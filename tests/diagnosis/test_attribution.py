@@ -89,6 +89,9 @@ def test_gap_shrink_takes_the_noise_out_of_the_held_out_rmse():
         assert fit.heldout_noise_rms_pct == pytest.approx(100 * noise)
         assert fit.heldout_gap_before_pct == pytest.approx(np.sqrt(fit.heldout_rmse_before_pct**2 - (100 * noise) ** 2))
         assert fit.to_dict()["heldout_gap_shrink"] == fit.gap_shrink
+        assert fit.gap_shrink_if_noise_were(0.0) == pytest.approx(fit.shrink)  # no noise removed: the raw shrink
+        if fit.shrink > 0:  # the more noise is taken out, the larger the share of the rest that the effect closed
+            assert fit.gap_shrink_if_noise_were(0.8) <= fit.gap_shrink <= fit.gap_shrink_if_noise_were(1.2)
         raw.append(fit.shrink)
         gap.append(fit.gap_shrink)
         rel = lambda p: np.sqrt(np.mean(((p - clean) / clean) ** 2))  # noqa: E731 - RMS to the noise-free data
