@@ -294,9 +294,10 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
               "the measured cases and must not be used.", ""]
     L += ["## Where the gap lies", "",
           f"Baseline (no effect): RMSE {_fmt(d.baseline_rmse_pct)}% and maximal |deviation| {_fmt(d.baseline_maxdev_pct)}% "
-          "of the measured values, in each measurement's own normalisation; the measurements' stated noise is "
-          f"{_fmt(d.noise_rms_pct)}% RMS, so the gap above the noise is "
-          f"{_fmt(noise_removed_rms(d.baseline_rmse_pct, d.noise_rms_pct))}% (sqrt(RMSE^2 - noise^2)).", ""]
+          "of the measured values, in each measurement's own normalisation"
+          + (f"; the measurements' stated noise is {_fmt(d.noise_rms_pct)}% RMS, so the gap above the noise is "
+             f"{_fmt(noise_removed_rms(d.baseline_rmse_pct, d.noise_rms_pct))}% (sqrt(RMSE^2 - noise^2))."
+             if np.isfinite(d.noise_rms_pct) else "."), ""]
     if d.not_solved_cases:
         L += [f"Not solved by the baseline model (left out of the gap): {', '.join(d.not_solved_cases)}", ""]
     for note in d.notes:

@@ -55,6 +55,7 @@ def test_most_cases_unsolved_marks_the_diagnosis_invalid_naming_cases_and_fix(re
     assert "--sigma-max-mpa" in d.invalid_reason and "posture" in d.invalid_reason
     text = format_report(d)
     assert text.index("INVALID DIAGNOSIS") < text.index("## Where the gap lies")
+    assert ("stated noise is nan" not in text) and (("stated noise is" in text) == bool(d.ranking))
     assert d.to_dict()["valid"] is False
     with pytest.raises(UnsolvedCasesError) as exc:
         d.raise_if_invalid()
