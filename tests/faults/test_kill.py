@@ -141,11 +141,16 @@ def test_killed_runs_leave_no_corrupt_output_and_a_rerun_completes(faults_phanto
 @pytest.mark.slow
 def test_many_kills_then_rerun_equals_an_uninterrupted_run(faults_phantom, tmp_path):
     ref = tmp_path / "reference" / "patient"
+    t0 = time.perf_counter()
     done = subprocess.run(_command(faults_phantom, ref), cwd=REPO, capture_output=True, text=True,
                           timeout=RUN_TIMEOUT_S)
+    run_s = time.perf_counter() - t0
     assert done.returncode == 0, done.stderr
     out = tmp_path / "results" / "patient"
-    seen = _kill_sequence(faults_phantom, out, n_random=6, n_write=6, seed=KILL_SEED + 1, max_delay_s=15.0)
+    # random kills within the first 80% of an uninterrupted run's duration on this machine: a fixed bound let a
+    # faster machine finish before most kills (4 of 12 killed in session 8 with a 15 s bound and a ~6 s run)
+    seen = _kill_sequence(faults_phantom, out, n_random=6, n_write=6, seed=KILL_SEED + 1,
+                          max_delay_s=max(1.0, 0.8 * run_s))
     assert sum(":killed:" in s for s in seen) >= 6, seen
     assert (out / "loads.csv").read_bytes() == (ref / "loads.csv").read_bytes()
     assert (out / "muscles.csv").read_bytes() == (ref / "muscles.csv").read_bytes()
