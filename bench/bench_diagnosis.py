@@ -168,6 +168,7 @@ def run(quick: bool) -> dict:
         "phase1_sides_wall_s": t_sides, "phase2_cases_wall_s": t_cases, "wall_s": time.perf_counter() - t0,
         "workers": workers, "out_dir": str(base),
         "per_case_s": t_cases * workers / max(1, sum(j[1] for j in all_jobs)),
+        # gap_shrink_median: the held-out gap with the measurement noise taken out (diagnosis.blindcheck docstring)
         "targets": {"top1_accuracy": ">= 0.90", "magnitude_error_median": "<= 0.25", "gap_shrink_median": ">= 0.70",
                     "false_positive_rate": "<= 0.10"},
     })

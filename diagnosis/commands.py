@@ -356,6 +356,7 @@ def _blindcheck(args: argparse.Namespace) -> int:
                        voxel_mm=voxel_mm, mode=args.mode, case_set=args.case_set, cache_dir=args.out / "cache",
                        progress=_progress)
     print(f"blindcheck: top1 {s['top1_accuracy']:.2f}, top2 {s['top2_accuracy']:.2f}, magnitude error "
-          f"{s['magnitude_error_median']:.2f}, gap shrink {s['gap_shrink_median']:.2f}, false positives "
+          f"{s['magnitude_error_median']:.2f}, gap shrink {s['gap_shrink_median']:.2f} (noise taken out; raw RMSE "
+          f"{s['gap_shrink_raw_median']:.2f}), false positives "
           f"{s['false_positive_rate']:.2f}; {args.out / 'summary.json'}")
     return 0
