@@ -193,7 +193,7 @@ class EffectFit:
     #: the data want only at an implausible magnitude is reported but never taken as the explanation)
     credible: tuple[bool, ...] = ()
     #: RMS of the measurement uncertainty over the scored rows (percent of each measurement's scale): its own sd and
-    #: the measurement errors it shares with other rows (``measurement_variance``)
+    #: the measurement errors it shares with other rows (``Observations.measurement_sd``)
     heldout_noise_rms_pct: float = math.nan
 
     @property
@@ -359,15 +359,6 @@ def noise_removed_rms(rms_pct: float, noise_rms_pct: float) -> float:
     return math.sqrt(max(rms_pct**2 - noise_rms_pct**2, 0.0))
 
 
-def measurement_variance(obs: Observations) -> NDArray[np.float64]:
-    """Per observation, the variance of its measurement error (its sd^2 plus the shared measurement-error columns
-    of ``obs.anatomy``; the subject-variability columns are not measurement error), in its normalisation."""
-    var = obs.sd**2
-    if obs.anatomy is not None and obs.n_measurement_columns:
-        var = var + np.sum(obs.anatomy[:, : obs.n_measurement_columns] ** 2, axis=1)
-    return var
-
-
 def _rmse(x: NDArray) -> float:
     x = x[np.isfinite(x)]
     return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
@@ -434,7 +425,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     change = np.where(np.isfinite(change), change, 0.0)
     signal = float(change @ w_all @ change)
     per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
-    noise = 100.0 * np.sqrt(measurement_variance(obs)) / residual_scale(obs)
+    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
     noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
     studies = np.array(obs.study)
     study_rmse = study_maxdev = math.nan

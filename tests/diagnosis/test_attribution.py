@@ -11,7 +11,6 @@ from diagnosis.attribution import (
     collinear_pairs,
     fit_effects,
     greedy_combination,
-    measurement_variance,
     noise_removed_rms,
     rank_effects,
 )
@@ -64,10 +63,13 @@ def test_noise_removed_rms_is_an_unbiased_estimate_of_the_gap_without_the_noise(
     assert noise_removed_rms(3.0, float("nan")) == 3.0  # no noise estimate: the RMS itself
 
 
-def test_measurement_variance_adds_shared_measurement_errors_but_not_subject_variability():
+def test_the_noise_counts_shared_measurement_errors_but_not_subject_variability():
     obs = dataclasses.replace(_obs([1.0, 1.0, 1.0], 0.03), anatomy=np.array([[0.04, 1.0], [0.0, 1.0], [0.04, 1.0]]),
                               n_measurement_columns=1)
-    assert measurement_variance(obs) == pytest.approx([0.03**2 + 0.04**2, 0.03**2, 0.03**2 + 0.04**2])
+    assert obs.measurement_sd**2 == pytest.approx([0.03**2 + 0.04**2, 0.03**2, 0.03**2 + 0.04**2])
+    s = _surface("a", [0.0, 1.0], lambda t: 1.0 + 0.1 * t * np.linspace(0, 1, 8))
+    fit = fit_effects([s], obs, np.array([s.predictions[0][k] for k in obs.key]), n_bootstrap=0)
+    assert fit.heldout_noise_rms_pct == pytest.approx(100 * np.sqrt(np.mean(obs.measurement_sd**2)))  # values are 1
 
 
 def test_gap_shrink_takes_the_noise_out_of_the_held_out_rmse():
