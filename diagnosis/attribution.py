@@ -220,6 +220,12 @@ class EffectFit:
         the noise. NaN when the baseline itself is within the noise (there is no gap to shrink)."""
         return self.gap_shrink_if_noise_were(1.0)
 
+    @property
+    def gap_shrink_sd_smaller_larger(self) -> tuple[float, float]:
+        """``gap_shrink`` had the stated sd been ``NOISE_SD_SENSITIVITY`` smaller, and larger."""
+        return (self.gap_shrink_if_noise_were(1.0 - NOISE_SD_SENSITIVITY),
+                self.gap_shrink_if_noise_were(1.0 + NOISE_SD_SENSITIVITY))
+
     def gap_shrink_if_noise_were(self, factor: float) -> float:
         """``gap_shrink`` had the measurements' stated sd been ``factor`` times what it is: the estimate is only as
         good as the stated noise (an overstated sd hides gap, an understated one leaves noise in it)."""
@@ -255,8 +261,7 @@ class EffectFit:
             "heldout_shrink": self.shrink, "heldout_noise_rms_pct": self.heldout_noise_rms_pct,
             "heldout_gap_before_pct": self.heldout_gap_before_pct, "heldout_gap_after_pct": self.heldout_gap_after_pct,
             "heldout_gap_shrink": self.gap_shrink,
-            "heldout_gap_shrink_sd_smaller_larger": [self.gap_shrink_if_noise_were(1.0 - NOISE_SD_SENSITIVITY),
-                                                     self.gap_shrink_if_noise_were(1.0 + NOISE_SD_SENSITIVITY)],
+            "heldout_gap_shrink_sd_smaller_larger": list(self.gap_shrink_sd_smaller_larger),
             "passes_rule": self.attributed, "in_combination": bool(in_combination),
             "heldout_unsolved": self.heldout_unsolved,
             "heldout_chi2_before": self.heldout_chi2_before, "heldout_chi2_after": self.heldout_chi2_after,

@@ -161,6 +161,12 @@ class Diagnosis:
         ranked effect, which is where it is computed)."""
         return self.ranking[0].heldout_noise_rms_pct if self.ranking else math.nan
 
+    @property
+    def baseline_gap_pct(self) -> float:
+        """The baseline's RMSE with the measurement noise taken out (``noise_removed_rms``); the RMSE itself without
+        a noise estimate."""
+        return noise_removed_rms(self.baseline_rmse_pct, self.noise_rms_pct)
+
     def inseparable(self, name: str) -> tuple[tuple[str, float], ...]:
         """Effects the data cannot separate from ``name`` (``collinear``: |cos| of the standardised sensitivities
         above ``diagnosis.attribution.COLLINEAR_COS``), with the cosine."""
@@ -172,7 +178,7 @@ class Diagnosis:
             "invalid_reason": self.invalid_reason,
             "baseline": {"rmse_pct": self.baseline_rmse_pct, "max_abs_deviation_pct": self.baseline_maxdev_pct,
                          "noise_rms_pct": self.noise_rms_pct,
-                         "gap_pct": noise_removed_rms(self.baseline_rmse_pct, self.noise_rms_pct)},
+                         "gap_pct": self.baseline_gap_pct},
             "localisation": {"features": self.localisation.features, "levels": self.localisation.levels,
                              "residuals": self.localisation.residuals.to_dict("records")},
             "ranking": [f.to_dict(in_combination=self.in_combination(f)) for f in self.ranking],
@@ -296,7 +302,7 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
           f"Baseline (no effect): RMSE {_fmt(d.baseline_rmse_pct)}% and maximal |deviation| {_fmt(d.baseline_maxdev_pct)}% "
           "of the measured values, in each measurement's own normalisation"
           + (f"; the measurements' stated noise is {_fmt(d.noise_rms_pct)}% RMS, so the gap above the noise is "
-             f"{_fmt(noise_removed_rms(d.baseline_rmse_pct, d.noise_rms_pct))}% (sqrt(RMSE^2 - noise^2))."
+             f"{_fmt(d.baseline_gap_pct)}% (sqrt(RMSE^2 - noise^2))."
              if np.isfinite(d.noise_rms_pct) else "."), ""]
     if d.not_solved_cases:
         L += [f"Not solved by the baseline model (left out of the gap): {', '.join(d.not_solved_cases)}", ""]
@@ -356,7 +362,7 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
         fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)
         chi2 = (f"; held-out chi2 {fit_a.chi2:.1f} for n = {fit_a.n} (p = {fit_a.p_value:.2g}), largest |z| "
                 f"{fit_a.max_abs_z:.1f} at {' '.join(fit_a.worst)}" if fit_a is not None and fit_a.n else "")
-        lo, hi = (f.gap_shrink_if_noise_were(1.0 + k * NOISE_SD_SENSITIVITY) for k in (-1, 1))
+        lo, hi = f.gap_shrink_sd_smaller_larger
         L.append(f"- {mags}: held-out RMSE {_fmt(f.heldout_rmse_after_pct)}% (gap without the noise "
                  f"{_fmt(f.heldout_gap_before_pct)}% -> {_fmt(f.heldout_gap_after_pct)}%, shrink {_pct(f.gap_shrink)}; "
                  f"{_pct(lo)} / {_pct(hi)} were the stated sd {100 * NOISE_SD_SENSITIVITY:.0f}% smaller / larger), held-out max |dev| "
