@@ -61,7 +61,7 @@ RESULTS_DIR = Path(__file__).parent / "results"
 
 
 def _write_manifest(root: Path, n: int) -> Path:
-    from pipeline.run import default_inputs
+    from lumbarload.pipeline.run import default_inputs
 
     inputs = default_inputs(root / "phantom", patient_id="default")
     cols = ["patient_id", "ct", "masks", "subregions", "record"]
@@ -121,7 +121,7 @@ def _median(values):
 
 def measure_run(manifest, out: Path, dask: str | None, workers: int, options, progress: bool) -> dict:
     """One cohort run from an empty folder: wall times, start-up, steady throughput, CPU, stage breakdown."""
-    from cohorts.runner import run_cohort
+    from lumbarload.cohorts.runner import run_cohort
 
     shutil.rmtree(out, ignore_errors=True)
     n = len(manifest.entries)
@@ -244,8 +244,8 @@ def summarise(runs: dict[str, list[dict]], n: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Time the cohort runs; returns the runs, the speed-ups and the 1000-patient projections."""
-    from cohorts.manifest import read_manifest
-    from pipeline.run import RunOptions
+    from lumbarload.cohorts.manifest import read_manifest
+    from lumbarload.pipeline.run import RunOptions
 
     n = int(os.environ.get("LUMBARLOAD_BENCH_COHORT_N", 8 if quick else 100))
     repeats = int(os.environ.get("LUMBARLOAD_BENCH_COHORT_REPEATS", 2 if quick else 1))

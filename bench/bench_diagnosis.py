@@ -38,8 +38,14 @@ CHUNKS_PER_SUBJECT = 2
 
 def _side(args):
     mode, k, case_set, base = args
-    from diagnosis.blindcheck import BLIND_VOXEL_MM, blind_cases, blind_options, diagnosis_side, pool_size
-    from diagnosis.effects import select_effects
+    from lumbarload.diagnosis.blindcheck import (
+        BLIND_VOXEL_MM,
+        blind_cases,
+        blind_options,
+        diagnosis_side,
+        pool_size,
+    )
+    from lumbarload.diagnosis.effects import select_effects
 
     t0 = time.perf_counter()
     side = diagnosis_side(mode, k, base / "sides" / f"{mode}_{case_set}_{k}", cases=blind_cases(case_set),
@@ -51,7 +57,7 @@ def _side(args):
 
 def _cases(args):
     mode, n, seed, subjects, out, cache = args
-    from diagnosis.blindcheck import run_blindcheck
+    from lumbarload.diagnosis.blindcheck import run_blindcheck
 
     t0 = time.perf_counter()
     s = run_blindcheck(n, seed, out, mode=mode, subjects=subjects, cache_dir=cache)  # the mode's pool_size
@@ -61,8 +67,8 @@ def _cases(args):
 def _merge(jobs, outs, mode):
     import pandas as pd
 
-    from diagnosis.blindcheck import median_thresholds, summarise
-    from diagnosis.effects import select_effects
+    from lumbarload.diagnosis.blindcheck import median_thresholds, summarise
+    from lumbarload.diagnosis.effects import select_effects
 
     rows = pd.concat([pd.read_csv(j[4] / "cases.csv") for j in jobs]).to_dict("records")
     per = {}
@@ -87,8 +93,8 @@ def summarise_dir(base: str | Path, mode: str = "patient") -> dict:
     limits from phase 1 (sides.json)."""
     import pandas as pd
 
-    from diagnosis.blindcheck import median_thresholds, summarise
-    from diagnosis.effects import select_effects
+    from lumbarload.diagnosis.blindcheck import median_thresholds, summarise
+    from lumbarload.diagnosis.effects import select_effects
 
     base = Path(base)
     rows = []
@@ -104,8 +110,8 @@ def summarise_dir(base: str | Path, mode: str = "patient") -> dict:
 
 
 def run(quick: bool) -> dict:
-    from diagnosis.blindcheck import format_summary
     from lumbarload.atomic import write_text_atomic
+    from lumbarload.diagnosis.blindcheck import format_summary
 
     base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_diagnosis_"))
     n_main = 12 if quick else int(os.environ.get("LUMBARLOAD_BENCH_N", N_CASES))

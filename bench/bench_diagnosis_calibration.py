@@ -33,7 +33,7 @@ N_NOISE_DRAWS = 25
 def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
     """Pool phantom ``m``: predictions of its CT-built model (nominal, own strength draw, ``n_draws`` uncertainty
     draws) and of its ground-truth model."""
-    from diagnosis.blindcheck import (
+    from lumbarload.diagnosis.blindcheck import (
         BLIND_VOXEL_MM,
         UNCERTAINTY_SEED,
         build_subject,
@@ -42,7 +42,7 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
         strength_seed,
         uncertainty_pool,
     )
-    from diagnosis.model import Variant, predict
+    from lumbarload.diagnosis.model import Variant, predict
 
     ct = build_subject(m, sdir, voxel_mm=BLIND_VOXEL_MM, options=options, perturb=False)
     truth = build_truth_subject(m, sdir, voxel_mm=BLIND_VOXEL_MM, options=options, ct_pm=ct)
@@ -57,9 +57,9 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
 def _score(samples, rng, cases, n_noise: int) -> tuple[list[dict], dict]:
     """No-effect data sets of every sample (name, data predictions, diagnosed predictions, pool predictions) with the
     blind check's noise, their baseline adequacy per weight (``WEIGHTS``), and the summary per weight."""
-    from diagnosis.attribution import ADEQUACY_ALPHA, baseline_adequacy
-    from diagnosis.blindcheck import NOISE_REL, synthetic_measurements
-    from diagnosis.model import observations, prediction_vector, with_anatomy
+    from lumbarload.diagnosis.attribution import ADEQUACY_ALPHA, baseline_adequacy
+    from lumbarload.diagnosis.blindcheck import NOISE_REL, synthetic_measurements
+    from lumbarload.diagnosis.model import observations, prediction_vector, with_anatomy
 
     rows = []
     for name, data, diagnosed, pool in samples:
@@ -88,7 +88,7 @@ def _score(samples, rng, cases, n_noise: int) -> tuple[list[dict], dict]:
 
 def _patient_samples(n_pool: int, sdir: Path, cases, options):
     """Patient mode: each pool phantom's truth data against its CT-built model, pool from the other phantoms."""
-    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, with_extraction_error
+    from lumbarload.diagnosis.blindcheck import ANATOMY_POOL_OFFSET, with_extraction_error
 
     phantoms = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
     preds = {m: _predictions(m, sdir, cases, options, n_pool - 1) for m in phantoms}
@@ -104,8 +104,13 @@ def _patient_samples(n_pool: int, sdir: Path, cases, options):
 def _reference_samples(n_pool: int, sdir: Path, cases, options):
     """Reference mode: each pool subject's CT-built model (perturbed strengths, as the blind check's reference-mode
     data) against the reference subject, pool from the other subjects, as ``diagnosis_side`` builds it."""
-    from diagnosis.blindcheck import ANATOMY_POOL_OFFSET, BLIND_VOXEL_MM, anatomy_pool, build_subject
-    from diagnosis.model import Variant, predict
+    from lumbarload.diagnosis.blindcheck import (
+        ANATOMY_POOL_OFFSET,
+        BLIND_VOXEL_MM,
+        anatomy_pool,
+        build_subject,
+    )
+    from lumbarload.diagnosis.model import Variant, predict
 
     reference = predict(Variant(build_subject(-1, sdir, voxel_mm=BLIND_VOXEL_MM, options=options), cases, options))
     preds = anatomy_pool(n_pool, sdir, cases=cases, options=options, voxel_mm=BLIND_VOXEL_MM)
@@ -114,9 +119,9 @@ def _reference_samples(n_pool: int, sdir: Path, cases, options):
 
 
 def run(quick: bool) -> dict:
-    from diagnosis.attribution import ADEQUACY_ALPHA
-    from diagnosis.blindcheck import blind_cases, blind_options, pool_size
-    from diagnosis.model import POOL_INDEPENDENT_VARIANCE
+    from lumbarload.diagnosis.attribution import ADEQUACY_ALPHA
+    from lumbarload.diagnosis.blindcheck import blind_cases, blind_options, pool_size
+    from lumbarload.diagnosis.model import POOL_INDEPENDENT_VARIANCE
 
     t0 = time.perf_counter()
     cases, options = tuple(blind_cases("deep")), blind_options("deep")

@@ -59,7 +59,7 @@ def _text_body(suffix: str, loader):
 
 
 def _nifti_body(blob_suffix) -> str:
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.io import load_inputs, read_ct
     from tests.faults.test_fuzz import _call
 
     blob, suffix = blob_suffix
@@ -70,7 +70,7 @@ def _nifti_body(blob_suffix) -> str:
 
 
 def _dicom_body(blobs) -> str:
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
     from tests.faults.test_fuzz import _call
 
     with tempfile.TemporaryDirectory() as d:
@@ -112,9 +112,9 @@ def _phantoms(n: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Fuzz statistics per loader and the random-phantom property statistics."""
-    from cohorts.manifest import read_manifest
-    from landmarks.io import load_record
-    from pipeline.loadcases import load_catalogue
+    from lumbarload.cohorts.manifest import read_manifest
+    from lumbarload.landmarks.io import load_record
+    from lumbarload.pipeline.loadcases import load_catalogue
     from tests.faults.test_fuzz import csv_documents, nifti_files, toml_documents
 
     n = FUZZ_CASES["quick" if quick else "full"]

@@ -23,7 +23,7 @@ VOXEL_MM = 2.5
 
 def run(quick: bool) -> dict:
     """Outcome per combination, counts and the time (see the module docstring)."""
-    import phantom
+    from lumbarload import phantom
     from tests.faults.test_property import check_one_phantom
 
     outcomes: dict[str, str] = {}

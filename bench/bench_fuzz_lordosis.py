@@ -22,10 +22,10 @@ COMPLIANCE_DEG = (0.0, 2.0)
 
 def run(quick: bool) -> dict:
     """The sweep (see the module docstring)."""
-    import phantom
-    from pipeline.loadcases import select_load_cases
-    from pipeline.mechanics import solve_load_cases
-    from pipeline.run import RunOptions, build_patient_model
+    from lumbarload import phantom
+    from lumbarload.pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.mechanics import solve_load_cases
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
     from tests.faults.test_property import _write_minimal
 
     cases = select_load_cases(CASES)

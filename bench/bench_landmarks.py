@@ -30,7 +30,7 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
     import nibabel as nib
     import numpy as np
 
-    import phantom
+    from lumbarload import phantom
 
     params = phantom.default_params().replace(voxel_size_mm=(voxel_mm,) * 3, top_vertebra="T11")
     ph = phantom.generate_phantom(params)
@@ -59,7 +59,7 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
         full[dst] = np.asarray(arr)[src]
         nib.save(nib.Nifti1Image(full, aff), out / name)
     # the same case as a TotalSegmentator per-class folder (vertebrae, sacrum and the phantom's structures)
-    from landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+    from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
 
     ts = out / "totalseg"
     ts.mkdir()
@@ -113,7 +113,7 @@ def _vm_hwm_mb() -> float:
 def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) -> None:
     """Child process: peak RSS (MB) of one ``load_inputs`` call, with the session-1 copies when ``legacy``
     (VerSe masks + subregions), or of the TotalSegmentator folder with ``totalseg``."""
-    from landmarks import io, types, validate
+    from lumbarload.landmarks import io, types, validate
 
     if legacy:
         validate.present_labels = _legacy_present_labels
@@ -170,11 +170,11 @@ def load_memory_comparison(case_dir: str, repeats: int = 1) -> dict:
 def run(quick: bool) -> dict:
     """Per-stage times (s) and peak memory (MB); see the module docstring."""
     from bench.harness import peak_rss_mb
-    from landmarks.extract import extract_landmarks
-    from landmarks.io import load_inputs, load_record
-    from landmarks.labels import VertebraLevel
-    from landmarks.mass import compute_segment_masses
-    from landmarks.subregions import derive_subregions
+    from lumbarload.landmarks.extract import extract_landmarks
+    from lumbarload.landmarks.io import load_inputs, load_record
+    from lumbarload.landmarks.labels import VertebraLevel
+    from lumbarload.landmarks.mass import compute_segment_masses
+    from lumbarload.landmarks.subregions import derive_subregions
 
     voxel, shape = (1.6, (256, 256, 200)) if quick else (0.8, (512, 512, 400))
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:

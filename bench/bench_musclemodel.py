@@ -13,11 +13,11 @@ import time
 import numpy as np
 
 from bench.harness import median_time_s
-from musclemodel.dynamics import joint_loads_required
-from musclemodel.geometry import moment_arm_matrix_m
-from musclemodel.model import build_model
-from musclemodel.posture import pose
-from musclemodel.types import LoadCase
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.geometry import moment_arm_matrix_m
+from lumbarload.musclemodel.model import build_model
+from lumbarload.musclemodel.posture import pose
+from lumbarload.musclemodel.types import LoadCase
 
 #: 20 load cases spanning the catalogue's range (flexion, bending, rotation, arms, hand loads).
 LOAD_CASES: tuple[LoadCase, ...] = tuple(
@@ -38,11 +38,11 @@ LOAD_CASES: tuple[LoadCase, ...] = tuple(
 def _inputs():
     """(landmarks, masses, muscles or None, ligaments or None, description)."""
     try:
-        from phantom.generate import generate_phantom
-        from phantom.params import default_params
-        from phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
+        from lumbarload.phantom.generate import generate_phantom
+        from lumbarload.phantom.params import default_params
+        from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
     except ImportError:
-        from musclemodel.chain import build_chain
+        from lumbarload.musclemodel.chain import build_chain
         from tests.musclemodel.test_chain import synthetic_case
         from tests.musclemodel.test_contact import random_elements
 

@@ -18,7 +18,7 @@ def _size_mb(folder: Path) -> float:
 
 
 def _case(params, repeats: int) -> dict:
-    from phantom import generate_phantom, write_phantom
+    from lumbarload.phantom import generate_phantom, write_phantom
 
     timing = median_time_s(lambda: generate_phantom(params), repeats=repeats, warmup=0)
     ph = generate_phantom(params)
@@ -42,7 +42,7 @@ def _case(params, repeats: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Generation and write times (s) and size on disk (MB) at 1.5 mm (default) and 1.0 mm."""
-    from phantom import default_params
+    from lumbarload.phantom import default_params
 
     base = default_params()
     results = {"default_1p5mm": _case(base, repeats=1 if quick else 3)}

@@ -78,7 +78,7 @@ def _subreg_path(files):
 
 def _prepare(kind: str, quick: bool, tmp: str, queue) -> None:
     """Write the phantom (and the resampled big grid) into ``tmp``; runs in its own process."""
-    from phantom import write_default_phantom
+    from lumbarload.phantom import write_default_phantom
 
     tmp = Path(tmp)
     files = write_default_phantom(tmp / "phantom")
@@ -110,7 +110,7 @@ def _scenario(spec: dict, tmp: str, queue) -> None:
     """Time one run_patient in a fresh process and report its wall and CPU times, peak memory and stages."""
     import resource
 
-    from pipeline.run import PatientInputs, RunOptions, run_patient
+    from lumbarload.pipeline.run import PatientInputs, RunOptions, run_patient
 
     def opt(k):
         return Path(spec[k]) if spec.get(k) else None

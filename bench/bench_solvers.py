@@ -16,9 +16,9 @@ import time
 import numpy as np
 
 from bench.harness import interleaved
-from solvers import StaticOptimizer
-from solvers.slsqp import solve_slsqp_multistart
-from solvers.synthetic import random_batch
+from lumbarload.solvers import StaticOptimizer
+from lumbarload.solvers.slsqp import solve_slsqp_multistart
+from lumbarload.solvers.synthetic import random_batch
 
 N_FASCICLES = 210
 N_CASES = 20

@@ -2,7 +2,7 @@
 
 - ``cohorts.manifest``: ``read_manifest(path) -> Manifest`` (CSV/TSV, validated as a whole; ``ManifestError``
   lists every problem); a ``ManifestEntry`` is a ``pipeline.run.PatientInputs`` (``entry.inputs``) plus the
-  manifest line and extra columns; ``python -m cohorts.manifest list|check FILE`` for make.
+  manifest line and extra columns; ``python -m lumbarload.cohorts.manifest list|check FILE`` for make.
 - ``cohorts.runner``: ``run_cohort(manifest, out_dir, *, workers=1, dask=None, options=None, run_fn=None,
   progress=True) -> CohortResult`` on a local process pool or Dask (``"local"`` or a scheduler address);
   ``process_patient`` is the unit of work (one patient, its log, its failure record, an outcome with stage
@@ -10,5 +10,5 @@
 - ``cohorts.aggregate``: ``aggregate(out_dir, manifest=None) -> AggregateResult`` writing
   ``cohort_loads.parquet|csv``, ``cohort_summary.csv``, ``failures.csv`` and figures.
 - ``cohorts.commands``: ``lumbarload cohort``, ``lumbarload cohort-one`` (one make target, also
-  ``python -m cohorts.one``) and ``lumbarload cohort-aggregate``; ``cohorts/cohort.mk``: ``make cohort``.
+  ``python -m lumbarload.cohorts.one``) and ``lumbarload cohort-aggregate``; ``cohorts/cohort.mk``: ``make cohort``.
 """

@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cohorts.manifest import RECORD_COLUMNS, Manifest
-from cohorts.runner import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR
-from landmarks.errors import BadInputError
 from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.cohorts.manifest import RECORD_COLUMNS, Manifest
+from lumbarload.cohorts.runner import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR
+from lumbarload.landmarks.errors import BadInputError
 
 logger = logging.getLogger(__name__)
 
@@ -225,7 +225,7 @@ def _resolved_record(entry) -> dict[str, object]:
     values = entry.record_values()
     if entry.inputs.record is None:
         return values
-    from pipeline.run import resolve_record
+    from lumbarload.pipeline.run import resolve_record
 
     try:
         rec = resolve_record(entry.inputs)

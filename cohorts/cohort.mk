@@ -24,19 +24,19 @@ COHORT_DEPS    ?= $(STAMP)
 COHORT_ONE_ARGS = $(if $(LOAD_CASES),--load-cases '$(LOAD_CASES)') $(COHORT_ARGS)
 
 ifneq ($(strip $(MANIFEST)),)
-COHORT_IDS     := $(shell $(COHORT_PY) -m cohorts.manifest list '$(MANIFEST)' 2>/dev/null)
+COHORT_IDS     := $(shell $(COHORT_PY) -m lumbarload.cohorts.manifest list '$(MANIFEST)' 2>/dev/null)
 COHORT_TARGETS := $(COHORT_IDS:%=$(OUT)/patients/%/provenance.json)
 
 $(OUT)/patients/%/provenance.json: $(MANIFEST)
 	@echo "cohort: patient $*"
-	@$(COHORT_PY) -m cohorts.one '$(MANIFEST)' '$*' --out '$(OUT)' $(COHORT_ONE_ARGS) 2>>'$(OUT)/logs/$*.log' \
+	@$(COHORT_PY) -m lumbarload.cohorts.one '$(MANIFEST)' '$*' --out '$(OUT)' $(COHORT_ONE_ARGS) 2>>'$(OUT)/logs/$*.log' \
 	  || { echo "cohort: patient $* FAILED (see $(OUT)/logs/$*.log)" >&2; exit 1; }
 endif
 
 cohort: $(COHORT_DEPS)
 	@test -n '$(strip $(MANIFEST))' -a -n '$(strip $(OUT))' \
 	  || { echo 'usage: make cohort MANIFEST=cohort.csv OUT=results/cohort [-j N]' >&2; exit 2; }
-	@$(COHORT_PY) -m cohorts.manifest check '$(MANIFEST)'
+	@$(COHORT_PY) -m lumbarload.cohorts.manifest check '$(MANIFEST)'
 	@mkdir -p '$(OUT)/patients' '$(OUT)/logs' '$(OUT)/failures'
 	-@$(MAKE) --no-print-directory -k cohort-patients MANIFEST='$(MANIFEST)' OUT='$(OUT)' COHORT_DEPS=
 	$(COHORT_PY) -m lumbarload.cli cohort-aggregate '$(OUT)' --manifest '$(MANIFEST)'

@@ -13,7 +13,7 @@ EXIT_PATIENT_FAILED = 1
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
-    from pipeline.commands import CRITERIA, CRITERION_HELP
+    from lumbarload.pipeline.commands import CRITERIA, CRITERION_HELP
 
     p.add_argument("--criterion", choices=CRITERIA, default=None,
                    help=CRITERION_HELP.replace("(Lerchl 2022, default)", "(Lerchl 2022, the pipeline's default)"))
@@ -22,7 +22,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace):
     """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
-    from pipeline.run import RunOptions
+    from lumbarload.pipeline.run import RunOptions
 
     load_cases = args.load_cases
     if load_cases is not None and Path(load_cases).is_file():
@@ -37,8 +37,8 @@ def options_from_args(args: argparse.Namespace):
 
 
 def _cmd_cohort(args: argparse.Namespace) -> int:
-    from cohorts.manifest import read_manifest
-    from cohorts.runner import run_cohort
+    from lumbarload.cohorts.manifest import read_manifest
+    from lumbarload.cohorts.runner import run_cohort
 
     manifest = read_manifest(args.manifest)
     result = run_cohort(
@@ -62,8 +62,8 @@ def _cmd_cohort(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_one(args: argparse.Namespace) -> int:
-    from cohorts.manifest import read_manifest
-    from cohorts.runner import PatientFunctions, process_patient
+    from lumbarload.cohorts.manifest import read_manifest
+    from lumbarload.cohorts.runner import PatientFunctions, process_patient
 
     manifest = read_manifest(args.manifest)
     try:
@@ -87,8 +87,8 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_aggregate(args: argparse.Namespace) -> int:
-    from cohorts.aggregate import aggregate
-    from cohorts.manifest import read_manifest
+    from lumbarload.cohorts.aggregate import aggregate
+    from lumbarload.cohorts.manifest import read_manifest
 
     manifest = read_manifest(args.manifest) if args.manifest else None
     result = aggregate(Path(args.out), manifest)

@@ -23,8 +23,8 @@ manifest's folder. Any other column is carried through to the cohort tables as a
 study group), unless it looks like a misspelt known column, which is reported. Every problem of the
 whole file is collected and raised in one ``ManifestError``.
 
-``python -m cohorts.manifest list FILE`` prints the patient ids (one per line, for make);
-``python -m cohorts.manifest check FILE`` validates and exits 2 listing every problem.
+``python -m lumbarload.cohorts.manifest list FILE`` prints the patient ids (one per line, for make);
+``python -m lumbarload.cohorts.manifest check FILE`` validates and exits 2 listing every problem.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
-from landmarks.errors import BadInputError
-from pipeline.run import PatientInputs
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.run import PatientInputs
 
 #: Allowed patient ids: folder-, make- and shell-safe.
 PATIENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -55,7 +55,7 @@ PATH_COLUMNS: dict[str, tuple[str, ...]] = {
 }
 REQUIRED_COLUMNS: tuple[str, ...] = ("patient_id", "ct", "masks")
 #: Record columns with their plausible ranges (inclusive), units in the names; the same as the record
-#: reader's ``landmarks.io.RECORD_RANGES`` (kept here so ``python -m cohorts.manifest list`` stays light).
+#: reader's ``landmarks.io.RECORD_RANGES`` (kept here so ``python -m lumbarload.cohorts.manifest list`` stays light).
 RANGE_COLUMNS: dict[str, tuple[float, float]] = {
     "height_m": (0.9, 2.5),
     "body_mass_kg": (25.0, 350.0),
@@ -321,8 +321,8 @@ def read_manifest(path: str | Path) -> Manifest:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cohorts.manifest {list,check} FILE``; exit 2 with every problem on a bad manifest."""
-    parser = argparse.ArgumentParser(prog="python -m cohorts.manifest", description=__doc__.splitlines()[0])
+    """``python -m lumbarload.cohorts.manifest {list,check} FILE``; exit 2 with every problem on a bad manifest."""
+    parser = argparse.ArgumentParser(prog="python -m lumbarload.cohorts.manifest", description=__doc__.splitlines()[0])
     parser.add_argument("action", choices=("list", "check"), help="list: print patient ids; check: validate")
     parser.add_argument("manifest", type=Path)
     args = parser.parse_args(argv)

@@ -1,4 +1,4 @@
-"""``python -m cohorts.one MANIFEST PATIENT_ID --out DIR [...]``: one make target (same as ``lumbarload cohort-one``)."""
+"""``python -m lumbarload.cohorts.one MANIFEST PATIENT_ID --out DIR [...]``: one make target (same as ``lumbarload cohort-one``)."""
 
 from __future__ import annotations
 

@@ -47,9 +47,9 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from cohorts.manifest import Manifest, ManifestEntry
-from landmarks.errors import BadInputError
 from lumbarload.atomic import write_text_atomic
+from lumbarload.cohorts.manifest import Manifest, ManifestEntry
+from lumbarload.landmarks.errors import BadInputError
 
 logger = logging.getLogger(__name__)
 
@@ -70,14 +70,14 @@ SINGLE_THREAD_ENV: dict[str, str] = {
 }
 #: Modules a pipeline worker imports once when it starts (not inside the first patient's timings).
 PIPELINE_WARM_IMPORTS: tuple[str, ...] = (
-    "pipeline.run",
-    "pipeline.loadcases",
-    "pipeline.mechanics",
-    "pipeline.outputs",
-    "pipeline.landmark_outputs",
-    "landmarks.io",
-    "landmarks.extract",
-    "landmarks.mass",
+    "lumbarload.pipeline.run",
+    "lumbarload.pipeline.loadcases",
+    "lumbarload.pipeline.mechanics",
+    "lumbarload.pipeline.outputs",
+    "lumbarload.pipeline.landmark_outputs",
+    "lumbarload.landmarks.io",
+    "lumbarload.landmarks.extract",
+    "lumbarload.landmarks.mass",
     "pinocchio",
     "cvxpy",
     "clarabel",
@@ -129,7 +129,7 @@ class PatientFunctions:
         given = (run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)
         if all(g is not None for g in given):
             return cls(run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)  # type: ignore[arg-type]
-        from pipeline import run as prun
+        from lumbarload.pipeline import run as prun
 
         return cls(
             run=run_fn or prun.run_patient,
@@ -554,7 +554,7 @@ def run_cohort(
     out_dir = Path(out_dir).resolve()  # workers may run elsewhere (Dask): absolute paths only
     fns = patient_functions or PatientFunctions.from_pipeline(run_fn)
     if options is None:
-        from pipeline.run import RunOptions
+        from lumbarload.pipeline.run import RunOptions
 
         options = RunOptions()
     entries = manifest.entries
@@ -595,7 +595,7 @@ def run_cohort(
     agg = None
     t1 = time.perf_counter()
     if aggregate:
-        from cohorts.aggregate import aggregate as do_aggregate
+        from lumbarload.cohorts.aggregate import aggregate as do_aggregate
 
         agg = do_aggregate(out_dir, manifest, figures=aggregate_figures)
     return CohortResult(

@@ -29,9 +29,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnosis.effects import Effect
-from diagnosis.model import Observations, Predictions, Variant, predict, prediction_vector, residual_scale
-from landmarks.errors import BadInputError
+from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.model import (
+    Observations,
+    Predictions,
+    Variant,
+    predict,
+    prediction_vector,
+    residual_scale,
+)
+from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 

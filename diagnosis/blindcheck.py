@@ -77,10 +77,15 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnosis.attribution import ADEQUACY_ALPHA, MIN_SIGNAL_CHI2, NOISE_SD_SENSITIVITY, response_surfaces
-from diagnosis.diagnose import diagnose
-from diagnosis.effects import Effect
-from diagnosis.measurements import (
+from lumbarload.diagnosis.attribution import (
+    ADEQUACY_ALPHA,
+    MIN_SIGNAL_CHI2,
+    NOISE_SD_SENSITIVITY,
+    response_surfaces,
+)
+from lumbarload.diagnosis.diagnose import diagnose
+from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.measurements import (
     ACTIVATION_PREFIX,
     MEASUREMENT_COLUMNS,
     STANDING_CASE,
@@ -88,7 +93,14 @@ from diagnosis.measurements import (
     validate_table,
     write_measurements,
 )
-from diagnosis.model import Variant, observations, predict, prediction_vector, residual_scale, with_anatomy
+from lumbarload.diagnosis.model import (
+    Variant,
+    observations,
+    predict,
+    prediction_vector,
+    residual_scale,
+    with_anatomy,
+)
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +151,8 @@ _DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_1
 
 def blind_cases(case_set: str = "deep"):
     """The load cases of the blind check (``CASE_SETS``; standing first)."""
-    from musclemodel.types import LoadCase
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.musclemodel.types import LoadCase
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     if case_set not in CASE_SETS:
         raise MeasurementError("case_set", f"unknown blind case set {case_set!r}", f"use one of {', '.join(CASE_SETS)}")
@@ -159,7 +171,7 @@ def blind_cases(case_set: str = "deep"):
 def blind_options(case_set: str = "deep"):
     """``RunOptions`` of every model run of the blind check (generation and diagnosis alike): no reserves, no
     CT muscle individualisation, posture compliance ``POSTURE_COMPLIANCE_DEG`` for the deep set (0: shallow)."""
-    from pipeline.run import RunOptions
+    from lumbarload.pipeline.run import RunOptions
 
     return RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False,
                       posture_compliance_deg=POSTURE_COMPLIANCE_DEG if case_set == "deep" else 0.0)
@@ -167,7 +179,7 @@ def blind_options(case_set: str = "deep"):
 
 def subject_params(k: int, *, voxel_mm: float):
     """Phantom parameters of pool subject ``k`` (k = -1: the diagnosis/reference subject)."""
-    from pipeline.generic import scaled_params
+    from lumbarload.pipeline.generic import scaled_params
 
     base = scaled_params(sex="male", height_m=1.75, body_mass_kg=70.0, voxel_mm=voxel_mm)
     if k < 0:
@@ -190,7 +202,7 @@ def perturb_strengths(pm, seed: int, sd: float = STRENGTH_SD):
 
 
 def _phantom(k: int, cache_dir: Path, voxel_mm: float):
-    from phantom import generate_phantom, write_phantom
+    from lumbarload.phantom import generate_phantom, write_phantom
 
     d = Path(cache_dir) / ("reference" if k < 0 else f"subject_{k:02d}")
     ph = generate_phantom(subject_params(k, voxel_mm=voxel_mm))
@@ -210,7 +222,7 @@ def subject_inputs(files, patient_id: str):
     extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
     import dataclasses as dc
 
-    from pipeline.run import _inputs_from_phantom_files
+    from lumbarload.pipeline.run import _inputs_from_phantom_files
 
     inputs = _inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
     return dc.replace(inputs, subregions=Path(files.verse_subregions))
@@ -220,7 +232,7 @@ def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb:
     """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks
     (``subject_inputs``, written once into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle
     strengths unless ``perturb`` is False."""
-    from pipeline.run import build_patient_model
+    from lumbarload.pipeline.run import build_patient_model
 
     _, files, d = _phantom(k, cache_dir, voxel_mm)
     pm = build_patient_model(subject_inputs(files, d.name), options, timings={})
@@ -231,9 +243,9 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses (``phantom.truth``)
     instead of those extracted from its CT, muscle strengths perturbed per group (the same draw as
     ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
-    from phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
-    from pipeline.mechanics import build_patient_spine_model
-    from pipeline.run import build_patient_model
+    from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
+    from lumbarload.pipeline.mechanics import build_patient_spine_model
+    from lumbarload.pipeline.run import build_patient_model
 
     d = Path(cache_dir) / f"subject_{k:02d}"
     if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
@@ -275,7 +287,7 @@ def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
 
 def _surface_at(s, obs, value: float) -> NDArray:
     """Reference-subject prediction vector of surface ``s`` at ``value`` (linear between grid points)."""
-    from diagnosis.attribution import _interp_rows
+    from lumbarload.diagnosis.attribution import _interp_rows
 
     mat = s.matrix(obs)
     if s.effect.discrete:
@@ -286,7 +298,7 @@ def _surface_at(s, obs, value: float) -> NDArray:
 def expected_signal(surfaces, truth, base_vec, obs) -> tuple[float, NDArray]:
     """Generalised chi^2 (covariance of ``obs``) of the change the true effects make on the reference subject,
     and that oracle prediction (reference + sum of the true changes, first order)."""
-    from diagnosis.attribution import _weights
+    from lumbarload.diagnosis.attribution import _weights
 
     change = np.zeros(len(obs))
     for t in truth:
@@ -300,7 +312,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
     """Cosine between every two effects' changes after whitening with the residual covariance (noise + subject
     variability), each effect at both ends of its literature range (``name(below)`` / ``name(above)``, ends
     equal to neutral skipped): near +-1 the measurement set cannot tell the two apart. ``"a|b" -> cos``."""
-    from diagnosis.attribution import _weights
+    from lumbarload.diagnosis.attribution import _weights
 
     chol = np.linalg.cholesky(_weights(obs, np.arange(len(obs))))
     vecs = {}
@@ -321,7 +333,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
 def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> dict[str, dict[str, float]]:
     """Per effect and direction ("below"/"above" neutral) the departure at which the reference subject's
     change reaches ``limit`` (generalised chi^2, covariance of ``obs_like``); inf: never in the literature range."""
-    from diagnosis.attribution import _interp_rows, _weights
+    from lumbarload.diagnosis.attribution import _interp_rows, _weights
 
     w = _weights(obs_like, np.arange(len(obs_like)))
     out = {}
@@ -546,8 +558,8 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     the diagnosed model, each with one pool phantom's extraction error, in ``patient`` mode); ``cache_dir``: shared
     cache of the diagnosis sides' surfaces.
     """
-    from diagnosis.effects import select_effects
     from lumbarload.atomic import strict_json, write_text_atomic
+    from lumbarload.diagnosis.effects import select_effects
 
     if mode not in MODES:
         raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")

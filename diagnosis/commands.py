@@ -79,7 +79,7 @@ PATIENT_LAYOUT = ("ct.nii.gz; masks as verse/seg-vert_msk.nii.gz (subregions ver
 
 def _one(folder: Path, stem: str) -> Path | None:
     """The single NIfTI file ``*<stem>.nii.gz`` / ``*<stem>.nii`` of ``folder`` (None: none; several: refused)."""
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     found = sorted(f for ext in (".nii.gz", ".nii") for f in folder.glob(f"*{stem}{ext}")
                    if not f.name.startswith(".")) if folder.is_dir() else []
@@ -96,8 +96,8 @@ def patient_folder_inputs(folder: Path):
     with its subregion mask (when present), else the TotalSegmentator folder, else the multilabel file; the
     record when present (else sex, height and mass come from the CT). Patient id: the folder's name.
     """
-    from landmarks.errors import BadInputError
-    from pipeline.run import PatientInputs
+    from lumbarload.landmarks.errors import BadInputError
+    from lumbarload.pipeline.run import PatientInputs
 
     fix = f"give a folder with {PATIENT_LAYOUT}, or --masks MASKS [--ct CT]"
     if not folder.is_dir():
@@ -123,7 +123,7 @@ def patient_folder_inputs(folder: Path):
 
 def _check_number(option: str, value: float, lo: float, hi: float, *, lo_open: bool = False, fix: str = "") -> None:
     """Refuse an option value outside [lo, hi] (``lo_open``: (lo, hi]) or not finite."""
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
     if not ok:
@@ -143,8 +143,8 @@ def diagnose_effects(spec: str, sigma_max_mpa: float) -> tuple:
     another base stress its values would mean something else. Named explicitly it is refused; with ``all`` it is
     left out, and said so.
     """
-    from diagnosis.effects import MaxMuscleStress, select_effects
-    from landmarks.errors import BadInputError
+    from lumbarload.diagnosis.effects import MaxMuscleStress, select_effects
+    from lumbarload.landmarks.errors import BadInputError
 
     effects = _unique(select_effects(spec))
     if not effects:
@@ -164,8 +164,8 @@ def diagnose_effects(spec: str, sigma_max_mpa: float) -> tuple:
 
 def diagnose_subject(args: argparse.Namespace):
     """``PatientInputs`` of ``--patient`` or ``--masks`` (None: the reference subject, written later)."""
-    from landmarks.errors import BadInputError
-    from pipeline.run import PatientInputs
+    from lumbarload.landmarks.errors import BadInputError
+    from lumbarload.pipeline.run import PatientInputs
 
     given = [o for o, v in (("--ct", args.ct), ("--subregions", args.subregions), ("--record", args.record))
              if v is not None]
@@ -190,7 +190,7 @@ REPORT_FILES: tuple[str, ...] = ("gap_report.md", "gap_report.json", "residuals_
 def check_report_folder(out: Path) -> None:
     """Refuse an ``--out`` that cannot be written, or that holds anything but an earlier diagnose report (it is
     replaced as a whole, so other files there would be lost)."""
-    from pipeline.run import OutputFolderError, check_output_folder
+    from lumbarload.pipeline.run import OutputFolderError, check_output_folder
 
     check_output_folder(out)
     if out.is_dir():
@@ -213,8 +213,8 @@ def with_absolute_readings(m, which: str):
     """``m`` with its standing-normalised IDP readings also compared in MPa (``ABSOLUTE_IDP_CHOICES``); unchanged
     when it has none (or ``which`` is none, or the standing reading is missing for ``standing``). What
     ``diagnose --absolute-idp`` does, and the three comparisons of ``python -m bench diagnosis_wilke``."""
-    from diagnosis.measurements import STANDING_CASE
-    from diagnosis.model import with_absolute_idp
+    from lumbarload.diagnosis.measurements import STANDING_CASE
+    from lumbarload.diagnosis.model import with_absolute_idp
 
     t = m.table
     idp = t[(t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")]
@@ -228,7 +228,7 @@ def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int) -> 
     phantoms of ``full`` are built in a temporary folder that is removed afterwards."""
     import tempfile
 
-    from diagnosis.blindcheck import UNCERTAINTY_SEED, uncertainty_pool
+    from lumbarload.diagnosis.blindcheck import UNCERTAINTY_SEED, uncertainty_pool
 
     if kind == "none":
         return ()
@@ -240,7 +240,7 @@ def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int) -> 
 
 def describe_model_uncertainty(kind: str, n_draws: int) -> tuple[dict, str]:
     """The ``--model-uncertainty`` a report carries: its JSON fields and the sentence of gap_report.md."""
-    from diagnosis.blindcheck import STRENGTH_SD
+    from lumbarload.diagnosis.blindcheck import STRENGTH_SD
 
     strengths = f"{n_draws} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)"
     sentence = {"full": f"{strengths}, each with the CT-extraction error of one pool phantom", "strengths": strengths,
@@ -253,13 +253,17 @@ def describe_model_uncertainty(kind: str, n_draws: int) -> tuple[dict, str]:
 def _diagnose(args: argparse.Namespace) -> int:
     import shutil
 
-    from diagnosis.blindcheck import N_UNCERTAINTY_POOL
-    from diagnosis.diagnose import diagnose, write_report
-    from diagnosis.measurements import bundled_measurements, check_activation_groups, read_measurements
-    from diagnosis.model import Variant, required_cases
-    from musclemodel.muscles import MAX_PLAUSIBLE_SIGMA_MAX_MPA
-    from pipeline.mechanics import MAX_POSTURE_COMPLIANCE_DEG
-    from pipeline.run import (
+    from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL
+    from lumbarload.diagnosis.diagnose import diagnose, write_report
+    from lumbarload.diagnosis.measurements import (
+        bundled_measurements,
+        check_activation_groups,
+        read_measurements,
+    )
+    from lumbarload.diagnosis.model import Variant, required_cases
+    from lumbarload.musclemodel.muscles import MAX_PLAUSIBLE_SIGMA_MAX_MPA
+    from lumbarload.pipeline.mechanics import MAX_POSTURE_COMPLIANCE_DEG
+    from lumbarload.pipeline.run import (
         PatientFailure,
         RunOptions,
         build_patient_model,
@@ -327,9 +331,9 @@ def _diagnose(args: argparse.Namespace) -> int:
 
 def blindcheck_effects(spec: str) -> tuple:
     """The effects of ``blindcheck --effects``: at least two distinct ones (a blind case may draw a pair)."""
-    from diagnosis.blindcheck import P_PAIR
-    from diagnosis.effects import select_effects
-    from landmarks.errors import BadInputError
+    from lumbarload.diagnosis.blindcheck import P_PAIR
+    from lumbarload.diagnosis.effects import select_effects
+    from lumbarload.landmarks.errors import BadInputError
 
     effects = _unique(select_effects(spec))
     if len(effects) < 2:
@@ -341,9 +345,9 @@ def blindcheck_effects(spec: str) -> tuple:
 
 
 def _blindcheck(args: argparse.Namespace) -> int:
-    from diagnosis.blindcheck import BLIND_VOXEL_MM, run_blindcheck
-    from landmarks.errors import BadInputError
-    from pipeline.run import check_output_folder
+    from lumbarload.diagnosis.blindcheck import BLIND_VOXEL_MM, run_blindcheck
+    from lumbarload.landmarks.errors import BadInputError
+    from lumbarload.pipeline.run import check_output_folder
 
     for option, n in (("--cases", args.cases), ("--subjects", args.subjects)):
         if n < 1:

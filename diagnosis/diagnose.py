@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagnosis.attribution import (
+from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     COLLINEAR_COS,
     NOISE_SD_SENSITIVITY,
@@ -30,10 +30,10 @@ from diagnosis.attribution import (
     rank_effects,
     response_surfaces,
 )
-from diagnosis.effects import NOT_IMPLEMENTED, Effect
-from diagnosis.localise import Localisation, case_features, localise, plot_features
-from diagnosis.measurements import Measurements
-from diagnosis.model import (
+from lumbarload.diagnosis.effects import NOT_IMPLEMENTED, Effect
+from lumbarload.diagnosis.localise import Localisation, case_features, localise, plot_features
+from lumbarload.diagnosis.measurements import Measurements
+from lumbarload.diagnosis.model import (
     Variant,
     observations,
     predict,
@@ -257,7 +257,11 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
 def comparison_notes(obs) -> tuple[str, ...]:
     """What the comparison assumed: absolute IDPs through F = IDP_FORCE_FACTOR x IDP x A with the model's disc
     areas; ratios formed here with their standing reading's error as a shared covariance column."""
-    from diagnosis.model import IDP_CONVERSION_CASE_REL, IDP_CONVERSION_SHARED_REL, IDP_FORCE_FACTOR
+    from lumbarload.diagnosis.model import (
+        IDP_CONVERSION_CASE_REL,
+        IDP_CONVERSION_SHARED_REL,
+        IDP_FORCE_FACTOR,
+    )
 
     notes = []
     q = list(obs.rows["quantity"])

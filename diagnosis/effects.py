@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diagnosis.model import Variant
+from lumbarload.diagnosis.model import Variant
 
 log = logging.getLogger(__name__)
 
@@ -66,15 +66,15 @@ def model_anatomy(pm):
 
 
 def _has_modifier_hook() -> bool:
-    from pipeline.mechanics import solve_load_cases
+    from lumbarload.pipeline.mechanics import solve_load_cases
 
     return "modifiers" in inspect.signature(solve_load_cases).parameters
 
 
 @functools.lru_cache(maxsize=4096)
 def _flexion_required_n_m(model_id: int, model, case) -> float:
-    from musclemodel.dynamics import joint_loads_required
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.dynamics import joint_loads_required
+    from lumbarload.musclemodel.posture import pose
 
     posture = pose(model.chain, model.neutral, case)
     req = joint_loads_required(model.chain, posture, case)
@@ -230,7 +230,7 @@ class CriterionExponent(Effect):
     def apply(self, v: Variant, value: float) -> Variant:
         name = {2.0: "squares", 3.0: "cubic"}.get(float(value))
         if name is None:
-            from diagnosis.attribution import DiagnosisError
+            from lumbarload.diagnosis.attribution import DiagnosisError
 
             raise DiagnosisError("criterion", f"exponent {value} not offered by pipeline.mechanics", "use 2 or 3")
         return dataclasses.replace(v, options=dataclasses.replace(v.options, criterion=name),
@@ -252,7 +252,7 @@ class UpperBodyMass(Effect):
     description: str = "upper-body mass (gravity load above the lumbar spine)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from musclemodel.chain import UPPER_BODY_SEGMENTS
+        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
 
         if float(value) == 1.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
@@ -270,8 +270,8 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     patient's) masses; the chain and the neutral posture are rebuilt (``musclemodel.model.build_model``) with
     the model's muscles and ligaments as they are (strength changes of other effects are kept).
     ``keep_neutral``: only the chain is rebuilt, the neutral standing joint angles stay those of ``v``."""
-    from musclemodel.chain import build_chain
-    from musclemodel.model import build_model
+    from lumbarload.musclemodel.chain import build_chain
+    from lumbarload.musclemodel.model import build_model
 
     pm = v.pm
     landmarks, model_masses = model_anatomy(pm)
@@ -320,14 +320,14 @@ class UpperBodyCOMShift(Effect):
     description: str = "upper-body centre of mass moved anteriorly (mass unchanged)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from musclemodel.chain import UPPER_BODY_SEGMENTS
+        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
 
         if float(value) == 0.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=0")
         lm, _ = model_anatomy(v.pm)
         jf = next((j for j in lm.joints if j.name == COM_SHIFT_JOINT), None)
         if jf is None:
-            from diagnosis.attribution import DiagnosisError
+            from lumbarload.diagnosis.attribution import DiagnosisError
 
             raise DiagnosisError(self.name, f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
         shift_mm = float(value) * np.asarray(jf.frame.rotation, float)[:, 0]
@@ -484,7 +484,7 @@ class LigamentPrestrainModifier:
             p = float(w.prestrain)
             q = p + self.added_strain
             if not q > -1.0:
-                from diagnosis.attribution import DiagnosisError
+                from lumbarload.diagnosis.attribution import DiagnosisError
 
                 raise DiagnosisError(w.name, f"pre-strain {q:g} (<= -1) has no rest length", "add a smaller slack")
             l_neutral = w.l0_m * (1.0 + p)
@@ -542,7 +542,7 @@ COR_INFERIOR_PER_POSTERIOR = 0.5
 
 def _relative_flexion_deg(model, case) -> dict[str, float]:
     """Segmental flexion of each spine joint in ``case`` relative to the neutral standing posture (deg)."""
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.posture import pose
 
     posture = pose(model.chain, model.neutral, case)
     return {j: float(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))[0]) for j in model.chain.spine_joint_names}
@@ -551,8 +551,8 @@ def _relative_flexion_deg(model, case) -> dict[str, float]:
 def _with_chain(model, chain, muscles=None):
     """``model`` on another chain (or with other muscles): body-fixed paths re-derived, neutral posture kept
     (the same joint angles; the neutral standing reference of the ligaments is unchanged)."""
-    from musclemodel.geometry import body_fixed_paths
-    from musclemodel.model import SpineModel
+    from lumbarload.musclemodel.geometry import body_fixed_paths
+    from lumbarload.musclemodel.model import SpineModel
 
     muscles = model.muscles if muscles is None else tuple(muscles)
     return SpineModel(chain, muscles, model.ligaments, model.neutral, body_fixed_paths(chain, muscles),
@@ -570,7 +570,7 @@ class CoRShiftTransform:
     mm_per_deg: float = 0.0
 
     def __call__(self, pm, model, case):
-        from musclemodel.chain import build_chain
+        from lumbarload.musclemodel.chain import build_chain
 
         if self.mm_per_deg == 0.0:
             return model
@@ -628,8 +628,8 @@ class CurvedPathTransform:
     def __call__(self, pm, model, case):
         import pinocchio as pin
 
-        from musclemodel.posture import pose
-        from musclemodel.types import PathPoint
+        from lumbarload.musclemodel.posture import pose
+        from lumbarload.musclemodel.types import PathPoint
 
         if self.fraction == 0.0:
             return model
@@ -723,7 +723,7 @@ def effect_by_name(name: str) -> Effect:
     for e in LIBRARY:
         if e.name == name:
             return e
-    from diagnosis.attribution import DiagnosisError
+    from lumbarload.diagnosis.attribution import DiagnosisError
 
     raise DiagnosisError("--effects", f"unknown effect {name!r}", f"use all or names from {', '.join(e.name for e in LIBRARY)}")
 
@@ -736,7 +736,7 @@ def select_effects(spec: str | None) -> tuple[Effect, ...]:
     for n in (s.strip() for s in spec.split(",") if s.strip()):
         e = effect_by_name(n)
         if not e.available():
-            from diagnosis.attribution import DiagnosisError
+            from lumbarload.diagnosis.attribution import DiagnosisError
 
             raise DiagnosisError("--effects", f"effect {n} needs the pipeline.mechanics modifiers hook", "update pipeline")
         out.append(e)

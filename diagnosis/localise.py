@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diagnosis.effects import hand_load_moment_n_m
-from diagnosis.model import Observations, relative_residuals
+from lumbarload.diagnosis.effects import hand_load_moment_n_m
+from lumbarload.diagnosis.model import Observations, relative_residuals
 
 FEATURES: tuple[str, ...] = (
     "trunk_flexion_deg", "hand_moment_L4_L5_n_m", "hand_load_distance_cm", "hand_load_kg", "arm_elevation_deg",

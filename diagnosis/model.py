@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from diagnosis.measurements import (
+from lumbarload.diagnosis.measurements import (
     ACTIVATION_PREFIX,
     ALL_LEVELS,
     STANDING_CASE,
@@ -73,7 +73,7 @@ class Variant:
 
 
 def _solve(pm, cases, options, modifiers):
-    from pipeline.mechanics import solve_load_cases
+    from lumbarload.pipeline.mechanics import solve_load_cases
 
     if modifiers:
         return solve_load_cases(pm, cases, options, modifiers=modifiers)
@@ -188,7 +188,7 @@ def disc_areas_mm2(pm) -> dict[str, float]:
     section, width = the vertebra's lateral body points (mid-height section); the disc's area is the mean over its
     two endplates (one where the other lacks those landmarks, e.g. the sacrum). Levels without either are left out.
     The landmarks are those the model was built on (``pipeline.run``: ``extras["model_landmarks"]``)."""
-    from landmarks.names import LandmarkName
+    from lumbarload.landmarks.names import LandmarkName
 
     extras = getattr(pm, "extras", None) or {}
     lm = extras.get("model_landmarks", pm.landmarks)
@@ -332,7 +332,7 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
     the absolute reading, which ``observations`` prefers)."""
     import pandas as pd
 
-    from diagnosis.measurements import validate_table
+    from lumbarload.diagnosis.measurements import validate_table
 
     t = m.table
     pick = (t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")
@@ -419,7 +419,7 @@ def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float
 
 def required_cases(m: Measurements, names: Sequence[str] | None = None):
     """The catalogue ``LoadCase`` objects the measurements need (standing first), from ``pipeline.loadcases``."""
-    from pipeline.loadcases import LoadCaseError, select_load_cases
+    from lumbarload.pipeline.loadcases import LoadCaseError, select_load_cases
 
     wanted = list(m.load_cases) if names is None else list(names)
     if STANDING_CASE not in wanted:

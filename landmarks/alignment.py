@@ -29,9 +29,9 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.labels import VertebraLevel
-from landmarks.names import LandmarkName as LN  # noqa: N817
-from landmarks.types import Alignment, SpineLandmarks
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
+from lumbarload.landmarks.types import Alignment, SpineLandmarks
 
 _A = np.array([0.0, 1.0, 0.0])
 _S = np.array([0.0, 0.0, 1.0])

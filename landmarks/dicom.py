@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.errors import UnreadableImageError
+from lumbarload.landmarks.errors import UnreadableImageError
 
 log = logging.getLogger(__name__)
 

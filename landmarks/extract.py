@@ -47,8 +47,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.alignment import BODY_CUT_FLAG, compute_alignment
-from landmarks.geometry import (
+from lumbarload.landmarks.alignment import BODY_CUT_FLAG, compute_alignment
+from lumbarload.landmarks.geometry import (
     MaskCrop,
     _ray_exit_short,
     approach_walk_mm,
@@ -72,11 +72,11 @@ from landmarks.geometry import (
     touches_border,
     unit,
 )
-from landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
-from landmarks.names import TPTBOX_ID, tptbox_id
-from landmarks.names import LandmarkName as LN  # noqa: N817
-from landmarks.spine_curve import SpineCurve, fit_spine_curve
-from landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
+from lumbarload.landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
+from lumbarload.landmarks.names import TPTBOX_ID, tptbox_id
+from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
+from lumbarload.landmarks.spine_curve import SpineCurve, fit_spine_curve
+from lumbarload.landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
 
 log = logging.getLogger(__name__)
 
@@ -917,7 +917,7 @@ def extract_landmarks(
     missing: list[str] = []
     subregions = images.subregion_labels
     if subregions is None:
-        from landmarks.subregions import derive_subregions
+        from lumbarload.landmarks.subregions import derive_subregions
 
         derived = derive_subregions(images.vertebra_labels, images.world_from_voxel)
         subregions = derived[0] if isinstance(derived, tuple) else derived

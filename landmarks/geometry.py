@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from landmarks.frames import voxel_to_world_mm, world_to_voxel
+from lumbarload.landmarks.frames import voxel_to_world_mm, world_to_voxel
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,16 +41,16 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from landmarks import validate
-from landmarks.dicom import read_dicom_series
-from landmarks.errors import (
+from lumbarload.landmarks import validate
+from lumbarload.landmarks.dicom import read_dicom_series
+from lumbarload.landmarks.errors import (
     BadInputError,
     ConventionError,
     GridMismatchError,
     LabelError,
     UnreadableImageError,
 )
-from landmarks.labels import (
+from lumbarload.landmarks.labels import (
     STRUCTURE_NAMES,
     TISSUE_TYPES_IDS,
     TOTALSEG_ID_BY_NAME,
@@ -59,7 +59,7 @@ from landmarks.labels import (
     Subregion,
     VertebraLevel,
 )
-from landmarks.types import BoxedMasks, CaseImages, MaskConvention, PatientRecord
+from lumbarload.landmarks.types import BoxedMasks, CaseImages, MaskConvention, PatientRecord
 
 log = logging.getLogger(__name__)
 

@@ -58,10 +58,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from landmarks import anthropometry as anth
-from landmarks.errors import BadInputError
-from landmarks.labels import SPINE_ORDER, VertebraLevel
-from landmarks.types import CaseImages, PatientRecord, SegmentMass, SegmentMasses, SpineLandmarks
+from lumbarload.landmarks import anthropometry as anth
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.labels import SPINE_ORDER, VertebraLevel
+from lumbarload.landmarks.types import CaseImages, PatientRecord, SegmentMass, SegmentMasses, SpineLandmarks
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from landmarks.labels import SPINE_ORDER, Subregion, VertebraLevel
+from lumbarload.landmarks.labels import SPINE_ORDER, Subregion, VertebraLevel
 
 log = logging.getLogger(__name__)
 

@@ -15,8 +15,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.labels import VertebraLevel
-from landmarks.names import LandmarkName
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.names import LandmarkName
 
 
 def _frozen(a: NDArray | None, dtype=None) -> NDArray | None:

@@ -40,8 +40,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from landmarks.errors import ConventionError, IntensityError, LabelError
-from landmarks.labels import (
+from lumbarload.landmarks.errors import ConventionError, IntensityError, LabelError
+from lumbarload.landmarks.labels import (
     REQUIRED_LEVELS,
     SPINE_ORDER,
     SPINEPS_DISC_OFFSET,

@@ -14,15 +14,15 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 #: Modules whose ``register(subparsers)`` adds subcommands, in help order.
 COMMAND_MODULES: tuple[str, ...] = (
-    "pipeline.commands",
-    "pipeline.landmarks_command",
-    "phantom.commands",
-    "cohorts.commands",
-    "diagnosis.commands",
+    "lumbarload.pipeline.commands",
+    "lumbarload.pipeline.landmarks_command",
+    "lumbarload.phantom.commands",
+    "lumbarload.cohorts.commands",
+    "lumbarload.diagnosis.commands",
 )
 
 

@@ -36,9 +36,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from landmarks.errors import BadInputError
-from landmarks.names import LandmarkName
-from landmarks.types import SpineLandmarks
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import SpineLandmarks
 
 log = logging.getLogger(__name__)
 

@@ -41,13 +41,13 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from landmarks.alignment import cut_levels
-from landmarks.errors import BadInputError
-from landmarks.labels import SPINE_ORDER
-from landmarks.names import LandmarkName
-from landmarks.types import SegmentMasses, SpineLandmarks
-from musclemodel.posture import StandingRealignment, standing_realignment
-from musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
+from lumbarload.landmarks.alignment import cut_levels
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.labels import SPINE_ORDER
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
+from lumbarload.musclemodel.posture import StandingRealignment, standing_realignment
+from lumbarload.musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
 
 logger = logging.getLogger(__name__)
 

@@ -28,13 +28,18 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from landmarks.errors import BadInputError
-from landmarks.types import JointFrame
-from musclemodel.chain import LumbarChain
-from musclemodel.dynamics import RequiredLoads
-from musclemodel.geometry import BodyFixedPaths, body_fixed_paths, crossing_segments, path_points_world_m
-from musclemodel.posture import Posture
-from musclemodel.types import PathElement
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.types import JointFrame
+from lumbarload.musclemodel.chain import LumbarChain
+from lumbarload.musclemodel.dynamics import RequiredLoads
+from lumbarload.musclemodel.geometry import (
+    BodyFixedPaths,
+    body_fixed_paths,
+    crossing_segments,
+    path_points_world_m,
+)
+from lumbarload.musclemodel.posture import Posture
+from lumbarload.musclemodel.types import PathElement
 
 
 class ContactInputError(BadInputError):

@@ -23,10 +23,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from landmarks.errors import BadInputError
-from musclemodel.chain import LumbarChain
-from musclemodel.posture import Posture
-from musclemodel.types import LoadCase
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.musclemodel.chain import LumbarChain
+from lumbarload.musclemodel.posture import Posture
+from lumbarload.musclemodel.types import LoadCase
 
 #: Axis names of moment rows and their direction in the joint frame (positive = flexion, left bending, left rotation).
 AXIS_DIRECTIONS: Mapping[str, NDArray[np.float64]] = MappingProxyType(

@@ -36,11 +36,16 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from lumbarload.atomic import write_text_atomic
-from musclemodel.chain import BODY_OF_JOINT, JOINT_NAMES, SHOULDER_JOINTS, STANDARD_GRAVITY_M_PER_S2
-from musclemodel.dynamics import AXIS_DIRECTIONS, RequiredLoads
-from musclemodel.geometry import body_fixed_paths
-from musclemodel.model import SpineModel
-from musclemodel.posture import Posture, spine_joint_rotation
+from lumbarload.musclemodel.chain import (
+    BODY_OF_JOINT,
+    JOINT_NAMES,
+    SHOULDER_JOINTS,
+    STANDARD_GRAVITY_M_PER_S2,
+)
+from lumbarload.musclemodel.dynamics import AXIS_DIRECTIONS, RequiredLoads
+from lumbarload.musclemodel.geometry import body_fixed_paths
+from lumbarload.musclemodel.model import SpineModel
+from lumbarload.musclemodel.posture import Posture, spine_joint_rotation
 
 #: W -> OpenSim axes: v_os = OSIM_FROM_W @ v_w (x anterior, y superior, z right).
 OSIM_FROM_W = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])

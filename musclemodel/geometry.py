@@ -31,10 +31,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from landmarks.errors import BadInputError
-from musclemodel.chain import LumbarChain
-from musclemodel.dynamics import AXIS_DIRECTIONS
-from musclemodel.types import PathElement
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.musclemodel.chain import LumbarChain
+from lumbarload.musclemodel.dynamics import AXIS_DIRECTIONS
+from lumbarload.musclemodel.types import PathElement
 
 DEFAULT_AXES: tuple[str, ...] = ("flexion", "lateral_bending")
 ALL_AXES: tuple[str, ...] = ("flexion", "lateral_bending", "axial_rotation")

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from landmarks.errors import BadInputError
-from landmarks.frames import world_to_voxel
-from landmarks.types import CaseImages, SpineLandmarks
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.frames import world_to_voxel
+from lumbarload.landmarks.types import CaseImages, SpineLandmarks
 
 log = logging.getLogger(__name__)
 

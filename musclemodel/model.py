@@ -12,11 +12,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
-from landmarks.types import SegmentMasses, SpineLandmarks
-from musclemodel.chain import LumbarChain, build_chain
-from musclemodel.geometry import BodyFixedPaths, PathGeometryError, body_fixed_paths
-from musclemodel.posture import NEUTRAL_LIMIT_DEG, NeutralPosture, neutral_posture
-from musclemodel.types import PathElement
+from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
+from lumbarload.musclemodel.chain import LumbarChain, build_chain
+from lumbarload.musclemodel.geometry import BodyFixedPaths, PathGeometryError, body_fixed_paths
+from lumbarload.musclemodel.posture import NEUTRAL_LIMIT_DEG, NeutralPosture, neutral_posture
+from lumbarload.musclemodel.types import PathElement
 
 logger = logging.getLogger(__name__)
 
@@ -74,11 +74,11 @@ def build_model(
     """
     chain = build_chain(landmarks, masses)
     if muscles is None:
-        from musclemodel.muscles import build_muscles
+        from lumbarload.musclemodel.muscles import build_muscles
 
         muscles = build_muscles(landmarks)
     if ligaments is None:
-        from musclemodel.passive import build_ligaments
+        from lumbarload.musclemodel.passive import build_ligaments
 
         ligaments = build_ligaments(landmarks)
     muscles = tuple(muscles)

@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from landmarks.errors import BadInputError
-from landmarks.names import LandmarkName
-from landmarks.types import CaseImages, SpineLandmarks
-from musclemodel.attach import SACRUM, SimilarityTransform, bone_transforms
-from musclemodel.individualise import individualise_pcsa
-from musclemodel.types import BODY_NAMES, PathElement, PathPoint
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import CaseImages, SpineLandmarks
+from lumbarload.musclemodel.attach import SACRUM, SimilarityTransform, bone_transforms
+from lumbarload.musclemodel.individualise import individualise_pcsa
+from lumbarload.musclemodel.types import BODY_NAMES, PathElement, PathPoint
 
 log = logging.getLogger(__name__)
 

@@ -65,10 +65,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from landmarks.errors import BadInputError
-from landmarks.names import LandmarkName as Lm
-from landmarks.types import SpineLandmarks
-from musclemodel.types import PathElement, PathPoint
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.names import LandmarkName as Lm
+from lumbarload.landmarks.types import SpineLandmarks
+from lumbarload.musclemodel.types import PathElement, PathPoint
 
 log = logging.getLogger(__name__)
 

@@ -34,14 +34,14 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from landmarks.errors import BadInputError
-from landmarks.frames import MODEL_FROM_RAS_ROTATION
-from landmarks.names import LandmarkName
-from landmarks.types import SpineLandmarks
-from musclemodel.types import LUMBAR_FLEXION_SHARE, LoadCase, PostureAngles
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.frames import MODEL_FROM_RAS_ROTATION
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import SpineLandmarks
+from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE, LoadCase, PostureAngles
 
 if TYPE_CHECKING:
-    from musclemodel.chain import LumbarChain
+    from lumbarload.musclemodel.chain import LumbarChain
 
 logger = logging.getLogger(__name__)
 
@@ -517,7 +517,7 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
     grip (hand centre of mass) on the posed hand-load point, elbow below the shoulder-grip line (the
     natural carrying posture). Sagittal plane of the right shoulder; upright trunk as in the load case.
     """
-    from musclemodel import chain as chain_mod  # chain imports this module
+    from lumbarload.musclemodel import chain as chain_mod  # chain imports this module
 
     if load_case.hand_load_kg <= 0 or load_case.hand_load_height != "chest":
         raise LoadCaseError(

@@ -43,8 +43,8 @@ from types import MappingProxyType
 
 import numpy as np
 
-from landmarks.labels import SPINE_ORDER, VertebraLevel
-from landmarks.types import SegmentMass, SegmentMasses, SpineLandmarks
+from lumbarload.landmarks.labels import SPINE_ORDER, VertebraLevel
+from lumbarload.landmarks.types import SegmentMass, SegmentMasses, SpineLandmarks
 
 #: Presacral vertebrae of the model's column, cranial to caudal (C1..T12, L1..L5).
 MODEL_COLUMN: tuple[str, ...] = tuple(

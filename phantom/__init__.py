@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import os
 
-from phantom.generate import Phantom, generate_phantom
-from phantom.params import PhantomParamError, PhantomParams, default_params
-from phantom.write import PhantomFiles, write_phantom
+from lumbarload.phantom.generate import Phantom, generate_phantom
+from lumbarload.phantom.params import PhantomParamError, PhantomParams, default_params
+from lumbarload.phantom.write import PhantomFiles, write_phantom
 
 
 def write_default_phantom(out_dir: str | os.PathLike[str]) -> PhantomFiles:

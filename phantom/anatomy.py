@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.labels import Subregion, VertebraLevel
-from phantom.params import PhantomParams
-from phantom.shapes import (
+from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from lumbarload.phantom.params import PhantomParams
+from lumbarload.phantom.shapes import (
     Box,
     Difference,
     Ellipsoid,

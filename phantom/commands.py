@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 
 def _voxel_size(text: str) -> tuple[float, float, float]:
@@ -53,7 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def params_from_args(args: argparse.Namespace):
     """``PhantomParams`` from parsed arguments (validated; bad values raise ``PhantomParamError``)."""
-    from phantom.params import PhantomParams
+    from lumbarload.phantom.params import PhantomParams
 
     return PhantomParams(
         voxel_size_mm=args.voxel_size, orientation=args.orientation, lordosis_deg=args.lordosis_deg,
@@ -67,8 +67,8 @@ def params_from_args(args: argparse.Namespace):
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from phantom.generate import generate_phantom
-    from phantom.write import write_phantom
+    from lumbarload.phantom.generate import generate_phantom
+    from lumbarload.phantom.write import write_phantom
 
     out = Path(args.out_dir)
     if out.exists() and not out.is_dir():

@@ -12,11 +12,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from landmarks.labels import TOTALSEG_TOTAL_IDS
-from phantom.anatomy import build_anatomy
-from phantom.params import PhantomParams
-from phantom.raster import rasterize
-from phantom.truth import build_truth
+from lumbarload.landmarks.labels import TOTALSEG_TOTAL_IDS
+from lumbarload.phantom.anatomy import build_anatomy
+from lumbarload.phantom.params import PhantomParams
+from lumbarload.phantom.raster import rasterize
+from lumbarload.phantom.truth import build_truth
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 _AXIS_PAIRS = ({"R", "L"}, {"A", "P"}, {"S", "I"})
 FIELDS_OF_VIEW = ("abdomen", "trunk")

@@ -89,10 +89,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.errors import BadInputError
-from landmarks.mass import complete_from_anthropometry
-from landmarks.names import LandmarkName, tptbox_id
-from landmarks.types import (
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.mass import complete_from_anthropometry
+from lumbarload.landmarks.names import LandmarkName, tptbox_id
+from lumbarload.landmarks.types import (
     Alignment,
     JointFrame,
     Landmark,
@@ -101,8 +101,8 @@ from landmarks.types import (
     SegmentMasses,
     SpineLandmarks,
 )
-from phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy, VertebraAnatomy, frame_from_tangent
-from phantom.raster import DENSITY_KG_PER_M3, Region, Volumes, arm_center_a_mm
+from lumbarload.phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy, VertebraAnatomy, frame_from_tangent
+from lumbarload.phantom.raster import DENSITY_KG_PER_M3, Region, Volumes, arm_center_a_mm
 
 N = LandmarkName
 

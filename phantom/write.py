@@ -28,8 +28,13 @@ import nibabel as nib
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.labels import TOTALSEG_ID_BY_NAME, TOTALSEG_TOTAL_IDS, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
 from lumbarload.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from lumbarload.landmarks.labels import (
+    TOTALSEG_ID_BY_NAME,
+    TOTALSEG_TOTAL_IDS,
+    TOTALSEG_VERTEBRA_NAMES,
+    VertebraLevel,
+)
 
 #: TotalSegmentator ``total`` id of each VerSe vertebra id that v2 can represent.
 VERSE_TO_TOTALSEG: dict[int, int] = {

@@ -85,8 +85,8 @@ def _progress(quiet: bool):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from landmarks.errors import BadInputError
-    from pipeline.run import PatientFailure, PatientInputs, RunOptions, default_inputs, run_patient
+    from lumbarload.landmarks.errors import BadInputError
+    from lumbarload.pipeline.run import PatientFailure, PatientInputs, RunOptions, default_inputs, run_patient
 
     say = _progress(args.quiet)
     if args.masks is None:
@@ -120,7 +120,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
               file=sys.stderr)
         return exc.exit_code
-    from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
+    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
 
     failed = [k for k, v in result.statuses.items() if v not in FORCE_STATUSES]
     reserve = [k for k, v in result.statuses.items() if v == RESERVE_STATUS]
@@ -135,15 +135,15 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _loadcases(args: argparse.Namespace) -> int:
-    from pipeline.loadcases import format_catalogue, select_load_cases
+    from lumbarload.pipeline.loadcases import format_catalogue, select_load_cases
 
     print(format_catalogue(select_load_cases(args.load_cases)))
     return 0
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from pipeline.run import PatientFailure
-    from pipeline.validate import format_validation, run_validation
+    from lumbarload.pipeline.run import PatientFailure
+    from lumbarload.pipeline.validate import format_validation, run_validation
 
     try:
         if args.posture_compliance_deg == 0.0:
@@ -162,9 +162,9 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _validate_compliant(args: argparse.Namespace):
     """``run_validation`` with ``RunOptions.posture_compliance_deg`` (same files, same comparison)."""
-    from pipeline.outputs import read_table
-    from pipeline.run import RunOptions, run_patient, write_reference_subject
-    from pipeline.validate import compare_with_reference, validation_case_names, write_validation
+    from lumbarload.pipeline.outputs import read_table
+    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
+    from lumbarload.pipeline.validate import compare_with_reference, validation_case_names, write_validation
 
     out = Path(args.out)
     inputs = write_reference_subject(out / "input")

@@ -21,7 +21,7 @@ VERTEBRA_SCALE_RANGE = (0.7, 1.3)
 
 def scaled_params(*, sex: str | None, height_m: float | None, body_mass_kg: float | None, voxel_mm: float | None = None):
     """Phantom parameters of the default phantom scaled to this sex, height and mass (None = default)."""
-    from phantom import default_params
+    from lumbarload.phantom import default_params
 
     p = default_params()
     changes: dict[str, object] = {}
@@ -48,11 +48,11 @@ def write_scaled_phantom(
     voxel_mm: float | None = None,
 ):
     """Write the scaled default phantom into ``input_dir``; returns its ``PatientInputs`` (VerSe masks)."""
-    from pipeline.run import _inputs_from_phantom_files, _require
+    from lumbarload.pipeline.run import _inputs_from_phantom_files, _require
 
     params = scaled_params(sex=sex, height_m=height_m, body_mass_kg=body_mass_kg, voxel_mm=voxel_mm)
-    generate_phantom = _require("phantom", "generate_phantom")
-    write_phantom = _require("phantom", "write_phantom")
+    generate_phantom = _require("lumbarload.phantom", "generate_phantom")
+    write_phantom = _require("lumbarload.phantom", "write_phantom")
     files = write_phantom(generate_phantom(params), Path(input_dir))
     return _inputs_from_phantom_files(files, patient_id)
 
@@ -66,7 +66,7 @@ def generic_patient_model(inputs, options, *, timings: dict[str, float], progres
     """
     from dataclasses import replace
 
-    from pipeline.run import PatientInputs, _stage, build_patient_model, resolve_record
+    from lumbarload.pipeline.run import PatientInputs, _stage, build_patient_model, resolve_record
 
     with _stage("load_inputs", timings, progress, "patient record for the generic geometry"):
         record = resolve_record(inputs)

@@ -26,11 +26,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.alignment import alignment_report
-from landmarks.frames import world_to_voxel
-from landmarks.labels import VertebraLevel
-from landmarks.names import LandmarkName
-from landmarks.types import (
+from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.landmarks.alignment import alignment_report
+from lumbarload.landmarks.frames import world_to_voxel
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import (
     Alignment,
     CaseImages,
     JointFrame,
@@ -39,7 +40,6 @@ from landmarks.types import (
     SegmentMasses,
     SpineLandmarks,
 )
-from lumbarload.atomic import atomic_path, write_text_atomic
 
 LANDMARKS_SCHEMA = "lumbarload.landmarks/1"
 SLICER_SCHEMA = (
@@ -147,7 +147,7 @@ def write_landmarks_json(lm: SpineLandmarks, path: str | Path) -> Path:
 
 def read_landmarks_json(path: str | Path) -> SpineLandmarks:
     """Read a ``landmarks.json`` written by :func:`write_landmarks_json` back into SpineLandmarks."""
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     path = Path(path)
     try:

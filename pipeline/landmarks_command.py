@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +54,9 @@ def check_output_folder(out: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``lumbarload landmarks``; returns the exit code."""
-    from landmarks.extract import extract_landmarks
-    from landmarks.io import load_inputs, load_record
-    from pipeline.landmark_outputs import write_landmark_outputs
+    from lumbarload.landmarks.extract import extract_landmarks
+    from lumbarload.landmarks.io import load_inputs, load_record
+    from lumbarload.pipeline.landmark_outputs import write_landmark_outputs
 
     out = check_output_folder(args.out)
     record = load_record(args.record) if args.record is not None else None
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     landmarks = extract_landmarks(images)
     masses = None
     if images.ct_hu is not None:
-        from landmarks.mass import compute_segment_masses
+        from lumbarload.landmarks.mass import compute_segment_masses
 
         masses = compute_segment_masses(images, landmarks, record=record, density_model=args.density_model)
     else:

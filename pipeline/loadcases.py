@@ -15,8 +15,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from landmarks.errors import BadInputError
-from musclemodel.types import LoadCase
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.musclemodel.types import LoadCase
 
 log = logging.getLogger(__name__)
 

@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from landmarks.labels import LUMBAR_JOINTS
-from pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
+from lumbarload.landmarks.labels import LUMBAR_JOINTS
+from lumbarload.pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +67,9 @@ FORCE_STATUSES: tuple[str, ...] = (*SOLVED_STATUSES, RESERVE_STATUS)
 
 def build_patient_spine_model(images, landmarks, masses, options):
     """Muscles (``sigma_max_mpa``, CT individualisation), ligaments and the multibody model of one patient."""
-    from musclemodel.model import build_model
-    from musclemodel.muscles import build_muscles
-    from musclemodel.passive import build_ligaments
+    from lumbarload.musclemodel.model import build_model
+    from lumbarload.musclemodel.muscles import build_muscles
+    from lumbarload.musclemodel.passive import build_ligaments
 
     muscles = build_muscles(
         landmarks, images=images, sigma_max_mpa=options.sigma_max_mpa, individualise=options.individualise_muscles
@@ -79,8 +79,8 @@ def build_patient_spine_model(images, landmarks, masses, options):
 
 
 def _criterion(name: str):
-    from landmarks.errors import BadInputError
-    from solvers import Criterion
+    from lumbarload.landmarks.errors import BadInputError
+    from lumbarload.solvers import Criterion
 
     if name not in CRITERIA:
         raise BadInputError("criterion", f"unknown criterion {name!r}", f"use one of {', '.join(CRITERIA)}")
@@ -141,16 +141,16 @@ class _Setup:
 
 def _setup(pm, modifiers) -> _Setup:
     """Per-patient quantities and the per-case preparation (pose, required, arms, passive, tau)."""
-    from musclemodel.dynamics import joint_loads_required
-    from musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
-    from musclemodel.passive import (
+    from lumbarload.musclemodel.dynamics import joint_loads_required
+    from lumbarload.musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
+    from lumbarload.musclemodel.passive import (
         disc_moments_n_m,
         ligament_forces_n,
         ligament_laws,
         load_disc_laws,
         passive_joint_moments_n_m,
     )
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.posture import pose
 
     model = pm.model
     chain = model.chain
@@ -198,7 +198,7 @@ def settle_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> lis
     setup = _setup(pm, modifiers)
     bound_deg = _compliance_bound_deg(options)
     if bound_deg == 0:
-        from musclemodel.types import LUMBAR_FLEXION_SHARE
+        from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
 
         zero = {j: 0.0 for j in setup.joints if j in LUMBAR_FLEXION_SHARE}
         return [SettledPosture(zero, 0.0, 0, True, 0.0) for _ in cases]
@@ -219,8 +219,8 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
     (``settle_load_cases``); the muscles alone are then solved at the settled posture, and the case message
     ends with the final per-level flexion and its deviation. 0 (default): the prescribed angles, unchanged.
     """
-    from musclemodel.contact import joint_contact_loads
-    from solvers import StaticOptimizer
+    from lumbarload.musclemodel.contact import joint_contact_loads
+    from lumbarload.solvers import StaticOptimizer
 
     setup = _setup(pm, modifiers)
     model = pm.model
@@ -359,7 +359,7 @@ def compression_coefficients(pm, case, *, level: str, modifiers=()) -> tuple[flo
     any modifier's imposed floor (gravity, hand loads, ligaments), ``per_newton[i]`` the compression added by one
     newton of muscle i (disc frame, N/N).
     """
-    from musclemodel.contact import joint_contact_loads
+    from lumbarload.musclemodel.contact import joint_contact_loads
 
     setup = _setup(pm, modifiers)
     return _compression_coefficients(pm, setup.prepare(case), _level_index(setup, level), joint_contact_loads)
@@ -367,7 +367,7 @@ def compression_coefficients(pm, case, *, level: str, modifiers=()) -> tuple[flo
 
 def _level_index(setup: _Setup, level: str) -> int:
     """Index of ``level`` among the model's joints; an unknown level is refused."""
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     if level not in setup.joints:
         raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
@@ -401,8 +401,8 @@ def compression_ranges(pm, cases, options, *, level: str, modifiers=()) -> tuple
     measured load is reachable by any force sharing of this model at all, or only by a different posture,
     geometry or external load.
     """
-    from musclemodel.contact import joint_contact_loads
-    from solvers.feasibility import linear_load_range
+    from lumbarload.musclemodel.contact import joint_contact_loads
+    from lumbarload.solvers.feasibility import linear_load_range
 
     setup = _setup(pm, modifiers)
     k = _level_index(setup, level)
@@ -454,7 +454,7 @@ COMPLIANCE_SUM_ROW = "compliance/sum_delta"
 
 
 def _compliance_bound_deg(options) -> float:
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     bound = float(getattr(options, "posture_compliance_deg", 0.0))
     if not np.isfinite(bound) or not 0.0 <= bound <= MAX_POSTURE_COMPLIANCE_DEG:
@@ -536,7 +536,7 @@ def compliance_problem(arms_m, tau_n_m, jac_n_m_per_deg, dev_deg) -> tuple[NDArr
 
 def compliance_optimizer(pcsa_mm2, max_force_n, rows: Sequence[str], criterion: str, bound_deg: float, n_dev: int):
     """``StaticOptimizer`` of ``compliance_problem``: muscles plus 2 ``n_dev`` bounded, penalised deviations."""
-    from solvers import Criterion, StaticOptimizer
+    from lumbarload.solvers import Criterion, StaticOptimizer
 
     crit = _criterion(criterion)
     if not crit.is_power:
@@ -565,8 +565,8 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
     so equilibrium is exact there. ``prepare(case, offset_deg) -> _Case``. The min-max criterion settles with
     the cubic one (a bounded deviation would otherwise count as an activation).
     """
-    from musclemodel.types import LUMBAR_FLEXION_SHARE
-    from solvers.feasibility import analyse_feasibility
+    from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
+    from lumbarload.solvers.feasibility import analyse_feasibility
 
     cj = [j for j in joints if j in LUMBAR_FLEXION_SHARE]
     nj, m, n = len(cj), len(rows), len(pcsa_mm2)
@@ -627,7 +627,7 @@ def write_model_files(out_dir: str | Path, pm) -> list[str]:
     """model.urdf and model.osim into ``out_dir``; returns flags for files that could not be written."""
     flags = []
     try:
-        from musclemodel import export
+        from lumbarload.musclemodel import export
     except ModuleNotFoundError as exc:
         return [f"model.urdf/model.osim not written: {exc}"]
     for name, fn in (("model.urdf", "write_urdf"), ("model.osim", "write_osim")):
@@ -643,8 +643,8 @@ def posture_geometries(pm, results: Sequence[LoadCaseResult]) -> list[dict]:
     """Model-frame geometry (W, m) of each load case's posture for ``figures.plot_postures``."""
     import pinocchio as pin
 
-    from musclemodel.geometry import path_points_world_m
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.geometry import path_points_world_m
+    from lumbarload.musclemodel.posture import pose
 
     model = pm.model
     chain = model.chain

@@ -16,7 +16,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from lumbarload.atomic import write_text_atomic
-from pipeline.results import LoadCaseResult
+from lumbarload.pipeline.results import LoadCaseResult
 
 DATA_DICTIONARY: Path = Path(__file__).parent / "data" / "data_dictionary.csv"
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from musclemodel.types import LoadCase
+from lumbarload.musclemodel.types import LoadCase
 
 
 def _vec3(a) -> NDArray[np.float64]:

@@ -43,8 +43,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
-from landmarks.errors import BadInputError
 from lumbarload.atomic import write_text_atomic
+from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 
@@ -203,7 +203,7 @@ def input_fingerprint(inputs: PatientInputs, options: RunOptions) -> dict:
 
     Load cases enter by content (the resolved catalogue), not by name, so editing a case file changes it.
     """
-    from pipeline.loadcases import load_case_to_dict, select_load_cases
+    from lumbarload.pipeline.loadcases import load_case_to_dict, select_load_cases
 
     files = {}
     for role in ("ct", "masks", "subregions", "record"):
@@ -305,13 +305,13 @@ def _require(module: str, attr: str):
 
 def resolve_record(inputs: PatientInputs):
     """The patient record from the file (if any) with the overrides applied (``PatientRecord``)."""
-    from landmarks.types import PatientRecord
+    from lumbarload.landmarks.types import PatientRecord
 
     record = PatientRecord()
     if inputs.record is not None:
-        record = _require("landmarks.io", "load_record")(inputs.record)
+        record = _require("lumbarload.landmarks.io", "load_record")(inputs.record)
     overrides = {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")}
-    check = _require("landmarks.io", "check_record_field")
+    check = _require("lumbarload.landmarks.io", "check_record_field")
     overrides = {k: check(k, v, "record override (--height-m etc. or the manifest)") for k, v in overrides.items()
                  if v is not None}
     return replace(record, **overrides) if overrides else record
@@ -327,7 +327,7 @@ def build_patient_model(
 ) -> PatientModel:
     """The stages before the load cases: load_inputs, landmarks, masses, model (skipped: ``with_model=False``)."""
     with _stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
-        load_inputs = _require("landmarks.io", "load_inputs")
+        load_inputs = _require("lumbarload.landmarks.io", "load_inputs")
         images = load_inputs(
             inputs.ct,
             inputs.masks,
@@ -337,17 +337,17 @@ def build_patient_model(
         )
         record = resolve_record(inputs)
     with _stage("landmarks", timings, progress, "extracting landmarks"):
-        landmarks = _require("landmarks.extract", "extract_landmarks")(images)
+        landmarks = _require("lumbarload.landmarks.extract", "extract_landmarks")(images)
     with _stage("masses", timings, progress, f"segment masses ({options.density_model} densities)"):
-        masses = _require("landmarks.mass", "compute_segment_masses")(
+        masses = _require("lumbarload.landmarks.mass", "compute_segment_masses")(
             images, landmarks, record=record, density_model=options.density_model
         )
     model = None
     level_map = None
     if with_model:
         with _stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
-            from musclemodel.transitional import model_anatomy
-            from pipeline.mechanics import build_patient_spine_model
+            from lumbarload.musclemodel.transitional import model_anatomy
+            from lumbarload.pipeline.mechanics import build_patient_spine_model
 
             # transitional anatomy (L6, T13): the model is built on the model's level names, counted from
             # the sacrum; the results are renamed back to the patient's levels before writing
@@ -377,7 +377,7 @@ def build_patient_model(
 
 
 def _model_levels() -> tuple[str, ...]:
-    from pipeline.mechanics import LEVELS
+    from lumbarload.pipeline.mechanics import LEVELS
 
     return LEVELS
 
@@ -563,7 +563,7 @@ def run_patient(
 
 def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, progress: Progress | None,
                  ) -> PatientResult:
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     out_dir = Path(out_dir).resolve()
     timings = StageTimings()
@@ -577,14 +577,14 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
         fingerprint = input_fingerprint(inputs, options)
 
     if options.generic:
-        from pipeline.generic import generic_patient_model
+        from lumbarload.pipeline.generic import generic_patient_model
 
         pm = generic_patient_model(inputs, options, timings=timings, progress=progress)
     else:
         pm = build_patient_model(inputs, options, timings=timings, progress=progress)
 
     with _stage("load_cases", timings, progress, f"{len(cases)} load cases"):
-        from pipeline.mechanics import solve_load_cases
+        from lumbarload.pipeline.mechanics import solve_load_cases
 
         results = patient_level_results(solve_load_cases(pm, cases, options, progress=progress),
                                         pm.extras.get("level_map"))
@@ -621,15 +621,15 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
 
 
 def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start) -> tuple[str, ...]:
-    from pipeline.loadcases import load_case_to_dict
-    from pipeline.mechanics import write_model_files
-    from pipeline.outputs import write_result_tables
+    from lumbarload.pipeline.loadcases import load_case_to_dict
+    from lumbarload.pipeline.mechanics import write_model_files
+    from lumbarload.pipeline.outputs import write_result_tables
 
     write_result_tables(tmp, inputs.patient_id, results, patient_levels(pm))
     flags = list(pm.flags)
     flags += [f"{r.load_case.name}: {r.status}: {r.message}" for r in results if not r.ok]
     try:
-        landmark_outputs = _require("pipeline.landmark_outputs", "write_landmark_outputs")
+        landmark_outputs = _require("lumbarload.pipeline.landmark_outputs", "write_landmark_outputs")
     except StageUnavailableError as exc:
         flags.append(f"landmarks.json/landmarks.mrk.json/masses.csv/qc.png not written: {exc}")
         landmark_outputs = None
@@ -637,7 +637,7 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
         if options.figures:
             landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses)
         else:
-            from pipeline import landmark_outputs as lo
+            from lumbarload.pipeline import landmark_outputs as lo
 
             lo.write_landmarks_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["landmarks"])
             lo.write_markups_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["markups"])
@@ -646,8 +646,8 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
     if pm.model is not None:
         flags += write_model_files(tmp, pm)
     if options.figures and pm.model is not None:
-        from pipeline.figures import plot_loads, plot_postures
-        from pipeline.mechanics import posture_geometries
+        from lumbarload.pipeline.figures import plot_loads, plot_postures
+        from lumbarload.pipeline.mechanics import posture_geometries
 
         plot_loads(results, tmp / "loads.png", patient_id=inputs.patient_id)
         plot_postures(posture_geometries(pm, results), tmp / "postures.png", patient_id=inputs.patient_id)
@@ -675,7 +675,7 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
 
 def default_inputs(input_dir: str | Path, *, patient_id: str = "default") -> PatientInputs:
     """Write the embedded default phantom into ``input_dir`` and return its inputs (VerSe masks)."""
-    write_default_phantom = _require("phantom", "write_default_phantom")
+    write_default_phantom = _require("lumbarload.phantom", "write_default_phantom")
     files = write_default_phantom(Path(input_dir))
     return _inputs_from_phantom_files(files, patient_id)
 
@@ -698,8 +698,8 @@ def _inputs_from_phantom_files(files, patient_id: str, *, convention: str = "ver
 
 def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:
     """The validation subject: the default phantom scaled to the Wilke 1999 volunteer (male, 70 kg)."""
-    from pipeline.generic import write_scaled_phantom
-    from pipeline.validate import REFERENCE_SUBJECT
+    from lumbarload.pipeline.generic import write_scaled_phantom
+    from lumbarload.pipeline.validate import REFERENCE_SUBJECT
 
     return write_scaled_phantom(
         input_dir,

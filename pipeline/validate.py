@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,7 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
     table = pd.DataFrame(rows)
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
-    from pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
+    from lumbarload.pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
 
     if "solver_status" in at_level:
         table["muscles_only"] = table["solver_status"].isin(SOLVED_STATUSES)
@@ -218,7 +218,7 @@ def format_validation(result: ValidationResult) -> str:
 def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: bool = True) -> dict[str, Path]:
     """Write validation.csv, validation.json and (optionally) validation.png into ``out_dir``."""
     from lumbarload.atomic import strict_json, write_text_atomic
-    from pipeline.outputs import format_table
+    from lumbarload.pipeline.outputs import format_table
 
     out_dir = Path(out_dir)
     cols = (
@@ -264,7 +264,7 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
     # JSON has no NaN: an undefined statistic (e.g. r over fewer than 3 cases) is written as null
     written["validation.json"] = write_text_atomic(out_dir / "validation.json", strict_json(summary, sort_keys=True))
     if figure:
-        from pipeline.figures import plot_validation
+        from lumbarload.pipeline.figures import plot_validation
 
         written["validation.png"] = plot_validation(result, out_dir / "validation.png")
     return written
@@ -291,8 +291,8 @@ def run_validation(
     Writes the subject's inputs to ``out_dir/input``, its run to ``out_dir/subject`` and the comparison to
     ``out_dir``. ``voxel_mm`` coarsens the phantom (tests); None keeps the phantom default.
     """
-    from pipeline.outputs import read_table
-    from pipeline.run import RunOptions, run_patient, write_reference_subject
+    from lumbarload.pipeline.outputs import read_table
+    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
 
     out_dir = Path(out_dir)
     inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)

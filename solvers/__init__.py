@@ -16,10 +16,10 @@ answer (KKT residuals <= ``SolverSettings.kkt_tol``); unverified cases are re-so
 (``method="reference"``). ``Criterion.minmax()`` always takes the reference path.
 """
 
-from solvers.criteria import Criterion
-from solvers.errors import MuscleForceInfeasibleError, SolverInputError
-from solvers.optimizer import StaticOptimizer
-from solvers.types import (
+from lumbarload.solvers.criteria import Criterion
+from lumbarload.solvers.errors import MuscleForceInfeasibleError, SolverInputError
+from lumbarload.solvers.optimizer import StaticOptimizer
+from lumbarload.solvers.types import (
     FarkasCertificate,
     KKTResiduals,
     MuscleForceSolution,

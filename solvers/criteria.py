@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from solvers.errors import SolverInputError
+from lumbarload.solvers.errors import SolverInputError
 
 #: Lerchl et al. 2022 (after Crowninshield & Brand 1981): the cubic muscle-stress criterion.
 CUBIC_EXPONENT = 3.0

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from solvers.types import MuscleForceSolution
+    from lumbarload.solvers.types import MuscleForceSolution
 
 
 class SolverInputError(ValueError):

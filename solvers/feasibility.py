@@ -14,9 +14,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linprog
 
-from solvers.dual_newton import farkas_margin
-from solvers.errors import SolverInputError
-from solvers.types import FarkasCertificate, RowShortfall
+from lumbarload.solvers.dual_newton import farkas_margin
+from lumbarload.solvers.errors import SolverInputError
+from lumbarload.solvers.types import FarkasCertificate, RowShortfall
 
 
 @dataclass(frozen=True, eq=False)

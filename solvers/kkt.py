@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from solvers.types import KKTResiduals
+from lumbarload.solvers.types import KKTResiduals
 
 #: A fascicle within this fraction of its range from a bound counts as at that bound.
 ACTIVE_TOL_REL = 1e-7

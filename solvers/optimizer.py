@@ -20,13 +20,13 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from solvers.criteria import Criterion
-from solvers.dual_newton import solve_dual_newton
-from solvers.errors import MuscleForceInfeasibleError, SolverInputError
-from solvers.feasibility import analyse_feasibility, describe_rows, make_certificate
-from solvers.kkt import kkt_residuals_batch
-from solvers.reference import ReferenceProblem
-from solvers.types import (
+from lumbarload.solvers.criteria import Criterion
+from lumbarload.solvers.dual_newton import solve_dual_newton
+from lumbarload.solvers.errors import MuscleForceInfeasibleError, SolverInputError
+from lumbarload.solvers.feasibility import analyse_feasibility, describe_rows, make_certificate
+from lumbarload.solvers.kkt import kkt_residuals_batch
+from lumbarload.solvers.reference import ReferenceProblem
+from lumbarload.solvers.types import (
     STATUS_FAILED,
     STATUS_INFEASIBLE,
     STATUS_INFEASIBLE_RESERVE,

@@ -21,8 +21,8 @@ import cvxpy as cp
 import numpy as np
 from numpy.typing import NDArray
 
-from solvers.criteria import Criterion
-from solvers.types import SolverSettings
+from lumbarload.solvers.criteria import Criterion
+from lumbarload.solvers.types import SolverSettings
 
 logger = logging.getLogger(__name__)
 

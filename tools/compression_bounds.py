@@ -29,9 +29,9 @@ from feasibility_margins import validation_subject  # same folder-input conventi
 
 
 def main() -> None:
-    from pipeline.mechanics import compression_ranges
-    from pipeline.run import RunOptions
-    from pipeline.validate import EXPLAIN_DEVIATION_PCT
+    from lumbarload.pipeline.mechanics import compression_ranges
+    from lumbarload.pipeline.run import RunOptions
+    from lumbarload.pipeline.validate import EXPLAIN_DEVIATION_PCT
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None, help="subject folder (ct.nii.gz, verse/, record.toml)")

@@ -106,9 +106,9 @@ def _cases_with(cases, changes):
 
 
 def solve_candidate(pm, cases, kind, payload):
-    from musclemodel.posture import neutral_posture
-    from pipeline.mechanics import solve_load_cases
-    from pipeline.run import RunOptions
+    from lumbarload.musclemodel.posture import neutral_posture
+    from lumbarload.pipeline.mechanics import solve_load_cases
+    from lumbarload.pipeline.run import RunOptions
 
     opts = RunOptions()
     if kind == "modifiers":
@@ -120,7 +120,7 @@ def solve_candidate(pm, cases, kind, payload):
         return solve_load_cases(dataclasses.replace(pm, model=dataclasses.replace(pm.model, neutral=neutral)),
                                 cases, opts)
     if kind == "curved":
-        from diagnosis.effects import CurvedPathTransform
+        from lumbarload.diagnosis.effects import CurvedPathTransform
 
         tr = CurvedPathTransform(payload)
         out = []
@@ -131,7 +131,7 @@ def solve_candidate(pm, cases, kind, payload):
 
 
 def main() -> None:
-    from pipeline.validate import STANDING_CASE
+    from lumbarload.pipeline.validate import STANDING_CASE
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None)

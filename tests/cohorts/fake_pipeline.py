@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from landmarks.errors import LabelError
+from lumbarload.landmarks.errors import LabelError
 
 LEVELS = ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")
 CASE_FACTORS = {"standing": 1.0, "flexion_20": 1.8, "lift_10kg": 2.4}
@@ -165,7 +165,7 @@ def run_patient(inputs, out_dir: Path, *, options: FakeOptions, progress=None):
 
 def functions(warm_imports: tuple[str, ...] = ()):
     """The double as ``cohorts.runner.PatientFunctions`` (each worker imports ``warm_imports`` at start)."""
-    from cohorts.runner import PatientFunctions
+    from lumbarload.cohorts.runner import PatientFunctions
 
     return PatientFunctions(
         run_patient, input_fingerprint, is_complete, make_inputs, FakeFailureError, warm_imports
@@ -184,8 +184,8 @@ def main(argv=None) -> int:
     """``python -m tests.cohorts.fake_pipeline MANIFEST OUT WORKERS DELAY_S``: a cohort run with the double."""
     import sys
 
-    from cohorts.manifest import read_manifest
-    from cohorts.runner import run_cohort
+    from lumbarload.cohorts.manifest import read_manifest
+    from lumbarload.cohorts.runner import run_cohort
 
     args = sys.argv[1:] if argv is None else argv
     manifest = read_manifest(args[0])

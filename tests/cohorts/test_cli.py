@@ -28,9 +28,9 @@ def test_bad_manifest_exits_2_listing_every_problem(tmp_path, capsys):
 
 def test_criterion_choices_are_the_ones_the_pipeline_builds():
     """``--criterion`` offers exactly the names ``pipeline.mechanics`` turns into a ``solvers.Criterion``."""
-    from pipeline.commands import CRITERIA
-    from pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
-    from pipeline.mechanics import _criterion
+    from lumbarload.pipeline.commands import CRITERIA
+    from lumbarload.pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
+    from lumbarload.pipeline.mechanics import _criterion
 
     assert CRITERIA == MECHANICS_CRITERIA
     labels = {_criterion(name).label for name in CRITERIA}
@@ -51,9 +51,9 @@ def test_bad_criterion_exits_2_at_once(command, tmp_path, capsys, monkeypatch):
 
 def test_criterion_reaches_run_options(tmp_path, monkeypatch):
     """``run --criterion`` and ``cohort --criterion`` set ``RunOptions.criterion``; omitted: the pipeline default."""
-    import pipeline.run
-    from cohorts.commands import options_from_args
-    from pipeline.run import PatientResult, RunOptions
+    import lumbarload.pipeline.run
+    from lumbarload.cohorts.commands import options_from_args
+    from lumbarload.pipeline.run import PatientResult, RunOptions
 
     seen = []
 
@@ -61,7 +61,7 @@ def test_criterion_reaches_run_options(tmp_path, monkeypatch):
         seen.append(options)
         return PatientResult(inputs.patient_id, out, 0, {}, {})
 
-    monkeypatch.setattr(pipeline.run, "run_patient", fake_run_patient)
+    monkeypatch.setattr(lumbarload.pipeline.run, "run_patient", fake_run_patient)
     masks = tmp_path / "m.nii.gz"
     assert main(["run", "--masks", str(masks), "--out", str(tmp_path / "o"), "--quiet", "--criterion", "minmax"]) == 0
     assert main(["run", "--masks", str(masks), "--out", str(tmp_path / "o"), "--quiet"]) == 0

@@ -35,11 +35,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cohorts.manifest import read_manifest
-from cohorts.runner import run_cohort
-from landmarks.labels import VertebraLevel
-from pipeline.mechanics import FORCE_STATUSES
-from pipeline.run import STAGES
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.cohorts.runner import run_cohort
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.pipeline.mechanics import FORCE_STATUSES
+from lumbarload.pipeline.run import STAGES
 
 REPO = Path(__file__).resolve().parents[2]
 LOAD_CASES = "standing,standing_10kg"
@@ -80,7 +80,7 @@ NUMERIC = ("compression_N", "ap_shear_N", "lateral_shear_N", "lumbar_lordosis_de
 
 
 def _write_phantom(folder: Path, **params) -> Path:
-    from phantom import PhantomParams, generate_phantom, write_phantom
+    from lumbarload.phantom import PhantomParams, generate_phantom, write_phantom
 
     p = PhantomParams(voxel_size_mm=(VOXEL_MM,) * 3, **params)
     write_phantom(generate_phantom(p), folder)
@@ -138,7 +138,7 @@ def _skip_if_code_changed(first: Path, second: Path, patient_id: str) -> None:
 
 
 def _options():
-    from pipeline.run import RunOptions
+    from lumbarload.pipeline.run import RunOptions
 
     return RunOptions(load_cases=LOAD_CASES, figures=False)
 

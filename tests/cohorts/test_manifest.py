@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from cohorts.manifest import ManifestError, read_manifest
-from landmarks.errors import BadInputError
-from pipeline.run import PatientInputs
+from lumbarload.cohorts.manifest import ManifestError, read_manifest
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.run import PatientInputs
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -112,7 +112,7 @@ def test_module_list_and_check_for_make(tmp_path):
     _files(tmp_path, "seg.nii")
     (tmp_path / "m.csv").write_text("patient_id,ct,masks\nz9,,seg.nii\na1,,seg.nii\n")
     out = subprocess.run(
-        [sys.executable, "-m", "cohorts.manifest", "list", str(tmp_path / "m.csv")],
+        [sys.executable, "-m", "lumbarload.cohorts.manifest", "list", str(tmp_path / "m.csv")],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -121,7 +121,7 @@ def test_module_list_and_check_for_make(tmp_path):
     assert out.stdout.split() == ["z9", "a1"]
     (tmp_path / "bad.csv").write_text("patient_id,ct,masks\nz9,,nope.nii\n")
     bad = subprocess.run(
-        [sys.executable, "-m", "cohorts.manifest", "check", str(tmp_path / "bad.csv")],
+        [sys.executable, "-m", "lumbarload.cohorts.manifest", "check", str(tmp_path / "bad.csv")],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -130,8 +130,8 @@ def test_module_list_and_check_for_make(tmp_path):
 
 
 def test_ranges_and_sex_spellings_match_the_record_reader():
-    from cohorts.manifest import RANGE_COLUMNS, SEX_VALUES
-    from landmarks import io
+    from lumbarload.cohorts.manifest import RANGE_COLUMNS, SEX_VALUES
+    from lumbarload.landmarks import io
 
     assert RANGE_COLUMNS == io.RECORD_RANGES
     assert SEX_VALUES == io._SEX_ALIASES

@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cohorts.aggregate import aggregate
-from cohorts.manifest import read_manifest
-from cohorts.runner import run_cohort
+from lumbarload.cohorts.aggregate import aggregate
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.cohorts.runner import run_cohort
 from tests.cohorts import fake_pipeline as fake
 
 REPO = Path(__file__).resolve().parents[2]

@@ -10,8 +10,8 @@ def blind_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def reference_variant(blind_dir):
-    from diagnosis.blindcheck import blind_cases, blind_options, build_subject
-    from diagnosis.model import Variant
+    from lumbarload.diagnosis.blindcheck import blind_cases, blind_options, build_subject
+    from lumbarload.diagnosis.model import Variant
 
     # the effects' physical directions are checked on the shallow set with prescribed kinematics (faster)
     options = blind_options("shallow")

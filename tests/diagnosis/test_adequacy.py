@@ -8,7 +8,7 @@ import pytest
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import norm
 
-from diagnosis.attribution import (
+from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     baseline_adequacy,
     fit_adequacy,
@@ -17,7 +17,7 @@ from diagnosis.attribution import (
     rank_effects,
     sidak_bound,
 )
-from diagnosis.model import with_anatomy
+from lumbarload.diagnosis.model import with_anatomy
 from tests.diagnosis.test_attribution import _obs, _surface
 
 FEATURE = np.linspace(0, 1, 8)
@@ -108,8 +108,8 @@ def test_a_systematic_offset_no_effect_produces_leaves_part_of_the_gap_at_that_o
 
 
 def test_report_states_the_verdict_next_to_the_attributed_effects_in_strict_json(tmp_path):
-    from diagnosis.diagnose import Diagnosis, format_report, write_report
-    from diagnosis.localise import localise
+    from lumbarload.diagnosis.diagnose import Diagnosis, format_report, write_report
+    from lumbarload.diagnosis.localise import localise
 
     rng = np.random.default_rng(3)
     meas = 1.0 + 0.5 * FEATURE * 0.6 + SD * rng.standard_normal(8)
@@ -142,8 +142,8 @@ def test_without_an_attributed_effect_the_verdict_is_the_baseline_one():
     """Noise only: nothing attributed and the baseline model is consistent with the data; a gap at one case that no
     effect can produce: nothing attributed and the gap is unexplained, worst at that case. A hand-built Diagnosis
     with a combination but no adequacy is not assessed (never a baseline verdict next to attributed effects)."""
-    from diagnosis.diagnose import Diagnosis
-    from diagnosis.localise import localise
+    from lumbarload.diagnosis.diagnose import Diagnosis
+    from lumbarload.diagnosis.localise import localise
 
     rng = np.random.default_rng(5)
     for offset, verdict in ((0.0, "the model is consistent with the data"), (8.0, "the gap is unexplained")):

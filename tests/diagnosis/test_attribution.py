@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from diagnosis.attribution import (
+from lumbarload.diagnosis.attribution import (
     ResponseSurface,
     collinear_pairs,
     fit_effects,
@@ -14,8 +14,8 @@ from diagnosis.attribution import (
     noise_removed_rms,
     rank_effects,
 )
-from diagnosis.effects import Effect
-from diagnosis.model import Observations
+from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.model import Observations
 
 CASES = tuple(f"c{i}" for i in range(8))
 
@@ -146,7 +146,7 @@ def test_greedy_adds_a_second_effect_only_when_it_helps_held_out():
 
 def test_subject_variability_covariance_blocks_an_effect_that_mimics_anatomy():
     """A gap along a direction in which subjects differ is not attributed once that covariance is known."""
-    from diagnosis.model import with_anatomy
+    from lumbarload.diagnosis.model import with_anatomy
 
     feature = np.linspace(0, 1, 8)
     gap = 0.15 * feature
@@ -165,8 +165,8 @@ def test_the_pool_covariance_carries_its_diagonal_again_as_independent_variance(
     """Residual covariance with a pool of K draws: diag(sd^2) + S + independent x diag(S), S = D D^T / K. A gap
     orthogonal to every pool direction is then weighed by 1 / (sd^2 + independent x diag S) per observation, not by
     1 / sd^2."""
-    from diagnosis.attribution import _weights
-    from diagnosis.model import POOL_INDEPENDENT_VARIANCE, with_anatomy
+    from lumbarload.diagnosis.attribution import _weights
+    from lumbarload.diagnosis.model import POOL_INDEPENDENT_VARIANCE, with_anatomy
 
     feature = np.linspace(0, 1, 8)
     obs = _obs(np.ones(8), 0.01)
@@ -207,7 +207,7 @@ def test_an_effect_needed_only_at_an_implausible_magnitude_is_ranked_but_not_att
 
 
 def test_every_library_grid_contains_the_neutral_value_and_covers_the_literature_range():
-    from diagnosis.effects import LIBRARY
+    from lumbarload.diagnosis.effects import LIBRARY
 
     for e in LIBRARY:
         assert e.neutral in e.grid, e.name
@@ -218,7 +218,7 @@ def test_every_library_grid_contains_the_neutral_value_and_covers_the_literature
 def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
     """A precise second effect whose rows carry little of the RMSE (other rows have a large, unexplained scatter
     with a large sd) joins by its chi^2 evidence; a pure-noise candidate does not."""
-    from diagnosis.attribution import accepts_addition, marginal_signal_chi2
+    from lumbarload.diagnosis.attribution import accepts_addition, marginal_signal_chi2
 
     rng = np.random.default_rng(11)
     f1 = np.linspace(0, 1, 8)
@@ -236,7 +236,7 @@ def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
     first, pair = steps
     # the RMSE gain alone (session 2's 10% rule) would have refused it
     assert pair.heldout_rmse_after_pct > 0.9 * first.heldout_rmse_after_pct
-    from diagnosis.attribution import residual_scale_factor
+    from lumbarload.diagnosis.attribution import residual_scale_factor
 
     scale = residual_scale_factor(pair)
     signal = marginal_signal_chi2([a, b], obs, np.ones(8), pair.magnitude, 1)
@@ -251,8 +251,8 @@ def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
 
 
 def test_credibility_allows_the_bias_of_an_imperfect_model_but_not_an_implausible_magnitude():
-    from diagnosis.attribution import _credible
-    from diagnosis.effects import effect_by_name
+    from lumbarload.diagnosis.attribution import _credible
+    from lumbarload.diagnosis.effects import effect_by_name
 
     cc, rhythm = effect_by_name("co_contraction"), effect_by_name("lumbopelvic_rhythm")
     assert _credible(cc, 0.0509, (0.0505, 0.0513))  # 2% of the range above its 5% top (patient-mode blind case)
@@ -265,8 +265,8 @@ def test_report_rows_say_which_effect_passes_the_rule_which_was_chosen_and_what_
     """JSON ranking rows: ``passes_rule`` (the rule alone, credibility not checked) is not ``in_combination``: the
     implausible a passes the rule but is not chosen, b is chosen. a and b have nearly the same signature
     (collinear): the report says next to b's attribution that the data cannot separate it from a."""
-    from diagnosis.diagnose import Diagnosis, format_report
-    from diagnosis.localise import localise
+    from lumbarload.diagnosis.diagnose import Diagnosis, format_report
+    from lumbarload.diagnosis.localise import localise
 
     rng = np.random.default_rng(11)
     feature = np.linspace(0, 1, 8)

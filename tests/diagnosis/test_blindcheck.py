@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from diagnosis.blindcheck import POSTURE_COMPLIANCE_DEG, run_blindcheck, summarise
+from lumbarload.diagnosis.blindcheck import POSTURE_COMPLIANCE_DEG, run_blindcheck, summarise
 
 
 def _coarse_effects():
-    from diagnosis.effects import effect_by_name
+    from lumbarload.diagnosis.effects import effect_by_name
 
     # two effects on coarse grids (3 real-model points each) keep the test short; the scoring is the benchmark's
     coarse = {"intra_abdominal_pressure": (0.0, 7.5, 15.0), "cor_posterior_shift": (0.0, 0.375, 0.75)}
@@ -55,7 +55,7 @@ def test_small_blindcheck_runs_and_scores(blind_dir):
 def test_truth_subject_differs_from_the_ct_model_only_by_what_the_diagnosis_cannot_know(blind_dir):
     """The generating model has the phantom's analytic geometry and masses and perturbed strengths; the diagnosed
     model is the pipeline's from the same CT with nominal strengths: same muscles, other numbers."""
-    from diagnosis.blindcheck import blind_options, build_subject, build_truth_subject
+    from lumbarload.diagnosis.blindcheck import blind_options, build_subject, build_truth_subject
 
     options = blind_options("deep")
     ct = build_subject(0, blind_dir / "run" / "subjects", voxel_mm=3.0, options=options, perturb=False)
@@ -114,11 +114,11 @@ def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
     signal is sum (change / sd)^2, and the noise ceiling is 1 - RMSE(sd/value) / RMSE(gap)."""
     import pandas as pd
 
-    from diagnosis.attribution import ResponseSurface
-    from diagnosis.blindcheck import truth_scores
-    from diagnosis.effects import Effect
-    from diagnosis.measurements import validate_table
-    from diagnosis.model import observations
+    from lumbarload.diagnosis.attribution import ResponseSurface
+    from lumbarload.diagnosis.blindcheck import truth_scores
+    from lumbarload.diagnosis.effects import Effect
+    from lumbarload.diagnosis.measurements import validate_table
+    from lumbarload.diagnosis.model import observations
 
     cases = ["standing", "a", "b", "c"]
     feature = np.array([0.0, 1.0, 2.0, 3.0])
@@ -144,9 +144,9 @@ def test_truth_scores_expected_signal_and_oracle_ceiling_are_analytic():
 
 
 def test_a_cached_diagnosis_side_is_reused_only_while_the_model_reproduces_it(reference_variant):
-    from diagnosis.blindcheck import _cache_still_valid
-    from diagnosis.effects import effect_by_name
-    from diagnosis.model import predict
+    from lumbarload.diagnosis.blindcheck import _cache_still_valid
+    from lumbarload.diagnosis.effects import effect_by_name
+    from lumbarload.diagnosis.model import predict
 
     e = dataclasses.replace(effect_by_name("co_contraction"), grid=(0.0, 0.02))
     base = predict(reference_variant)
@@ -165,7 +165,7 @@ def test_extraction_error_is_carried_as_a_ratio_for_loads_and_a_shift_for_activa
     by truth - CT; an entry that subject's models did not solve is NaN."""
     import math
 
-    from diagnosis.blindcheck import with_extraction_error
+    from lumbarload.diagnosis.blindcheck import with_extraction_error
 
     act = "activation:longissimus"
     pred = {("standing", "L4_L5", "compression_N"): 400.0, ("flexion_20", "L4_L5", "compression_N"): 1000.0,
@@ -187,7 +187,7 @@ def test_noise_free_shrink_is_the_held_out_gap_to_the_clean_data():
     oracle matches the clean data exactly (shrink 1); nothing attributed gives 0."""
     from types import SimpleNamespace
 
-    from diagnosis.blindcheck import noise_free_shrinks
+    from lumbarload.diagnosis.blindcheck import noise_free_shrinks
 
     obs = SimpleNamespace(key=[("a", "L4_L5", "ratio_to_standing"), ("b", "L4_L5", "ratio_to_standing"),
                                ("a", "all", "activation:longissimus")])

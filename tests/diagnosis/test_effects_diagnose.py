@@ -5,11 +5,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from diagnosis import effects as fx
-from diagnosis.diagnose import UnsolvedCasesError, diagnose, format_report, plot_ranking
-from diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
-from diagnosis.model import predict
-from landmarks.errors import BadInputError
+from lumbarload.diagnosis import effects as fx
+from lumbarload.diagnosis.diagnose import UnsolvedCasesError, diagnose, format_report, plot_ranking
+from lumbarload.diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
+from lumbarload.diagnosis.model import predict
+from lumbarload.landmarks.errors import BadInputError
 
 MEASURED = ("flexion_5", "standing_10kg", "flexion_10", "flexion_20", "flexion_10_10kg", "chest_5kg_20cm")
 

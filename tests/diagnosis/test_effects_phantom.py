@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from diagnosis import effects as fx
-from diagnosis.model import predict
+from lumbarload.diagnosis import effects as fx
+from lumbarload.diagnosis.model import predict
 
 
 def _c(pred, case, level="L4_L5"):
@@ -37,7 +37,7 @@ def test_hand_load_moment_matches_load_times_lever(reference_variant):
 
 
 def _results(v):
-    from diagnosis.model import solve_variant
+    from lumbarload.diagnosis.model import solve_variant
 
     return {r.load_case.name: r for r in solve_variant(v)}
 
@@ -147,7 +147,7 @@ def test_co_contraction_floor_is_force_per_pcsa_at_the_reference_stress_whatever
 
 @pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_passive_stiffness_raises_the_passive_share_of_the_flexion_moment(reference_variant):
-    from diagnosis.model import solve_variant
+    from lumbarload.diagnosis.model import solve_variant
 
     def passive_share(v):
         res = next(r for r in solve_variant(v) if r.load_case.name == "flexion_10")
@@ -167,7 +167,7 @@ def test_passive_share_of_deep_flexion_scales_with_stiffness_and_stays_below_arj
     moment in standing flexed 40 deg must stay at or below 77% over the whole literature range of the scale.
     Physics: with prescribed kinematics the passive moments follow from the posture alone and the required moment
     does not depend on them, so the share scales exactly with the stiffness (measured: 27% at 1, 54% at 2)."""
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     strong = fx.MaxMuscleStress().apply(reference_variant, 3.0)  # the deep case is carried at 3 MPa
     v = strong.with_cases(select_load_cases("standing,standing_flexed_40"))
@@ -188,7 +188,7 @@ def test_lumbopelvic_rhythm_neutral_and_range_against_tojima(reference_variant):
     (mean 1.6) moving into extension, 0.5-1.9 (mean 1.5) returning. The model's ratio is the posed lumbar flexion over
     the pelvic tilt: at the neutral share 0.40 it is 1.5, inside their range, and the effect's literature range
     brackets their into-extension range (pelvic share 1/(1 + ratio) = 0.34-0.45)."""
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.posture import pose
 
     eff = fx.LumbopelvicRhythm()
     model = reference_variant.pm.model
@@ -236,9 +236,9 @@ def test_cor_shift_raises_compression_in_flexion_only(reference_variant, base_pr
 
 def test_curved_paths_keep_the_erector_moment_arm_in_deep_flexion(reference_variant):
     """Straight erector lines cut the curve in flexion (moment arm shrinks); via points keep it."""
-    from musclemodel.geometry import moment_arm_matrix_m
-    from musclemodel.posture import pose
-    from musclemodel.types import LoadCase
+    from lumbarload.musclemodel.geometry import moment_arm_matrix_m
+    from lumbarload.musclemodel.posture import pose
+    from lumbarload.musclemodel.types import LoadCase
 
     pm = reference_variant.pm
     idx = next(i for i, m in enumerate(pm.model.muscles)
@@ -316,8 +316,8 @@ def test_criterion_exponent_solutions_are_each_optimal_for_their_own_criterion(r
 def test_ligament_prestrain_law_is_the_data_law_with_the_added_prestrain(reference_variant):
     """Independent construction: the modifier's laws equal musclemodel.passive.law_from_parameters with the table's
     pre-strain + dp at the same neutral lengths."""
-    from musclemodel.geometry import element_lengths_m
-    from musclemodel.passive import law_from_parameters, ligament_laws, load_ligament_parameters
+    from lumbarload.musclemodel.geometry import element_lengths_m
+    from lumbarload.musclemodel.passive import law_from_parameters, ligament_laws, load_ligament_parameters
 
     model = reference_variant.pm.model
     lengths = element_lengths_m(model.chain, model.neutral.q, model.ligament_paths)
@@ -365,7 +365,7 @@ def test_upper_body_com_shift_adds_its_gravity_moment_and_the_extensors_carry_it
     external flexion moment about L4/L5; in flexion the extensors carry it, so compression rises by that moment
     over the effective extensor lever at L4/L5 (3-8 cm: erector spinae moment arms about 5-6 cm, Jorgensen 2001;
     smaller multifidus arms and the disc's own lever bound the range)."""
-    from musclemodel.chain import UPPER_BODY_SEGMENTS
+    from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
 
     d_mm = 10.0
     v = fx.UpperBodyCOMShift().apply(reference_variant, d_mm)

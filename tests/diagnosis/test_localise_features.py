@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from diagnosis.localise import feature_trend, localise
+from lumbarload.diagnosis.localise import feature_trend, localise
 from tests.diagnosis.test_localise_levels import _obs
 
 SLOPE_PCT_PER_DEG = 0.2  # residual_pct = 2 + 0.2 x trunk flexion + case noise + observation noise

@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from diagnosis.localise import format_level, level_summaries, localise
-from diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
-from diagnosis.model import observations
+from lumbarload.diagnosis.localise import format_level, level_summaries, localise
+from lumbarload.diagnosis.measurements import MEASUREMENT_COLUMNS, validate_table
+from lumbarload.diagnosis.model import observations
 
 OFFSET_PCT = {"L4_L5": 5.0, "L5_S1": -3.0}
 CASE_SD_PCT = 4.0  # shared by all observations of a case (its posture, load and muscle solution)
@@ -80,7 +80,7 @@ def test_level_intervals_need_two_cases_and_the_seed_repeats_them():
 
 
 def test_the_report_shows_each_level_with_its_interval():
-    from diagnosis.diagnose import Diagnosis, format_report
+    from lumbarload.diagnosis.diagnose import Diagnosis, format_report
 
     obs = _obs(10)
     loc = localise(obs, _prediction(obs, np.random.default_rng(5)), {}, seed=0)

@@ -4,7 +4,7 @@ levels a quantity can have, activation groups the model has."""
 import pandas as pd
 import pytest
 
-from diagnosis.measurements import (
+from lumbarload.diagnosis.measurements import (
     BUNDLED_FILE,
     MeasurementError,
     bundled_measurements,

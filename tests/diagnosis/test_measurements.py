@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from diagnosis.measurements import (
+from lumbarload.diagnosis.measurements import (
     MEASUREMENT_COLUMNS,
     MeasurementError,
     bundled_measurements,
@@ -13,7 +13,7 @@ from diagnosis.measurements import (
     validate_table,
     write_measurements,
 )
-from diagnosis.model import observations
+from lumbarload.diagnosis.model import observations
 
 
 def test_bundled_file_is_the_conversion_of_the_pipeline_reference():
@@ -31,7 +31,7 @@ def test_idp_rows_normalise_to_the_standing_idp_and_share_its_error():
     """Wilke 1999's IDPs (0.5, 1.1, 2.3 MPa, sd 0.05) as ratios to the standing one: each ratio's own sd is
     s / x0 = 0.1, and the standing reading's error is one covariance column -r s0 / x0, common to both ratios
     (first order: r sqrt((s/x)^2 + (s0/x0)^2) = 0.242 for flexion instead of the 0.10 that ignored it)."""
-    from diagnosis.attribution import _weights
+    from lumbarload.diagnosis.attribution import _weights
 
     obs = observations(_wilke_idp_only())
     assert obs.case == ("standing_flexed_40", "lifting_20kg_round_back")  # the reference is not a comparison
@@ -134,7 +134,7 @@ def test_absolute_idp_is_compared_through_the_disc_area_with_the_conversion_unce
     """IDP = F / (c A), c = 1/1.5 (Nachemson), A the mean of the two endplate ellipses pi/4 x depth x width:
     (942.5 + 1068.1) / 2 = 1005.3 mm2, so 1000 N predict 1.4921 MPa. sd: the reading and 10% per case; the 25%
     conversion error is one column shared by the subject's absolute IDPs at that level."""
-    from diagnosis.model import (
+    from lumbarload.diagnosis.model import (
         IDP_CONVERSION_CASE_REL,
         IDP_CONVERSION_SHARED_REL,
         IDP_FORCE_FACTOR,
@@ -164,7 +164,7 @@ def test_absolute_standing_idp_beside_ratios_formed_with_it_and_twins():
     """with_absolute_idp: the standing IDP compared in MPa too. Its reading error is the ratios' denominator error
     (one column: +s0 on the absolute row, -r s0 / x0 on each ratio); an absolute reading of a trial is kept over
     that trial's ratio (a twin)."""
-    from diagnosis.model import IDP_CONVERSION_CASE_REL, with_absolute_idp
+    from lumbarload.diagnosis.model import IDP_CONVERSION_CASE_REL, with_absolute_idp
 
     rows = [_row(quantity="idp_MPa", value=0.5, sd=0.05, normalisation="standing"),
             _row(load_case="flexion_20", quantity="idp_MPa", value=1.0, sd=0.05, normalisation="standing"),
@@ -206,9 +206,9 @@ def _fake_fit(obs):
     (wants 0); measured 1000 N each, sd 10 N."""
     import numpy as np
 
-    from diagnosis.attribution import ResponseSurface, fit_effects
-    from diagnosis.effects import Effect
-    from diagnosis.model import prediction_vector
+    from lumbarload.diagnosis.attribution import ResponseSurface, fit_effects
+    from lumbarload.diagnosis.effects import Effect
+    from lumbarload.diagnosis.model import prediction_vector
 
     eff = Effect(name="fake", parameter="theta", neutral=0.0, literature_range=(0.0, 2.0), grid=(0.0, 1.0, 2.0))
     preds = tuple({("flexion_10", "L4_L5", "compression_N"): 800.0 + 100.0 * t,

@@ -4,7 +4,7 @@ study_id means the subject is the study; only an empty cell is blank ('NA' is te
 import pandas as pd
 import pytest
 
-from diagnosis.measurements import (
+from lumbarload.diagnosis.measurements import (
     FILL_FIX,
     MEASUREMENT_COLUMNS,
     MeasurementError,

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from diagnosis import effects as fx
-from diagnosis.attribution import response_surfaces
-from diagnosis.diagnose import diagnose
-from diagnosis.measurements import bundled_measurements
-from diagnosis.model import (
+from lumbarload.diagnosis import effects as fx
+from lumbarload.diagnosis.attribution import response_surfaces
+from lumbarload.diagnosis.diagnose import diagnose
+from lumbarload.diagnosis.measurements import bundled_measurements
+from lumbarload.diagnosis.model import (
     IDP_FORCE_FACTOR,
     Variant,
     disc_areas_mm2,
@@ -24,7 +24,7 @@ STANDING = ("standing", "L4_L5", "compression_N")
 
 @pytest.fixture(scope="module")
 def wilke(tmp_path_factory):
-    from pipeline.run import RunOptions, build_patient_model, write_reference_subject
+    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
 
     if not fx._has_modifier_hook():
         pytest.skip("pipeline.mechanics has no modifiers hook")

@@ -8,11 +8,11 @@ import types
 import numpy as np
 import pytest
 
-from diagnosis.attribution import ResponseSurface, fit_effects
-from diagnosis.blindcheck import BLIND_LEVELS, EMG_GROUP, NOISE_REL, synthetic_measurements
-from diagnosis.effects import Effect
-from diagnosis.measurements import ACTIVATION_PREFIX, STANDING_CASE
-from diagnosis.model import observations, prediction_vector, with_anatomy
+from lumbarload.diagnosis.attribution import ResponseSurface, fit_effects
+from lumbarload.diagnosis.blindcheck import BLIND_LEVELS, EMG_GROUP, NOISE_REL, synthetic_measurements
+from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.measurements import ACTIVATION_PREFIX, STANDING_CASE
+from lumbarload.diagnosis.model import observations, prediction_vector, with_anatomy
 
 NAMES = ("standing", "flexion_10", "flexion_20", "standing_10kg", "chest_5kg_20cm", "arms_elevated")
 

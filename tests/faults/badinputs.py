@@ -18,7 +18,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 
-from landmarks.labels import Subregion, VertebraLevel
+from lumbarload.landmarks.labels import Subregion, VertebraLevel
 
 Builder = Callable[[object, Path], dict[str, str | None]]
 

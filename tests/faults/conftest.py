@@ -16,7 +16,7 @@ FAULT_VOXEL_MM = 3.0
 @pytest.fixture(scope="session")
 def faults_phantom(tmp_path_factory):
     """The default phantom at 3 mm written to disk (``phantom.PhantomFiles``)."""
-    import phantom
+    from lumbarload import phantom
 
     params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3)
     return phantom.write_phantom(phantom.generate_phantom(params), tmp_path_factory.mktemp("faults_phantom"))
@@ -25,7 +25,7 @@ def faults_phantom(tmp_path_factory):
 @pytest.fixture(scope="session")
 def patient_inputs(faults_phantom):
     """``PatientInputs`` of the fault phantom (VerSe masks, subregions, record)."""
-    from pipeline.run import _inputs_from_phantom_files
+    from lumbarload.pipeline.run import _inputs_from_phantom_files
 
     return _inputs_from_phantom_files(faults_phantom, "faults")
 
@@ -33,6 +33,6 @@ def patient_inputs(faults_phantom):
 @pytest.fixture(scope="session")
 def patient_model(patient_inputs):
     """The phantom's ``PatientModel``, built once per session."""
-    from pipeline.run import RunOptions, build_patient_model
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
 
     return build_patient_model(patient_inputs, RunOptions(figures=False), timings={})

@@ -14,15 +14,15 @@ MAX_RESIDUAL_N_M = 1e-6
 
 
 def _phantom_inputs(tmp_path, transitional: str):
-    import phantom
+    from lumbarload import phantom
 
     params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, transitional=transitional)
     return _write_minimal(phantom.generate_phantom(params), tmp_path / "input")
 
 
 def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[str, ...]) -> None:
-    from pipeline.outputs import read_table
-    from pipeline.run import RunOptions, run_patient
+    from lumbarload.pipeline.outputs import read_table
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
     result = run_patient(_phantom_inputs(tmp_path, transitional), tmp_path / "out",
                          options=RunOptions(load_cases=CASES, figures=False))
@@ -38,7 +38,7 @@ def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[s
     assert set(ligaments["level"]) == set(levels)
     # provenance names the model's joints with the patient's, and the uppermost vertebra by its patient name
     prov = json.loads((tmp_path / "out" / "provenance.json").read_text(encoding="utf-8"))
-    from pipeline.mechanics import LEVELS
+    from lumbarload.pipeline.mechanics import LEVELS
 
     assert tuple(prov["parameters"]["patient_levels"][j] for j in LEVELS) == levels
     assert prov["parameters"]["model"]["realignment_top_level"] == "T10"  # the phantom's top (abdomen scan)
@@ -50,7 +50,7 @@ def test_six_lumbar_vertebrae_run_and_are_flagged(tmp_path):
 
 
 def test_sacralised_l5_is_flagged_at_coarse_voxels(tmp_path):
-    from landmarks.io import load_inputs
+    from lumbarload.landmarks.io import load_inputs
 
     inputs = _phantom_inputs(tmp_path, "sacralized_L5")
     images = load_inputs(inputs.ct, inputs.masks, subregions=inputs.subregions)
@@ -64,8 +64,8 @@ def test_thirteen_thoracic_vertebrae_run_and_are_flagged(tmp_path):
 
 @pytest.mark.slow
 def test_sacralised_l5_runs(tmp_path):
-    from pipeline.outputs import read_table
-    from pipeline.run import RunOptions, run_patient
+    from lumbarload.pipeline.outputs import read_table
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
     run_patient(_phantom_inputs(tmp_path, "sacralized_L5"), tmp_path / "out",
                 options=RunOptions(load_cases=CASES, figures=False))
@@ -80,7 +80,7 @@ def _crop_through(ph, level: str, keep_fraction: float, *, keep: str = "inferior
 
     import numpy as np
 
-    from landmarks.labels import VertebraLevel
+    from lumbarload.landmarks.labels import VertebraLevel
 
     aff = np.asarray(ph.world_from_voxel, dtype=np.float64)
     axis = int(np.argmax(np.abs(aff[2, :3])))
@@ -103,9 +103,9 @@ def _crop_through(ph, level: str, keep_fraction: float, *, keep: str = "inferior
 
 
 def _run_cut(tmp_path, level: str, keep: str):
-    import phantom
-    from pipeline.outputs import read_table
-    from pipeline.run import RunOptions, run_patient
+    from lumbarload import phantom
+    from lumbarload.pipeline.outputs import read_table
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
     ph = phantom.generate_phantom(phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3))
     inputs = _write_minimal(_crop_through(ph, level, 0.5, keep=keep), tmp_path / "input")

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from landmarks.errors import BadInputError
+from lumbarload.landmarks.errors import BadInputError
 
 FUZZ_EXAMPLES = 40
 FUZZ_EXAMPLES_SLOW = 600
@@ -134,7 +134,7 @@ def nifti_files(draw, *, allow_big=True) -> tuple[bytes, str]:
 
 
 def _fuzz_nifti(blob_suffix) -> None:
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.io import load_inputs, read_ct
 
     blob, suffix = blob_suffix
     with tempfile.TemporaryDirectory() as d:
@@ -220,7 +220,7 @@ def _fuzz_text(text: str, suffix: str, fn) -> None:
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=toml_documents())
 def test_fuzz_record_toml(text):
-    from landmarks.io import load_record
+    from lumbarload.landmarks.io import load_record
 
     _fuzz_text(text, ".toml", load_record)
 
@@ -228,7 +228,7 @@ def test_fuzz_record_toml(text):
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=csv_documents())
 def test_fuzz_record_csv(text):
-    from landmarks.io import load_record
+    from lumbarload.landmarks.io import load_record
 
     _fuzz_text(text, ".csv", load_record)
 
@@ -236,7 +236,7 @@ def test_fuzz_record_csv(text):
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=toml_documents())
 def test_fuzz_load_case_catalogue(text):
-    from pipeline.loadcases import load_catalogue
+    from lumbarload.pipeline.loadcases import load_catalogue
 
     _fuzz_text(text, ".toml", load_catalogue)
 
@@ -244,7 +244,7 @@ def test_fuzz_load_case_catalogue(text):
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=csv_documents())
 def test_fuzz_cohort_manifest(text):
-    from cohorts.manifest import read_manifest
+    from lumbarload.cohorts.manifest import read_manifest
 
     _fuzz_text(text, ".csv", read_manifest)
 
@@ -254,7 +254,7 @@ def test_fuzz_cohort_manifest(text):
        preamble=st.booleans())
 def test_fuzz_dicom_folder(blobs, preamble):
     """Files named .dcm holding random bytes (optionally behind a valid 128-byte preamble + DICM magic)."""
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
 
     with tempfile.TemporaryDirectory() as d:
         for i, b in enumerate(blobs):
@@ -278,8 +278,8 @@ def _header_with(dims=None, datatype=None, bitpix=None) -> bytes:
 
 @pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
 def test_header_declaring_more_voxels_than_the_file_holds_is_truncated(tmp_path, suffix):
-    from landmarks.errors import UnreadableImageError
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.errors import UnreadableImageError
+    from lumbarload.landmarks.io import read_ct
 
     raw = _header_with(dims=(_BIG, _BIG, _BIG))
     p = tmp_path / f"huge{suffix}"
@@ -290,8 +290,8 @@ def test_header_declaring_more_voxels_than_the_file_holds_is_truncated(tmp_path,
 
 @pytest.mark.parametrize(("datatype", "bitpix"), [(128, 24), (32, 64), (1792, 128), (2304, 32)])
 def test_unsupported_voxel_type_is_refused(tmp_path, datatype, bitpix):
-    from landmarks.errors import UnreadableImageError
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.errors import UnreadableImageError
+    from lumbarload.landmarks.io import load_inputs, read_ct
 
     p = tmp_path / "typed.nii"
     p.write_bytes(_header_with(datatype=datatype, bitpix=bitpix))
@@ -304,8 +304,8 @@ def test_unsupported_voxel_type_is_refused(tmp_path, datatype, bitpix):
 @pytest.mark.parametrize(("content", "suffix"), [(gzip.compress(b""), ".nii.gz"), (b"\x5c\x01" + bytes(100), ".nii"),
                                                  (_HEADER[:200], ".nii")])
 def test_file_shorter_than_a_header_is_unreadable(tmp_path, content, suffix):
-    from landmarks.errors import UnreadableImageError
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.errors import UnreadableImageError
+    from lumbarload.landmarks.io import load_inputs, read_ct
 
     p = tmp_path / f"short{suffix}"
     p.write_bytes(content)
@@ -323,8 +323,8 @@ def _header_with_offset(vox_offset: float) -> bytes:
 
 @pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
 def test_absurd_data_offset_is_truncated(tmp_path, suffix):
-    from landmarks.errors import UnreadableImageError
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.errors import UnreadableImageError
+    from lumbarload.landmarks.io import load_inputs, read_ct
 
     raw = _header_with_offset(4.1556825e23)
     p = tmp_path / f"offset{suffix}"
@@ -335,8 +335,8 @@ def test_absurd_data_offset_is_truncated(tmp_path, suffix):
 
 
 def test_image_without_voxels_is_refused(tmp_path):
-    from landmarks.errors import UnreadableImageError
-    from landmarks.io import load_inputs, read_ct
+    from lumbarload.landmarks.errors import UnreadableImageError
+    from lumbarload.landmarks.io import load_inputs, read_ct
 
     p = tmp_path / "empty_grid.nii"
     p.write_bytes(_header_with(dims=(4, 0, 6)))
@@ -346,7 +346,7 @@ def test_image_without_voxels_is_refused(tmp_path):
 
 
 def test_manifest_path_of_an_unknown_user_is_a_listed_problem(tmp_path):
-    from cohorts.manifest import ManifestError, read_manifest
+    from lumbarload.cohorts.manifest import ManifestError, read_manifest
 
     m = tmp_path / "cohort.csv"
     m.write_text("patient_id,ct,masks\np1,~nosuchuser_lumbarload/ct.nii.gz,masks.nii.gz\n")

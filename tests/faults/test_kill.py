@@ -81,7 +81,7 @@ def _kill_in_write_phase(files, out: Path, delay_s: float) -> int | None:
 
 
 def _fingerprint(files, out: Path) -> dict:
-    from pipeline.run import PatientInputs, RunOptions, input_fingerprint
+    from lumbarload.pipeline.run import PatientInputs, RunOptions, input_fingerprint
 
     pid = Path(files.verse_vertebrae).name.split(".")[0]
     inputs = PatientInputs(patient_id=pid, ct=Path(files.ct), masks=Path(files.verse_vertebrae),
@@ -91,8 +91,8 @@ def _fingerprint(files, out: Path) -> dict:
 
 def assert_absent_or_complete(out: Path, fingerprint: dict) -> str:
     """The folder is absent, or a complete run of these inputs; returns which."""
-    from pipeline.mechanics import LEVELS
-    from pipeline.run import is_complete
+    from lumbarload.pipeline.mechanics import LEVELS
+    from lumbarload.pipeline.run import is_complete
 
     if not out.exists():
         return "absent"
@@ -158,8 +158,8 @@ def test_many_kills_then_rerun_equals_an_uninterrupted_run(faults_phantom, tmp_p
 
 def test_rerun_removes_the_temporary_folder_of_a_killed_run(faults_phantom, patient_model, patient_inputs,
                                                            tmp_path, monkeypatch):
-    import pipeline.run
-    from pipeline.run import RunOptions, run_patient
+    import lumbarload.pipeline.run
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
     out = tmp_path / "results" / "patient"
     out.parent.mkdir(parents=True)
@@ -167,7 +167,7 @@ def test_rerun_removes_the_temporary_folder_of_a_killed_run(faults_phantom, pati
     stale = out.parent / f".{out.name}.tmp-{dead_pid}-0badc0de"
     stale.mkdir()
     (stale / "loads.csv").write_text("half a file")
-    monkeypatch.setattr(pipeline.run, "build_patient_model", lambda *a, **k: patient_model)
+    monkeypatch.setattr(lumbarload.pipeline.run, "build_patient_model", lambda *a, **k: patient_model)
     run_patient(patient_inputs, out, options=RunOptions(load_cases=CASES, figures=False))
     assert (out / "provenance.json").exists()
     assert not stale.exists()

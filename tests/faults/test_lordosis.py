@@ -26,11 +26,11 @@ MOMENT_TOLERANCE_N_M = 1e-6
 @pytest.fixture(scope="module")
 def standing_moments(tmp_path_factory):
     """Per lordosis: {joint: (inverse-dynamics required moment in W, independent gravity moment in W)}."""
-    import phantom
-    from musclemodel.dynamics import joint_loads_required
-    from musclemodel.posture import pose
-    from pipeline.loadcases import select_load_cases
-    from pipeline.run import RunOptions, build_patient_model
+    from lumbarload import phantom
+    from lumbarload.musclemodel.dynamics import joint_loads_required
+    from lumbarload.musclemodel.posture import pose
+    from lumbarload.pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
 
     (case,) = select_load_cases("standing")
     out = {}

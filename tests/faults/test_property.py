@@ -43,7 +43,7 @@ def documented_errors() -> set[str]:
 
 @st.composite
 def phantom_params(draw):
-    import phantom
+    from lumbarload import phantom
 
     fov = draw(st.sampled_from(("abdomen", "abdomen", "trunk")))
     top = draw(st.sampled_from((None, "T8", "T11", "T12"))) if fov == "abdomen" else None
@@ -68,7 +68,7 @@ def phantom_params(draw):
 
 def _write_minimal(ph, folder: Path):
     """CT, VerSe vertebra and subregion masks (uncompressed, fast) and the record of a phantom."""
-    from pipeline.run import PatientInputs
+    from lumbarload.pipeline.run import PatientInputs
 
     folder.mkdir(parents=True, exist_ok=True)
     aff = np.asarray(ph.world_from_voxel, dtype=np.float64)
@@ -90,9 +90,9 @@ def _write_minimal(ph, folder: Path):
 def check_one_phantom(params, folder: Path) -> str:
     """Run one phantom; returns the outcome ("ok", "ok+reserve" (a case needed reserve moments), "ok+unsolved"
     or "refused:<ErrorClass>") or fails."""
-    import phantom
-    from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
-    from pipeline.run import PatientFailure, RunOptions, run_patient
+    from lumbarload import phantom
+    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
+    from lumbarload.pipeline.run import PatientFailure, RunOptions, run_patient
 
     inputs = _write_minimal(phantom.generate_phantom(params), folder / "input")
     out = folder / "out"

@@ -1,6 +1,6 @@
 """Faults while writing and running: a full disk, an interrupt, a load case too heavy for the muscles.
 
-These tests reuse the session's ``PatientModel`` (monkeypatching ``pipeline.run.build_patient_model``) so
+These tests reuse the session's ``PatientModel`` (monkeypatching ``lumbarload.pipeline.run.build_patient_model``) so
 only the load cases and the writers run; the image stages have their own tests.
 """
 
@@ -37,9 +37,9 @@ MAX_RESIDUAL_N_M = 1e-6
 @pytest.fixture
 def cached_model(monkeypatch, patient_model):
     """Skip the image stages: ``run_patient`` gets the session's PatientModel."""
-    import pipeline.run
+    import lumbarload.pipeline.run
 
-    monkeypatch.setattr(pipeline.run, "build_patient_model", lambda *a, **k: patient_model)
+    monkeypatch.setattr(lumbarload.pipeline.run, "build_patient_model", lambda *a, **k: patient_model)
     return patient_model
 
 
@@ -114,7 +114,7 @@ def test_a_failed_reserve_solve_is_reported_as_not_solved(faults_phantom, cached
     status that says so; the other cases go on."""
     import dataclasses
 
-    from solvers import reference
+    from lumbarload.solvers import reference
 
     real_solve = reference.ReferenceProblem.solve
 
@@ -186,16 +186,16 @@ def test_full_disk_message_names_the_folder_and_what_to_free(faults_phantom, cac
 @pytest.mark.parametrize("where", ["solve", "write"])
 def test_interrupt_exits_130_and_keeps_no_partial_output(faults_phantom, cached_model, tmp_path, monkeypatch,
                                                          capsys, where):
-    import pipeline.mechanics
-    import pipeline.outputs
+    import lumbarload.pipeline.mechanics
+    import lumbarload.pipeline.outputs
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
     if where == "solve":
-        monkeypatch.setattr(pipeline.mechanics, "solve_load_cases", interrupt)
+        monkeypatch.setattr(lumbarload.pipeline.mechanics, "solve_load_cases", interrupt)
     else:
-        monkeypatch.setattr(pipeline.outputs, "write_result_tables", interrupt)
+        monkeypatch.setattr(lumbarload.pipeline.outputs, "write_result_tables", interrupt)
     out = tmp_path / "run" / "patient"
     assert main(_args(faults_phantom, out, "--load-cases", "standing")) == 130
     assert "interrupted; no partial output was kept" in capsys.readouterr().err

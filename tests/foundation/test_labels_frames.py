@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from landmarks.frames import model_from_ras_mm, voxel_to_world_mm, world_to_voxel
-from landmarks.labels import (
+from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.landmarks.frames import model_from_ras_mm, voxel_to_world_mm, world_to_voxel
+from lumbarload.landmarks.labels import (
     LUMBAR_JOINTS,
     SPINE_ORDER,
     TOTALSEG_ID_BY_NAME,
@@ -14,8 +15,7 @@ from landmarks.labels import (
     TOTALSEG_VERTEBRA_NAMES,
     VertebraLevel,
 )
-from landmarks.names import TPTBOX_ID, LandmarkName
-from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.landmarks.names import TPTBOX_ID, LandmarkName
 
 
 def test_totalseg_vertebra_ids_match_conventions_table():

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from landmarks.alignment import alignment_report, compute_alignment, kyphosis_levels
-from landmarks.names import LandmarkName as LN  # noqa: N817
-from landmarks.names import tptbox_id
-from landmarks.types import Alignment, Landmark, LocalFrame, SpineLandmarks
+from lumbarload.landmarks.alignment import alignment_report, compute_alignment, kyphosis_levels
+from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
+from lumbarload.landmarks.names import tptbox_id
+from lumbarload.landmarks.types import Alignment, Landmark, LocalFrame, SpineLandmarks
 
 A = np.array([0.0, 1.0, 0.0])
 S = np.array([0.0, 0.0, 1.0])

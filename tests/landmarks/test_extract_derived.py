@@ -11,8 +11,8 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from landmarks.extract import SUBREGIONS_DERIVED_FLAG, extract_landmarks
-from landmarks.types import CaseImages
+from lumbarload.landmarks.extract import SUBREGIONS_DERIVED_FLAG, extract_landmarks
+from lumbarload.landmarks.types import CaseImages
 from tests.shared_data import TPTBOX_SAMPLE
 
 SAMPLE = TPTBOX_SAMPLE
@@ -20,7 +20,7 @@ SAMPLE = TPTBOX_SAMPLE
 
 @pytest.fixture(scope="module")
 def both():
-    pytest.importorskip("landmarks.subregions")
+    pytest.importorskip("lumbarload.landmarks.subregions")
     v = nib.load(SAMPLE / "sub-ct_seg-vert_label-22_msk.nii.gz")
     s = nib.load(SAMPLE / "sub-ct_seg-subreg_label-22_msk.nii.gz")
     labels = np.asanyarray(v.dataobj).astype(np.int16)

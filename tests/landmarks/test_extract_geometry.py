@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from landmarks.frames import voxel_to_world_mm
-from landmarks.geometry import (
+from lumbarload.landmarks.frames import voxel_to_world_mm
+from lumbarload.landmarks.geometry import (
     MaskCrop,
     approach_walk_mm,
     centroid_mm,
@@ -17,7 +17,7 @@ from landmarks.geometry import (
     ray_entry_mm,
     ray_exit_mm,
 )
-from landmarks.spine_curve import fit_spine_curve
+from lumbarload.landmarks.spine_curve import fit_spine_curve
 
 
 def _rotation(deg_z: float, deg_x: float) -> np.ndarray:
@@ -144,7 +144,7 @@ def test_spine_curve_tangent_on_a_circular_arc():
 def test_section_support_point_of_a_tilted_plate_with_rounded_edges(grid, vertical):
     """The lamina's flavum-point geometry: a 7 mm plate tilted 15 deg about y with 1.5 mm rounded edges; the
     support point of its x-z section along x +- z is the rounding centre of that edge + r d, analytically."""
-    from landmarks.extract import section_support_point_mm
+    from lumbarload.landmarks.extract import section_support_point_mm
 
     beta = np.radians(15.0)
     rot = np.array([[np.cos(beta), 0, np.sin(beta)], [0, 1, 0], [-np.sin(beta), 0, np.cos(beta)]])

@@ -26,11 +26,11 @@ import nibabel.orientations as nio
 import numpy as np
 import pytest
 
-import phantom
-from landmarks.alignment import BODY_CUT_FLAG
-from landmarks.extract import extract_landmarks
-from landmarks.types import CaseImages
-from phantom.truth import truth_to_spine_landmarks
+from lumbarload import phantom
+from lumbarload.landmarks.alignment import BODY_CUT_FLAG
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.types import CaseImages
+from lumbarload.phantom.truth import truth_to_spine_landmarks
 
 #: Structures the landmark stage uses (pelvis and rib-12 landmarks); the others are dropped to save memory.
 USED_STRUCTURES = ("hip_left", "hip_right", "femur_left", "femur_right", "rib_left_12", "rib_right_12")

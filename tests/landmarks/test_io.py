@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk  # noqa: N813
 
-from landmarks.errors import (
+from lumbarload.landmarks.errors import (
     BadInputError,
     ConventionError,
     GridMismatchError,
@@ -18,8 +18,8 @@ from landmarks.errors import (
     LabelError,
     UnreadableImageError,
 )
-from landmarks.io import load_inputs, load_record
-from landmarks.labels import VertebraLevel
+from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.labels import VertebraLevel
 from tests.landmarks.test_io_fixtures import (
     make_box_spine,
     save,
@@ -343,7 +343,7 @@ def test_dicom_series_rescale_and_affine(tmp_path):
     first = sorted(folder.iterdir())[0]
     stored = _stored_pixels(first, 6 * 5)
     np.testing.assert_array_equal(stored, ((hu[:, :, 0].T.ravel() + 1024) / 2).astype(np.int16))
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
 
     got, affine, how = read_ct(folder)
     assert "DICOM" in how
@@ -357,7 +357,7 @@ def test_dicom_two_series_refused(tmp_path):
     folder = tmp_path / "dcm"
     _write_dicom_series(folder, hu, series_uid="1.2.3.4.101")
     _write_dicom_series(folder, hu, series_uid="1.2.3.4.202")
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
 
     with pytest.raises(UnreadableImageError) as e:
         read_ct(folder)
@@ -367,7 +367,7 @@ def test_dicom_two_series_refused(tmp_path):
 def test_dicom_missing_slice_refused(tmp_path):
     hu = np.zeros((4, 4, 6), dtype=np.float32) - 500
     folder = _write_dicom_series(tmp_path / "dcm", hu, skip=(3,))
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
 
     with pytest.raises(UnreadableImageError) as e:
         read_ct(folder)
@@ -377,7 +377,7 @@ def test_dicom_missing_slice_refused(tmp_path):
 def test_empty_dicom_folder_refused(tmp_path):
     folder = tmp_path / "nothing"
     folder.mkdir()
-    from landmarks.io import read_ct
+    from lumbarload.landmarks.io import read_ct
 
     with pytest.raises(UnreadableImageError) as e:
         read_ct(folder)
@@ -470,7 +470,7 @@ def test_record_unknown_field_refused(tmp_path):
 # --- CLI ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(importlib.util.find_spec("pipeline.landmarks_command") is None,
+@pytest.mark.skipif(importlib.util.find_spec("lumbarload.pipeline.landmarks_command") is None,
                     reason="the lumbarload landmarks command (engineer B) is not in the tree yet")
 @pytest.mark.parametrize("bad", ["missing", "empty", "uncalibrated", "required"])
 def test_cli_exit_code_2(case, tmp_path, capsys, bad):
@@ -497,7 +497,7 @@ def test_cli_exit_code_2(case, tmp_path, capsys, bad):
 def test_case_images_share_read_only_arrays_and_copy_writable_ones():
     """No second copy of a read-only CT (load_inputs hands its arrays over read-only); a writable array is
     copied, so changing it afterwards never changes the frozen field."""
-    from landmarks.types import CaseImages
+    from lumbarload.landmarks.types import CaseImages
 
     labels = np.zeros((4, 5, 6), dtype=np.int16)
     ct = np.full((4, 5, 6), -1000.0, dtype=np.float32)
@@ -512,7 +512,7 @@ def test_case_images_share_read_only_arrays_and_copy_writable_ones():
 
 @pytest.mark.parametrize("order", ["C", "F"])
 def test_present_labels_equals_unique(order):
-    from landmarks import validate
+    from lumbarload.landmarks import validate
 
     rng = np.random.default_rng(20240601)
     labels = np.asarray(rng.choice([0, 3, 20, 24, 26, 228], size=(23, 19, 17)).astype(np.int16), order=order)
@@ -521,7 +521,7 @@ def test_present_labels_equals_unique(order):
 
 
 def test_boxed_masks_give_full_read_only_masks_from_their_crops():
-    from landmarks.types import BoxedMasks, CaseImages
+    from lumbarload.landmarks.types import BoxedMasks, CaseImages
 
     rng = np.random.default_rng(20240601)
     a = np.zeros((20, 30, 40), dtype=bool)

@@ -13,7 +13,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 
-from landmarks.labels import TOTALSEG_ID_BY_NAME, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+from lumbarload.landmarks.labels import TOTALSEG_ID_BY_NAME, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
 
 SOFT_HU = 40.0
 BONE_HU = 300.0

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from landmarks.io import load_inputs, load_record
-from landmarks.labels import VertebraLevel
-from landmarks.validate import validate_case
+from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.validate import validate_case
 
-gen = pytest.importorskip("phantom.generate")
-write = pytest.importorskip("phantom.write")
-from phantom.params import PhantomParams  # noqa: E402
+gen = pytest.importorskip("lumbarload.phantom.generate")
+write = pytest.importorskip("lumbarload.phantom.write")
+from lumbarload.phantom.params import PhantomParams  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from landmarks.io import _c_order, _load_nifti, _read_data, _read_label_array, read_ct
+from lumbarload.landmarks.io import _c_order, _load_nifti, _read_data, _read_label_array, read_ct
 
 _AFFINE = np.diag([0.8, 0.9, 1.1, 1.0])
 
@@ -130,7 +130,7 @@ def test_c_order_copies_values_into_a_c_ordered_array(make):
     ],
 )
 def test_label_range_check_by_stored_type(values, dtype, outside):
-    from landmarks.io import _outside_int16_labels
+    from lumbarload.landmarks.io import _outside_int16_labels
 
     assert _outside_int16_labels(np.array(values, dtype=dtype).reshape(1, 1, -1)) is outside
 
@@ -138,7 +138,7 @@ def test_label_range_check_by_stored_type(values, dtype, outside):
 @pytest.mark.parametrize("order", ["C", "F"])
 @pytest.mark.parametrize("labels", [[0, 20, 21, 26], [3, 3, 7], [0, 0], [5, 141, 250, 32767], [0]])
 def test_present_labels_by_find_objects_equals_unique(labels, order):
-    from landmarks.validate import present_labels
+    from lumbarload.landmarks.validate import present_labels
 
     rng = np.random.default_rng(13)
     arr = np.asarray(rng.choice(labels, size=(7, 6, 5)), dtype=np.int16, order=order)

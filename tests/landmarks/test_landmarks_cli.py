@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import phantom
+from lumbarload import phantom
 from lumbarload.cli import main
 
 

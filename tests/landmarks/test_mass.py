@@ -11,9 +11,9 @@ import itertools
 import numpy as np
 import pytest
 
-from landmarks import anthropometry as anth
-from landmarks.errors import BadInputError
-from landmarks.mass import (
+from lumbarload.landmarks import anthropometry as anth
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.mass import (
     DENSITY_BONE,
     DENSITY_FAT,
     DENSITY_LUNG,
@@ -21,7 +21,14 @@ from landmarks.mass import (
     DENSITY_UNIFORM,
     compute_segment_masses,
 )
-from landmarks.types import Alignment, CaseImages, JointFrame, LocalFrame, PatientRecord, SpineLandmarks
+from lumbarload.landmarks.types import (
+    Alignment,
+    CaseImages,
+    JointFrame,
+    LocalFrame,
+    PatientRecord,
+    SpineLandmarks,
+)
 from tests.landmarks.test_io_fixtures import make_box_spine
 
 #: Frame of every vertebra/joint of the box spine: x = A, y = L (= -R), z = S.
@@ -33,7 +40,7 @@ def _landmarks(case) -> SpineLandmarks:
     for lvl in np.unique(case.labels):
         if lvl == 0:
             continue
-        from landmarks.labels import VertebraLevel
+        from lumbarload.landmarks.labels import VertebraLevel
 
         frames[VertebraLevel(int(lvl)).name] = LocalFrame(case.centroid_mm(int(lvl)), R_BOX)
     joints = tuple(

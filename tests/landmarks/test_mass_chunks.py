@@ -7,8 +7,8 @@ import itertools
 
 import numpy as np
 
-from landmarks.mass import _CropView
-from landmarks.types import BoxedMasks
+from lumbarload.landmarks.mass import _CropView
+from lumbarload.landmarks.types import BoxedMasks
 
 
 def test_crop_chunks_equal_full_mask_chunks():
@@ -41,7 +41,7 @@ def test_crop_chunks_equal_full_mask_chunks():
 def test_edt_equals_scipy_bit_for_bit():
     from scipy import ndimage
 
-    from landmarks.mass import _edt_mm
+    from lumbarload.landmarks.mass import _edt_mm
 
     rng = np.random.default_rng(77)
     for sampling in ([1e6, 3.2, 3.2], [2.4, 1e6, 3.0], [3.0, 2.0, 1e6], [0.8, 0.8, 2.5]):

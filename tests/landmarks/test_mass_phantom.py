@@ -9,13 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from landmarks import anthropometry as anth
-from landmarks.mass import compute_segment_masses
-from landmarks.types import CaseImages, PatientRecord
+from lumbarload.landmarks import anthropometry as anth
+from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.types import CaseImages, PatientRecord
 
-gen = pytest.importorskip("phantom.generate")
-truth_mod = pytest.importorskip("phantom.truth")
-from phantom.params import PhantomParams  # noqa: E402
+gen = pytest.importorskip("lumbarload.phantom.generate")
+truth_mod = pytest.importorskip("lumbarload.phantom.truth")
+from lumbarload.phantom.params import PhantomParams  # noqa: E402
 
 VOXEL = (2.5, 2.5, 2.5)
 

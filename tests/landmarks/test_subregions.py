@@ -6,8 +6,8 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from landmarks.labels import Subregion, VertebraLevel
-from landmarks.subregions import derive_subregions
+from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from lumbarload.landmarks.subregions import derive_subregions
 from tests.shared_data import TPTBOX_SAMPLE
 
 SAMPLE = TPTBOX_SAMPLE
@@ -81,8 +81,8 @@ def test_sacrum_is_body_and_empty_input():
 
 @pytest.fixture(scope="module")
 def phantom_case():
-    gen = pytest.importorskip("phantom.generate")
-    from phantom.params import PhantomParams
+    gen = pytest.importorskip("lumbarload.phantom.generate")
+    from lumbarload.phantom.params import PhantomParams
 
     ph = gen.generate_phantom(PhantomParams(voxel_size_mm=(2.0, 2.0, 2.0), orientation="LPS"))
     return ph, derive_subregions(ph.vertebra_labels, ph.world_from_voxel)

@@ -23,10 +23,10 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from landmarks.extract import extract_landmarks
-from landmarks.labels import VertebraLevel
-from landmarks.names import TPTBOX_ID, LandmarkName
-from landmarks.types import CaseImages
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.names import TPTBOX_ID, LandmarkName
+from lumbarload.landmarks.types import CaseImages
 from tests.shared_data import TPTBOX_SAMPLE
 
 SAMPLE = TPTBOX_SAMPLE

@@ -8,11 +8,11 @@ import itertools
 import numpy as np
 import pytest
 
-from landmarks import validate
-from landmarks.errors import LabelError
-from landmarks.io import load_inputs
-from landmarks.labels import Subregion, VertebraLevel
-from landmarks.validate import METAL_HU, SPECK_VOLUME_MM3
+from lumbarload.landmarks import validate
+from lumbarload.landmarks.errors import LabelError
+from lumbarload.landmarks.io import load_inputs
+from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from lumbarload.landmarks.validate import METAL_HU, SPECK_VOLUME_MM3
 from tests.landmarks.test_io_fixtures import (
     BONE_HU,
     SOFT_HU,
@@ -133,7 +133,7 @@ def test_plausible_volume_ranges_follow_level_and_size():
 
 @functools.lru_cache(maxsize=1)
 def _small_adult_trunk():
-    import phantom
+    from lumbarload import phantom
 
     ph = phantom.generate_phantom(phantom.default_params().replace(
         voxel_size_mm=(3.0, 3.0, 3.0), field_of_view="trunk", vertebra_scale=0.8))

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from landmarks.names import LandmarkName as Lm
-from landmarks.types import Alignment, JointFrame, Landmark, LocalFrame, SpineLandmarks
-from musclemodel.attach import (
+from lumbarload.landmarks.names import LandmarkName as Lm
+from lumbarload.landmarks.types import Alignment, JointFrame, Landmark, LocalFrame, SpineLandmarks
+from lumbarload.musclemodel.attach import (
     AttachmentError,
     SimilarityTransform,
     bone_transforms,

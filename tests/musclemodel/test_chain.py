@@ -12,8 +12,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from landmarks.names import LandmarkName
-from landmarks.types import (
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.landmarks.types import (
     Alignment,
     JointFrame,
     Landmark,
@@ -22,14 +22,14 @@ from landmarks.types import (
     SegmentMasses,
     SpineLandmarks,
 )
-from musclemodel.chain import (
+from lumbarload.musclemodel.chain import (
     BODY_OF_JOINT,
     JOINT_NAMES,
     STANDARD_GRAVITY_M_PER_S2,
     ChainInputError,
     build_chain,
 )
-from musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
+from lumbarload.musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
 
 SEED = 20261213
 LEVELS = ("T12", "L1", "L2", "L3", "L4", "L5", "S1")

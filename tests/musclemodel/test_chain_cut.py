@@ -13,9 +13,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from landmarks.alignment import BODY_CUT_FLAG
-from landmarks.names import LandmarkName
-from musclemodel.chain import build_chain
+from lumbarload.landmarks.alignment import BODY_CUT_FLAG
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.musclemodel.chain import build_chain
 from tests.musclemodel.test_chain import synthetic_case
 
 #: Depth of bone above the cut removed from L1 in the synthetic case, mm.

@@ -14,10 +14,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from landmarks.types import SegmentMass
-from musclemodel.chain import build_chain
-from musclemodel.transitional import MODEL_COLUMN, level_map, model_anatomy, model_masses
-from musclemodel.types import SPINE_JOINT_NAMES
+from lumbarload.landmarks.types import SegmentMass
+from lumbarload.musclemodel.chain import build_chain
+from lumbarload.musclemodel.transitional import MODEL_COLUMN, level_map, model_anatomy, model_masses
+from lumbarload.musclemodel.types import SPINE_JOINT_NAMES
 from tests.musclemodel.test_chain import synthetic_case
 
 #: Patient names of the synthetic spine's vertebrae with a sixth lumbar vertebra (shifted one level down).

@@ -6,12 +6,22 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from musclemodel.chain import build_chain
-from musclemodel.contact import ContactInputError, joint_contact_loads
-from musclemodel.dynamics import ExternalLoad, external_forces_local, hand_loads, joint_loads_required
-from musclemodel.geometry import ALL_AXES, body_fixed_paths, moment_arm_matrix_m, path_points_world_m
-from musclemodel.posture import neutral_posture, pose
-from musclemodel.types import SPINE_JOINT_NAMES, LoadCase, PathElement, PathPoint
+from lumbarload.musclemodel.chain import build_chain
+from lumbarload.musclemodel.contact import ContactInputError, joint_contact_loads
+from lumbarload.musclemodel.dynamics import (
+    ExternalLoad,
+    external_forces_local,
+    hand_loads,
+    joint_loads_required,
+)
+from lumbarload.musclemodel.geometry import (
+    ALL_AXES,
+    body_fixed_paths,
+    moment_arm_matrix_m,
+    path_points_world_m,
+)
+from lumbarload.musclemodel.posture import neutral_posture, pose
+from lumbarload.musclemodel.types import SPINE_JOINT_NAMES, LoadCase, PathElement, PathPoint
 from tests.musclemodel.test_chain import synthetic_case
 
 SEED = 20261213

@@ -6,11 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from landmarks.types import SegmentMass, SegmentMasses
-from musclemodel.chain import build_chain
-from musclemodel.dynamics import direct_sum_moments, joint_loads_required
-from musclemodel.posture import neutral_posture, pose
-from musclemodel.types import SPINE_JOINT_NAMES, LoadCase
+from lumbarload.landmarks.types import SegmentMass, SegmentMasses
+from lumbarload.musclemodel.chain import build_chain
+from lumbarload.musclemodel.dynamics import direct_sum_moments, joint_loads_required
+from lumbarload.musclemodel.posture import neutral_posture, pose
+from lumbarload.musclemodel.types import SPINE_JOINT_NAMES, LoadCase
 from tests.musclemodel.test_chain import synthetic_case
 
 CASES = (
@@ -142,8 +142,8 @@ def test_moment_vector_rows(model_parts):
 
 
 def test_posture_of_another_chain_is_bad_input(model_parts):
-    from musclemodel.dynamics import PostureMismatchError
-    from musclemodel.posture import LoadCaseError, Posture
+    from lumbarload.musclemodel.dynamics import PostureMismatchError
+    from lumbarload.musclemodel.posture import LoadCaseError, Posture
 
     chain, neutral = model_parts
     case = LoadCase("standing")

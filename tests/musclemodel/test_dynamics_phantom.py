@@ -10,12 +10,12 @@ import logging
 import numpy as np
 import pytest
 
-from musclemodel.contact import joint_contact_loads
-from musclemodel.dynamics import direct_sum_moments, joint_loads_required
-from musclemodel.geometry import ALL_AXES, moment_arm_matrix_m, moment_arms_cross_product
-from musclemodel.model import build_model
-from musclemodel.posture import neutral_objective, pose
-from musclemodel.types import SPINE_JOINT_NAMES, LoadCase
+from lumbarload.musclemodel.contact import joint_contact_loads
+from lumbarload.musclemodel.dynamics import direct_sum_moments, joint_loads_required
+from lumbarload.musclemodel.geometry import ALL_AXES, moment_arm_matrix_m, moment_arms_cross_product
+from lumbarload.musclemodel.model import build_model
+from lumbarload.musclemodel.posture import neutral_objective, pose
+from lumbarload.musclemodel.types import SPINE_JOINT_NAMES, LoadCase
 
 logger = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ CASES = (
 
 @pytest.fixture(scope="module")
 def phantom_inputs(default_phantom):
-    from phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
+    from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
 
     truth = default_phantom.truth
     return truth, truth_to_spine_landmarks(truth), truth_to_segment_masses(truth)

@@ -8,9 +8,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from musclemodel.chain import JOINT_NAMES
-from musclemodel.dynamics import joint_loads_required
-from musclemodel.export import (
+from lumbarload.musclemodel.chain import JOINT_NAMES
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.export import (
     OSIM_FROM_W,
     osim_coordinates,
     osim_generalized_forces,
@@ -18,10 +18,10 @@ from musclemodel.export import (
     write_osim,
     write_urdf,
 )
-from musclemodel.geometry import path_points_world_m
-from musclemodel.model import build_model
-from musclemodel.posture import pose
-from musclemodel.types import BODY_NAMES, LoadCase
+from lumbarload.musclemodel.geometry import path_points_world_m
+from lumbarload.musclemodel.model import build_model
+from lumbarload.musclemodel.posture import pose
+from lumbarload.musclemodel.types import BODY_NAMES, LoadCase
 from tests.musclemodel.test_chain import synthetic_case
 from tests.musclemodel.test_geometry import hand_made_elements
 

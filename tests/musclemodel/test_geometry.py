@@ -6,9 +6,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from landmarks.names import LandmarkName
-from musclemodel.chain import build_chain
-from musclemodel.geometry import (
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.musclemodel.chain import build_chain
+from lumbarload.musclemodel.geometry import (
     ALL_AXES,
     PathGeometryError,
     body_fixed_paths,
@@ -17,8 +17,8 @@ from musclemodel.geometry import (
     moment_arm_matrix_m,
     moment_arms_cross_product,
 )
-from musclemodel.posture import neutral_posture, pose
-from musclemodel.types import SPINE_JOINT_NAMES, LoadCase, PathElement, PathPoint
+from lumbarload.musclemodel.posture import neutral_posture, pose
+from lumbarload.musclemodel.types import SPINE_JOINT_NAMES, LoadCase, PathElement, PathPoint
 from tests.musclemodel.test_chain import synthetic_case
 
 N = LandmarkName

@@ -7,9 +7,9 @@ import functools
 import numpy as np
 import pytest
 
-from landmarks.types import CaseImages
-from musclemodel.individualise import cross_section_mm2, individualise_pcsa, load_reference_csa
-from musclemodel.muscles import build_muscles
+from lumbarload.landmarks.types import CaseImages
+from lumbarload.musclemodel.individualise import cross_section_mm2, individualise_pcsa, load_reference_csa
+from lumbarload.musclemodel.muscles import build_muscles
 from tests.musclemodel.test_attach import reference_spine_landmarks
 
 SPACING_MM = 2.0

@@ -12,16 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from landmarks.names import LandmarkName
-from musclemodel.attach import SimilarityTransform
-from musclemodel.muscles import (
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.musclemodel.attach import SimilarityTransform
+from lumbarload.musclemodel.muscles import (
     FASCICLE_TABLE_PATH,
     MUSCLE_GROUPS,
     FascicleTableError,
     build_muscles,
     load_fascicle_table,
 )
-from musclemodel.types import PathElement
+from lumbarload.musclemodel.types import PathElement
 from tests.musclemodel.test_attach import RNG_SEED, random_rotation, reference_spine_landmarks
 
 log = logging.getLogger(__name__)
@@ -296,7 +296,7 @@ def test_every_end_lies_near_its_bone():
 @pytest.fixture(scope="module")
 def phantom_case(default_phantom):
     """The default phantom's truth landmarks and its images (structures and CT)."""
-    from phantom.truth import truth_to_spine_landmarks
+    from lumbarload.phantom.truth import truth_to_spine_landmarks
 
     return truth_to_spine_landmarks(default_phantom.truth), default_phantom
 
@@ -309,7 +309,7 @@ def phantom_landmarks(phantom_case):
 def test_phantom_moment_arms_within_25_percent_of_reference(phantom_landmarks, capsys):
     """Phantom arms divided by its size relative to the reference (lumbar joint-centre polyline length,
     1.13 on the default phantom, the scale the lumbar bones are mapped with)."""
-    from musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
+    from lumbarload.musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
 
     lm = phantom_landmarks
     muscles = build_muscles(lm)
@@ -330,9 +330,9 @@ def test_phantom_ends_lie_near_their_bones(phantom_landmarks):
 
 def test_phantom_chain_moment_arms_agree_with_r_cross_u(phantom_case):
     """Engineer C's -dL/dq at the realigned CT pose equals this module's r x u at L4/L5 (rigid motion)."""
-    truth_mod = pytest.importorskip("phantom.truth")
-    model_mod = pytest.importorskip("musclemodel.model")
-    geometry = pytest.importorskip("musclemodel.geometry")
+    truth_mod = pytest.importorskip("lumbarload.phantom.truth")
+    model_mod = pytest.importorskip("lumbarload.musclemodel.model")
+    geometry = pytest.importorskip("lumbarload.musclemodel.geometry")
     lm, ph = phantom_case
     muscles = build_muscles(lm)
     model = model_mod.build_model(lm, truth_mod.truth_to_segment_masses(ph.truth), muscles=muscles)

@@ -14,8 +14,8 @@ import logging
 import numpy as np
 import pytest
 
-from musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
-from musclemodel.muscles import build_muscles, load_fascicle_table
+from lumbarload.musclemodel.attach import load_reference_bone_points, lumbar_length_ratio
+from lumbarload.musclemodel.muscles import build_muscles, load_fascicle_table
 from tests.musclemodel.test_muscles import (
     RANK,
     REF_RANK,
@@ -144,7 +144,7 @@ def test_global_erector_paths_carry_the_mean_arm_of_their_fascicles():
 
 @pytest.fixture(scope="module")
 def phantom_case(default_phantom):
-    from phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
+    from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
 
     truth = default_phantom.truth
     return truth_to_spine_landmarks(truth), truth_to_segment_masses(truth)
@@ -181,10 +181,10 @@ def test_phantom_group_arms_at_every_lumbar_joint_match_the_reference(phantom_ca
 
 def test_no_erector_fascicle_flexes_a_joint_it_crosses_in_standing(phantom_case):
     """Multifidus, longissimus and iliocostalis are extensors at every joint they cross (standing pose)."""
-    model_mod = pytest.importorskip("musclemodel.model")
-    from musclemodel.geometry import moment_arm_matrix_m
-    from musclemodel.posture import pose
-    from musclemodel.types import LoadCase
+    model_mod = pytest.importorskip("lumbarload.musclemodel.model")
+    from lumbarload.musclemodel.geometry import moment_arm_matrix_m
+    from lumbarload.musclemodel.posture import pose
+    from lumbarload.musclemodel.types import LoadCase
 
     lm, masses = phantom_case
     model = model_mod.build_model(lm, masses)
@@ -216,10 +216,10 @@ MIN_FASCICLE_ARM_M = 0.015
 @pytest.fixture(scope="module")
 def standing_arms(phantom_case):
     """(model, flexion moment-arm matrix in the standing posture, lumbar-length ratio) on the phantom."""
-    model_mod = pytest.importorskip("musclemodel.model")
-    from musclemodel.geometry import moment_arm_matrix_m
-    from musclemodel.posture import pose
-    from musclemodel.types import LoadCase
+    model_mod = pytest.importorskip("lumbarload.musclemodel.model")
+    from lumbarload.musclemodel.geometry import moment_arm_matrix_m
+    from lumbarload.musclemodel.posture import pose
+    from lumbarload.musclemodel.types import LoadCase
 
     lm, masses = phantom_case
     model = model_mod.build_model(lm, masses)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from musclemodel.passive import (
+from lumbarload.musclemodel.passive import (
     LIGAMENT_JOINTS,
     PassiveTissueError,
     build_ligaments,
@@ -158,8 +158,8 @@ S1_POSTERIOR = ("spinous_process_tip", "flavum_superior", "flavum_superior_left"
 def _s1_as_moved_l5(angle_deg: float, shift_mm: np.ndarray, drop_endplate: bool = False):
     """Reference landmarks whose S1 endplate is L5's superior endplate moved by a known sagittal rigid
     motion (rotation about the world left axis, then a shift), with no posterior S1 points."""
-    from landmarks.names import LandmarkName as Lm
-    from landmarks.types import Landmark, SpineLandmarks
+    from lumbarload.landmarks.names import LandmarkName as Lm
+    from lumbarload.landmarks.types import Landmark, SpineLandmarks
 
     lm = reference_spine_landmarks()
     a = np.radians(angle_deg)
@@ -183,8 +183,8 @@ def _s1_as_moved_l5(angle_deg: float, shift_mm: np.ndarray, drop_endplate: bool 
 
 
 def test_s1_posterior_fallback_carries_l5_points_by_the_endplate_motion():
-    from landmarks.names import LandmarkName as Lm
-    from musclemodel.passive import s1_posterior_fallback_mm
+    from lumbarload.landmarks.names import LandmarkName as Lm
+    from lumbarload.musclemodel.passive import s1_posterior_fallback_mm
 
     lm, cut, move = _s1_as_moved_l5(-25.0, np.array([0.0, -8.0, -38.0]))
     fb = s1_posterior_fallback_mm(cut)

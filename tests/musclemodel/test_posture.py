@@ -6,15 +6,20 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from musclemodel.chain import build_chain
-from musclemodel.posture import (
+from lumbarload.musclemodel.chain import build_chain
+from lumbarload.musclemodel.posture import (
     LoadCaseError,
     neutral_objective,
     neutral_posture,
     pose,
     spine_joint_rotation,
 )
-from musclemodel.types import LUMBAR_FLEXION_SHARE, PELVIS_FLEXION_SHARE, SPINE_JOINT_NAMES, LoadCase
+from lumbarload.musclemodel.types import (
+    LUMBAR_FLEXION_SHARE,
+    PELVIS_FLEXION_SHARE,
+    SPINE_JOINT_NAMES,
+    LoadCase,
+)
 from tests.musclemodel.test_chain import synthetic_case
 
 
@@ -163,7 +168,7 @@ def test_angle_weight_shrinks_the_compensation(curved):
 
 
 def _arm_lengths(chain):
-    from musclemodel import chain as chain_mod
+    from lumbarload.musclemodel import chain as chain_mod
 
     h = chain.height_m
     upper = chain_mod.UPPER_ARM_LENGTH_PER_HEIGHT * h
@@ -175,8 +180,8 @@ def _arm_lengths(chain):
 def test_bent_arm_reaches_the_hand_load_point(planar, distance_cm):
     """The two segments keep their lengths and end on the hand-load point; the straight arm at the
     equivalent elevation has its centre of mass exactly as far anterior as the bent arm's."""
-    from musclemodel import chain as chain_mod
-    from musclemodel.posture import bent_arm_reach
+    from lumbarload.musclemodel import chain as chain_mod
+    from lumbarload.musclemodel.posture import bent_arm_reach
 
     chain, neutral = planar
     case = LoadCase("hold", hand_load_kg=10.0, hand_load_distance_cm=distance_cm, hand_load_height="chest")
@@ -195,7 +200,7 @@ def test_bent_arm_reaches_the_hand_load_point(planar, distance_cm):
 
 def test_bent_arm_moves_forward_with_the_load(planar):
     """Farther loads need a more elevated equivalent arm; beyond the stretched arm it points at the load."""
-    from musclemodel.posture import bent_arm_reach
+    from lumbarload.musclemodel.posture import bent_arm_reach
 
     chain, neutral = planar
     elev = [
@@ -211,7 +216,7 @@ def test_bent_arm_moves_forward_with_the_load(planar):
 
 
 def test_bent_arm_needs_a_chest_load(planar):
-    from musclemodel.posture import bent_arm_reach
+    from lumbarload.musclemodel.posture import bent_arm_reach
 
     chain, neutral = planar
     with pytest.raises(LoadCaseError):

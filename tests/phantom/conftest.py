@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from phantom import PhantomParams, generate_phantom, write_phantom
+from lumbarload.phantom import PhantomParams, generate_phantom, write_phantom
 
 # ``default_phantom`` (the embedded default, once per session) comes from tests/conftest.py.
 

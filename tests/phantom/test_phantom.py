@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from landmarks.errors import BadInputError
-from landmarks.labels import TOTALSEG_TOTAL_IDS, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
-from phantom import PhantomParamError, PhantomParams, generate_phantom
-from phantom.raster import Region, Tissue
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.labels import TOTALSEG_TOTAL_IDS, TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+from lumbarload.phantom import PhantomParamError, PhantomParams, generate_phantom
+from lumbarload.phantom.raster import Region, Tissue
 
 SMALL = PhantomParams(voxel_size_mm=(3.0, 3.0, 3.0))
 
@@ -248,7 +248,7 @@ def test_sacralized_l5_is_fused_in_voxels_and_flagged(voxel_mm, scale):
     """Finding P3: the bony bridges from L5's transverse processes to the sacral alae share faces with the
     sacrum in the vertebra mask (no overlap), so the fusion is flagged even at 3 mm voxels and in a small
     spine; the same spine without them is not flagged."""
-    from landmarks import validate
+    from lumbarload.landmarks import validate
 
     params = PhantomParams(voxel_size_mm=(voxel_mm,) * 3, vertebra_scale=scale)
     for transitional, fused in (("sacralized_L5", True), ("none", False)):
@@ -293,7 +293,7 @@ def test_cli_writes_the_phantom_in_process(tmp_path, capsys):
 
 
 def test_write_default_phantom_api(tmp_path, monkeypatch):
-    import phantom
+    from lumbarload import phantom
 
     calls = []
     monkeypatch.setattr(phantom, "generate_phantom", lambda p: calls.append(p) or generate_phantom(SMALL))

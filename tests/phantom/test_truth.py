@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from landmarks.labels import Subregion
-from landmarks.names import LandmarkName as N
-from landmarks.types import SegmentMasses, SpineLandmarks
-from phantom.raster import DENSITY_KG_PER_M3, Region
-from phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
+from lumbarload.landmarks.labels import Subregion
+from lumbarload.landmarks.names import LandmarkName as N
+from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
+from lumbarload.phantom.raster import DENSITY_KG_PER_M3, Region
+from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
 from tests.phantom.helpers import nearest_distance_mm, voxel_centres_mm, voxel_diagonal_mm
 
 BODY = (Subregion.VERTEBRAL_BODY_BORDER, Subregion.VERTEBRAL_BODY)
@@ -136,7 +136,7 @@ def test_masses_equal_density_times_voxel_volume(coarse_phantoms, tmp_path):
     """Recompute every level's mass and COM from the written CT grid, the tissue classes and truth.json."""
     import nibabel as nib
 
-    from phantom import write_phantom
+    from lumbarload.phantom import write_phantom
 
     ph = coarse_phantoms["PIR3"]
     files = write_phantom(ph, tmp_path)

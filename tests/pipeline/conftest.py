@@ -32,13 +32,13 @@ class RunFixture:
     result: object  # pipeline.run.PatientResult
 
     def loads(self):
-        from pipeline.outputs import read_table
+        from lumbarload.pipeline.outputs import read_table
 
         return read_table(self.out_dir / "loads.csv")
 
 
 def write_test_phantom(root: Path, **changes):
-    import phantom
+    from lumbarload import phantom
 
     params = phantom.default_params().replace(voxel_size_mm=(TEST_VOXEL_MM,) * 3, **changes)
     return phantom.write_phantom(phantom.generate_phantom(params), root)
@@ -46,7 +46,7 @@ def write_test_phantom(root: Path, **changes):
 
 def run_fixture(files, out_dir: Path, *, patient_id: str, convention: str = "verse", subregions: bool = True,
                 **options) -> RunFixture:
-    from pipeline.run import PatientInputs, RunOptions, _inputs_from_phantom_files, run_patient
+    from lumbarload.pipeline.run import PatientInputs, RunOptions, _inputs_from_phantom_files, run_patient
 
     inputs = _inputs_from_phantom_files(files, patient_id, convention=convention)
     if not subregions:
@@ -83,7 +83,7 @@ def scoliotic_run(scoliotic_phantom, tmp_path_factory) -> RunFixture:
 @pytest.fixture(scope="session")
 def phantom_patient_model(tmp_path_factory):
     """``PatientModel`` of the 3 mm default phantom (no run, no outputs): for tests that solve cases directly."""
-    from pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
+    from lumbarload.pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
 
     files = write_test_phantom(tmp_path_factory.mktemp("patient_model") / "input")
     inputs = _inputs_from_phantom_files(files, "phantom_model")

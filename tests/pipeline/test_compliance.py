@@ -14,8 +14,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.mechanics import settle_load_cases, solve_load_cases
-from pipeline.run import RunOptions
+from lumbarload.pipeline.mechanics import settle_load_cases, solve_load_cases
+from lumbarload.pipeline.run import RunOptions
 
 #: Cases covering standing, flexion with and without a hand load, and the 5 kg lateral-bending case.
 CASES = ("standing", "flexion_20", "flexion_30", "standing_flexed_40", "lateral_bending_20")
@@ -24,7 +24,7 @@ BOUND_DEG = 3.0
 
 @pytest.fixture(scope="module")
 def patient(phantom_patient_model):
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     return phantom_patient_model, select_load_cases(",".join(CASES))
 
@@ -59,7 +59,7 @@ def test_option_zero_is_prescribed_kinematics(patient, solved):
 
 
 def test_zero_offsets_pose_is_the_prescribed_pose(patient):
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.posture import pose
 
     pm, cases = patient
     chain = pm.model.chain
@@ -82,7 +82,7 @@ def test_deviations_sum_to_zero_within_bound_and_converged(solved):
 
 
 def test_settled_posture_keeps_lumbar_total_and_reports_angles(patient, solved):
-    from musclemodel.posture import pose
+    from lumbarload.musclemodel.posture import pose
 
     pm, cases = patient
     _, compliant, settled = solved
@@ -101,8 +101,8 @@ def test_settled_posture_keeps_lumbar_total_and_reports_angles(patient, solved):
 def test_loads_rows_report_the_segmental_angles(patient, solved):
     """loads.csv's flexion_deg: the prescribed lumbar shares of the case's lumbar flexion, plus the settled
     offsets (which sum to zero over the lumbar joints); flexion_offset_deg 0 with prescribed kinematics."""
-    from musclemodel.types import LUMBAR_FLEXION_SHARE
-    from pipeline.outputs import loads_rows
+    from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
+    from lumbarload.pipeline.outputs import loads_rows
 
     _, cases = patient
     prescribed, compliant, settled = solved
@@ -145,7 +145,7 @@ def test_compliance_never_raises_the_muscle_objective(solved):
 
 
 def test_bound_is_validated(patient):
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     pm, cases = patient
     for bad in (-1.0, float("nan"), 45.0):
@@ -156,7 +156,7 @@ def test_bound_is_validated(patient):
 def test_cli_flag_reaches_the_options():
     import argparse
 
-    from pipeline import commands
+    from lumbarload.pipeline import commands
 
     parser = argparse.ArgumentParser()
     commands.register(parser.add_subparsers())
@@ -166,7 +166,7 @@ def test_cli_flag_reaches_the_options():
 
 
 def test_projection_onto_bounded_zero_sum_set():
-    from pipeline.mechanics import _project_deviation
+    from lumbarload.pipeline.mechanics import _project_deviation
 
     rng = np.random.default_rng(6)
     for _ in range(200):
@@ -179,8 +179,8 @@ def test_projection_onto_bounded_zero_sum_set():
 
 def test_failed_settling_solve_falls_back_to_the_minimal_reserve_lp(patient, monkeypatch):
     """A failing penalised solve of the augmented problem (solvers finding P7) still gives valid deviations."""
-    import solvers
-    from pipeline.mechanics import COMPLIANCE_SUM_ROW
+    from lumbarload import solvers
+    from lumbarload.pipeline.mechanics import COMPLIANCE_SUM_ROW
 
     pm, cases = patient
     real = solvers.StaticOptimizer.solve_batch
@@ -204,13 +204,13 @@ def test_split_deviation_problem_agrees_with_a_direct_cvxpy_formulation(patient)
     """The StaticOptimizer form (D = D+ - D-, scaled sum row) = min sum (F/PCSA)^3 + sum (|D|/c)^3 directly."""
     import cvxpy as cp
 
-    from pipeline import mechanics as mech
+    from lumbarload.pipeline import mechanics as mech
 
     pm, cases = patient
     case = next(c for c in cases if c.name == "flexion_30")
     setup = mech._setup(pm, ())
     base = setup.prepare(case, None)
-    from musclemodel.types import LUMBAR_FLEXION_SHARE
+    from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
 
     lumbar = [j for j in setup.joints if j in LUMBAR_FLEXION_SHARE]
     k = len(lumbar)

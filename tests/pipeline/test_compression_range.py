@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.mechanics import compression_coefficients, compression_ranges, solve_load_cases
-from pipeline.run import RunOptions
+from lumbarload.pipeline.mechanics import compression_coefficients, compression_ranges, solve_load_cases
+from lumbarload.pipeline.run import RunOptions
 
 CASES = ("standing", "flexion_10", "flexion_20")
 LEVEL = "L4_L5"
@@ -21,7 +21,7 @@ LEVEL = "L4_L5"
 
 @pytest.fixture(scope="module")
 def cases():
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     return select_load_cases(",".join(CASES))
 
@@ -58,7 +58,7 @@ def test_least_compression_rises_with_flexion(ranges):
 
 
 def test_unknown_level_is_refused(phantom_patient_model, cases):
-    from landmarks.errors import BadInputError
+    from lumbarload.landmarks.errors import BadInputError
 
     with pytest.raises(BadInputError, match="L9_L10"):
         compression_coefficients(phantom_patient_model, cases[0], level="L9_L10")

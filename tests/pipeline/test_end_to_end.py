@@ -17,9 +17,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from landmarks.labels import TOTALSEG_TOTAL_IDS
-from pipeline.mechanics import LEVELS, RESERVE_STATUS, SOLVED_STATUSES
-from pipeline.outputs import read_table
+from lumbarload.landmarks.labels import TOTALSEG_TOTAL_IDS
+from lumbarload.pipeline.mechanics import LEVELS, RESERVE_STATUS, SOLVED_STATUSES
+from lumbarload.pipeline.outputs import read_table
 from tests.pipeline.conftest import run_fixture
 
 LEVEL = "L4_L5"
@@ -126,9 +126,9 @@ def test_equilibrium_residual_is_the_reserve_no_tissue_carries(symmetric_run):
 def test_joint_residual_equals_the_joint_reserve(phantom_patient_model):
     """Per joint, unrounded: |required - muscles - ligaments - disc| (cross products) = |reserve| (solver rows),
     for a muscle-only case (both ~0) and for one the muscles cannot carry (20 kg at 55 cm on this phantom)."""
-    from pipeline.loadcases import select_load_cases
-    from pipeline.mechanics import solve_load_cases
-    from pipeline.run import RunOptions
+    from lumbarload.pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.mechanics import solve_load_cases
+    from lumbarload.pipeline.run import RunOptions
 
     cases = select_load_cases("standing,standing_20kg_55cm")
     results = solve_load_cases(phantom_patient_model, cases, RunOptions())
@@ -210,7 +210,7 @@ def test_lateral_shear_points_to_the_side_bent_to(symmetric_run):
     tilt is 4 and 1 deg and the gravity part (< 30 N) is within what the right quadratus lumborum and
     iliocostalis, pulling from the iliac crest further laterally, can reverse, so no sign is derived there.
     """
-    from musclemodel.posture import LATERAL_BENDING_SHARE
+    from lumbarload.musclemodel.posture import LATERAL_BENDING_SHARE
 
     loads = symmetric_run.loads()
     masses = read_table(symmetric_run.out_dir / "masses.csv")
@@ -252,7 +252,7 @@ def _vertebrae_only(files, root):
 
     import nibabel as nib
 
-    from landmarks.labels import TOTALSEG_VERTEBRA_NAMES
+    from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES
 
     names = set(TOTALSEG_VERTEBRA_NAMES.values())
     folder = root / "totalseg"
@@ -277,8 +277,8 @@ def test_three_mask_conventions_give_identical_loads(symmetric_phantom, tmp_path
     the model (PCSA individualisation, hip centres, rib tips), so they are compared separately
     (``test_three_mask_conventions_with_their_full_content``).
     """
-    pytest.importorskip("landmarks.subregions", reason="derived subregions (landmarks engineer) not landed yet")
-    from pipeline.run import PatientInputs, RunOptions, run_patient
+    pytest.importorskip("lumbarload.landmarks.subregions", reason="derived subregions (landmarks engineer) not landed yet")
+    from lumbarload.pipeline.run import PatientInputs, RunOptions, run_patient
 
     folder, multi = _vertebrae_only(symmetric_phantom, tmp_path / "ts")
     opts = RunOptions(load_cases="standing,flexion_10", figures=False)

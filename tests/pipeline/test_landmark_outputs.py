@@ -9,10 +9,10 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from landmarks.errors import BadInputError
-from landmarks.extract import extract_landmarks
-from landmarks.types import CaseImages, SegmentMass, SegmentMasses
-from pipeline.landmark_outputs import (
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.types import CaseImages, SegmentMass, SegmentMasses
+from lumbarload.pipeline.landmark_outputs import (
     MASSES_COLUMNS,
     read_landmarks_json,
     write_landmark_outputs,

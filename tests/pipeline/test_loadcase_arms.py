@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.loadcases import load_catalogue
+from lumbarload.pipeline.loadcases import load_catalogue
 
 #: Slack (deg): the catalogue's values are computed on the pipeline's model of the 1.75 m subject (18 and 67
 #: deg); the truth-built phantom model here puts the chest surface 1 cm farther forward (20.4 and 70.3 deg).
@@ -20,15 +20,15 @@ TOLERANCE_DEG = 4.0
 
 @pytest.fixture(scope="module")
 def default_model(default_phantom):
-    from musclemodel.model import build_model
-    from phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
+    from lumbarload.musclemodel.model import build_model
+    from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
 
     truth = default_phantom.truth
     return build_model(truth_to_spine_landmarks(truth), truth_to_segment_masses(truth))
 
 
 def test_chest_load_cases_use_the_bent_arm_equivalent_elevation(default_model):
-    from musclemodel.posture import bent_arm_reach
+    from lumbarload.musclemodel.posture import bent_arm_reach
 
     chest = [c for c in load_catalogue() if c.hand_load_kg > 0 and c.hand_load_height == "chest"]
     assert {c.name for c in chest} >= {"standing_20kg_20cm", "standing_20kg_55cm"}

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from landmarks.errors import BadInputError
-from pipeline.loadcases import (
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.loadcases import (
     FIELD_RANGES,
     LoadCaseError,
     format_catalogue,
@@ -41,7 +41,7 @@ def test_builtin_catalogue_has_the_issue_cases_with_their_parameters():
 
 
 def test_every_builtin_reference_names_a_reference_row():
-    from pipeline.validate import load_reference
+    from lumbarload.pipeline.validate import load_reference
 
     refs = set(load_reference()["case_reference"])
     for c in load_catalogue():

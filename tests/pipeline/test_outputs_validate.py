@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from musclemodel.types import LoadCase
-from pipeline.outputs import (
+from lumbarload.musclemodel.types import LoadCase
+from lumbarload.pipeline.outputs import (
     DATA_DICTIONARY,
     LIGAMENTS_COLUMNS,
     LOADS_COLUMNS,
@@ -15,8 +15,8 @@ from pipeline.outputs import (
     read_table,
     write_result_tables,
 )
-from pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
-from pipeline.validate import ValidationError, compare_with_reference, load_reference
+from lumbarload.pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
+from lumbarload.pipeline.validate import ValidationError, compare_with_reference, load_reference
 
 
 def _result(name, compression, rng):

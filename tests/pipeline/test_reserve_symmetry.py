@@ -15,7 +15,7 @@ import numpy as np
 
 def _sagittal_cases(run) -> list[str]:
     """The run's load cases (its catalogue file sits beside the output folder) without bending or rotation."""
-    from pipeline.loadcases import select_load_cases
+    from lumbarload.pipeline.loadcases import select_load_cases
 
     cases = select_load_cases(run.out_dir.parent / "cases.toml")
     return [c.name for c in cases if not c.lateral_bending_deg and not c.axial_rotation_deg]
@@ -32,7 +32,7 @@ def test_symmetric_phantom_reserve_cases_have_no_lateral_shear(symmetric_run):
 
 
 def test_symmetric_phantom_mirrored_muscles_carry_equal_force(symmetric_run):
-    from pipeline.outputs import read_table
+    from lumbarload.pipeline.outputs import read_table
 
     muscles = read_table(symmetric_run.out_dir / "muscles.csv")
     muscles = muscles[muscles.load_case.isin(_sagittal_cases(symmetric_run)) & (muscles.side != "midline")]

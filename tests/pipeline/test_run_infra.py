@@ -9,11 +9,11 @@ import json
 import numpy as np
 import pytest
 
-import pipeline.mechanics as mech
-import pipeline.run as prun
-from landmarks.errors import LabelError
-from pipeline.results import JointLoad, LoadCaseResult
-from pipeline.run import (
+import lumbarload.pipeline.mechanics as mech
+import lumbarload.pipeline.run as prun
+from lumbarload.landmarks.errors import LabelError
+from lumbarload.pipeline.results import JointLoad, LoadCaseResult
+from lumbarload.pipeline.run import (
     PatientFailure,
     PatientInputs,
     RunOptions,
@@ -100,9 +100,9 @@ def test_failed_write_leaves_old_run_untouched(files, tmp_path, fake_stages, mon
     def broken(*a, **k):
         raise OSError("disk full")
 
-    import pipeline.outputs
+    import lumbarload.pipeline.outputs
 
-    monkeypatch.setattr(pipeline.outputs, "write_result_tables", broken)
+    monkeypatch.setattr(lumbarload.pipeline.outputs, "write_result_tables", broken)
     with pytest.raises(PatientFailure) as info:
         prun.run_patient(files, out, options=RunOptions(load_cases="flexion_30", figures=False))
     assert info.value.stage == "write" and info.value.error_class == "OSError" and info.value.exit_code == 1
@@ -114,9 +114,9 @@ def test_bad_input_in_a_stage_is_exit_code_2_with_the_stage(files, tmp_path, mon
     def bad(*a, **k):
         raise LabelError("masks", "label 99 unknown", "relabel")
 
-    import landmarks.io
+    import lumbarload.landmarks.io
 
-    monkeypatch.setattr(landmarks.io, "load_inputs", bad)
+    monkeypatch.setattr(lumbarload.landmarks.io, "load_inputs", bad)
     with pytest.raises(PatientFailure) as info:
         prun.run_patient(files, tmp_path / "o", options=RunOptions(load_cases="standing"))
     assert (info.value.stage, info.value.error_class, info.value.exit_code) == ("load_inputs", "LabelError", 2)

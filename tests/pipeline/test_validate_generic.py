@@ -8,9 +8,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS, SOLVED_STATUSES
-from pipeline.outputs import read_table
-from pipeline.validate import compare_with_reference, format_validation, load_reference, run_validation
+from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS, SOLVED_STATUSES
+from lumbarload.pipeline.outputs import read_table
+from lumbarload.pipeline.validate import (
+    compare_with_reference,
+    format_validation,
+    load_reference,
+    run_validation,
+)
 from tests.pipeline.conftest import TEST_VOXEL_MM, run_fixture
 
 

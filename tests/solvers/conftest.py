@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers.synthetic import random_batch
+from lumbarload.solvers.synthetic import random_batch
 
 SEED = 20240601
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from solvers import Criterion, StaticOptimizer
-from solvers.synthetic import single_joint
+from lumbarload.solvers import Criterion, StaticOptimizer
+from lumbarload.solvers.synthetic import single_joint
 
 
 def _water_filling(r, pcsa, fmax, tau, p):

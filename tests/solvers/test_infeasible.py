@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import MuscleForceInfeasibleError, StaticOptimizer
-from solvers.dual_newton import farkas_margin, solve_dual_newton
-from solvers.feasibility import row_ranges
-from solvers.synthetic import random_batch
+from lumbarload.solvers import MuscleForceInfeasibleError, StaticOptimizer
+from lumbarload.solvers.dual_newton import farkas_margin, solve_dual_newton
+from lumbarload.solvers.feasibility import row_ranges
+from lumbarload.solvers.synthetic import random_batch
 
 NAMES3 = ("L4_L5/flexion", "L4_L5/lateral_bending", "L5_S1/flexion")
 
@@ -117,7 +117,7 @@ def test_batch_mixes_feasible_and_infeasible_cases(over_demand):
 
 def test_max_feasible_scale_single_row_is_capacity_over_demand():
     """One row: the largest multiple of tau is the row's capacity sum(max(0, a_i) Fmax_i) over tau."""
-    from solvers.feasibility import max_feasible_scale
+    from lumbarload.solvers.feasibility import max_feasible_scale
 
     arms = np.array([[0.05, 0.03, -0.02]])
     fmax = np.array([100.0, 200.0, 50.0])
@@ -130,7 +130,7 @@ def test_max_feasible_scale_single_row_is_capacity_over_demand():
 def test_max_feasible_scale_sees_the_coupling_of_rows():
     """Two rows served by one shared muscle (arms 0.04/0.02 m) and one single-row muscle: row 2 needs as much
     as row 1, so the shared muscle is limited by row 1 and row 2 by the single-row muscle's capacity."""
-    from solvers.feasibility import max_feasible_scale
+    from lumbarload.solvers.feasibility import max_feasible_scale
 
     arms = np.array([[0.04, 0.0], [0.02, 0.03]])
     fmax = np.array([1000.0, 100.0])
@@ -147,7 +147,7 @@ def test_max_feasible_scale_sees_the_coupling_of_rows():
 def test_linear_load_range_single_row_is_force_over_longest_and_shortest_arm():
     """One row, two extensors (arms 0.05 and 0.03 m) and the total force as load: the least total force puts
     everything on the longer arm (tau / 0.05), the most on the shorter one (tau / 0.03), within capacity."""
-    from solvers.feasibility import linear_load_range
+    from lumbarload.solvers.feasibility import linear_load_range
 
     arms = np.array([[0.05, 0.03]])
     fmax = np.array([1000.0, 1000.0])
@@ -165,7 +165,7 @@ def test_linear_load_range_single_row_is_force_over_longest_and_shortest_arm():
 def test_linear_load_range_of_an_infeasible_case_spans_its_least_reserve_forces():
     """Demand beyond capacity: every least-reserve solution has both muscles at their maximum, so the range
     collapses to the load at full force and the reserve is the shortfall."""
-    from solvers.feasibility import linear_load_range
+    from lumbarload.solvers.feasibility import linear_load_range
 
     arms = np.array([[0.05, 0.03]])
     fmax = np.array([100.0, 200.0])
@@ -177,7 +177,7 @@ def test_linear_load_range_of_an_infeasible_case_spans_its_least_reserve_forces(
 
 def test_linear_load_range_brackets_the_cubic_optimum():
     """On a random coupled problem the cubic optimum's load lies inside the LP range."""
-    from solvers.feasibility import linear_load_range
+    from lumbarload.solvers.feasibility import linear_load_range
 
     gen = np.random.default_rng(7)
     arms = gen.uniform(-0.01, 0.06, size=(3, 12))

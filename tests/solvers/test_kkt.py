@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import Criterion, StaticOptimizer
-from solvers.kkt import kkt_residuals
-from solvers.synthetic import random_batch
+from lumbarload.solvers import Criterion, StaticOptimizer
+from lumbarload.solvers.kkt import kkt_residuals
+from lumbarload.solvers.synthetic import random_batch
 
 
 @pytest.mark.parametrize("p", [3.0, 2.0, 2.5, 4.0])

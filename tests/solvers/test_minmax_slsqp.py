@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from solvers import Criterion, StaticOptimizer
-from solvers.slsqp import solve_slsqp_multistart
-from solvers.synthetic import random_batch
+from lumbarload.solvers import Criterion, StaticOptimizer
+from lumbarload.solvers.slsqp import solve_slsqp_multistart
+from lumbarload.solvers.synthetic import random_batch
 
 
 def _minmax_lp(A, tau, fmax):

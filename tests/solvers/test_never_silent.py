@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers import StaticOptimizer
-from solvers.dual_newton import farkas_margin
-from solvers.feasibility import row_ranges
-from solvers.kkt import kkt_residuals
+from lumbarload.solvers import StaticOptimizer
+from lumbarload.solvers.dual_newton import farkas_margin
+from lumbarload.solvers.feasibility import row_ranges
+from lumbarload.solvers.kkt import kkt_residuals
 
 
 def test_every_answer_is_certified():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import Criterion, SolverInputError, SolverSettings, StaticOptimizer
+from lumbarload.solvers import Criterion, SolverInputError, SolverSettings, StaticOptimizer
 
 
 @pytest.mark.parametrize("fixture", ["batch12", "batch18"])

@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solvers import StaticOptimizer
-from solvers.criteria import Criterion
-from solvers.feasibility import analyse_feasibility, row_ranges
-from solvers.synthetic import JOINTS
+from lumbarload.solvers import StaticOptimizer
+from lumbarload.solvers.criteria import Criterion
+from lumbarload.solvers.feasibility import analyse_feasibility, row_ranges
+from lumbarload.solvers.synthetic import JOINTS
 
 ROWS = tuple(f"{j}/{a}" for j in JOINTS for a in ("flexion", "lateral_bending"))
 
