@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lumbarload.diagnosis.model import Variant
+from lumbarload.pipeline.hooks import NoChange
 
 log = logging.getLogger(__name__)
 
@@ -343,7 +344,7 @@ class UpperBodyCOMShift(Effect):
 
 
 @dataclass(frozen=True, eq=False)
-class IAPModifier:
+class IAPModifier(NoChange):
     """Intra-abdominal pressure P = base + gain x (external L4/L5 flexion moment / 100 N m), kPa, acting on the
     diaphragm (area ``IAP_AREA_M2``) as an upward force on the upper body along its superior axis, its line of
     action ``IAP_LEVER_M`` anterior of the T12/L1 joint centre (extensor moment, unloading force); the
@@ -395,7 +396,7 @@ class IntraAbdominalPressure(Effect):
 
 
 @dataclass(frozen=True, eq=False)
-class CoContractionModifier:
+class CoContractionModifier(NoChange):
     """Minimum activation of the abdominal groups, as %MVC: their forces a_min x ``REFERENCE_STRESS_MPA`` x
     PCSA (N; at most Fmax) are imposed (moments taken off the required moment, forces added to the joint
     loads); the optimiser balances the rest. The floor force does not depend on the run's sigma_max."""
@@ -434,7 +435,7 @@ class CoContraction(Effect):
 
 
 @dataclass(frozen=True, eq=False)
-class PassiveStiffnessModifier:
+class PassiveStiffnessModifier(NoChange):
     """Scale of the ligament force-length laws (eq. 1 stiffnesses) and of the disc moment-rotation laws."""
 
     scale: float = 1.0
@@ -471,7 +472,7 @@ class PassiveStiffness(Effect):
 
 
 @dataclass(frozen=True, eq=False)
-class LigamentPrestrainModifier:
+class LigamentPrestrainModifier(NoChange):
     """Every ligament's pre-strain raised by ``added_strain``: rest length l0 = neutral length / (1 + p + dp)
     (``musclemodel.passive.law_from_parameters`` with p + dp), transition and failure points at the same
     strains of the new l0, K_l kept and K_nl re-derived for continuity at A (the law's construction)."""

@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
+from lumbarload.pipeline.hooks import checked_hooks
 from lumbarload.pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
 
 log = logging.getLogger(__name__)
@@ -156,8 +157,10 @@ def _setup(pm, modifiers) -> _Setup:
     chain = model.chain
     joints = tuple(chain.spine_joint_names)
     rows = row_names(joints, SOLVED_AXES)
+    hooks = checked_hooks(modifiers)
     laws = ligament_laws(model.ligaments, element_lengths_m(chain, model.neutral.q, model.ligament_paths))
-    laws = _apply_hooks(modifiers, "ligament_laws", laws)
+    for hook in hooks:
+        laws = hook.ligament_laws(laws)
     disc_laws = load_disc_laws(joints, law=DISC_LAW)
     pcsa = np.array([m.pcsa_mm2 for m in model.muscles])
     fmax = np.array([m.max_force_n for m in model.muscles])
@@ -165,22 +168,24 @@ def _setup(pm, modifiers) -> _Setup:
     def prepare(case, offset_deg: Mapping[str, float] | None = None) -> _Case:
         posture = pose(chain, model.neutral, case, flexion_offset_deg=offset_deg)
         required = joint_loads_required(chain, posture, case)
-        for mod in modifiers:
-            if hasattr(mod, "required_loads"):
-                required = mod.required_loads(pm, case, posture, required)
+        for hook in hooks:
+            required = hook.required_loads(pm, case, posture, required)
         arms = moment_arm_matrix_m(chain, posture.q, model.muscle_paths, axes=SOLVED_AXES).matrix_m
         lig_len = element_lengths_m(chain, posture.q, model.ligament_paths)
         f_lig = ligament_forces_n(laws, lig_len)
         lig_arms = moment_arm_matrix_m(chain, posture.q, model.ligament_paths, axes=SOLVED_AXES).matrix_m
         angles = {j: np.radians(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))) for j in joints}
-        disc = _apply_hooks(modifiers, "disc_moments", disc_moments_n_m(disc_laws, angles))
+        disc = disc_moments_n_m(disc_laws, angles)
+        for hook in hooks:
+            disc = hook.disc_moments(disc)
         # passive_joint_moments_n_m reads rows "joint/axis"; its lateral axis is the row's lateral_bending
         passive = passive_joint_moments_n_m(f_lig, lig_arms, disc, rows)
         tau = required.moment_vector_n_m(rows) - passive
         floor = None
-        for mod in modifiers:
-            if hasattr(mod, "muscle_force_floor_n"):
-                f = np.asarray(mod.muscle_force_floor_n(pm, case, posture), dtype=np.float64)
+        for hook in hooks:
+            f = hook.muscle_force_floor_n(pm, case, posture)
+            if f is not None:
+                f = np.asarray(f, dtype=np.float64)
                 floor = f if floor is None else floor + f
         if floor is not None:
             tau = tau - arms @ floor
@@ -209,11 +214,9 @@ def settle_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> lis
 def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tuple[LoadCaseResult, ...]:
     """Every load case of one patient -> ``LoadCaseResult`` (infeasible cases recorded, not raised).
 
-    ``modifiers`` (default none: today's computation) change the per-case computation at named points; each
-    may define any of ``ligament_laws(laws) -> laws``, ``required_loads(pm, case, posture, required) ->
-    RequiredLoads`` (e.g. an added external force), ``disc_moments(disc) -> disc`` and
-    ``muscle_force_floor_n(pm, case, posture) -> (n_muscles,)`` (forces imposed on the muscles: their moments
-    are taken off the required moment and they are added to the solved forces). Used by ``diagnosis.effects``.
+    ``modifiers`` (default none) are ``pipeline.hooks.MechanicsHook`` objects that change the per-case
+    computation at the points that module names (``diagnosis.effects`` uses them). A muscle force floor's
+    moments are taken off the required moment and the floor is added to the solved forces.
 
     ``options.posture_compliance_deg`` > 0: each case's lumbar flexion angles first settle within that bound
     (``settle_load_cases``); the muscles alone are then solved at the settled posture, and the case message
@@ -423,15 +426,6 @@ def _joint_angles(posture, offset_deg: Mapping[str, float] | None, joint: str) -
     """``JointLoad`` angle fields: ``joint``'s flexion in ``posture`` (from neutral) and its settled offset, deg."""
     return {"flexion_deg": float(posture.angles.spine_deg.get(joint, (0.0, 0.0, 0.0))[0]),
             "flexion_offset_deg": float((offset_deg or {}).get(joint, 0.0))}
-
-
-def _apply_hooks(modifiers, name: str, value):
-    """``value`` passed through every modifier's ``name`` method (those that have one), in order."""
-    for mod in modifiers:
-        hook = getattr(mod, name, None)
-        if hook is not None:
-            value = hook(value)
-    return value
 
 
 #: Penalty of the per-level flexion deviations of posture compliance (``settle_postures``): a deviation at
