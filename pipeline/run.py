@@ -159,6 +159,17 @@ class PatientModel:
     flags: tuple[str, ...] = ()
     extras: Mapping[str, object] = field(default_factory=dict)
 
+    @property
+    def model_landmarks(self):
+        """The landmarks the model was built on: on the model's level names for a transitional spine
+        (``extras["model_landmarks"]``), else the patient's own."""
+        return self.extras.get("model_landmarks", self.landmarks)
+
+    @property
+    def model_masses(self):
+        """The segment masses the model was built on (``extras["model_masses"]``, else the patient's own)."""
+        return self.extras.get("model_masses", self.masses)
+
 
 # --- fingerprint and resume -----------------------------------------------------------------------------
 
