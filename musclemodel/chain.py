@@ -1,9 +1,9 @@
-"""The patient's Pinocchio lumbar chain (DESIGN 4.1): pelvis base, L5..L1, upper body, arms.
+"""The patient's Pinocchio lumbar chain (docs/architecture.md, "Multibody chain"): pelvis base, L5..L1, upper body, arms.
 
 Frames and units
 ----------------
 The CT landmarks are world RAS+ millimetres in the supine scan pose. The chain lives in the *standing world
-frame* W of :func:`musclemodel.posture.standing_realignment`: x anterior, y left, z superior (vertical, gravity
+frame* W of :func:`musclemodel.realignment.standing_realignment`: x anterior, y left, z superior (vertical, gravity
 along -z), origin at the S1 superior endplate centre, metres. That conversion (``LumbarChain.realignment``)
 is the single mm -> m boundary of the mechanics.
 
@@ -20,8 +20,8 @@ pose: joint frame axes there are the landmark ``JointFrame.rotation`` columns (x
 the spine tangent) rotated into W. Spherical joints have nq = 4 (quaternion x, y, z, w) and nv = 3 (local
 angular velocity in the child joint frame).
 
-Anthropometric parts (arm geometry, fallback hip centres, default height) are named constants below with
-their sources; every use of a fallback is recorded in ``LumbarChain.flags``.
+Anthropometric parts (fallback hip centres, default height below; arm geometry in ``musclemodel.arm``) are
+named constants with their sources; every use of a fallback is recorded in ``LumbarChain.flags``.
 
 T12 outside the field of view: the T12_L1 joint is put half an L1/L2 disc above the L1 superior endplate;
 when L1 itself is cut by the field of view (``landmarks.alignment.cut_levels``; its "superior endplate" is
@@ -46,8 +46,14 @@ from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import SPINE_ORDER
 from lumbarload.landmarks.names import LandmarkName
 from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
-from lumbarload.musclemodel.posture import StandingRealignment, standing_realignment
-from lumbarload.musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES
+from lumbarload.musclemodel.arm import (
+    ARM_RADIUS_M,
+    SHOULDER_ABOVE_HIP_PER_HEIGHT,
+    SHOULDER_HALF_BREADTH_PER_HEIGHT,
+    arm_com_and_grip_m,
+)
+from lumbarload.musclemodel.realignment import StandingRealignment, standing_realignment
+from lumbarload.musclemodel.types import BODY_NAMES, SPINE_JOINT_NAMES, frozen_array
 
 logger = logging.getLogger(__name__)
 
@@ -56,27 +62,6 @@ STANDARD_GRAVITY_M_PER_S2 = 9.80665
 
 #: Default body height when the masses carry none (flagged), m.
 DEFAULT_HEIGHT_M = 1.75
-
-# Arm anthropometry. Segment lengths as fractions of body height (Drillis & Contini 1966, as tabulated in
-# Winter 2009, Biomechanics and Motor Control of Human Movement, 4th ed., Fig. 4.1); centre-of-mass
-# positions as fractions of segment length from the proximal joint (Dempster 1955 via Winter 2009,
-# Table 4.1); mass fractions of body mass (Plagenhoef 1983, male; shared/data/README.md).
-UPPER_ARM_LENGTH_PER_HEIGHT = 0.186
-FOREARM_LENGTH_PER_HEIGHT = 0.146
-HAND_LENGTH_PER_HEIGHT = 0.108
-UPPER_ARM_COM_FRACTION = 0.436
-FOREARM_COM_FRACTION = 0.430
-HAND_COM_FRACTION = 0.506
-UPPER_ARM_MASS_FRACTION = 0.0325
-FOREARM_MASS_FRACTION = 0.0187
-HAND_MASS_FRACTION = 0.0065
-
-# Shoulder (glenohumeral) centre when the arms are not at the sides in the CT: acromion height 0.818 H and
-# hip (greater trochanter) height 0.530 H above the floor, biacromial breadth 0.259 H (Drillis & Contini
-# 1966 via Winter 2009, Fig. 4.1); the arm as a rod of radius ARM_RADIUS_M for its inertia (assumption).
-SHOULDER_ABOVE_HIP_PER_HEIGHT = 0.288
-SHOULDER_HALF_BREADTH_PER_HEIGHT = 0.1295
-ARM_RADIUS_M = 0.04
 
 # Fallback hip centres when the pelvis is not segmented (flagged): the hip-axis midpoint lies
 # SACROFEMORAL_DISTANCE_MM from the S1 endplate centre, anterior-inferior at PELVIC_TILT_DEG from the
@@ -132,9 +117,7 @@ class RigidFrame:
 
     def __post_init__(self) -> None:
         for name in ("origin_m", "rotation"):
-            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,16 +168,10 @@ class LumbarChain:
     def __post_init__(self) -> None:
         object.__setattr__(self, "joint_frames_ref", MappingProxyType(dict(self.joint_frames_ref)))
         object.__setattr__(self, "body_frames_ref", MappingProxyType(dict(self.body_frames_ref)))
-        discs = {}
-        for k, v in self.disc_frames_ref.items():
-            a = np.array(v, dtype=np.float64, copy=True)
-            a.setflags(write=False)
-            discs[k] = a
+        discs = {k: frozen_array(v) for k, v in self.disc_frames_ref.items()}
         object.__setattr__(self, "disc_frames_ref", MappingProxyType(discs))
         for name in ("chest_point_local_m", "hand_point_local_m"):
-            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
         mask = np.zeros((self.model.njoints, self.model.nv))
         for i in range(1, self.model.njoints):
             for k in self.model.supports[i]:
@@ -297,19 +274,6 @@ def _combine_segments(
         inertia += rot @ np.asarray(s.inertia_about_com_kg_m2) @ rot.T
         inertia += float(s.mass_kg) * (float(d @ d) * np.eye(3) - np.outer(d, d))
     return total, com, 0.5 * (inertia + inertia.T), used
-
-
-def _arm_com_and_grip_m(height_m: float) -> tuple[float, float]:
-    """Shoulder-to-COM and shoulder-to-grip distances (m) of a hanging arm (constants above)."""
-    lu = UPPER_ARM_LENGTH_PER_HEIGHT * height_m
-    lf = FOREARM_LENGTH_PER_HEIGHT * height_m
-    lh = HAND_LENGTH_PER_HEIGHT * height_m
-    d_upper = UPPER_ARM_COM_FRACTION * lu
-    d_fore = lu + FOREARM_COM_FRACTION * lf
-    d_hand = lu + lf + HAND_COM_FRACTION * lh
-    m = UPPER_ARM_MASS_FRACTION + FOREARM_MASS_FRACTION + HAND_MASS_FRACTION
-    d_com = (UPPER_ARM_MASS_FRACTION * d_upper + FOREARM_MASS_FRACTION * d_fore + HAND_MASS_FRACTION * d_hand) / m
-    return d_com, d_hand
 
 
 def _hip_centres_mm(landmarks: SpineLandmarks, flags: list[str]) -> tuple[NDArray, NDArray]:
@@ -459,7 +423,7 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
     # in the CT (COM below the upper-body COM) lie along the scan's superior axis: the shoulder is d_com up
     # that axis from the CT arm COM (fixed to the thorax) and the arm then hangs vertically below it. Raised
     # or missing arms get an anthropometric shoulder (flagged).
-    d_com, d_grip = _arm_com_and_grip_m(height_m)
+    d_com, d_grip = arm_com_and_grip_m(height_m)
     arm_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
     ub_mass, ub_com, ub_inertia, ub_used = _combine_segments(masses, UPPER_BODY_SEGMENTS, realign)
     if not ub_used:

@@ -1,4 +1,5 @@
-"""The patient's spine model: chain + muscles + ligaments + neutral posture (DESIGN 4).
+"""The patient's spine model: chain + muscles + ligaments + neutral posture (docs/architecture.md,
+"Multibody chain", "Muscles", "Passive tissues", "Postures").
 
 ``build_model`` is the one entry point the pipeline calls per patient; everything per load case
 (``pose`` -> ``joint_loads_required`` -> ``moment_arm_matrix_m`` -> solver -> ``joint_contact_loads``) takes
@@ -15,6 +16,8 @@ from types import MappingProxyType
 from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
 from lumbarload.musclemodel.chain import LumbarChain, build_chain
 from lumbarload.musclemodel.geometry import BodyFixedPaths, PathGeometryError, body_fixed_paths
+from lumbarload.musclemodel.muscles import build_muscles
+from lumbarload.musclemodel.passive import build_ligaments
 from lumbarload.musclemodel.posture import NEUTRAL_LIMIT_DEG, NeutralPosture, neutral_posture
 from lumbarload.musclemodel.types import PathElement
 
@@ -74,12 +77,8 @@ def build_model(
     """
     chain = build_chain(landmarks, masses)
     if muscles is None:
-        from lumbarload.musclemodel.muscles import build_muscles
-
         muscles = build_muscles(landmarks)
     if ligaments is None:
-        from lumbarload.musclemodel.passive import build_ligaments
-
         ligaments = build_ligaments(landmarks)
     muscles = tuple(muscles)
     ligaments = tuple(ligaments)

@@ -1,9 +1,7 @@
-"""Postures (DESIGN 4.2): supine-to-standing realignment, neutral standing posture, load-case postures.
+"""Postures (docs/architecture.md, "Postures"): neutral standing posture and load-case postures.
 
-Standing world frame W: x anterior, y left, z superior = vertical (gravity along -z), origin at the S1
-superior endplate centre, metres. It is the model frame M of landmarks.frames (x = A, y = L, z = S) rotated
-about the S1 centre by the smallest rotation that puts the uppermost available vertebra centroid vertically
-above the S1 endplate centre (Lerchl 2022 aligned T1 with L5; abdomen-only scans use what they have).
+All positions are in the standing world frame W of ``musclemodel.realignment`` (x anterior, y left,
+z superior = vertical, origin at the S1 superior endplate centre, metres).
 
 Joint angles (degrees) of a spine joint are (flexion, lateral bending, axial rotation) of the upper body
 relative to the lower one, about the joint's own axes: flexion = positive rotation about the joint's +y
@@ -27,7 +25,6 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -35,13 +32,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from lumbarload.landmarks.errors import BadInputError
-from lumbarload.landmarks.frames import MODEL_FROM_RAS_ROTATION
-from lumbarload.landmarks.names import LandmarkName
-from lumbarload.landmarks.types import SpineLandmarks
-from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE, LoadCase, PostureAngles
-
-if TYPE_CHECKING:
-    from lumbarload.musclemodel.chain import LumbarChain
+from lumbarload.musclemodel import arm
+from lumbarload.musclemodel.chain import LumbarChain
+from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE, LoadCase, PostureAngles, frozen_array
 
 logger = logging.getLogger(__name__)
 
@@ -58,103 +51,6 @@ AXIAL_ROTATION_SHARE: Mapping[str, float] = MappingProxyType(dict(LUMBAR_FLEXION
 
 class LoadCaseError(BadInputError):
     """A load case with values outside the modelled range (non-finite angle, share outside [0, 1]...)."""
-
-
-class LandmarkFrameError(BadInputError):
-    """Landmarks that cannot define the standing frame (S1 centre or top centroid missing/coincident)."""
-
-
-def _frozen(a: ArrayLike) -> NDArray[np.float64]:
-    arr = np.array(a, dtype=np.float64, copy=True)
-    arr.setflags(write=False)
-    return arr
-
-
-@dataclass(frozen=True, eq=False)
-class StandingRealignment:
-    """Supine CT (world RAS mm) -> standing world W (m).
-
-    ``rotation_standing_from_ras`` (3, 3) maps RAS directions to W; points map as
-    ``W = rotation_standing_from_ras @ (p_ras_mm - s1_center_ras_mm) / 1000``. ``tilt_deg`` is the angle of
-    the realignment rotation (after the RAS -> M axis change), ``top_level`` the vertebra used.
-    """
-
-    rotation_standing_from_ras: NDArray[np.float64]
-    s1_center_ras_mm: NDArray[np.float64]
-    top_level: str
-    tilt_deg: float
-    flags: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "rotation_standing_from_ras", _frozen(self.rotation_standing_from_ras))
-        object.__setattr__(self, "s1_center_ras_mm", _frozen(self.s1_center_ras_mm))
-
-    def standing_m_from_ras_mm(self, points_mm: ArrayLike) -> NDArray[np.float64]:
-        """Map points ``(..., 3)`` in CT world RAS mm to W metres."""
-        p = np.asarray(points_mm, dtype=np.float64) - self.s1_center_ras_mm
-        return (p @ self.rotation_standing_from_ras.T) / 1000.0
-
-    @property
-    def standing_m_from_ras_mm_affine(self) -> NDArray[np.float64]:
-        """4x4 affine taking homogeneous RAS mm to W m (includes the 1/1000 scale)."""
-        a = np.eye(4)
-        a[:3, :3] = self.rotation_standing_from_ras / 1000.0
-        a[:3, 3] = -self.rotation_standing_from_ras @ self.s1_center_ras_mm / 1000.0
-        return a
-
-
-def _rotation_between(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Smallest rotation taking unit direction ``a`` onto unit direction ``b`` (Rodrigues)."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v = np.cross(a, b)
-    s = np.linalg.norm(v)
-    c = float(a @ b)
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        raise LandmarkFrameError("landmarks", "uppermost vertebra lies directly below S1", "check the level labels")
-    k = v / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    ang = np.arctan2(s, c)
-    return np.eye(3) + np.sin(ang) * kx + (1.0 - np.cos(ang)) * (kx @ kx)
-
-
-def standing_realignment(landmarks: SpineLandmarks) -> StandingRealignment:
-    """Rotation of the supine CT into the standing frame W (uppermost centroid vertically above S1).
-
-    Parameters
-    ----------
-    landmarks
-        Needs the S1 superior endplate centre and the body centroid (or vertebra frame origin) of the
-        uppermost vertebra in ``landmarks.levels``.
-
-    Returns
-    -------
-    StandingRealignment
-        ``rotation_standing_from_ras`` = R_align @ MODEL_FROM_RAS_ROTATION.
-    """
-    try:
-        s1 = np.asarray(landmarks.position_mm("S1", LandmarkName.SUPERIOR_ENDPLATE_CENTER), float)
-    except KeyError as exc:
-        raise LandmarkFrameError("landmarks", "S1 superior endplate centre missing", "segment the sacrum") from exc
-    presacral = [lv for lv in landmarks.levels if lv != "S1"]
-    if not presacral:
-        raise LandmarkFrameError("landmarks.levels", f"no vertebra above S1 (levels {landmarks.levels})", "segment L1-L5")
-    top = presacral[0]
-    try:
-        top_mm = np.asarray(landmarks.position_mm(top, LandmarkName.BODY_CENTROID), float)
-    except KeyError:
-        if top not in landmarks.vertebra_frames:
-            raise LandmarkFrameError("landmarks", f"no centroid for the uppermost level {top}", "re-extract") from None
-        top_mm = np.asarray(landmarks.vertebra_frames[top].origin_mm, float)
-    d_model = MODEL_FROM_RAS_ROTATION @ (top_mm - s1)
-    if np.linalg.norm(d_model) < 1.0:
-        raise LandmarkFrameError("landmarks", f"{top} centroid coincides with the S1 centre", "check the level labels")
-    r_align = _rotation_between(d_model, np.array([0.0, 0.0, 1.0]))
-    tilt = float(np.degrees(np.arccos(np.clip((np.trace(r_align) - 1.0) / 2.0, -1.0, 1.0))))
-    flags = () if top == "T1" else (f"standing realignment aligns {top} (uppermost available) with S1, not T1",)
-    return StandingRealignment(r_align @ MODEL_FROM_RAS_ROTATION, s1, top, tilt, flags)
 
 
 # --- joint rotations -------------------------------------------------------------------------------------
@@ -192,7 +88,7 @@ class HandLoadPoint:
     point_world_m: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "point_world_m", _frozen(self.point_world_m))
+        object.__setattr__(self, "point_world_m", frozen_array(self.point_world_m))
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,7 +110,7 @@ class Posture:
     load_case: str = ""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q", _frozen(self.q))
+        object.__setattr__(self, "q", frozen_array(self.q))
         object.__setattr__(self, "total_spine_deg", MappingProxyType(dict(self.total_spine_deg)))
 
 
@@ -298,7 +194,7 @@ class NeutralPosture:
     message: str = ""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q", _frozen(self.q))
+        object.__setattr__(self, "q", frozen_array(self.q))
         for name in ("compensation_deg", "sagittal_moments_before_n_m", "sagittal_moments_after_n_m"):
             object.__setattr__(self, name, MappingProxyType(dict(getattr(self, name))))
 
@@ -474,8 +370,8 @@ def pose(
         else:
             if load_case.hand_load_distance_cm > 0:
                 logger.info("load case %s: hanging hands; hand_load_distance_cm not used", load_case.name)
-            for sh, arm in (("shoulder_left", "arm_left"), ("shoulder_right", "arm_right")):
-                hands.append(HandLoadPoint(arm, data.oMi[chain.joint_id(sh)].act(chain.hand_point_local_m)))
+            for sh, arm_body in (("shoulder_left", "arm_left"), ("shoulder_right", "arm_right")):
+                hands.append(HandLoadPoint(arm_body, data.oMi[chain.joint_id(sh)].act(chain.hand_point_local_m)))
     return Posture(
         q=q,
         angles=PostureAngles(pelvis_tilt_deg=hip, spine_deg=angles, arm_elevation_deg=float(load_case.arm_elevation_deg)),
@@ -513,21 +409,19 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
     The chain's arm is one rigid body along the shoulder-grip line (``arm_elevation_deg``), so a load held
     close to the chest with the straight arm elevated puts the arm's centre of mass far ahead of the hands.
     Here the arm is upper arm + forearm/hand (segment lengths, centre-of-mass fractions and masses of
-    ``musclemodel.chain``: Drillis & Contini 1966 / Dempster 1955 via Winter 2009, Plagenhoef 1983) with the
+    ``musclemodel.arm``: Drillis & Contini 1966 / Dempster 1955 via Winter 2009, Plagenhoef 1983) with the
     grip (hand centre of mass) on the posed hand-load point, elbow below the shoulder-grip line (the
     natural carrying posture). Sagittal plane of the right shoulder; upright trunk as in the load case.
     """
-    from lumbarload.musclemodel import chain as chain_mod  # chain imports this module
-
     if load_case.hand_load_kg <= 0 or load_case.hand_load_height != "chest":
         raise LoadCaseError(
             f"load case {load_case.name!r}", "bent_arm_reach needs a hand load at chest height", "pass such a case"
         )
     h = float(chain.height_m)
-    lu = chain_mod.UPPER_ARM_LENGTH_PER_HEIGHT * h
-    lf = chain_mod.FOREARM_LENGTH_PER_HEIGHT * h
-    lh = chain_mod.HAND_LENGTH_PER_HEIGHT * h
-    d_com, _ = chain_mod._arm_com_and_grip_m(h)
+    lu = arm.UPPER_ARM_LENGTH_PER_HEIGHT * h
+    lf = arm.FOREARM_LENGTH_PER_HEIGHT * h
+    lh = arm.HAND_LENGTH_PER_HEIGHT * h
+    d_com, _ = arm.arm_com_and_grip_m(h)
     posture = pose(chain, neutral, load_case)
     data = chain.model.createData()
     pin.forwardKinematics(chain.model, data, posture.q)
@@ -536,9 +430,9 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
     target = (grip[0] if grip else posture.hand_loads[0].point_world_m) - shoulder
     g = np.array([target[0], target[2]])  # (anterior, superior) from the shoulder
     reach = float(np.linalg.norm(g))
-    a, b = lu, lf + chain_mod.HAND_COM_FRACTION * lh
+    a, b = lu, lf + arm.HAND_COM_FRACTION * lh
     masses = np.array(
-        [chain_mod.UPPER_ARM_MASS_FRACTION, chain_mod.FOREARM_MASS_FRACTION, chain_mod.HAND_MASS_FRACTION]
+        [arm.UPPER_ARM_MASS_FRACTION, arm.FOREARM_MASS_FRACTION, arm.HAND_MASS_FRACTION]
     )
 
     def from_hanging(v: NDArray[np.float64]) -> float:
@@ -554,9 +448,9 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
     f = (g - elbow) / np.linalg.norm(g - elbow)
     coms = np.array(
         [
-            chain_mod.UPPER_ARM_COM_FRACTION * lu * u,
-            elbow + chain_mod.FOREARM_COM_FRACTION * lf * f,
-            elbow + (lf + chain_mod.HAND_COM_FRACTION * lh) * f,
+            arm.UPPER_ARM_COM_FRACTION * lu * u,
+            elbow + arm.FOREARM_COM_FRACTION * lf * f,
+            elbow + (lf + arm.HAND_COM_FRACTION * lh) * f,
         ]
     )
     com = masses @ coms / masses.sum()
@@ -572,11 +466,9 @@ __all__ = [
     "NEUTRAL_LIMIT_DEG",
     "BentArmReach",
     "HandLoadPoint",
-    "LandmarkFrameError",
     "LoadCaseError",
     "NeutralPosture",
     "Posture",
-    "StandingRealignment",
     "bent_arm_reach",
     "configuration",
     "neutral_objective",
@@ -584,5 +476,4 @@ __all__ = [
     "pose",
     "sagittal_moments_n_m",
     "spine_joint_rotation",
-    "standing_realignment",
 ]

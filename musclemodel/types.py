@@ -18,10 +18,17 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, DTypeLike, NDArray
 
 BODY_NAMES: tuple[str, ...] = ("pelvis", "L5", "L4", "L3", "L2", "L1", "upper_body", "arm_left", "arm_right")
 SPINE_JOINT_NAMES: tuple[str, ...] = ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1")
+
+def frozen_array(a: ArrayLike, dtype: DTypeLike = np.float64) -> NDArray:
+    """A read-only copy of ``a`` (the array fields of the frozen dataclasses)."""
+    arr = np.array(a, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr
+
 
 #: Lerchl 2022 (after Liu 2018, Wong 2006, Christophy 2012): share of the lumbar part of trunk flexion per joint.
 LUMBAR_FLEXION_SHARE: dict[str, float] = {
@@ -72,9 +79,7 @@ class PathPoint:
     position_mm: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        a = np.array(self.position_mm, dtype=np.float64, copy=True)
-        a.setflags(write=False)
-        object.__setattr__(self, "position_mm", a)
+        object.__setattr__(self, "position_mm", frozen_array(self.position_mm))
 
 
 @dataclass(frozen=True, eq=False)

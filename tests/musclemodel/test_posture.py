@@ -6,9 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from lumbarload.musclemodel import arm
 from lumbarload.musclemodel.chain import build_chain
 from lumbarload.musclemodel.posture import (
     LoadCaseError,
+    bent_arm_reach,
     neutral_objective,
     neutral_posture,
     pose,
@@ -168,11 +170,9 @@ def test_angle_weight_shrinks_the_compensation(curved):
 
 
 def _arm_lengths(chain):
-    from lumbarload.musclemodel import chain as chain_mod
-
     h = chain.height_m
-    upper = chain_mod.UPPER_ARM_LENGTH_PER_HEIGHT * h
-    lower = chain_mod.FOREARM_LENGTH_PER_HEIGHT * h + chain_mod.HAND_COM_FRACTION * chain_mod.HAND_LENGTH_PER_HEIGHT * h
+    upper = arm.UPPER_ARM_LENGTH_PER_HEIGHT * h
+    lower = arm.FOREARM_LENGTH_PER_HEIGHT * h + arm.HAND_COM_FRACTION * arm.HAND_LENGTH_PER_HEIGHT * h
     return upper, lower
 
 
@@ -180,9 +180,6 @@ def _arm_lengths(chain):
 def test_bent_arm_reaches_the_hand_load_point(planar, distance_cm):
     """The two segments keep their lengths and end on the hand-load point; the straight arm at the
     equivalent elevation has its centre of mass exactly as far anterior as the bent arm's."""
-    from lumbarload.musclemodel import chain as chain_mod
-    from lumbarload.musclemodel.posture import bent_arm_reach
-
     chain, neutral = planar
     case = LoadCase("hold", hand_load_kg=10.0, hand_load_distance_cm=distance_cm, hand_load_height="chest")
     r = bent_arm_reach(chain, neutral, case)
@@ -192,7 +189,7 @@ def test_bent_arm_reaches_the_hand_load_point(planar, distance_cm):
     f = np.radians(r.forearm_deg)
     grip = upper * np.array([np.sin(u), -np.cos(u)]) + lower * np.array([np.sin(f), -np.cos(f)])
     assert grip == pytest.approx([r.grip_anterior_m, -r.grip_below_shoulder_m], abs=1e-9)
-    d_com, _ = chain_mod._arm_com_and_grip_m(chain.height_m)
+    d_com, _ = arm.arm_com_and_grip_m(chain.height_m)
     assert d_com * np.sin(np.radians(r.equivalent_elevation_deg)) == pytest.approx(r.com_anterior_m, abs=1e-9)
     # the arm's centre of mass lies behind the grip (for a close load the elbow may go behind the shoulder)
     assert r.com_anterior_m < r.grip_anterior_m
@@ -200,8 +197,6 @@ def test_bent_arm_reaches_the_hand_load_point(planar, distance_cm):
 
 def test_bent_arm_moves_forward_with_the_load(planar):
     """Farther loads need a more elevated equivalent arm; beyond the stretched arm it points at the load."""
-    from lumbarload.musclemodel.posture import bent_arm_reach
-
     chain, neutral = planar
     elev = [
         bent_arm_reach(chain, neutral, LoadCase("h", hand_load_kg=5.0, hand_load_distance_cm=d,
@@ -216,8 +211,6 @@ def test_bent_arm_moves_forward_with_the_load(planar):
 
 
 def test_bent_arm_needs_a_chest_load(planar):
-    from lumbarload.musclemodel.posture import bent_arm_reach
-
     chain, neutral = planar
     with pytest.raises(LoadCaseError):
         bent_arm_reach(chain, neutral, LoadCase("none"))
