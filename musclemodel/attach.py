@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.names import LandmarkName
 from lumbarload.landmarks.types import SpineLandmarks
+from lumbarload.musclemodel.types import frozen_array
 
 log = logging.getLogger(__name__)
 
@@ -79,9 +80,7 @@ class SimilarityTransform:
 
     def __post_init__(self) -> None:
         for name in ("rotation", "translation"):
-            a = np.array(getattr(self, name), dtype=np.float64, copy=True)
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
 
     def apply(self, points_mm: ArrayLike) -> NDArray[np.float64]:
         """Map points ``(..., 3)`` of the source frame into the target frame."""

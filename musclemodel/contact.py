@@ -39,17 +39,11 @@ from lumbarload.musclemodel.geometry import (
     path_points_world_m,
 )
 from lumbarload.musclemodel.posture import Posture
-from lumbarload.musclemodel.types import PathElement
+from lumbarload.musclemodel.types import PathElement, frozen_array
 
 
 class ContactInputError(BadInputError):
     """Forces that do not match the elements (count, sign, finiteness) or unknown joints."""
-
-
-def _frozen(a: ArrayLike) -> NDArray[np.float64]:
-    arr = np.array(a, dtype=np.float64, copy=True)
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,7 +84,7 @@ class JointLoad:
             "ligament_moment_local_n_m",
             "residual_moment_local_n_m",
         ):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
 
 
 def _disc_frames_reference(

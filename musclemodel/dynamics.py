@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.musclemodel.chain import LumbarChain
 from lumbarload.musclemodel.posture import Posture
-from lumbarload.musclemodel.types import LoadCase
+from lumbarload.musclemodel.types import LoadCase, frozen_array
 
 #: Axis names of moment rows and their direction in the joint frame (positive = flexion, left bending, left rotation).
 AXIS_DIRECTIONS: Mapping[str, NDArray[np.float64]] = MappingProxyType(
@@ -42,12 +42,6 @@ class PostureMismatchError(BadInputError):
     """A posture that does not fit the chain or the load case it is used with."""
 
 
-def _frozen(a) -> NDArray[np.float64]:
-    arr = np.array(a, dtype=np.float64, copy=True)
-    arr.setflags(write=False)
-    return arr
-
-
 @dataclass(frozen=True, eq=False)
 class ExternalLoad:
     """An external force ``force_world_n`` (W) applied to ``body`` at ``point_world_m`` (W, posed)."""
@@ -57,8 +51,8 @@ class ExternalLoad:
     force_world_n: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "point_world_m", _frozen(self.point_world_m))
-        object.__setattr__(self, "force_world_n", _frozen(self.force_world_n))
+        object.__setattr__(self, "point_world_m", frozen_array(self.point_world_m))
+        object.__setattr__(self, "force_world_n", frozen_array(self.force_world_n))
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,7 +98,7 @@ class RequiredLoads:
             "joint_rotation_world",
             "tau_n_m",
         ):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
 
     @property
     def external_moment_local_n_m(self) -> NDArray[np.float64]:

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.musclemodel.chain import LumbarChain
 from lumbarload.musclemodel.dynamics import AXIS_DIRECTIONS
-from lumbarload.musclemodel.types import PathElement
+from lumbarload.musclemodel.types import PathElement, frozen_array
 
 DEFAULT_AXES: tuple[str, ...] = ("flexion", "lateral_bending")
 ALL_AXES: tuple[str, ...] = ("flexion", "lateral_bending", "axial_rotation")
@@ -44,12 +44,6 @@ MIN_SEGMENT_M = 1e-9
 
 class PathGeometryError(BadInputError):
     """A path element that cannot be posed (unknown body, fewer than two points, coincident points)."""
-
-
-def _frozen(a, dtype=np.float64) -> NDArray:
-    arr = np.array(a, dtype=dtype, copy=True)
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,9 +66,9 @@ class BodyFixedPaths:
     seg_element: NDArray[np.int64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "point_local_m", _frozen(self.point_local_m))
+        object.__setattr__(self, "point_local_m", frozen_array(self.point_local_m))
         for name in ("point_joint_id", "point_element", "seg_a", "seg_b", "seg_element"):
-            object.__setattr__(self, name, _frozen(getattr(self, name), np.int64))
+            object.__setattr__(self, name, frozen_array(getattr(self, name), np.int64))
 
     @property
     def n_elements(self) -> int:
@@ -183,7 +177,7 @@ class MomentArms:
     element_names: tuple[str, ...]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "matrix_m", _frozen(self.matrix_m))
+        object.__setattr__(self, "matrix_m", frozen_array(self.matrix_m))
 
     def row(self, name: str) -> NDArray[np.float64]:
         """One row by name."""
@@ -290,8 +284,8 @@ class LineOfAction:
     unit_world: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "point_upper_world_m", _frozen(self.point_upper_world_m))
-        object.__setattr__(self, "unit_world", _frozen(self.unit_world))
+        object.__setattr__(self, "point_upper_world_m", frozen_array(self.point_upper_world_m))
+        object.__setattr__(self, "unit_world", frozen_array(self.unit_world))
 
 
 def crossing_segments(
