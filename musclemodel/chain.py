@@ -45,7 +45,7 @@ from lumbarload.landmarks.alignment import cut_levels
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import SPINE_ORDER
 from lumbarload.landmarks.names import LandmarkName
-from lumbarload.landmarks.types import SegmentMasses, SpineLandmarks
+from lumbarload.landmarks.types import SegmentMass, SegmentMasses, SpineLandmarks
 from lumbarload.musclemodel.arm import (
     ARM_RADIUS_M,
     SHOULDER_ABOVE_HIP_PER_HEIGHT,
@@ -362,6 +362,198 @@ def _joint_frames_ras(landmarks: SpineLandmarks, flags: list[str]) -> dict[str, 
     return out
 
 
+#: Parent joint of each joint (None: attached to the universe).
+PARENT_JOINT: Mapping[str, str | None] = MappingProxyType(
+    {
+        HIP_JOINT: None,
+        "L5_S1": HIP_JOINT,
+        "L4_L5": "L5_S1",
+        "L3_L4": "L4_L5",
+        "L2_L3": "L3_L4",
+        "L1_L2": "L2_L3",
+        "T12_L1": "L1_L2",
+        "shoulder_left": "T12_L1",
+        "shoulder_right": "T12_L1",
+    }
+)
+
+#: (mass kg, COM in W m, inertia about the COM in W axes kg m^2) of one body.
+BodyInertiaW = tuple[float, NDArray[np.float64], NDArray[np.float64]]
+
+
+def _checked_masses(masses: SegmentMasses) -> dict[str, SegmentMass]:
+    """Segment name -> segment; raises ChainInputError on an invalid mass / COM or a missing lumbar slab."""
+    have_masses = {s.segment: s for s in masses.segments}
+    for s in masses.segments:
+        if not np.isfinite(s.mass_kg) or s.mass_kg < 0 or not np.all(np.isfinite(s.com_mm)):
+            raise ChainInputError(f"segment masses: {s.segment}", f"mass {s.mass_kg} kg / COM {s.com_mm} not valid", "recompute the masses")
+    for lv in _LUMBAR_NAMES:
+        if lv not in have_masses:
+            raise ChainInputError("segment masses", f"segment {lv} is missing", "compute the masses of every lumbar slab")
+    return have_masses
+
+
+def _body_height_m(masses: SegmentMasses, flags: list[str]) -> float:
+    """Body height (m) of the masses, else ``DEFAULT_HEIGHT_M`` (flagged)."""
+    height_m = float(masses.height_m) if masses.height_m else DEFAULT_HEIGHT_M
+    if not masses.height_m:
+        flags.append(f"no body height: arm geometry scaled to the default {DEFAULT_HEIGHT_M} m")
+    return height_m
+
+
+def _spine_frames_w(
+    landmarks: SpineLandmarks, realign: StandingRealignment, flags: list[str]
+) -> tuple[dict[str, RigidFrame], dict[str, NDArray[np.float64]]]:
+    """Joint frames and disc frames (columns x, y, z in W) of the spine joints in W at the reference pose."""
+    rot_w = realign.rotation_standing_from_ras
+    joint_frames: dict[str, RigidFrame] = {}
+    disc_frames: dict[str, NDArray[np.float64]] = {}
+    for name, (origin_mm, rot_ras, normal_ras) in _joint_frames_ras(landmarks, flags).items():
+        rot = rot_w @ rot_ras
+        joint_frames[name] = RigidFrame(realign.standing_m_from_ras_mm(origin_mm), rot)
+        z = rot_w @ normal_ras
+        x = rot[:, 0] - (rot[:, 0] @ z) * z
+        x /= np.linalg.norm(x)
+        disc_frames[name] = np.column_stack([x, np.cross(z, x), z])
+    return joint_frames, disc_frames
+
+
+def _hip_frame_w(landmarks: SpineLandmarks, realign: StandingRealignment, flags: list[str]) -> RigidFrame:
+    """Hip joint frame in W: origin at the hip-centre midpoint, local y along the hip axis (right -> left)."""
+    left_mm, right_mm = _hip_centres_mm(landmarks, flags)
+    left_m, right_m = realign.standing_m_from_ras_mm(left_mm), realign.standing_m_from_ras_mm(right_mm)
+    axis = left_m - right_m
+    if np.linalg.norm(axis) < 1e-3:
+        raise ChainInputError("landmarks pelvis", "hip centres coincide", "check the hip segmentation")
+    return RigidFrame(0.5 * (left_m + right_m), _frame_from_axis_y(axis))
+
+
+def _arm_w(
+    side: str,
+    masses: SegmentMasses,
+    realign: StandingRealignment,
+    ub_com_m: NDArray[np.float64],
+    hip_z_m: float,
+    height_m: float,
+    flags: list[str],
+) -> tuple[BodyInertiaW, RigidFrame]:
+    """Inertia (in W) and shoulder joint frame (W-aligned) of the ``side`` arm hanging in the reference pose.
+
+    In the reference pose each arm hangs vertically, its COM d_com below the shoulder. Arms at the sides in
+    the CT (COM below the upper-body COM) lie along the scan's superior axis: the shoulder is d_com up that
+    axis from the CT arm COM (fixed to the thorax) and the arm then hangs vertically below it. Raised or
+    missing arms get an anthropometric shoulder (flagged) and the inertia of a rod.
+    """
+    arm = f"arm_{side}"
+    d_com, d_grip = arm_com_and_grip_m(height_m)
+    m, com, inertia, used = _combine_segments(masses, (arm,), realign)
+    sign = 1.0 if side == "left" else -1.0
+    if used and com[2] < ub_com_m[2]:
+        shoulder = com + d_com * realign.rotation_standing_from_ras[:, 2]
+        com = shoulder - np.array([0.0, 0.0, d_com])
+    else:
+        shoulder = np.array(
+            [ub_com_m[0], ub_com_m[1] + sign * SHOULDER_HALF_BREADTH_PER_HEIGHT * height_m, hip_z_m + SHOULDER_ABOVE_HIP_PER_HEIGHT * height_m]
+        )
+        com = shoulder - np.array([0.0, 0.0, d_com])
+        length = d_grip
+        rod = m * length**2 / 12.0
+        inertia = np.diag([rod, rod, 0.5 * m * ARM_RADIUS_M**2])
+        why = "no segment mass (massless arm)" if not used else "arm not at the side in the CT (raised)"
+        flags.append(
+            f"{arm}: {why}; shoulder from anthropometry ({SHOULDER_ABOVE_HIP_PER_HEIGHT} H above the hip axis, "
+            f"{SHOULDER_HALF_BREADTH_PER_HEIGHT} H lateral; Drillis & Contini 1966), arm hanging below it"
+        )
+    return (m, com, inertia), RigidFrame(shoulder, np.eye(3))
+
+
+def _flag_unused_segments(have_masses: Mapping[str, SegmentMass], flags: list[str]) -> None:
+    """Flag every segment mass that belongs to no chain body (it is ignored)."""
+    known = {"pelvis", "S1", *_LUMBAR_NAMES, *UPPER_BODY_SEGMENTS, *ARM_BODIES}
+    for name in have_masses:
+        if name not in known:
+            flags.append(f"segment {name} not part of any chain body (mass {have_masses[name].mass_kg:.2f} kg ignored)")
+
+
+def _trunk_inertias_w(masses: SegmentMasses, realign: StandingRealignment, flags: list[str]) -> dict[str, BodyInertiaW]:
+    """Inertias (in W) of the pelvis (pelvis + S1; flagged when massless) and of L5 ... L1."""
+    body_inertia: dict[str, BodyInertiaW] = {}
+    pel = _combine_segments(masses, ("pelvis", "S1"), realign)
+    if pel[0] <= 0:
+        flags.append("pelvis: no mass given (the pelvis is the base; spine joint loads do not depend on it)")
+    body_inertia[PELVIS] = pel[:3]
+    for lv in _LUMBAR_NAMES:
+        body_inertia[lv] = _combine_segments(masses, (lv,), realign)[:3]
+    return body_inertia
+
+
+def _pinocchio_model(
+    case_id: str, joint_frames: Mapping[str, RigidFrame], body_inertia: Mapping[str, BodyInertiaW]
+) -> tuple[pin.Model, dict[str, RigidFrame]]:
+    """The Pinocchio model (SI, W) of the chain and the body frames in W (each equal to its joint's frame).
+
+    Joint placements are relative to the parent joint frame; body inertias are expressed in the body frame.
+    """
+    model = pin.Model()
+    model.name = f"lumbarload_{case_id}"
+    model.gravity = pin.Motion(np.array([0.0, 0.0, -STANDARD_GRAVITY_M_PER_S2]), np.zeros(3))
+    body_frames: dict[str, RigidFrame] = {}
+    for jname in JOINT_NAMES:
+        frame = joint_frames[jname]
+        pname = PARENT_JOINT[jname]
+        if pname is None:
+            parent_id = 0
+            placement = pin.SE3(frame.rotation, frame.origin_m)
+        else:
+            parent_id = int(model.getJointId(pname))
+            pf = joint_frames[pname]
+            placement = pin.SE3(pf.rotation.T @ frame.rotation, pf.rotation.T @ (frame.origin_m - pf.origin_m))
+        if jname in SPINE_JOINT_NAMES:
+            jmodel = pin.JointModelSpherical()
+        else:
+            jmodel = pin.JointModelRY()
+        jid = model.addJoint(parent_id, jmodel, placement, jname)
+        body = BODY_OF_JOINT[jname]
+        m, com_w, inertia_w = body_inertia[body]
+        com_local = frame.rotation.T @ (com_w - frame.origin_m)
+        inertia_local = frame.rotation.T @ inertia_w @ frame.rotation
+        model.appendBodyToJoint(jid, pin.Inertia(float(m), com_local, inertia_local), pin.SE3.Identity())
+        joint_frame_id = model.addJointFrame(jid, -1)
+        model.addBodyFrame(body, jid, pin.SE3.Identity(), int(joint_frame_id))
+        body_frames[body] = frame
+    return model, body_frames
+
+
+def _chest_point_local_m(
+    have_masses: Mapping[str, SegmentMass],
+    ub_used: tuple[str, ...],
+    ub_com_m: NDArray[np.float64],
+    ub_frame: RigidFrame,
+    realign: StandingRealignment,
+    height_m: float,
+    flags: list[str],
+) -> NDArray[np.float64]:
+    """Chest-surface point for hand loads in the upper-body frame (m).
+
+    The anterior surface point of the upper-body slab whose COM is nearest the upper-body COM in height,
+    moved laterally onto the upper-body COM; without one, 0.10 H anterior of the upper-body COM (flagged).
+    """
+    candidates = [
+        (abs(realign.standing_m_from_ras_mm(have_masses[n].com_mm)[2] - ub_com_m[2]), n)
+        for n in ub_used
+        if have_masses[n].anterior_surface_mm is not None
+    ]
+    if candidates:
+        _, best = min(candidates)
+        chest_w = realign.standing_m_from_ras_mm(have_masses[best].anterior_surface_mm)
+        chest_w = np.array([chest_w[0], ub_com_m[1], chest_w[2]])
+    else:
+        # 0.10 H anterior of the upper-body COM: about half the chest depth (assumption, flagged)
+        chest_w = ub_com_m + np.array([0.10 * height_m, 0.0, 0.0])
+        flags.append("no anterior chest surface in the masses: chest surface placed 0.10 x height anterior of the upper-body COM")
+    return ub_frame.rotation.T @ (chest_w - ub_frame.origin_m)
+
+
 def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain:
     """Build the patient's Pinocchio chain in the standing world frame W (SI units).
 
@@ -386,145 +578,30 @@ def build_chain(landmarks: SpineLandmarks, masses: SegmentMasses) -> LumbarChain
     """
     flags: list[str] = []
     realign = standing_realignment(landmarks)
-    rot_w = realign.rotation_standing_from_ras
-    have_masses = {s.segment: s for s in masses.segments}
-    for s in masses.segments:
-        if not np.isfinite(s.mass_kg) or s.mass_kg < 0 or not np.all(np.isfinite(s.com_mm)):
-            raise ChainInputError(f"segment masses: {s.segment}", f"mass {s.mass_kg} kg / COM {s.com_mm} not valid", "recompute the masses")
-    for lv in _LUMBAR_NAMES:
-        if lv not in have_masses:
-            raise ChainInputError("segment masses", f"segment {lv} is missing", "compute the masses of every lumbar slab")
+    have_masses = _checked_masses(masses)
+    height_m = _body_height_m(masses, flags)
 
-    height_m = float(masses.height_m) if masses.height_m else DEFAULT_HEIGHT_M
-    if not masses.height_m:
-        flags.append(f"no body height: arm geometry scaled to the default {DEFAULT_HEIGHT_M} m")
+    joint_frames, disc_frames = _spine_frames_w(landmarks, realign, flags)
+    joint_frames[HIP_JOINT] = _hip_frame_w(landmarks, realign, flags)
 
-    # --- joint frames in W at the reference pose --------------------------------------------------------
-    frames_ras = _joint_frames_ras(landmarks, flags)
-    joint_frames: dict[str, RigidFrame] = {}
-    disc_frames: dict[str, NDArray] = {}
-    for name, (origin_mm, rot_ras, normal_ras) in frames_ras.items():
-        rot = rot_w @ rot_ras
-        joint_frames[name] = RigidFrame(realign.standing_m_from_ras_mm(origin_mm), rot)
-        z = rot_w @ normal_ras
-        x = rot[:, 0] - (rot[:, 0] @ z) * z
-        x /= np.linalg.norm(x)
-        disc_frames[name] = np.column_stack([x, np.cross(z, x), z])
-
-    left_mm, right_mm = _hip_centres_mm(landmarks, flags)
-    left_m, right_m = realign.standing_m_from_ras_mm(left_mm), realign.standing_m_from_ras_mm(right_mm)
-    axis = left_m - right_m
-    if np.linalg.norm(axis) < 1e-3:
-        raise ChainInputError("landmarks pelvis", "hip centres coincide", "check the hip segmentation")
-    joint_frames[HIP_JOINT] = RigidFrame(0.5 * (left_m + right_m), _frame_from_axis_y(axis))
-
-    # --- arms ---------------------------------------------------------------------------------------------
-    # In the reference pose each arm hangs vertically, its COM d_com below the shoulder. Arms at the sides
-    # in the CT (COM below the upper-body COM) lie along the scan's superior axis: the shoulder is d_com up
-    # that axis from the CT arm COM (fixed to the thorax) and the arm then hangs vertically below it. Raised
-    # or missing arms get an anthropometric shoulder (flagged).
-    d_com, d_grip = arm_com_and_grip_m(height_m)
-    arm_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
     ub_mass, ub_com, ub_inertia, ub_used = _combine_segments(masses, UPPER_BODY_SEGMENTS, realign)
     if not ub_used:
         raise ChainInputError("segment masses", "no segment for the upper body (T12 and above, head_neck)", "complete the upper body from anthropometry")
     hip_z = joint_frames[HIP_JOINT].origin_m[2]
-    for side, arm in zip(("left", "right"), ARM_BODIES, strict=True):
-        m, com, inertia, used = _combine_segments(masses, (arm,), realign)
-        sign = 1.0 if side == "left" else -1.0
-        if used and com[2] < ub_com[2]:
-            shoulder = com + d_com * realign.rotation_standing_from_ras[:, 2]
-            com = shoulder - np.array([0.0, 0.0, d_com])
-        else:
-            shoulder = np.array(
-                [ub_com[0], ub_com[1] + sign * SHOULDER_HALF_BREADTH_PER_HEIGHT * height_m, hip_z + SHOULDER_ABOVE_HIP_PER_HEIGHT * height_m]
-            )
-            com = shoulder - np.array([0.0, 0.0, d_com])
-            length = d_grip
-            rod = m * length**2 / 12.0
-            inertia = np.diag([rod, rod, 0.5 * m * ARM_RADIUS_M**2])
-            why = "no segment mass (massless arm)" if not used else "arm not at the side in the CT (raised)"
-            flags.append(
-                f"{arm}: {why}; shoulder from anthropometry ({SHOULDER_ABOVE_HIP_PER_HEIGHT} H above the hip axis, "
-                f"{SHOULDER_HALF_BREADTH_PER_HEIGHT} H lateral; Drillis & Contini 1966), arm hanging below it"
-            )
-        arm_inertia[arm] = (m, com, inertia)
-        joint_frames[f"shoulder_{side}"] = RigidFrame(shoulder, np.eye(3))
+    arm_inertia: dict[str, BodyInertiaW] = {}
+    for side, arm, shoulder in zip(("left", "right"), ARM_BODIES, SHOULDER_JOINTS, strict=True):
+        arm_inertia[arm], joint_frames[shoulder] = _arm_w(side, masses, realign, ub_com, hip_z, height_m, flags)
     if masses.flags:
         logger.debug("segment mass flags: %s", masses.flags)
-    known = {"pelvis", "S1", *_LUMBAR_NAMES, *UPPER_BODY_SEGMENTS, *ARM_BODIES}
-    for name in have_masses:
-        if name not in known:
-            flags.append(f"segment {name} not part of any chain body (mass {have_masses[name].mass_kg:.2f} kg ignored)")
+    _flag_unused_segments(have_masses, flags)
 
-    # --- Pinocchio model ---------------------------------------------------------------------------------
-    model = pin.Model()
-    model.name = f"lumbarload_{landmarks.case_id}"
-    model.gravity = pin.Motion(np.array([0.0, 0.0, -STANDARD_GRAVITY_M_PER_S2]), np.zeros(3))
-    parent_of = {
-        HIP_JOINT: None,
-        "L5_S1": HIP_JOINT,
-        "L4_L5": "L5_S1",
-        "L3_L4": "L4_L5",
-        "L2_L3": "L3_L4",
-        "L1_L2": "L2_L3",
-        "T12_L1": "L1_L2",
-        "shoulder_left": "T12_L1",
-        "shoulder_right": "T12_L1",
-    }
-    body_inertia: dict[str, tuple[float, NDArray, NDArray]] = {}
-    pel = _combine_segments(masses, ("pelvis", "S1"), realign)
-    if pel[0] <= 0:
-        flags.append("pelvis: no mass given (the pelvis is the base; spine joint loads do not depend on it)")
-    body_inertia[PELVIS] = pel[:3]
-    for lv in _LUMBAR_NAMES:
-        body_inertia[lv] = _combine_segments(masses, (lv,), realign)[:3]
+    body_inertia = _trunk_inertias_w(masses, realign, flags)
     body_inertia[UPPER_BODY] = (ub_mass, ub_com, ub_inertia)
     body_inertia.update(arm_inertia)
+    model, body_frames = _pinocchio_model(landmarks.case_id, joint_frames, body_inertia)
 
-    body_frames: dict[str, RigidFrame] = {}
-    for jname in JOINT_NAMES:
-        frame = joint_frames[jname]
-        pname = parent_of[jname]
-        if pname is None:
-            parent_id = 0
-            placement = pin.SE3(frame.rotation, frame.origin_m)
-        else:
-            parent_id = int(model.getJointId(pname))
-            pf = joint_frames[pname]
-            placement = pin.SE3(pf.rotation.T @ frame.rotation, pf.rotation.T @ (frame.origin_m - pf.origin_m))
-        if jname in SPINE_JOINT_NAMES:
-            jmodel = pin.JointModelSpherical()
-        else:
-            jmodel = pin.JointModelRY()
-        jid = model.addJoint(parent_id, jmodel, placement, jname)
-        body = BODY_OF_JOINT[jname]
-        m, com_w, inertia_w = body_inertia[body]
-        com_local = frame.rotation.T @ (com_w - frame.origin_m)
-        inertia_local = frame.rotation.T @ inertia_w @ frame.rotation
-        model.appendBodyToJoint(jid, pin.Inertia(float(m), com_local, inertia_local), pin.SE3.Identity())
-        joint_frame_id = model.addJointFrame(jid, -1)
-        model.addBodyFrame(body, jid, pin.SE3.Identity(), int(joint_frame_id))
-        body_frames[body] = frame
-
-    # --- chest surface point for hand loads ---------------------------------------------------------------
-    chest_w = None
-    candidates = [
-        (abs(realign.standing_m_from_ras_mm(have_masses[n].com_mm)[2] - ub_com[2]), n)
-        for n in ub_used
-        if have_masses[n].anterior_surface_mm is not None
-    ]
-    if candidates:
-        _, best = min(candidates)
-        chest_w = realign.standing_m_from_ras_mm(have_masses[best].anterior_surface_mm)
-        chest_w = np.array([chest_w[0], ub_com[1], chest_w[2]])
-    else:
-        # 0.10 H anterior of the upper-body COM: about half the chest depth (assumption, flagged)
-        chest_w = ub_com + np.array([0.10 * height_m, 0.0, 0.0])
-        flags.append("no anterior chest surface in the masses: chest surface placed 0.10 x height anterior of the upper-body COM")
-    ub_frame = joint_frames["T12_L1"]
-    chest_local = ub_frame.rotation.T @ (chest_w - ub_frame.origin_m)
-
+    chest_local = _chest_point_local_m(have_masses, ub_used, ub_com, joint_frames["T12_L1"], realign, height_m, flags)
+    _, d_grip = arm_com_and_grip_m(height_m)
     return LumbarChain(
         model=model,
         joint_names=JOINT_NAMES,
