@@ -276,25 +276,16 @@ class StaticOptimizer:
         rows = report.rows
         message = (describe_rows(rows) + "; fix: check the load case (hand load, posture) and the model "
                    "(PCSA, sigma_max, moment arms), or solve with reserve=True to add reserve actuators")
-        def no_forces(iterations: int, why: str) -> MuscleForceSolution:
-            """The case reported infeasible without forces; the residual is the LP's minimal reserve."""
-            return MuscleForceSolution(
-                force_n=np.full(self.n_fascicles, np.nan), activation=np.full(self.n_fascicles, np.nan),
-                status=STATUS_INFEASIBLE, method_used=method, criterion=self.criterion.label,
-                objective=float("nan"), max_activation=float("nan"),
-                equilibrium_residual_n_m=float(np.abs(report.reserve_n_m).max()) if len(tau) else float("nan"),
-                kkt=None, solve_time_s=elapsed + time.perf_counter() - t0, iterations=iterations,
-                infeasible_rows=rows, certificate=certificate, row_names=self.row_names, message=why,
-            )
-
         if not reserve:
-            return no_forces(iters, message)
+            return self._no_forces(tau, method, report, certificate, elapsed + time.perf_counter() - t0, iters, message)
         sol = self._solve_with_reserve(A, tau, report.reserve_n_m)
         if sol.status == STATUS_FAILED or not np.all(np.isfinite(sol.force_n)):
-            # the reserve-actuator solve itself failed: the case stays infeasible, without forces (finding P7)
+            # the reserve-actuator solve itself failed: the case stays infeasible, without forces
             logger.warning("reserve-actuator solve failed on an infeasible case; reporting it infeasible")
-            return no_forces(iters + sol.iterations,
-                             describe_rows(rows) + "; the reserve-actuator solve failed too, so no forces are reported")
+            return self._no_forces(
+                tau, method, report, certificate, elapsed + time.perf_counter() - t0, iters + sol.iterations,
+                describe_rows(rows) + "; the reserve-actuator solve failed too, so no forces are reported",
+            )
         return MuscleForceSolution(
             force_n=sol.force_n, activation=sol.activation, status=STATUS_INFEASIBLE_RESERVE,
             method_used=sol.method_used, criterion=self.criterion.label, objective=sol.objective,
@@ -307,6 +298,17 @@ class StaticOptimizer:
             message=describe_rows(rows) + "; balanced with reserve actuators",
         )
 
+    def _no_forces(self, tau, method, report, certificate, solve_time_s, iterations, why) -> MuscleForceSolution:
+        """An infeasible case reported without forces; its residual is the LP's minimal reserve (N m)."""
+        return MuscleForceSolution(
+            force_n=np.full(self.n_fascicles, np.nan), activation=np.full(self.n_fascicles, np.nan),
+            status=STATUS_INFEASIBLE, method_used=method, criterion=self.criterion.label,
+            objective=float("nan"), max_activation=float("nan"),
+            equilibrium_residual_n_m=float(np.abs(report.reserve_n_m).max()) if len(tau) else float("nan"),
+            kkt=None, solve_time_s=solve_time_s, iterations=iterations,
+            infeasible_rows=report.rows, certificate=certificate, row_names=self.row_names, message=why,
+        )
+
     def _solve_with_reserve(self, A, tau, reserve_guess) -> MuscleForceSolution:
         """Muscles plus reserve moments r_j (cost (r_j / R_opt)^p) so that A F + r = tau is always reachable.
 
@@ -314,7 +316,7 @@ class StaticOptimizer:
         allowed only at its rows (where the muscles cannot balance): with a reserve on every row the cubic
         reserve cost makes it cheaper to spread them (an opposite reserve at the joint next door, small
         lateral reserves), i.e. actuators doing work where the muscles could balance, and an ill-conditioned
-        optimum that turned millimetre left/right asymmetries of a CT-built model into lateral shears of ~90 N.
+        optimum that turns millimetre left/right asymmetries of a CT-built model into lateral shears of ~90 N.
         The LP's forces prove the restricted problem feasible. Without a guess, or if that solve fails, every
         row gets a reserve.
         """
@@ -333,23 +335,6 @@ class StaticOptimizer:
             self._reference_reserve = ReferenceProblem(self.pcsa_mm2, self.max_force_n, self.n_rows, crit,
                                                        self.settings, reserve=True)
         iters = 0
-
-        def polish(res, u, max_iter: int, message: str) -> MuscleForceSolution | None:
-            """Newton on the dual warm-started at Clarabel's multipliers (it converges where a cold start stalls
-            and fixes muscle forces that the interior point leaves undetermined: their cost is ~1e-10 of the
-            reserve cost, below its relative gap tolerance); the KKT-verified solution, or None."""
-            nonlocal iters
-            raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u, p, tol_rel=s.fast_tol_rel, max_iter=max_iter,
-                                    lambda0=res.multipliers[None])
-            kkt = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u, p)[0]
-            iters += int(raw.iterations[0])
-            if not (raw.converged[0] and kkt.max() <= s.kkt_tol):
-                return None
-            x = raw.force_n[0]
-            r = x[n:n + m] - x[n + m:]
-            return self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt, time.perf_counter() - t0,
-                                  iters, raw.multipliers[0], reserve=r, message=message)
-
         needed = None
         if reserve_guess is not None:
             needed = np.abs(np.asarray(reserve_guess, dtype=np.float64)) > s.feasibility_tol_n_m
@@ -360,8 +345,10 @@ class StaticOptimizer:
             iters += res.iterations
             if res.force_n is not None:
                 u_rows = np.where(needed, np.inf, 0.0)
-                sol = polish(res, np.concatenate([self.max_force_n, u_rows, u_rows]), s.reserve_max_iter,
-                             "reserves only at the rows the muscles cannot balance")
+                sol, iters = self._polish_reserve(
+                    A, tau, A_aug, c_aug, np.concatenate([self.max_force_n, u_rows, u_rows]), p, res,
+                    s.reserve_max_iter, "reserves only at the rows the muscles cannot balance", iters, t0,
+                )
                 if sol is not None:
                     return sol
             logger.warning("reserve solve restricted to the LP's rows failed; reserves on every row")
@@ -370,7 +357,9 @@ class StaticOptimizer:
         if res.force_n is None:
             return self._solution(np.full(n, np.nan), STATUS_FAILED, "reference", A, tau, None,
                                   time.perf_counter() - t0, iters, None, reserve=np.full(m, np.nan))
-        sol = polish(res, u_aug, s.fast_max_iter, "Clarabel solution polished by dual Newton")
+        sol, iters = self._polish_reserve(
+            A, tau, A_aug, c_aug, u_aug, p, res, s.fast_max_iter, "Clarabel solution polished by dual Newton", iters, t0
+        )
         if sol is not None:
             return sol
         x = np.concatenate([res.force_n, np.maximum(res.reserve_n_m, 0), np.maximum(-res.reserve_n_m, 0)])
@@ -378,6 +367,30 @@ class StaticOptimizer:
         status = STATUS_OPTIMAL if kkt.max() <= s.reference_kkt_tol else STATUS_OPTIMAL_INACCURATE
         return self._solution(res.force_n, status, "reference", A, tau - res.reserve_n_m, kkt,
                               time.perf_counter() - t0, iters, res.multipliers, reserve=res.reserve_n_m)
+
+    def _polish_reserve(
+        self, A, tau, A_aug, c_aug, u_aug, p, res, max_iter: int, message: str, iters: int, t0: float
+    ) -> tuple[MuscleForceSolution | None, int]:
+        """Newton on the reserve problem's dual (A_aug = [A, I, -I], weights c_aug, bounds u_aug) warm-started at
+        Clarabel's multipliers ``res``.
+
+        It converges where a cold start stalls and fixes muscle forces that the interior point leaves
+        undetermined (their cost is ~1e-10 of the reserve cost, below its relative gap tolerance). Returns the
+        KKT-verified solution (or None) and ``iters`` plus the Newton iterations.
+        """
+        s = self.settings
+        m, n = A.shape
+        raw = solve_dual_newton(A_aug[None], tau[None], c_aug, u_aug, p, tol_rel=s.fast_tol_rel, max_iter=max_iter,
+                                lambda0=res.multipliers[None])
+        kkt = kkt_residuals_batch(A_aug[None], tau[None], raw.force_n, raw.multipliers, c_aug, u_aug, p)[0]
+        iters += int(raw.iterations[0])
+        if not (raw.converged[0] and kkt.max() <= s.kkt_tol):
+            return None, iters
+        x = raw.force_n[0]
+        r = x[n:n + m] - x[n + m:]
+        sol = self._solution(x[:n], STATUS_OPTIMAL, "reference", A, tau - r, kkt, time.perf_counter() - t0,
+                             iters, raw.multipliers[0], reserve=r, message=message)
+        return sol, iters
 
     def _solution(self, force, status, method, A, tau, kkt, elapsed, iters, multipliers, *, reserve=None,
                   message="", objective_override=None) -> MuscleForceSolution:
