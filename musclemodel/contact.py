@@ -1,4 +1,6 @@
-"""Joint contact loads (DESIGN 4.5): disc compression, AP shear and lateral shear once muscle forces are known.
+"""Joint contact loads: disc compression, AP shear and lateral shear once muscle forces are known.
+
+See docs/architecture.md, "Joint loads".
 
 For spine joint j, equilibrium of the chain above j (all forces on it, W):
 ``F_contact + F_external + sum(muscle tensions) + sum(ligament tensions) = 0``, where F_external is the net
@@ -165,7 +167,7 @@ def joint_contact_loads(
     disc_moments_n_m: Mapping[str, ArrayLike] | None = None,
     data: pin.Data | None = None,
 ) -> tuple[JointLoad, ...]:
-    """Contact force and its compression / AP / lateral shear at every spine joint (DESIGN 4.5).
+    """Contact force and its compression / AP / lateral shear at every spine joint.
 
     Parameters
     ----------

@@ -1,4 +1,6 @@
-"""Inverse dynamics of a static posture (DESIGN 4.1, 4.5): required joint moments and net joint forces.
+"""Inverse dynamics of a static posture: required joint moments and net joint forces.
+
+See docs/architecture.md, "Multibody chain" and "Joint loads".
 
 For each spine joint j, ``pin.rnea(model, data, q, 0, 0, f_ext)`` leaves in ``data.f[j]`` the spatial force
 that the lower body must transmit through j to hold the chain above against gravity and the external hand

@@ -5,7 +5,7 @@ the muscle's cross-section is measured in the plane through a joint centre norma
 axis (``JointFrame.frame.rotation[:, 2]``; default joint L3/L4, or the mean over several joints):
 ``CSA = (voxels in a slab of thickness h around the plane) * voxel volume / h`` (world RAS mm, exact on
 average for any slab orientation). With a CT the fat fraction is the share of slab voxels between -190 and
--30 HU (the fat range of DESIGN 3.3) and the lean CSA is ``CSA * (1 - fat_fraction)``. The PCSA of the
+-30 HU (the fat range of docs/architecture.md, "Segment masses") and the lean CSA is ``CSA * (1 - fat_fraction)``. The PCSA of the
 multifidus, longissimus and iliocostalis fascicles (autochthon) and of the psoas fascicles (iliopsoas) of
 that side is multiplied by ``lean CSA / (reference CSA * (1 - reference fat fraction))``, the reference from
 ``data/reference_muscle_csa.csv`` (cited there). Bruno et al. 2017 showed that such subject-specific muscle
@@ -29,7 +29,7 @@ from lumbarload.landmarks.types import CaseImages, SpineLandmarks
 log = logging.getLogger(__name__)
 
 REFERENCE_CSA_PATH = Path(__file__).parent / "data" / "reference_muscle_csa.csv"
-#: HU range of fat (DESIGN 3.3).
+#: HU range of fat (docs/architecture.md, "Segment masses").
 FAT_HU_RANGE: tuple[float, float] = (-190.0, -30.0)
 #: Only mask voxels within this distance (per axis, mm) of the joint centre are considered: a lumbar muscle's
 #: cross-section lies well within it, and the rest of a long mask (the whole autochthon) is skipped.

@@ -1,4 +1,4 @@
-"""Certified convex static optimisation of muscle forces (issue 4, DESIGN.md section 5).
+"""Certified convex static optimisation of muscle forces (docs/architecture.md, "Solvers").
 
 A leaf package on plain numpy arrays (it imports nothing else from lumbarload): moment-arm matrix A (rows:
 joint axes such as ``"L4_L5/flexion"``; columns: fascicles; metres), required moments tau (N m), PCSA

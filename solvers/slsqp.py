@@ -1,4 +1,4 @@
-"""Cross-check path: scipy SLSQP from many random starts (the seed study used MATLAB globalsearch).
+"""Cross-check path: scipy SLSQP from many random starts (Lerchl 2022 used MATLAB GlobalSearch).
 
 For tests and benchmarks only; the pipeline uses :class:`solvers.StaticOptimizer`. The variable is the
 activation x = F / Fmax in [0, 1]; the objective sum ((Fmax x) / PCSA)^p is scaled by its value at the first

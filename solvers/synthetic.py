@@ -1,6 +1,6 @@
 """Seeded synthetic static-optimisation instances for tests and benchmarks (not used by the pipeline).
 
-Realistic in size and scale (issue 4): n fascicles crossing a contiguous run of the six lumbar joints
+Realistic in size and scale: n fascicles crossing a contiguous run of the six lumbar joints
 (T12/L1 ... L5/S1), moment arms 0-8 cm with mixed signs about flexion-extension, lateral bending and
 (optionally) axial rotation, PCSA 50-1500 mm2, Fmax = sigma_max * PCSA (sigma_max 1.0 MPa = 1 N/mm2),
 required moments up to about 100 N m, and a batch of load cases whose postures change the moment arms.

@@ -23,9 +23,10 @@ from lumbarload.musclemodel.muscles import (
 )
 from lumbarload.musclemodel.types import PathElement
 from tests.musclemodel.test_attach import RNG_SEED, random_rotation, reference_spine_landmarks
+from tests.shared_data import MUSCLE_REFERENCE
 
 log = logging.getLogger(__name__)
-REFERENCE_DIR = Path("/work/shared/data/muscle_reference")
+REFERENCE_DIR = MUSCLE_REFERENCE
 RANK = {"pelvis": 0, "L5": 1, "L4": 2, "L3": 3, "L2": 4, "L1": 5, "upper_body": 6}
 REF_RANK = {
     "sacrum": 0,
