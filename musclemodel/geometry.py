@@ -192,6 +192,25 @@ def row_names(joints: Sequence[str], axes: Sequence[str] = DEFAULT_AXES) -> tupl
     return tuple(f"{j}/{a}" for j in joints for a in axes)
 
 
+def _end_length_rate(
+    p: NDArray[np.float64], u: NDArray[np.float64], ju: NDArray[np.float64], jac: NDArray[np.float64],
+    support_mask_v: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Rate of ``u . p`` per joint velocity, (S, nv), for segment end points ``p`` (S, 3) in W (m).
+
+    ``u`` (S, 3) the segment unit vectors, ``ju = u @ jac[:3]``, ``jac`` (6, nv) the WORLD Jacobian,
+    ``support_mask_v`` (S, nv) 1 where a velocity moves the end point's body.
+    """
+    pxu = np.column_stack(
+        [
+            p[:, 1] * u[:, 2] - p[:, 2] * u[:, 1],
+            p[:, 2] * u[:, 0] - p[:, 0] * u[:, 2],
+            p[:, 0] * u[:, 1] - p[:, 1] * u[:, 0],
+        ]
+    )
+    return (ju + pxu @ jac[3:]) * support_mask_v
+
+
 def length_jacobian(
     chain: LumbarChain,
     q: NDArray[np.float64],
@@ -218,19 +237,9 @@ def length_jacobian(
     jac = np.asarray(data.J)  # (6, nv)
     u_m = u[moving]
     ju = u_m @ jac[:3]  # (S, nv)
-
-    def _end(idx: NDArray[np.int64]) -> NDArray[np.float64]:
-        p = points[idx]
-        pxu = np.column_stack(
-            [
-                p[:, 1] * u_m[:, 2] - p[:, 2] * u_m[:, 1],
-                p[:, 2] * u_m[:, 0] - p[:, 0] * u_m[:, 2],
-                p[:, 0] * u_m[:, 1] - p[:, 1] * u_m[:, 0],
-            ]
-        )
-        return (ju + pxu @ jac[3:]) * chain.support_mask_v[paths.point_joint_id[idx]]
-
-    seg = _end(b) - _end(a)
+    rate_b = _end_length_rate(points[b], u_m, ju, jac, chain.support_mask_v[paths.point_joint_id[b]])
+    rate_a = _end_length_rate(points[a], u_m, ju, jac, chain.support_mask_v[paths.point_joint_id[a]])
+    seg = rate_b - rate_a
     out = np.zeros((paths.n_elements, model.nv))
     np.add.at(out, paths.seg_element[moving], seg)
     return out

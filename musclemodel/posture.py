@@ -205,9 +205,27 @@ class NeutralPosture:
 
 def neutral_objective(chain: LumbarChain, flexion_deg: ArrayLike) -> float:
     """Sum of squared sagittal joint moments (N^2 m^2) with the spine flexion angles ``flexion_deg`` (6,)."""
-    q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(chain.spine_joint_names, flexion_deg, strict=True)})
-    m = sagittal_moments_n_m(chain, q)
+    m = _flexion_moments_n_m(np.asarray(flexion_deg, dtype=np.float64), chain, chain.model.createData())
     return float(m @ m)
+
+
+def _flexion_moments_n_m(flexion_deg: NDArray[np.float64], chain: LumbarChain, data: pin.Data) -> NDArray[np.float64]:
+    """Sagittal joint moments (6,) N m with the spine flexion angles ``flexion_deg`` (deg, spine joint order).
+
+    ``data`` is a scratch ``chain.model.createData()``.
+    """
+    spine_deg = {j: (float(f), 0.0, 0.0) for j, f in zip(chain.spine_joint_names, flexion_deg, strict=True)}
+    q, _ = configuration(chain, spine_deg, data=data)
+    return sagittal_moments_n_m(chain, q, data=data)
+
+
+def _neutral_residual(
+    flexion_deg: NDArray[np.float64], chain: LumbarChain, data: pin.Data, angle_weight_n_m_per_deg: float
+) -> NDArray[np.float64]:
+    """Residuals of the neutral posture: the sagittal moments (N m), then ``weight * angle`` when weighted."""
+    if angle_weight_n_m_per_deg == 0.0:
+        return _flexion_moments_n_m(flexion_deg, chain, data)
+    return np.concatenate([_flexion_moments_n_m(flexion_deg, chain, data), angle_weight_n_m_per_deg * flexion_deg])
 
 
 def neutral_posture(
@@ -233,24 +251,15 @@ def neutral_posture(
         )
     names = chain.spine_joint_names
     data = chain.model.createData()
-
-    def moments(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, x, strict=True)}, data=data)
-        return sagittal_moments_n_m(chain, q, data=data)
-
-    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        if angle_weight_n_m_per_deg == 0.0:
-            return moments(x)
-        return np.concatenate([moments(x), angle_weight_n_m_per_deg * x])
-
     x0 = np.zeros(len(names))
-    before = moments(x0)
+    before = _flexion_moments_n_m(x0, chain, data)
     if limit_deg == 0:
         sol_x, ok, msg = x0, True, "limit 0: CT pose kept"
     else:
         sol = least_squares(
-            residual,
+            _neutral_residual,
             x0,
+            args=(chain, data, angle_weight_n_m_per_deg),
             bounds=(-limit_deg * np.ones_like(x0), limit_deg * np.ones_like(x0)),
             method="trf",
             x_scale=1.0,
@@ -260,7 +269,7 @@ def neutral_posture(
             diff_step=1e-7,
         )
         sol_x, ok, msg = sol.x, bool(sol.success), str(sol.message)
-    after = moments(sol_x)
+    after = _flexion_moments_n_m(sol_x, chain, data)
     q, _ = configuration(chain, {j: (float(f), 0.0, 0.0) for j, f in zip(names, sol_x, strict=True)})
     at_limit = tuple(j for j, v in zip(names, sol_x, strict=True) if abs(abs(v) - limit_deg) < 1e-6 and limit_deg > 0)
     comp = {j: float(v) for j, v in zip(names, sol_x, strict=True)}
@@ -402,6 +411,11 @@ class BentArmReach:
     reachable: bool
 
 
+def _deg_from_hanging(v: NDArray[np.float64]) -> float:
+    """Direction (deg) of the sagittal vector ``v`` = (anterior, superior) from hanging (0) toward anterior (90)."""
+    return float(np.degrees(np.arctan2(v[0], -v[1])))
+
+
 def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadCase) -> BentArmReach:
     """The bent arm that holds a ``"chest"`` hand load where ``pose`` places it, and the straight-arm
     elevation with the same arm-weight moment.
@@ -435,11 +449,8 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
         [arm.UPPER_ARM_MASS_FRACTION, arm.FOREARM_MASS_FRACTION, arm.HAND_MASS_FRACTION]
     )
 
-    def from_hanging(v: NDArray[np.float64]) -> float:
-        return float(np.degrees(np.arctan2(v[0], -v[1])))
-
     if reach >= a + b:
-        ang = from_hanging(g)
+        ang = _deg_from_hanging(g)
         return BentArmReach(float(g[0]), float(-g[1]), ang, ang, d_com * np.sin(np.radians(ang)), ang, False)
     line = np.arctan2(g[1], g[0])
     elbow_angle = np.arccos(np.clip((a * a + reach * reach - b * b) / (2 * a * reach), -1.0, 1.0))
@@ -456,7 +467,7 @@ def bent_arm_reach(chain: LumbarChain, neutral: NeutralPosture, load_case: LoadC
     com = masses @ coms / masses.sum()
     equivalent = float(np.degrees(np.arcsin(np.clip(com[0] / d_com, -1.0, 1.0))))
     return BentArmReach(
-        float(g[0]), float(-g[1]), from_hanging(u), from_hanging(f), float(com[0]), equivalent, True
+        float(g[0]), float(-g[1]), _deg_from_hanging(u), _deg_from_hanging(f), float(com[0]), equivalent, True
     )
 
 
