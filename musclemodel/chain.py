@@ -1,4 +1,6 @@
-"""The patient's Pinocchio lumbar chain (docs/architecture.md, "Multibody chain"): pelvis base, L5..L1, upper body, arms.
+"""The patient's Pinocchio lumbar chain: pelvis base, L5..L1, upper body, arms.
+
+See docs/architecture.md, "Multibody chain".
 
 Frames and units
 ----------------

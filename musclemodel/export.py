@@ -12,7 +12,7 @@ URDF (``write_urdf``)
     ``model.gravity`` to the chain's (9.80665 m/s^2) before comparing. Numbers are written with 17
     significant digits.
 
-OpenSim (``write_osim``, CONVENTIONS.md section 6, 4.0 syntax)
+OpenSim (``write_osim``, 4.0 syntax)
     OpenSim frames are Y-up: x_os = anterior (W x), y_os = superior (W z), z_os = right (-W y); every body
     frame is the chain's body frame with the same axis change, positions in metres. Joints are CustomJoints:
     ``ground_hip`` (one rotation ``hip_tilt`` about the hip axis), three rotations per spine joint in the
@@ -20,9 +20,9 @@ OpenSim (``write_osim``, CONVENTIONS.md section 6, 4.0 syntax)
     = -z_os, ``<joint>_lateral_bending`` about -x_os, ``<joint>_axial_rotation`` about y_os), and
     ``<shoulder>_elevation``. Spine flexion coordinates default to the neutral posture. Muscles are
     ``PathActuator``s (``optimal_force`` = max force) with their path points on their bodies; ligaments are
-    not exported. Checked with OpenSim 4.6 (pip, throwaway venv): ``InverseDynamicsSolver`` on the exported
-    file reproduces :func:`osim_generalized_forces` to 1e-14 relative in sagittal, lateral and rotated
-    postures (gravity only).
+    not exported. OpenSim's ``InverseDynamicsSolver`` on the exported file reproduces
+    :func:`osim_generalized_forces` in sagittal, lateral and rotated postures (gravity only;
+    ``tests/musclemodel/test_export.py``, marker ``opensim``).
 """
 
 from __future__ import annotations

@@ -5,9 +5,9 @@ the muscle's cross-section is measured in the plane through a joint centre norma
 axis (``JointFrame.frame.rotation[:, 2]``; default joint L3/L4, or the mean over several joints):
 ``CSA = (voxels in a slab of thickness h around the plane) * voxel volume / h`` (world RAS mm, exact on
 average for any slab orientation). With a CT the fat fraction is the share of slab voxels between -190 and
--30 HU (the fat range of docs/architecture.md, "Segment masses") and the lean CSA is ``CSA * (1 - fat_fraction)``. The PCSA of the
-multifidus, longissimus and iliocostalis fascicles (autochthon) and of the psoas fascicles (iliopsoas) of
-that side is multiplied by ``lean CSA / (reference CSA * (1 - reference fat fraction))``, the reference from
+-30 HU (the fat range of docs/architecture.md, "Segment masses") and the lean CSA is
+``CSA * (1 - fat_fraction)``. The PCSA of the multifidus, longissimus and iliocostalis fascicles
+(autochthon) and of the psoas fascicles (iliopsoas) of that side is multiplied by ``lean CSA / (reference CSA * (1 - reference fat fraction))``, the reference from
 ``data/reference_muscle_csa.csv`` (cited there). Bruno et al. 2017 showed that such subject-specific muscle
 size changes predicted spinal loads. Every factor is returned in an ``IndividualisationReport`` and
 recorded in each fascicle's ``attachment`` text.

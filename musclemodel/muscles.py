@@ -15,8 +15,8 @@ Pelvis points of the groups in ``SACRAL_GROUPS`` (the erector spinae: multifidus
 iliocostalis arise from the dorsal sacrum, the sacral spinous processes and the medial iliac crest next to
 the PSIS, Bogduk 1980/1992) and quadratus lumborum (iliolumbar ligament and posterior iliac crest), all
 within ~70 mm of the lumbosacral joint, are mapped by the ``sacrum`` transform of ``musclemodel.attach`` (pelvis scale and
-rotation pinned at the L5/S1 joint centre): the plain pelvis fit put them up to 41 mm too high on the
-phantom, which made some multifidus fascicles flexors at L5/S1.
+rotation pinned at the L5/S1 joint centre): the plain pelvis fit puts them up to 41 mm too high on the
+phantom, which makes some multifidus fascicles flexors at L5/S1.
 
 Strength: ``max_force_n = sigma_max_mpa * pcsa_mm2`` (1 MPa = 1 N/mm2), PCSA from the table (reference
 F_max / 0.46 N/mm2), optionally scaled per side by the patient's muscle cross-sections
@@ -115,7 +115,7 @@ class FascicleRow:
 
 #: Upper limit of a plausible maximal muscle stress, MPa (= N/mm2). Published values lie between about 0.2 and
 #: 1.5 MPa (e.g. 0.46 Bogduk et al. 1992, 0.6 and 1.0 Lerchl 2022); the diagnosis grid goes to 2 MPa. Larger
-#: values are almost always a unit slip: older tables give N/cm2, where 100 N/cm2 = 1 MPa (finding P6).
+#: values are almost always a unit slip: older tables give N/cm2, where 100 N/cm2 = 1 MPa.
 MAX_PLAUSIBLE_SIGMA_MAX_MPA = 5.0
 
 

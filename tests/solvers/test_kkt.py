@@ -15,8 +15,8 @@ from lumbarload.solvers.synthetic import random_batch
 def test_fast_kkt_below_1e8_on_random_feasible_instances(p, n_axes):
     """Every case of a 20-case batch is optimal with all four relative KKT residuals < 1e-8.
 
-    Regression (p = 4): Newton used to stall at max|A F - tau| ~ 4e-3 N m because the Armijo decrease of
-    the dual drowned in rounding; a full step that halves the residual is now accepted.
+    p = 4 covers the end game where the Armijo decrease of the dual drowns in rounding (near
+    max|A F - tau| ~ 4e-3 N m): there the solver accepts a full step that halves the residual.
     """
     b = random_batch(np.random.default_rng(100 + n_axes), n_axes=n_axes, n_cases=20)
     opt = StaticOptimizer(b.pcsa_mm2, b.max_force_n, n_rows=6 * n_axes, criterion=Criterion.power(p),
