@@ -316,6 +316,24 @@ def _check_load_case(lc: LoadCase) -> None:
             raise LoadCaseError(src, f"{name} = {getattr(lc, name)} deg beyond +-120", "use a physiological angle")
 
 
+def _check_pose_inputs(
+    chain: LumbarChain, neutral: NeutralPosture, flexion_offset_deg: Mapping[str, float] | None
+) -> None:
+    """Raise LoadCaseError for offsets on unknown joints / non-finite offsets or a neutral of another chain."""
+    if flexion_offset_deg is not None:
+        unknown = set(flexion_offset_deg) - set(chain.spine_joint_names)
+        bad = [j for j, v in flexion_offset_deg.items() if not np.isfinite(v)]
+        if unknown or bad:
+            raise LoadCaseError(
+                "pose(flexion_offset_deg)", f"unknown joints {sorted(unknown)} or non-finite offsets {bad}",
+                f"give finite offsets for joints of {chain.spine_joint_names}",
+            )
+    if set(neutral.compensation_deg) != set(chain.spine_joint_names) or np.shape(neutral.q) != (chain.model.nq,):
+        raise LoadCaseError(
+            "pose(neutral)", "the neutral posture does not belong to this chain", "compute it with neutral_posture(chain)"
+        )
+
+
 def pose(
     chain: LumbarChain,
     neutral: NeutralPosture,
@@ -336,18 +354,7 @@ def pose(
     ``data``: optional reusable scratch ``chain.model.createData()``.
     """
     _check_load_case(load_case)
-    if flexion_offset_deg is not None:
-        unknown = set(flexion_offset_deg) - set(chain.spine_joint_names)
-        bad = [j for j, v in flexion_offset_deg.items() if not np.isfinite(v)]
-        if unknown or bad:
-            raise LoadCaseError(
-                "pose(flexion_offset_deg)", f"unknown joints {sorted(unknown)} or non-finite offsets {bad}",
-                f"give finite offsets for joints of {chain.spine_joint_names}",
-            )
-    if set(neutral.compensation_deg) != set(chain.spine_joint_names) or np.shape(neutral.q) != (chain.model.nq,):
-        raise LoadCaseError(
-            "pose(neutral)", "the neutral posture does not belong to this chain", "compute it with neutral_posture(chain)"
-        )
+    _check_pose_inputs(chain, neutral, flexion_offset_deg)
     theta = float(load_case.trunk_flexion_deg)
     hip = float(load_case.hip_flexion_deg) if load_case.hip_flexion_deg is not None else load_case.pelvis_share * theta
     lumbar = theta - hip
@@ -366,6 +373,18 @@ def pose(
         data = chain.model.createData()
     q, phi = configuration(chain, total, hip_deg=hip, arm_elevation_deg=float(load_case.arm_elevation_deg), data=data)
 
+    return Posture(
+        q=q,
+        angles=PostureAngles(pelvis_tilt_deg=hip, spine_deg=angles, arm_elevation_deg=float(load_case.arm_elevation_deg)),
+        total_spine_deg=total,
+        shoulder_angle_rad=phi,
+        hand_loads=_hand_load_points(chain, data, load_case),
+        load_case=load_case.name,
+    )
+
+
+def _hand_load_points(chain: LumbarChain, data: pin.Data, load_case: LoadCase) -> tuple[HandLoadPoint, ...]:
+    """The hand-load points (W, posed; ``data`` holds the posture's forward kinematics), empty without a load."""
     hands: list[HandLoadPoint] = []
     if load_case.hand_load_kg > 0:
         if load_case.hand_load_height == "chest":
@@ -381,14 +400,7 @@ def pose(
                 logger.info("load case %s: hanging hands; hand_load_distance_cm not used", load_case.name)
             for sh, arm_body in (("shoulder_left", "arm_left"), ("shoulder_right", "arm_right")):
                 hands.append(HandLoadPoint(arm_body, data.oMi[chain.joint_id(sh)].act(chain.hand_point_local_m)))
-    return Posture(
-        q=q,
-        angles=PostureAngles(pelvis_tilt_deg=hip, spine_deg=angles, arm_elevation_deg=float(load_case.arm_elevation_deg)),
-        total_spine_deg=total,
-        shoulder_angle_rad=phi,
-        hand_loads=tuple(hands),
-        load_case=load_case.name,
-    )
+    return tuple(hands)
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,34 @@ class MultistartResult:
     solve_time_s: float
 
 
+def _scaled_objective(x: NDArray[np.float64], sigma: NDArray[np.float64], p: float, ref_obj: float) -> float:
+    """sum (sigma x)^p / ref_obj for activations x (n,), sigma = Fmax / PCSA (N/mm2)."""
+    xp = np.maximum(x, 0.0)
+    return float(np.sum((sigma * xp) ** p)) / ref_obj
+
+
+def _scaled_objective_gradient(
+    x: NDArray[np.float64], sigma: NDArray[np.float64], p: float, ref_obj: float
+) -> NDArray[np.float64]:
+    """Gradient (n,) of :func:`_scaled_objective`."""
+    xp = np.maximum(x, 0.0)
+    return p * sigma**p * xp ** (p - 1.0) / ref_obj
+
+
+def _equilibrium_residual(
+    x: NDArray[np.float64], arms_scaled: NDArray[np.float64], tau: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(A Fmax) x - tau (m,), N m."""
+    return arms_scaled @ x - tau
+
+
+def _equilibrium_jacobian(
+    x: NDArray[np.float64], arms_scaled: NDArray[np.float64], tau: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Jacobian (m, n) of :func:`_equilibrium_residual`: the scaled moment arms A Fmax (m)."""
+    return arms_scaled
+
+
 def solve_slsqp_multistart(
     moment_arms_m: NDArray[np.float64],
     required_moment_n_m: NDArray[np.float64],
@@ -70,16 +98,7 @@ def solve_slsqp_multistart(
     rng = np.random.default_rng(seed)
     starts = rng.uniform(0.0, 1.0, size=(n_starts, n))
     ref_obj = max(float(np.sum((sigma * 0.1) ** p)), 1e-300)
-
-    def fun(x):
-        xp = np.maximum(x, 0.0)
-        return float(np.sum((sigma * xp) ** p)) / ref_obj
-
-    def jac(x):
-        xp = np.maximum(x, 0.0)
-        return p * sigma**p * xp ** (p - 1.0) / ref_obj
-
-    cons = {"type": "eq", "fun": lambda x: arms_scaled @ x - tau, "jac": lambda x: arms_scaled}
+    cons = {"type": "eq", "fun": _equilibrium_residual, "jac": _equilibrium_jacobian, "args": (arms_scaled, tau)}
     bounds = [(0.0, 1.0)] * n
     objectives = np.full(n_starts, np.inf)
     residuals = np.full(n_starts, np.inf)
@@ -87,8 +106,8 @@ def solve_slsqp_multistart(
     n_success = 0
     for k in range(n_starts):
         with _single_threaded_blas():
-            res = minimize(fun, starts[k], jac=jac, method="SLSQP", bounds=bounds, constraints=[cons],
-                           options={"ftol": ftol, "maxiter": max_iter})
+            res = minimize(_scaled_objective, starts[k], args=(sigma, p, ref_obj), jac=_scaled_objective_gradient,
+                           method="SLSQP", bounds=bounds, constraints=[cons], options={"ftol": ftol, "maxiter": max_iter})
         x = np.clip(res.x, 0.0, 1.0)
         resid = float(np.abs(arms_scaled @ x - tau).max())
         residuals[k] = resid
