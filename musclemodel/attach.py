@@ -325,8 +325,12 @@ def lumbar_length_ratio(landmarks: SpineLandmarks, reference: tuple[ReferenceBon
             return None
         pat.append(p)
     ref_pts = np.array([ref[j] for j in LUMBAR_CHAIN_JOINTS])
-    length = lambda pts: float(np.sum(np.linalg.norm(np.diff(np.asarray(pts), axis=0), axis=1)))  # noqa: E731
-    return length(pat) / length(ref_pts)
+    return _polyline_length(pat) / _polyline_length(ref_pts)
+
+
+def _polyline_length(points) -> float:
+    """Length of the polyline through ``points`` (k, 3), in their unit."""
+    return float(np.sum(np.linalg.norm(np.diff(np.asarray(points), axis=0), axis=1)))
 
 
 def _pinned(template: SimilarityTransform, ref_pts: list[np.ndarray], pat_pts: list[np.ndarray], note: str):

@@ -447,9 +447,13 @@ def ligament_forces_n(laws: Sequence[LigamentLaw], lengths_m: ArrayLike) -> NDAr
         raise PassiveTissueError(
             "lengths_m", f"last axis {lengths.shape[-1]} != {len(laws)} laws", "one length per law"
         )
-    get = lambda attr: np.array([getattr(w, attr) for w in laws])  # noqa: E731
     return lerchl_eq1(
-        lengths, get("l0_m"), get("k_nl_n_per_m_e"), get("exponent"), get("l_a_m"), get("k_lin_n_per_m")
+        lengths,
+        np.array([w.l0_m for w in laws]),
+        np.array([w.k_nl_n_per_m_e for w in laws]),
+        np.array([w.exponent for w in laws]),
+        np.array([w.l_a_m for w in laws]),
+        np.array([w.k_lin_n_per_m for w in laws]),
     )
 
 
