@@ -193,13 +193,7 @@ def _solve_dual_newton(
         pending = ~(converged | farkas)
         if bounded and it >= _FARKAS_FIRST_ITER and pending.any():
             # Farkas test on the cases still iterating (feasible ones converge before this matters).
-            idx = np.flatnonzero(pending)
-            y = lam[idx] / np.maximum(np.abs(lam[idx]).max(axis=1, keepdims=True), 1e-300)
-            marg = farkas_margin(A[idx], tau[idx], U[idx], y)
-            hit = marg > _FARKAS_MARGIN_REL * np.maximum(1.0, np.abs(tau[idx]).max(axis=1))
-            farkas_y[idx[hit]] = y[hit]
-            farkas_m[idx[hit]] = marg[hit]
-            farkas[idx[hit]] = True
+            _record_farkas(A, tau, U, lam, np.flatnonzero(pending), farkas, farkas_y, farkas_m)
         active = ~(converged | farkas)
         if not active.any():
             break
@@ -207,10 +201,7 @@ def _solve_dual_newton(
         sel = slice(None) if active.all() else np.flatnonzero(active)
         iterations[sel] += 1
         Ai, ci, Ui, lam_i, s_i, g_i, phi_i, tau_i = A[sel], c[sel], U[sel], lam[sel], s[sel], grad[sel], phi[sel], tau[sel]
-        H = (Ai * dfds[sel][:, None, :]) @ Ai.transpose(0, 2, 1)
-        diag_max = np.maximum(np.einsum("bmm->bm", H).max(axis=1), 1e-300)
-        H = H + (reg_rel[sel] * diag_max)[:, None, None] * eye
-        step = -np.linalg.solve(H, g_i[..., None])[..., 0]
+        step = _newton_step(Ai, dfds[sel], g_i, reg_rel[sel], eye)
         slope = np.einsum("bm,bm->b", g_i, step)
         ds = _rmv(Ai, step)
         slack = _PHI_ROUNDING * np.abs(phi_i)
@@ -229,20 +220,14 @@ def _solve_dual_newton(
         bad = np.flatnonzero(~ok)
         full = ok
         if bad.size:
-            t = _STEPS[1:]
-            s_try = s_i[bad][:, None, :] + t[None, :, None] * ds[bad][:, None, :]
-            lam_try = lam_i[bad][:, None, :] + t[None, :, None] * step[bad][:, None, :]
-            f_try = _force(s_try, ci[bad][:, None, :], Ui[bad][:, None, :], p)
-            phi_try = _phi(s_try, f_try, ci[bad][:, None, :], p, lam_try, tau_i[bad][:, None, :])
-            ok_try = phi_try <= (phi_i[bad] + slack[bad])[:, None] + _ARMIJO_C * t[None, :] * slope[bad][:, None]
-            ok_try &= np.isfinite(phi_try) & np.isfinite(lam_try).all(axis=2)
-            any_ok = ok_try.any(axis=1)
-            k = ok_try.argmax(axis=1)
+            any_ok, s_short, lam_short, phi_short = _shorter_steps(
+                s_i[bad], lam_i[bad], ds[bad], step[bad], ci[bad], Ui[bad], p, phi_i[bad], slack[bad], slope[bad],
+                tau_i[bad],
+            )
             good = bad[any_ok]
-            rows = np.flatnonzero(any_ok)
-            s_new[good] = s_try[rows, k[rows]]
-            lam_new[good] = lam_try[rows, k[rows]]
-            phi_new[good] = phi_try[rows, k[rows]]
+            s_new[good] = s_short
+            lam_new[good] = lam_short
+            phi_new[good] = phi_short
             accepted[good] = True
         # A failed line search means the quadratic model is poor: regularise more and stay put.
         reg_rel[sel] = np.where(accepted, np.maximum(reg_rel[sel] * 0.1, _REG_REL_START),
@@ -262,6 +247,49 @@ def _solve_dual_newton(
     residual = np.abs(_mv(A, force) - tau).max(axis=1)
     converged = residual <= tol
     return DualNewtonResult(force, lam, residual, converged & ~farkas, farkas, farkas_y, farkas_m, iterations)
+
+
+def _record_farkas(A, tau, U, lam, idx, farkas, farkas_y, farkas_m) -> None:
+    """Farkas test of the cases ``idx`` at y = lambda / max|lambda|; marks the certified ones in place.
+
+    ``farkas`` (B,) bool, ``farkas_y`` (B, m) the certificate direction, ``farkas_m`` (B,) its margin (N m).
+    """
+    y = lam[idx] / np.maximum(np.abs(lam[idx]).max(axis=1, keepdims=True), 1e-300)
+    marg = farkas_margin(A[idx], tau[idx], U[idx], y)
+    hit = marg > _FARKAS_MARGIN_REL * np.maximum(1.0, np.abs(tau[idx]).max(axis=1))
+    farkas_y[idx[hit]] = y[hit]
+    farkas_m[idx[hit]] = marg[hit]
+    farkas[idx[hit]] = True
+
+
+def _newton_step(A, dfds, grad, reg_rel, eye):
+    """Newton direction (k, m) on the dual: solve (A diag(dF/ds) A^T + reg) step = -grad per case.
+
+    The regularisation is ``reg_rel`` (k,) times the largest diagonal entry of the Hessian.
+    """
+    H = (A * dfds[:, None, :]) @ A.transpose(0, 2, 1)
+    diag_max = np.maximum(np.einsum("bmm->bm", H).max(axis=1), 1e-300)
+    H = H + (reg_rel * diag_max)[:, None, None] * eye
+    return -np.linalg.solve(H, grad[..., None])[..., 0]
+
+
+def _shorter_steps(s, lam, ds, step, c, U, p, phi, slack, slope, tau):
+    """Backtracking over the step lengths ``_STEPS[1:]`` for cases (k,) whose full step was rejected.
+
+    Returns ``any_ok`` (k,) and, for those cases, s, lambda and phi at the longest acceptable length
+    (Armijo decrease within the rounding ``slack``, finite values).
+    """
+    t = _STEPS[1:]
+    s_try = s[:, None, :] + t[None, :, None] * ds[:, None, :]
+    lam_try = lam[:, None, :] + t[None, :, None] * step[:, None, :]
+    f_try = _force(s_try, c[:, None, :], U[:, None, :], p)
+    phi_try = _phi(s_try, f_try, c[:, None, :], p, lam_try, tau[:, None, :])
+    ok_try = phi_try <= (phi + slack)[:, None] + _ARMIJO_C * t[None, :] * slope[:, None]
+    ok_try &= np.isfinite(phi_try) & np.isfinite(lam_try).all(axis=2)
+    any_ok = ok_try.any(axis=1)
+    k = ok_try.argmax(axis=1)
+    rows = np.flatnonzero(any_ok)
+    return any_ok, s_try[rows, k[rows]], lam_try[rows, k[rows]], phi_try[rows, k[rows]]
 
 
 def _initial_multipliers(A, tau, c, U, p):
