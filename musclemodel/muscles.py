@@ -160,64 +160,9 @@ def load_fascicle_table(path: str | Path = FASCICLE_TABLE_PATH) -> tuple[Fascicl
     rows: list[FascicleRow] = []
     seen: set[str] = set()
     for k, r in enumerate(reader, start=1):
-        where = f"row {k} ({r.get('name', '?')})"
-        try:
-            bodies, pts = _parse_path(r["path_ref_mm"])
-        except ValueError as err:
-            problems.append(f"{where}: {err}")
-            continue
-        if r["name"] in seen:
-            problems.append(f"{where}: duplicate name")
-        seen.add(r["name"])
-        if r["group"] not in MUSCLE_GROUPS:
-            problems.append(f"{where}: unknown group {r['group']!r}")
-        if r["side"] not in SIDES:
-            problems.append(f"{where}: unknown side {r['side']!r}")
-        bad_bodies = [b for b in bodies if b not in BODY_NAMES]
-        if bad_bodies:
-            problems.append(f"{where}: unknown bodies {bad_bodies}")
-        if r["bodies"].split(";") != bodies:
-            problems.append(f"{where}: bodies {r['bodies']!r} disagree with path_ref_mm")
-        if len(bodies) < 2:
-            problems.append(f"{where}: a path needs at least two points")
-        ends = []
-        for end, idx in (("origin", 0), ("insertion", -1)):
-            attach, level = r[f"{end}_attach"], r[f"{end}_level"]
-            if attach != MAPPED:
-                if attach not in known_landmarks:
-                    unknown_landmarks.append(f"{where} {end}: {attach!r}")
-                if level not in LANDMARK_LEVELS:
-                    problems.append(f"{where} {end}: unknown level {level!r}")
-            elif pts and pts[idx] is None:
-                problems.append(f"{where} {end}: a mapped end needs reference coordinates")
-            ends.append(FascicleEnd(attach, level))
-        if any(p is None for p in pts[1:-1]):
-            problems.append(f"{where}: via points need reference coordinates")
-        try:
-            pcsa = float(r["pcsa_mm2"])
-            fmax = float(r["fmax_reference_n"] or "nan")
-        except ValueError:
-            problems.append(f"{where}: pcsa_mm2/fmax_reference_n not numbers")
-            continue
-        if not (pcsa > 0 and math.isfinite(pcsa)):
-            problems.append(f"{where}: pcsa_mm2 must be > 0, got {pcsa}")
-        if not r["source"].strip():
-            problems.append(f"{where}: empty source")
-        rows.append(
-            FascicleRow(
-                r["name"],
-                r["group"],
-                r["side"],
-                tuple(bodies),
-                ends[0],
-                ends[1],
-                tuple(pts),
-                pcsa,
-                fmax,
-                tuple(x for x in r["reference_fascicles"].split(";") if x),
-                r["source"],
-            )
-        )
+        row = _parse_fascicle_row(r, f"row {k} ({r.get('name', '?')})", seen, known_landmarks, problems, unknown_landmarks)
+        if row is not None:
+            rows.append(row)
     if unknown_landmarks:
         problems.insert(0, "unknown landmark names: " + "; ".join(unknown_landmarks))
     if problems:
@@ -232,6 +177,76 @@ def load_fascicle_table(path: str | Path = FASCICLE_TABLE_PATH) -> tuple[Fascicl
     return tuple(rows)
 
 
+def _parse_fascicle_row(
+    r: dict[str, str],
+    where: str,
+    seen: set[str],
+    known_landmarks: set[str],
+    problems: list[str],
+    unknown_landmarks: list[str],
+) -> FascicleRow | None:
+    """One table row as a FascicleRow; its problems are appended to ``problems`` / ``unknown_landmarks``.
+
+    ``seen`` collects the names read so far (duplicates are problems). None when the path or the numbers
+    cannot be parsed.
+    """
+    try:
+        bodies, pts = _parse_path(r["path_ref_mm"])
+    except ValueError as err:
+        problems.append(f"{where}: {err}")
+        return None
+    if r["name"] in seen:
+        problems.append(f"{where}: duplicate name")
+    seen.add(r["name"])
+    if r["group"] not in MUSCLE_GROUPS:
+        problems.append(f"{where}: unknown group {r['group']!r}")
+    if r["side"] not in SIDES:
+        problems.append(f"{where}: unknown side {r['side']!r}")
+    bad_bodies = [b for b in bodies if b not in BODY_NAMES]
+    if bad_bodies:
+        problems.append(f"{where}: unknown bodies {bad_bodies}")
+    if r["bodies"].split(";") != bodies:
+        problems.append(f"{where}: bodies {r['bodies']!r} disagree with path_ref_mm")
+    if len(bodies) < 2:
+        problems.append(f"{where}: a path needs at least two points")
+    ends = []
+    for end, idx in (("origin", 0), ("insertion", -1)):
+        attach, level = r[f"{end}_attach"], r[f"{end}_level"]
+        if attach != MAPPED:
+            if attach not in known_landmarks:
+                unknown_landmarks.append(f"{where} {end}: {attach!r}")
+            if level not in LANDMARK_LEVELS:
+                problems.append(f"{where} {end}: unknown level {level!r}")
+        elif pts and pts[idx] is None:
+            problems.append(f"{where} {end}: a mapped end needs reference coordinates")
+        ends.append(FascicleEnd(attach, level))
+    if any(p is None for p in pts[1:-1]):
+        problems.append(f"{where}: via points need reference coordinates")
+    try:
+        pcsa = float(r["pcsa_mm2"])
+        fmax = float(r["fmax_reference_n"] or "nan")
+    except ValueError:
+        problems.append(f"{where}: pcsa_mm2/fmax_reference_n not numbers")
+        return None
+    if not (pcsa > 0 and math.isfinite(pcsa)):
+        problems.append(f"{where}: pcsa_mm2 must be > 0, got {pcsa}")
+    if not r["source"].strip():
+        problems.append(f"{where}: empty source")
+    return FascicleRow(
+        r["name"],
+        r["group"],
+        r["side"],
+        tuple(bodies),
+        ends[0],
+        ends[1],
+        tuple(pts),
+        pcsa,
+        fmax,
+        tuple(x for x in r["reference_fascicles"].split(";") if x),
+        r["source"],
+    )
+
+
 def _place_point(
     landmarks: SpineLandmarks,
     transforms: dict[str, SimilarityTransform],
@@ -240,6 +255,8 @@ def _place_point(
     ref_mm: tuple[float, float, float] | None,
     name: str,
 ) -> tuple[np.ndarray, str]:
+    """Position (world RAS mm) of one path point and how it was placed: the named landmark of ``end``, else
+    ``ref_mm`` mapped by the ``body`` transform (also when that landmark is missing)."""
     if end is not None and end.attach != MAPPED:
         try:
             return landmarks.position_mm(end.level, LandmarkName(end.attach)), f"{end.level}/{end.attach}"
@@ -253,6 +270,45 @@ def _place_point(
             return t.apply(ref_mm), f"mapped {body} (landmark {end.level}/{end.attach} missing)"
     t = transforms[body]
     return t.apply(ref_mm), f"mapped {body}"
+
+
+def _check_sigma_max(sigma_max_mpa: float) -> None:
+    """Raise BadInputError unless ``sigma_max_mpa`` is positive, finite and plausible (MPa = N/mm2)."""
+    if not (sigma_max_mpa > 0 and math.isfinite(sigma_max_mpa)):
+        raise BadInputError(
+            "sigma_max_mpa",
+            f"must be a positive number, got {sigma_max_mpa}",
+            "use e.g. 1.0 (Lerchl 2022) or 0.6",
+        )
+    if sigma_max_mpa > MAX_PLAUSIBLE_SIGMA_MAX_MPA:
+        raise BadInputError(
+            "sigma_max_mpa",
+            f"{sigma_max_mpa:g} MPa is above the plausible {MAX_PLAUSIBLE_SIGMA_MAX_MPA:g} MPa (a value in N/cm2 typed as MPa? "
+            f"{sigma_max_mpa:g} N/cm2 = {sigma_max_mpa / 100:g} MPa)",
+            "give the maximal muscle stress in MPa = N/mm2, e.g. 1.0 (Lerchl 2022) or 0.6",
+        )
+
+
+def _placed_path(
+    landmarks: SpineLandmarks, transforms: dict[str, SimilarityTransform], row: FascicleRow
+) -> tuple[list[PathPoint], list[str]] | None:
+    """The fascicle's path points on the patient (world RAS mm, CT pose) and the notes on how its ends were
+    placed; None (logged) when a landmark end is missing and has no reference coordinate."""
+    points = []
+    notes = []
+    n = len(row.bodies)
+    for i, (body, ref) in enumerate(zip(row.bodies, row.ref_points_mm, strict=True)):
+        end = row.origin if i == 0 else row.insertion if i == n - 1 else None
+        frame = SACRUM if body == "pelvis" and row.group in SACRAL_GROUPS else body
+        try:
+            pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name)
+        except KeyError as err:
+            log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
+            return None
+        points.append(PathPoint(body, pos))  # the chain body, also for sacrum-mapped points
+        if i in (0, n - 1):
+            notes.append(("origin: " if i == 0 else "insertion: ") + how)
+    return points, notes
 
 
 def build_muscles(
@@ -279,19 +335,7 @@ def build_muscles(
     table_path
         Fascicle table (default: the project's ``data/lumbar_fascicles.csv``).
     """
-    if not (sigma_max_mpa > 0 and math.isfinite(sigma_max_mpa)):
-        raise BadInputError(
-            "sigma_max_mpa",
-            f"must be a positive number, got {sigma_max_mpa}",
-            "use e.g. 1.0 (Lerchl 2022) or 0.6",
-        )
-    if sigma_max_mpa > MAX_PLAUSIBLE_SIGMA_MAX_MPA:
-        raise BadInputError(
-            "sigma_max_mpa",
-            f"{sigma_max_mpa:g} MPa is above the plausible {MAX_PLAUSIBLE_SIGMA_MAX_MPA:g} MPa (a value in N/cm2 typed as MPa? "
-            f"{sigma_max_mpa:g} N/cm2 = {sigma_max_mpa / 100:g} MPa)",
-            "give the maximal muscle stress in MPa = N/mm2, e.g. 1.0 (Lerchl 2022) or 0.6",
-        )
+    _check_sigma_max(sigma_max_mpa)
     rows = load_fascicle_table(table_path)
     transforms = dict(bone_transforms(landmarks))
     scales: dict[tuple[str, str], float] = {}
@@ -303,24 +347,11 @@ def build_muscles(
             scale_notes[(f.group, f.side)] = f.note
     out = []
     for row in rows:
-        points = []
-        notes = []
-        n = len(row.bodies)
-        skip = False
-        for i, (body, ref) in enumerate(zip(row.bodies, row.ref_points_mm, strict=True)):
-            end = row.origin if i == 0 else row.insertion if i == n - 1 else None
-            frame = SACRUM if body == "pelvis" and row.group in SACRAL_GROUPS else body
-            try:
-                pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name)
-            except KeyError as err:
-                log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
-                skip = True
-                break
-            points.append(PathPoint(body, pos))  # the chain body, also for sacrum-mapped points
-            if i in (0, n - 1):
-                notes.append(("origin: " if i == 0 else "insertion: ") + how)
-        if skip:
+        placed = _placed_path(landmarks, transforms, row)
+        if placed is None:
             continue
+        points, notes = placed
+        n = len(row.bodies)
         if n > 2:
             notes.append(f"{n - 2} via point(s) mapped")
         scale = scales.get((row.group, row.side), 1.0)
