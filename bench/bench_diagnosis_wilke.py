@@ -148,7 +148,8 @@ def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
     from lumbarload.diagnosis.effects import select_effects
     from lumbarload.diagnosis.measurements import bundled_measurements
     from lumbarload.diagnosis.model import Variant, predict, required_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
+    from lumbarload.pipeline.validate import write_reference_subject
 
     t0 = time.perf_counter()
     effects = tuple(e for e in select_effects(None) if e.name != "sigma_max")  # defined around 1 MPa

@@ -13,7 +13,7 @@ EXIT_PATIENT_FAILED = 1
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
-    from lumbarload.pipeline.commands import CRITERIA, CRITERION_HELP
+    from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP
 
     p.add_argument("--criterion", choices=CRITERIA, default=None,
                    help=CRITERION_HELP.replace("(Lerchl 2022, default)", "(Lerchl 2022, the pipeline's default)"))

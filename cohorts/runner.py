@@ -130,13 +130,14 @@ class PatientFunctions:
         if all(g is not None for g in given):
             return cls(run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)  # type: ignore[arg-type]
         from lumbarload.pipeline import run as prun
+        from lumbarload.pipeline.stages import PatientFailure
 
         return cls(
             run=run_fn or prun.run_patient,
             fingerprint=fingerprint_fn or prun.input_fingerprint,
             is_complete=complete_fn or prun.is_complete,
             make_inputs=inputs_fn or ManifestEntry.to_inputs,
-            failure_type=failure_type or prun.PatientFailure,
+            failure_type=failure_type or PatientFailure,
             warm_imports=PIPELINE_WARM_IMPORTS if run_fn is None else (),
         )
 

@@ -222,9 +222,9 @@ def subject_inputs(files, patient_id: str):
     extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
     import dataclasses as dc
 
-    from lumbarload.pipeline.run import _inputs_from_phantom_files
+    from lumbarload.pipeline.inputs import inputs_from_phantom_files
 
-    inputs = _inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
+    inputs = inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
     return dc.replace(inputs, subregions=Path(files.verse_subregions))
 
 

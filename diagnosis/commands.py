@@ -264,14 +264,14 @@ def _diagnose(args: argparse.Namespace) -> int:
     from lumbarload.musclemodel.muscles import MAX_PLAUSIBLE_SIGMA_MAX_MPA
     from lumbarload.pipeline.mechanics import MAX_POSTURE_COMPLIANCE_DEG
     from lumbarload.pipeline.run import (
-        PatientFailure,
         RunOptions,
         build_patient_model,
         remove_stale_temporaries,
         replace_dir,
         temporary_sibling,
-        write_reference_subject,
     )
+    from lumbarload.pipeline.stages import PatientFailure
+    from lumbarload.pipeline.validate import write_reference_subject
 
     # what the arguments and the measurements alone decide is checked before anything is written or built
     _check_number("--sigma-max-mpa", args.sigma_max_mpa, 0.0, MAX_PLAUSIBLE_SIGMA_MAX_MPA, lo_open=True)

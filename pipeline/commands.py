@@ -6,14 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP, DEFAULT_CRITERION
+
 DEFAULT_OUTPUT = Path("lumbarload-output")
-#: Muscle-force criteria of ``--criterion`` (``RunOptions.criterion``): the ones ``pipeline.mechanics`` builds
-#: from ``solvers.Criterion`` (sum of cubed stresses, sum of squared stresses, min-max activation). Kept here,
-#: light to import, for the parsers of ``run`` and ``cohort``; a test checks it against ``pipeline.mechanics``.
-CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
-DEFAULT_CRITERION = "cubic"
-CRITERION_HELP = ("muscle-force criterion of the static optimisation: cubic = sum (F/PCSA)^3 (Lerchl 2022, "
-                  "default), squares = sum (F/PCSA)^2, minmax = least maximal activation")
 
 
 def register(subparsers) -> None:
@@ -85,8 +81,11 @@ def _progress(quiet: bool):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from lumbarload.landmarks.errors import BadInputError
-    from lumbarload.pipeline.run import PatientFailure, PatientInputs, RunOptions, default_inputs, run_patient
+    # deferred: CLI start-up
+    from lumbarload.pipeline.inputs import PatientInputs
+    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
+    from lumbarload.pipeline.run import RunOptions, default_inputs, run_patient
+    from lumbarload.pipeline.stages import PatientFailure
 
     say = _progress(args.quiet)
     if args.masks is None:
@@ -120,8 +119,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
               file=sys.stderr)
         return exc.exit_code
-    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
-
     failed = [k for k, v in result.statuses.items() if v not in FORCE_STATUSES]
     reserve = [k for k, v in result.statuses.items() if v == RESERVE_STATUS]
     print(f"{pid}: {result.n_load_cases - len(failed)}/{result.n_load_cases} load cases solved; "
@@ -135,6 +132,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _loadcases(args: argparse.Namespace) -> int:
+    # deferred: CLI start-up
     from lumbarload.pipeline.loadcases import format_catalogue, select_load_cases
 
     print(format_catalogue(select_load_cases(args.load_cases)))
@@ -142,7 +140,8 @@ def _loadcases(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from lumbarload.pipeline.run import PatientFailure
+    # deferred: CLI start-up
+    from lumbarload.pipeline.stages import PatientFailure
     from lumbarload.pipeline.validate import format_validation, run_validation
 
     try:
@@ -162,9 +161,15 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _validate_compliant(args: argparse.Namespace):
     """``run_validation`` with ``RunOptions.posture_compliance_deg`` (same files, same comparison)."""
+    # deferred: CLI start-up
     from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
-    from lumbarload.pipeline.validate import compare_with_reference, validation_case_names, write_validation
+    from lumbarload.pipeline.run import RunOptions, run_patient
+    from lumbarload.pipeline.validate import (
+        compare_with_reference,
+        validation_case_names,
+        write_reference_subject,
+        write_validation,
+    )
 
     out = Path(args.out)
     inputs = write_reference_subject(out / "input")

@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
+from lumbarload.pipeline.criteria import CRITERIA
 from lumbarload.pipeline.hooks import checked_hooks
 from lumbarload.pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
 
@@ -52,9 +53,6 @@ DISC_LAW = "schmidt1998_linear"
 #: Index of each row axis in a joint-frame vector, and the sign of the row direction along it
 #: (musclemodel.dynamics.AXIS_DIRECTIONS: flexion = +y, lateral_bending = -x, axial_rotation = +z).
 _AXIS_COMPONENT = {"flexion": (1, 1.0), "lateral_bending": (0, -1.0), "axial_rotation": (2, 1.0)}
-#: Criteria ``RunOptions.criterion`` may name (``solvers.Criterion`` constructors; the CLI's ``--criterion``
-#: choices, ``pipeline.commands.CRITERIA``, must match).
-CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
 #: Solver statuses of a muscle-only optimum (``solvers.types``).
 SOLVED_STATUSES: tuple[str, ...] = ("optimal", "optimal_inaccurate")
 #: Status of a case the muscles alone cannot balance, solved with heavily penalised reserve moments

@@ -1,4 +1,5 @@
-"""Tidy CSV writers for one patient: ``loads.csv``, ``muscles.csv``, ``ligaments.csv``.
+"""Tidy CSV writers for one patient: ``loads.csv``, ``muscles.csv``, ``ligaments.csv``; and the model files
+``model.urdf`` and ``model.osim`` (``musclemodel.export``).
 
 One row per patient x load case x level (or x muscle / x ligament), stable column names with units, a fixed
 float format per column (so a rerun with the same inputs gives byte-identical files) and one leading
@@ -15,7 +16,11 @@ import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+import pandas as pd
+
 from lumbarload.atomic import write_text_atomic
+from lumbarload.musclemodel.export import write_osim, write_urdf
+from lumbarload.musclemodel.model import SpineModel
 from lumbarload.pipeline.results import LoadCaseResult
 
 DATA_DICTIONARY: Path = Path(__file__).parent / "data" / "data_dictionary.csv"
@@ -202,6 +207,10 @@ def write_result_tables(
 
 def read_table(path: str | Path):
     """Read one of the CSVs written here into a pandas DataFrame (skips the comment line)."""
-    import pandas as pd
-
     return pd.read_csv(path, comment="#", keep_default_na=True)
+
+
+def write_model_files(out_dir: str | Path, model: SpineModel) -> None:
+    """``model.urdf`` and ``model.osim`` of the patient's model into ``out_dir``."""
+    write_urdf(model, Path(out_dir) / "model.urdf")
+    write_osim(model, Path(out_dir) / "model.osim")

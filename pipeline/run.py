@@ -17,10 +17,8 @@ Per-patient atomicity: everything is written into a temporary sibling folder whi
 written last and holds ``input_fingerprint``; ``is_complete(out_dir, fingerprint)`` tells a resume whether
 the folder is a finished run of the same inputs and parameters.
 
-A stage function that is not available (its module or function missing) raises ``StageUnavailableError``
-(a ``NotImplementedError``), which becomes ``PatientFailure(stage, "StageUnavailableError", ...)`` with
-exit code 1: never a fake result. The optional landmark writers (``pipeline.landmark_outputs``) and model
-exports (``musclemodel.export``) are flagged in provenance.json when missing instead.
+The stage timer, the stage names and ``PatientFailure`` are in ``pipeline.stages``; ``PatientInputs`` is
+in ``pipeline.inputs``.
 """
 
 from __future__ import annotations
@@ -36,37 +34,43 @@ import logging
 import os
 import re
 import shutil
+import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
+import numpy as np
+
+from lumbarload import __version__
 from lumbarload.atomic import write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.io import check_record_field, load_inputs, load_record
+from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.types import PatientRecord
+from lumbarload.musclemodel.transitional import model_anatomy
+from lumbarload.phantom import write_default_phantom
+from lumbarload.pipeline import landmark_outputs
+from lumbarload.pipeline.figures import plot_loads, plot_postures
+from lumbarload.pipeline.generic import write_scaled_phantom
+from lumbarload.pipeline.inputs import PatientInputs, inputs_from_phantom_files
+from lumbarload.pipeline.loadcases import load_case_to_dict, select_load_cases
+from lumbarload.pipeline.mechanics import (
+    LEVELS,
+    build_patient_spine_model,
+    posture_geometries,
+    solve_load_cases,
+)
+from lumbarload.pipeline.outputs import write_model_files, write_result_tables
+from lumbarload.pipeline.stages import Progress, StageTimings, stage
 
 log = logging.getLogger(__name__)
-
-Progress = Callable[[str], None]
-
-STAGES: tuple[str, ...] = ("load_inputs", "landmarks", "masses", "model", "load_cases", "write")
-#: Error families a stage may raise that are turned into ``PatientFailure`` (never a bare ``Exception``).
-STAGE_ERRORS: tuple[type[BaseException], ...] = (
-    BadInputError,
-    ValueError,
-    ArithmeticError,
-    LookupError,
-    RuntimeError,
-    OSError,
-)
 #: Subfolders of an existing output folder that a rerun keeps (the default run writes its input there).
 KEPT_SUBFOLDERS: tuple[str, ...] = ("input",)
 _VERSIONED = ("numpy", "scipy", "nibabel", "SimpleITK", "scikit-image", "pin", "cvxpy", "clarabel", "pandas")
-
-
-class StageUnavailableError(NotImplementedError):
-    """A stage package is not installed or not yet implemented (the message names the missing function)."""
 
 
 class OutputFolderError(BadInputError):
@@ -81,22 +85,6 @@ class OutputSpaceError(RuntimeError):
 _NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 #: Lower bound of the space one patient's outputs need, MB (figures included), for the full-disk message.
 MIN_OUTPUT_SPACE_MB = 20.0
-
-
-@dataclass(frozen=True)
-class PatientInputs:
-    """Files of one patient and optional record overrides (None = take from the record or the CT)."""
-
-    patient_id: str
-    ct: Path | None
-    masks: Path
-    subregions: Path | None = None
-    record: Path | None = None
-    convention: str | None = None
-    sex: str | None = None
-    height_m: float | None = None
-    body_mass_kg: float | None = None
-    age: float | None = None
 
 
 @dataclass(frozen=True)
@@ -135,17 +123,6 @@ class PatientResult:
         object.__setattr__(self, "statuses", MappingProxyType(dict(self.statuses)))
         object.__setattr__(self, "timings_s", MappingProxyType(dict(self.timings_s)))
         object.__setattr__(self, "cpu_s", MappingProxyType(dict(self.cpu_s)))
-
-
-class PatientFailure(Exception):  # noqa: N818 (name fixed by the cohorts contract)
-    """A patient run stopped in ``stage``; ``exit_code`` 2 for bad input, else 1."""
-
-    def __init__(self, stage: str, error_class: str, message: str, exit_code: int = 1) -> None:
-        self.stage = stage
-        self.error_class = error_class
-        self.message = message
-        self.exit_code = exit_code
-        super().__init__(f"stage {stage}: {error_class}: {message}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -198,8 +175,6 @@ def sha256_path(path: str | Path) -> str:
 
 def library_versions() -> dict[str, str | None]:
     """Versions of lumbarload and the libraries whose numbers matter."""
-    from lumbarload import __version__
-
     out: dict[str, str | None] = {"lumbarload": __version__}
     for lib in _VERSIONED:
         try:
@@ -214,8 +189,6 @@ def input_fingerprint(inputs: PatientInputs, options: RunOptions) -> dict:
 
     Load cases enter by content (the resolved catalogue), not by name, so editing a case file changes it.
     """
-    from lumbarload.pipeline.loadcases import load_case_to_dict, select_load_cases
-
     files = {}
     for role in ("ct", "masks", "subregions", "record"):
         p = getattr(inputs, role)
@@ -268,62 +241,13 @@ def is_complete(out_dir: str | Path, fingerprint: dict) -> bool:
 # --- stages ---------------------------------------------------------------------------------------------
 
 
-class StageTimings(dict):
-    """Wall seconds per stage (the dict itself) and CPU seconds per stage (``cpu_s``), summed over entries."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.cpu_s: dict[str, float] = {}
-
-
-@contextlib.contextmanager
-def _stage(name: str, timings: dict[str, float], progress: Progress | None, what: str) -> Iterator[None]:
-    """Run a stage: failures become ``PatientFailure(name)``; wall (and CPU, for ``StageTimings``) time added."""
-    if progress is not None:
-        progress(f"[{name}] {what}")
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    try:
-        yield
-    except PatientFailure:
-        raise
-    except BadInputError as exc:
-        raise PatientFailure(name, type(exc).__name__, str(exc), exit_code=exc.exit_code) from exc
-    except STAGE_ERRORS as exc:
-        raise PatientFailure(name, type(exc).__name__, str(exc), exit_code=1) from exc
-    finally:
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-        cpu = getattr(timings, "cpu_s", None)
-        if cpu is not None:
-            cpu[name] = cpu.get(name, 0.0) + time.process_time() - c0
-
-
-def _require(module: str, attr: str):
-    """Import ``module.attr`` or raise StageUnavailableError naming it."""
-    import importlib
-
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name is not None and module.startswith(exc.name):
-            raise StageUnavailableError(f"{module}.{attr} is not available (module {exc.name} missing)") from exc
-        raise
-    try:
-        return getattr(mod, attr)
-    except AttributeError:
-        raise StageUnavailableError(f"{module}.{attr} is not available yet") from None
-
-
 def resolve_record(inputs: PatientInputs):
     """The patient record from the file (if any) with the overrides applied (``PatientRecord``)."""
-    from lumbarload.landmarks.types import PatientRecord
-
     record = PatientRecord()
     if inputs.record is not None:
-        record = _require("lumbarload.landmarks.io", "load_record")(inputs.record)
+        record = load_record(inputs.record)
     overrides = {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")}
-    check = _require("lumbarload.landmarks.io", "check_record_field")
-    overrides = {k: check(k, v, "record override (--height-m etc. or the manifest)") for k, v in overrides.items()
+    overrides = {k: check_record_field(k, v, "record override (--height-m etc. or the manifest)") for k, v in overrides.items()
                  if v is not None}
     return replace(record, **overrides) if overrides else record
 
@@ -337,8 +261,7 @@ def build_patient_model(
     with_model: bool = True,
 ) -> PatientModel:
     """The stages before the load cases: load_inputs, landmarks, masses, model (skipped: ``with_model=False``)."""
-    with _stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
-        load_inputs = _require("lumbarload.landmarks.io", "load_inputs")
+    with stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
         images = load_inputs(
             inputs.ct,
             inputs.masks,
@@ -347,19 +270,14 @@ def build_patient_model(
             case_id=inputs.patient_id,
         )
         record = resolve_record(inputs)
-    with _stage("landmarks", timings, progress, "extracting landmarks"):
-        landmarks = _require("lumbarload.landmarks.extract", "extract_landmarks")(images)
-    with _stage("masses", timings, progress, f"segment masses ({options.density_model} densities)"):
-        masses = _require("lumbarload.landmarks.mass", "compute_segment_masses")(
-            images, landmarks, record=record, density_model=options.density_model
-        )
+    with stage("landmarks", timings, progress, "extracting landmarks"):
+        landmarks = extract_landmarks(images)
+    with stage("masses", timings, progress, f"segment masses ({options.density_model} densities)"):
+        masses = compute_segment_masses(images, landmarks, record=record, density_model=options.density_model)
     model = None
     level_map = None
     if with_model:
-        with _stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
-            from lumbarload.musclemodel.transitional import model_anatomy
-            from lumbarload.pipeline.mechanics import build_patient_spine_model
-
+        with stage("model", timings, progress, "building the multibody model, muscles and ligaments"):
             # transitional anatomy (L6, T13): the model is built on the model's level names, counted from
             # the sacrum; the results are renamed back to the patient's levels before writing
             model_lm, model_masses, level_map = model_anatomy(landmarks, masses)
@@ -378,19 +296,13 @@ def build_patient_model(
         params["model"] = {k: v for k, v in model.metadata.items() if k != "chain_flags"}
     extras: dict[str, object] = {"parameters": params}
     if level_map is not None and not level_map.is_identity:
-        params["patient_levels"] = {j: level_map.patient_joint(j) for j in _model_levels()}
+        params["patient_levels"] = {j: level_map.patient_joint(j) for j in LEVELS}
         model_params = params.get("model", {})
         if isinstance(model_params.get("realignment_top_level"), str):
             model_params["realignment_top_level"] = level_map.patient_joint(model_params["realignment_top_level"])
         extras.update(level_map=level_map, model_landmarks=model_lm, model_masses=model_masses)
     return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model,
                         flags=tuple(dict.fromkeys(flags)), extras=extras)
-
-
-def _model_levels() -> tuple[str, ...]:
-    from lumbarload.pipeline.mechanics import LEVELS
-
-    return LEVELS
 
 
 def patient_level_results(results, level_map) -> tuple:
@@ -412,10 +324,9 @@ def patient_level_results(results, level_map) -> tuple:
 def patient_levels(pm: PatientModel) -> tuple[str, ...]:
     """Levels of loads.csv for this patient, superior to inferior (the patient's joint names)."""
     level_map = pm.extras.get("level_map")
-    levels = _model_levels()
     if level_map is None:
-        return levels
-    return tuple(level_map.patient_joint(j) for j in levels)
+        return LEVELS
+    return tuple(level_map.patient_joint(j) for j in LEVELS)
 
 
 def check_output_folder(out_dir: Path) -> None:
@@ -541,8 +452,6 @@ def _small_pages() -> Iterator[None]:
     runs in the same process reuse freed huge pages and gain nothing either way. Memory advice only: no value
     changes. An explicit ``NUMPY_MADVISE_HUGEPAGE`` in the environment is respected.
     """
-    import numpy as np
-
     setter = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
     if setter is None or _HUGEPAGE_ENV in os.environ:
         yield
@@ -574,35 +483,29 @@ def run_patient(
 
 def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, progress: Progress | None,
                  ) -> PatientResult:
-    from lumbarload.pipeline.loadcases import select_load_cases
-
     out_dir = Path(out_dir).resolve()
     timings = StageTimings()
     t_start = time.perf_counter()
-    with _stage("write", timings, None, ""):
+    with stage("write", timings, None, ""):
         check_output_folder(out_dir)
     remove_stale_temporaries(out_dir)
-    with _stage("load_cases", timings, None, ""):
+    with stage("load_cases", timings, None, ""):
         cases = select_load_cases(options.load_cases)
-    with _stage("load_inputs", timings, None, ""):
+    with stage("load_inputs", timings, None, ""):
         fingerprint = input_fingerprint(inputs, options)
 
     if options.generic:
-        from lumbarload.pipeline.generic import generic_patient_model
-
         pm = generic_patient_model(inputs, options, timings=timings, progress=progress)
     else:
         pm = build_patient_model(inputs, options, timings=timings, progress=progress)
 
-    with _stage("load_cases", timings, progress, f"{len(cases)} load cases"):
-        from lumbarload.pipeline.mechanics import solve_load_cases
-
+    with stage("load_cases", timings, progress, f"{len(cases)} load cases"):
         results = patient_level_results(solve_load_cases(pm, cases, options, progress=progress),
                                         pm.extras.get("level_map"))
 
     tmp = temporary_sibling(out_dir)
     try:
-        with _stage("write", timings, progress, f"writing outputs to {out_dir}"):
+        with stage("write", timings, progress, f"writing outputs to {out_dir}"):
             try:
                 check_output_folder(out_dir)
                 out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -632,34 +535,21 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
 
 
 def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start) -> tuple[str, ...]:
-    from lumbarload.pipeline.loadcases import load_case_to_dict
-    from lumbarload.pipeline.mechanics import write_model_files
-    from lumbarload.pipeline.outputs import write_result_tables
-
     write_result_tables(tmp, inputs.patient_id, results, patient_levels(pm))
     flags = list(pm.flags)
     flags += [f"{r.load_case.name}: {r.status}: {r.message}" for r in results if not r.ok]
-    try:
-        landmark_outputs = _require("lumbarload.pipeline.landmark_outputs", "write_landmark_outputs")
-    except StageUnavailableError as exc:
-        flags.append(f"landmarks.json/landmarks.mrk.json/masses.csv/qc.png not written: {exc}")
-        landmark_outputs = None
-    if landmark_outputs is not None and pm.landmarks is not None:
+    if pm.landmarks is not None:
         if options.figures:
-            landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses)
+            landmark_outputs.write_landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses)
         else:
-            from lumbarload.pipeline import landmark_outputs as lo
-
+            lo = landmark_outputs
             lo.write_landmarks_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["landmarks"])
             lo.write_markups_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["markups"])
             lo.write_alignment_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["alignment"])
             lo.write_masses_csv(pm.masses, tmp / lo.OUTPUT_NAMES["masses"])
     if pm.model is not None:
-        flags += write_model_files(tmp, pm)
+        write_model_files(tmp, pm.model)
     if options.figures and pm.model is not None:
-        from lumbarload.pipeline.figures import plot_loads, plot_postures
-        from lumbarload.pipeline.mechanics import posture_geometries
-
         plot_loads(results, tmp / "loads.png", patient_id=inputs.patient_id)
         plot_postures(posture_geometries(pm, results), tmp / "postures.png", patient_id=inputs.patient_id)
     timings_now = dict(timings)
@@ -686,37 +576,35 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
 
 def default_inputs(input_dir: str | Path, *, patient_id: str = "default") -> PatientInputs:
     """Write the embedded default phantom into ``input_dir`` and return its inputs (VerSe masks)."""
-    write_default_phantom = _require("lumbarload.phantom", "write_default_phantom")
     files = write_default_phantom(Path(input_dir))
-    return _inputs_from_phantom_files(files, patient_id)
+    return inputs_from_phantom_files(files, patient_id)
 
 
-def _inputs_from_phantom_files(files, patient_id: str, *, convention: str = "verse") -> PatientInputs:
-    """``PatientInputs`` of a written phantom (``phantom.PhantomFiles``) in one of its mask conventions."""
-    masks = {
-        "verse": files.verse_vertebrae,
-        "totalseg_folder": files.totalseg_dir,
-        "totalseg_multilabel": files.totalseg_multilabel,
-    }[convention]
-    return PatientInputs(
-        patient_id=patient_id,
-        ct=Path(files.ct),
-        masks=Path(masks),
-        subregions=Path(files.verse_subregions) if convention == "verse" else None,
-        record=Path(files.record),
+def generic_patient_model(inputs: PatientInputs, options: RunOptions, *, timings: dict[str, float],
+                          progress: Progress | None = None) -> PatientModel:
+    """The generic subject's ``PatientModel`` for a patient: its sex, height and mass on average geometry
+    (``pipeline.generic``).
+
+    Sex, height and mass come from the record and overrides; what is missing is taken from the patient's
+    own CT (segment masses: body mass estimated from the visible torso), which costs one landmark and mass
+    pass over the patient's images.
+    """
+    with stage("load_inputs", timings, progress, "patient record for the generic geometry"):
+        record = resolve_record(inputs)
+    sex, height, mass = record.sex, record.height_m, record.body_mass_kg
+    flags = []
+    if height is None or mass is None:
+        own = build_patient_model(inputs, options, timings=timings, progress=progress, with_model=False)
+        height = height if height is not None else own.masses.height_m
+        mass = mass if mass is not None else own.masses.body_mass_kg
+        flags.append(f"generic: height/mass from the patient's CT ({own.masses.body_mass_source})")
+    with tempfile.TemporaryDirectory(prefix="lumbarload_generic_") as tmp:
+        with stage("load_inputs", timings, progress, "writing the generic phantom"):
+            g = write_scaled_phantom(tmp, patient_id=inputs.patient_id, sex=sex, height_m=height, body_mass_kg=mass,
+                                     voxel_mm=options.generic_voxel_mm)
+            g = PatientInputs(**{**g.__dict__, "sex": sex, "height_m": height, "body_mass_kg": mass})
+        pm = build_patient_model(g, options, timings=timings, progress=progress)
+    flags.append(
+        f"generic geometry: default phantom scaled to sex={sex or 'default'}, height_m={height}, body_mass_kg={mass}"
     )
-
-
-def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:
-    """The validation subject: the default phantom scaled to the Wilke 1999 volunteer (male, 70 kg)."""
-    from lumbarload.pipeline.generic import write_scaled_phantom
-    from lumbarload.pipeline.validate import REFERENCE_SUBJECT
-
-    return write_scaled_phantom(
-        input_dir,
-        patient_id="wilke_reference",
-        sex=REFERENCE_SUBJECT["sex"],
-        height_m=REFERENCE_SUBJECT["height_m"],
-        body_mass_kg=REFERENCE_SUBJECT["body_mass_kg"],
-        voxel_mm=voxel_mm,
-    )
+    return replace(pm, flags=(*pm.flags, *flags))

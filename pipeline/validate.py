@@ -19,8 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
+from lumbarload.atomic import strict_json, write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.figures import plot_validation
+from lumbarload.pipeline.generic import write_scaled_phantom
+from lumbarload.pipeline.inputs import PatientInputs
+from lumbarload.pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
+from lumbarload.pipeline.outputs import format_table, read_table
+from lumbarload.pipeline.run import RunOptions, run_patient
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +49,6 @@ class ValidationError(BadInputError):
 
 def load_reference(path: str | Path | None = None):
     """The bundled reference rows as a pandas DataFrame (one row per measurement, with citations)."""
-    import pandas as pd
 
     return pd.read_csv(REFERENCE_FILE if path is None else path)
 
@@ -89,7 +96,6 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         Reference DataFrame (default: the bundled file); rows with measure ``ratio_to_standing_pct``
         whose ``load_case`` is in ``loads`` are compared.
     """
-    import pandas as pd
 
     ref = load_reference() if reference is None else reference
     ref = ref[ref["measure"] == RATIO_MEASURE]
@@ -123,8 +129,6 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
     table = pd.DataFrame(rows)
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
-    from lumbarload.pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
-
     if "solver_status" in at_level:
         table["muscles_only"] = table["solver_status"].isin(SOLVED_STATUSES)
     else:  # a table without statuses: muscle-only unless a reserve is reported
@@ -217,9 +221,6 @@ def format_validation(result: ValidationResult) -> str:
 
 def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: bool = True) -> dict[str, Path]:
     """Write validation.csv, validation.json and (optionally) validation.png into ``out_dir``."""
-    from lumbarload.atomic import strict_json, write_text_atomic
-    from lumbarload.pipeline.outputs import format_table
-
     out_dir = Path(out_dir)
     cols = (
         ("load_case", "s"),
@@ -264,10 +265,20 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
     # JSON has no NaN: an undefined statistic (e.g. r over fewer than 3 cases) is written as null
     written["validation.json"] = write_text_atomic(out_dir / "validation.json", strict_json(summary, sort_keys=True))
     if figure:
-        from lumbarload.pipeline.figures import plot_validation
-
         written["validation.png"] = plot_validation(result, out_dir / "validation.png")
     return written
+
+
+def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:
+    """The validation subject: the default phantom scaled to the Wilke 1999 volunteer (male, 70 kg)."""
+    return write_scaled_phantom(
+        input_dir,
+        patient_id="wilke_reference",
+        sex=REFERENCE_SUBJECT["sex"],
+        height_m=REFERENCE_SUBJECT["height_m"],
+        body_mass_kg=REFERENCE_SUBJECT["body_mass_kg"],
+        voxel_mm=voxel_mm,
+    )
 
 
 def validation_case_names(reference=None) -> tuple[str, ...]:
@@ -291,9 +302,6 @@ def run_validation(
     Writes the subject's inputs to ``out_dir/input``, its run to ``out_dir/subject`` and the comparison to
     ``out_dir``. ``voxel_mm`` coarsens the phantom (tests); None keeps the phantom default.
     """
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
-
     out_dir = Path(out_dir)
     inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)
     options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa)

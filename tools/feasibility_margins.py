@@ -48,8 +48,13 @@ def validation_subject(folder: Path | None):
     import tempfile
 
     from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
-    from lumbarload.pipeline.validate import RATIO_MEASURE, load_reference, validation_case_names
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
+    from lumbarload.pipeline.validate import (
+        RATIO_MEASURE,
+        load_reference,
+        validation_case_names,
+        write_reference_subject,
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         inputs = write_reference_subject(Path(tmp) / "input") if folder is None else _inputs(folder)

@@ -26,13 +26,11 @@ def test_bad_manifest_exits_2_listing_every_problem(tmp_path, capsys):
     assert not (tmp_path / "out").exists()  # nothing ran
 
 
-def test_criterion_choices_are_the_ones_the_pipeline_builds():
-    """``--criterion`` offers exactly the names ``pipeline.mechanics`` turns into a ``solvers.Criterion``."""
-    from lumbarload.pipeline.commands import CRITERIA
-    from lumbarload.pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
+def test_every_criterion_name_builds_a_different_solver_criterion():
+    """Each name of ``pipeline.criteria.CRITERIA`` turns into its own ``solvers.Criterion`` (none an alias)."""
+    from lumbarload.pipeline.criteria import CRITERIA
     from lumbarload.pipeline.mechanics import _criterion
 
-    assert CRITERIA == MECHANICS_CRITERIA
     labels = {_criterion(name).label for name in CRITERIA}
     assert len(labels) == len(CRITERIA)  # three different criteria, none an alias
 

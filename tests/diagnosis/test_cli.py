@@ -85,7 +85,8 @@ def test_patient_folder_is_read_like_the_pipeline_reads_a_written_phantom(phanto
     from lumbarload.diagnosis.commands import patient_folder_inputs
     from lumbarload.landmarks.extract import SUBREGIONS_DERIVED_FLAG
     from lumbarload.phantom.write import PhantomFiles
-    from lumbarload.pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
+    from lumbarload.pipeline.inputs import inputs_from_phantom_files
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
 
     inputs = patient_folder_inputs(phantom_dir)
     d = phantom_dir
@@ -93,7 +94,7 @@ def test_patient_folder_is_read_like_the_pipeline_reads_a_written_phantom(phanto
                          verse_subregions=d / "verse" / "seg-subreg_msk.nii.gz", totalseg_dir=d / "totalseg",
                          totalseg_multilabel=d / "totalseg_multilabel.nii.gz", record=d / "record.toml",
                          truth=d / "truth.json")
-    assert inputs == _inputs_from_phantom_files(files, "ph90")
+    assert inputs == inputs_from_phantom_files(files, "ph90")
     pm = build_patient_model(inputs, RunOptions(figures=False), timings={}, with_model=False)
     assert pm.masses.body_mass_source == "record" and pm.masses.body_mass_kg == pytest.approx(90.0)
     assert SUBREGIONS_DERIVED_FLAG not in pm.flags

@@ -24,7 +24,8 @@ STANDING = ("standing", "L4_L5", "compression_N")
 
 @pytest.fixture(scope="module")
 def wilke(tmp_path_factory):
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
+    from lumbarload.pipeline.validate import write_reference_subject
 
     if not fx._has_modifier_hook():
         pytest.skip("pipeline.mechanics has no modifiers hook")

@@ -25,9 +25,9 @@ def faults_phantom(tmp_path_factory):
 @pytest.fixture(scope="session")
 def patient_inputs(faults_phantom):
     """``PatientInputs`` of the fault phantom (VerSe masks, subregions, record)."""
-    from lumbarload.pipeline.run import _inputs_from_phantom_files
+    from lumbarload.pipeline.inputs import inputs_from_phantom_files
 
-    return _inputs_from_phantom_files(faults_phantom, "faults")
+    return inputs_from_phantom_files(faults_phantom, "faults")
 
 
 @pytest.fixture(scope="session")

@@ -92,7 +92,8 @@ def check_one_phantom(params, folder: Path) -> str:
     or "refused:<ErrorClass>") or fails."""
     from lumbarload import phantom
     from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
-    from lumbarload.pipeline.run import PatientFailure, RunOptions, run_patient
+    from lumbarload.pipeline.run import RunOptions, run_patient
+    from lumbarload.pipeline.stages import PatientFailure
 
     inputs = _write_minimal(phantom.generate_phantom(params), folder / "input")
     out = folder / "out"

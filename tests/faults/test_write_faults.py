@@ -186,16 +186,15 @@ def test_full_disk_message_names_the_folder_and_what_to_free(faults_phantom, cac
 @pytest.mark.parametrize("where", ["solve", "write"])
 def test_interrupt_exits_130_and_keeps_no_partial_output(faults_phantom, cached_model, tmp_path, monkeypatch,
                                                          capsys, where):
-    import lumbarload.pipeline.mechanics
-    import lumbarload.pipeline.outputs
+    import lumbarload.pipeline.run
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
     if where == "solve":
-        monkeypatch.setattr(lumbarload.pipeline.mechanics, "solve_load_cases", interrupt)
+        monkeypatch.setattr(lumbarload.pipeline.run, "solve_load_cases", interrupt)
     else:
-        monkeypatch.setattr(lumbarload.pipeline.outputs, "write_result_tables", interrupt)
+        monkeypatch.setattr(lumbarload.pipeline.run, "write_result_tables", interrupt)
     out = tmp_path / "run" / "patient"
     assert main(_args(faults_phantom, out, "--load-cases", "standing")) == 130
     assert "interrupted; no partial output was kept" in capsys.readouterr().err

@@ -46,9 +46,10 @@ def write_test_phantom(root: Path, **changes):
 
 def run_fixture(files, out_dir: Path, *, patient_id: str, convention: str = "verse", subregions: bool = True,
                 **options) -> RunFixture:
-    from lumbarload.pipeline.run import PatientInputs, RunOptions, _inputs_from_phantom_files, run_patient
+    from lumbarload.pipeline.inputs import PatientInputs, inputs_from_phantom_files
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
-    inputs = _inputs_from_phantom_files(files, patient_id, convention=convention)
+    inputs = inputs_from_phantom_files(files, patient_id, convention=convention)
     if not subregions:
         inputs = PatientInputs(**{**inputs.__dict__, "subregions": None})
     result = run_patient(inputs, out_dir, options=RunOptions(**options))
@@ -83,8 +84,9 @@ def scoliotic_run(scoliotic_phantom, tmp_path_factory) -> RunFixture:
 @pytest.fixture(scope="session")
 def phantom_patient_model(tmp_path_factory):
     """``PatientModel`` of the 3 mm default phantom (no run, no outputs): for tests that solve cases directly."""
-    from lumbarload.pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
+    from lumbarload.pipeline.inputs import inputs_from_phantom_files
+    from lumbarload.pipeline.run import RunOptions, build_patient_model
 
     files = write_test_phantom(tmp_path_factory.mktemp("patient_model") / "input")
-    inputs = _inputs_from_phantom_files(files, "phantom_model")
+    inputs = inputs_from_phantom_files(files, "phantom_model")
     return build_patient_model(inputs, RunOptions(), timings={})

@@ -12,15 +12,10 @@ import pytest
 import lumbarload.pipeline.mechanics as mech
 import lumbarload.pipeline.run as prun
 from lumbarload.landmarks.errors import LabelError
+from lumbarload.pipeline.inputs import PatientInputs
 from lumbarload.pipeline.results import JointLoad, LoadCaseResult
-from lumbarload.pipeline.run import (
-    PatientFailure,
-    PatientInputs,
-    RunOptions,
-    input_fingerprint,
-    is_complete,
-    sha256_path,
-)
+from lumbarload.pipeline.run import RunOptions, input_fingerprint, is_complete, sha256_path
+from lumbarload.pipeline.stages import PatientFailure, StageTimings, stage
 
 
 @pytest.fixture
@@ -64,7 +59,7 @@ def _fake_solve(pm, cases, options, *, progress=None):
 @pytest.fixture
 def fake_stages(monkeypatch):
     monkeypatch.setattr(prun, "build_patient_model", _fake_model)
-    monkeypatch.setattr(mech, "solve_load_cases", _fake_solve)
+    monkeypatch.setattr(prun, "solve_load_cases", _fake_solve)
 
 
 def test_run_swaps_folder_atomically_keeps_input_and_supports_resume(files, tmp_path, fake_stages):
@@ -100,9 +95,7 @@ def test_failed_write_leaves_old_run_untouched(files, tmp_path, fake_stages, mon
     def broken(*a, **k):
         raise OSError("disk full")
 
-    import lumbarload.pipeline.outputs
-
-    monkeypatch.setattr(lumbarload.pipeline.outputs, "write_result_tables", broken)
+    monkeypatch.setattr(prun, "write_result_tables", broken)
     with pytest.raises(PatientFailure) as info:
         prun.run_patient(files, out, options=RunOptions(load_cases="flexion_30", figures=False))
     assert info.value.stage == "write" and info.value.error_class == "OSError" and info.value.exit_code == 1
@@ -114,9 +107,7 @@ def test_bad_input_in_a_stage_is_exit_code_2_with_the_stage(files, tmp_path, mon
     def bad(*a, **k):
         raise LabelError("masks", "label 99 unknown", "relabel")
 
-    import lumbarload.landmarks.io
-
-    monkeypatch.setattr(lumbarload.landmarks.io, "load_inputs", bad)
+    monkeypatch.setattr(prun, "load_inputs", bad)
     with pytest.raises(PatientFailure) as info:
         prun.run_patient(files, tmp_path / "o", options=RunOptions(load_cases="standing"))
     assert (info.value.stage, info.value.error_class, info.value.exit_code) == ("load_inputs", "LabelError", 2)
@@ -138,21 +129,21 @@ def test_stage_timings_record_wall_and_cpu_time_separately():
     """A sleeping stage costs wall time but no CPU; a busy stage costs both; repeated stages add up."""
     import time
 
-    timings = prun.StageTimings()
-    with prun._stage("load_inputs", timings, None, ""):
+    timings = StageTimings()
+    with stage("load_inputs", timings, None, ""):
         time.sleep(0.2)
     c0 = time.process_time()
-    with prun._stage("landmarks", timings, None, ""):
+    with stage("landmarks", timings, None, ""):
         while time.process_time() - c0 < 0.2:
             pass
-    with prun._stage("landmarks", timings, None, ""):
+    with stage("landmarks", timings, None, ""):
         time.sleep(0.05)
     assert timings["load_inputs"] >= 0.2
     assert timings.cpu_s["load_inputs"] < 0.1
     assert timings.cpu_s["landmarks"] >= 0.19
     assert timings["landmarks"] >= 0.24  # 0.2 s busy on one thread, then 0.05 s asleep
     plain: dict[str, float] = {}  # callers passing a plain dict get wall times only
-    with prun._stage("model", plain, None, ""):
+    with stage("model", plain, None, ""):
         pass
     assert set(plain) == {"model"}
 
