@@ -32,15 +32,33 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
+from lumbarload.musclemodel.contact import joint_contact_loads
+from lumbarload.musclemodel.drawing import posture_drawing
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
+from lumbarload.musclemodel.model import build_model
+from lumbarload.musclemodel.muscles import build_muscles
+from lumbarload.musclemodel.passive import (
+    build_ligaments,
+    disc_moments_n_m,
+    ligament_forces_n,
+    ligament_laws,
+    load_disc_laws,
+    passive_joint_moments_n_m,
+)
+from lumbarload.musclemodel.posture import pose
+from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
 from lumbarload.pipeline.criteria import CRITERIA
 from lumbarload.pipeline.hooks import checked_hooks
 from lumbarload.pipeline.results import JointLoad, LigamentResult, LoadCaseResult, MuscleResult
+from lumbarload.solvers import Criterion, StaticOptimizer
+from lumbarload.solvers.feasibility import analyse_feasibility, linear_load_range
 
 log = logging.getLogger(__name__)
 
@@ -66,10 +84,6 @@ FORCE_STATUSES: tuple[str, ...] = (*SOLVED_STATUSES, RESERVE_STATUS)
 
 def build_patient_spine_model(images, landmarks, masses, options):
     """Muscles (``sigma_max_mpa``, CT individualisation), ligaments and the multibody model of one patient."""
-    from lumbarload.musclemodel.model import build_model
-    from lumbarload.musclemodel.muscles import build_muscles
-    from lumbarload.musclemodel.passive import build_ligaments
-
     muscles = build_muscles(
         landmarks, images=images, sigma_max_mpa=options.sigma_max_mpa, individualise=options.individualise_muscles
     )
@@ -77,10 +91,8 @@ def build_patient_spine_model(images, landmarks, masses, options):
     return build_model(landmarks, masses, muscles=muscles, ligaments=ligaments)
 
 
-def _criterion(name: str):
-    from lumbarload.landmarks.errors import BadInputError
-    from lumbarload.solvers import Criterion
-
+def _criterion(name: str) -> Criterion:
+    """The ``solvers.Criterion`` named ``name`` (one of ``CRITERIA``)."""
     if name not in CRITERIA:
         raise BadInputError("criterion", f"unknown criterion {name!r}", f"use one of {', '.join(CRITERIA)}")
     return getattr(Criterion, name)()
@@ -130,50 +142,34 @@ def _reserve_local(reserve_n_m, rows: Sequence[str], joints: Sequence[str]) -> d
 
 @dataclass(frozen=True, eq=False)
 class _Setup:
+    """Per-patient quantities of the load cases: the model's joints and solver rows ``joint/axis``, the
+    ligament laws (after the hooks), the disc laws, the muscles' PCSA and maximal force, and the hooks."""
+
+    pm: object
+    hooks: tuple
     joints: tuple[str, ...]
     rows: tuple[str, ...]
     laws: object
+    disc_laws: object
     pcsa_mm2: NDArray[np.float64]
     max_force_n: NDArray[np.float64]
-    prepare: Callable  # (case, offset_deg | None) -> _Case
 
-
-def _setup(pm, modifiers) -> _Setup:
-    """Per-patient quantities and the per-case preparation (pose, required, arms, passive, tau)."""
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
-    from lumbarload.musclemodel.passive import (
-        disc_moments_n_m,
-        ligament_forces_n,
-        ligament_laws,
-        load_disc_laws,
-        passive_joint_moments_n_m,
-    )
-    from lumbarload.musclemodel.posture import pose
-
-    model = pm.model
-    chain = model.chain
-    joints = tuple(chain.spine_joint_names)
-    rows = row_names(joints, SOLVED_AXES)
-    hooks = checked_hooks(modifiers)
-    laws = ligament_laws(model.ligaments, element_lengths_m(chain, model.neutral.q, model.ligament_paths))
-    for hook in hooks:
-        laws = hook.ligament_laws(laws)
-    disc_laws = load_disc_laws(joints, law=DISC_LAW)
-    pcsa = np.array([m.pcsa_mm2 for m in model.muscles])
-    fmax = np.array([m.max_force_n for m in model.muscles])
-
-    def prepare(case, offset_deg: Mapping[str, float] | None = None) -> _Case:
+    def prepare(self, case, offset_deg: Mapping[str, float] | None = None) -> _Case:
+        """One load case at the prescribed posture (plus the per-level flexion ``offset_deg``, deg): pose,
+        required loads, moment arms, passive moments and ``tau`` on the solver rows (joint frames, N m)."""
+        pm, hooks, joints, rows = self.pm, self.hooks, self.joints, list(self.rows)
+        model = pm.model
+        chain = model.chain
         posture = pose(chain, model.neutral, case, flexion_offset_deg=offset_deg)
         required = joint_loads_required(chain, posture, case)
         for hook in hooks:
             required = hook.required_loads(pm, case, posture, required)
         arms = moment_arm_matrix_m(chain, posture.q, model.muscle_paths, axes=SOLVED_AXES).matrix_m
         lig_len = element_lengths_m(chain, posture.q, model.ligament_paths)
-        f_lig = ligament_forces_n(laws, lig_len)
+        f_lig = ligament_forces_n(self.laws, lig_len)
         lig_arms = moment_arm_matrix_m(chain, posture.q, model.ligament_paths, axes=SOLVED_AXES).matrix_m
         angles = {j: np.radians(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))) for j in joints}
-        disc = disc_moments_n_m(disc_laws, angles)
+        disc = disc_moments_n_m(self.disc_laws, angles)
         for hook in hooks:
             disc = hook.disc_moments(disc)
         # passive_joint_moments_n_m reads rows "joint/axis"; its lateral axis is the row's lateral_bending
@@ -190,7 +186,21 @@ def _setup(pm, modifiers) -> _Setup:
         return _Case(posture, required, arms, tau, f_lig, lig_len, {j: _joint_vector(disc[j]) for j in joints},
                      floor)
 
-    return _Setup(joints, tuple(rows), laws, pcsa, fmax, prepare)
+
+def _setup(pm, modifiers) -> _Setup:
+    """The per-patient ``_Setup`` of ``pm`` with the hooks ``modifiers`` (``pipeline.hooks``)."""
+    model = pm.model
+    chain = model.chain
+    joints = tuple(chain.spine_joint_names)
+    rows = row_names(joints, SOLVED_AXES)
+    hooks = checked_hooks(modifiers)
+    laws = ligament_laws(model.ligaments, element_lengths_m(chain, model.neutral.q, model.ligament_paths))
+    for hook in hooks:
+        laws = hook.ligament_laws(laws)
+    disc_laws = load_disc_laws(joints, law=DISC_LAW)
+    pcsa = np.array([m.pcsa_mm2 for m in model.muscles])
+    fmax = np.array([m.max_force_n for m in model.muscles])
+    return _Setup(pm, tuple(hooks), joints, tuple(rows), laws, disc_laws, pcsa, fmax)
 
 
 def settle_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> list[SettledPosture]:
@@ -201,8 +211,6 @@ def settle_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> lis
     setup = _setup(pm, modifiers)
     bound_deg = _compliance_bound_deg(options)
     if bound_deg == 0:
-        from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
-
         zero = {j: 0.0 for j in setup.joints if j in LUMBAR_FLEXION_SHARE}
         return [SettledPosture(zero, 0.0, 0, True, 0.0) for _ in cases]
     return settle_postures(setup.prepare, cases, setup.joints, setup.rows, setup.pcsa_mm2, setup.max_force_n,
@@ -220,117 +228,136 @@ def solve_load_cases(pm, cases, options, *, progress=None, modifiers=()) -> tupl
     (``settle_load_cases``); the muscles alone are then solved at the settled posture, and the case message
     ends with the final per-level flexion and its deviation. 0 (default): the prescribed angles, unchanged.
     """
-    from lumbarload.musclemodel.contact import joint_contact_loads
-    from lumbarload.solvers import StaticOptimizer
-
     setup = _setup(pm, modifiers)
-    model = pm.model
-    chain = model.chain
-    joints, rows, laws, prepare = setup.joints, setup.rows, setup.laws, setup.prepare
-    pcsa, fmax = setup.pcsa_mm2, setup.max_force_n
-    mask = np.zeros(3)
-    for a in SOLVED_AXES:
-        mask[_AXIS_COMPONENT[a][0]] = 1.0
-    optimizer = StaticOptimizer(pcsa, fmax, n_rows=len(rows), criterion=_criterion(options.criterion), row_names=rows)
-
-    bound_deg = _compliance_bound_deg(options)
-    offsets: list[dict[str, float] | None] = [None] * len(cases)
-    settle_notes = [""] * len(cases)
-    if bound_deg > 0:
-        settled = settle_postures(prepare, cases, joints, rows, pcsa, fmax, options.criterion, bound_deg,
-                                  progress=progress)
-        offsets = [s.offset_deg for s in settled]
-    prepared = [prepare(case, off) for case, off in zip(cases, offsets, strict=True)]
-    if bound_deg > 0:
-        settle_notes = [s.note(prep.posture) for s, prep in zip(settled, prepared, strict=True)]
-
+    optimizer = StaticOptimizer(setup.pcsa_mm2, setup.max_force_n, n_rows=len(setup.rows),
+                                criterion=_criterion(options.criterion), row_names=setup.rows)
+    prepared, offsets, settle_notes = _prepare_cases(setup, cases, options, progress)
     if progress is not None:
-        progress(f"[load_cases] solving {len(prepared)} cases x {len(rows)} moment rows x {len(pcsa)} fascicles")
+        progress(f"[load_cases] solving {len(prepared)} cases x {len(setup.rows)} moment rows x "
+                 f"{len(setup.pcsa_mm2)} fascicles")
     solutions = optimizer.solve_batch(
         np.stack([c.arms_m for c in prepared]), np.stack([c.tau_n_m for c in prepared]),
         reserve=options.reserve_actuators, on_infeasible="return",
     )
-
     results = []
     for case, prep, sol, note, off in zip(cases, prepared, solutions, settle_notes, offsets, strict=True):
         if sol.status not in FORCE_STATUSES or not np.all(np.isfinite(sol.force_n)):
-            # no tissue loads, but the inverse-dynamics moments are known: report them (disc frame)
-            frames = joint_contact_loads(
-                chain, prep.posture, prep.required, model.elements, np.zeros(len(model.muscles)),
-                np.zeros(len(model.ligaments)),
-            )
-            nan = float("nan")
-            joint_rows = [
-                JointLoad(jl.joint, nan, nan, nan,
-                          jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
-                          @ (-prep.required.required_moment_local_n_m[k]),
-                          muscle_force_resultant_n=nan, ligament_force_resultant_n=nan, residual_n_m=nan,
-                          **_joint_angles(prep.posture, off, jl.joint))
-                for k, jl in enumerate(frames)
-            ]
-            results.append(
-                LoadCaseResult(case, sol.status, nan, nan, tuple(joint_rows),
-                               message=_join_message(sol.message or sol.status, note), solved=False)
-            )
+            results.append(_unsolved_result(pm.model, case, prep, sol, note, off))
             if progress is not None:
                 progress(f"[load_cases] {case.name}: {sol.status}: {sol.message}")
             continue
-        force_n = sol.force_n if prep.force_floor_n is None else sol.force_n + prep.force_floor_n
-        activation = sol.activation if prep.force_floor_n is None else force_n / fmax
-        loads = joint_contact_loads(
-            chain, prep.posture, prep.required, model.elements, force_n, prep.ligament_forces_n,
-            disc_moments_n_m=prep.disc_moments_local,
-        )
-        reserve_local = _reserve_local(sol.reserve_n_m, rows, joints)
-        joint_rows = []
-        # what the muscles leave unbalanced on the solver's rows (Jacobian moment arms; = the reserve, if any)
-        residual = float(np.max(np.abs(prep.arms_m @ sol.force_n - prep.tau_n_m))) if len(rows) else 0.0
-        for k, jl in enumerate(loads):
-            req_local = prep.required.required_moment_local_n_m[k]
-            disc_local = prep.disc_moments_local[jl.joint]
-            # required minus what muscles, ligaments and discs carry (cross products, joint frame, solved
-            # axes): ~0 for a muscle-only optimum, ~the reserve moment for an infeasible_reserve case
-            res_local = -jl.residual_moment_local_n_m * mask
-            residual = max(residual, float(np.linalg.norm(res_local)))
-            # net external moment (= -required) from the joint frame into the posed disc frame
-            to_disc = jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
-            s_mus, s_lig, s_disc = _shares(
-                req_local, (jl.muscle_moment_local_n_m, jl.ligament_moment_local_n_m, disc_local), mask
-            )
-            joint_rows.append(
-                JointLoad(
-                    level=jl.joint,
-                    compression_n=jl.compression_n,
-                    ap_shear_n=jl.ap_shear_n,
-                    lateral_shear_n=jl.lateral_shear_n,
-                    net_moment_n_m=to_disc @ (-req_local),
-                    muscle_moment_share=s_mus,
-                    ligament_moment_share=s_lig,
-                    disc_moment_share=s_disc,
-                    muscle_force_resultant_n=float(np.linalg.norm(jl.muscle_force_world_n)),
-                    ligament_force_resultant_n=float(np.linalg.norm(jl.ligament_force_world_n)),
-                    residual_n_m=float(np.linalg.norm(res_local)),
-                    reserve_moment_n_m=float(np.linalg.norm(reserve_local[jl.joint])),
-                    **_joint_angles(prep.posture, off, jl.joint),
-                )
-            )
-        muscles = tuple(
-            MuscleResult(m.name, m.group, m.side, float(f), float(a), float(m.max_force_n), float(m.pcsa_mm2))
-            for m, f, a in zip(model.muscles, force_n, activation, strict=True)
-        )
-        ligaments = tuple(
-            LigamentResult(g.name, g.group, g.level, float(length), float((length - w.l0_m) / w.l0_m), float(f),
-                           float(w.f_b_n))
-            for g, w, length, f in zip(model.ligaments, laws, prep.ligament_lengths_m, prep.ligament_forces_n,
-                                       strict=True)
-        )
-        results.append(
-            LoadCaseResult(
-                case, sol.status, float(sol.max_activation), residual,
-                tuple(joint_rows), muscles, ligaments, message=_join_message(sol.message, note),
-            )
-        )
+        results.append(_solved_result(pm.model, setup, case, prep, sol, note, off))
     return tuple(results)
+
+
+def _solved_axis_mask() -> NDArray[np.float64]:
+    """1 on the joint-frame components of ``SOLVED_AXES``, 0 on the others."""
+    mask = np.zeros(3)
+    for a in SOLVED_AXES:
+        mask[_AXIS_COMPONENT[a][0]] = 1.0
+    return mask
+
+
+def _prepare_cases(setup: _Setup, cases, options, progress) -> tuple[list[_Case], list, list[str]]:
+    """Each case prepared at its posture: (prepared cases, per-level flexion offsets or None, message notes).
+
+    With posture compliance the offsets are the settled deviations (``settle_postures``) and each note
+    describes the settled posture; without it the offsets are None and the notes empty.
+    """
+    bound_deg = _compliance_bound_deg(options)
+    if bound_deg == 0:
+        offsets: list[dict[str, float] | None] = [None] * len(cases)
+        return [setup.prepare(case, None) for case in cases], offsets, [""] * len(cases)
+    settled = settle_postures(setup.prepare, cases, setup.joints, setup.rows, setup.pcsa_mm2, setup.max_force_n,
+                              options.criterion, bound_deg, progress=progress)
+    offsets = [st.offset_deg for st in settled]
+    prepared = [setup.prepare(case, off) for case, off in zip(cases, offsets, strict=True)]
+    notes = [st.note(prep.posture) for st, prep in zip(settled, prepared, strict=True)]
+    return prepared, offsets, notes
+
+
+def _unsolved_result(model, case, prep: _Case, sol, note: str, off) -> LoadCaseResult:
+    """A case without tissue loads (NaN): only the inverse-dynamics net moments, in the posed disc frames."""
+    frames = joint_contact_loads(
+        model.chain, prep.posture, prep.required, model.elements, np.zeros(len(model.muscles)),
+        np.zeros(len(model.ligaments)),
+    )
+    nan = float("nan")
+    joint_rows = [
+        JointLoad(jl.joint, nan, nan, nan,
+                  jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
+                  @ (-prep.required.required_moment_local_n_m[k]),
+                  muscle_force_resultant_n=nan, ligament_force_resultant_n=nan, residual_n_m=nan,
+                  **_joint_angles(prep.posture, off, jl.joint))
+        for k, jl in enumerate(frames)
+    ]
+    return LoadCaseResult(case, sol.status, nan, nan, tuple(joint_rows),
+                          message=_join_message(sol.message or sol.status, note), solved=False)
+
+
+def _solved_result(model, setup: _Setup, case, prep: _Case, sol, note: str, off) -> LoadCaseResult:
+    """A solved case: muscle forces (plus any force floor), disc loads per joint, ligament states."""
+    force_n = sol.force_n if prep.force_floor_n is None else sol.force_n + prep.force_floor_n
+    activation = sol.activation if prep.force_floor_n is None else force_n / setup.max_force_n
+    loads = joint_contact_loads(
+        model.chain, prep.posture, prep.required, model.elements, force_n, prep.ligament_forces_n,
+        disc_moments_n_m=prep.disc_moments_local,
+    )
+    joint_rows, residual = _joint_rows(setup, prep, sol, loads, off)
+    muscles = tuple(
+        MuscleResult(m.name, m.group, m.side, float(f), float(a), float(m.max_force_n), float(m.pcsa_mm2))
+        for m, f, a in zip(model.muscles, force_n, activation, strict=True)
+    )
+    ligaments = tuple(
+        LigamentResult(g.name, g.group, g.level, float(length), float((length - w.l0_m) / w.l0_m), float(f),
+                       float(w.f_b_n))
+        for g, w, length, f in zip(model.ligaments, setup.laws, prep.ligament_lengths_m, prep.ligament_forces_n,
+                                   strict=True)
+    )
+    return LoadCaseResult(
+        case, sol.status, float(sol.max_activation), residual,
+        tuple(joint_rows), muscles, ligaments, message=_join_message(sol.message, note),
+    )
+
+
+def _joint_rows(setup: _Setup, prep: _Case, sol, loads, off) -> tuple[list[JointLoad], float]:
+    """``JointLoad`` of every joint of a solved case (posed disc frames) and the case's equilibrium residual
+    (N m): the largest of the solver rows' max|A F - tau| and each joint's unbalanced moment."""
+    mask = _solved_axis_mask()
+    reserve_local = _reserve_local(sol.reserve_n_m, setup.rows, setup.joints)
+    joint_rows = []
+    # what the muscles leave unbalanced on the solver's rows (Jacobian moment arms; = the reserve, if any)
+    residual = float(np.max(np.abs(prep.arms_m @ sol.force_n - prep.tau_n_m))) if len(setup.rows) else 0.0
+    for k, jl in enumerate(loads):
+        req_local = prep.required.required_moment_local_n_m[k]
+        disc_local = prep.disc_moments_local[jl.joint]
+        # required minus what muscles, ligaments and discs carry (cross products, joint frame, solved
+        # axes): ~0 for a muscle-only optimum, ~the reserve moment for an infeasible_reserve case
+        res_local = -jl.residual_moment_local_n_m * mask
+        residual = max(residual, float(np.linalg.norm(res_local)))
+        # net external moment (= -required) from the joint frame into the posed disc frame
+        to_disc = jl.disc_frame_world.T @ prep.required.joint_rotation_world[k]
+        s_mus, s_lig, s_disc = _shares(
+            req_local, (jl.muscle_moment_local_n_m, jl.ligament_moment_local_n_m, disc_local), mask
+        )
+        joint_rows.append(
+            JointLoad(
+                level=jl.joint,
+                compression_n=jl.compression_n,
+                ap_shear_n=jl.ap_shear_n,
+                lateral_shear_n=jl.lateral_shear_n,
+                net_moment_n_m=to_disc @ (-req_local),
+                muscle_moment_share=s_mus,
+                ligament_moment_share=s_lig,
+                disc_moment_share=s_disc,
+                muscle_force_resultant_n=float(np.linalg.norm(jl.muscle_force_world_n)),
+                ligament_force_resultant_n=float(np.linalg.norm(jl.ligament_force_world_n)),
+                residual_n_m=float(np.linalg.norm(res_local)),
+                reserve_moment_n_m=float(np.linalg.norm(reserve_local[jl.joint])),
+                **_joint_angles(prep.posture, off, jl.joint),
+            )
+        )
+    return joint_rows, residual
 
 
 @dataclass(frozen=True)
@@ -360,37 +387,34 @@ def compression_coefficients(pm, case, *, level: str, modifiers=()) -> tuple[flo
     any modifier's imposed floor (gravity, hand loads, ligaments), ``per_newton[i]`` the compression added by one
     newton of muscle i (disc frame, N/N).
     """
-    from lumbarload.musclemodel.contact import joint_contact_loads
-
     setup = _setup(pm, modifiers)
-    return _compression_coefficients(pm, setup.prepare(case), _level_index(setup, level), joint_contact_loads)
+    return _compression_coefficients(pm, setup.prepare(case), _level_index(setup, level))
 
 
 def _level_index(setup: _Setup, level: str) -> int:
     """Index of ``level`` among the model's joints; an unknown level is refused."""
-    from lumbarload.landmarks.errors import BadInputError
-
     if level not in setup.joints:
         raise BadInputError("level", f"unknown level {level!r}", f"use one of {', '.join(setup.joints)}")
     return setup.joints.index(level)
 
 
-def _compression_coefficients(pm, prep: _Case, k: int, contact) -> tuple[float, NDArray[np.float64]]:
+def _compression_n(model, prep: _Case, k: int, force_n: NDArray[np.float64], data) -> float:
+    """Disc compression (N, posed disc frame) at joint ``k`` of a prepared case with muscle tensions ``force_n``."""
+    return joint_contact_loads(model.chain, prep.posture, prep.required, model.elements, force_n,
+                               prep.ligament_forces_n, data=data)[k].compression_n
+
+
+def _compression_coefficients(pm, prep: _Case, k: int) -> tuple[float, NDArray[np.float64]]:
+    """``(offset_n, per_newton)`` of ``compression_coefficients`` for a prepared case at joint index ``k``."""
     model = pm.model
-    chain = model.chain
-    data = chain.model.createData()
+    data = model.chain.model.createData()
     base_f = np.zeros(len(model.muscles)) if prep.force_floor_n is None else np.asarray(prep.force_floor_n)
-
-    def compression(f):
-        return contact(chain, prep.posture, prep.required, model.elements, f, prep.ligament_forces_n,
-                       data=data)[k].compression_n
-
-    c0 = compression(base_f)
+    c0 = _compression_n(model, prep, k, base_f, data)
     per_n = np.empty(len(model.muscles))
     for i in range(len(model.muscles)):
         f = base_f.copy()
         f[i] += 1.0
-        per_n[i] = compression(f) - c0
+        per_n[i] = _compression_n(model, prep, k, f, data) - c0
     return float(c0), per_n
 
 
@@ -402,16 +426,13 @@ def compression_ranges(pm, cases, options, *, level: str, modifiers=()) -> tuple
     measured load is reachable by any force sharing of this model at all, or only by a different posture,
     geometry or external load.
     """
-    from lumbarload.musclemodel.contact import joint_contact_loads
-    from lumbarload.solvers.feasibility import linear_load_range
-
     setup = _setup(pm, modifiers)
     k = _level_index(setup, level)
     results = solve_load_cases(pm, cases, options, modifiers=modifiers)
     out = []
     for case, res in zip(cases, results, strict=True):
         prep = setup.prepare(case)
-        c0, per_n = _compression_coefficients(pm, prep, k, joint_contact_loads)
+        c0, per_n = _compression_coefficients(pm, prep, k)
         floor = np.zeros_like(per_n) if prep.force_floor_n is None else np.asarray(prep.force_floor_n)
         rng = linear_load_range(prep.arms_m, prep.tau_n_m, setup.max_force_n - floor, per_n, offset=c0)
         predicted = {j.level: j.compression_n for j in res.joints}[level]
@@ -446,8 +467,7 @@ COMPLIANCE_SUM_ROW = "compliance/sum_delta"
 
 
 def _compliance_bound_deg(options) -> float:
-    from lumbarload.landmarks.errors import BadInputError
-
+    """``options.posture_compliance_deg``, checked to lie in [0, ``MAX_POSTURE_COMPLIANCE_DEG``]."""
     bound = float(getattr(options, "posture_compliance_deg", 0.0))
     if not np.isfinite(bound) or not 0.0 <= bound <= MAX_POSTURE_COMPLIANCE_DEG:
         raise BadInputError(
@@ -528,8 +548,6 @@ def compliance_problem(arms_m, tau_n_m, jac_n_m_per_deg, dev_deg) -> tuple[NDArr
 
 def compliance_optimizer(pcsa_mm2, max_force_n, rows: Sequence[str], criterion: str, bound_deg: float, n_dev: int):
     """``StaticOptimizer`` of ``compliance_problem``: muscles plus 2 ``n_dev`` bounded, penalised deviations."""
-    from lumbarload.solvers import Criterion, StaticOptimizer
-
     crit = _criterion(criterion)
     if not crit.is_power:
         crit = Criterion.cubic()
@@ -557,9 +575,6 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
     so equilibrium is exact there. ``prepare(case, offset_deg) -> _Case``. The min-max criterion settles with
     the cubic one (a bounded deviation would otherwise count as an activation).
     """
-    from lumbarload.musclemodel.types import LUMBAR_FLEXION_SHARE
-    from lumbarload.solvers.feasibility import analyse_feasibility
-
     cj = [j for j in joints if j in LUMBAR_FLEXION_SHARE]
     nj, m, n = len(cj), len(rows), len(pcsa_mm2)
     optimizer = compliance_optimizer(pcsa_mm2, max_force_n, rows, criterion, bound_deg, nj)
@@ -615,47 +630,16 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
     return out
 
 
-def write_model_files(out_dir: str | Path, pm) -> list[str]:
-    """model.urdf and model.osim into ``out_dir``; returns flags for files that could not be written."""
-    flags = []
-    try:
-        from lumbarload.musclemodel import export
-    except ModuleNotFoundError as exc:
-        return [f"model.urdf/model.osim not written: {exc}"]
-    for name, fn in (("model.urdf", "write_urdf"), ("model.osim", "write_osim")):
-        writer = getattr(export, fn, None)
-        if writer is None:
-            flags.append(f"{name} not written: musclemodel.export.{fn} missing")
-            continue
-        writer(pm.model, Path(out_dir) / name)
-    return flags
-
-
 def posture_geometries(pm, results: Sequence[LoadCaseResult]) -> list[dict]:
-    """Model-frame geometry (W, m) of each load case's posture for ``figures.plot_postures``."""
-    import pinocchio as pin
-
-    from lumbarload.musclemodel.geometry import path_points_world_m
-    from lumbarload.musclemodel.posture import pose
-
+    """Geometry (W, m) of each load case's prescribed posture for ``figures.plot_postures``."""
     model = pm.model
-    chain = model.chain
     out = []
     for res in results:
-        posture = pose(chain, model.neutral, res.load_case)
-        data = chain.model.createData()
-        pin.forwardKinematics(chain.model, data, posture.q)
-        joints = np.array([data.oMi[chain.joint_id(j)].translation for j in ("hip", *chain.spine_joint_names)])
-        bodies = {}
-        for b in chain.body_names:
-            jid = chain.body_joint_id(b)
-            bodies[b] = data.oMi[jid].act(chain.model.inertias[jid].lever)
-        lines = {}
-        for key, paths in (("muscles_m", model.muscle_paths), ("ligaments_m", model.ligament_paths)):
-            pts, p = path_points_world_m(chain, posture.q, paths)
-            lines[key] = [pts[p.point_element == e] for e in range(p.n_elements)]
+        posture = pose(model.chain, model.neutral, res.load_case)
+        drawing = posture_drawing(model, posture)
         load = None
         if posture.hand_loads:
             load = np.mean([h.point_world_m for h in posture.hand_loads], axis=0)
-        out.append({"name": res.load_case.name, "joints_m": joints, "bodies_m": bodies, "load_m": load, **lines})
+        out.append({"name": res.load_case.name, "joints_m": drawing.joints_m, "bodies_m": drawing.bodies_m,
+                    "load_m": load, "muscles_m": drawing.muscles_m, "ligaments_m": drawing.ligaments_m})
     return out
