@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -53,20 +55,19 @@ def write_bytes_atomic(target: str | os.PathLike[str], data: bytes) -> Path:
     return Path(target)
 
 
+def _finite(x):
+    """Plain JSON value ``x`` with every non-finite float (NaN, +-Infinity) replaced by None, recursively."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
+
+
 def strict_json(obj, *, indent: int | None = 2, default=str, sort_keys: bool = False) -> str:
     """``obj`` as strict JSON text (RFC 8259 has no NaN or Infinity): non-finite numbers become null; ``default``
     converts what json cannot (as in ``json.dumps``)."""
-    import json
-    import math
-
-    def finite(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: finite(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return [finite(v) for v in x]
-        return x
-
     loose = json.loads(json.dumps(obj, default=default))  # numpy, tuples, dataclasses -> plain JSON values
-    return json.dumps(finite(loose), indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"
+    return json.dumps(_finite(loose), indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"

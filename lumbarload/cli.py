@@ -1,35 +1,39 @@
 """The ``lumbarload`` console script: one parser, subcommands registered by the stage packages.
 
 Each package that offers subcommands has a ``commands.py`` with ``register(subparsers)``; a subcommand
-sets ``handler=callable(args) -> int`` with ``set_defaults``. Handlers import their heavy modules lazily,
-so ``lumbarload --help`` stays fast. Bad input (``landmarks.errors.BadInputError`` and subclasses) exits
+sets ``handler=callable(args) -> int`` with ``set_defaults``. Handlers import their heavy modules when they
+run, so ``lumbarload --help`` stays fast. Bad input (``landmarks.errors.BadInputError`` and subclasses) exits
 with code 2 and a one-paragraph message on stderr; no traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
+from lumbarload import __version__
+from lumbarload.cohorts import commands as cohorts_commands
+from lumbarload.diagnosis import commands as diagnosis_commands
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.phantom import commands as phantom_commands
+from lumbarload.pipeline import commands as pipeline_commands
+from lumbarload.pipeline import landmarks_command
 
 #: Modules whose ``register(subparsers)`` adds subcommands, in help order.
-COMMAND_MODULES: tuple[str, ...] = (
-    "lumbarload.pipeline.commands",
-    "lumbarload.pipeline.landmarks_command",
-    "lumbarload.phantom.commands",
-    "lumbarload.cohorts.commands",
-    "lumbarload.diagnosis.commands",
+COMMAND_MODULES: tuple[ModuleType, ...] = (
+    pipeline_commands,
+    landmarks_command,
+    phantom_commands,
+    cohorts_commands,
+    diagnosis_commands,
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with every available subcommand."""
-    from lumbarload import __version__
-
+    """The top-level parser with every subcommand."""
     parser = argparse.ArgumentParser(
         prog="lumbarload",
         description="Lumbar disc loads (compression, AP and lateral shear) per level and load case from CT.",
@@ -37,13 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lumbarload {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
+    for module in COMMAND_MODULES:
         module.register(sub)
     return parser
 

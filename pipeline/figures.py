@@ -17,6 +17,8 @@ from lumbarload.atomic import atomic_path
 
 
 def _plt():
+    """``matplotlib.pyplot`` on the Agg backend (no display)."""
+    # deferred: matplotlib is only for figures
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -71,6 +73,7 @@ def plot_postures(geometries: Sequence[dict], path: str | Path, *, patient_id: s
     (3,) hand-load point or None, all in the model frame M (x anterior, y left, z superior), metres.
     """
     plt = _plt()
+    # deferred: matplotlib is only for figures
     from matplotlib.collections import LineCollection
     from matplotlib.ticker import MaxNLocator
 

@@ -25,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from lumbarload.atomic import atomic_path, write_text_atomic
 from lumbarload.landmarks.alignment import alignment_report
+from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.frames import world_to_voxel
 from lumbarload.landmarks.labels import VertebraLevel
 from lumbarload.landmarks.names import LandmarkName
@@ -147,8 +149,6 @@ def write_landmarks_json(lm: SpineLandmarks, path: str | Path) -> Path:
 
 def read_landmarks_json(path: str | Path) -> SpineLandmarks:
     """Read a ``landmarks.json`` written by :func:`write_landmarks_json` back into SpineLandmarks."""
-    from lumbarload.landmarks.errors import BadInputError
-
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -270,8 +270,6 @@ def write_masses_csv(masses: SegmentMasses, path: str | Path) -> Path:
 
 
 def _reformat(volume: NDArray, world_from_voxel: NDArray, origin: NDArray, u: NDArray, v: NDArray, nu: int, nv: int, step: float, order: int):
-    from scipy import ndimage
-
     a = np.arange(nu) * step
     b = np.arange(nv) * step
     pts = origin[None, None, :] + a[None, :, None] * u[None, None, :] + b[:, None, None] * v[None, None, :]
@@ -282,6 +280,7 @@ def _reformat(volume: NDArray, world_from_voxel: NDArray, origin: NDArray, u: ND
 
 def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Path:
     """Sagittal and coronal reformats through the spine (world mm, upright) with the landmarks, as PNG."""
+    # deferred: matplotlib is only for figures
     import matplotlib
 
     matplotlib.use("Agg")

@@ -54,8 +54,10 @@ def check_output_folder(out: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``lumbarload landmarks``; returns the exit code."""
+    # deferred: CLI start-up
     from lumbarload.landmarks.extract import extract_landmarks
     from lumbarload.landmarks.io import load_inputs, load_record
+    from lumbarload.landmarks.mass import compute_segment_masses
     from lumbarload.pipeline.landmark_outputs import write_landmark_outputs
 
     out = check_output_folder(args.out)
@@ -71,8 +73,6 @@ def run(args: argparse.Namespace) -> int:
     landmarks = extract_landmarks(images)
     masses = None
     if images.ct_hu is not None:
-        from lumbarload.landmarks.mass import compute_segment_masses
-
         masses = compute_segment_masses(images, landmarks, record=record, density_model=args.density_model)
     else:
         log.info("no CT given: geometry only, no masses.csv")
