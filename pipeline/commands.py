@@ -70,14 +70,14 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_validate)
 
 
+def _say(msg: str) -> None:
+    """Print a progress message on stderr."""
+    print(msg, file=sys.stderr, flush=True)
+
+
 def _progress(quiet: bool):
-    if quiet:
-        return None
-
-    def say(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
-
-    return say
+    """The progress callback of a subcommand: ``_say``, or None with ``--quiet``."""
+    return None if quiet else _say
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -145,11 +145,8 @@ def _validate(args: argparse.Namespace) -> int:
     from lumbarload.pipeline.validate import format_validation, run_validation
 
     try:
-        if args.posture_compliance_deg == 0.0:
-            result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures,
-                                    sigma_max_mpa=args.sigma_max_mpa)
-        else:
-            result = _validate_compliant(args)
+        result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures,
+                                sigma_max_mpa=args.sigma_max_mpa, posture_compliance_deg=args.posture_compliance_deg)
     except PatientFailure as exc:
         print(f"lumbarload validate: reference subject failed in stage {exc.stage}: {exc.error_class}: "
               f"{exc.message}", file=sys.stderr)
@@ -158,24 +155,3 @@ def _validate(args: argparse.Namespace) -> int:
     print(f"table and figure in {args.out}")
     return 0
 
-
-def _validate_compliant(args: argparse.Namespace):
-    """``run_validation`` with ``RunOptions.posture_compliance_deg`` (same files, same comparison)."""
-    # deferred: CLI start-up
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient
-    from lumbarload.pipeline.validate import (
-        compare_with_reference,
-        validation_case_names,
-        write_reference_subject,
-        write_validation,
-    )
-
-    out = Path(args.out)
-    inputs = write_reference_subject(out / "input")
-    options = RunOptions(load_cases=",".join(validation_case_names()), figures=not args.no_figures,
-                         sigma_max_mpa=args.sigma_max_mpa, posture_compliance_deg=args.posture_compliance_deg)
-    run_patient(inputs, out / "subject", options=options, progress=_progress(args.quiet))
-    result = compare_with_reference(read_table(out / "subject" / "loads.csv"))
-    write_validation(result, out, figure=not args.no_figures)
-    return result

@@ -603,8 +603,8 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
             x = np.asarray(sols[t].force_n)
             iters[b] = it + 1
             if not np.all(np.isfinite(x)):
-                # the penalised-reserve solve can fail on a case infeasible even with compliance (solvers
-                # finding P7): take the deviations of the minimal-L1-reserve LP instead
+                # the penalised-reserve solve can fail on a case infeasible even with compliance: take the
+                # deviations of the minimal-L1-reserve LP instead
                 x = analyse_feasibility(A_aug[t], tau_aug[t], optimizer.max_force_n, optimizer.row_names).force_n
                 log.info("posture compliance: %s: settling solve %s; minimal-reserve LP deviations used",
                          cases[b].name, sols[t].status)

@@ -1,6 +1,7 @@
 """Frozen per-load-case results of one patient, as the writers in ``pipeline.outputs`` consume them.
 
-Frames and signs: every vector of a joint is expressed in that joint's disc frame (DESIGN 4.5): x anterior,
+Frames and signs: every vector of a joint is expressed in that joint's disc frame (docs/architecture.md,
+"Joint loads"): x anterior,
 y left, z along the disc normal (bisector of the adjacent endplate normals, superior). SI units.
 """
 
@@ -25,7 +26,8 @@ class JointLoad:
     """Loads of one intervertebral joint in one load case (SI).
 
     ``compression_n`` > 0 compressive; ``ap_shear_n`` > 0 the upper vertebra pushed anteriorly;
-    ``lateral_shear_n`` > 0 the upper vertebra pushed to the left (posed disc frame, DESIGN 4.5).
+    ``lateral_shear_n`` > 0 the upper vertebra pushed to the left (posed disc frame, docs/architecture.md,
+    "Joint loads").
     ``net_moment_n_m``: moment about the joint centre of gravity and external loads acting on the chain
     above, in the posed disc frame (+y = flexing forward, +x = tipping to the right, +z = twisting left).
     ``*_moment_share``: share of the required moment (-net moment) on the solved axes carried by the

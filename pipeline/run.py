@@ -1,6 +1,6 @@
 """One patient end to end: CT + masks -> landmarks -> masses -> model -> load cases -> files.
 
-Stage chain (DESIGN 1), each a pure function of frozen dataclasses:
+Stage chain (docs/architecture.md, "Layout and data flow"), each a pure function of frozen dataclasses:
 ``load_inputs -> extract_landmarks -> compute_segment_masses -> build_model -> for each load case: pose ->
 inverse dynamics -> passive moments -> solve muscles -> joint loads`` (``pipeline.mechanics``), then the
 writers. A failure in a stage raises ``PatientFailure`` naming the stage; a load case the muscles cannot
@@ -401,19 +401,21 @@ def remove_stale_temporaries(out_dir: Path) -> list[Path]:
     return removed
 
 
+def _folder_size_mb(folder: Path) -> float:
+    """Total size of the files below ``folder``, MB (0 when it is not a folder)."""
+    if not folder.is_dir():
+        return 0.0
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) / 1e6
+
+
 def _no_space_error(out_dir: Path, tmp: Path, exc: OSError) -> OutputSpaceError:
     """The full-disk message: the folder, what was written, what is free and what to free."""
-    def size_mb(folder: Path) -> float:
-        if not folder.is_dir():
-            return 0.0
-        return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) / 1e6
-
-    written = size_mb(tmp)
+    written = _folder_size_mb(tmp)
     try:
         free = shutil.disk_usage(out_dir.parent).free / 1e6
     except OSError:
         free = float("nan")
-    need = max(2.0 * written, size_mb(out_dir), MIN_OUTPUT_SPACE_MB)
+    need = max(2.0 * written, _folder_size_mb(out_dir), MIN_OUTPUT_SPACE_MB)
     return OutputSpaceError(
         f"{out_dir.parent}: {exc.strerror or 'no space left'} while writing the outputs of {out_dir.name} "
         f"({written:.1f} MB written before the disk filled up, {free:.1f} MB free); nothing was changed in "
@@ -446,11 +448,11 @@ _HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
 def _small_pages() -> Iterator[None]:
     """Ask numpy not to advise transparent huge pages for new arrays during a run (restored afterwards).
 
-    A patient allocates several fresh 100-400 MB volumes; on this project's VM, the first touch of fresh
-    2 MB huge pages costs about 2.8 ms per MB of kernel time (measured: 1.1 s for a 400 MB array in a new
-    process, 0.13 s with 4 kB pages), which made 1.8 s of the 512 x 512 x 400 run's 3.6 s system time; later
-    runs in the same process reuse freed huge pages and gain nothing either way. Memory advice only: no value
-    changes. An explicit ``NUMPY_MADVISE_HUGEPAGE`` in the environment is respected.
+    A patient allocates several fresh 100-400 MB volumes; the first touch of fresh 2 MB huge pages costs
+    kernel time (about 2.8 ms per MB on a small VM: 1.1 s for a 400 MB array, 0.13 s with 4 kB pages), about
+    half of a large CT's system time. Later runs in the same process reuse freed huge pages and gain nothing
+    either way. Memory advice only: no value changes. An explicit ``NUMPY_MADVISE_HUGEPAGE`` in the
+    environment is respected.
     """
     setter = getattr(getattr(getattr(np, "_core", None), "multiarray", None), "_set_madvise_hugepage", None)
     if setter is None or _HUGEPAGE_ENV in os.environ:

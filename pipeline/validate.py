@@ -1,8 +1,7 @@
 """In-vivo validation: the catalogue cases with a reference measurement, on a reference subject.
 
-The reference data (``pipeline/data/invivo_reference.csv``) are the rows of
-``shared/data/invivo/measurements_and_effect_sizes.csv`` the project uses: Wilke et al. 1999 (Spine 24:755)
-intradiscal pressure at L4-L5 in one male volunteer (45 y, 70 kg), exact abstract values in MPa, and the
+The reference data (``pipeline/data/invivo_reference.csv``, one row per measurement with its citation) are
+Wilke et al. 1999 (Spine 24:755) intradiscal pressure at L4-L5 in one male volunteer (45 y, 70 kg), exact abstract values in MPa, and the
 same trial's postures as percent of relaxed standing read from a published figure (Wilke et al. 2001, Clin
 Biomech 16 Suppl 1:S111, as plotted in the AnyBody AMMR validation). Intradiscal pressure is proportional
 to disc compression (Nachemson), so predictions are compared as compression at L4/L5 normalised to standing,
@@ -296,15 +295,18 @@ def run_validation(
     voxel_mm: float | None = None,
     figures: bool = True,
     sigma_max_mpa: float = 1.0,
+    posture_compliance_deg: float = 0.0,
 ) -> ValidationResult:
     """Run the reference subject (default phantom scaled to the Wilke volunteer) and compare.
 
     Writes the subject's inputs to ``out_dir/input``, its run to ``out_dir/subject`` and the comparison to
     ``out_dir``. ``voxel_mm`` coarsens the phantom (tests); None keeps the phantom default.
+    ``posture_compliance_deg``: ``RunOptions.posture_compliance_deg`` of the run (0 = prescribed kinematics).
     """
     out_dir = Path(out_dir)
     inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)
-    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa)
+    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa,
+                         posture_compliance_deg=posture_compliance_deg)
     run_patient(inputs, out_dir / "subject", options=options, progress=progress)
     loads = read_table(out_dir / "subject" / "loads.csv")
     result = compare_with_reference(loads)

@@ -178,7 +178,7 @@ def test_projection_onto_bounded_zero_sum_set():
 
 
 def test_failed_settling_solve_falls_back_to_the_minimal_reserve_lp(patient, monkeypatch):
-    """A failing penalised solve of the augmented problem (solvers finding P7) still gives valid deviations."""
+    """A failing penalised solve of the augmented problem still gives valid deviations."""
     from lumbarload import solvers
     from lumbarload.pipeline.mechanics import COMPLIANCE_SUM_ROW
 
