@@ -147,6 +147,11 @@ def write_landmarks_json(lm: SpineLandmarks, path: str | Path) -> Path:
     return write_text_atomic(path, json.dumps(landmarks_document(lm), indent=1, allow_nan=False) + "\n")
 
 
+def _float_or_nan(v) -> float:
+    """A JSON number as float; null (a measure that could not be computed) as NaN."""
+    return float("nan") if v is None else float(v)
+
+
 def read_landmarks_json(path: str | Path) -> SpineLandmarks:
     """Read a ``landmarks.json`` written by :func:`write_landmarks_json` back into SpineLandmarks."""
     path = Path(path)
@@ -170,14 +175,10 @@ def read_landmarks_json(path: str | Path) -> SpineLandmarks:
         for j in doc["joints"]
     )
     a = doc["alignment"]
-
-    def req(v):
-        return float("nan") if v is None else float(v)
-
     alignment = Alignment(
-        lordosis_l1_s1_deg=req(a["lordosis_l1_s1_deg"]),
-        sacral_slope_deg=req(a["sacral_slope_deg"]),
-        cobb_deg=req(a["cobb_deg"]),
+        lordosis_l1_s1_deg=_float_or_nan(a["lordosis_l1_s1_deg"]),
+        sacral_slope_deg=_float_or_nan(a["sacral_slope_deg"]),
+        cobb_deg=_float_or_nan(a["cobb_deg"]),
         kyphosis_deg=a["kyphosis_deg"],
         pelvic_incidence_deg=a["pelvic_incidence_deg"],
     )
@@ -338,9 +339,11 @@ def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Pa
 
 
 def write_landmark_outputs(
-    out_dir: str | Path, lm: SpineLandmarks, images: CaseImages, masses: SegmentMasses | None = None
+    out_dir: str | Path, lm: SpineLandmarks, images: CaseImages, masses: SegmentMasses | None = None, *,
+    figures: bool = True,
 ) -> dict[str, Path]:
-    """Write every output of the ``landmarks`` command into ``out_dir``; returns {role: path}."""
+    """Write every output of the ``landmarks`` command into ``out_dir`` (qc.png only with ``figures``);
+    returns {role: path}."""
     out = Path(out_dir)
     written = {
         "landmarks": write_landmarks_json(lm, out / OUTPUT_NAMES["landmarks"]),
@@ -349,5 +352,6 @@ def write_landmark_outputs(
     }
     if masses is not None:
         written["masses"] = write_masses_csv(masses, out / OUTPUT_NAMES["masses"])
-    written["qc"] = write_qc_png(lm, images, out / OUTPUT_NAMES["qc"])
+    if figures:
+        written["qc"] = write_qc_png(lm, images, out / OUTPUT_NAMES["qc"])
     return written

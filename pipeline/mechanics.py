@@ -559,6 +559,20 @@ def compliance_optimizer(pcsa_mm2, max_force_n, rows: Sequence[str], criterion: 
     )
 
 
+def _linearised_compliance_problem(prepare: Callable, case, joints: Sequence[str], dev_deg: NDArray[np.float64],
+                                   n_rows: int) -> tuple[NDArray, NDArray]:
+    """``compliance_problem`` of one case at the flexion deviations ``dev_deg`` (deg) of ``joints``: ``tau``
+    and its tangent d tau / d D by forward differences of step ``COMPLIANCE_FD_STEP_DEG`` (N m per deg)."""
+    h = COMPLIANCE_FD_STEP_DEG
+    base = prepare(case, dict(zip(joints, dev_deg, strict=True)))
+    jac = np.empty((n_rows, len(joints)))
+    for k in range(len(joints)):
+        step = dev_deg.copy()
+        step[k] += h
+        jac[:, k] = (prepare(case, dict(zip(joints, step, strict=True))).tau_n_m - base.tau_n_m) / h
+    return compliance_problem(base.arms_m, base.tau_n_m, jac, dev_deg)
+
+
 def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Sequence[str], pcsa_mm2, max_force_n,
                     criterion: str, bound_deg: float, *, progress=None) -> list[SettledPosture]:
     """Posture compliance: per-level flexion deviations where muscles and passive tissues balance.
@@ -583,7 +597,6 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
     done = np.zeros(B, dtype=bool)
     iters = np.zeros(B, dtype=int)
     last = np.full(B, np.inf)
-    h = COMPLIANCE_FD_STEP_DEG
     for it in range(COMPLIANCE_MAX_ITER):
         todo = np.flatnonzero(~done)
         if todo.size == 0:
@@ -591,13 +604,7 @@ def settle_postures(prepare: Callable, cases, joints: Sequence[str], rows: Seque
         A_aug = np.zeros((todo.size, m + 1, n + 2 * nj))
         tau_aug = np.zeros((todo.size, m + 1))
         for t, b in enumerate(todo):
-            base = prepare(cases[b], dict(zip(cj, dev[b], strict=True)))
-            jac = np.empty((m, nj))
-            for k in range(nj):
-                step = dev[b].copy()
-                step[k] += h
-                jac[:, k] = (prepare(cases[b], dict(zip(cj, step, strict=True))).tau_n_m - base.tau_n_m) / h
-            A_aug[t], tau_aug[t] = compliance_problem(base.arms_m, base.tau_n_m, jac, dev[b])
+            A_aug[t], tau_aug[t] = _linearised_compliance_problem(prepare, cases[b], cj, dev[b], m)
         sols = optimizer.solve_batch(A_aug, tau_aug, reserve=True, on_infeasible="return")
         for t, b in enumerate(todo):
             x = np.asarray(sols[t].force_n)

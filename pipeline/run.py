@@ -53,10 +53,10 @@ from lumbarload.landmarks.mass import compute_segment_masses
 from lumbarload.landmarks.types import PatientRecord
 from lumbarload.musclemodel.transitional import model_anatomy
 from lumbarload.phantom import write_default_phantom
-from lumbarload.pipeline import landmark_outputs
 from lumbarload.pipeline.figures import plot_loads, plot_postures
 from lumbarload.pipeline.generic import write_scaled_phantom
 from lumbarload.pipeline.inputs import PatientInputs, inputs_from_phantom_files
+from lumbarload.pipeline.landmark_outputs import write_landmark_outputs
 from lumbarload.pipeline.loadcases import load_case_to_dict, select_load_cases
 from lumbarload.pipeline.mechanics import (
     LEVELS,
@@ -282,6 +282,16 @@ def build_patient_model(
             # the sacrum; the results are renamed back to the patient's levels before writing
             model_lm, model_masses, level_map = model_anatomy(landmarks, masses)
             model = build_patient_spine_model(images, model_lm, model_masses, options)
+    extras: dict[str, object] = {"parameters": _run_parameters(options, model, level_map)}
+    if level_map is not None and not level_map.is_identity:
+        extras.update(level_map=level_map, model_landmarks=model_lm, model_masses=model_masses)
+    return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model,
+                        flags=_model_flags(images, landmarks, masses, model, level_map), extras=extras)
+
+
+def _model_flags(images, landmarks, masses, model, level_map) -> tuple[str, ...]:
+    """The flags of the stages before the load cases, each once, in stage order; the model chain's flags
+    name the model's levels when they differ from the patient's."""
     flags = [*images.flags, *landmarks.flags, *masses.flags]
     if level_map is not None:
         flags += list(level_map.flags)
@@ -290,19 +300,22 @@ def build_patient_model(
         if level_map is not None and not level_map.is_identity:
             chain_flags = [f"model chain (model level names): {f}" for f in chain_flags]
         flags += chain_flags
+    return tuple(dict.fromkeys(flags))
+
+
+def _run_parameters(options: RunOptions, model, level_map) -> dict:
+    """``parameters`` of provenance.json: the run options that shape the model, the model's metadata, and
+    for a transitional spine the patient's name of each model joint."""
     params = {"sigma_max_mpa": options.sigma_max_mpa, "density_model": options.density_model,
               "criterion": options.criterion}
     if model is not None:
         params["model"] = {k: v for k, v in model.metadata.items() if k != "chain_flags"}
-    extras: dict[str, object] = {"parameters": params}
     if level_map is not None and not level_map.is_identity:
         params["patient_levels"] = {j: level_map.patient_joint(j) for j in LEVELS}
         model_params = params.get("model", {})
         if isinstance(model_params.get("realignment_top_level"), str):
             model_params["realignment_top_level"] = level_map.patient_joint(model_params["realignment_top_level"])
-        extras.update(level_map=level_map, model_landmarks=model_lm, model_masses=model_masses)
-    return PatientModel(images=images, landmarks=landmarks, masses=masses, model=model,
-                        flags=tuple(dict.fromkeys(flags)), extras=extras)
+    return params
 
 
 def patient_level_results(results, level_map) -> tuple:
@@ -537,18 +550,12 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
 
 
 def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start) -> tuple[str, ...]:
+    """Every output file of a patient into the folder ``tmp``, provenance.json last; returns the run's flags."""
     write_result_tables(tmp, inputs.patient_id, results, patient_levels(pm))
     flags = list(pm.flags)
     flags += [f"{r.load_case.name}: {r.status}: {r.message}" for r in results if not r.ok]
     if pm.landmarks is not None:
-        if options.figures:
-            landmark_outputs.write_landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses)
-        else:
-            lo = landmark_outputs
-            lo.write_landmarks_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["landmarks"])
-            lo.write_markups_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["markups"])
-            lo.write_alignment_json(pm.landmarks, tmp / lo.OUTPUT_NAMES["alignment"])
-            lo.write_masses_csv(pm.masses, tmp / lo.OUTPUT_NAMES["masses"])
+        write_landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses, figures=options.figures)
     if pm.model is not None:
         write_model_files(tmp, pm.model)
     if options.figures and pm.model is not None:
