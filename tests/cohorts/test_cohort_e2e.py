@@ -39,7 +39,7 @@ from lumbarload.cohorts.manifest import read_manifest
 from lumbarload.cohorts.runner import run_cohort
 from lumbarload.landmarks.labels import VertebraLevel
 from lumbarload.pipeline.mechanics import FORCE_STATUSES
-from lumbarload.pipeline.run import STAGES
+from lumbarload.pipeline.stages import STAGES
 
 REPO = Path(__file__).resolve().parents[2]
 LOAD_CASES = "standing,standing_10kg"

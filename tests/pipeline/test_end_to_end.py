@@ -277,8 +277,8 @@ def test_three_mask_conventions_give_identical_loads(symmetric_phantom, tmp_path
     the model (PCSA individualisation, hip centres, rib tips), so they are compared separately
     (``test_three_mask_conventions_with_their_full_content``).
     """
-    pytest.importorskip("lumbarload.landmarks.subregions", reason="derived subregions (landmarks engineer) not landed yet")
-    from lumbarload.pipeline.run import PatientInputs, RunOptions, run_patient
+    from lumbarload.pipeline.inputs import PatientInputs
+    from lumbarload.pipeline.run import RunOptions, run_patient
 
     folder, multi = _vertebrae_only(symmetric_phantom, tmp_path / "ts")
     opts = RunOptions(load_cases="standing,flexion_10", figures=False)
