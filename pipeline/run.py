@@ -17,8 +17,9 @@ Per-patient atomicity: everything is written into a temporary sibling folder whi
 written last and holds ``input_fingerprint``; ``is_complete(out_dir, fingerprint)`` tells a resume whether
 the folder is a finished run of the same inputs and parameters.
 
-The stage timer, the stage names and ``PatientFailure`` are in ``pipeline.stages``; ``PatientInputs`` is
-in ``pipeline.inputs``.
+``run --generic`` builds the model on the default phantom scaled to the patient (``generic_patient_model``;
+the scaling is ``pipeline.generic``). The stage timer, the stage names and ``PatientFailure`` are in
+``pipeline.stages``; ``PatientInputs`` is in ``pipeline.inputs``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ from lumbarload.landmarks.mass import compute_segment_masses
 from lumbarload.landmarks.types import PatientRecord
 from lumbarload.musclemodel.transitional import model_anatomy
 from lumbarload.phantom import write_default_phantom
+from lumbarload.pipeline.criteria import DEFAULT_CRITERION
 from lumbarload.pipeline.figures import plot_loads, plot_postures
 from lumbarload.pipeline.generic import write_scaled_phantom
 from lumbarload.pipeline.inputs import PatientInputs, inputs_from_phantom_files
@@ -96,7 +98,7 @@ class RunOptions:
     density_model: str = "lerchl"
     generic: bool = False
     figures: bool = True
-    criterion: str = "cubic"
+    criterion: str = DEFAULT_CRITERION  # one of pipeline.criteria.CRITERIA
     generic_voxel_mm: float | None = None  # voxel size of the generic phantom (None: phantom default 1.5 mm)
     individualise_muscles: bool = True  # scale ES/psoas PCSA by the CT cross-sections when the masks exist
     reserve_actuators: bool = True  # infeasible cases: penalised reserve moments, reported per level
