@@ -104,28 +104,7 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         raise ValidationError(
             "validation", f"no positive standing compression at {level}", "include the 'standing' case"
         )
-    rows = []
-    for _, r in ref.iterrows():
-        if r["load_case"] not in at.index:
-            continue
-        pred = 100.0 * float(at[r["load_case"]]) / float(at[STANDING_CASE])
-        meas = float(r["value"])
-        rows.append(
-            {
-                "load_case": r["load_case"],
-                "case_reference": r["case_reference"],
-                "activity": r["activity"],
-                "measured_pct": meas,
-                "predicted_pct": pred,
-                "deviation_pct": 100.0 * (pred - meas) / meas,
-                "solver_status": at_level["solver_status"].get(r["load_case"], "")
-                if "solver_status" in at_level else "",
-                "reserve_moment_Nm": _largest_reserve(loads, r["load_case"]),
-                "confidence": r["confidence"],
-                "study": r["study"],
-            }
-        )
-    table = pd.DataFrame(rows)
+    table = pd.DataFrame(_comparison_rows(loads, ref, at_level))
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
     if "solver_status" in at_level:
@@ -155,6 +134,34 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         worst_case_muscles_only=worst_mus,
         reserve_cases=tuple(reserve["load_case"]),
     )
+
+
+def _comparison_rows(loads, ref, at_level) -> list[dict]:
+    """One row per reference measurement whose case is in ``at_level`` (the loads at the validation level,
+    indexed by load case): measured and predicted % of standing, the deviation, status and largest reserve."""
+    at = at_level["compression_N"]
+    rows = []
+    for _, r in ref.iterrows():
+        if r["load_case"] not in at.index:
+            continue
+        pred = 100.0 * float(at[r["load_case"]]) / float(at[STANDING_CASE])
+        meas = float(r["value"])
+        rows.append(
+            {
+                "load_case": r["load_case"],
+                "case_reference": r["case_reference"],
+                "activity": r["activity"],
+                "measured_pct": meas,
+                "predicted_pct": pred,
+                "deviation_pct": 100.0 * (pred - meas) / meas,
+                "solver_status": at_level["solver_status"].get(r["load_case"], "")
+                if "solver_status" in at_level else "",
+                "reserve_moment_Nm": _largest_reserve(loads, r["load_case"]),
+                "confidence": r["confidence"],
+                "study": r["study"],
+            }
+        )
+    return rows
 
 
 def _largest_reserve(loads, case: str) -> float:
