@@ -22,6 +22,7 @@ def _plt():
     import matplotlib
 
     matplotlib.use("Agg", force=False)
+    # deferred: matplotlib is only for figures; pyplot once the Agg backend is set
     import matplotlib.pyplot as plt
 
     return plt

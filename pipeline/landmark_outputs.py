@@ -285,6 +285,7 @@ def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Pa
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: matplotlib is only for figures; pyplot once the Agg backend is set
     import matplotlib.pyplot as plt
 
     pts = np.array([p.position_mm for p in lm.points if not p.is_fallback])
