@@ -6,14 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP, DEFAULT_CRITERION
+
 DEFAULT_OUTPUT = Path("lumbarload-output")
-#: Muscle-force criteria of ``--criterion`` (``RunOptions.criterion``): the ones ``pipeline.mechanics`` builds
-#: from ``solvers.Criterion`` (sum of cubed stresses, sum of squared stresses, min-max activation). Kept here,
-#: light to import, for the parsers of ``run`` and ``cohort``; a test checks it against ``pipeline.mechanics``.
-CRITERIA: tuple[str, ...] = ("cubic", "squares", "minmax")
-DEFAULT_CRITERION = "cubic"
-CRITERION_HELP = ("muscle-force criterion of the static optimisation: cubic = sum (F/PCSA)^3 (Lerchl 2022, "
-                  "default), squares = sum (F/PCSA)^2, minmax = least maximal activation")
 
 
 def register(subparsers) -> None:
@@ -74,19 +70,22 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_validate)
 
 
+def _say(msg: str) -> None:
+    """Print a progress message on stderr."""
+    print(msg, file=sys.stderr, flush=True)
+
+
 def _progress(quiet: bool):
-    if quiet:
-        return None
-
-    def say(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
-
-    return say
+    """The progress callback of a subcommand: ``_say``, or None with ``--quiet``."""
+    return None if quiet else _say
 
 
 def _run(args: argparse.Namespace) -> int:
-    from lumbarload.landmarks.errors import BadInputError
-    from lumbarload.pipeline.run import PatientFailure, PatientInputs, RunOptions, default_inputs, run_patient
+    # deferred: CLI start-up
+    from lumbarload.pipeline.inputs import PatientInputs
+    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
+    from lumbarload.pipeline.run import RunOptions, default_inputs, run_patient
+    from lumbarload.pipeline.stages import PatientFailure
 
     say = _progress(args.quiet)
     if args.masks is None:
@@ -120,8 +119,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"lumbarload run: {pid} failed in stage {exc.stage}: {exc.error_class}: {exc.message}",
               file=sys.stderr)
         return exc.exit_code
-    from lumbarload.pipeline.mechanics import FORCE_STATUSES, RESERVE_STATUS
-
     failed = [k for k, v in result.statuses.items() if v not in FORCE_STATUSES]
     reserve = [k for k, v in result.statuses.items() if v == RESERVE_STATUS]
     print(f"{pid}: {result.n_load_cases - len(failed)}/{result.n_load_cases} load cases solved; "
@@ -135,6 +132,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _loadcases(args: argparse.Namespace) -> int:
+    # deferred: CLI start-up
     from lumbarload.pipeline.loadcases import format_catalogue, select_load_cases
 
     print(format_catalogue(select_load_cases(args.load_cases)))
@@ -142,15 +140,13 @@ def _loadcases(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from lumbarload.pipeline.run import PatientFailure
+    # deferred: CLI start-up
+    from lumbarload.pipeline.stages import PatientFailure
     from lumbarload.pipeline.validate import format_validation, run_validation
 
     try:
-        if args.posture_compliance_deg == 0.0:
-            result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures,
-                                    sigma_max_mpa=args.sigma_max_mpa)
-        else:
-            result = _validate_compliant(args)
+        result = run_validation(args.out, progress=_progress(args.quiet), figures=not args.no_figures,
+                                sigma_max_mpa=args.sigma_max_mpa, posture_compliance_deg=args.posture_compliance_deg)
     except PatientFailure as exc:
         print(f"lumbarload validate: reference subject failed in stage {exc.stage}: {exc.error_class}: "
               f"{exc.message}", file=sys.stderr)
@@ -159,18 +155,3 @@ def _validate(args: argparse.Namespace) -> int:
     print(f"table and figure in {args.out}")
     return 0
 
-
-def _validate_compliant(args: argparse.Namespace):
-    """``run_validation`` with ``RunOptions.posture_compliance_deg`` (same files, same comparison)."""
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
-    from lumbarload.pipeline.validate import compare_with_reference, validation_case_names, write_validation
-
-    out = Path(args.out)
-    inputs = write_reference_subject(out / "input")
-    options = RunOptions(load_cases=",".join(validation_case_names()), figures=not args.no_figures,
-                         sigma_max_mpa=args.sigma_max_mpa, posture_compliance_deg=args.posture_compliance_deg)
-    run_patient(inputs, out / "subject", options=options, progress=_progress(args.quiet))
-    result = compare_with_reference(read_table(out / "subject" / "loads.csv"))
-    write_validation(result, out, figure=not args.no_figures)
-    return result

@@ -25,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from lumbarload.atomic import atomic_path, write_text_atomic
 from lumbarload.landmarks.alignment import alignment_report
+from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.frames import world_to_voxel
 from lumbarload.landmarks.labels import VertebraLevel
 from lumbarload.landmarks.names import LandmarkName
@@ -145,10 +147,13 @@ def write_landmarks_json(lm: SpineLandmarks, path: str | Path) -> Path:
     return write_text_atomic(path, json.dumps(landmarks_document(lm), indent=1, allow_nan=False) + "\n")
 
 
+def _float_or_nan(v) -> float:
+    """A JSON number as float; null (a measure that could not be computed) as NaN."""
+    return float("nan") if v is None else float(v)
+
+
 def read_landmarks_json(path: str | Path) -> SpineLandmarks:
     """Read a ``landmarks.json`` written by :func:`write_landmarks_json` back into SpineLandmarks."""
-    from lumbarload.landmarks.errors import BadInputError
-
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -170,14 +175,10 @@ def read_landmarks_json(path: str | Path) -> SpineLandmarks:
         for j in doc["joints"]
     )
     a = doc["alignment"]
-
-    def req(v):
-        return float("nan") if v is None else float(v)
-
     alignment = Alignment(
-        lordosis_l1_s1_deg=req(a["lordosis_l1_s1_deg"]),
-        sacral_slope_deg=req(a["sacral_slope_deg"]),
-        cobb_deg=req(a["cobb_deg"]),
+        lordosis_l1_s1_deg=_float_or_nan(a["lordosis_l1_s1_deg"]),
+        sacral_slope_deg=_float_or_nan(a["sacral_slope_deg"]),
+        cobb_deg=_float_or_nan(a["cobb_deg"]),
         kyphosis_deg=a["kyphosis_deg"],
         pelvic_incidence_deg=a["pelvic_incidence_deg"],
     )
@@ -270,8 +271,6 @@ def write_masses_csv(masses: SegmentMasses, path: str | Path) -> Path:
 
 
 def _reformat(volume: NDArray, world_from_voxel: NDArray, origin: NDArray, u: NDArray, v: NDArray, nu: int, nv: int, step: float, order: int):
-    from scipy import ndimage
-
     a = np.arange(nu) * step
     b = np.arange(nv) * step
     pts = origin[None, None, :] + a[None, :, None] * u[None, None, :] + b[:, None, None] * v[None, None, :]
@@ -282,9 +281,11 @@ def _reformat(volume: NDArray, world_from_voxel: NDArray, origin: NDArray, u: ND
 
 def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Path:
     """Sagittal and coronal reformats through the spine (world mm, upright) with the landmarks, as PNG."""
+    # deferred: matplotlib is only for figures
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: matplotlib is only for figures; pyplot once the Agg backend is set
     import matplotlib.pyplot as plt
 
     pts = np.array([p.position_mm for p in lm.points if not p.is_fallback])
@@ -339,9 +340,11 @@ def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Pa
 
 
 def write_landmark_outputs(
-    out_dir: str | Path, lm: SpineLandmarks, images: CaseImages, masses: SegmentMasses | None = None
+    out_dir: str | Path, lm: SpineLandmarks, images: CaseImages, masses: SegmentMasses | None = None, *,
+    figures: bool = True,
 ) -> dict[str, Path]:
-    """Write every output of the ``landmarks`` command into ``out_dir``; returns {role: path}."""
+    """Write every output of the ``landmarks`` command into ``out_dir`` (qc.png only with ``figures``);
+    returns {role: path}."""
     out = Path(out_dir)
     written = {
         "landmarks": write_landmarks_json(lm, out / OUTPUT_NAMES["landmarks"]),
@@ -350,5 +353,6 @@ def write_landmark_outputs(
     }
     if masses is not None:
         written["masses"] = write_masses_csv(masses, out / OUTPUT_NAMES["masses"])
-    written["qc"] = write_qc_png(lm, images, out / OUTPUT_NAMES["qc"])
+    if figures:
+        written["qc"] = write_qc_png(lm, images, out / OUTPUT_NAMES["qc"])
     return written

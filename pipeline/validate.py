@@ -1,8 +1,7 @@
 """In-vivo validation: the catalogue cases with a reference measurement, on a reference subject.
 
-The reference data (``pipeline/data/invivo_reference.csv``) are the rows of
-``shared/data/invivo/measurements_and_effect_sizes.csv`` the project uses: Wilke et al. 1999 (Spine 24:755)
-intradiscal pressure at L4-L5 in one male volunteer (45 y, 70 kg), exact abstract values in MPa, and the
+The reference data (``pipeline/data/invivo_reference.csv``, one row per measurement with its citation) are
+Wilke et al. 1999 (Spine 24:755) intradiscal pressure at L4-L5 in one male volunteer (45 y, 70 kg), exact abstract values in MPa, and the
 same trial's postures as percent of relaxed standing read from a published figure (Wilke et al. 2001, Clin
 Biomech 16 Suppl 1:S111, as plotted in the AnyBody AMMR validation). Intradiscal pressure is proportional
 to disc compression (Nachemson), so predictions are compared as compression at L4/L5 normalised to standing,
@@ -19,8 +18,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
+from lumbarload.atomic import strict_json, write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.figures import plot_validation
+from lumbarload.pipeline.generic import write_scaled_phantom
+from lumbarload.pipeline.inputs import PatientInputs
+from lumbarload.pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
+from lumbarload.pipeline.outputs import format_table, read_table
+from lumbarload.pipeline.run import RunOptions, run_patient
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +48,6 @@ class ValidationError(BadInputError):
 
 def load_reference(path: str | Path | None = None):
     """The bundled reference rows as a pandas DataFrame (one row per measurement, with citations)."""
-    import pandas as pd
 
     return pd.read_csv(REFERENCE_FILE if path is None else path)
 
@@ -89,7 +95,6 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         Reference DataFrame (default: the bundled file); rows with measure ``ratio_to_standing_pct``
         whose ``load_case`` is in ``loads`` are compared.
     """
-    import pandas as pd
 
     ref = load_reference() if reference is None else reference
     ref = ref[ref["measure"] == RATIO_MEASURE]
@@ -99,32 +104,9 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         raise ValidationError(
             "validation", f"no positive standing compression at {level}", "include the 'standing' case"
         )
-    rows = []
-    for _, r in ref.iterrows():
-        if r["load_case"] not in at.index:
-            continue
-        pred = 100.0 * float(at[r["load_case"]]) / float(at[STANDING_CASE])
-        meas = float(r["value"])
-        rows.append(
-            {
-                "load_case": r["load_case"],
-                "case_reference": r["case_reference"],
-                "activity": r["activity"],
-                "measured_pct": meas,
-                "predicted_pct": pred,
-                "deviation_pct": 100.0 * (pred - meas) / meas,
-                "solver_status": at_level["solver_status"].get(r["load_case"], "")
-                if "solver_status" in at_level else "",
-                "reserve_moment_Nm": _largest_reserve(loads, r["load_case"]),
-                "confidence": r["confidence"],
-                "study": r["study"],
-            }
-        )
-    table = pd.DataFrame(rows)
+    table = pd.DataFrame(_comparison_rows(loads, ref, at_level))
     if len(table) < 3:
         raise ValidationError("validation", f"only {len(table)} cases match reference rows", "run more cases")
-    from lumbarload.pipeline.mechanics import RESERVE_STATUS, SOLVED_STATUSES
-
     if "solver_status" in at_level:
         table["muscles_only"] = table["solver_status"].isin(SOLVED_STATUSES)
     else:  # a table without statuses: muscle-only unless a reserve is reported
@@ -152,6 +134,34 @@ def compare_with_reference(loads, reference=None, *, level: str = VALIDATION_LEV
         worst_case_muscles_only=worst_mus,
         reserve_cases=tuple(reserve["load_case"]),
     )
+
+
+def _comparison_rows(loads, ref, at_level) -> list[dict]:
+    """One row per reference measurement whose case is in ``at_level`` (the loads at the validation level,
+    indexed by load case): measured and predicted % of standing, the deviation, status and largest reserve."""
+    at = at_level["compression_N"]
+    rows = []
+    for _, r in ref.iterrows():
+        if r["load_case"] not in at.index:
+            continue
+        pred = 100.0 * float(at[r["load_case"]]) / float(at[STANDING_CASE])
+        meas = float(r["value"])
+        rows.append(
+            {
+                "load_case": r["load_case"],
+                "case_reference": r["case_reference"],
+                "activity": r["activity"],
+                "measured_pct": meas,
+                "predicted_pct": pred,
+                "deviation_pct": 100.0 * (pred - meas) / meas,
+                "solver_status": at_level["solver_status"].get(r["load_case"], "")
+                if "solver_status" in at_level else "",
+                "reserve_moment_Nm": _largest_reserve(loads, r["load_case"]),
+                "confidence": r["confidence"],
+                "study": r["study"],
+            }
+        )
+    return rows
 
 
 def _largest_reserve(loads, case: str) -> float:
@@ -217,9 +227,6 @@ def format_validation(result: ValidationResult) -> str:
 
 def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: bool = True) -> dict[str, Path]:
     """Write validation.csv, validation.json and (optionally) validation.png into ``out_dir``."""
-    from lumbarload.atomic import strict_json, write_text_atomic
-    from lumbarload.pipeline.outputs import format_table
-
     out_dir = Path(out_dir)
     cols = (
         ("load_case", "s"),
@@ -264,10 +271,20 @@ def write_validation(result: ValidationResult, out_dir: str | Path, *, figure: b
     # JSON has no NaN: an undefined statistic (e.g. r over fewer than 3 cases) is written as null
     written["validation.json"] = write_text_atomic(out_dir / "validation.json", strict_json(summary, sort_keys=True))
     if figure:
-        from lumbarload.pipeline.figures import plot_validation
-
         written["validation.png"] = plot_validation(result, out_dir / "validation.png")
     return written
+
+
+def write_reference_subject(input_dir: str | Path, *, voxel_mm: float | None = None) -> PatientInputs:
+    """The validation subject: the default phantom scaled to the Wilke 1999 volunteer (male, 70 kg)."""
+    return write_scaled_phantom(
+        input_dir,
+        patient_id="wilke_reference",
+        sex=REFERENCE_SUBJECT["sex"],
+        height_m=REFERENCE_SUBJECT["height_m"],
+        body_mass_kg=REFERENCE_SUBJECT["body_mass_kg"],
+        voxel_mm=voxel_mm,
+    )
 
 
 def validation_case_names(reference=None) -> tuple[str, ...]:
@@ -285,18 +302,18 @@ def run_validation(
     voxel_mm: float | None = None,
     figures: bool = True,
     sigma_max_mpa: float = 1.0,
+    posture_compliance_deg: float = 0.0,
 ) -> ValidationResult:
     """Run the reference subject (default phantom scaled to the Wilke volunteer) and compare.
 
     Writes the subject's inputs to ``out_dir/input``, its run to ``out_dir/subject`` and the comparison to
     ``out_dir``. ``voxel_mm`` coarsens the phantom (tests); None keeps the phantom default.
+    ``posture_compliance_deg``: ``RunOptions.posture_compliance_deg`` of the run (0 = prescribed kinematics).
     """
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient, write_reference_subject
-
     out_dir = Path(out_dir)
     inputs = write_reference_subject(out_dir / "input", voxel_mm=voxel_mm)
-    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa)
+    options = RunOptions(load_cases=",".join(validation_case_names()), figures=figures, sigma_max_mpa=sigma_max_mpa,
+                         posture_compliance_deg=posture_compliance_deg)
     run_patient(inputs, out_dir / "subject", options=options, progress=progress)
     loads = read_table(out_dir / "subject" / "loads.csv")
     result = compare_with_reference(loads)
