@@ -1,7 +1,9 @@
 """lumbarload: patient-specific lumbar disc loads from CT and vertebra segmentations.
 
-This package holds only the command-line shell; the work lives in the stage packages
-``landmarks``, ``musclemodel``, ``solvers``, ``pipeline``, ``cohorts`` and ``diagnosis``.
+The one installed name. Its own modules are the shell: the console script (``lumbarload.cli``) and atomic
+file writes (``lumbarload.atomic``). The stages are its subpackages ``lumbarload.landmarks``,
+``lumbarload.phantom``, ``lumbarload.musclemodel``, ``lumbarload.solvers``, ``lumbarload.pipeline``,
+``lumbarload.cohorts`` and ``lumbarload.diagnosis`` (folders at the repository root; docs/architecture.md).
 """
 
 __version__ = "0.1.0"
