@@ -39,9 +39,10 @@ import numpy as np
 import pandas as pd
 
 from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.cohorts.layout import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR, failure_path, patient_dir
 from lumbarload.cohorts.manifest import RECORD_COLUMNS, Manifest
-from lumbarload.cohorts.runner import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.run import resolve_record
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +115,7 @@ def complete_patient_ids(out_dir: Path, patient_ids: Sequence[str] | None = None
         for pid in patient_ids
         if (root / pid / COMPLETE_MARKER).is_file()
         and (root / pid / LOADS_FILE).is_file()
-        and not (out_dir / FAILURES_DIR / f"{pid}.json").exists()
+        and not failure_path(out_dir, pid).exists()
     ]
 
 
@@ -225,8 +226,6 @@ def _resolved_record(entry) -> dict[str, object]:
     values = entry.record_values()
     if entry.inputs.record is None:
         return values
-    from lumbarload.pipeline.run import resolve_record
-
     try:
         rec = resolve_record(entry.inputs)
     except BadInputError as exc:
@@ -243,7 +242,7 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
     schema: tuple[str, ...] | None = None
     schema_owner = ""
     for pid in ids:
-        folder = out_dir / PATIENTS_DIR / pid
+        folder = patient_dir(out_dir, pid)
         df = pd.read_csv(
             folder / LOADS_FILE, comment="#", dtype={"patient_id": str, "load_case": str, "level": str}
         )
@@ -382,6 +381,8 @@ def collect_failures(out_dir: Path, manifest: Manifest | None, complete_ids: Seq
 
 
 def _figure_grid(n: int, width_in: float = 4.0, height_in: float = 3.2):
+    """A constrained-layout figure with ``n`` visible axes on a grid of at most 3 columns (sizes in inches)."""
+    # deferred: matplotlib is only for the figures
     from matplotlib.figure import Figure
 
     ncols = min(n, 3)

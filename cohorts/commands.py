@@ -6,6 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.pipeline.commands import CRITERIA, CRITERION_HELP
+from lumbarload.pipeline.run import RunOptions
+
 #: Exit status when at least one patient failed (bad manifests exit with BadInputError.exit_code = 2).
 EXIT_PATIENT_FAILED = 1
 
@@ -13,8 +17,6 @@ EXIT_PATIENT_FAILED = 1
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
-    from lumbarload.pipeline.commands import CRITERIA, CRITERION_HELP
-
     p.add_argument("--criterion", choices=CRITERIA, default=None,
                    help=CRITERION_HELP.replace("(Lerchl 2022, default)", "(Lerchl 2022, the pipeline's default)"))
     p.add_argument("--no-figures", action="store_true", help="skip the per-patient PNG figures")
@@ -22,8 +24,6 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace):
     """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
-    from lumbarload.pipeline.run import RunOptions
-
     load_cases = args.load_cases
     if load_cases is not None and Path(load_cases).is_file():
         load_cases = str(Path(load_cases).resolve())  # workers may run in another folder (make, Dask)
@@ -37,7 +37,7 @@ def options_from_args(args: argparse.Namespace):
 
 
 def _cmd_cohort(args: argparse.Namespace) -> int:
-    from lumbarload.cohorts.manifest import read_manifest
+    # deferred: CLI start-up (the runner imports pandas)
     from lumbarload.cohorts.runner import run_cohort
 
     manifest = read_manifest(args.manifest)
@@ -62,7 +62,7 @@ def _cmd_cohort(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_one(args: argparse.Namespace) -> int:
-    from lumbarload.cohorts.manifest import read_manifest
+    # deferred: CLI start-up (the runner imports pandas)
     from lumbarload.cohorts.runner import PatientFunctions, process_patient
 
     manifest = read_manifest(args.manifest)
@@ -87,8 +87,8 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_aggregate(args: argparse.Namespace) -> int:
+    # deferred: CLI start-up (the aggregation imports pandas)
     from lumbarload.cohorts.aggregate import aggregate
-    from lumbarload.cohorts.manifest import read_manifest
 
     manifest = read_manifest(args.manifest) if args.manifest else None
     result = aggregate(Path(args.out), manifest)

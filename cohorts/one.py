@@ -5,11 +5,11 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
+from lumbarload.cli import main as cli_main
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``lumbarload cohort-one`` with ``argv``; returns its exit code."""
-    from lumbarload.cli import main as cli_main
-
     return cli_main(["cohort-one", *(sys.argv[1:] if argv is None else argv)])
 
 

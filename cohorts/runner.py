@@ -32,6 +32,7 @@ recorded).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import logging
 import multiprocessing
@@ -47,15 +48,25 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
 from lumbarload.atomic import write_text_atomic
+from lumbarload.cohorts.aggregate import aggregate as aggregate_cohort
+from lumbarload.cohorts.layout import (
+    FAILURES_DIR,
+    LOGS_DIR,
+    PATIENTS_DIR,
+    failure_path,
+    log_path,
+    patient_dir,
+)
 from lumbarload.cohorts.manifest import Manifest, ManifestEntry
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline import run as prun
 
 logger = logging.getLogger(__name__)
 
-PATIENTS_DIR = "patients"
-LOGS_DIR = "logs"
-FAILURES_DIR = "failures"
 #: Stage recorded for failures outside the pipeline's own stages (unexpected exception, crashed worker).
 INTERNAL_STAGE = "internal"
 #: Stage recorded when the input fingerprint (checksums) cannot be computed.
@@ -125,12 +136,7 @@ class PatientFunctions:
         inputs_fn: Callable[[ManifestEntry], Any] | None = None,
         failure_type: type[Exception] | None = None,
     ) -> PatientFunctions:
-        """``pipeline.run``'s functions, with any of them replaced (``pipeline.run`` imported only if needed)."""
-        given = (run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)
-        if all(g is not None for g in given):
-            return cls(run_fn, fingerprint_fn, complete_fn, inputs_fn, failure_type)  # type: ignore[arg-type]
-        from lumbarload.pipeline import run as prun
-
+        """``pipeline.run``'s functions, with any of them replaced."""
         return cls(
             run=run_fn or prun.run_patient,
             fingerprint=fingerprint_fn or prun.input_fingerprint,
@@ -201,21 +207,6 @@ class CohortResult:
     def ok(self) -> bool:
         """True when no patient failed."""
         return self.n_failed == 0
-
-
-def patient_dir(out_dir: Path, patient_id: str) -> Path:
-    """``OUT/patients/<patient_id>``."""
-    return Path(out_dir) / PATIENTS_DIR / patient_id
-
-
-def log_path(out_dir: Path, patient_id: str) -> Path:
-    """``OUT/logs/<patient_id>.log``."""
-    return Path(out_dir) / LOGS_DIR / f"{patient_id}.log"
-
-
-def failure_path(out_dir: Path, patient_id: str) -> Path:
-    """``OUT/failures/<patient_id>.json``."""
-    return Path(out_dir) / FAILURES_DIR / f"{patient_id}.json"
 
 
 def record_outcome(out_dir: Path, outcome: PatientOutcome) -> None:
@@ -357,8 +348,6 @@ def prepare_worker(warm_imports: Sequence[str] = ()) -> None:
     key = tuple(warm_imports)
     if key in _PREPARED:
         return
-    import importlib
-
     for k, v in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(k, v)
     for name in warm_imports:
@@ -366,12 +355,7 @@ def prepare_worker(warm_imports: Sequence[str] = ()) -> None:
             importlib.import_module(name)
         except ModuleNotFoundError as exc:
             logger.debug("warm import of %s skipped: %s", name, exc)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ModuleNotFoundError:
-        logger.debug("threadpoolctl not installed: thread pools limited by the environment only")
-    else:
-        _THREAD_LIMITS.append(threadpool_limits(limits=1))
+    _THREAD_LIMITS.append(threadpool_limits(limits=1))
     _PREPARED.add(key)
 
 
@@ -436,6 +420,7 @@ def _run_pool(entries, out_dir, options, fns, on_done, workers: int) -> None:
 
 
 def _run_dask(entries, out_dir, options, fns, on_done, workers: int, address: str) -> None:
+    # deferred: dask is heavy and needed only for Dask runs
     import dask.config
     from distributed import Client, LocalCluster
     from distributed import as_completed as dask_as_completed
@@ -549,14 +534,10 @@ def run_cohort(
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    from tqdm import tqdm
-
     out_dir = Path(out_dir).resolve()  # workers may run elsewhere (Dask): absolute paths only
     fns = patient_functions or PatientFunctions.from_pipeline(run_fn)
     if options is None:
-        from lumbarload.pipeline.run import RunOptions
-
-        options = RunOptions()
+        options = prun.RunOptions()
     entries = manifest.entries
     if patient_ids is not None:
         wanted = set(patient_ids)
@@ -595,9 +576,7 @@ def run_cohort(
     agg = None
     t1 = time.perf_counter()
     if aggregate:
-        from lumbarload.cohorts.aggregate import aggregate as do_aggregate
-
-        agg = do_aggregate(out_dir, manifest, figures=aggregate_figures)
+        agg = aggregate_cohort(out_dir, manifest, figures=aggregate_figures)
     return CohortResult(
         out_dir,
         ordered,

@@ -1,0 +1,31 @@
+"""Folder layout of a cohort output folder ``OUT``, shared by the runner (writes) and the aggregation (reads).
+
+::
+
+    OUT/patients/<patient_id>/       the per-patient outputs of ``pipeline.run.run_patient``
+    OUT/logs/<patient_id>.log        log of every attempt on that patient
+    OUT/failures/<patient_id>.json   the last failure of that patient
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+PATIENTS_DIR = "patients"
+LOGS_DIR = "logs"
+FAILURES_DIR = "failures"
+
+
+def patient_dir(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/patients/<patient_id>``."""
+    return Path(out_dir) / PATIENTS_DIR / patient_id
+
+
+def log_path(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/logs/<patient_id>.log``."""
+    return Path(out_dir) / LOGS_DIR / f"{patient_id}.log"
+
+
+def failure_path(out_dir: Path, patient_id: str) -> Path:
+    """``OUT/failures/<patient_id>.json``."""
+    return Path(out_dir) / FAILURES_DIR / f"{patient_id}.json"
