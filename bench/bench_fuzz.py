@@ -13,10 +13,24 @@ import gzip
 import tempfile
 import time
 from collections import Counter
+from functools import partial
 from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.landmarks.io import load_record
+from lumbarload.pipeline.loadcases import load_catalogue
+from tests.support.fuzz import (
+    csv_documents,
+    fuzz_dicom_folder,
+    fuzz_nifti_file,
+    fuzz_text_file,
+    nifti_files,
+    toml_documents,
+)
+from tests.support.phantoms import check_one_phantom, phantom_params
 
 FUZZ_CASES = {"quick": 200, "full": 2000}
 PHANTOM_CASES = {"quick": 3, "full": 30}
@@ -46,42 +60,12 @@ def _collect(strategy, body, n: int) -> dict:
             "crashes": dict(crashes), "crash_examples": examples}
 
 
-def _text_body(suffix: str, loader):
-    from tests.faults.test_fuzz import _call
-
-    def body(text: str) -> str:
-        with tempfile.TemporaryDirectory() as d:
-            p = Path(d) / f"fuzz{suffix}"
-            p.write_bytes(text.encode("utf-8", errors="replace"))
-            return _call(loader, p)
-
-    return body
-
-
-def _nifti_body(blob_suffix) -> str:
-    from lumbarload.landmarks.io import load_inputs, read_ct
-    from tests.faults.test_fuzz import _call
-
-    blob, suffix = blob_suffix
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / f"fuzz{suffix}"
-        p.write_bytes(blob)
-        return f"{_call(read_ct, p)}|{_call(load_inputs, None, p)}"
-
-
 def _dicom_body(blobs) -> str:
-    from lumbarload.landmarks.io import read_ct
-    from tests.faults.test_fuzz import _call
-
-    with tempfile.TemporaryDirectory() as d:
-        for i, b in enumerate(blobs):
-            (Path(d) / f"slice_{i:03d}.dcm").write_bytes(bytes(128) + b"DICM" + b)
-        return _call(read_ct, Path(d))
+    """Outcome of ``read_ct`` on ``blobs`` as ``.dcm`` files behind a valid preamble."""
+    return fuzz_dicom_folder(blobs, preamble=True)
 
 
 def _phantoms(n: int) -> dict:
-    from tests.faults.test_property import check_one_phantom, phantom_params
-
     outcomes: Counter[str] = Counter()
     by_anatomy: Counter[str] = Counter()
     failures: list[str] = []
@@ -112,22 +96,17 @@ def _phantoms(n: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Fuzz statistics per loader and the random-phantom property statistics."""
-    from lumbarload.cohorts.manifest import read_manifest
-    from lumbarload.landmarks.io import load_record
-    from lumbarload.pipeline.loadcases import load_catalogue
-    from tests.faults.test_fuzz import csv_documents, nifti_files, toml_documents
-
     n = FUZZ_CASES["quick" if quick else "full"]
     out = {
-        "nifti_headers": _collect(nifti_files(), _nifti_body, n),
+        "nifti_headers": _collect(nifti_files(), fuzz_nifti_file, n),
         "nifti_arbitrary_bytes": _collect(
             st.tuples(st.binary(max_size=2048), st.booleans()).map(
                 lambda bg: (gzip.compress(bg[0], mtime=0), ".nii.gz") if bg[1] else (bg[0], ".nii")),
-            _nifti_body, n),
-        "record_toml": _collect(toml_documents(), _text_body(".toml", load_record), n),
-        "record_csv": _collect(csv_documents(), _text_body(".csv", load_record), n),
-        "load_case_catalogue": _collect(toml_documents(), _text_body(".toml", load_catalogue), n),
-        "cohort_manifest": _collect(csv_documents(), _text_body(".csv", read_manifest), n),
+            fuzz_nifti_file, n),
+        "record_toml": _collect(toml_documents(), partial(fuzz_text_file, suffix=".toml", loader=load_record), n),
+        "record_csv": _collect(csv_documents(), partial(fuzz_text_file, suffix=".csv", loader=load_record), n),
+        "load_case_catalogue": _collect(toml_documents(), partial(fuzz_text_file, suffix=".toml", loader=load_catalogue), n),
+        "cohort_manifest": _collect(csv_documents(), partial(fuzz_text_file, suffix=".csv", loader=read_manifest), n),
         "dicom_folder": _collect(st.lists(st.binary(max_size=600), min_size=1, max_size=3), _dicom_body,
                                  max(n // 10, 20)),
     }

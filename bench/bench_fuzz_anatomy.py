@@ -4,7 +4,7 @@ The random phantoms of ``bench_fuzz`` are drawn by hypothesis and may miss a com
 of 30 drew no T13); this grid runs each one: transitional ``none``/L6/T13/sacralised L5, abdomen (top at
 T10, and cut through T12) or trunk field of view, RAS and PIR orientation, 2.5 mm voxels. Each phantom must
 succeed with every solved case's residual <= 1e-6 N m or raise a documented error
-(``tests.faults.test_property.check_one_phantom``). ``python -m bench fuzz_anatomy`` (``--quick``: RAS only).
+(``tests.support.phantoms.check_one_phantom``). ``python -m bench fuzz_anatomy`` (``--quick``: RAS only).
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from lumbarload import phantom
+from tests.support.phantoms import check_one_phantom
+
 TRANSITIONAL = ("none", "L6", "T13", "sacralized_L5")
 FIELDS = (("abdomen", None), ("abdomen", "T12"), ("trunk", None))
 ORIENTATIONS = {"quick": ("RAS",), "full": ("RAS", "PIR")}
@@ -23,9 +26,6 @@ VOXEL_MM = 2.5
 
 def run(quick: bool) -> dict:
     """Outcome per combination, counts and the time (see the module docstring)."""
-    from lumbarload import phantom
-    from tests.faults.test_property import check_one_phantom
-
     outcomes: dict[str, str] = {}
     t0 = time.perf_counter()
     for transitional, (fov, top), orientation in itertools.product(

@@ -13,6 +13,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from lumbarload import phantom
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.mechanics import solve_load_cases
+from lumbarload.pipeline.run import RunOptions, build_patient_model
+from tests.support.phantoms import write_minimal_inputs
+
 LORDOSES_DEG = {"quick": (20.0, 45.0, 70.0), "full": (20.0, 30.0, 40.0, 50.0, 55.0, 60.0, 65.0, 70.0)}
 CASES = "standing,flexion_10,flexion_20,flexion_30"
 VOXEL_MM = 3.0
@@ -22,19 +28,13 @@ COMPLIANCE_DEG = (0.0, 2.0)
 
 def run(quick: bool) -> dict:
     """The sweep (see the module docstring)."""
-    from lumbarload import phantom
-    from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.mechanics import solve_load_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model
-    from tests.faults.test_property import _write_minimal
-
     cases = select_load_cases(CASES)
     rows = []
     t0 = time.perf_counter()
     for lordosis in LORDOSES_DEG["quick" if quick else "full"]:
         params = phantom.default_params().replace(voxel_size_mm=(VOXEL_MM,) * 3, lordosis_deg=lordosis)
         with tempfile.TemporaryDirectory() as d:
-            inputs = _write_minimal(phantom.generate_phantom(params), Path(d))
+            inputs = write_minimal_inputs(phantom.generate_phantom(params), Path(d))
             pm = build_patient_model(inputs, RunOptions(figures=False), timings={})
         row = {"lordosis_set_deg": lordosis,
                "lordosis_measured_deg": round(float(pm.landmarks.alignment.lordosis_l1_s1_deg), 1)}

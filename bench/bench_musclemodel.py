@@ -1,9 +1,8 @@
 """Benchmark of the mechanics core: model build time, inverse dynamics + moment arms for 20 load cases.
 
 Targets (issue 5): building the model of the default phantom <= 1 s; pose + inverse dynamics + moment-arm
-matrix for 20 load cases <= 50 ms. Input: the default phantom's truth (``phantom.truth``) with engineer D's
-muscles and ligaments; when the phantom or D's modules are not importable, a hand-made lordotic spine with
-100 random fascicles is used instead and the result says so (``input``).
+matrix for 20 load cases <= 50 ms. Input: the default phantom's truth (``phantom.truth``) with the project's
+muscles and ligaments (``input`` in the result says so).
 """
 
 from __future__ import annotations
@@ -18,6 +17,9 @@ from lumbarload.musclemodel.geometry import moment_arm_matrix_m
 from lumbarload.musclemodel.model import build_model
 from lumbarload.musclemodel.posture import pose
 from lumbarload.musclemodel.types import LoadCase
+from lumbarload.phantom.generate import generate_phantom
+from lumbarload.phantom.params import default_params
+from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
 
 #: 20 load cases spanning the catalogue's range (flexion, bending, rotation, arms, hand loads).
 LOAD_CASES: tuple[LoadCase, ...] = tuple(
@@ -36,21 +38,8 @@ LOAD_CASES: tuple[LoadCase, ...] = tuple(
 
 
 def _inputs():
-    """(landmarks, masses, muscles or None, ligaments or None, description)."""
-    try:
-        from lumbarload.phantom.generate import generate_phantom
-        from lumbarload.phantom.params import default_params
-        from lumbarload.phantom.truth import truth_to_segment_masses, truth_to_spine_landmarks
-    except ImportError:
-        from lumbarload.musclemodel.chain import build_chain
-        from tests.musclemodel.test_chain import synthetic_case
-        from tests.musclemodel.test_contact import random_elements
-
-        lms, masses = synthetic_case()
-        els = random_elements(lms, build_chain(lms, masses), n=100)
-        muscles = tuple(e for e in els if e.kind == "muscle")
-        ligaments = tuple(e for e in els if e.kind == "ligament")
-        return lms, masses, muscles, ligaments, "synthetic lordotic spine, 100 random fascicles (phantom unavailable)"
+    """(landmarks, masses, muscles, ligaments, description) of the default phantom truth; muscles and
+    ligaments None: ``build_model`` builds the project's own."""
     truth = generate_phantom(default_params()).truth
     what = "default phantom truth, project muscles (build_muscles) and ligaments (build_ligaments)"
     return truth_to_spine_landmarks(truth), truth_to_segment_masses(truth), None, None, what

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from tests.faults.conftest import FAULT_VOXEL_MM
-from tests.faults.test_property import _write_minimal
+from tests.support.phantoms import write_minimal_inputs
 
 CASES = "standing"
 MAX_RESIDUAL_N_M = 1e-6
@@ -17,7 +17,7 @@ def _phantom_inputs(tmp_path, transitional: str):
     from lumbarload import phantom
 
     params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, transitional=transitional)
-    return _write_minimal(phantom.generate_phantom(params), tmp_path / "input")
+    return write_minimal_inputs(phantom.generate_phantom(params), tmp_path / "input")
 
 
 def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[str, ...]) -> None:
@@ -108,7 +108,7 @@ def _run_cut(tmp_path, level: str, keep: str):
     from lumbarload.pipeline.run import RunOptions, run_patient
 
     ph = phantom.generate_phantom(phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3))
-    inputs = _write_minimal(_crop_through(ph, level, 0.5, keep=keep), tmp_path / "input")
+    inputs = write_minimal_inputs(_crop_through(ph, level, 0.5, keep=keep), tmp_path / "input")
     result = run_patient(inputs, tmp_path / "out", options=RunOptions(load_cases=CASES, figures=False))
     loads = read_table(tmp_path / "out" / "loads.csv")
     assert tuple(loads["level"]) == ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")

@@ -16,7 +16,7 @@ import pinocchio as pin
 import pytest
 
 from tests.faults.conftest import FAULT_VOXEL_MM
-from tests.faults.test_property import _write_minimal
+from tests.support.phantoms import write_minimal_inputs
 
 LORDOSES_DEG = (40.0, 70.0)
 #: Agreement of the inverse-dynamics moment with the independent gravity sum, N m.
@@ -36,7 +36,7 @@ def standing_moments(tmp_path_factory):
     out = {}
     for lordosis in LORDOSES_DEG:
         params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, lordosis_deg=lordosis)
-        inputs = _write_minimal(phantom.generate_phantom(params), tmp_path_factory.mktemp(f"lordosis{lordosis:.0f}"))
+        inputs = write_minimal_inputs(phantom.generate_phantom(params), tmp_path_factory.mktemp(f"lordosis{lordosis:.0f}"))
         pm = build_patient_model(inputs, RunOptions(figures=False), timings={})
         chain = pm.model.chain
         posture = pose(chain, pm.model.neutral, case)
