@@ -40,6 +40,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.cohorts.runner import run_cohort
+from lumbarload.pipeline.run import RunOptions, default_inputs
+
 logger = logging.getLogger(__name__)
 
 PROJECTED_PATIENTS = 1000
@@ -61,8 +65,6 @@ RESULTS_DIR = Path(__file__).parent / "results"
 
 
 def _write_manifest(root: Path, n: int) -> Path:
-    from lumbarload.pipeline.run import default_inputs
-
     inputs = default_inputs(root / "phantom", patient_id="default")
     cols = ["patient_id", "ct", "masks", "subregions", "record"]
     lines = [",".join(cols)]
@@ -121,8 +123,6 @@ def _median(values):
 
 def measure_run(manifest, out: Path, dask: str | None, workers: int, options, progress: bool) -> dict:
     """One cohort run from an empty folder: wall times, start-up, steady throughput, CPU, stage breakdown."""
-    from lumbarload.cohorts.runner import run_cohort
-
     shutil.rmtree(out, ignore_errors=True)
     n = len(manifest.entries)
     load_before = os.getloadavg()[0]
@@ -244,9 +244,6 @@ def summarise(runs: dict[str, list[dict]], n: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Time the cohort runs; returns the runs, the speed-ups and the 1000-patient projections."""
-    from lumbarload.cohorts.manifest import read_manifest
-    from lumbarload.pipeline.run import RunOptions
-
     n = int(os.environ.get("LUMBARLOAD_BENCH_COHORT_N", 8 if quick else 100))
     repeats = int(os.environ.get("LUMBARLOAD_BENCH_COHORT_REPEATS", 2 if quick else 1))
     wanted_env = os.environ.get("LUMBARLOAD_BENCH_COHORT_CONFIGS", "")

@@ -27,6 +27,22 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import pandas as pd
+
+from lumbarload.atomic import write_text_atomic
+from lumbarload.diagnosis.blindcheck import (
+    BLIND_VOXEL_MM,
+    blind_cases,
+    blind_options,
+    diagnosis_side,
+    format_summary,
+    median_thresholds,
+    pool_size,
+    run_blindcheck,
+    summarise,
+)
+from lumbarload.diagnosis.effects import select_effects
+
 N_CASES = 1000
 N_STRESS = 1000
 N_WORKERS = 2
@@ -38,15 +54,6 @@ CHUNKS_PER_SUBJECT = 2
 
 def _side(args):
     mode, k, case_set, base = args
-    from lumbarload.diagnosis.blindcheck import (
-        BLIND_VOXEL_MM,
-        blind_cases,
-        blind_options,
-        diagnosis_side,
-        pool_size,
-    )
-    from lumbarload.diagnosis.effects import select_effects
-
     t0 = time.perf_counter()
     side = diagnosis_side(mode, k, base / "sides" / f"{mode}_{case_set}_{k}", cases=blind_cases(case_set),
                           options=blind_options(case_set), effects=select_effects(None), n_pool=pool_size(mode), voxel_mm=BLIND_VOXEL_MM,
@@ -57,19 +64,12 @@ def _side(args):
 
 def _cases(args):
     mode, n, seed, subjects, out, cache = args
-    from lumbarload.diagnosis.blindcheck import run_blindcheck
-
     t0 = time.perf_counter()
     s = run_blindcheck(n, seed, out, mode=mode, subjects=subjects, cache_dir=cache)  # the mode's pool_size
     return s, time.perf_counter() - t0
 
 
 def _merge(jobs, outs, mode):
-    import pandas as pd
-
-    from lumbarload.diagnosis.blindcheck import median_thresholds, summarise
-    from lumbarload.diagnosis.effects import select_effects
-
     rows = pd.concat([pd.read_csv(j[4] / "cases.csv") for j in jobs]).to_dict("records")
     per = {}
     for s, _ in outs:
@@ -91,11 +91,6 @@ def summarise_dir(base: str | Path, mode: str = "patient") -> dict:
     """Summary of the cases a (possibly still running) benchmark in ``base`` has finished so far, for ``mode``:
     every chunk's cases.csv, else its cases.partial.csv (written every ``CHECKPOINT_CASES`` cases); detection
     limits from phase 1 (sides.json)."""
-    import pandas as pd
-
-    from lumbarload.diagnosis.blindcheck import median_thresholds, summarise
-    from lumbarload.diagnosis.effects import select_effects
-
     base = Path(base)
     rows = []
     for d in sorted((base / mode).iterdir()):
@@ -110,9 +105,6 @@ def summarise_dir(base: str | Path, mode: str = "patient") -> dict:
 
 
 def run(quick: bool) -> dict:
-    from lumbarload.atomic import write_text_atomic
-    from lumbarload.diagnosis.blindcheck import format_summary
-
     base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_diagnosis_"))
     n_main = 12 if quick else int(os.environ.get("LUMBARLOAD_BENCH_N", N_CASES))
     n_stress = 6 if quick else int(os.environ.get("LUMBARLOAD_BENCH_N_STRESS", N_STRESS))

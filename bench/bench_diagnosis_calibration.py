@@ -26,6 +26,33 @@ from pathlib import Path
 
 import numpy as np
 
+from lumbarload.diagnosis.attribution import ADEQUACY_ALPHA, baseline_adequacy
+from lumbarload.diagnosis.blindcheck import (
+    ANATOMY_POOL_OFFSET,
+    BLIND_VOXEL_MM,
+    NOISE_REL,
+    UNCERTAINTY_SEED,
+    anatomy_pool,
+    blind_cases,
+    blind_options,
+    build_subject,
+    build_truth_subject,
+    perturb_strengths,
+    pool_size,
+    strength_seed,
+    synthetic_measurements,
+    uncertainty_pool,
+    with_extraction_error,
+)
+from lumbarload.diagnosis.model import (
+    POOL_INDEPENDENT_VARIANCE,
+    Variant,
+    observations,
+    predict,
+    prediction_vector,
+    with_anatomy,
+)
+
 WEIGHTS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
 N_NOISE_DRAWS = 25
 
@@ -33,17 +60,6 @@ N_NOISE_DRAWS = 25
 def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
     """Pool phantom ``m``: predictions of its CT-built model (nominal, own strength draw, ``n_draws`` uncertainty
     draws) and of its ground-truth model."""
-    from lumbarload.diagnosis.blindcheck import (
-        BLIND_VOXEL_MM,
-        UNCERTAINTY_SEED,
-        build_subject,
-        build_truth_subject,
-        perturb_strengths,
-        strength_seed,
-        uncertainty_pool,
-    )
-    from lumbarload.diagnosis.model import Variant, predict
-
     ct = build_subject(m, sdir, voxel_mm=BLIND_VOXEL_MM, options=options, perturb=False)
     truth = build_truth_subject(m, sdir, voxel_mm=BLIND_VOXEL_MM, options=options, ct_pm=ct)
     return {
@@ -57,10 +73,6 @@ def _predictions(m: int, sdir: Path, cases, options, n_draws: int):
 def _score(samples, rng, cases, n_noise: int) -> tuple[list[dict], dict]:
     """No-effect data sets of every sample (name, data predictions, diagnosed predictions, pool predictions) with the
     blind check's noise, their baseline adequacy per weight (``WEIGHTS``), and the summary per weight."""
-    from lumbarload.diagnosis.attribution import ADEQUACY_ALPHA, baseline_adequacy
-    from lumbarload.diagnosis.blindcheck import NOISE_REL, synthetic_measurements
-    from lumbarload.diagnosis.model import observations, prediction_vector, with_anatomy
-
     rows = []
     for name, data, diagnosed, pool in samples:
         for r in range(n_noise):
@@ -88,8 +100,6 @@ def _score(samples, rng, cases, n_noise: int) -> tuple[list[dict], dict]:
 
 def _patient_samples(n_pool: int, sdir: Path, cases, options):
     """Patient mode: each pool phantom's truth data against its CT-built model, pool from the other phantoms."""
-    from lumbarload.diagnosis.blindcheck import ANATOMY_POOL_OFFSET, with_extraction_error
-
     phantoms = [ANATOMY_POOL_OFFSET + j for j in range(n_pool)]
     preds = {m: _predictions(m, sdir, cases, options, n_pool - 1) for m in phantoms}
     out = []
@@ -104,14 +114,6 @@ def _patient_samples(n_pool: int, sdir: Path, cases, options):
 def _reference_samples(n_pool: int, sdir: Path, cases, options):
     """Reference mode: each pool subject's CT-built model (perturbed strengths, as the blind check's reference-mode
     data) against the reference subject, pool from the other subjects, as ``diagnosis_side`` builds it."""
-    from lumbarload.diagnosis.blindcheck import (
-        ANATOMY_POOL_OFFSET,
-        BLIND_VOXEL_MM,
-        anatomy_pool,
-        build_subject,
-    )
-    from lumbarload.diagnosis.model import Variant, predict
-
     reference = predict(Variant(build_subject(-1, sdir, voxel_mm=BLIND_VOXEL_MM, options=options), cases, options))
     preds = anatomy_pool(n_pool, sdir, cases=cases, options=options, voxel_mm=BLIND_VOXEL_MM)
     return [(ANATOMY_POOL_OFFSET + j, p, reference, [q for i, q in enumerate(preds) if i != j])
@@ -119,10 +121,6 @@ def _reference_samples(n_pool: int, sdir: Path, cases, options):
 
 
 def run(quick: bool) -> dict:
-    from lumbarload.diagnosis.attribution import ADEQUACY_ALPHA
-    from lumbarload.diagnosis.blindcheck import blind_cases, blind_options, pool_size
-    from lumbarload.diagnosis.model import POOL_INDEPENDENT_VARIANCE
-
     t0 = time.perf_counter()
     cases, options = tuple(blind_cases("deep")), blind_options("deep")
     base = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_calibration_"))

@@ -34,6 +34,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from lumbarload.diagnosis.attribution import apply_combination, response_surfaces
+from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL, POSTURE_COMPLIANCE_DEG
+from lumbarload.diagnosis.commands import model_uncertainty_pool, with_absolute_readings
+from lumbarload.diagnosis.diagnose import diagnose, write_report
+from lumbarload.diagnosis.effects import external_flexion_moment_n_m, select_effects
+from lumbarload.diagnosis.measurements import STANDING_CASE, bundled_measurements
+from lumbarload.diagnosis.model import IDP_FORCE_FACTOR, Variant, disc_areas_mm2, predict, required_cases
+from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
+
 SIGMA_MAX_MPA = 3.0
 #: The model uncertainty of every comparison: ``lumbarload diagnose``'s default (``--model-uncertainty``).
 MODEL_UNCERTAINTY = "full"
@@ -47,18 +56,12 @@ ABSOLUTE_IDP_OF_TABLE = {"ratios": "none", "absolute_standing": "standing", "abs
 
 
 def _table(name: str):
-    from lumbarload.diagnosis.commands import with_absolute_readings
-    from lumbarload.diagnosis.measurements import bundled_measurements
-
     return with_absolute_readings(bundled_measurements(), ABSOLUTE_IDP_OF_TABLE[name])
 
 
 def _standing(base, baseline: dict, surfaces, d) -> dict:
     """Standing L4/L5 compression of the baseline and of the accepted combination (real model), and the IDP
     each implies through ``diagnosis.model.IDP_FORCE_FACTOR`` and the model's disc area (measured: 0.5 MPa)."""
-    from lumbarload.diagnosis.attribution import apply_combination
-    from lumbarload.diagnosis.model import IDP_FORCE_FACTOR, disc_areas_mm2, predict
-
     key = ("standing", "L4_L5", "compression_N")
     force = {"baseline": baseline[key]}
     if d.combination:
@@ -77,9 +80,6 @@ def _moment_check(base, baseline: dict) -> dict:
     model's own standing value (ratio x model standing). ``model_/implied_n_per_n_m``: the compression added per
     N m of external moment over standing; its inverse is the effective extensor lever arm of the model and of the
     data (a moment carried by muscles at lever r adds about M / r of compression)."""
-    from lumbarload.diagnosis.effects import external_flexion_moment_n_m
-    from lumbarload.diagnosis.measurements import STANDING_CASE, bundled_measurements
-
     t = bundled_measurements().table
     ratios = t[(t["quantity"] == "ratio_to_standing") & (t["level"] == "L4_L5")]
     standing = baseline.get((STANDING_CASE, "L4_L5", "compression_N"), float("nan"))
@@ -141,15 +141,6 @@ def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
 
 
 def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
-    from lumbarload.diagnosis.attribution import response_surfaces
-    from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL
-    from lumbarload.diagnosis.commands import model_uncertainty_pool
-    from lumbarload.diagnosis.diagnose import diagnose, write_report
-    from lumbarload.diagnosis.effects import select_effects
-    from lumbarload.diagnosis.measurements import bundled_measurements
-    from lumbarload.diagnosis.model import Variant, predict, required_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
-
     t0 = time.perf_counter()
     effects = tuple(e for e in select_effects(None) if e.name != "sigma_max")  # defined around 1 MPa
     options = RunOptions(sigma_max_mpa=SIGMA_MAX_MPA, figures=False, reserve_actuators=False,
@@ -177,8 +168,6 @@ def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
 
 
 def run(quick: bool) -> dict:
-    from lumbarload.diagnosis.blindcheck import POSTURE_COMPLIANCE_DEG
-
     out = Path(os.environ.get("LUMBARLOAD_BENCH_DIR") or tempfile.mkdtemp(prefix="bench_diagnosis_wilke_"))
     result = _diagnose(quick, out / "prescribed", 0.0)
     result["with_posture_compliance"] = _diagnose(quick, out / "compliance", POSTURE_COMPLIANCE_DEG)

@@ -21,17 +21,24 @@ import tempfile
 import time
 from pathlib import Path
 
+import nibabel as nib
+import numpy as np
+
+from bench.harness import peak_rss_mb
+from lumbarload import phantom
+from lumbarload.landmarks import io, types, validate
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.subregions import derive_subregions
+
 TARGET_S = 8.0
 TARGET_PEAK_MB = 2048.0
 
 
 def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> None:
     """Child process: generate, crop/pad to ``shape`` around the spine, write ct / vert / subreg NIfTI."""
-    import nibabel as nib
-    import numpy as np
-
-    from lumbarload import phantom
-
     params = phantom.default_params().replace(voxel_size_mm=(voxel_mm,) * 3, top_vertebra="T11")
     ph = phantom.generate_phantom(params)
     vert = np.asarray(ph.vertebra_labels)
@@ -59,8 +66,6 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
         full[dst] = np.asarray(arr)[src]
         nib.save(nib.Nifti1Image(full, aff), out / name)
     # the same case as a TotalSegmentator per-class folder (vertebrae, sacrum and the phantom's structures)
-    from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
-
     ts = out / "totalseg"
     ts.mkdir()
     cropped_vert = np.zeros(shape, dtype=np.int16)
@@ -80,8 +85,6 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
 
 def _legacy_present_labels(labels):
     """Session-1 ``present_labels``: one bincount over the whole volume (cast to int64: 8 bytes a voxel)."""
-    import numpy as np
-
     if labels.size and np.issubdtype(labels.dtype, np.integer):
         lo, hi = int(labels.min()), int(labels.max())
         if lo >= 0 and hi < 1 << 16:
@@ -91,8 +94,6 @@ def _legacy_present_labels(labels):
 
 def _legacy_frozen(a, dtype=None):
     """Session-1 ``CaseImages`` freeze: always a copy."""
-    import numpy as np
-
     if a is None:
         return None
     arr = np.array(a, dtype=dtype, copy=True)
@@ -113,8 +114,6 @@ def _vm_hwm_mb() -> float:
 def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) -> None:
     """Child process: peak RSS (MB) of one ``load_inputs`` call, with the session-1 copies when ``legacy``
     (VerSe masks + subregions), or of the TotalSegmentator folder with ``totalseg``."""
-    from lumbarload.landmarks import io, types, validate
-
     if legacy:
         validate.present_labels = _legacy_present_labels
         types._frozen = _legacy_frozen
@@ -169,13 +168,6 @@ def load_memory_comparison(case_dir: str, repeats: int = 1) -> dict:
 
 def run(quick: bool) -> dict:
     """Per-stage times (s) and peak memory (MB); see the module docstring."""
-    from bench.harness import peak_rss_mb
-    from lumbarload.landmarks.extract import extract_landmarks
-    from lumbarload.landmarks.io import load_inputs, load_record
-    from lumbarload.landmarks.labels import VertebraLevel
-    from lumbarload.landmarks.mass import compute_segment_masses
-    from lumbarload.landmarks.subregions import derive_subregions
-
     voxel, shape = (1.6, (256, 256, 200)) if quick else (0.8, (512, 512, 400))
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
         ctx = mp.get_context("spawn")

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from bench.harness import median_time_s, peak_rss_mb
+from lumbarload.phantom import default_params, generate_phantom, write_phantom
 
 
 def _size_mb(folder: Path) -> float:
@@ -18,8 +19,6 @@ def _size_mb(folder: Path) -> float:
 
 
 def _case(params, repeats: int) -> dict:
-    from lumbarload.phantom import generate_phantom, write_phantom
-
     timing = median_time_s(lambda: generate_phantom(params), repeats=repeats, warmup=0)
     ph = generate_phantom(params)
     out = Path(tempfile.mkdtemp(prefix="bench_phantom_"))
@@ -42,8 +41,6 @@ def _case(params, repeats: int) -> dict:
 
 def run(quick: bool) -> dict:
     """Generation and write times (s) and size on disk (MB) at 1.5 mm (default) and 1.0 mm."""
-    from lumbarload.phantom import default_params
-
     base = default_params()
     results = {"default_1p5mm": _case(base, repeats=1 if quick else 3)}
     results["default_1p5mm"]["target_generate_s"] = 5.0

@@ -16,9 +16,17 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+from scipy import ndimage
+
+from lumbarload.phantom import write_default_phantom
+from lumbarload.pipeline.run import PatientInputs, RunOptions, run_patient
 
 TARGET_S = 15.0
 TARGET_PEAK_MB = 2048.0
@@ -35,10 +43,6 @@ def _extra_cases_toml(n_extra: int) -> str:
 
 def _resample_inputs(files, out_dir: Path, shape: tuple[int, int, int], spacing_mm: float):
     """CT and masks of the phantom resampled onto a centred grid of ``shape`` voxels of ``spacing_mm``."""
-    import nibabel as nib
-    import numpy as np
-    from scipy import ndimage
-
     out_dir.mkdir(parents=True, exist_ok=True)
     ct_img = nib.load(str(files.ct))
     src_aff = ct_img.affine
@@ -78,8 +82,6 @@ def _subreg_path(files):
 
 def _prepare(kind: str, quick: bool, tmp: str, queue) -> None:
     """Write the phantom (and the resampled big grid) into ``tmp``; runs in its own process."""
-    from lumbarload.phantom import write_default_phantom
-
     tmp = Path(tmp)
     files = write_default_phantom(tmp / "phantom")
     record = getattr(files, "record", None)
@@ -108,10 +110,6 @@ def _loadavg() -> list[float] | None:
 
 def _scenario(spec: dict, tmp: str, queue) -> None:
     """Time one run_patient in a fresh process and report its wall and CPU times, peak memory and stages."""
-    import resource
-
-    from lumbarload.pipeline.run import PatientInputs, RunOptions, run_patient
-
     def opt(k):
         return Path(spec[k]) if spec.get(k) else None
 

@@ -13,6 +13,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import resource
 import statistics
 import time
 from collections.abc import Callable, Mapping
@@ -82,8 +83,6 @@ def interleaved(alternatives: Mapping[str, Callable[[], object]], *, repeats: in
 
 def peak_rss_mb() -> float:
     """Peak resident memory of this process (and waited-for children excluded) in MB."""
-    import resource
-
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -27,12 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from feasibility_margins import validation_subject  # same folder-input convention
 
+from lumbarload.pipeline.mechanics import compression_ranges
+from lumbarload.pipeline.run import RunOptions
+from lumbarload.pipeline.validate import EXPLAIN_DEVIATION_PCT
+
 
 def main() -> None:
-    from lumbarload.pipeline.mechanics import compression_ranges
-    from lumbarload.pipeline.run import RunOptions
-    from lumbarload.pipeline.validate import EXPLAIN_DEVIATION_PCT
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None, help="subject folder (ct.nii.gz, verse/, record.toml)")
     ap.add_argument("--level", default="L4_L5")

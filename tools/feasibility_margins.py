@@ -26,10 +26,30 @@ from pathlib import Path
 
 import numpy as np
 
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
+from lumbarload.musclemodel.passive import (
+    disc_moments_n_m,
+    ligament_forces_n,
+    ligament_laws,
+    load_disc_laws,
+    passive_joint_moments_n_m,
+)
+from lumbarload.musclemodel.posture import pose
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.mechanics import DISC_LAW, SOLVED_AXES
+from lumbarload.pipeline.run import (
+    PatientInputs,
+    RunOptions,
+    build_patient_model,
+    default_inputs,
+    write_reference_subject,
+)
+from lumbarload.pipeline.validate import RATIO_MEASURE, load_reference, validation_case_names
+from lumbarload.solvers.feasibility import analyse_feasibility, max_feasible_scale
+
 
 def _inputs(folder: Path):
-    from lumbarload.pipeline.run import PatientInputs
-
     verse = folder / "verse"
     masks = [p for p in verse.iterdir() if "subreg" not in p.name]
     subreg = [p for p in verse.iterdir() if "subreg" in p.name]
@@ -45,12 +65,6 @@ def _inputs(folder: Path):
 def validation_subject(folder: Path | None):
     """(PatientModel, measured % of standing per validation case, the validation load cases) of the subject in
     ``folder`` (the layout above), or of the validation reference subject written to a temporary folder."""
-    import tempfile
-
-    from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
-    from lumbarload.pipeline.validate import RATIO_MEASURE, load_reference, validation_case_names
-
     with tempfile.TemporaryDirectory() as tmp:
         inputs = write_reference_subject(Path(tmp) / "input") if folder is None else _inputs(folder)
         pm = build_patient_model(inputs, RunOptions(), timings={})
@@ -60,21 +74,6 @@ def validation_subject(folder: Path | None):
 
 
 def main() -> None:
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.geometry import element_lengths_m, moment_arm_matrix_m, row_names
-    from lumbarload.musclemodel.passive import (
-        disc_moments_n_m,
-        ligament_forces_n,
-        ligament_laws,
-        load_disc_laws,
-        passive_joint_moments_n_m,
-    )
-    from lumbarload.musclemodel.posture import pose
-    from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.mechanics import DISC_LAW, SOLVED_AXES
-    from lumbarload.pipeline.run import RunOptions, build_patient_model, default_inputs
-    from lumbarload.solvers.feasibility import analyse_feasibility, max_feasible_scale
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None)
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: the whole catalogue)")

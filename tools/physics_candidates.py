@@ -29,6 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from feasibility_margins import validation_subject  # same folder-input convention
 
+from lumbarload.diagnosis.effects import CurvedPathTransform
+from lumbarload.musclemodel.posture import neutral_posture
+from lumbarload.pipeline.mechanics import solve_load_cases
+from lumbarload.pipeline.run import RunOptions
+from lumbarload.pipeline.validate import STANDING_CASE
+
 LEVEL = "L4_L5"
 
 
@@ -106,10 +112,6 @@ def _cases_with(cases, changes):
 
 
 def solve_candidate(pm, cases, kind, payload):
-    from lumbarload.musclemodel.posture import neutral_posture
-    from lumbarload.pipeline.mechanics import solve_load_cases
-    from lumbarload.pipeline.run import RunOptions
-
     opts = RunOptions()
     if kind == "modifiers":
         return solve_load_cases(pm, cases, opts, modifiers=payload)
@@ -120,8 +122,6 @@ def solve_candidate(pm, cases, kind, payload):
         return solve_load_cases(dataclasses.replace(pm, model=dataclasses.replace(pm.model, neutral=neutral)),
                                 cases, opts)
     if kind == "curved":
-        from lumbarload.diagnosis.effects import CurvedPathTransform
-
         tr = CurvedPathTransform(payload)
         out = []
         for c in cases:
@@ -131,8 +131,6 @@ def solve_candidate(pm, cases, kind, payload):
 
 
 def main() -> None:
-    from lumbarload.pipeline.validate import STANDING_CASE
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--input", type=Path, default=None)
     args = ap.parse_args()
