@@ -2,9 +2,10 @@
 
 Run from the repository root::
 
-    .venv/bin/python tools/derive_fascicles.py [--reference /work/shared/data/muscle_reference]
+    .venv/bin/python tools/derive_fascicles.py [--reference DIR]
 
-Inputs (``shared/data/muscle_reference``): ``christophy2012_fascicles_from_myotorso.csv`` (210 fascicles of
+``DIR`` defaults to ``shared/data/muscle_reference`` beside the clone (``../shared/data``, as CI lays it out);
+without that folder ``--reference`` is required. Inputs (``DIR``): ``christophy2012_fascicles_from_myotorso.csv`` (210 fascicles of
 Christophy et al. 2012, "Lumbar_C_210", as converted to MuJoCo by MyoTorso, MyoHub/myo_sim, Apache-2.0) and
 ``myotorso/myotorso_chain.xml`` (the MyoTorso body tree). Never mixed with the OpenSim skeleton's offsets.
 
@@ -47,7 +48,7 @@ How the fascicle table is made
   meet the joint's transverse plane (normal along the joint-centre polyline); origin = force-weighted mean
   of the members' pelvis origins, insertion = force-weighted mean of the members' first ribcage points
   above the T12/L1 plane. The global actuator then has, at every joint, about the force-weighted mean
-  moment arm of the fascicles it stands for (the old choice, the path of the largest fascicle, gave the
+  moment arm of the fascicles it stands for (the path of the largest fascicle alone would give the
   thoracic iliocostalis half the reference arm at T12/L1: IL_R12 inserts below that joint), and the via
   points on each vertebra keep the line parallel to the spine in flexion, as the erector spinae runs.
 * Psoas fascicles from L1-L4 get a via point on L5 (not in the reference): the point where the reference's
@@ -78,7 +79,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_REFERENCE = Path("/work/shared/data/muscle_reference")
+#: The reference model folder beside the clone (``../shared/data/muscle_reference``).
+DEFAULT_REFERENCE = REPO.parent / "shared" / "data" / "muscle_reference"
 OUT_DIR = REPO / "musclemodel" / "data"
 
 SIGMA_REF_N_PER_MM2 = 0.46  # Bogduk, Macintosh & Pearcy 1992 (46 N/cm2)
@@ -570,7 +572,14 @@ def symmetrise_pcsa(rows: list[dict]) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
+    have_default = DEFAULT_REFERENCE.is_dir()
+    ap.add_argument(
+        "--reference",
+        type=Path,
+        default=DEFAULT_REFERENCE if have_default else None,
+        required=not have_default,
+        help=f"reference model folder (default {DEFAULT_REFERENCE} when it exists)",
+    )
     ap.add_argument("--out-dir", type=Path, default=OUT_DIR)
     args = ap.parse_args()
     poses, meshes, fascicles = load_reference(args.reference)
