@@ -7,7 +7,7 @@ posture compliance (``POSTURE_COMPLIANCE_DEG``, generation and diagnosis alike) 
 
 Phase 1 computes every diagnosis side (a subject's model, response surfaces and uncertainty pool) once, in
 ``N_WORKERS`` processes, into a shared cache; it also computes the reference subject's detection limits on the
-session-2 measurement set (shallow cases, no compliance) for the before/after comparison. Phase 2 runs the blind
+shallow measurement set (shallow cases, no compliance) beside those on the deep set with compliance. Phase 2 runs the blind
 cases: headline ``N_CASES`` split over the workers by subject (each worker diagnoses its own subjects), stress
 ``N_STRESS`` split by seed; rows are merged and scored with ``diagnosis.blindcheck.summarise`` per mode. Sizes can be
 overridden by ``LUMBARLOAD_BENCH_N`` / ``LUMBARLOAD_BENCH_N_STRESS`` / ``LUMBARLOAD_BENCH_SUBJECTS``, and
@@ -48,7 +48,8 @@ N_STRESS = 1000
 N_WORKERS = 2
 N_PATIENT_SUBJECTS = 3
 N_STRESS_SUBJECTS = 3
-SEED = 20261215  # session 5: fresh draws (session 3 developed on 20261213, session 4 reported 20261214)
+#: Base seed of the blind cases; kept apart from the seeds the blind-check thresholds were developed on.
+SEED = 20261215
 CHUNKS_PER_SUBJECT = 2
 
 

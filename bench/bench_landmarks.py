@@ -10,8 +10,8 @@ subregion mask, derivation included) and ``masses`` (compute_segment_masses). Ta
 <= 8 s and peak memory <= 2 GB. ``quick`` uses 1.6 mm voxels and a 256 x 256 x 200 grid.
 
 ``load_memory_comparison`` measures, in the same run, the peak RSS of ``load_inputs`` alone in a fresh
-process now and with the session-1 behaviour patched back in (``CaseImages`` copied every array, and
-``validate.present_labels`` cast the whole label volume to int64 in one ``np.bincount``), as a ratio.
+process as the code is and with a copying variant patched in (``CaseImages`` copying every array, and
+``validate.present_labels`` casting the whole label volume to int64 in one ``np.bincount``), as a ratio.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
 
 
 def _legacy_present_labels(labels):
-    """Session-1 ``present_labels``: one bincount over the whole volume (cast to int64: 8 bytes a voxel)."""
+    """Copying-variant ``present_labels``: one bincount over the whole volume (cast to int64: 8 bytes a voxel)."""
     if labels.size and np.issubdtype(labels.dtype, np.integer):
         lo, hi = int(labels.min()), int(labels.max())
         if lo >= 0 and hi < 1 << 16:
@@ -93,7 +93,7 @@ def _legacy_present_labels(labels):
 
 
 def _legacy_frozen(a, dtype=None):
-    """Session-1 ``CaseImages`` freeze: always a copy."""
+    """Copying-variant ``CaseImages`` freeze: always a copy."""
     if a is None:
         return None
     arr = np.array(a, dtype=dtype, copy=True)
@@ -112,7 +112,7 @@ def _vm_hwm_mb() -> float:
 
 
 def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) -> None:
-    """Child process: peak RSS (MB) of one ``load_inputs`` call, with the session-1 copies when ``legacy``
+    """Child process: peak RSS (MB) of one ``load_inputs`` call, with the copying variant when ``legacy``
     (VerSe masks + subregions), or of the TotalSegmentator folder with ``totalseg``."""
     if legacy:
         validate.present_labels = _legacy_present_labels
@@ -134,8 +134,8 @@ def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) 
 def totalseg_load_peak(case_dir: str) -> dict:
     """Peak RSS of ``load_inputs`` on the TotalSegmentator-folder version of the case (fresh process).
 
-    Session 1 kept every structure as a full-grid bool array (and copied it): 3339 MB on this case's
-    structures measured with the session-1 code (f416ae9); now they are stored cropped (``BoxedMasks``).
+    The structures are stored cropped to their bounding boxes (``BoxedMasks``); as full-grid bool arrays
+    (copied) the same structures take 3339 MB.
     """
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
@@ -148,8 +148,9 @@ def totalseg_load_peak(case_dir: str) -> dict:
 
 
 def load_memory_comparison(case_dir: str, repeats: int = 1) -> dict:
-    """Peak RSS of ``load_inputs`` now and with the session-1 copies (copying ``CaseImages`` freeze, one-pass
-    bincount), each in a fresh process, interleaved; ratio legacy / now."""
+    """Peak RSS of ``load_inputs`` as it is (``now``) and with the copying variant (``legacy``: copying
+    ``CaseImages`` freeze, one-pass bincount), each in a fresh process, interleaved; ratio legacy / now.
+    The result keys name the copying variant ``session1``."""
     ctx = mp.get_context("spawn")
     out: dict[str, list[dict]] = {"now": [], "legacy": []}
     for _ in range(repeats):

@@ -45,7 +45,7 @@ def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[s
 
 
 def test_six_lumbar_vertebrae_run_and_are_flagged(tmp_path):
-    """P1 (fixed): the model's five lumbar bodies are the five most caudal (L2-L6), L1 joins the upper body."""
+    """P1: the model's five lumbar bodies are the five most caudal (L2-L6), L1 joins the upper body."""
     _run_and_check(tmp_path, "L6", "L6 present", ("L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_L6", "L6_S1"))
 
 

@@ -147,8 +147,8 @@ def test_many_kills_then_rerun_equals_an_uninterrupted_run(faults_phantom, tmp_p
     run_s = time.perf_counter() - t0
     assert done.returncode == 0, done.stderr
     out = tmp_path / "results" / "patient"
-    # random kills within the first 80% of an uninterrupted run's duration on this machine: a fixed bound let a
-    # faster machine finish before most kills (4 of 12 killed in session 8 with a 15 s bound and a ~6 s run)
+    # random kills within the first 80% of an uninterrupted run's duration on this machine: with a fixed bound a
+    # faster machine would finish before most kills
     seen = _kill_sequence(faults_phantom, out, n_random=6, n_write=6, seed=KILL_SEED + 1,
                           max_delay_s=max(1.0, 0.8 * run_s))
     assert sum(":killed:" in s for s in seen) >= 6, seen
