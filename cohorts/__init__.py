@@ -3,8 +3,8 @@
 - ``cohorts.manifest``: ``read_manifest(path) -> Manifest`` (CSV/TSV, validated as a whole; ``ManifestError``
   lists every problem); a ``ManifestEntry`` is a ``pipeline.run.PatientInputs`` (``entry.inputs``) plus the
   manifest line and extra columns; ``python -m lumbarload.cohorts.manifest list|check FILE`` for make.
-- ``cohorts.runner``: ``run_cohort(manifest, out_dir, *, workers=1, dask=None, options=None, run_fn=None,
-  progress=True) -> CohortResult`` on a local process pool or Dask (``"local"`` or a scheduler address);
+- ``cohorts.runner``: ``run_cohort(manifest, out_dir, *, workers=1, dask=None, options=None, progress=True,
+  patient_functions=PIPELINE_FUNCTIONS) -> CohortResult`` on a local process pool or Dask (``"local"`` or a scheduler address);
   ``process_patient`` is the unit of work (one patient, its log, its failure record, an outcome with stage
   timings and CPU time); ``prepare_worker`` makes a process a warmed-up single-threaded worker.
 - ``cohorts.aggregate``: ``aggregate(out_dir, manifest=None) -> AggregateResult`` writing

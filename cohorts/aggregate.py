@@ -153,6 +153,7 @@ def _alignment_columns(alignment: object) -> dict[str, float]:
 
 
 def _read_json(path: Path) -> dict:
+    """The JSON object in ``path``; ``{}`` when the file is missing or holds no object."""
     if not path.is_file():
         return {}
     with open(path, encoding="utf-8") as fh:
@@ -161,6 +162,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _nested_get(data: Mapping, *keys: str) -> object:
+    """The value of the first dotted key path (``"model.body_mass_kg"``) present and not None, else None."""
     for key in keys:
         node: object = data
         for part in key.split("."):
@@ -234,6 +236,34 @@ def _resolved_record(entry) -> dict[str, object]:
     return {**values, **{k: getattr(rec, k) for k in RECORD_COLUMNS}}
 
 
+def _with_patient_columns(df: pd.DataFrame, pid: str, folder: Path, manifest: Manifest | None) -> pd.DataFrame:
+    """Add to one patient's loads table (in place, returned) its id, record, extra manifest, alignment, model
+    mass and QC columns, and per row the flags naming the level's vertebrae."""
+    df["patient_id"] = pid
+    meta = patient_metadata(folder)
+    rec_out = meta.pop("_record")
+    entry = manifest.entry(pid) if manifest is not None else None
+    record = _resolved_record(entry) if entry is not None else {}
+    for col in RECORD_COLUMNS:
+        value = record.get(col)
+        if value is None:
+            value = rec_out.get(col)  # type: ignore[union-attr]
+        df[col] = value
+    if manifest is not None:
+        for col in manifest.extra_columns:
+            df[col] = record.get(col, "")
+    if math.isnan(meta[MODEL_BODY_MASS_COLUMN]) and df["body_mass_kg"].notna().all():  # type: ignore[arg-type]
+        meta[MODEL_BODY_MASS_COLUMN] = float(df["body_mass_kg"].iloc[0]) if len(df) else math.nan
+    for key, value in meta.items():
+        df[key] = value
+    level_flags = _level_flags(str(meta["qc_flags"]), df["level"])
+    df["qc_level_flags"] = level_flags
+    df["qc_level_truncated_fov"] = [
+        any(m in f.lower() for f in lf.split(";") if f for m in TRUNCATION_MARKERS) for lf in level_flags
+    ]
+    return df
+
+
 def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFrame:
     """Concatenate the ``loads.csv`` of every finished patient with record, alignment and QC columns."""
     out_dir = Path(out_dir)
@@ -255,29 +285,7 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
                 f"columns {list(cols)} differ from those of patient '{schema_owner}' {list(schema)}",
                 "rerun the patients computed with another lumbarload version (delete their folders)",
             )
-        df["patient_id"] = pid
-        meta = patient_metadata(folder)
-        rec_out = meta.pop("_record")
-        entry = manifest.entry(pid) if manifest is not None else None
-        record = _resolved_record(entry) if entry is not None else {}
-        for col in RECORD_COLUMNS:
-            value = record.get(col)
-            if value is None:
-                value = rec_out.get(col)  # type: ignore[union-attr]
-            df[col] = value
-        if manifest is not None:
-            for col in manifest.extra_columns:
-                df[col] = record.get(col, "")
-        if math.isnan(meta[MODEL_BODY_MASS_COLUMN]) and df["body_mass_kg"].notna().all():  # type: ignore[arg-type]
-            meta[MODEL_BODY_MASS_COLUMN] = float(df["body_mass_kg"].iloc[0]) if len(df) else math.nan
-        for key, value in meta.items():
-            df[key] = value
-        level_flags = _level_flags(str(meta["qc_flags"]), df["level"])
-        df["qc_level_flags"] = level_flags
-        df["qc_level_truncated_fov"] = [
-            any(m in f.lower() for f in lf.split(";") if f for m in TRUNCATION_MARKERS) for lf in level_flags
-        ]
-        frames.append(df)
+        frames.append(_with_patient_columns(df, pid, folder, manifest))
     if not frames:
         return pd.DataFrame(
             columns=["patient_id", "load_case", "level", *SUMMARY_QUANTITIES, *RECORD_COLUMNS]
@@ -338,6 +346,7 @@ def summarize(loads: pd.DataFrame) -> pd.DataFrame:
 
 
 def _last_error_line(log_file: Path) -> str:
+    """The last log line naming an error or a kill (else the last line), at most 500 characters."""
     if not log_file.is_file():
         return "no log"
     lines = [
@@ -395,6 +404,7 @@ def _figure_grid(n: int, width_in: float = 4.0, height_in: float = 3.2):
 
 
 def _save(fig, target: Path) -> Path:
+    """Write ``fig`` as PNG (90 dpi, no software tag) to ``target`` atomically; returns ``target``."""
     with atomic_path(target) as tmp:
         fig.savefig(tmp, format="png", dpi=90, metadata={"Software": None})
     return target

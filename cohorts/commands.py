@@ -15,6 +15,7 @@ EXIT_PATIENT_FAILED = 1
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """The per-patient options every cohort subcommand shares (load cases, muscle stress, criterion, figures)."""
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
     p.add_argument("--criterion", choices=CRITERIA, default=None,
@@ -37,6 +38,7 @@ def options_from_args(args: argparse.Namespace):
 
 
 def _cmd_cohort(args: argparse.Namespace) -> int:
+    """``lumbarload cohort``: run and aggregate the manifest; exit 1 when any patient failed."""
     # deferred: CLI start-up (the runner imports pandas)
     from lumbarload.cohorts.runner import run_cohort
 
@@ -62,8 +64,9 @@ def _cmd_cohort(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_one(args: argparse.Namespace) -> int:
+    """``lumbarload cohort-one``: one manifest patient; exit 1 when it failed, 2 when it is not listed."""
     # deferred: CLI start-up (the runner imports pandas)
-    from lumbarload.cohorts.runner import PatientFunctions, process_patient
+    from lumbarload.cohorts.runner import PIPELINE_FUNCTIONS, process_patient
 
     manifest = read_manifest(args.manifest)
     try:
@@ -74,7 +77,7 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
         )
         return 2
     outcome = process_patient(
-        entry, Path(args.out), options_from_args(args), PatientFunctions.from_pipeline()
+        entry, Path(args.out), options_from_args(args), PIPELINE_FUNCTIONS
     )
     if outcome.status == "failed":
         print(
@@ -87,6 +90,7 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_aggregate(args: argparse.Namespace) -> int:
+    """``lumbarload cohort-aggregate``: the cohort tables and figures; exit 1 when any patient failed."""
     # deferred: CLI start-up (the aggregation imports pandas)
     from lumbarload.cohorts.aggregate import aggregate
 

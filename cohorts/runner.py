@@ -32,6 +32,7 @@ recorded).
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import json
 import logging
@@ -110,11 +111,12 @@ Status = Literal["done", "skipped", "failed"]
 
 @dataclass(frozen=True)
 class PatientFunctions:
-    """The per-patient pipeline the runner calls; every field defaults to ``pipeline.run``'s function.
+    """The per-patient pipeline the runner calls (``PIPELINE_FUNCTIONS``, or a test double).
 
     ``run(inputs, out_dir, *, options, progress=None)``, ``fingerprint(inputs, options) -> dict``,
     ``is_complete(out_dir, fingerprint) -> bool``, ``make_inputs(entry) -> inputs``, and ``failure_type``, the
     exception class with ``.stage``, ``.error_class`` and ``.message`` that ``run`` raises for a failed patient;
+    ``run`` returns a result with ``timings_s`` (stage name -> wall seconds);
     ``warm_imports``: modules each worker imports once at start-up (``PIPELINE_WARM_IMPORTS`` for the pipeline).
     Must be picklable (module-level functions) for process pools and Dask.
     """
@@ -126,25 +128,16 @@ class PatientFunctions:
     failure_type: type[Exception]
     warm_imports: tuple[str, ...] = ()
 
-    @classmethod
-    def from_pipeline(
-        cls,
-        run_fn: Callable[..., Any] | None = None,
-        *,
-        fingerprint_fn: Callable[[Any, Any], dict] | None = None,
-        complete_fn: Callable[[Path, dict], bool] | None = None,
-        inputs_fn: Callable[[ManifestEntry], Any] | None = None,
-        failure_type: type[Exception] | None = None,
-    ) -> PatientFunctions:
-        """``pipeline.run``'s functions, with any of them replaced."""
-        return cls(
-            run=run_fn or prun.run_patient,
-            fingerprint=fingerprint_fn or prun.input_fingerprint,
-            is_complete=complete_fn or prun.is_complete,
-            make_inputs=inputs_fn or ManifestEntry.to_inputs,
-            failure_type=failure_type or prun.PatientFailure,
-            warm_imports=PIPELINE_WARM_IMPORTS if run_fn is None else (),
-        )
+
+#: The pipeline of ``pipeline.run``, as the runner calls it.
+PIPELINE_FUNCTIONS = PatientFunctions(
+    run=prun.run_patient,
+    fingerprint=prun.input_fingerprint,
+    is_complete=prun.is_complete,
+    make_inputs=ManifestEntry.to_inputs,
+    failure_type=prun.PatientFailure,
+    warm_imports=PIPELINE_WARM_IMPORTS,
+)
 
 
 @dataclass(frozen=True)
@@ -256,6 +249,7 @@ def _patient_log(path: Path, patient_id: str) -> Iterator[None]:
 
 
 def _failed(pid: str, stage: str | None, error_class: str, message: str, t0: float) -> PatientOutcome:
+    """A ``failed`` outcome whose duration runs from ``t0`` (``time.perf_counter``) to now."""
     return PatientOutcome(pid, "failed", stage, error_class, message, time.perf_counter() - t0)
 
 
@@ -279,36 +273,7 @@ def process_patient(
     c0 = time.process_time()
     timings: dict[str, float] = {}
     with _patient_log(log_path(out_dir, pid), pid):
-        inputs = fns.make_inputs(entry)
-        try:
-            fingerprint = fns.fingerprint(inputs, options)
-        except BadInputError as exc:
-            outcome = _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
-        else:
-            timings["fingerprint"] = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            complete = fns.is_complete(target, fingerprint)
-            timings["is_complete"] = time.perf_counter() - t1
-            if complete:
-                logger.info("complete with a matching fingerprint: skipped")
-                outcome = PatientOutcome(pid, "skipped", duration_s=time.perf_counter() - t0)
-            else:
-                try:
-                    result = fns.run(inputs, target, options=options, progress=None)
-                except fns.failure_type as exc:
-                    outcome = _failed(
-                        pid,
-                        getattr(exc, "stage", None),
-                        getattr(exc, "error_class", type(exc).__name__),
-                        getattr(exc, "message", str(exc)),
-                        t0,
-                    )
-                except BadInputError as exc:
-                    outcome = _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
-                else:
-                    outcome = PatientOutcome(pid, "done", duration_s=time.perf_counter() - t0)
-                    stage_times = getattr(result, "timings_s", None) or {}
-                    timings.update({k: float(v) for k, v in stage_times.items()})
+        outcome = _run_unless_complete(fns.make_inputs(entry), target, pid, options, fns, t0, timings)
         outcome = replace(
             outcome,
             cpu_s=time.process_time() - c0,
@@ -317,19 +282,51 @@ def process_patient(
             finished_unix_s=time.time(),
             worker_pid=os.getpid(),
         )
-        if outcome.status == "failed":
-            logger.error("FAILED at stage %s: %s: %s", outcome.stage, outcome.error_class, outcome.message)
-        else:
-            stages = ", ".join(f"{k} {v:.2f}" for k, v in timings.items())
-            logger.info(
-                "%s in %.2f s (%.2f s CPU; stages s: %s)",
-                outcome.status,
-                outcome.duration_s,
-                outcome.cpu_s,
-                stages,
-            )
+        _log_outcome(outcome, timings)
     record_outcome(out_dir, outcome)
     return outcome
+
+
+def _run_unless_complete(
+    inputs: Any, target: Path, pid: str, options: Any, fns: PatientFunctions, t0: float, timings: dict[str, float]
+) -> PatientOutcome:
+    """Fingerprint the inputs, skip a complete patient, else run it into ``target``; a failure of the pipeline
+    or bad input becomes a ``failed`` outcome. Adds the wall time of each step to ``timings`` (seconds)."""
+    try:
+        fingerprint = fns.fingerprint(inputs, options)
+    except BadInputError as exc:
+        return _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
+    timings["fingerprint"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    complete = fns.is_complete(target, fingerprint)
+    timings["is_complete"] = time.perf_counter() - t1
+    if complete:
+        logger.info("complete with a matching fingerprint: skipped")
+        return PatientOutcome(pid, "skipped", duration_s=time.perf_counter() - t0)
+    try:
+        result = fns.run(inputs, target, options=options, progress=None)
+    except fns.failure_type as exc:
+        return _failed(pid, exc.stage, exc.error_class, exc.message, t0)
+    except BadInputError as exc:
+        return _failed(pid, FINGERPRINT_STAGE, type(exc).__name__, str(exc), t0)
+    outcome = PatientOutcome(pid, "done", duration_s=time.perf_counter() - t0)
+    timings.update({k: float(v) for k, v in result.timings_s.items()})
+    return outcome
+
+
+def _log_outcome(outcome: PatientOutcome, timings: dict[str, float]) -> None:
+    """One line in the patient's log: the failure, or the status with wall, CPU and stage times."""
+    if outcome.status == "failed":
+        logger.error("FAILED at stage %s: %s: %s", outcome.stage, outcome.error_class, outcome.message)
+    else:
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in timings.items())
+        logger.info(
+            "%s in %.2f s (%.2f s CPU; stages s: %s)",
+            outcome.status,
+            outcome.duration_s,
+            outcome.cpu_s,
+            stages,
+        )
 
 
 _PREPARED: set[tuple[str, ...]] = set()
@@ -373,6 +370,7 @@ def _crash_outcome(out_dir: Path, entry: ManifestEntry, exc: BaseException, tb_t
 
 
 def _remote_traceback(exc: BaseException) -> str:
+    """The worker's traceback of a pool future's exception, else the traceback of ``exc`` here."""
     cause = exc.__cause__
     if cause is not None and type(cause).__name__ == "_RemoteTraceback":
         return str(cause)
@@ -393,6 +391,7 @@ def _single_thread_env() -> Iterator[None]:
 
 
 def _run_pool(entries, out_dir, options, fns, on_done, workers: int) -> None:
+    """Run ``process_patient`` for ``entries`` on a spawn process pool; ``on_done(outcome)`` for each."""
     ctx = multiprocessing.get_context("spawn")
     crashed: list[ManifestEntry] = []
     pool_kwargs = {"mp_context": ctx, "initializer": prepare_worker, "initargs": (fns.warm_imports,)}
@@ -420,6 +419,7 @@ def _run_pool(entries, out_dir, options, fns, on_done, workers: int) -> None:
 
 
 def _run_dask(entries, out_dir, options, fns, on_done, workers: int, address: str) -> None:
+    """Run ``process_patient`` for ``entries`` on Dask (``"local"``: a LocalCluster, else that scheduler)."""
     # deferred: dask is heavy and needed only for Dask runs
     import dask.config
     from distributed import Client, LocalCluster
@@ -465,6 +465,18 @@ def _run_dask(entries, out_dir, options, fns, on_done, workers: int, address: st
             fut.release()
 
 
+def _collect_outcome(outcomes: dict[str, PatientOutcome], bar: tqdm, outcome: PatientOutcome) -> None:
+    """Store ``outcome`` by patient id and advance the progress bar (counts of done, skipped, failed)."""
+    outcomes[outcome.patient_id] = outcome
+    bar.update(1)
+    bar.set_postfix(
+        done=sum(o.status == "done" for o in outcomes.values()),
+        skipped=sum(o.status == "skipped" for o in outcomes.values()),
+        failed=sum(o.status == "failed" for o in outcomes.values()),
+        refresh=False,
+    )
+
+
 def clean_stale_temporaries(out_dir: Path) -> list[Path]:
     """Remove hidden temporaries left in ``OUT/patients`` and ``OUT/failures`` by a killed run.
 
@@ -494,9 +506,8 @@ def run_cohort(
     workers: int = 1,
     dask: str | None = None,
     options: Any = None,
-    run_fn: Callable[..., Any] | None = None,
     progress: bool = True,
-    patient_functions: PatientFunctions | None = None,
+    patient_functions: PatientFunctions = PIPELINE_FUNCTIONS,
     aggregate: bool = True,
     patient_ids: Sequence[str] | None = None,
     aggregate_figures: bool = True,
@@ -515,9 +526,8 @@ def run_cohort(
         None for the local pool, ``"local"`` for a Dask ``LocalCluster``, or a scheduler address.
     options
         ``pipeline.run.RunOptions`` (default ``RunOptions()``), the same for every patient.
-    run_fn
-        The per-patient function (default ``pipeline.run.run_patient``); ``patient_functions`` replaces the
-        whole set (fingerprint, completeness, inputs, failure type) at once, e.g. for a test double.
+    patient_functions
+        The per-patient pipeline (default ``PIPELINE_FUNCTIONS``), e.g. a test double.
     progress
         Show a progress bar with an ETA on stderr.
     aggregate
@@ -535,7 +545,6 @@ def run_cohort(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir).resolve()  # workers may run elsewhere (Dask): absolute paths only
-    fns = patient_functions or PatientFunctions.from_pipeline(run_fn)
     if options is None:
         options = prun.RunOptions()
     entries = manifest.entries
@@ -556,21 +565,11 @@ def run_cohort(
     with tqdm(
         total=len(entries), desc="cohort", unit="patient", disable=not progress, file=sys.stderr
     ) as bar:
-
-        def on_done(outcome: PatientOutcome) -> None:
-            outcomes[outcome.patient_id] = outcome
-            bar.update(1)
-            bar.set_postfix(
-                done=sum(o.status == "done" for o in outcomes.values()),
-                skipped=sum(o.status == "skipped" for o in outcomes.values()),
-                failed=sum(o.status == "failed" for o in outcomes.values()),
-                refresh=False,
-            )
-
+        on_done = functools.partial(_collect_outcome, outcomes, bar)
         if dask is not None:
-            _run_dask(entries, out_dir, options, fns, on_done, workers, dask)
+            _run_dask(entries, out_dir, options, patient_functions, on_done, workers, dask)
         else:
-            _run_pool(entries, out_dir, options, fns, on_done, workers)
+            _run_pool(entries, out_dir, options, patient_functions, on_done, workers)
     wall = time.perf_counter() - t0
     ordered = tuple(outcomes[e.patient_id] for e in entries)
     agg = None
