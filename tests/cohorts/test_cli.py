@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 
+import lumbarload.pipeline.run
 from lumbarload.cli import build_parser, main
+from lumbarload.cohorts.commands import options_from_args
+from lumbarload.pipeline.commands import CRITERIA
+from lumbarload.pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
+from lumbarload.pipeline.mechanics import _criterion
+from lumbarload.pipeline.run import PatientResult, RunOptions
 
 
 def test_cohort_subcommands_registered():
@@ -28,10 +34,6 @@ def test_bad_manifest_exits_2_listing_every_problem(tmp_path, capsys):
 
 def test_criterion_choices_are_the_ones_the_pipeline_builds():
     """``--criterion`` offers exactly the names ``pipeline.mechanics`` turns into a ``solvers.Criterion``."""
-    from lumbarload.pipeline.commands import CRITERIA
-    from lumbarload.pipeline.mechanics import CRITERIA as MECHANICS_CRITERIA
-    from lumbarload.pipeline.mechanics import _criterion
-
     assert CRITERIA == MECHANICS_CRITERIA
     labels = {_criterion(name).label for name in CRITERIA}
     assert len(labels) == len(CRITERIA)  # three different criteria, none an alias
@@ -51,10 +53,6 @@ def test_bad_criterion_exits_2_at_once(command, tmp_path, capsys, monkeypatch):
 
 def test_criterion_reaches_run_options(tmp_path, monkeypatch):
     """``run --criterion`` and ``cohort --criterion`` set ``RunOptions.criterion``; omitted: the pipeline default."""
-    import lumbarload.pipeline.run
-    from lumbarload.cohorts.commands import options_from_args
-    from lumbarload.pipeline.run import PatientResult, RunOptions
-
     seen = []
 
     def fake_run_patient(inputs, out, *, options, progress=None):

@@ -38,8 +38,9 @@ import pytest
 from lumbarload.cohorts.manifest import read_manifest
 from lumbarload.cohorts.runner import run_cohort
 from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.phantom import PhantomParams, generate_phantom, write_phantom
 from lumbarload.pipeline.mechanics import FORCE_STATUSES
-from lumbarload.pipeline.run import STAGES
+from lumbarload.pipeline.run import STAGES, RunOptions
 
 REPO = Path(__file__).resolve().parents[2]
 LOAD_CASES = "standing,standing_10kg"
@@ -80,8 +81,6 @@ NUMERIC = ("compression_N", "ap_shear_N", "lateral_shear_N", "lumbar_lordosis_de
 
 
 def _write_phantom(folder: Path, **params) -> Path:
-    from lumbarload.phantom import PhantomParams, generate_phantom, write_phantom
-
     p = PhantomParams(voxel_size_mm=(VOXEL_MM,) * 3, **params)
     write_phantom(generate_phantom(p), folder)
     return folder
@@ -138,8 +137,6 @@ def _skip_if_code_changed(first: Path, second: Path, patient_id: str) -> None:
 
 
 def _options():
-    from lumbarload.pipeline.run import RunOptions
-
     return RunOptions(load_cases=LOAD_CASES, figures=False)
 
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from lumbarload.cohorts.manifest import ManifestError, read_manifest
+from lumbarload.cohorts.manifest import RANGE_COLUMNS, SEX_VALUES, ManifestError, read_manifest
+from lumbarload.landmarks import io
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.pipeline.run import PatientInputs
 
@@ -130,8 +131,5 @@ def test_module_list_and_check_for_make(tmp_path):
 
 
 def test_ranges_and_sex_spellings_match_the_record_reader():
-    from lumbarload.cohorts.manifest import RANGE_COLUMNS, SEX_VALUES
-    from lumbarload.landmarks import io
-
     assert RANGE_COLUMNS == io.RECORD_RANGES
     assert SEX_VALUES == io._SEX_ALIASES

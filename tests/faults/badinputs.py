@@ -17,8 +17,10 @@ from pathlib import Path
 
 import nibabel as nib
 import numpy as np
+from scipy import ndimage
 
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from tests.landmarks.test_io import _write_dicom_series
 
 Builder = Callable[[object, Path], dict[str, str | None]]
 
@@ -127,8 +129,6 @@ def ct_folder_without_dicom(files, work):
 
 
 def _dicom_folder(work: Path, *, two_series: bool = False, skip: tuple[int, ...] = ()) -> Path:
-    from tests.landmarks.test_io import _write_dicom_series
-
     hu = np.full((6, 6, 5), -500.0, dtype=np.float32)
     folder = work / "dicom"
     _write_dicom_series(folder, hu, series_uid="1.2.826.0.1.3680043.2.1125.101", skip=skip)
@@ -301,8 +301,6 @@ def masks_empty(files, work):
 
 
 def masks_out_of_proportion(files, work):
-    from scipy import ndimage
-
     def edit(a):
         l3 = a == int(VertebraLevel.L3)
         a[ndimage.binary_dilation(l3, iterations=4) & (a == 0)] = int(VertebraLevel.L3)

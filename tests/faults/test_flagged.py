@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
+from lumbarload import phantom
+from lumbarload.landmarks.io import load_inputs
+from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.pipeline.mechanics import LEVELS
+from lumbarload.pipeline.outputs import read_table
+from lumbarload.pipeline.run import RunOptions, run_patient
 from tests.faults.conftest import FAULT_VOXEL_MM
 from tests.support.phantoms import write_minimal_inputs
 
@@ -14,16 +22,11 @@ MAX_RESIDUAL_N_M = 1e-6
 
 
 def _phantom_inputs(tmp_path, transitional: str):
-    from lumbarload import phantom
-
     params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, transitional=transitional)
     return write_minimal_inputs(phantom.generate_phantom(params), tmp_path / "input")
 
 
 def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[str, ...]) -> None:
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient
-
     result = run_patient(_phantom_inputs(tmp_path, transitional), tmp_path / "out",
                          options=RunOptions(load_cases=CASES, figures=False))
     assert any(flag_words in f for f in result.flags), result.flags
@@ -38,8 +41,6 @@ def _run_and_check(tmp_path, transitional: str, flag_words: str, levels: tuple[s
     assert set(ligaments["level"]) == set(levels)
     # provenance names the model's joints with the patient's, and the uppermost vertebra by its patient name
     prov = json.loads((tmp_path / "out" / "provenance.json").read_text(encoding="utf-8"))
-    from lumbarload.pipeline.mechanics import LEVELS
-
     assert tuple(prov["parameters"]["patient_levels"][j] for j in LEVELS) == levels
     assert prov["parameters"]["model"]["realignment_top_level"] == "T10"  # the phantom's top (abdomen scan)
 
@@ -50,8 +51,6 @@ def test_six_lumbar_vertebrae_run_and_are_flagged(tmp_path):
 
 
 def test_sacralised_l5_is_flagged_at_coarse_voxels(tmp_path):
-    from lumbarload.landmarks.io import load_inputs
-
     inputs = _phantom_inputs(tmp_path, "sacralized_L5")
     images = load_inputs(inputs.ct, inputs.masks, subregions=inputs.subregions)
     assert any("sacralised L5" in f for f in images.flags), images.flags
@@ -64,9 +63,6 @@ def test_thirteen_thoracic_vertebrae_run_and_are_flagged(tmp_path):
 
 @pytest.mark.slow
 def test_sacralised_l5_runs(tmp_path):
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient
-
     run_patient(_phantom_inputs(tmp_path, "sacralized_L5"), tmp_path / "out",
                 options=RunOptions(load_cases=CASES, figures=False))
     loads = read_table(tmp_path / "out" / "loads.csv")
@@ -76,12 +72,6 @@ def test_sacralised_l5_runs(tmp_path):
 def _crop_through(ph, level: str, keep_fraction: float, *, keep: str = "inferior"):
     """The phantom cut by the field of view through ``level``: its ``keep`` part (``"inferior"``: the top of the
     scan cuts it; ``"superior"``: the bottom does) of ``keep_fraction`` of its craniocaudal extent is kept."""
-    from types import SimpleNamespace
-
-    import numpy as np
-
-    from lumbarload.landmarks.labels import VertebraLevel
-
     aff = np.asarray(ph.world_from_voxel, dtype=np.float64)
     axis = int(np.argmax(np.abs(aff[2, :3])))
     other = tuple(i for i in range(3) if i != axis)
@@ -103,10 +93,6 @@ def _crop_through(ph, level: str, keep_fraction: float, *, keep: str = "inferior
 
 
 def _run_cut(tmp_path, level: str, keep: str):
-    from lumbarload import phantom
-    from lumbarload.pipeline.outputs import read_table
-    from lumbarload.pipeline.run import RunOptions, run_patient
-
     ph = phantom.generate_phantom(phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3))
     inputs = write_minimal_inputs(_crop_through(ph, level, 0.5, keep=keep), tmp_path / "input")
     result = run_patient(inputs, tmp_path / "out", options=RunOptions(load_cases=CASES, figures=False))

@@ -20,6 +20,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import lumbarload.pipeline.run
+from lumbarload.pipeline.mechanics import LEVELS
+from lumbarload.pipeline.run import PatientInputs, RunOptions, input_fingerprint, is_complete, run_patient
+
 REPO = Path(__file__).resolve().parents[2]
 LUMBARLOAD = Path(sys.executable).with_name("lumbarload")
 KILL_SEED = 20261213
@@ -81,8 +85,6 @@ def _kill_in_write_phase(files, out: Path, delay_s: float) -> int | None:
 
 
 def _fingerprint(files, out: Path) -> dict:
-    from lumbarload.pipeline.run import PatientInputs, RunOptions, input_fingerprint
-
     pid = Path(files.verse_vertebrae).name.split(".")[0]
     inputs = PatientInputs(patient_id=pid, ct=Path(files.ct), masks=Path(files.verse_vertebrae),
                            subregions=Path(files.verse_subregions), record=Path(files.record))
@@ -91,9 +93,6 @@ def _fingerprint(files, out: Path) -> dict:
 
 def assert_absent_or_complete(out: Path, fingerprint: dict) -> str:
     """The folder is absent, or a complete run of these inputs; returns which."""
-    from lumbarload.pipeline.mechanics import LEVELS
-    from lumbarload.pipeline.run import is_complete
-
     if not out.exists():
         return "absent"
     names = {p.name for p in out.iterdir()}
@@ -158,9 +157,6 @@ def test_many_kills_then_rerun_equals_an_uninterrupted_run(faults_phantom, tmp_p
 
 def test_rerun_removes_the_temporary_folder_of_a_killed_run(faults_phantom, patient_model, patient_inputs,
                                                            tmp_path, monkeypatch):
-    import lumbarload.pipeline.run
-    from lumbarload.pipeline.run import RunOptions, run_patient
-
     out = tmp_path / "results" / "patient"
     out.parent.mkdir(parents=True)
     dead_pid = 2**22 + 12345  # above the default pid_max: no live process has it

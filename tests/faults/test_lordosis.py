@@ -15,6 +15,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from lumbarload import phantom
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.posture import pose
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.run import RunOptions, build_patient_model
 from tests.faults.conftest import FAULT_VOXEL_MM
 from tests.support.phantoms import write_minimal_inputs
 
@@ -26,12 +31,6 @@ MOMENT_TOLERANCE_N_M = 1e-6
 @pytest.fixture(scope="module")
 def standing_moments(tmp_path_factory):
     """Per lordosis: {joint: (inverse-dynamics required moment in W, independent gravity moment in W)}."""
-    from lumbarload import phantom
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.posture import pose
-    from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model
-
     (case,) = select_load_cases("standing")
     out = {}
     for lordosis in LORDOSES_DEG:

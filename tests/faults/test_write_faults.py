@@ -6,6 +6,7 @@ only the load cases and the writers run; the image stages have their own tests.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import os
@@ -15,7 +16,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import lumbarload.pipeline.mechanics
+import lumbarload.pipeline.outputs
+import lumbarload.pipeline.run
 from lumbarload.cli import main
+from lumbarload.solvers import reference
 
 HEAVY_CASES = """
 [cases.standing]
@@ -37,8 +42,6 @@ MAX_RESIDUAL_N_M = 1e-6
 @pytest.fixture
 def cached_model(monkeypatch, patient_model):
     """Skip the image stages: ``run_patient`` gets the session's PatientModel."""
-    import lumbarload.pipeline.run
-
     monkeypatch.setattr(lumbarload.pipeline.run, "build_patient_model", lambda *a, **k: patient_model)
     return patient_model
 
@@ -112,10 +115,6 @@ def test_a_failed_reserve_solve_is_reported_as_not_solved(faults_phantom, cached
                                                          capsys):
     """The reserve-actuator solve fails (simulated solver error): the case is not solved, NaN loads and a
     status that says so; the other cases go on."""
-    import dataclasses
-
-    from lumbarload.solvers import reference
-
     real_solve = reference.ReferenceProblem.solve
 
     def failing_solve(self, *args, **kwargs):
@@ -186,9 +185,6 @@ def test_full_disk_message_names_the_folder_and_what_to_free(faults_phantom, cac
 @pytest.mark.parametrize("where", ["solve", "write"])
 def test_interrupt_exits_130_and_keeps_no_partial_output(faults_phantom, cached_model, tmp_path, monkeypatch,
                                                          capsys, where):
-    import lumbarload.pipeline.mechanics
-    import lumbarload.pipeline.outputs
-
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import math
+import os
+
 import numpy as np
 import pytest
 
-from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.atomic import atomic_path, strict_json, write_text_atomic
+from lumbarload.cli import main
 from lumbarload.landmarks.frames import model_from_ras_mm, voxel_to_world_mm, world_to_voxel
 from lumbarload.landmarks.labels import (
     LUMBAR_JOINTS,
@@ -84,16 +89,12 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
 
 
 def test_cli_without_command_prints_help_and_exits_2(capsys):
-    from lumbarload.cli import main
-
     assert main([]) == 2
     assert "usage: lumbarload" in capsys.readouterr().out
 
 
 def test_atomic_write_gives_ordinary_permissions(tmp_path):
     """Regression: mkstemp's 0600 leaked into every output file, unreadable for group members."""
-    import os
-
     mask = os.umask(0o022)
     try:
         path = write_text_atomic(tmp_path / "x.csv", "a\n")
@@ -104,13 +105,6 @@ def test_atomic_write_gives_ordinary_permissions(tmp_path):
 
 def test_strict_json_writes_null_for_non_finite_numbers_and_converts_numpy():
     """RFC 8259 JSON has no NaN/Infinity: they become null at any depth; numpy scalars and arrays become numbers."""
-    import json
-    import math
-
-    import numpy as np
-
-    from lumbarload.atomic import strict_json
-
     text = strict_json({"a": math.nan, "b": [1.0, math.inf, {"c": -math.inf}], "d": np.float64(2.5),
                         "e": np.arange(2)}, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))
     assert "NaN" not in text and "Infinity" not in text
