@@ -45,7 +45,7 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -183,7 +183,6 @@ class CohortResult:
     wall_time_s: float = 0.0
     executor: str = "pool"
     workers: int = 1
-    extra: dict = field(default_factory=dict)
     aggregate_s: float = 0.0
     started_unix_s: float = 0.0
 
@@ -586,8 +585,3 @@ def run_cohort(
         aggregate_s=time.perf_counter() - t1,
         started_unix_s=started,
     )
-
-
-def outcome_dict(outcome: PatientOutcome) -> dict:
-    """The outcome as a plain dict (for JSON)."""
-    return asdict(outcome)
