@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.cohorts.runner import PatientFunctions, run_cohort
 from lumbarload.landmarks.errors import LabelError
 
 LEVELS = ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L4_L5", "L5_S1")
@@ -165,8 +167,6 @@ def run_patient(inputs, out_dir: Path, *, options: FakeOptions, progress=None):
 
 def functions(warm_imports: tuple[str, ...] = ()):
     """The double as ``cohorts.runner.PatientFunctions`` (each worker imports ``warm_imports`` at start)."""
-    from lumbarload.cohorts.runner import PatientFunctions
-
     return PatientFunctions(
         run_patient, input_fingerprint, is_complete, make_inputs, FakeFailureError, warm_imports
     )
@@ -182,11 +182,6 @@ def write_patient(folder: Path, **spec) -> Path:
 
 def main(argv=None) -> int:
     """``python -m tests.cohorts.fake_pipeline MANIFEST OUT WORKERS DELAY_S``: a cohort run with the double."""
-    import sys
-
-    from lumbarload.cohorts.manifest import read_manifest
-    from lumbarload.cohorts.runner import run_cohort
-
     args = sys.argv[1:] if argv is None else argv
     manifest = read_manifest(args[0])
     result = run_cohort(
