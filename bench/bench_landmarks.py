@@ -10,8 +10,8 @@ subregion mask, derivation included) and ``masses`` (compute_segment_masses). Ta
 <= 8 s and peak memory <= 2 GB. ``quick`` uses 1.6 mm voxels and a 256 x 256 x 200 grid.
 
 ``load_memory_comparison`` measures, in the same run, the peak RSS of ``load_inputs`` alone in a fresh
-process now and with the session-1 behaviour patched back in (``CaseImages`` copied every array, and
-``validate.present_labels`` cast the whole label volume to int64 in one ``np.bincount``), as a ratio.
+process as the code is and with a copying variant patched in (``CaseImages`` copying every array, and
+``validate.present_labels`` casting the whole label volume to int64 in one ``np.bincount``), as a ratio.
 """
 
 from __future__ import annotations
@@ -21,17 +21,24 @@ import tempfile
 import time
 from pathlib import Path
 
+import nibabel as nib
+import numpy as np
+
+from bench.harness import peak_rss_mb
+from lumbarload import phantom
+from lumbarload.landmarks import io, types, validate
+from lumbarload.landmarks.extract import extract_landmarks
+from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
+from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.subregions import derive_subregions
+
 TARGET_S = 8.0
 TARGET_PEAK_MB = 2048.0
 
 
 def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> None:
     """Child process: generate, crop/pad to ``shape`` around the spine, write ct / vert / subreg NIfTI."""
-    import nibabel as nib
-    import numpy as np
-
-    from lumbarload import phantom
-
     params = phantom.default_params().replace(voxel_size_mm=(voxel_mm,) * 3, top_vertebra="T11")
     ph = phantom.generate_phantom(params)
     vert = np.asarray(ph.vertebra_labels)
@@ -59,8 +66,6 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
         full[dst] = np.asarray(arr)[src]
         nib.save(nib.Nifti1Image(full, aff), out / name)
     # the same case as a TotalSegmentator per-class folder (vertebrae, sacrum and the phantom's structures)
-    from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
-
     ts = out / "totalseg"
     ts.mkdir()
     cropped_vert = np.zeros(shape, dtype=np.int16)
@@ -79,9 +84,7 @@ def _make_case(out_dir: str, voxel_mm: float, shape: tuple[int, int, int]) -> No
 
 
 def _legacy_present_labels(labels):
-    """Session-1 ``present_labels``: one bincount over the whole volume (cast to int64: 8 bytes a voxel)."""
-    import numpy as np
-
+    """Copying-variant ``present_labels``: one bincount over the whole volume (cast to int64: 8 bytes a voxel)."""
     if labels.size and np.issubdtype(labels.dtype, np.integer):
         lo, hi = int(labels.min()), int(labels.max())
         if lo >= 0 and hi < 1 << 16:
@@ -90,9 +93,7 @@ def _legacy_present_labels(labels):
 
 
 def _legacy_frozen(a, dtype=None):
-    """Session-1 ``CaseImages`` freeze: always a copy."""
-    import numpy as np
-
+    """Copying-variant ``CaseImages`` freeze: always a copy."""
     if a is None:
         return None
     arr = np.array(a, dtype=dtype, copy=True)
@@ -111,10 +112,8 @@ def _vm_hwm_mb() -> float:
 
 
 def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) -> None:
-    """Child process: peak RSS (MB) of one ``load_inputs`` call, with the session-1 copies when ``legacy``
+    """Child process: peak RSS (MB) of one ``load_inputs`` call, with the copying variant when ``legacy``
     (VerSe masks + subregions), or of the TotalSegmentator folder with ``totalseg``."""
-    from lumbarload.landmarks import io, types, validate
-
     if legacy:
         validate.present_labels = _legacy_present_labels
         types._frozen = _legacy_frozen
@@ -135,8 +134,8 @@ def _load_peak_child(case_dir: str, legacy: bool, conn, totalseg: bool = False) 
 def totalseg_load_peak(case_dir: str) -> dict:
     """Peak RSS of ``load_inputs`` on the TotalSegmentator-folder version of the case (fresh process).
 
-    Session 1 kept every structure as a full-grid bool array (and copied it): 3339 MB on this case's
-    structures measured with the session-1 code (f416ae9); now they are stored cropped (``BoxedMasks``).
+    The structures are stored cropped to their bounding boxes (``BoxedMasks``); as full-grid bool arrays
+    (copied) the same structures take 3339 MB.
     """
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
@@ -149,8 +148,9 @@ def totalseg_load_peak(case_dir: str) -> dict:
 
 
 def load_memory_comparison(case_dir: str, repeats: int = 1) -> dict:
-    """Peak RSS of ``load_inputs`` now and with the session-1 copies (copying ``CaseImages`` freeze, one-pass
-    bincount), each in a fresh process, interleaved; ratio legacy / now."""
+    """Peak RSS of ``load_inputs`` as it is (``now``) and with the copying variant (``legacy``: copying
+    ``CaseImages`` freeze, one-pass bincount), each in a fresh process, interleaved; ratio legacy / now.
+    The result keys name the copying variant ``session1``."""
     ctx = mp.get_context("spawn")
     out: dict[str, list[dict]] = {"now": [], "legacy": []}
     for _ in range(repeats):
@@ -169,13 +169,6 @@ def load_memory_comparison(case_dir: str, repeats: int = 1) -> dict:
 
 def run(quick: bool) -> dict:
     """Per-stage times (s) and peak memory (MB); see the module docstring."""
-    from bench.harness import peak_rss_mb
-    from lumbarload.landmarks.extract import extract_landmarks
-    from lumbarload.landmarks.io import load_inputs, load_record
-    from lumbarload.landmarks.labels import VertebraLevel
-    from lumbarload.landmarks.mass import compute_segment_masses
-    from lumbarload.landmarks.subregions import derive_subregions
-
     voxel, shape = (1.6, (256, 256, 200)) if quick else (0.8, (512, 512, 400))
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
         ctx = mp.get_context("spawn")

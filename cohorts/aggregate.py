@@ -39,9 +39,10 @@ import numpy as np
 import pandas as pd
 
 from lumbarload.atomic import atomic_path, write_text_atomic
+from lumbarload.cohorts.layout import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR, failure_path, patient_dir
 from lumbarload.cohorts.manifest import RECORD_COLUMNS, Manifest
-from lumbarload.cohorts.runner import FAILURES_DIR, LOGS_DIR, PATIENTS_DIR
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.pipeline.run import resolve_record
 
 logger = logging.getLogger(__name__)
 
@@ -114,7 +115,7 @@ def complete_patient_ids(out_dir: Path, patient_ids: Sequence[str] | None = None
         for pid in patient_ids
         if (root / pid / COMPLETE_MARKER).is_file()
         and (root / pid / LOADS_FILE).is_file()
-        and not (out_dir / FAILURES_DIR / f"{pid}.json").exists()
+        and not failure_path(out_dir, pid).exists()
     ]
 
 
@@ -152,6 +153,7 @@ def _alignment_columns(alignment: object) -> dict[str, float]:
 
 
 def _read_json(path: Path) -> dict:
+    """The JSON object in ``path``; ``{}`` when the file is missing or holds no object."""
     if not path.is_file():
         return {}
     with open(path, encoding="utf-8") as fh:
@@ -160,6 +162,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _nested_get(data: Mapping, *keys: str) -> object:
+    """The value of the first dotted key path (``"model.body_mass_kg"``) present and not None, else None."""
     for key in keys:
         node: object = data
         for part in key.split("."):
@@ -225,14 +228,40 @@ def _resolved_record(entry) -> dict[str, object]:
     values = entry.record_values()
     if entry.inputs.record is None:
         return values
-    from lumbarload.pipeline.run import resolve_record
-
     try:
         rec = resolve_record(entry.inputs)
     except BadInputError as exc:
         logger.warning("patient %s: record not readable for the tables (%s)", entry.patient_id, exc)
         return values
     return {**values, **{k: getattr(rec, k) for k in RECORD_COLUMNS}}
+
+
+def _with_patient_columns(df: pd.DataFrame, pid: str, folder: Path, manifest: Manifest | None) -> pd.DataFrame:
+    """Add to one patient's loads table (in place, returned) its id, record, extra manifest, alignment, model
+    mass and QC columns, and per row the flags naming the level's vertebrae."""
+    df["patient_id"] = pid
+    meta = patient_metadata(folder)
+    rec_out = meta.pop("_record")
+    entry = manifest.entry(pid) if manifest is not None else None
+    record = _resolved_record(entry) if entry is not None else {}
+    for col in RECORD_COLUMNS:
+        value = record.get(col)
+        if value is None:
+            value = rec_out.get(col)  # type: ignore[union-attr]
+        df[col] = value
+    if manifest is not None:
+        for col in manifest.extra_columns:
+            df[col] = record.get(col, "")
+    if math.isnan(meta[MODEL_BODY_MASS_COLUMN]) and df["body_mass_kg"].notna().all():  # type: ignore[arg-type]
+        meta[MODEL_BODY_MASS_COLUMN] = float(df["body_mass_kg"].iloc[0]) if len(df) else math.nan
+    for key, value in meta.items():
+        df[key] = value
+    level_flags = _level_flags(str(meta["qc_flags"]), df["level"])
+    df["qc_level_flags"] = level_flags
+    df["qc_level_truncated_fov"] = [
+        any(m in f.lower() for f in lf.split(";") if f for m in TRUNCATION_MARKERS) for lf in level_flags
+    ]
+    return df
 
 
 def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFrame:
@@ -243,7 +272,7 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
     schema: tuple[str, ...] | None = None
     schema_owner = ""
     for pid in ids:
-        folder = out_dir / PATIENTS_DIR / pid
+        folder = patient_dir(out_dir, pid)
         df = pd.read_csv(
             folder / LOADS_FILE, comment="#", dtype={"patient_id": str, "load_case": str, "level": str}
         )
@@ -256,29 +285,7 @@ def collect_loads(out_dir: Path, manifest: Manifest | None = None) -> pd.DataFra
                 f"columns {list(cols)} differ from those of patient '{schema_owner}' {list(schema)}",
                 "rerun the patients computed with another lumbarload version (delete their folders)",
             )
-        df["patient_id"] = pid
-        meta = patient_metadata(folder)
-        rec_out = meta.pop("_record")
-        entry = manifest.entry(pid) if manifest is not None else None
-        record = _resolved_record(entry) if entry is not None else {}
-        for col in RECORD_COLUMNS:
-            value = record.get(col)
-            if value is None:
-                value = rec_out.get(col)  # type: ignore[union-attr]
-            df[col] = value
-        if manifest is not None:
-            for col in manifest.extra_columns:
-                df[col] = record.get(col, "")
-        if math.isnan(meta[MODEL_BODY_MASS_COLUMN]) and df["body_mass_kg"].notna().all():  # type: ignore[arg-type]
-            meta[MODEL_BODY_MASS_COLUMN] = float(df["body_mass_kg"].iloc[0]) if len(df) else math.nan
-        for key, value in meta.items():
-            df[key] = value
-        level_flags = _level_flags(str(meta["qc_flags"]), df["level"])
-        df["qc_level_flags"] = level_flags
-        df["qc_level_truncated_fov"] = [
-            any(m in f.lower() for f in lf.split(";") if f for m in TRUNCATION_MARKERS) for lf in level_flags
-        ]
-        frames.append(df)
+        frames.append(_with_patient_columns(df, pid, folder, manifest))
     if not frames:
         return pd.DataFrame(
             columns=["patient_id", "load_case", "level", *SUMMARY_QUANTITIES, *RECORD_COLUMNS]
@@ -339,6 +346,7 @@ def summarize(loads: pd.DataFrame) -> pd.DataFrame:
 
 
 def _last_error_line(log_file: Path) -> str:
+    """The last log line naming an error or a kill (else the last line), at most 500 characters."""
     if not log_file.is_file():
         return "no log"
     lines = [
@@ -382,6 +390,8 @@ def collect_failures(out_dir: Path, manifest: Manifest | None, complete_ids: Seq
 
 
 def _figure_grid(n: int, width_in: float = 4.0, height_in: float = 3.2):
+    """A constrained-layout figure with ``n`` visible axes on a grid of at most 3 columns (sizes in inches)."""
+    # deferred: matplotlib is only for the figures
     from matplotlib.figure import Figure
 
     ncols = min(n, 3)
@@ -394,6 +404,7 @@ def _figure_grid(n: int, width_in: float = 4.0, height_in: float = 3.2):
 
 
 def _save(fig, target: Path) -> Path:
+    """Write ``fig`` as PNG (90 dpi, no software tag) to ``target`` atomically; returns ``target``."""
     with atomic_path(target) as tmp:
         fig.savefig(tmp, format="png", dpi=90, metadata={"Software": None})
     return target

@@ -6,15 +6,18 @@ import argparse
 import sys
 from pathlib import Path
 
+from lumbarload.cohorts.manifest import read_manifest
+from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP
+from lumbarload.pipeline.run import RunOptions
+
 #: Exit status when at least one patient failed (bad manifests exit with BadInputError.exit_code = 2).
 EXIT_PATIENT_FAILED = 1
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """The per-patient options every cohort subcommand shares (load cases, muscle stress, criterion, figures)."""
     p.add_argument("--load-cases", default=None, help="load-case catalogue TOML or comma-separated names")
     p.add_argument("--sigma-max-mpa", type=float, default=None, help="maximal muscle stress in MPa")
-    from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP
-
     p.add_argument("--criterion", choices=CRITERIA, default=None,
                    help=CRITERION_HELP.replace("(Lerchl 2022, default)", "(Lerchl 2022, the pipeline's default)"))
     p.add_argument("--no-figures", action="store_true", help="skip the per-patient PNG figures")
@@ -22,8 +25,6 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace):
     """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
-    from lumbarload.pipeline.run import RunOptions
-
     load_cases = args.load_cases
     if load_cases is not None and Path(load_cases).is_file():
         load_cases = str(Path(load_cases).resolve())  # workers may run in another folder (make, Dask)
@@ -37,7 +38,8 @@ def options_from_args(args: argparse.Namespace):
 
 
 def _cmd_cohort(args: argparse.Namespace) -> int:
-    from lumbarload.cohorts.manifest import read_manifest
+    """``lumbarload cohort``: run and aggregate the manifest; exit 1 when any patient failed."""
+    # deferred: CLI start-up (the runner imports pandas)
     from lumbarload.cohorts.runner import run_cohort
 
     manifest = read_manifest(args.manifest)
@@ -62,8 +64,9 @@ def _cmd_cohort(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_one(args: argparse.Namespace) -> int:
-    from lumbarload.cohorts.manifest import read_manifest
-    from lumbarload.cohorts.runner import PatientFunctions, process_patient
+    """``lumbarload cohort-one``: one manifest patient; exit 1 when it failed, 2 when it is not listed."""
+    # deferred: CLI start-up (the runner imports pandas)
+    from lumbarload.cohorts.runner import PIPELINE_FUNCTIONS, process_patient
 
     manifest = read_manifest(args.manifest)
     try:
@@ -74,7 +77,7 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
         )
         return 2
     outcome = process_patient(
-        entry, Path(args.out), options_from_args(args), PatientFunctions.from_pipeline()
+        entry, Path(args.out), options_from_args(args), PIPELINE_FUNCTIONS
     )
     if outcome.status == "failed":
         print(
@@ -87,8 +90,9 @@ def _cmd_cohort_one(args: argparse.Namespace) -> int:
 
 
 def _cmd_cohort_aggregate(args: argparse.Namespace) -> int:
+    """``lumbarload cohort-aggregate``: the cohort tables and figures; exit 1 when any patient failed."""
+    # deferred: CLI start-up (the aggregation imports pandas)
     from lumbarload.cohorts.aggregate import aggregate
-    from lumbarload.cohorts.manifest import read_manifest
 
     manifest = read_manifest(args.manifest) if args.manifest else None
     result = aggregate(Path(args.out), manifest)

@@ -40,7 +40,7 @@ from pathlib import Path
 from types import MappingProxyType
 
 from lumbarload.landmarks.errors import BadInputError
-from lumbarload.pipeline.run import PatientInputs
+from lumbarload.pipeline.inputs import PatientInputs
 
 #: Allowed patient ids: folder-, make- and shell-safe.
 PATIENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import pytest
 
+import lumbarload.pipeline.run
 from lumbarload.cli import build_parser, main
+from lumbarload.cohorts.commands import options_from_args
+from lumbarload.pipeline.criteria import CRITERIA
+from lumbarload.pipeline.mechanics import _criterion
+from lumbarload.pipeline.run import PatientResult, RunOptions
 
 
 def test_cohort_subcommands_registered():
@@ -28,9 +33,6 @@ def test_bad_manifest_exits_2_listing_every_problem(tmp_path, capsys):
 
 def test_every_criterion_name_builds_a_different_solver_criterion():
     """Each name of ``pipeline.criteria.CRITERIA`` turns into its own ``solvers.Criterion`` (none an alias)."""
-    from lumbarload.pipeline.criteria import CRITERIA
-    from lumbarload.pipeline.mechanics import _criterion
-
     labels = {_criterion(name).label for name in CRITERIA}
     assert len(labels) == len(CRITERIA)  # three different criteria, none an alias
 
@@ -49,10 +51,6 @@ def test_bad_criterion_exits_2_at_once(command, tmp_path, capsys, monkeypatch):
 
 def test_criterion_reaches_run_options(tmp_path, monkeypatch):
     """``run --criterion`` and ``cohort --criterion`` set ``RunOptions.criterion``; omitted: the pipeline default."""
-    import lumbarload.pipeline.run
-    from lumbarload.cohorts.commands import options_from_args
-    from lumbarload.pipeline.run import PatientResult, RunOptions
-
     seen = []
 
     def fake_run_patient(inputs, out, *, options, progress=None):

@@ -15,8 +15,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from lumbarload import phantom
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.posture import pose
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.run import RunOptions, build_patient_model
 from tests.faults.conftest import FAULT_VOXEL_MM
-from tests.faults.test_property import _write_minimal
+from tests.support.phantoms import write_minimal_inputs
 
 LORDOSES_DEG = (40.0, 70.0)
 #: Agreement of the inverse-dynamics moment with the independent gravity sum, N m.
@@ -26,17 +31,11 @@ MOMENT_TOLERANCE_N_M = 1e-6
 @pytest.fixture(scope="module")
 def standing_moments(tmp_path_factory):
     """Per lordosis: {joint: (inverse-dynamics required moment in W, independent gravity moment in W)}."""
-    from lumbarload import phantom
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.posture import pose
-    from lumbarload.pipeline.loadcases import select_load_cases
-    from lumbarload.pipeline.run import RunOptions, build_patient_model
-
     (case,) = select_load_cases("standing")
     out = {}
     for lordosis in LORDOSES_DEG:
         params = phantom.default_params().replace(voxel_size_mm=(FAULT_VOXEL_MM,) * 3, lordosis_deg=lordosis)
-        inputs = _write_minimal(phantom.generate_phantom(params), tmp_path_factory.mktemp(f"lordosis{lordosis:.0f}"))
+        inputs = write_minimal_inputs(phantom.generate_phantom(params), tmp_path_factory.mktemp(f"lordosis{lordosis:.0f}"))
         pm = build_patient_model(inputs, RunOptions(figures=False), timings={})
         chain = pm.model.chain
         posture = pose(chain, pm.model.neutral, case)
