@@ -29,7 +29,8 @@ RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0])
 
 
 def _sitk():
-    """SimpleITK, imported on first use (0.08 s at start-up that NIfTI-only runs never need)."""
+    """SimpleITK, imported on first use."""
+    # deferred: SimpleITK is heavy (0.08 s at start-up) and only DICOM input needs it
     import SimpleITK as sitk  # noqa: N813
 
     return sitk

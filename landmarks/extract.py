@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from lumbarload.landmarks.alignment import BODY_CUT_FLAG, compute_alignment
 from lumbarload.landmarks.geometry import (
@@ -76,6 +77,7 @@ from lumbarload.landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion,
 from lumbarload.landmarks.names import TPTBOX_ID, tptbox_id
 from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
 from lumbarload.landmarks.spine_curve import SpineCurve, fit_spine_curve
+from lumbarload.landmarks.subregions import derive_subregions
 from lumbarload.landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
 
 log = logging.getLogger(__name__)
@@ -763,8 +765,6 @@ def hip_centre_mm(
     """
     if femur is None or femur.is_empty():
         return None
-    from scipy.spatial import cKDTree
-
     top = extreme_point_mm(femur, np.array([0.0, 0.0, 1.0]) + 0.3 * medial)
     femur = femur.sub_box(top, HIP_SEARCH_HALF_MM)
     fs = surface_points_mm(femur)
@@ -917,8 +917,6 @@ def extract_landmarks(
     missing: list[str] = []
     subregions = images.subregion_labels
     if subregions is None:
-        from lumbarload.landmarks.subregions import derive_subregions
-
         derived = derive_subregions(images.vertebra_labels, images.world_from_voxel)
         subregions = derived[0] if isinstance(derived, tuple) else derived
         flags.append(SUBREGIONS_DERIVED_FLAG)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from lumbarload.landmarks.errors import BadInputError
+from lumbarload.phantom.params import PhantomParams
 
 
 def _voxel_size(text: str) -> tuple[float, float, float]:
@@ -51,10 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_run)
 
 
-def params_from_args(args: argparse.Namespace):
+def params_from_args(args: argparse.Namespace) -> PhantomParams:
     """``PhantomParams`` from parsed arguments (validated; bad values raise ``PhantomParamError``)."""
-    from lumbarload.phantom.params import PhantomParams
-
     return PhantomParams(
         voxel_size_mm=args.voxel_size, orientation=args.orientation, lordosis_deg=args.lordosis_deg,
         cobb_deg=args.cobb_deg, kyphosis_deg=args.kyphosis_deg, vertebra_scale=args.scale,
@@ -65,8 +65,7 @@ def params_from_args(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # deferred: CLI start-up (generation pulls in nibabel and scipy)
     from lumbarload.phantom.generate import generate_phantom
     from lumbarload.phantom.write import write_phantom
 

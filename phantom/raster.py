@@ -13,9 +13,11 @@ from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from lumbarload.landmarks.labels import TOTALSEG_ID_BY_NAME, Subregion
 from lumbarload.phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy
+from lumbarload.phantom.shapes import Ellipsoid, EllipticCapsule, capsule
 
 log = logging.getLogger(__name__)
 
@@ -370,8 +372,6 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
         p_b = np.array([sgn * 62.0, s1.superior_endplate_mm[1] + 45.0, s1.superior_endplate_mm[2] - 60.0])
         p_c = np.array([sgn * 72.0, h[1] + 30.0, h[2]])
         p_d = np.array([sgn * 62.0, h[1] - 6.0, h[2] - 58.0])
-        from lumbarload.phantom.shapes import capsule
-
         for p, q, r in ((p_a, p_b, 20.0), (p_b, p_c, 17.0), (p_c, p_d, 13.0)):
             _paint(v, capsule(p, q, r), tissue=Tissue.SOFT, hu=HU_MUSCLE, structure=TOTALSEG_ID_BY_NAME[name])
 
@@ -402,8 +402,6 @@ def _paint_lungs(v: Volumes, an: Anatomy) -> None:
 
 
 def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
-    from lumbarload.phantom.shapes import Ellipsoid
-
     verts = [vt for vt in an.vertebrae if vt.region != "sacrum"]
     s1 = an.vertebrae[-1]
     z_lo = s1.superior_endplate_mm[2] + 15.0
@@ -429,8 +427,6 @@ def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
 
 
 def _paint_spine(v: Volumes, an: Anatomy) -> None:
-    from lumbarload.phantom.shapes import EllipticCapsule
-
     # spinal canal (CSF) and discs first; bones overwrite
     for vt in an.vertebrae:
         if vt.region == "sacrum":
@@ -481,8 +477,6 @@ def _keep_largest_muscle_parts(v: Volumes) -> None:
     The voxels of the smaller pieces stay muscle tissue; only their TotalSegmentator label is removed, as a
     segmentation would label one connected muscle.
     """
-    from scipy import ndimage
-
     boxes = ndimage.find_objects(v.structure)
     for name in ("autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right"):
         sid = TOTALSEG_ID_BY_NAME[name]
