@@ -113,7 +113,7 @@ def _phantoms(n: int) -> dict:
 def run(quick: bool) -> dict:
     """Fuzz statistics per loader and the random-phantom property statistics."""
     from lumbarload.cohorts.manifest import read_manifest
-    from lumbarload.landmarks.io import load_record
+    from lumbarload.landmarks.record import load_record
     from lumbarload.pipeline.loadcases import load_catalogue
     from tests.faults.test_fuzz import csv_documents, nifti_files, toml_documents
 

@@ -171,9 +171,10 @@ def run(quick: bool) -> dict:
     """Per-stage times (s) and peak memory (MB); see the module docstring."""
     from bench.harness import peak_rss_mb
     from lumbarload.landmarks.extract import extract_landmarks
-    from lumbarload.landmarks.io import load_inputs, load_record
+    from lumbarload.landmarks.io import load_inputs
     from lumbarload.landmarks.labels import VertebraLevel
     from lumbarload.landmarks.mass import compute_segment_masses
+    from lumbarload.landmarks.record import load_record
     from lumbarload.landmarks.subregions import derive_subregions
 
     voxel, shape = (1.6, (256, 256, 200)) if quick else (0.8, (512, 512, 400))

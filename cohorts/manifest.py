@@ -55,7 +55,7 @@ PATH_COLUMNS: dict[str, tuple[str, ...]] = {
 }
 REQUIRED_COLUMNS: tuple[str, ...] = ("patient_id", "ct", "masks")
 #: Record columns with their plausible ranges (inclusive), units in the names; the same as the record
-#: reader's ``landmarks.io.RECORD_RANGES`` (kept here so ``python -m lumbarload.cohorts.manifest list`` stays light).
+#: reader's ``landmarks.record.RECORD_RANGES`` (kept here so ``python -m lumbarload.cohorts.manifest list`` stays light).
 RANGE_COLUMNS: dict[str, tuple[float, float]] = {
     "height_m": (0.9, 2.5),
     "body_mass_kg": (25.0, 350.0),
@@ -63,7 +63,7 @@ RANGE_COLUMNS: dict[str, tuple[float, float]] = {
 }
 RECORD_COLUMNS: tuple[str, ...] = ("sex", "height_m", "body_mass_kg", "age")
 CONVENTIONS: tuple[str, ...] = ("verse", "totalseg_folder", "totalseg_multilabel")
-#: Accepted spellings of sex (as ``landmarks.io.load_record``), normalised to the record's values.
+#: Accepted spellings of sex (as ``landmarks.record.load_record``), normalised to the record's values.
 SEX_VALUES: dict[str, str] = {
     "male": "male",
     "m": "male",

@@ -1,4 +1,4 @@
-"""Load one patient's CT, vertebra masks, optional subregion and tissue masks, and the patient record.
+"""Load one patient's CT, vertebra masks and optional subregion and tissue masks (the record: ``landmarks.record``).
 
 Every file is read here and nowhere else (DESIGN 1). Labels are converted to the VerSe/TPTBox ids of
 ``landmarks.labels`` on the CT's voxel grid, in the CT's native voxel order (arrays are never reoriented;
@@ -26,14 +26,13 @@ Grid rule (CT grid is the reference; without a CT the vertebra mask's grid is):
 
 from __future__ import annotations
 
-import csv
 import gzip
 import logging
 import re
-import tomllib
 import xml.etree.ElementTree as ET
 import zlib
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import nibabel as nib
@@ -44,7 +43,6 @@ from scipy import ndimage
 from lumbarload.landmarks import validate
 from lumbarload.landmarks.dicom import read_dicom_series
 from lumbarload.landmarks.errors import (
-    BadInputError,
     ConventionError,
     GridMismatchError,
     LabelError,
@@ -59,7 +57,7 @@ from lumbarload.landmarks.labels import (
     Subregion,
     VertebraLevel,
 )
-from lumbarload.landmarks.types import BoxedMasks, CaseImages, MaskConvention, PatientRecord
+from lumbarload.landmarks.types import BoxedMasks, CaseImages, MaskConvention
 
 log = logging.getLogger(__name__)
 
@@ -551,6 +549,140 @@ def _default_case_id(ct: Path | None, masks: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", _stem(Path(p))) or "case"
 
 
+# --- load_inputs steps ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _ReferenceGrid:
+    """The voxel grid every label array is brought onto: the CT's, else the vertebra mask's (world RAS mm)."""
+
+    shape: tuple[int, ...]
+    world_from_voxel: NDArray[np.float64]
+    name: str
+
+
+@dataclass(frozen=True)
+class _VertebraMasks:
+    """Vertebra labels in VerSe ids on the mask's own grid, with the structures read alongside them."""
+
+    labels: NDArray[np.int16]
+    world_from_voxel: NDArray[np.float64]
+    structures: BoxedMasks
+    convention: MaskConvention
+    why: str
+    flags: list[str]
+
+
+def _read_reference_ct(ct: Path) -> tuple[NDArray[np.float32], NDArray[np.float64], str]:
+    """The CT in HU with its world_from_voxel (RAS mm) and how it was read; a missing path is refused."""
+    if not ct.exists():
+        raise UnreadableImageError(str(ct), "the CT file or folder does not exist", "check the path")
+    return read_ct(ct)
+
+
+def _read_masks_folder(masks: Path, convention: MaskConvention | None) -> _VertebraMasks:
+    """A TotalSegmentator per-class folder; a requested convention other than the folder's is refused."""
+    detected, why = detect_convention(masks)
+    if convention is not None and convention != detected:
+        raise ConventionError(str(masks), f"convention={convention!r} was requested but masks is a folder "
+                              f"({why})", "pass a multilabel file, or drop convention=")
+    labels, mask_affine, structures, flags = _read_totalseg_folder(masks)
+    return _VertebraMasks(labels, mask_affine, structures, detected, why, list(flags))
+
+
+def _requested_convention(masks: Path, convention: MaskConvention, detected: MaskConvention, why: str,
+                          present: NDArray, table: Mapping[int, str] | None) -> tuple[MaskConvention, str]:
+    """The caller's convention for a multilabel file, refused when the file contradicts it."""
+    if convention == detected:
+        return detected, why
+    if convention == "totalseg_folder":
+        raise ConventionError(str(masks), "convention='totalseg_folder' needs a folder, got a file",
+                              "pass the TotalSegmentator output folder or drop convention=")
+    if convention == "verse" and detected == "totalseg_multilabel" and table is not None:
+        raise ConventionError(str(masks), f"convention='verse' was requested but the file is "
+                              f"TotalSegmentator multilabel ({why})", "drop convention=")
+    if convention == "verse" and any(_TOTALSEG_ONLY_MIN <= v <= _TOTALSEG_ONLY_MAX for v in present):
+        raise ConventionError(str(masks), f"convention='verse' was requested but labels "
+                              f"{[int(v) for v in present if v >= _TOTALSEG_ONLY_MIN][:8]} are not "
+                              "VerSe ids", "drop convention= or pass the VerSe mask")
+    return convention, "requested by the caller (convention=)"
+
+
+def _read_masks_file(masks: Path, convention: MaskConvention | None) -> _VertebraMasks:
+    """A VerSe/SPINEPS or TotalSegmentator multilabel file, converted to VerSe ids."""
+    labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
+    present = validate.present_labels(labels)
+    table = read_label_table(img)
+    del img  # it holds the decompressed file (200 MB for a 512 x 512 x 400 int16 mask)
+    detected, why = detect_convention(masks, present, table)
+    if convention is not None:
+        detected, why = _requested_convention(masks, convention, detected, why, present, table)
+    structures: BoxedMasks = BoxedMasks((0, 0, 0), {})
+    if detected == "totalseg_multilabel":
+        labels, structures, flags = _convert_totalseg_multilabel(labels, table or TOTALSEG_TOTAL_IDS, str(masks),
+                                                                 present)
+        if table is None:
+            flags.append("totalseg_multilabel without a label table: ids read with the v2 'total' map "
+                         "(26 = vertebrae_S1 merged into the sacrum)")
+    else:
+        labels, flags = validate.strip_verse_extras(labels, str(masks))
+    return _VertebraMasks(labels, mask_affine, structures, detected, why, list(flags))
+
+
+def _structure_boxes(vm: _VertebraMasks, grid: _ReferenceGrid, resampled: bool,
+                     masks: Path) -> dict[str, tuple]:
+    """The mask's structures as bounding-box crops on the reference grid.
+
+    Only a resampling needs the full grid, one structure at a time.
+    """
+    boxes: dict[str, tuple] = {}
+    for name in vm.structures:
+        if not resampled:
+            boxes[name] = vm.structures.box(name)
+            continue
+        arr, _ = to_reference_grid(vm.structures[name].view(np.uint8), vm.world_from_voxel, grid.shape,
+                                   grid.world_from_voxel, source=f"{masks}:{name}", reference=grid.name)
+        _add_box(boxes, name, arr > 0)
+    return boxes
+
+
+def _read_subregions(subregions: Path, grid: _ReferenceGrid) -> tuple[NDArray, list[str]]:
+    """The subregion labels (41..50) on the reference grid, with their flags."""
+    if subregions.is_dir():
+        raise ConventionError(str(subregions), "the subregion mask must be one multilabel file, got a folder",
+                              "pass the SPINEPS seg-spine / TPTBox subregion file")
+    sub_raw, sub_affine, _ = _read_label_array(subregions, "subregion mask")
+    sub_raw, flags = validate.check_subregion_labels(sub_raw, str(subregions))
+    sub_labels, rs = to_reference_grid(sub_raw, sub_affine, grid.shape, grid.world_from_voxel,
+                                       source=str(subregions), reference=grid.name)
+    if rs:
+        flags.append("resampled:subregions (nearest-neighbour onto the CT grid)")
+    return sub_labels, flags
+
+
+def _add_tissue_boxes(boxes: dict[str, tuple], tissue_masks: Path, grid: _ReferenceGrid) -> list[str]:
+    """Add the tissue masks, on the reference grid, to ``boxes``; returns the resampling flags."""
+    if not tissue_masks.exists():
+        raise UnreadableImageError(str(tissue_masks), "the tissue mask file or folder does not exist",
+                                   "check the path")
+    tissues, t_affine, _ = _read_tissue_masks(tissue_masks)
+    flags: list[str] = []
+    for name in list(tissues):
+        arr, rs = to_reference_grid(tissues.pop(name), t_affine, grid.shape, grid.world_from_voxel,
+                                    source=f"{tissue_masks}:{name}", reference=grid.name)
+        _add_box(boxes, name, arr > 0)
+        if rs:
+            flags.append(f"resampled:{name}")
+    return flags
+
+
+def _make_read_only(*arrays: NDArray | None) -> None:
+    """Mark owned arrays read-only, so ``CaseImages`` shares them instead of copying (no second 420 MB CT)."""
+    for arr in arrays:
+        if arr is not None and arr.flags.owndata:
+            arr.setflags(write=False)
+
+
 # --- public API ---------------------------------------------------------------------------------------
 
 
@@ -563,7 +695,7 @@ def load_inputs(
     tissue_masks: Path | None = None,
     case_id: str | None = None,
 ) -> CaseImages:
-    """Read, convert and validate one patient's images (DESIGN 2).
+    """Read, convert and validate one patient's images (docs/architecture.md, "Inputs").
 
     Parameters
     ----------
@@ -598,116 +730,51 @@ def load_inputs(
     flags: list[str] = []
     sources: dict[str, str] = {"masks": str(masks)}
     hu = None
-    ref_affine = None
-    ref_shape: tuple[int, ...] | None = None
-    ref_name = "vertebra mask"
+    grid: _ReferenceGrid | None = None
     if ct is not None:
         ct = Path(ct)
-        if not ct.exists():
-            raise UnreadableImageError(str(ct), "the CT file or folder does not exist", "check the path")
-        hu, ref_affine, how = read_ct(ct)
-        ref_shape, ref_name = hu.shape, f"CT {ct}"
+        hu, ct_affine, how = _read_reference_ct(ct)
+        grid = _ReferenceGrid(hu.shape, ct_affine, f"CT {ct}")
         sources["ct"] = str(ct)
         flags.append(f"ct: read as {how}")
     if not masks.exists():
         raise UnreadableImageError(str(masks), "the masks file or folder does not exist", "check the path")
 
-    structures: Mapping[str, NDArray] = BoxedMasks((0, 0, 0), {})
-    if masks.is_dir():
-        detected, why = detect_convention(masks)
-        if convention is not None and convention != detected:
-            raise ConventionError(str(masks), f"convention={convention!r} was requested but masks is a folder "
-                                  f"({why})", "pass a multilabel file, or drop convention=")
-        labels, mask_affine, structures, more = _read_totalseg_folder(masks)
-        flags += more
-    else:
-        labels, mask_affine, img = _read_label_array(masks, "vertebra masks")
-        present = validate.present_labels(labels)
-        table = read_label_table(img)
-        del img  # it holds the decompressed file (200 MB for a 512 x 512 x 400 int16 mask)
-        detected, why = detect_convention(masks, present, table)
-        if convention is not None and convention != detected:
-            if convention == "totalseg_folder":
-                raise ConventionError(str(masks), "convention='totalseg_folder' needs a folder, got a file",
-                                      "pass the TotalSegmentator output folder or drop convention=")
-            if convention == "verse" and detected == "totalseg_multilabel" and table is not None:
-                raise ConventionError(str(masks), f"convention='verse' was requested but the file is "
-                                      f"TotalSegmentator multilabel ({why})", "drop convention=")
-            if convention == "verse" and any(_TOTALSEG_ONLY_MIN <= v <= _TOTALSEG_ONLY_MAX for v in present):
-                raise ConventionError(str(masks), f"convention='verse' was requested but labels "
-                                      f"{[int(v) for v in present if v >= _TOTALSEG_ONLY_MIN][:8]} are not "
-                                      "VerSe ids", "drop convention= or pass the VerSe mask")
-            detected, why = convention, "requested by the caller (convention=)"
-        if detected == "totalseg_multilabel":
-            labels, structures, more = _convert_totalseg_multilabel(labels, table or TOTALSEG_TOTAL_IDS, str(masks),
-                                                                    present)
-            flags += more
-            if table is None:
-                flags.append("totalseg_multilabel without a label table: ids read with the v2 'total' map "
-                             "(26 = vertebrae_S1 merged into the sacrum)")
-        else:
-            labels, more = validate.strip_verse_extras(labels, str(masks))
-            flags += more
-    flags.append(f"masks: convention {detected} ({why})")
+    vm = _read_masks_folder(masks, convention) if masks.is_dir() else _read_masks_file(masks, convention)
+    flags += vm.flags
+    flags.append(f"masks: convention {vm.convention} ({vm.why})")
 
-    if ref_shape is None:
-        ref_shape, ref_affine = labels.shape, mask_affine
-    labels, resampled = to_reference_grid(labels, mask_affine, ref_shape, ref_affine,
-                                          source=str(masks), reference=ref_name)
+    if grid is None:
+        grid = _ReferenceGrid(vm.labels.shape, vm.world_from_voxel, "vertebra mask")
+    labels, resampled = to_reference_grid(vm.labels, vm.world_from_voxel, grid.shape, grid.world_from_voxel,
+                                          source=str(masks), reference=grid.name)
     if resampled:
         flags.append("resampled:masks (nearest-neighbour onto the CT grid)")
-    # structures stay cropped to their bounding boxes (BoxedMasks); only a resampling needs the full grid,
-    # one structure at a time
-    boxes: dict[str, tuple] = {}
-    for name in structures:
-        if not resampled:
-            boxes[name] = structures.box(name)
-            continue
-        arr, rs = to_reference_grid(structures[name].view(np.uint8), mask_affine, ref_shape, ref_affine,
-                                    source=f"{masks}:{name}", reference=ref_name)
-        _add_box(boxes, name, arr > 0)
+    boxes = _structure_boxes(vm, grid, resampled, masks)
+    detected = vm.convention
+    del vm  # the labels on the mask's own grid (200 MB for a 512 x 512 x 400 int16 mask)
 
     sub_labels = None
     if subregions is not None:
         subregions = Path(subregions)
         sources["subregions"] = str(subregions)
-        if subregions.is_dir():
-            raise ConventionError(str(subregions), "the subregion mask must be one multilabel file, got a folder",
-                                  "pass the SPINEPS seg-spine / TPTBox subregion file")
-        sub_raw, sub_affine, _ = _read_label_array(subregions, "subregion mask")
-        sub_raw, more = validate.check_subregion_labels(sub_raw, str(subregions))
+        sub_labels, more = _read_subregions(subregions, grid)
         flags += more
-        sub_labels, rs = to_reference_grid(sub_raw, sub_affine, ref_shape, ref_affine,
-                                           source=str(subregions), reference=ref_name)
-        if rs:
-            flags.append("resampled:subregions (nearest-neighbour onto the CT grid)")
 
     if tissue_masks is not None:
         tissue_masks = Path(tissue_masks)
         sources["tissue_masks"] = str(tissue_masks)
-        if not tissue_masks.exists():
-            raise UnreadableImageError(str(tissue_masks), "the tissue mask file or folder does not exist",
-                                       "check the path")
-        tissues, t_affine, _ = _read_tissue_masks(tissue_masks)
-        for name in list(tissues):
-            arr, rs = to_reference_grid(tissues.pop(name), t_affine, ref_shape, ref_affine,
-                                        source=f"{tissue_masks}:{name}", reference=ref_name)
-            _add_box(boxes, name, arr > 0)
-            if rs:
-                flags.append(f"resampled:{name}")
-    structures = BoxedMasks(tuple(ref_shape[:3]), boxes)
+        flags += _add_tissue_boxes(boxes, tissue_masks, grid)
+    structures = BoxedMasks(tuple(grid.shape[:3]), boxes)
 
     flags += validate.validate_case(
-        labels, ref_affine, hu=hu, subregion_labels=sub_labels, structures=structures, source=str(masks),
-        subregion_source=str(subregions) if subregions is not None else None,
+        labels, grid.world_from_voxel, hu=hu, subregion_labels=sub_labels, structures=structures,
+        source=str(masks), subregion_source=str(subregions) if subregions is not None else None,
     )
-    # hand the arrays over read-only: CaseImages then shares them instead of copying (no second 420 MB CT)
-    for arr in (hu, labels, sub_labels):
-        if arr is not None and arr.flags.owndata:
-            arr.setflags(write=False)
+    _make_read_only(hu, labels, sub_labels)
     images = CaseImages(
-        case_id=case_id or _default_case_id(Path(ct) if ct is not None else None, masks),
-        world_from_voxel=ref_affine,
+        case_id=case_id or _default_case_id(ct, masks),
+        world_from_voxel=grid.world_from_voxel,
         vertebra_labels=labels,
         ct_hu=hu,
         subregion_labels=sub_labels,
@@ -719,84 +786,3 @@ def load_inputs(
     for f in flags:
         log.info("%s: %s", images.case_id, f)
     return images
-
-
-# --- patient record -----------------------------------------------------------------------------------
-
-#: Plausible ranges of the record fields (adults and adolescents; outside these the value is refused).
-RECORD_RANGES: dict[str, tuple[float, float]] = {
-    "height_m": (0.9, 2.5),
-    "body_mass_kg": (25.0, 350.0),
-    "age": (5.0, 120.0),
-}
-_SEX_ALIASES = {"male": "male", "m": "male", "man": "male", "female": "female", "f": "female", "woman": "female"}
-_RECORD_FIELDS = ("sex", "height_m", "body_mass_kg", "age")
-
-
-def _record_value(field: str, raw: object, source: str) -> object:
-    if raw is None or (isinstance(raw, str) and raw.strip() == ""):
-        return None
-    if field == "sex":
-        key = str(raw).strip().lower()
-        if key not in _SEX_ALIASES:
-            raise BadInputError(f"{source}: sex", f"unknown value {raw!r}", "use 'male' or 'female' (or leave empty)")
-        return _SEX_ALIASES[key]
-    try:
-        value = float(raw)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise BadInputError(f"{source}: {field}", f"{raw!r} is not a number", f"give {field} as a number") from exc
-    lo, hi = RECORD_RANGES[field]
-    if not np.isfinite(value) or not lo <= value <= hi:
-        hint = ""
-        if field == "height_m" and 90 <= value <= 250:
-            hint = " (it looks like centimetres)"
-        raise BadInputError(f"{source}: {field}", f"{value:g} is outside the plausible range {lo:g}..{hi:g}{hint}",
-                            f"give {field} in its unit ({field.rsplit('_', 1)[-1] if '_' in field else 'years'})"
-                            f" within {lo:g}..{hi:g}")
-    return value
-
-
-def check_record_field(field: str, value: object, source: str) -> object:
-    """One patient-record value checked as ``load_record`` checks it (``RECORD_RANGES``, sex spellings).
-
-    ``source`` names where the value came from (e.g. ``"--height-m"``); returns the normalised value.
-    """
-    if field not in _RECORD_FIELDS:
-        raise BadInputError(source, f"unknown record field {field!r}", f"use one of {', '.join(_RECORD_FIELDS)}")
-    return _record_value(field, value, source)
-
-
-def load_record(path: Path) -> PatientRecord:
-    """Patient record from a CSV file with a header row (one data row) or a TOML file.
-
-    Fields: ``sex`` (male/female), ``height_m``, ``body_mass_kg``, ``age`` (years); any may be empty or
-    absent. TOML keys may sit at the top level or in a ``[patient]`` table. Impossible values raise
-    ``BadInputError`` naming the field and the plausible range (``RECORD_RANGES``); unknown fields are
-    refused (a ``height_cm`` column would otherwise be silently ignored).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise BadInputError(str(path), "the patient record file does not exist", "check the path")
-    text = path.read_text(encoding="utf-8-sig")
-    if path.suffix.lower() == ".toml":
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise BadInputError(str(path), f"not valid TOML ({exc})", "fix the TOML syntax") from exc
-        if "patient" in data and isinstance(data["patient"], dict):
-            data = data["patient"]
-    elif path.suffix.lower() in (".csv", ".tsv", ".txt"):
-        delim = "\t" if path.suffix.lower() == ".tsv" else ","
-        rows = list(csv.DictReader(text.splitlines(), delimiter=delim))
-        if len(rows) != 1:
-            raise BadInputError(str(path), f"expected a header and exactly one data row, found {len(rows)} rows",
-                                "write one header line (sex,height_m,body_mass_kg,age) and one value line")
-        data = {k.strip(): v for k, v in rows[0].items() if k is not None}
-    else:
-        raise BadInputError(str(path), f"unknown record format {path.suffix!r}", "use a .csv or .toml file")
-    unknown = sorted(k for k in data if k not in _RECORD_FIELDS)
-    if unknown:
-        raise BadInputError(str(path), f"unknown field(s) {unknown}", f"use only {', '.join(_RECORD_FIELDS)} "
-                            "(SI units: height in metres, mass in kg)")
-    values = {f: _record_value(f, data.get(f), str(path)) for f in _RECORD_FIELDS}
-    return PatientRecord(**values)  # type: ignore[arg-type]

@@ -55,7 +55,8 @@ def check_output_folder(out: Path) -> Path:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``lumbarload landmarks``; returns the exit code."""
     from lumbarload.landmarks.extract import extract_landmarks
-    from lumbarload.landmarks.io import load_inputs, load_record
+    from lumbarload.landmarks.io import load_inputs
+    from lumbarload.landmarks.record import load_record
     from lumbarload.pipeline.landmark_outputs import write_landmark_outputs
 
     out = check_output_folder(args.out)

@@ -320,9 +320,9 @@ def resolve_record(inputs: PatientInputs):
 
     record = PatientRecord()
     if inputs.record is not None:
-        record = _require("lumbarload.landmarks.io", "load_record")(inputs.record)
+        record = _require("lumbarload.landmarks.record", "load_record")(inputs.record)
     overrides = {k: getattr(inputs, k) for k in ("sex", "height_m", "body_mass_kg", "age")}
-    check = _require("lumbarload.landmarks.io", "check_record_field")
+    check = _require("lumbarload.landmarks.record", "check_record_field")
     overrides = {k: check(k, v, "record override (--height-m etc. or the manifest)") for k, v in overrides.items()
                  if v is not None}
     return replace(record, **overrides) if overrides else record

@@ -131,7 +131,7 @@ def test_module_list_and_check_for_make(tmp_path):
 
 def test_ranges_and_sex_spellings_match_the_record_reader():
     from lumbarload.cohorts.manifest import RANGE_COLUMNS, SEX_VALUES
-    from lumbarload.landmarks import io
+    from lumbarload.landmarks import record
 
-    assert RANGE_COLUMNS == io.RECORD_RANGES
-    assert SEX_VALUES == io._SEX_ALIASES
+    assert RANGE_COLUMNS == record.RECORD_RANGES
+    assert SEX_VALUES == record._SEX_ALIASES

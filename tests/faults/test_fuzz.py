@@ -220,7 +220,7 @@ def _fuzz_text(text: str, suffix: str, fn) -> None:
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=toml_documents())
 def test_fuzz_record_toml(text):
-    from lumbarload.landmarks.io import load_record
+    from lumbarload.landmarks.record import load_record
 
     _fuzz_text(text, ".toml", load_record)
 
@@ -228,7 +228,7 @@ def test_fuzz_record_toml(text):
 @settings(max_examples=FUZZ_EXAMPLES, **_SETTINGS)
 @given(text=csv_documents())
 def test_fuzz_record_csv(text):
-    from lumbarload.landmarks.io import load_record
+    from lumbarload.landmarks.record import load_record
 
     _fuzz_text(text, ".csv", load_record)
 

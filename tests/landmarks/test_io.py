@@ -18,8 +18,9 @@ from lumbarload.landmarks.errors import (
     LabelError,
     UnreadableImageError,
 )
-from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.io import load_inputs
 from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.record import load_record
 from tests.landmarks.test_io_fixtures import (
     make_box_spine,
     save,

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.io import load_inputs
 from lumbarload.landmarks.labels import VertebraLevel
+from lumbarload.landmarks.record import load_record
 from lumbarload.landmarks.validate import validate_case
 
 gen = pytest.importorskip("lumbarload.phantom.generate")
