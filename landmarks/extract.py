@@ -888,8 +888,126 @@ def joint_frame(
 # the public entry point
 
 
-def _level_name(level: VertebraLevel) -> str:
-    return level.name
+def _subregion_labels(images: CaseImages) -> tuple[NDArray[np.integer], list[str]]:
+    """Subregion ids (41-50) on the image grid: the given mask, else derived from the vertebra labels."""
+    if images.subregion_labels is not None:
+        return images.subregion_labels, []
+    return derive_subregions(images.vertebra_labels, images.world_from_voxel), [SUBREGIONS_DERIVED_FLAG]
+
+
+def _levels_present(bboxes: Sequence[tuple[slice, ...] | None],
+                    levels: Sequence[str | int] | None) -> list[VertebraLevel]:
+    """Levels with voxels in the labels (only ``levels`` when given), superior to inferior."""
+    wanted = None
+    if levels is not None:
+        wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
+    return [
+        lv for lv in SPINE_ORDER
+        if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
+    ]
+
+
+def _vertebral_bodies(
+    regions: Mapping[str, VertebraRegions],
+) -> tuple[dict[str, VertebraRegions], dict[str, NDArray[np.float64]], dict[str, bool], list[str]]:
+    """Body centroid (world RAS mm) of each vertebra and whether the field of view cuts its body.
+
+    A vertebra without a body subregion takes the whole vertebra as its body; its returned regions then
+    hold the whole vertebra as subregion 50.
+    """
+    out = dict(regions)
+    centroids: dict[str, NDArray[np.float64]] = {}
+    body_cut: dict[str, bool] = {}
+    flags: list[str] = []
+    for name, r in regions.items():
+        body = r.region(BODY_SUBREGIONS)
+        if body.is_empty():
+            flags.append(f"{name}: no vertebral-body subregion; body taken as the whole vertebra")
+            body = r.whole
+            r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
+            out[name] = r
+        centroids[name] = centroid_mm(body)
+        body_cut[name] = r.cut_by_fov(body)
+        if body_cut[name]:
+            flags.append(f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)")
+    return out, centroids, body_cut, flags
+
+
+def _centroid_curve(centroids: Sequence[NDArray[np.float64]],
+                    sacrum_endplate_mm: NDArray[np.float64] | None) -> SpineCurve:
+    """Spine curve through the body centroids (inferior to superior, world RAS mm).
+
+    It starts at the S1 endplate centre when given; a single point gets a second one 1 mm below it.
+    """
+    pts = list(centroids)
+    if sacrum_endplate_mm is not None:
+        pts = [sacrum_endplate_mm, *pts]
+    if len(pts) == 1:
+        pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
+    return fit_spine_curve(pts)
+
+
+def _vertebrae_along(
+    curve: SpineCurve,
+    names: Sequence[str],
+    regions: Mapping[str, VertebraRegions],
+    centroids: Mapping[str, NDArray[np.float64]],
+    definitions: Definitions,
+) -> dict[str, _VertebraResult]:
+    """Landmarks of the vertebrae ``names`` (superior to inferior) with z along ``curve``.
+
+    The x axis of each vertebra's frame is the hint for the next one's (the first gets +y).
+    """
+    out: dict[str, _VertebraResult] = {}
+    hint = np.array([0.0, 1.0, 0.0])
+    for n in names:
+        res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
+        hint = res.frame.rotation[:, 0]
+        out[n] = res
+    return out
+
+
+def _sacrum_below(s1: VertebraRegions, lowest: _VertebraResult, definitions: Definitions) -> _SacrumResult:
+    """S1 landmarks below the lowest presacral vertebra (its inferior endplate centre, frame and depth)."""
+    return sacrum_landmarks(s1, _point(lowest.points, LN.INFERIOR_ENDPLATE_CENTER), lowest.frame.rotation,
+                            lowest.depth_mm, definitions)
+
+
+def _joints(
+    level_names: Sequence[str],
+    results: Mapping[str, _VertebraResult],
+    sacrum: _SacrumResult | None,
+    frames: Mapping[str, LocalFrame],
+    curve: SpineCurve,
+) -> tuple[list[JointFrame], list[str]]:
+    """Joint frames between adjacent levels (world RAS mm); a gap between two levels is flagged."""
+    joints: list[JointFrame] = []
+    flags: list[str] = []
+    for up, lo in itertools.pairwise(level_names):
+        if sacrum is not None and lo == "S1":
+            lo_sup, lo_n = sacrum.endplate_mm, sacrum.normal
+        else:
+            lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
+        if _adjacent(up, lo):
+            hint = frames[lo].rotation[:, 0] + frames[up].rotation[:, 0]
+            joints.append(joint_frame(up, lo, _point(results[up].points, LN.INFERIOR_ENDPLATE_CENTER), lo_sup,
+                                      results[up].inf_normal, lo_n, curve, hint))
+        else:
+            flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
+    return joints, flags
+
+
+def _endplate_normals(
+    names: Sequence[str], results: Mapping[str, _VertebraResult], sacrum: _SacrumResult | None,
+) -> dict[tuple[str, str], NDArray[np.float64]]:
+    """Endplate normals by (level, "superior" / "inferior"), world RAS; the sacrum's superior one with S1."""
+    normals: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for n in names:
+        normals[(n, "superior")] = results[n].sup_normal
+        normals[(n, "inferior")] = results[n].inf_normal
+    if sacrum is not None:
+        normals[("S1", "superior")] = sacrum.normal
+    return normals
 
 
 def extract_landmarks(
@@ -898,7 +1016,8 @@ def extract_landmarks(
     levels: Sequence[str | int] | None = None,
     definitions: Definitions = "design",
 ) -> SpineLandmarks:
-    """Every landmark of DESIGN 3.2 for the vertebrae present (world RAS mm), joints, alignment and flags.
+    """Every landmark of docs/architecture.md, "Landmarks" for the vertebrae present (world RAS mm), joints,
+    alignment and flags.
 
     Parameters
     ----------
@@ -907,122 +1026,70 @@ def extract_landmarks(
     levels
         Restrict to these vertebrae (names like ``"L3"`` or VerSe ids); default all present.
     definitions
-        ``"design"`` (DESIGN 3.2 and the phantom truth, default) or ``"tptbox"`` (TPTBox's ``Location``
-        strategies where they differ); see ``Definitions``.
+        ``"design"`` (docs/architecture.md, "Landmarks", and the phantom truth; default) or ``"tptbox"``
+        (TPTBox's ``Location`` strategies where they differ); see ``Definitions``.
     """
-
-
     labels = images.vertebra_labels
+    aff = images.world_from_voxel
     flags: list[str] = list(images.flags)
-    missing: list[str] = []
-    subregions = images.subregion_labels
-    if subregions is None:
-        derived = derive_subregions(images.vertebra_labels, images.world_from_voxel)
-        subregions = derived[0] if isinstance(derived, tuple) else derived
-        flags.append(SUBREGIONS_DERIVED_FLAG)
-    wanted = None
-    if levels is not None:
-        wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
-    max_label = max(int(v) for v in VertebraLevel)
-    bboxes = label_bboxes(labels, max_label)
-    present = [
-        lv for lv in SPINE_ORDER if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
-    ]
+    subregions, more = _subregion_labels(images)
+    flags += more
+    bboxes = label_bboxes(labels, max(int(v) for v in VertebraLevel))
+    present = _levels_present(bboxes, levels)
     vertebrae = [lv for lv in present if lv != VertebraLevel.S1]
     if not vertebrae:
         raise ValueError("no presacral vertebra to extract landmarks from")
-    aff = images.world_from_voxel
     regions = {
         lv.name: vertebra_regions(lv.name, labels, subregions, lv.value, bboxes[lv.value - 1], aff) for lv in vertebrae
     }
     for name, r in regions.items():
         if r.touches_fov_border:
             flags.append(f"{name}: vertebra touches the field-of-view border (landmarks of the cut part unreliable)")
-    centroids: dict[str, NDArray[np.float64]] = {}
-    body_cut: dict[str, bool] = {}
-    for name, r in regions.items():
-        body = r.region(BODY_SUBREGIONS)
-        if body.is_empty():
-            flags.append(f"{name}: no vertebral-body subregion; body taken as the whole vertebra")
-            body = r.whole
-            r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
-            regions[name] = r
-        centroids[name] = centroid_mm(body)
-        body_cut[name] = r.cut_by_fov(body)
-        if body_cut[name]:
-            flags.append(f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)")
+    regions, centroids, body_cut, more = _vertebral_bodies(regions)
+    flags += more
     names = [lv.name for lv in vertebrae]  # superior to inferior
 
     # cut bodies have biased centroids: leave them out of the spline when two others remain
     spline_names = [n for n in names if not body_cut[n]]
     if len(spline_names) < 2:
         spline_names = names
+    spline_centroids = [centroids[n] for n in reversed(spline_names)]
 
-    def _curve(extra_inferior: NDArray[np.float64] | None) -> SpineCurve:
-        pts = [centroids[n] for n in reversed(spline_names)]
-        if extra_inferior is not None:
-            pts = [extra_inferior, *pts]
-        if len(pts) == 1:
-            pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
-        return fit_spine_curve(pts)
-
-    def _run(curve: SpineCurve, only: Sequence[str] | None = None) -> dict[str, _VertebraResult]:
-        out: dict[str, _VertebraResult] = {}
-        hint = np.array([0.0, 1.0, 0.0])
-        for n in only or names:
-            res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
-            hint = res.frame.rotation[:, 0]
-            out[n] = res
-        return out
-
-    curve = _curve(None)
-    sacrum_res: _SacrumResult | None = None
+    curve = _centroid_curve(spline_centroids, None)
+    sacrum: _SacrumResult | None = None
     lowest = names[-1]
     if VertebraLevel.S1 not in present:
-        results = _run(curve)
+        results = _vertebrae_along(curve, names, regions, centroids, definitions)
         flags.append("S1: sacrum not segmented; no S1 landmarks, no L5_S1 joint")
     else:
-        results = _run(curve, [lowest])
-        s_bbox = bboxes[VertebraLevel.S1.value - 1]
-        s_regions = vertebra_regions("S1", labels, subregions, VertebraLevel.S1.value, s_bbox, aff)
-        low = results[lowest]
-        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
-        curve = _curve(sacrum_res.endplate_mm)
-        results = _run(curve)
-        low = results[lowest]
-        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
-        if s_regions.touches_fov_border:
+        s1 = vertebra_regions("S1", labels, subregions, VertebraLevel.S1.value, bboxes[VertebraLevel.S1.value - 1], aff)
+        # the spline starts at the S1 endplate, found first below the lowest vertebra framed on the
+        # centroids alone; the sacrum is then found again below the lowest vertebra on the final spline
+        first = _vertebrae_along(curve, [lowest], regions, centroids, definitions)
+        curve = _centroid_curve(spline_centroids, _sacrum_below(s1, first[lowest], definitions).endplate_mm)
+        results = _vertebrae_along(curve, names, regions, centroids, definitions)
+        sacrum = _sacrum_below(s1, results[lowest], definitions)
+        if s1.touches_fov_border:
             flags.append("S1: sacrum touches the field-of-view border")
 
     points: list[Landmark] = []
+    missing: list[str] = []
     frames: dict[str, LocalFrame] = {}
     for n in names:
         points.extend(results[n].points)
         missing.extend(results[n].missing)
         frames[n] = results[n].frame
     level_names = list(names)
-    if sacrum_res is not None:
-        points.extend(sacrum_res.points)
-        missing.extend(sacrum_res.missing)
-        frames["S1"] = sacrum_res.frame
+    if sacrum is not None:
+        points.extend(sacrum.points)
+        missing.extend(sacrum.missing)
+        frames["S1"] = sacrum.frame
         level_names.append("S1")
 
-    joints: list[JointFrame] = []
-    for up, lo in itertools.pairwise(level_names):
-        if VertebraLevel[lo].value in (VertebraLevel.S1,) and sacrum_res is not None:
-            lo_sup, lo_n = sacrum_res.endplate_mm, sacrum_res.normal
-        else:
-            lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
-        if _adjacent(up, lo):
-            hint = frames[lo].rotation[:, 0] + frames[up].rotation[:, 0]
-            joints.append(
-                joint_frame(up, lo, _point(results[up].points, LN.INFERIOR_ENDPLATE_CENTER), lo_sup, results[up].inf_normal, lo_n, curve, hint)
-            )
-        else:
-            flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
-
-    if sacrum_res is not None:
-        s1_plate_frame = LocalFrame(sacrum_res.endplate_mm, sacrum_res.frame.rotation)
+    joints, more = _joints(level_names, results, sacrum, frames, curve)
+    flags += more
+    if sacrum is not None:
+        s1_plate_frame = LocalFrame(sacrum.endplate_mm, sacrum.frame.rotation)
         pel, pflags = pelvis_landmarks(images, s1_plate_frame, results[lowest].depth_mm)
         points.extend(pel)
         flags.extend(pflags)
@@ -1041,12 +1108,7 @@ def extract_landmarks(
         missing=tuple(missing),
         flags=tuple(flags),
     )
-    normals: dict[tuple[str, str], NDArray[np.float64]] = {}
-    for n in names:
-        normals[(n, "superior")] = results[n].sup_normal
-        normals[(n, "inferior")] = results[n].inf_normal
-    if sacrum_res is not None:
-        normals[("S1", "superior")] = sacrum_res.normal
+    normals = _endplate_normals(names, results, sacrum)
     return dataclasses.replace(provisional, alignment=compute_alignment(provisional, normals))
 
 
