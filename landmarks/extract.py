@@ -71,7 +71,6 @@ from lumbarload.landmarks.geometry import (
     section_outline_mm,
     surface_points_mm,
     touches_border,
-    unit,
 )
 from lumbarload.landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
 from lumbarload.landmarks.names import TPTBOX_ID, tptbox_id
@@ -79,6 +78,7 @@ from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
 from lumbarload.landmarks.spine_curve import SpineCurve, fit_spine_curve
 from lumbarload.landmarks.subregions import derive_subregions
 from lumbarload.landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
+from lumbarload.landmarks.vectors import unit
 
 log = logging.getLogger(__name__)
 

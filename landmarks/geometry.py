@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from lumbarload.landmarks.frames import voxel_to_world_mm, world_to_voxel
+from lumbarload.landmarks.vectors import unit
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,15 +83,6 @@ def centroid_mm(region: MaskCrop) -> NDArray[np.float64]:
         return np.full(3, np.nan)
     ijk = region.ijk.mean(axis=0)
     return voxel_to_world_mm(region.world_from_voxel, ijk)
-
-
-def unit(v: ArrayLike) -> NDArray[np.float64]:
-    """``v`` scaled to unit length."""
-    v = np.asarray(v, dtype=np.float64)
-    n = float(np.linalg.norm(v))
-    if n == 0.0 or not np.isfinite(n):
-        raise ZeroDivisionError("cannot normalise a zero or non-finite vector")
-    return v / n
 
 
 def extreme_point_mm(region: MaskCrop, direction: ArrayLike) -> NDArray[np.float64]:

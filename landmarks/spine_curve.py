@@ -15,6 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import interpolate
 
+from lumbarload.landmarks.vectors import unit
+
 #: Per-point smoothing tolerance of the centroid spline, mm (0 = interpolating; see the module docstring).
 SPLINE_TOLERANCE_MM = 0.0
 #: Samples per mm of chord length used to locate the curve point nearest to a query point.
@@ -32,10 +34,10 @@ class SpineCurve:
     def tangent_at(self, point_mm: ArrayLike) -> NDArray[np.float64]:
         """Unit tangent (pointing superior) at the curve point nearest to ``point_mm``."""
         if self.tck is None:
-            return _unit(self.points_mm[-1] - self.points_mm[0])
+            return unit(self.points_mm[-1] - self.points_mm[0])
         u = self._nearest_parameter(np.asarray(point_mm, dtype=np.float64))
         d = np.asarray(interpolate.splev(u, self.tck, der=1), dtype=np.float64)
-        return _unit(d)
+        return unit(d)
 
     def _nearest_parameter(self, p: NDArray[np.float64]) -> float:
         n = max(int(self.length_mm * _SAMPLES_PER_MM), 50)
@@ -43,10 +45,6 @@ class SpineCurve:
         u = np.linspace(-0.1, 1.1, n)
         xyz = np.asarray(interpolate.splev(u, self.tck), dtype=np.float64).T
         return float(u[np.argmin(np.linalg.norm(xyz - p, axis=1))])
-
-
-def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    return v / np.linalg.norm(v)
 
 
 def fit_spine_curve(points_inferior_to_superior_mm: ArrayLike) -> SpineCurve:

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from lumbarload.landmarks.vectors import unit
 from lumbarload.phantom.params import PhantomParams
 from lumbarload.phantom.shapes import (
     Box,
@@ -136,8 +137,12 @@ class VertebraAnatomy:
 
 
 @dataclass(frozen=True, eq=False)
-class SpineCurve:
-    """Densely sampled spine curve: arc length, positions and unit tangents (world RAS mm)."""
+class SampledSpineCurve:
+    """The phantom's prescribed spine curve, densely sampled: arc length, positions and unit tangents (world RAS mm).
+
+    It is the ground truth the vertebrae are laid out along; ``landmarks.spine_curve.SpineCurve`` is the
+    different, measured curve: a spline fitted to the body centroids found in the masks.
+    """
 
     s_mm: NDArray[np.float64]
     points_mm: NDArray[np.float64]
@@ -235,7 +240,7 @@ class Anatomy:
     """Complete continuous phantom anatomy."""
 
     params: PhantomParams
-    curve: SpineCurve
+    curve: SampledSpineCurve
     presacral: tuple[str, ...]  # every level laid out, superior to inferior
     vertebrae: tuple[VertebraAnatomy, ...]  # built levels, superior to inferior, sacrum last
     discs: tuple[tuple[str, str, HalfSpaceSlab], ...]
@@ -324,7 +329,7 @@ def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str,
     return theta, phi
 
 
-def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineCurve, dict[str, float], float]:
+def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SampledSpineCurve, dict[str, float], float]:
     """Integrate the spine curve from the S1 endplate upward; returns curve, centroid arc lengths, theta0.
 
     theta0 (the sacral slope against the scanner's anterior axis) is chosen so that the T12 body centroid
@@ -353,10 +358,10 @@ def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineC
     t = np.column_stack([np.sin(phi), np.cos(phi) * np.sin(theta), np.cos(phi) * np.cos(theta)])
     steps = 0.5 * (t[1:] + t[:-1]) * ds
     pts = S1_ENDPLATE_WORLD_MM + np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
-    return SpineCurve(s_grid, pts, t), arc, math.degrees(theta0)
+    return SampledSpineCurve(s_grid, pts, t), arc, math.degrees(theta0)
 
 
-def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: float) -> VertebraAnatomy:
+def _build_vertebra(name: str, params: PhantomParams, curve: SampledSpineCurve, s_c: float) -> VertebraAnatomy:
     d = _level_dims(name, params)
     k = d["k"]
     c, t = curve.at(s_c)
@@ -440,7 +445,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     )
 
 
-def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
+def _build_sacrum(params: PhantomParams, curve: SampledSpineCurve) -> VertebraAnatomy:
     k = params.vertebra_scale
     p0, t0 = curve.at(0.0)
     rot = frame_from_tangent(t0)
@@ -573,10 +578,10 @@ def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float, k: float, k_lat: floa
         r_head = FEMORAL_HEAD_RADIUS_MM * k
         acet = SphereShell(h, r_head + 2.0, r_head + 10.0 * k, axis, -0.45)
         pub_r = 8.0 * k
-        pub_start = h + (r_head + 11.0 * k) * _unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
+        pub_start = h + (r_head + 11.0 * k) * unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
         pub_end = np.array([sgn * (1.5 + pub_r), h[1] + 38.0 * k, h[2] - 38.0 * k])
         pub = capsule(pub_start, pub_end, pub_r)
-        isc = capsule(h + (r_head + 13.0 * k) * _unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
+        isc = capsule(h + (r_head + 13.0 * k) * unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
                       h + k * np.array([-sgn * 10.0, -12.0, -62.0]), 10.0 * k)
         ram = capsule(isc.p1_mm, pub_end + k * np.array([0.0, -8.0, -12.0]), 6.0 * k)
         head = Sphere(h, r_head)
@@ -591,10 +596,6 @@ def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float, k: float, k_lat: floa
         # the femur turns with the pelvis (hip flexion), so the acetabulum keeps its fit around the neck
         femur_parts[side] = tuple(_rigid(sol, tilt, s1_mm) for sol in (head, neck, shaft, gt))
     return Pelvis(hips, hip_parts, femur_parts, ilium, pubis)
-
-
-def _unit(v: NDArray) -> NDArray:
-    return v / np.linalg.norm(v)
 
 
 def _sample_solids(solids, step_mm: float) -> NDArray[np.float64]:

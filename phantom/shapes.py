@@ -13,10 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-
-def _unit(v: NDArray) -> NDArray:
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
+from lumbarload.landmarks.vectors import unit
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,7 +47,7 @@ class EllipticCapsule:
         """Point of the solid furthest along ``direction`` (world RAS)."""
         s = self._s
         s_inv = np.linalg.inv(s)
-        w = s_inv.T @ _unit(direction)
+        w = s_inv.T @ unit(direction)
         e = s @ (np.asarray(self.p1_mm) - self.p0_mm)
         q_end = e if float(w @ e) > 0 else np.zeros(3)
         q = q_end + w / np.linalg.norm(w)
@@ -123,7 +120,7 @@ class RoundedBox:
 
     def extreme_point_mm(self, direction: NDArray) -> NDArray[np.float64]:
         """Point furthest along ``direction``: the inner box's extreme vertex (edge/face centre) + r u."""
-        u = _unit(direction)
+        u = unit(direction)
         d = np.asarray(self.rotation).T @ u
         corner = np.sign(np.where(np.abs(d) < 1e-12, 0.0, d)) * self.inner_half_mm
         return np.asarray(self.center_mm) + np.asarray(self.rotation) @ corner + self.radius_mm * u
@@ -208,7 +205,7 @@ class Ellipsoid:
         """Point of the ellipsoid furthest along ``direction``: ``c + M u / sqrt(u' M u)``."""
         r = np.asarray(self.rotation)
         m = r @ np.diag(np.asarray(self.semi_mm) ** 2) @ r.T
-        u = _unit(direction)
+        u = unit(direction)
         return np.asarray(self.center_mm) + m @ u / np.sqrt(u @ m @ u)
 
     def bounds_mm(self) -> tuple[NDArray, NDArray]:
