@@ -49,6 +49,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from lumbarload.landmarks.alignment import BODY_CUT_FLAG, compute_alignment
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.geometry import (
     MaskCrop,
     _ray_exit_short,
@@ -62,7 +63,6 @@ from lumbarload.landmarks.geometry import (
     fit_sphere_mm,
     inside_mask,
     label_bboxes,
-    mask_bbox,
     nearest_on_outline_mm,
     orthonormal_frame,
     padded_slices,

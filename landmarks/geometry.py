@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.frames import voxel_to_world_mm, world_to_voxel
 from lumbarload.landmarks.vectors import unit
 
@@ -356,18 +357,6 @@ def approach_walk_mm(
             sa /= 2.0
             sb /= 2.0
     return s + fa * da + fb * db
-
-
-def mask_bbox(mask: NDArray[np.bool_]) -> tuple[slice, ...] | None:
-    """Bounding box (slices) of the set voxels of a boolean array, or None when empty (axis projections)."""
-    out = []
-    for ax in range(mask.ndim):
-        other = tuple(a for a in range(mask.ndim) if a != ax)
-        idx = np.flatnonzero(mask.any(axis=other))
-        if len(idx) == 0:
-            return None
-        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
-    return tuple(out)
 
 
 def label_bboxes(labels: NDArray[np.integer], max_label: int) -> list[tuple[slice, ...] | None]:

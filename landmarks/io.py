@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from lumbarload.landmarks import validate
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.dicom import read_dicom_series
 from lumbarload.landmarks.errors import (
     ConventionError,
@@ -422,7 +423,7 @@ def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, st
             lut[v] = int(_TOTALSEG_LEVEL_BY_NAME[name])
         elif name in STRUCTURE_NAMES:
             m = data == v
-            box = _bbox(m)
+            box = mask_bbox(m)
             if box is not None:
                 structures[name] = (box, m[box])
         else:
@@ -433,21 +434,9 @@ def _convert_totalseg_multilabel(data: NDArray[np.int16], table: Mapping[int, st
 
 def _add_box(boxes: dict[str, tuple], name: str, mask: NDArray[np.bool_]) -> None:
     """Store ``mask`` cropped to its bounding box (nothing when empty)."""
-    box = _bbox(mask)
+    box = mask_bbox(mask)
     if box is not None:
         boxes[name] = (box, mask[box])
-
-
-def _bbox(arr: NDArray) -> tuple[slice, slice, slice] | None:
-    """Bounding box of the nonzero voxels (None when empty), by projections (fast in any memory order)."""
-    if not arr.any():
-        return None
-    out = []
-    for ax in range(3):
-        proj = arr.any(axis=tuple(a for a in range(3) if a != ax))
-        idx = np.flatnonzero(proj)
-        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
-    return tuple(out)  # type: ignore[return-value]
 
 
 def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.float64],
@@ -482,7 +471,7 @@ def _read_totalseg_folder(folder: Path) -> tuple[NDArray[np.int16], NDArray[np.f
                 f"{_grid_description(ref_name, labels.shape, ref_affine)}",
                 "pass one TotalSegmentator output folder; do not mix files of different runs",
             )
-        box = _bbox(arr)
+        box = mask_bbox(arr)
         if box is None:
             continue  # TotalSegmentator writes every class; an empty file means "not found"
         sub = arr[box]

@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.labels import VertebraLevel
 from lumbarload.landmarks.names import LandmarkName
 
@@ -32,17 +33,6 @@ def _frozen(a: NDArray | None, dtype=None) -> NDArray | None:
 
 
 MaskConvention = Literal["verse", "totalseg_folder", "totalseg_multilabel"]
-
-
-def _bbox(mask: NDArray[np.bool_]) -> tuple[slice, ...]:
-    """Bounding box of the True voxels (an empty box at the origin when there are none)."""
-    out = []
-    for ax in range(mask.ndim):
-        idx = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
-        if idx.size == 0:
-            return tuple(slice(0, 0) for _ in range(mask.ndim))
-        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
-    return tuple(out)
 
 
 class BoxedMasks(Mapping[str, NDArray[np.bool_]]):
@@ -74,7 +64,7 @@ class BoxedMasks(Mapping[str, NDArray[np.bool_]]):
         boxes = {}
         for name, a in arrays.items():
             m = np.asarray(a, dtype=bool)
-            sl = _bbox(m)
+            sl = mask_bbox(m) or tuple(slice(0, 0) for _ in range(m.ndim))
             boxes[name] = (sl, m[sl])
         return cls(shape, boxes)
 
