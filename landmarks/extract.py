@@ -1,7 +1,8 @@
-"""The landmark set of DESIGN 3.2 from vertebra (and subregion) masks, in world RAS millimetres.
+"""The landmark set from vertebra (and subregion) masks, in world RAS millimetres.
 
-Default definitions (``definitions="design"``: DESIGN 3.2 and the phantom truth of ``phantom/truth.py``),
-per presacral vertebra (T-levels present, L1-L5, L6/T13 when present), each a small strategy:
+Default definitions (``definitions="design"``: those of docs/architecture.md, "Landmarks", and of the
+phantom truth in ``phantom/truth.py``), per presacral vertebra (T-levels present, L1-L5, L6/T13 when
+present), each a small strategy:
 
 - body centroid: mean of the vertebral-body voxels (subregions 49 + 50), TPTBox 50;
 - vertebra frame: z = tangent of the spline through the body centroids (``landmarks.spine_curve``,
@@ -180,7 +181,7 @@ _FLAVUM = {
 
 SUBREGIONS_DERIVED_FLAG = "subregions derived from whole-vertebra masks"
 
-#: Which definitions to use where DESIGN 3.2 (and the phantom truth) and TPTBox's ``Location`` strategies
+#: Which definitions to use where docs/architecture.md, "Landmarks" (and the phantom truth) and TPTBox's ``Location`` strategies
 #: differ. ``"design"`` (default): spinous tip = most posterior (-x) point, transverse tips = most lateral
 #: (+-y), shifted sections at a third of the body's largest half-width, flavum points = arch points of the
 #: sagittal section nearest to the body corners. ``"tptbox"``: spinous tip along -x - 0.2 z, transverse tips
@@ -562,7 +563,7 @@ def vertebra_landmarks(
             if all(sd is not None for sd in sides):
                 canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
 
-    # ligamentum flavum: in the mid-sagittal section, then shifted left and right (DESIGN 3.2)
+    # ligamentum flavum: in the mid-sagittal section, then shifted left and right (docs/architecture.md, "Landmarks")
     if posterior.is_empty():
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
     else:
@@ -1016,8 +1017,7 @@ def extract_landmarks(
     levels: Sequence[str | int] | None = None,
     definitions: Definitions = "design",
 ) -> SpineLandmarks:
-    """Every landmark of docs/architecture.md, "Landmarks" for the vertebrae present (world RAS mm), joints,
-    alignment and flags.
+    """Every landmark (docs/architecture.md, "Landmarks") of the vertebrae present (world RAS mm), joints, alignment, flags.
 
     Parameters
     ----------

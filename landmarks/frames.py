@@ -1,4 +1,4 @@
-"""Coordinate helpers: voxel <-> world RAS mm, and world RAS -> model frame M (DESIGN 3.1).
+"""Coordinate helpers: voxel <-> world RAS mm, and world RAS -> model frame M (docs/architecture.md, "Frames and units").
 
 Model frame M: x anterior, y left, z superior (right-handed), origin at the S1 superior endplate centre.
 From RAS: x = A, y = -R = L, z = S.

@@ -1,6 +1,6 @@
 """Load one patient's CT, vertebra masks and optional subregion and tissue masks (the record: ``landmarks.record``).
 
-Every file is read here and nowhere else (DESIGN 1). Labels are converted to the VerSe/TPTBox ids of
+Every file is read here and nowhere else (docs/architecture.md, "Layout and data flow"). Labels are converted to the VerSe/TPTBox ids of
 ``landmarks.labels`` on the CT's voxel grid, in the CT's native voxel order (arrays are never reoriented;
 downstream code works in world RAS mm through ``CaseImages.world_from_voxel``).
 

@@ -1,4 +1,4 @@
-"""Per-level tissue-density segment masses from the CT (DESIGN 3.3), completed from anthropometry.
+"""Per-level tissue-density segment masses from the CT (docs/architecture.md, "Segment masses"), completed from anthropometry.
 
 Steps, all in world RAS mm through ``CaseImages.world_from_voxel`` (no reorientation):
 

@@ -1,6 +1,6 @@
 """Frozen dataclasses passed between the landmark stage and the later stages.
 
-Frames (DESIGN.md 3.1): positions are world RAS+ millimetres (``*_mm``, from the NIfTI affine) unless a
+Frames (docs/architecture.md, "Frames and units"): positions are world RAS+ millimetres (``*_mm``, from the NIfTI affine) unless a
 name says otherwise. Rotations are 3x3 matrices whose *columns* are the local axes expressed in world
 RAS: column 0 = local x (anterior), column 1 = local y (left), column 2 = local z (superior).
 """
@@ -201,7 +201,7 @@ class JointFrame:
     the lower vertebra's superior endplate centre); ``frame.rotation`` column 2 is the centroid-spline
     tangent at the lower vertebra's upper endplate (superior), column 0 anterior in the mid-sagittal plane,
     column 1 = z x x (left). ``disc_normal`` is the bisector of the two adjacent endplate normals (unit,
-    pointing superior), the compression axis of DESIGN 4.5.
+    pointing superior), the compression axis of the joint loads (docs/architecture.md, "Joint loads").
     """
 
     name: str

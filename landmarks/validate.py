@@ -1,4 +1,4 @@
-"""Input checks of DESIGN 2, called by ``landmarks.io.load_inputs``.
+"""Input checks (docs/architecture.md, "Inputs"), called by ``landmarks.io.load_inputs``.
 
 Refused (``BadInputError`` subclasses, exit code 2), each message naming file, problem and fix:
 

@@ -2,7 +2,7 @@
 
 ``generate_phantom(params)`` builds the HU volume, the vertebra / subregion / TotalSegmentator label maps,
 tissue classes and the truth dict (world RAS mm, definitions in ``phantom.truth``); ``write_phantom``
-writes them in the three mask conventions of DESIGN.md section 2; ``write_default_phantom(out_dir)`` is
+writes them in the three mask conventions of docs/architecture.md, "Inputs"; ``write_default_phantom(out_dir)`` is
 the embedded default (``default_params()``: 70 kg, 1.75 m male, abdomen field of view, 1.5 mm, RAS).
 """
 

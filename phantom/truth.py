@@ -68,7 +68,7 @@ of phi over the vertebrae built, sacrum included; ``kyphosis_deg`` = theta(top) 
 vertebra is T4 or higher and not cut (else null); ``pelvic_incidence_deg`` = sagittal angle between -n(S1)
 and the line from the S1 endplate centre to the hip-axis midpoint.
 
-Masses (DESIGN 3.3, density model "lerchl": lung 0.25, fat 0.96, other soft tissue 1.06, bone 1.5 g/cm3,
+Masses (docs/architecture.md, "Segment masses"; density model "lerchl": lung 0.25, fat 0.96, other soft tissue 1.06, bone 1.5 g/cm3,
 bowel gas 0): every torso voxel (table and arms excluded) of known tissue class belongs to the level whose
 slab contains it. The slab index of a voxel centre p is the number of joint planes (through ``center_mm``
 with normal = rotation column 2) it lies strictly below, ``n . (p - c) < 0``, counting the joints from the

@@ -1,4 +1,4 @@
-"""Write a phantom to disk in every mask convention of DESIGN.md section 2, atomically.
+"""Write a phantom to disk in every mask convention of docs/architecture.md, "Inputs", atomically.
 
 Layout of ``OUT``::
 

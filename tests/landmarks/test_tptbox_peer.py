@@ -7,7 +7,7 @@ Every landmark of ours that carries a ``tptbox_id`` is compared, except 61 (spin
 computes 61 from a spinal-canal subregion, which the crop lacks; what it leaves under that id is the
 centroid of the posterior elements used in its orientation step, not the canal centre.
 
-Where DESIGN 3.2 and TPTBox define a point differently (spinous and transverse tips, the lateral shift of
+Where docs/architecture.md, "Landmarks", and TPTBox define a point differently (spinous and transverse tips, the lateral shift of
 the 109-124 sections, the flavum points; see ``landmarks.extract.Definitions``), the criteria apply to
 ``definitions="tptbox"``; the default ``"design"`` definitions (those of the phantom truth) are compared
 too: their numbers are printed, and the landmarks whose definitions are shared must meet the criteria.
@@ -124,7 +124,7 @@ SHARED_IDS = {50, 84, 85, 86, 87, 88, 89, 105, 106, 107, 108}
 
 def test_design_definitions_against_tptbox(ours_design, tptbox_world, capsys):
     """Default output: every landmark that carries a TPTBox id meets the peer criteria; the others carry
-    none because their DESIGN 3.2 definition differs (printed for the record)."""
+    none because their definition (docs/architecture.md, "Landmarks") differs (printed for the record)."""
     promised = peer_table(ours_design, tptbox_world)
     assert {r[2] for r in promised} == SHARED_IDS, "design mode must give TPTBox ids exactly where definitions agree"
     rows = peer_table(ours_design, tptbox_world, by_name=True)

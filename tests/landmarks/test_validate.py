@@ -1,4 +1,4 @@
-"""Label and geometry checks of DESIGN 2: each bad input raises its error naming file, problem and fix."""
+"""Label and geometry checks (docs/architecture.md, "Inputs"): each bad input raises its error naming file, problem and fix."""
 
 from __future__ import annotations
 
