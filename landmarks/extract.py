@@ -312,8 +312,8 @@ def rectangle_points(
     Edges: exits of rays from ``start`` along +z (superior), -x (posterior), -z (inferior), +x (anterior).
     Corners ("design"): the points of the section furthest along the rectangle's diagonals (+-x +- z),
     i.e. where the rectangle fitted to the section touches it, by the support-function fit of
-    :func:`section_support_point_mm` (the furthest outline point alone was off by up to 1.08 voxel
-    diagonals at 0.8 x 0.8 x 2.5 mm, the fit 0.74); ("tptbox"): the corner spanned by the two adjacent edge
+    :func:`section_support_point_mm` (the furthest outline point alone is off by up to 1.08 voxel
+    diagonals at 0.8 x 0.8 x 2.5 mm, the fit by 0.74); ("tptbox"): the corner spanned by the two adjacent edge
     points, pulled inside and pushed out to the surface (:func:`landmarks.geometry.corner_search_mm`).
     Keys "S", "P", "I", "A" and "AS", "PS", "AI", "PI".
     """

@@ -1,7 +1,7 @@
 """Landmarks from subregions derived from whole-vertebra masks against those from the expert subregions.
 
 On the real crop (shared/data/tptbox_sample_ct): the same extraction runs once with the expert subregion
-mask and once with ``subregion_labels=None`` (engineer A's ``derive_subregions``); every landmark found in
+mask and once with ``subregion_labels=None`` (``landmarks.subregions.derive_subregions``); every landmark found in
 both runs is compared. Requirement: median distance <= 3 mm.
 """
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gzip
-import importlib.util
 
 import nibabel as nib
 import numpy as np
@@ -471,8 +470,6 @@ def test_record_unknown_field_refused(tmp_path):
 # --- CLI ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(importlib.util.find_spec("lumbarload.pipeline.landmarks_command") is None,
-                    reason="the lumbarload landmarks command (engineer B) is not in the tree yet")
 @pytest.mark.parametrize("bad", ["missing", "empty", "uncalibrated", "required"])
 def test_cli_exit_code_2(case, tmp_path, capsys, bad):
     from lumbarload.cli import main
