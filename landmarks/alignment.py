@@ -106,6 +106,21 @@ def _from_normal_frontal(n: NDArray[np.float64]) -> float:
     return -math.degrees(math.atan2(float(n @ _L), float(n @ _S)))
 
 
+_EndplateNormals = Mapping[tuple[str, str], NDArray[np.float64]]
+
+
+def _endplate_sagittal(lm: SpineLandmarks, normals: _EndplateNormals, level: str, superior: bool) -> float | None:
+    """Sagittal inclination (deg) of an endplate: from its normal when given, else from its landmark lines."""
+    n = normals.get((level, "superior" if superior else "inferior"))
+    return _from_normal_sagittal(n) if n is not None else _endplate_sagittal_lines(lm, level, superior)
+
+
+def _endplate_frontal(lm: SpineLandmarks, normals: _EndplateNormals, level: str, superior: bool) -> float | None:
+    """Frontal inclination (deg) of an endplate: from its normal when given, else from its landmark lines."""
+    n = normals.get((level, "superior" if superior else "inferior"))
+    return _from_normal_frontal(n) if n is not None else _endplate_frontal_lines(lm, level, superior)
+
+
 def compute_alignment(
     lm: SpineLandmarks, endplate_normals: Mapping[tuple[str, str], NDArray[np.float64]] | None = None
 ) -> Alignment:
@@ -117,24 +132,15 @@ def compute_alignment(
     """
     nan = float("nan")
     normals = dict(endplate_normals or {})
-
-    def _endplate_sagittal(lm_: SpineLandmarks, level: str, superior: bool) -> float | None:
-        n = normals.get((level, "superior" if superior else "inferior"))
-        return _from_normal_sagittal(n) if n is not None else _endplate_sagittal_lines(lm_, level, superior)
-
-    def _endplate_frontal(lm_: SpineLandmarks, level: str, superior: bool) -> float | None:
-        n = normals.get((level, "superior" if superior else "inferior"))
-        return _from_normal_frontal(n) if n is not None else _endplate_frontal_lines(lm_, level, superior)
-
-    l1 = _endplate_sagittal(lm, "L1", True)
-    s1 = _endplate_sagittal(lm, "S1", True)
+    l1 = _endplate_sagittal(lm, normals, "L1", True)
+    s1 = _endplate_sagittal(lm, normals, "S1", True)
     lordosis = l1 - s1 if l1 is not None and s1 is not None else nan
     slope = -s1 if s1 is not None else nan
     kyph = None
     kl = kyphosis_levels(lm)
     if kl is not None:
-        up = _endplate_sagittal(lm, kl[0], True)
-        lo = _endplate_sagittal(lm, kl[1], False)
+        up = _endplate_sagittal(lm, normals, kl[0], True)
+        lo = _endplate_sagittal(lm, normals, kl[1], False)
         if up is not None and lo is not None:
             kyph = lo - up
     cut = cut_levels(lm)
@@ -142,7 +148,7 @@ def compute_alignment(
         a
         for lv in lm.levels
         if lv not in cut
-        for a in (_endplate_frontal(lm, lv, True), _endplate_frontal(lm, lv, False))
+        for a in (_endplate_frontal(lm, normals, lv, True), _endplate_frontal(lm, normals, lv, False))
         if a is not None
     ]
     cobb = (max(frontal) - min(frontal)) if len(frontal) >= 2 else nan
@@ -183,22 +189,23 @@ def pelvic_incidence_deg(lm: SpineLandmarks, s1_normal: NDArray[np.float64] | No
     return math.degrees(math.acos(max(-1.0, min(1.0, cosang))))
 
 
+def _json_angle(v: float | None) -> float | None:
+    """An angle for JSON: None when it is not measured (None or NaN)."""
+    return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+
+
 def alignment_report(lm: SpineLandmarks) -> dict:
     """Alignment measures with the levels used, for ``alignment.json``."""
     al = lm.alignment
     kl = kyphosis_levels(lm)
-
-    def f(v):
-        return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
-
     return {
         "frame": "world sagittal (A,S) and frontal (L,S) planes of the CT; degrees",
-        "lordosis_l1_s1_deg": f(al.lordosis_l1_s1_deg),
+        "lordosis_l1_s1_deg": _json_angle(al.lordosis_l1_s1_deg),
         "lordosis_levels": ["L1 superior endplate", "S1 superior endplate"],
-        "sacral_slope_deg": f(al.sacral_slope_deg),
-        "cobb_deg": f(al.cobb_deg),
+        "sacral_slope_deg": _json_angle(al.sacral_slope_deg),
+        "cobb_deg": _json_angle(al.cobb_deg),
         "cobb_levels": [lv for lv in lm.levels if lv not in cut_levels(lm)],
-        "kyphosis_deg": f(al.kyphosis_deg),
+        "kyphosis_deg": _json_angle(al.kyphosis_deg),
         "kyphosis_levels": [f"{kl[0]} superior endplate", f"{kl[1]} inferior endplate"] if kl else None,
-        "pelvic_incidence_deg": f(al.pelvic_incidence_deg),
+        "pelvic_incidence_deg": _json_angle(al.pelvic_incidence_deg),
     }

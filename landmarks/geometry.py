@@ -260,6 +260,21 @@ def touches_border(bbox: tuple[slice, ...], shape: tuple[int, ...]) -> list[int]
     return [ax for ax, (s, n) in enumerate(zip(bbox, shape, strict=True)) if s.start == 0 or s.stop == n]
 
 
+def _inside_at(region: MaskCrop, field: NDArray[np.float32], p_mm: NDArray[np.float64]) -> bool:
+    """True when the world point ``p_mm`` lies inside ``region`` (trilinear ``field`` above 0.5)."""
+    return bool(_inside(region, p_mm[None, :], field)[0])
+
+
+def _closer_inside(region: MaskCrop, field: NDArray[np.float32], p_mm: NDArray[np.float64],
+                   goal_mm: NDArray[np.float64], best_mm: float) -> float | None:
+    """Distance (mm) from ``p_mm`` to ``goal_mm`` when ``p_mm`` is inside ``region`` and nearer than
+    ``best_mm``, else None."""
+    if not _inside(region, p_mm[None, :], field)[0]:
+        return None
+    d = float(np.linalg.norm(p_mm - goal_mm))
+    return d if d < best_mm else None
+
+
 def corner_search_mm(
     region: MaskCrop,
     start_mm: ArrayLike,
@@ -285,11 +300,8 @@ def corner_search_mm(
     va = np.asarray(edge_a_mm, dtype=np.float64) - s
     vb = np.asarray(edge_b_mm, dtype=np.float64) - s
 
-    def inside(fa: float, fb: float) -> bool:
-        return bool(_inside(region, (s + fa * va + fb * vb)[None, :], field)[0])
-
     fa = fb = 1.0
-    while not inside(fa, fb):
+    while not _inside_at(region, field, s + fa * va + fb * vb):
         fa *= shrink[0]
         fb *= shrink[1]
         if fa < 1e-3:
@@ -297,10 +309,10 @@ def corner_search_mm(
     sa, sb = first_steps
     while (sa + sb) / 2.0 > tol:
         moved = False
-        if inside(fa + sa, fb):
+        if _inside_at(region, field, s + (fa + sa) * va + fb * vb):
             fa += sa
             moved = True
-        if inside(fa, fb + sb):
+        if _inside_at(region, field, s + fa * va + (fb + sb) * vb):
             fb += sb
             moved = True
         if not moved:
@@ -334,21 +346,14 @@ def approach_walk_mm(
     fa = fb = 0.0
     best = float(np.linalg.norm(s - g))
 
-    def try_move(a: float, b: float) -> float | None:
-        p = s + a * da + b * db
-        if not _inside(region, p[None, :], field)[0]:
-            return None
-        d = float(np.linalg.norm(p - g))
-        return d if d < best else None
-
     while (sa + sb) / 2.0 > tol_mm:
         moved = False
-        d = try_move(fa + sa, fb)
+        d = _closer_inside(region, field, s + (fa + sa) * da + fb * db, g, best)
         if d is not None:
             fa += sa
             best = d
             moved = True
-        d = try_move(fa, fb + sb)
+        d = _closer_inside(region, field, s + fa * da + (fb + sb) * db, g, best)
         if d is not None:
             fb += sb
             best = d

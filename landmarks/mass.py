@@ -185,6 +185,13 @@ def _coarse_torso(images: CaseImages, landmarks: SpineLandmarks, flags: list[str
     return band, cavity, f
 
 
+def _section(arr: NDArray, axis: int, s: int) -> NDArray:
+    """The 2D section ``s`` of ``arr`` across ``axis`` (a view)."""
+    idx = [slice(None)] * 3
+    idx[axis] = s
+    return arr[tuple(idx)]
+
+
 def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64], axis: int,
                            pixel_mm: tuple[float, float]) -> NDArray[np.bool_]:
     """Per section: the torso part of ``filled`` (the spine's component, arms split off at their contact).
@@ -202,14 +209,9 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     lab3, _ = ndimage.label(filled, structure=plane)
     pix = np.clip(np.round(spine[:, other]).astype(int), 0, np.array([filled.shape[a] for a in other]) - 1)
 
-    def section(arr: NDArray, s: int) -> NDArray:
-        idx = [slice(None)] * 3
-        idx[axis] = s
-        return arr[tuple(idx)]
-
     spine_labels = np.zeros(n_sec, dtype=lab3.dtype)
     for s in range(n_sec):
-        sec = section(lab3, s)
+        sec = _section(lab3, axis, s)
         v = sec[pix[s, 0], pix[s, 1]]
         spine_labels[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
     keep3 = np.isin(lab3, spine_labels[spine_labels > 0])
@@ -253,13 +255,13 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     del idx
     target = np.zeros(n_sec, dtype=nearest.dtype)
     for s in np.nonzero(split)[0]:
-        target[s] = section(nearest, s)[pix[s, 0], pix[s, 1]]
+        target[s] = _section(nearest, axis, s)[pix[s, 0], pix[s, 1]]
     part = keep3 & (nearest == target.reshape(shape_thr))
     # keep the 2D component of the part that contains the spine point
     labp, _ = ndimage.label(part, structure=plane)
     keep_lab = np.zeros(n_sec, dtype=labp.dtype)
     for s in np.nonzero(split)[0]:
-        sec = section(labp, s)
+        sec = _section(labp, axis, s)
         v = sec[pix[s, 0], pix[s, 1]]
         keep_lab[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
     split_b = split.reshape(shape_thr)
@@ -342,6 +344,11 @@ class _CropView:
         return out
 
 
+def _crop_views(images: CaseImages, names: tuple[str, ...], perm: tuple[int, ...]) -> list[_CropView]:
+    """The segmented structures among ``names`` as crops in the transposed voxel order ``perm``."""
+    return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
+
+
 def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArray[np.bool_],
                 f: tuple[int, int, int], axis: int, planes: list[_Plane], segment_names: list[str], model: str,
                 ) -> dict[str, NDArray[np.float64]]:
@@ -367,12 +374,9 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
     thoracic = np.array([_is_thoracic(s) for s in segment_names])
     n_thoracic = int(np.argmin(thoracic)) if not thoracic.all() else len(thoracic)
 
-    def view(names: tuple[str, ...]) -> list[_CropView]:
-        return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
-
-    lung_struct = view(_LUNG_STRUCTURES)
-    fat_struct = view(_FAT_STRUCTURES)
-    musc_struct = view(_MUSCLE_STRUCTURES)
+    lung_struct = _crop_views(images, _LUNG_STRUCTURES, perm)
+    fat_struct = _crop_views(images, _FAT_STRUCTURES, perm)
+    musc_struct = _crop_views(images, _MUSCLE_STRUCTURES, perm)
     nz = np.argwhere(torso_c)
     lo = np.maximum(nz.min(axis=0) * np.asarray(f) - np.asarray(f), 0)
     hi = np.minimum((nz.max(axis=0) + 2) * np.asarray(f), shape)

@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
 from lumbarload.landmarks.vectors import unit
@@ -329,6 +329,13 @@ def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str,
     return theta, phi
 
 
+def _thoracic_offset_mm(params: PhantomParams, levels: tuple[str, ...], arc: dict[str, float],
+                        s_mm: NDArray[np.float64], theta0: float, ds: float) -> float:
+    """Anterior (A) displacement of the curve over the arc lengths ``s_mm`` for the start angle ``theta0``."""
+    th, ph = _curve_angles(params, levels, arc, s_mm, theta0)
+    return float(np.sum(np.cos(ph) * np.sin(th)) * ds)
+
+
 def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SampledSpineCurve, dict[str, float], float]:
     """Integrate the spine curve from the S1 endplate upward; returns curve, centroid arc lengths, theta0.
 
@@ -342,14 +349,10 @@ def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[Sample
     s_t12 = arc[[n for n in levels if n.startswith("T")][-1]]
     sel = s_grid <= s_t12
 
-    def offset(theta0: float) -> float:
-        th, ph = _curve_angles(params, levels, arc, s_grid[sel], theta0)
-        return float(np.sum(np.cos(ph) * np.sin(th)) * ds)
-
     lo, hi = math.radians(-30.0), math.radians(90.0)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if offset(mid) > 0.0:
+        if _thoracic_offset_mm(params, levels, arc, s_grid[sel], mid, ds) > 0.0:
             hi = mid
         else:
             lo = mid
@@ -384,16 +387,15 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SampledSpineCurve, 
     lam_c_local = np.array([x_la, 0.0, 0.0]) - 0.5 * lam_t * ux
     lam_rot_local = np.column_stack([ux, [0.0, 1.0, 0.0], uz])
 
-    def w(q: NDArray) -> NDArray:
-        return c + rot @ np.asarray(q, float)
-
     r_lam = 1.5 * g  # rounded edges: the flavum points are smooth extreme points, robust to voxelisation
-    lamina = RoundedBox(w(lam_c_local), rot @ lam_rot_local, np.array([lam_t / 2.0, lam_hy, lam_hh]) - r_lam, r_lam)
+    lamina = RoundedBox(_to_world(c, rot, lam_c_local), rot @ lam_rot_local,
+                        np.array([lam_t / 2.0, lam_hy, lam_hh]) - r_lam, r_lam)
     z_p = 0.25 * hh
     parts: list[Part] = [Part("lamina", Subregion.VERTEBRAL_ARCH, lamina)]
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         y_ped = sgn * (canal_hw + 3.5 * g)
-        ped = EllipticCapsule(w([-0.6 * a, y_ped, z_p]), w([x_la - lam_t / 2.0, y_ped, z_p]), rot,
+        ped = EllipticCapsule(_to_world(c, rot, [-0.6 * a, y_ped, z_p]),
+                              _to_world(c, rot, [x_la - lam_t / 2.0, y_ped, z_p]), rot,
                               np.array([4.0 * g, 4.0 * g, 6.5 * g]))
         parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
     tau = math.radians(10.0 if lumbar else 40.0)
@@ -403,7 +405,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SampledSpineCurve, 
     sp_axis = np.array([-math.cos(tau), 0.0, -math.sin(tau)])
     sp_perp = np.cross(sp_axis, [0.0, 1.0, 0.0])
     sp_rot = rot @ np.column_stack([sp_axis, [0.0, 1.0, 0.0], sp_perp])
-    spinous = EllipticCapsule(w(sp_root), w(sp_tip), sp_rot,
+    spinous = EllipticCapsule(_to_world(c, rot, sp_root), _to_world(c, rot, sp_tip), sp_rot,
                               np.array([5.0 * g, 3.5 * g, (8.0 if lumbar else 5.0) * g]))
     parts.append(Part("spinous", Subregion.SPINOUS_PROCESS, spinous))
     tp: dict[str, EllipticCapsule] = {}
@@ -426,13 +428,13 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SampledSpineCurve, 
          Subregion.INFERIOR_ARTICULAR_RIGHT),
     ):
         r_tp = 4.0 * g
-        tp[side] = EllipticCapsule(w([x_la + 2.0 * g, sgn * (canal_hw + 4.0 * g), tp_z]),
-                                   w([tp_x_tip, sgn * (tp_tip - r_tp), tp_z]), rot,
+        tp[side] = EllipticCapsule(_to_world(c, rot, [x_la + 2.0 * g, sgn * (canal_hw + 4.0 * g), tp_z]),
+                                   _to_world(c, rot, [tp_x_tip, sgn * (tp_tip - r_tp), tp_z]), rot,
                                    np.array([4.0 * g, r_tp, tp_rz]))
-        sap[side] = EllipticCapsule(w([x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
-                                    w([x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
-        iap[side] = EllipticCapsule(w([x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
-                                    w([x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 0.5 * g]), rot,
+        sap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
+                                    _to_world(c, rot, [x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
+        iap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
+                                    _to_world(c, rot, [x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 0.5 * g]), rot,
                                     np.full(3, r_art))
         parts += [Part(f"tp_{side}", tp_sub, tp[side]), Part(f"sap_{side}", sap_sub, sap[side]),
                   Part(f"iap_{side}", iap_sub, iap[side])]
@@ -453,17 +455,15 @@ def _build_sacrum(params: PhantomParams, curve: SampledSpineCurve) -> VertebraAn
     c = p0 - hh * rot[:, 2]
     body = WaistedBody(c, rot, a, b, hh, 0.0)
 
-    def w(q: NDArray) -> NDArray:
-        return c + rot @ np.asarray(q, float)
-
     canal_depth, canal_hw = 12.0 * k, 11.0 * k
     x_la = -a - canal_depth
     parts: list[Part] = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
-        ala = Box(w([-4.0 * k, sgn * (b + 3.0 * k), -8.0 * k]), rot, np.array([15.0 * k, 11.0 * k, 15.0 * k]))
+        ala = Box(_to_world(c, rot, [-4.0 * k, sgn * (b + 3.0 * k), -8.0 * k]), rot,
+                  np.array([15.0 * k, 11.0 * k, 15.0 * k]))
         parts.append(Part(f"ala_{side}", Subregion.VERTEBRAL_ARCH, ala))
-        ped = capsule(w([-a + 4.0 * k, sgn * 17.0 * k, -2.0 * k]), w([x_la - 3.0 * k, sgn * 17.0 * k, -2.0 * k]),
-                      5.0 * k)
+        ped = capsule(_to_world(c, rot, [-a + 4.0 * k, sgn * 17.0 * k, -2.0 * k]),
+                      _to_world(c, rot, [x_la - 3.0 * k, sgn * 17.0 * k, -2.0 * k]), 5.0 * k)
         parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
     # lower sacrum curving posteriorly (S2-S5), in a frame tilted 25 deg toward -x
     tilt = math.radians(25.0)
@@ -473,15 +473,16 @@ def _build_sacrum(params: PhantomParams, curve: SampledSpineCurve) -> VertebraAn
     top = c - (hh - 2.0 * k) * rot[:, 2]
     s23 = Box(top + 24.0 * k * down, low_rot, np.array([13.0 * k, 28.0 * k, 24.0 * k]))
     s45 = Box(top + 60.0 * k * down - 6.0 * k * lx, low_rot, np.array([8.0 * k, 17.0 * k, 14.0 * k]))
-    dorsal = Box(w([x_la - 3.5 * k, 0.0, -22.0 * k]), low_rot, np.array([3.5 * k, 24.0 * k, 26.0 * k]))
+    dorsal = Box(_to_world(c, rot, [x_la - 3.5 * k, 0.0, -22.0 * k]), low_rot,
+                 np.array([3.5 * k, 24.0 * k, 26.0 * k]))
     parts += [Part("s2_s3", Subregion.VERTEBRAL_ARCH, s23), Part("s4_s5", Subregion.VERTEBRAL_ARCH, s45),
               Part("dorsal_plate", Subregion.VERTEBRAL_ARCH, dorsal)]
     sap: dict[str, EllipticCapsule] = {}
     y_sap = canal_hw + 8.5 * k
     for side, sgn, sub in (("left", 1.0, Subregion.SUPERIOR_ARTICULAR_LEFT),
                            ("right", -1.0, Subregion.SUPERIOR_ARTICULAR_RIGHT)):
-        sap[side] = EllipticCapsule(w([x_la - 1.0 * k, sgn * y_sap, -4.0 * k]),
-                                    w([x_la - 1.0 * k, sgn * y_sap, hh + 6.0 * k]), rot, np.full(3, 3.5 * k))
+        sap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 1.0 * k, sgn * y_sap, -4.0 * k]),
+                                    _to_world(c, rot, [x_la - 1.0 * k, sgn * y_sap, hh + 6.0 * k]), rot, np.full(3, 3.5 * k))
         parts.append(Part(f"sap_{side}", sub, sap[side]))
     parts.append(Part("body", Subregion.VERTEBRAL_BODY, body))
     return VertebraAnatomy(
@@ -527,21 +528,29 @@ def _sacralise(l5: VertebraAnatomy, sacrum: VertebraAnatomy, k: float) -> Verteb
 _SS_REFERENCE_DEG = 29.0
 
 
+def _to_world(c: NDArray, rot: NDArray, q: ArrayLike) -> NDArray:
+    """World RAS mm of the point ``q`` given in the frame with origin ``c`` and axes ``rot``."""
+    return c + rot @ np.asarray(q, float)
+
+
+def _rotated_about(origin: NDArray, rot: NDArray, shift: NDArray, p: NDArray) -> NDArray:
+    """The point ``p`` rotated by ``rot`` about ``origin``, then shifted by ``shift`` (world RAS mm)."""
+    return origin + rot @ (np.asarray(p, float) - origin) + shift
+
+
 def _rigid(solid, rot: NDArray, origin: NDArray, shift: NDArray | None = None):
     """``solid`` rotated by ``rot`` about the point ``origin`` then shifted by ``shift`` (world RAS mm)."""
     sh = np.zeros(3) if shift is None else np.asarray(shift, float)
-
-    def pt(p: NDArray) -> NDArray:
-        return origin + rot @ (np.asarray(p, float) - origin) + sh
-
     if isinstance(solid, EllipticCapsule):
-        return EllipticCapsule(pt(solid.p0_mm), pt(solid.p1_mm), rot @ solid.axes, solid.radii_mm)
+        return EllipticCapsule(_rotated_about(origin, rot, sh, solid.p0_mm), _rotated_about(origin, rot, sh, solid.p1_mm),
+                               rot @ solid.axes, solid.radii_mm)
     if isinstance(solid, Ellipsoid):
-        return Ellipsoid(pt(solid.center_mm), rot @ solid.rotation, solid.semi_mm)
+        return Ellipsoid(_rotated_about(origin, rot, sh, solid.center_mm), rot @ solid.rotation, solid.semi_mm)
     if isinstance(solid, SphereShell):
-        return SphereShell(pt(solid.center_mm), solid.inner_mm, solid.outer_mm, rot @ solid.axis, solid.cos_limit)
+        return SphereShell(_rotated_about(origin, rot, sh, solid.center_mm), solid.inner_mm, solid.outer_mm,
+                           rot @ solid.axis, solid.cos_limit)
     if isinstance(solid, Sphere):
-        return Sphere(pt(solid.center_mm), solid.radius_mm)
+        return Sphere(_rotated_about(origin, rot, sh, solid.center_mm), solid.radius_mm)
     raise TypeError(f"cannot move {type(solid).__name__}")
 
 

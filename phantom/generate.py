@@ -90,6 +90,12 @@ def canonical_spacing(params: PhantomParams) -> NDArray[np.float64]:
     return sp
 
 
+def _reoriented(ornt: NDArray, a: NDArray) -> NDArray:
+    """``a`` (RAS voxel order) in the phantom's axis order, Fortran-ordered: NIfTI stores voxels with i
+    fastest, so writing needs no transpose."""
+    return np.asfortranarray(nio.apply_orientation(a, ornt))
+
+
 def generate_phantom(params: PhantomParams) -> Phantom:
     """Build the phantom for ``params``: deterministic (same params -> byte-identical arrays)."""
     rng = np.random.default_rng(params.seed)
@@ -104,11 +110,7 @@ def generate_phantom(params: PhantomParams) -> Phantom:
     shape_ras = vol.grid.shape
     affine = vol.grid.world_from_voxel @ nio.inv_ornt_aff(ornt, shape_ras)
 
-    def reo(a: NDArray) -> NDArray:
-        # Fortran order: NIfTI stores voxels with i fastest, so writing needs no transpose
-        return np.asfortranarray(nio.apply_orientation(a, ornt))
-
-    structure_ids = reo(vol.structure)
+    structure_ids = _reoriented(ornt, vol.structure)
     structures = {}
     for i, box in enumerate(ndimage.find_objects(structure_ids), start=1):
         if box is None or i not in TOTALSEG_TOTAL_IDS:
@@ -117,12 +119,12 @@ def generate_phantom(params: PhantomParams) -> Phantom:
         mask[box] = structure_ids[box] == i
         structures[TOTALSEG_TOTAL_IDS[i]] = mask
     return Phantom(
-        ct_hu=reo(hu),
-        vertebra_labels=reo(vol.vertebra),
-        subregion_labels=reo(vol.subregion),
+        ct_hu=_reoriented(ornt, hu),
+        vertebra_labels=_reoriented(ornt, vol.vertebra),
+        subregion_labels=_reoriented(ornt, vol.subregion),
         structures=structures,
-        tissue_class=reo(vol.tissue),
-        body_region=reo(vol.region),
+        tissue_class=_reoriented(ornt, vol.tissue),
+        body_region=_reoriented(ornt, vol.region),
         world_from_voxel=affine,
         truth=truth,
         params=params,

@@ -161,6 +161,27 @@ def _new_volumes(grid: Grid) -> Volumes:
     )
 
 
+@dataclass(frozen=True, eq=False)
+class _TorsoSection:
+    """The torso outline on the grid: squared offsets from its centre (float32, mm^2) and semi-axes per z (mm)."""
+
+    x2: NDArray[np.float32]  # (nx, 1, 1): x^2
+    dy2: NDArray[np.float32]  # (1, ny, nz): (a - A(z))^2
+    posterior: NDArray[np.bool_]  # (1, ny, nz): a < A(z)
+    rx_mm: NDArray[np.float64]  # (nz,)
+    ry_mm: NDArray[np.float64]  # (nz,)
+
+    def inside(self, inset_mm: float) -> NDArray[np.bool_]:
+        """Voxels inside the outline moved ``inset_mm`` inwards (Fortran order)."""
+        ax = (1.0 / (self.rx_mm - inset_mm) ** 2).astype(np.float32)[None, None, :]
+        ay = (1.0 / (self.ry_mm - inset_mm) ** 2).astype(np.float32)[None, None, :]
+        u, w = self.x2 * ax, self.dy2 * ay  # squared normalised coordinates
+        val = np.add(u, w, order="F")
+        # flat back: exponent 4 posteriorly (u^2 + w^2 = (|x|/rx)^4 + (|dy|/ry)^4)
+        val_post = np.add(u * u, w * w, order="F")
+        return np.less_equal(np.where(self.posterior, val_post, val), np.float32(1.0), order="F")
+
+
 def _paint_torso(v: Volumes, an: Anatomy) -> None:
     g, t = v.grid, an.torso
     rxz, ryz = t.rx_at(g.z_mm), t.ry_at(g.z_mm)
@@ -174,31 +195,23 @@ def _paint_torso(v: Volumes, an: Anatomy) -> None:
     region, tissue, hu = v.region[isl], v.tissue[isl], v.hu[isl]
 
     post = (dy < 0)[None, :, :]
+    torso = _TorsoSection(x2, dy2, post, rxz, ryz)
 
-    def inside(inset: float) -> NDArray[np.bool_]:
-        ax = (1.0 / (rxz - inset) ** 2).astype(np.float32)[None, None, :]
-        ay = (1.0 / (ryz - inset) ** 2).astype(np.float32)[None, None, :]
-        u, w = x2 * ax, dy2 * ay  # squared normalised coordinates
-        val = np.add(u, w, order="F")
-        # flat back: exponent 4 posteriorly (u^2 + w^2 = (|x|/rx)^4 + (|dy|/ry)^4)
-        val_post = np.add(u * u, w * w, order="F")
-        return np.less_equal(np.where(post, val_post, val), np.float32(1.0), order="F")
-
-    outer = inside(0.0)
+    outer = torso.inside(0.0)
     region[outer] = Region.TORSO
     tissue[outer] = Tissue.SOFT
     hu[outer] = HU_SKIN
-    fat = inside(t.skin_mm)
+    fat = torso.inside(t.skin_mm)
     tissue[fat] = Tissue.FAT
     hu[fat] = HU_FAT
-    wall = inside(t.skin_mm + t.fat_mm)
+    wall = torso.inside(t.skin_mm + t.fat_mm)
     tissue[wall] = Tissue.SOFT
     hu[wall] = HU_MUSCLE
-    inner = inside(t.skin_mm + t.fat_mm + t.wall_mm)
+    inner = torso.inside(t.skin_mm + t.fat_mm + t.wall_mm)
     hu[inner] = HU_VISCERA
     # rectus abdominis: the wall is 4 mm thicker paramedian anteriorly
     rectus = np.logical_and((np.abs(x) < 60.0)[:, None, None] & (dy > 0.5 * ryz[None, :])[None, :, :],
-                            inner & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
+                            inner & ~torso.inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
     hu[rectus] = HU_MUSCLE
 
 
