@@ -469,25 +469,18 @@ def _endplate_normal(body: MaskCrop, centre: NDArray[np.float64], rot: NDArray[n
     return n if n @ z > 0 else -n
 
 
-def vertebra_landmarks(
-    regions: VertebraRegions,
-    centroid: NDArray[np.float64],
-    z_axis: NDArray[np.float64],
-    x_hint: NDArray[np.float64],
-    definitions: Definitions = "design",
-) -> _VertebraResult:
-    """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
-    lvl = regions.level
-    pts: list[Landmark] = []
-    missing: list[str] = []
-    body = regions.region(BODY_SUBREGIONS)
-    post_dir = posterior_direction(regions, centroid, z_axis)
-    rot = orthonormal_frame(z_axis, -post_dir if post_dir is not None else x_hint)
-    x, y, z = rot.T
-    frame = LocalFrame(centroid, rot)
-    _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
-    field = body.mask.astype(np.float32)
+def _body_points(
+    lvl: str, body: MaskCrop, centroid: NDArray[np.float64], rot: NDArray[np.float64], field: NDArray[np.float32],
+    definitions: Definitions,
+) -> tuple[list[Landmark], dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]], float, float]:
+    """Body centroid, mid-sagittal edges and corners, endplate centres and lateral points (world RAS mm).
 
+    Returns the landmarks, the edges ("S", "P", "I", "A") and corners ("AS", "PS", "AI", "PI"), and the
+    body's depth and width (mm).
+    """
+    y = rot[:, 1]
+    pts: list[Landmark] = []
+    _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
     edges, corners = rectangle_points(body, centroid, rot, field, definitions)
     e_names, c_names = _EDGES[""], _CORNERS[""]
     for key, name in zip("SPIA", e_names, strict=True):
@@ -501,25 +494,38 @@ def vertebra_landmarks(
     _add(pts, lvl, LN.BODY_LATERAL_RIGHT, lateral[1], "ray from body centroid along -y (right) to the body surface")
     depth = float(np.linalg.norm(edges["A"] - edges["P"]))
     width = float(np.linalg.norm(lateral[0] - lateral[1]))
+    return pts, edges, corners, depth, width
 
-    # lateral shift of the parasagittal sections
-    tpt = definitions == "tptbox"
-    shift, shift_text = _section_shift(regions, body, centroid, y, width, "tptbox" if tpt else "body_third")
-    corner_by_side: dict[str, dict[str, NDArray[np.float64]]] = {"": corners}
+
+def _shifted_section_points(
+    lvl: str, body: MaskCrop, centroid: NDArray[np.float64], rot: NDArray[np.float64], field: NDArray[np.float32],
+    definitions: Definitions, shift_mm: float, shift_text: str,
+) -> tuple[list[Landmark], list[str]]:
+    """Edges and corners of the parasagittal body sections shifted left and right by ``shift_mm`` along y."""
+    y, z = rot[:, 1], rot[:, 2]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
-        start = centroid + sgn * shift * y
+        start = centroid + sgn * shift_mm * y
         inside = ray_exit_mm(body, start, z, field=field)
         if np.allclose(inside, start):
             missing.extend(f"{lvl}/{n.value}: shifted start outside the body" for n in (*_EDGES[side], *_CORNERS[side]))
             continue
         e, c = rectangle_points(body, start, rot, field, definitions)
-        corner_by_side[side] = c
         for key, name in zip("SPIA", _EDGES[side], strict=True):
             _add(pts, lvl, name, e[key], f"ray along {_axis_text(key)} from the centroid shifted {side} by {shift_text}")
         for key, name in zip(("AS", "PS", "AI", "PI"), _CORNERS[side], strict=True):
             _add(pts, lvl, name, c[key], f"corner ({_corner_text(definitions)}) of the section shifted {side} by {shift_text}")
+    return pts, missing
 
-    # posterior elements: extreme points along the vertebra's own axes
+
+def _process_tips(
+    lvl: str, regions: VertebraRegions, rot: NDArray[np.float64], tpt: bool,
+) -> tuple[list[Landmark], list[str]]:
+    """Spinous, transverse and articular process tips: extreme points along the vertebra's own axes."""
+    x, y, z = rot.T
+    pts: list[Landmark] = []
+    missing: list[str] = []
     spinous = regions.region((Subregion.SPINOUS_PROCESS,))
     if spinous.is_empty():
         missing.append(f"{lvl}/{LN.SPINOUS_PROCESS_TIP.value}: no spinous-process voxels")
@@ -544,54 +550,106 @@ def vertebra_landmarks(
             continue
         d = z if ax == "+z" else -z
         _add(pts, lvl, name, _extreme(r, d, tpt), f"extreme point of articular process along {ax}")
+    return pts, missing
 
-    # spinal canal: between the body's posterior surface and the arch along -x; its half-width along +-y
-    posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+
+def _canal_points(
+    lvl: str, regions: VertebraRegions, posterior: MaskCrop, body_posterior_mm: NDArray[np.float64],
+    rot: NDArray[np.float64],
+) -> tuple[list[Landmark], list[str], float | None]:
+    """Spinal canal centre between the body's posterior surface and the arch along -x (world RAS mm).
+
+    Returns the landmark, what is missing and the canal half-width along +-y (mm; None when not measured).
+    """
+    x, y = rot[:, 0], rot[:, 1]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     canal_hw = None
     if posterior.is_empty():
         missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch voxels")
-    else:
-        pfield = posterior.mask.astype(np.float32)
-        wall = ray_entry_mm(posterior, edges["P"], -x, field=pfield)
-        if wall is None:
-            missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch behind the body along -x")
-        else:
-            canal = 0.5 * (edges["P"] + wall)
-            _add(pts, lvl, LN.SPINAL_CANAL_CENTER, canal, "midpoint between the body's posterior surface and the arch along -x")
-            arch_all = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
-            sides = [ray_entry_mm(arch_all, canal, d) for d in (y, -y)]
-            if all(sd is not None for sd in sides):
-                canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
+        return pts, missing, canal_hw
+    pfield = posterior.mask.astype(np.float32)
+    wall = ray_entry_mm(posterior, body_posterior_mm, -x, field=pfield)
+    if wall is None:
+        missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch behind the body along -x")
+        return pts, missing, canal_hw
+    canal = 0.5 * (body_posterior_mm + wall)
+    _add(pts, lvl, LN.SPINAL_CANAL_CENTER, canal, "midpoint between the body's posterior surface and the arch along -x")
+    arch_all = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
+    sides = [ray_entry_mm(arch_all, canal, d) for d in (y, -y)]
+    if all(sd is not None for sd in sides):
+        canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
+    return pts, missing, canal_hw
 
-    # ligamentum flavum: in the mid-sagittal section, then shifted left and right (docs/architecture.md, "Landmarks")
+
+def _flavum_points(
+    lvl: str, regions: VertebraRegions, posterior: MaskCrop, corners: Mapping[str, NDArray[np.float64]],
+    rot: NDArray[np.float64], tpt: bool, canal_hw: float | None, shift_mm: float, shift_text: str,
+) -> tuple[list[Landmark], list[str]]:
+    """Ligamentum flavum attachments in the mid-sagittal section, then shifted left and right
+    (docs/architecture.md, "Landmarks"); the shift is half the canal half-width when it is measured."""
+    y = rot[:, 1]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     if posterior.is_empty():
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
-    else:
-        start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
-        # the flavum attaches to the laminae (arch, 41), not to the spinous process
-        arch = regions.region((Subregion.VERTEBRAL_ARCH,))
-        if arch.is_empty():
-            arch = posterior
-        afield = arch.mask.astype(np.float32)
-        fshift = canal_hw / 2.0 if canal_hw is not None else shift
-        ftext = "half the canal half-width" if canal_hw is not None else shift_text
-        for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
-            if tpt:
-                p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
-                how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
-            else:
-                p = flavum_section_point(arch, start0, rot, afield, vertical)
-                how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
-            if p is None:
-                missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
-                continue
-            _add(pts, lvl, name, p, f"{how} in the mid-sagittal section")
-            for side_name, sgn in zip(_side_names(name), (1.0, -1.0), strict=True):
-                _add(pts, lvl, side_name, p + sgn * fshift * y, f"{name.value} shifted {'left' if sgn > 0 else 'right'} by {ftext}")
+        return pts, missing
+    spinous = regions.region((Subregion.SPINOUS_PROCESS,))
+    start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
+    pfield = posterior.mask.astype(np.float32)
+    # the flavum attaches to the laminae (arch, 41), not to the spinous process
+    arch = regions.region((Subregion.VERTEBRAL_ARCH,))
+    if arch.is_empty():
+        arch = posterior
+    afield = arch.mask.astype(np.float32)
+    fshift = canal_hw / 2.0 if canal_hw is not None else shift_mm
+    ftext = "half the canal half-width" if canal_hw is not None else shift_text
+    for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
+        if tpt:
+            p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
+            how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
+        else:
+            p = flavum_section_point(arch, start0, rot, afield, vertical)
+            how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
+        if p is None:
+            missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
+            continue
+        _add(pts, lvl, name, p, f"{how} in the mid-sagittal section")
+        for side_name, sgn in zip(_side_names(name), (1.0, -1.0), strict=True):
+            _add(pts, lvl, side_name, p + sgn * fshift * y, f"{name.value} shifted {'left' if sgn > 0 else 'right'} by {ftext}")
+    return pts, missing
+
+
+def vertebra_landmarks(
+    regions: VertebraRegions,
+    centroid: NDArray[np.float64],
+    z_axis: NDArray[np.float64],
+    x_hint: NDArray[np.float64],
+    definitions: Definitions = "design",
+) -> _VertebraResult:
+    """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
+    lvl = regions.level
+    tpt = definitions == "tptbox"
+    body = regions.region(BODY_SUBREGIONS)
+    post_dir = posterior_direction(regions, centroid, z_axis)
+    rot = orthonormal_frame(z_axis, -post_dir if post_dir is not None else x_hint)
+    frame = LocalFrame(centroid, rot)
+    field = body.mask.astype(np.float32)
+
+    pts, edges, corners, depth, width = _body_points(lvl, body, centroid, rot, field, definitions)
+    shift, shift_text = _section_shift(regions, body, centroid, rot[:, 1], width, "tptbox" if tpt else "body_third")
+    shifted, missing = _shifted_section_points(lvl, body, centroid, rot, field, definitions, shift, shift_text)
+    tips, tips_missing = _process_tips(lvl, regions, rot, tpt)
+    posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+    canal, canal_missing, canal_hw = _canal_points(lvl, regions, posterior, edges["P"], rot)
+    flavum, flavum_missing = _flavum_points(lvl, regions, posterior, corners, rot, tpt, canal_hw, shift, shift_text)
 
     sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
     inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
-    return _VertebraResult(pts, missing, frame, sup_n, inf_n, depth)
+    return _VertebraResult(
+        [*pts, *shifted, *tips, *canal, *flavum], [*missing, *tips_missing, *canal_missing, *flavum_missing],
+        frame, sup_n, inf_n, depth,
+    )
 
 
 def _side_names(name: LN) -> tuple[LN, LN]:
