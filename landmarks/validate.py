@@ -278,23 +278,8 @@ def _centroid_mm(mask: NDArray[np.bool_], offset: Sequence[int], affine: NDArray
     return affine[:3, :3] @ ijk + affine[:3, 3]
 
 
-def validate_case(
-    labels: NDArray[np.int16],
-    world_from_voxel: NDArray[np.float64],
-    *,
-    hu: NDArray[np.float32] | None = None,
-    subregion_labels: NDArray[np.int16] | None = None,
-    structures: Mapping[str, NDArray[np.bool_]] | None = None,
-    source: str = "masks",
-    subregion_source: str | None = None,
-) -> list[str]:
-    """Run the geometry and label checks (module docstring) on labels already on the reference grid.
-
-    ``source`` names the vertebra masks in messages, ``subregion_source`` the subregion mask (default
-    ``source``). Returns the flags; raises ``LabelError``/``GridMismatchError`` subclasses of ``BadInputError``.
-    """
-    flags: list[str] = []
-    voxel_mm3 = float(abs(np.linalg.det(world_from_voxel[:3, :3])))
+def _present_levels(labels: NDArray[np.int16], source: str) -> dict[VertebraLevel, tuple[slice, ...]]:
+    """Bounding box of each vertebra label present; unknown labels and missing required levels are refused."""
     max_label = int(labels.max()) if labels.size else 0
     objects = ndimage.find_objects(labels, max_label=max(max_label, 1))
     present = {VertebraLevel(i + 1): sl for i, sl in enumerate(objects) if sl is not None and i + 1 in _VERSE_IDS}
@@ -310,7 +295,20 @@ def validate_case(
             f"{', '.join(lvl.name for lvl in present) or 'none'})",
             "segment L1-L5 and the sacrum; lumbarload needs the whole lumbar spine",
         )
+    return present
 
+
+def _measure_levels(
+    labels: NDArray[np.int16], present: Mapping[VertebraLevel, tuple[slice, ...]],
+    world_from_voxel: NDArray[np.float64], hu: NDArray[np.float32] | None, source: str,
+) -> tuple[dict[VertebraLevel, NDArray[np.float64]], dict[VertebraLevel, float], list[str], list[str]]:
+    """Per level: centroid (world RAS mm), volume (cm^3), whether the field of view cuts it, and its flags.
+
+    A vertebra in disconnected parts is refused unless the field of view cuts it; metal is flagged.
+    Returns centroids, volumes, the cut level names and the flags.
+    """
+    voxel_mm3 = float(abs(np.linalg.det(world_from_voxel[:3, :3])))
+    flags: list[str] = []
     centroids: dict[VertebraLevel, NDArray[np.float64]] = {}
     volumes: dict[VertebraLevel, float] = {}
     cut: list[str] = []
@@ -341,12 +339,13 @@ def validate_case(
             if n_metal >= METAL_MIN_VOXELS:
                 flags.append(f"metal: {lvl.name} has {n_metal} voxels above {METAL_HU:g} HU (implant?); "
                              "landmarks and masses near it may be biased")
-    if cut:
-        flags.append(f"cut by the field of view: {', '.join(cut)}")
-    scale = size_factor(volumes, [lvl for lvl in present if lvl.name in cut])
-    _check_volumes(volumes, scale, [lvl for lvl in present if lvl.name in cut], source)
+    return centroids, volumes, cut, flags
 
-    # transitional anatomy and gaps
+
+def _transitional_flags(labels: NDArray[np.int16], present: Mapping[VertebraLevel, tuple[slice, ...]],
+                        world_from_voxel: NDArray[np.float64], scale: float) -> list[str]:
+    """Flags for L6, T13 and an L5 fused to the sacrum (areas scaled by the case's size factor squared)."""
+    flags: list[str] = []
     if VertebraLevel.L6 in present:
         flags.append("transitional anatomy: L6 present (six lumbar vertebrae)")
     if VertebraLevel.T13 in present:
@@ -357,7 +356,12 @@ def validate_case(
     if contact > SACRALISATION_CONTACT_MM2 * area_scale or near > SACRALISATION_NEAR_MM2 * area_scale:
         flags.append(f"transitional anatomy: L5 fused to the sacrum (sacralised L5: contact {contact:.0f} mm^2, "
                      f"{near:.0f} mm^2 of L5 within {SACRALISATION_GAP_MM:g} mm of the sacrum)")
-    order = [lvl for lvl in SPINE_ORDER if lvl in present]
+    return flags
+
+
+def _gap_flags(order: Sequence[VertebraLevel]) -> list[str]:
+    """Flags for presacral levels missing between two present ones (optional T13 and L6 excepted)."""
+    flags: list[str] = []
     presacral = [lvl for lvl in order if lvl != VertebraLevel.S1]
     for a, b in itertools.pairwise(presacral):
         if SPINE_ORDER.index(b) - SPINE_ORDER.index(a) > 1:
@@ -365,8 +369,12 @@ def validate_case(
             if not all(s in (VertebraLevel.T13, VertebraLevel.L6) for s in skipped):
                 flags.append(f"gap between labels: {a.name} and {b.name} present, "
                              f"{', '.join(s.name for s in skipped)} absent")
+    return flags
 
-    # craniocaudal order: S coordinate decreasing from cranial to caudal
+
+def _check_craniocaudal_order(order: Sequence[VertebraLevel],
+                              centroids: Mapping[VertebraLevel, NDArray[np.float64]], source: str) -> None:
+    """Refuse labels whose centroids' S coordinate does not decrease from cranial to caudal."""
     for a, b in itertools.pairwise(order):
         if centroids[a][2] <= centroids[b][2]:
             raise LabelError(
@@ -376,19 +384,49 @@ def validate_case(
                 "check the vertebra labelling (swapped ids) and the orientation in the header",
             )
 
+
+def _check_on_bone(labels: NDArray[np.int16], hu: NDArray[np.float32], source: str) -> None:
+    """Refuse masks whose median CT value is below ``MIN_BONE_MEDIAN_HU`` (masks and CT do not match)."""
+    inside = labels > 0
+    median = float(np.median(hu[inside]))
+    if median < MIN_BONE_MEDIAN_HU:
+        raise LabelError(
+            source,
+            f"the vertebra masks do not lie on bone: median CT value inside them is {median:.0f} HU "
+            f"(expected above {MIN_BONE_MEDIAN_HU:g} HU)",
+            "check that masks and CT belong together and that both headers (affines) are right",
+        )
+
+
+def validate_case(
+    labels: NDArray[np.int16],
+    world_from_voxel: NDArray[np.float64],
+    *,
+    hu: NDArray[np.float32] | None = None,
+    subregion_labels: NDArray[np.int16] | None = None,
+    structures: Mapping[str, NDArray[np.bool_]] | None = None,
+    source: str = "masks",
+    subregion_source: str | None = None,
+) -> list[str]:
+    """Run the geometry and label checks (module docstring) on labels already on the reference grid.
+
+    ``source`` names the vertebra masks in messages, ``subregion_source`` the subregion mask (default
+    ``source``). Returns the flags; raises ``LabelError``/``GridMismatchError`` subclasses of ``BadInputError``.
+    """
+    present = _present_levels(labels, source)
+    centroids, volumes, cut, flags = _measure_levels(labels, present, world_from_voxel, hu, source)
+    if cut:
+        flags.append(f"cut by the field of view: {', '.join(cut)}")
+    scale = size_factor(volumes, [lvl for lvl in present if lvl.name in cut])
+    _check_volumes(volumes, scale, [lvl for lvl in present if lvl.name in cut], source)
+    flags += _transitional_flags(labels, present, world_from_voxel, scale)
+    order = [lvl for lvl in SPINE_ORDER if lvl in present]
+    flags += _gap_flags(order)
+    _check_craniocaudal_order(order, centroids, source)
     _check_left_right(labels, world_from_voxel, present, centroids, subregion_labels, structures or {}, source,
                       subregion_source or source)
-
     if hu is not None:
-        inside = labels > 0
-        median = float(np.median(hu[inside]))
-        if median < MIN_BONE_MEDIAN_HU:
-            raise LabelError(
-                source,
-                f"the vertebra masks do not lie on bone: median CT value inside them is {median:.0f} HU "
-                f"(expected above {MIN_BONE_MEDIAN_HU:g} HU)",
-                "check that masks and CT belong together and that both headers (affines) are right",
-            )
+        _check_on_bone(labels, hu, source)
     return flags
 
 
