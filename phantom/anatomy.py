@@ -636,17 +636,8 @@ def _fat_thickness_mm(rx: float, ry: float, fat_fraction: float) -> float:
     return (s - math.sqrt(s * s - 4.0 * rx * ry * f)) / 2.0
 
 
-def build_anatomy(params: PhantomParams) -> Anatomy:
-    """The continuous anatomy for ``params`` (deterministic; no random numbers)."""
-    levels = presacral_levels(params)
-    curve, arc, sacral_slope = _build_curve(params, levels)
-    top = params.resolved_top_vertebra
-    built = levels[levels.index(top):]
-    verts = [_build_vertebra(n, params, curve, arc[n]) for n in built]
-    sacrum = _build_sacrum(params, curve)
-    if params.transitional == "sacralized_L5":
-        verts = [_sacralise(v, sacrum, params.vertebra_scale) if v.name == "L5" else v for v in verts]
-    allv = (*verts, sacrum)
+def _build_discs(allv: tuple[VertebraAnatomy, ...]) -> list[tuple[str, str, HalfSpaceSlab]]:
+    """The disc between each pair of adjacent levels: a slab between their endplates (world RAS mm)."""
     discs = []
     for up, lo in itertools.pairwise(allv):
         e_u, e_l = up.inferior_endplate_mm, lo.superior_endplate_mm
@@ -658,6 +649,89 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
         discs.append((up.name, lo.name, HalfSpaceSlab(
             mid, rot, a, b, lo.superior_endplate_mm, lo.rotation[:, 2], e_u, up.rotation[:, 2],
             0.5 * np.linalg.norm(e_u - e_l) + 6.0)))
+    return discs
+
+
+def _build_ribs(verts: list[VertebraAnatomy], z_kn: NDArray, a_center: NDArray, rx_kn: NDArray, ry_kn: NDArray,
+                fat: float, skin: float) -> list[Rib]:
+    """Ribs of the thoracic levels T1-T12: from each transverse-process tip along the inside of the torso
+    wall (torso knots by height ``z_kn``, world RAS mm)."""
+    ribs: list[Rib] = []
+    for v in verts:
+        if v.region != "thoracic" or v.name == "T13":
+            continue
+        n = int(v.name[1:])
+        sweep = {12: 40.0, 11: 70.0}.get(n, 150.0 if n <= 7 else 150.0 - 8.0 * (n - 7))
+        for side in ("left", "right"):
+            tp_tip = v.tp[side].extreme_point_mm(v.rotation[:, 1] * (1.0 if side == "left" else -1.0))
+            sgn = -1.0 if side == "left" else 1.0
+            r_rib = 4.5
+            start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
+            zc0 = start[2]
+            ac0 = float(np.interp(zc0, z_kn, a_center))
+            rx_in = float(np.interp(zc0, z_kn, rx_kn)) - fat - skin - 18.0
+            ry_in = float(np.interp(zc0, z_kn, ry_kn)) - fat - skin - 18.0
+            s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
+            psi0 = math.asin(s0)
+            psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
+            drop = 45.0 if n >= 8 else 30.0
+            pts = [start]
+            for psi in psis:
+                pts.append(np.array([sgn * rx_in * math.sin(psi), ac0 - ry_in * math.cos(psi),
+                                     zc0 - drop * (psi - psi0) - 6.0]))
+            ribs.append(Rib(n, side, v.name, np.array(pts), r_rib))
+    return ribs
+
+
+def _build_lungs(verts: list[VertebraAnatomy], curve: SampledSpineCurve, arc: dict[str, float], z_kn: NDArray,
+                 a_center: NDArray, rx: float, ry: float) -> list[tuple[str, Ellipsoid]]:
+    """Left and right lungs as ellipsoids: base 10 mm below the T11 centre, apex 30 mm above T1 (world RAS mm)."""
+    lungs: list[tuple[str, Ellipsoid]] = []
+    t11 = next((v for v in verts if v.name == "T11"), None)
+    z_base = float(t11.center_mm[2] - 10.0) if t11 is not None else float(verts[0].center_mm[2] + 20.0)
+    z_apex = float(curve.at(arc["T1"])[0][2] + 30.0)
+    zc_l = 0.5 * (z_base + z_apex)
+    a_lung = float(np.interp(zc_l, z_kn, a_center)) - 0.1 * ry
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        lungs.append((side, Ellipsoid(np.array([sgn * 0.5 * rx, a_lung, zc_l]), np.eye(3),
+                                      np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
+    return lungs
+
+
+def _torso_around_bones(bones: list, z_kn: NDArray, rx: float, ry: float, table_top: float, lift: NDArray,
+                        margin: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Torso semi-axes and A centre per knot height ``z_kn`` (mm), widened where needed to hold every bone.
+
+    The torso must hold every bone with room for skin, fat and a little muscle (``margin``), judged on
+    points sampled inside the bone solids (4 mm lattice). Returns ``rx_kn``, ``ry_kn`` and ``a_center``.
+    """
+    bp = _sample_solids(bones, 4.0)
+    kz = np.clip(np.searchsorted(z_kn, bp[:, 2]), 0, len(z_kn) - 1)
+    front_req = np.full_like(z_kn, table_top + 2.0 * ry)
+    np.maximum.at(front_req, kz, bp[:, 1] + margin)
+    ry_kn = _smooth_max(z_kn, np.maximum(ry, 0.5 * (front_req - table_top - lift)), 25.0)
+    a_center = table_top + lift + ry_kn
+    dy = bp[:, 1] - a_center[kz]
+    p_exp = np.where(dy < 0.0, TORSO_POSTERIOR_EXPONENT, 2.0)
+    q = np.clip(1.0 - (np.abs(dy) / (ry_kn[kz] - margin)) ** p_exp, 0.2, 1.0)
+    rx_req = np.full_like(z_kn, rx)
+    np.maximum.at(rx_req, kz, margin + np.abs(bp[:, 0]) / q ** (1.0 / p_exp))
+    rx_kn = _smooth_max(z_kn, rx_req, 25.0)
+    return rx_kn, ry_kn, a_center
+
+
+def build_anatomy(params: PhantomParams) -> Anatomy:
+    """The continuous anatomy for ``params`` (deterministic; no random numbers)."""
+    levels = presacral_levels(params)
+    curve, arc, sacral_slope = _build_curve(params, levels)
+    top = params.resolved_top_vertebra
+    built = levels[levels.index(top):]
+    verts = [_build_vertebra(n, params, curve, arc[n]) for n in built]
+    sacrum = _build_sacrum(params, curve)
+    if params.transitional == "sacralized_L5":
+        verts = [_sacralise(v, sacrum, params.vertebra_scale) if v.name == "L5" else v for v in verts]
+    allv = (*verts, sacrum)
+    discs = _build_discs(allv)
     s1 = curve.at(0.0)[0]
     # --- torso ---------------------------------------------------------------------------------------
     # trunk = 45 % of body mass at ~1.0 g/cm3 over 30 % of the height, width/depth 1.45
@@ -700,23 +774,9 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
     bone_a_min = min(float(sol.bounds_mm()[0][1]) for sol in
                      [p.solid for p in sacrum.parts] + [q for side in pelvis.hip_parts.values() for q in side])
     table_top = min(float(np.min((a_kn - back_depth - lift)[spine_zone])), bone_a_min - fat - skin - 12.0)
-    # the torso must hold every bone with room for skin, fat and a little muscle: widen it where needed,
-    # judged on points sampled inside the bone solids (4 mm lattice)
-    margin = fat + skin + 4.0
     bones = [p.solid for vt in allv for p in vt.parts]
     bones += [q for side in (*pelvis.hip_parts.values(), *pelvis.femur_parts.values()) for q in side]
-    bp = _sample_solids(bones, 4.0)
-    kz = np.clip(np.searchsorted(z_kn, bp[:, 2]), 0, len(z_kn) - 1)
-    front_req = np.full_like(z_kn, table_top + 2.0 * ry)
-    np.maximum.at(front_req, kz, bp[:, 1] + margin)
-    ry_kn = _smooth_max(z_kn, np.maximum(ry, 0.5 * (front_req - table_top - lift)), 25.0)
-    a_center = table_top + lift + ry_kn
-    dy = bp[:, 1] - a_center[kz]
-    p_exp = np.where(dy < 0.0, TORSO_POSTERIOR_EXPONENT, 2.0)
-    q = np.clip(1.0 - (np.abs(dy) / (ry_kn[kz] - margin)) ** p_exp, 0.2, 1.0)
-    rx_req = np.full_like(z_kn, rx)
-    np.maximum.at(rx_req, kz, margin + np.abs(bp[:, 0]) / q ** (1.0 / p_exp))
-    rx_kn = _smooth_max(z_kn, rx_req, 25.0)
+    rx_kn, ry_kn, a_center = _torso_around_bones(bones, z_kn, rx, ry, table_top, lift, fat + skin + 4.0)
 
     # --- field of view (x, y) ------------------------------------------------------------------------
     arm_upper, arm_lower = 42.0, 34.0
@@ -725,42 +785,9 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
     fov_lo = np.array([-x_half, table_top - 50.0 - 5.0, z_lo])
     fov_hi = np.array([x_half, a_front, z_hi])
 
-    # --- ribs ----------------------------------------------------------------------------------------
-    ribs: list[Rib] = []
-    for v in verts:
-        if v.region != "thoracic" or v.name == "T13":
-            continue
-        n = int(v.name[1:])
-        sweep = {12: 40.0, 11: 70.0}.get(n, 150.0 if n <= 7 else 150.0 - 8.0 * (n - 7))
-        for side in ("left", "right"):
-            tp_tip = v.tp[side].extreme_point_mm(v.rotation[:, 1] * (1.0 if side == "left" else -1.0))
-            sgn = -1.0 if side == "left" else 1.0
-            r_rib = 4.5
-            start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
-            zc0 = start[2]
-            ac0 = float(np.interp(zc0, z_kn, a_center))
-            rx_in = float(np.interp(zc0, z_kn, rx_kn)) - fat - skin - 18.0
-            ry_in = float(np.interp(zc0, z_kn, ry_kn)) - fat - skin - 18.0
-            s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
-            psi0 = math.asin(s0)
-            psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
-            drop = 45.0 if n >= 8 else 30.0
-            pts = [start]
-            for psi in psis:
-                pts.append(np.array([sgn * rx_in * math.sin(psi), ac0 - ry_in * math.cos(psi),
-                                     zc0 - drop * (psi - psi0) - 6.0]))
-            ribs.append(Rib(n, side, v.name, np.array(pts), r_rib))
+    ribs = _build_ribs(verts, z_kn, a_center, rx_kn, ry_kn, fat, skin)
 
-    # --- lungs ---------------------------------------------------------------------------------------
-    lungs: list[tuple[str, Ellipsoid]] = []
-    t11 = next((v for v in verts if v.name == "T11"), None)
-    z_base = float(t11.center_mm[2] - 10.0) if t11 is not None else float(verts[0].center_mm[2] + 20.0)
-    z_apex = float(curve.at(arc["T1"])[0][2] + 30.0)
-    zc_l = 0.5 * (z_base + z_apex)
-    a_lung = float(np.interp(zc_l, z_kn, a_center)) - 0.1 * ry
-    for side, sgn in (("left", -1.0), ("right", 1.0)):
-        lungs.append((side, Ellipsoid(np.array([sgn * 0.5 * rx, a_lung, zc_l]), np.eye(3),
-                                      np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
+    lungs = _build_lungs(verts, curve, arc, z_kn, a_center, rx, ry)
     return Anatomy(
         params=params, curve=curve, presacral=levels, vertebrae=allv, discs=tuple(discs),
         torso=Torso(rx, ry, z_kn, rx_kn, ry_kn, a_center, x_kn, a_kn, skin, fat, wall, back_depth, table_top),
