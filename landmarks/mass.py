@@ -349,6 +349,100 @@ def _crop_views(images: CaseImages, names: tuple[str, ...], perm: tuple[int, ...
     return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
 
 
+def _chunk_slab_index(
+    shape: tuple[int, ...], ijk: tuple[NDArray, NDArray, NDArray], fijk: tuple[NDArray, NDArray, NDArray],
+    plane_a: list[NDArray[np.float64]], plane_c: list[float],
+) -> tuple[NDArray[np.int8], set[int]]:
+    """Slab index per voxel of a chunk (0 = uppermost level ... len(planes) = pelvis) and the indices present.
+
+    ``ijk``: the chunk's voxel indices per (transposed) axis, ``fijk`` the same as float32; a joint plane
+    ``n`` has signed distance ``ijk . plane_a[n] + plane_c[n]``. A plane with one sign at all eight chunk
+    corners settles the whole chunk.
+    """
+    ii, jj, kk = ijk
+    fi, fj, fk = fijk
+    n_planes = len(plane_a)
+    seg = np.full(shape, n_planes, dtype=np.int8)
+    corners = np.array([[x, y, z] for x in (ii[0], ii[-1]) for y in (jj[0], jj[-1]) for z in (kk[0], kk[-1])],
+                       dtype=np.float64)
+    present = {n_planes}
+    for n in range(n_planes - 1, -1, -1):
+        dc = corners @ plane_a[n] + plane_c[n]
+        if np.all(dc >= 0):
+            seg[...] = n
+            present = {n}
+        elif np.any(dc >= 0):
+            a = plane_a[n].astype(np.float32)
+            d = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2] + plane_c[n])[None, None, :]
+            seg[d >= 0] = n
+            present.add(n)
+    return seg, present
+
+
+def _chunk_tissue_class(
+    sub: NDArray[np.float32], box: tuple[slice, ...], bone_label: NDArray[np.bool_], seg: NDArray[np.int8],
+    fat_struct: list[_CropView], musc_struct: list[_CropView], lung_struct: list[_CropView],
+    has_thoracic: bool, n_thoracic: int,
+) -> NDArray[np.int8]:
+    """Tissue class per voxel of a chunk: 0 gas, 1 lung, 2 fat, 3 other soft tissue, 4 bone.
+
+    From the HU thresholds, overridden by the segmented fat and muscle structures and the vertebra labels;
+    low values are lung inside the lung masks, else (without lung masks) in the thoracic segments.
+    """
+    cls = np.full(sub.shape, 3, dtype=np.int8)
+    cls[sub <= FAT_MAX_HU] = 2
+    low = sub < LUNG_OR_GAS_HU
+    cls[low] = 0
+    for m in fat_struct:
+        cls[m.chunk(box)] = 2
+    for m in musc_struct:
+        cls[m.chunk(box)] = 3
+    cls[(sub > BONE_MIN_HU) | bone_label] = 4
+    if lung_struct:
+        lung = np.zeros(sub.shape, dtype=bool)
+        for m in lung_struct:
+            lung |= m.chunk(box)
+        cls[low & lung] = 1
+    elif has_thoracic:
+        # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1
+        cls[low & (seg < n_thoracic)] = 1
+    return cls
+
+
+def _add_chunk_moments(
+    sums: dict[str, NDArray[np.float64]], w: NDArray[np.float32], seg: NDArray[np.int8], present: set[int],
+    ijk: tuple[NDArray, NDArray, NDArray], fijk: tuple[NDArray, NDArray, NDArray],
+    ant_a: list[NDArray[np.float64]], voxel_cm3: float,
+) -> None:
+    """Add a chunk's density weights ``w`` (g/cm^3) to ``sums`` per segment: mass, first and second moments
+    (voxel ijk, transposed order) and the most anterior weighted voxel."""
+    ii, jj, kk = ijk
+    fi, fj, fk = fijk
+    for n in sorted(present):
+        ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
+        w_ij = ws.sum(axis=2, dtype=np.float64)
+        w_ik = ws.sum(axis=1, dtype=np.float64)
+        w_jk = ws.sum(axis=0, dtype=np.float64)
+        mi, mj, mk = w_ij.sum(axis=1), w_ij.sum(axis=0), w_ik.sum(axis=0)
+        total = mi.sum()
+        if total <= 0:
+            continue
+        gi, gj, gk = ii.astype(np.float64), jj.astype(np.float64), kk.astype(np.float64)
+        sums["mass_g"][n] += total * voxel_cm3
+        sums["m1"][n] += voxel_cm3 * np.array([mi @ gi, mj @ gj, mk @ gk])
+        sums["m2"][n] += voxel_cm3 * np.array([
+            mi @ gi**2, mj @ gj**2, mk @ gk**2, gi @ w_ij @ gj, gi @ w_ik @ gk, gj @ w_jk @ gk])
+        a = ant_a[min(n, len(ant_a) - 1)].astype(np.float32)
+        proj = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2])[None, None, :]
+        proj[ws <= 0] = -np.inf
+        best = int(np.argmax(proj))
+        val = float(proj.flat[best])
+        if val > sums["ant_val"][n]:
+            bi, bj, bk = np.unravel_index(best, proj.shape)
+            sums["ant_val"][n] = val
+            sums["ant_ijk"][n] = (ii[bi], jj[bj], kk[bk])
+
+
 def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArray[np.bool_],
                 f: tuple[int, int, int], axis: int, planes: list[_Plane], segment_names: list[str], model: str,
                 ) -> dict[str, NDArray[np.float64]]:
@@ -411,64 +505,12 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
         inside = tc & ((sub > OUTLINE_HU) | coarse_cav[ci])
         if not inside.any():
             continue
-        # slab index per voxel (0 = uppermost level ... len(planes) = pelvis)
-        seg = np.full(sub.shape, len(planes), dtype=np.int8)
-        corners = np.array([[x, y, z] for x in (ii[0], ii[-1]) for y in (jj[0], jj[-1]) for z in (kk[0], kk[-1])],
-                           dtype=np.float64)
-        present = {len(planes)}
-        for n in range(len(planes) - 1, -1, -1):
-            dc = corners @ plane_a[n] + plane_c[n]
-            if np.all(dc >= 0):
-                seg[...] = n
-                present = {n}
-            elif np.any(dc >= 0):
-                a = plane_a[n].astype(np.float32)
-                d = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2] + plane_c[n])[None, None, :]
-                seg[d >= 0] = n
-                present.add(n)
-        # tissue class -> density
-        cls = np.full(sub.shape, 3, dtype=np.int8)
-        cls[sub <= FAT_MAX_HU] = 2
-        low = sub < LUNG_OR_GAS_HU
-        cls[low] = 0
-        for m in fat_struct:
-            cls[m.chunk(box)] = 2
-        for m in musc_struct:
-            cls[m.chunk(box)] = 3
-        cls[(sub > BONE_MIN_HU) | (np.ascontiguousarray(labels[box]) > 0)] = 4
-        if lung_struct:
-            lung = np.zeros(sub.shape, dtype=bool)
-            for m in lung_struct:
-                lung |= m.chunk(box)
-            cls[low & lung] = 1
-        elif thoracic.any():
-            # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1
-            cls[low & (seg < n_thoracic)] = 1
+        seg, present = _chunk_slab_index(sub.shape, (ii, jj, kk), (fi, fj, fk), plane_a, plane_c)
+        cls = _chunk_tissue_class(sub, box, np.ascontiguousarray(labels[box]) > 0, seg, fat_struct, musc_struct,
+                                  lung_struct, thoracic.any(), n_thoracic)
         w = lut[cls]
         np.multiply(w, inside, out=w)
-        for n in sorted(present):
-            ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
-            w_ij = ws.sum(axis=2, dtype=np.float64)
-            w_ik = ws.sum(axis=1, dtype=np.float64)
-            w_jk = ws.sum(axis=0, dtype=np.float64)
-            mi, mj, mk = w_ij.sum(axis=1), w_ij.sum(axis=0), w_ik.sum(axis=0)
-            total = mi.sum()
-            if total <= 0:
-                continue
-            gi, gj, gk = ii.astype(np.float64), jj.astype(np.float64), kk.astype(np.float64)
-            sums["mass_g"][n] += total * voxel_cm3
-            sums["m1"][n] += voxel_cm3 * np.array([mi @ gi, mj @ gj, mk @ gk])
-            sums["m2"][n] += voxel_cm3 * np.array([
-                mi @ gi**2, mj @ gj**2, mk @ gk**2, gi @ w_ij @ gj, gi @ w_ik @ gk, gj @ w_jk @ gk])
-            a = ant_a[min(n, len(planes) - 1)].astype(np.float32)
-            proj = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2])[None, None, :]
-            proj[ws <= 0] = -np.inf
-            best = int(np.argmax(proj))
-            val = float(proj.flat[best])
-            if val > sums["ant_val"][n]:
-                bi, bj, bk = np.unravel_index(best, proj.shape)
-                sums["ant_val"][n] = val
-                sums["ant_ijk"][n] = (ii[bi], jj[bj], kk[bk])
+        _add_chunk_moments(sums, w, seg, present, (ii, jj, kk), (fi, fj, fk), ant_a, voxel_cm3)
     return sums
 
 
