@@ -315,16 +315,22 @@ def _paint_bone(v: Volumes, solid, owner: int, owner_name: str, hu: float, *, ve
     return sl, m
 
 
-def _paint_tube(v: Volumes, an: Anatomy, z_lo: float, z_hi: float, x_off, a_off, rx, ra, structure: int) -> None:
-    """Paint muscle in per-slice ellipses about the spine curve: centre (spine_x + x_off, spine_a + a_off)."""
+def _z_slice(g: Grid, z_lo: float, z_hi: float) -> slice:
+    """The grid's k range with ``z_lo <= z <= z_hi`` (mm)."""
+    return slice(int(np.searchsorted(g.z_mm, z_lo)), int(np.searchsorted(g.z_mm, z_hi, side="right")))
+
+
+def _paint_tube(v: Volumes, an: Anatomy, ksl: slice, x_off: NDArray, a_off: NDArray, rx: NDArray, ra: NDArray,
+                structure: int) -> None:
+    """Paint muscle in per-slice ellipses about the spine curve over the slices ``ksl``: centre
+    (spine_x + x_off, spine_a + a_off), semi-axes rx, ra (mm, one value per slice)."""
     g, t = v.grid, an.torso
-    ksl = slice(int(np.searchsorted(g.z_mm, z_lo)), int(np.searchsorted(g.z_mm, z_hi, side="right")))
     zz = g.z_mm[ksl]
     if len(zz) == 0:
         return
-    xs = t.spine_x_mm(zz) + x_off(zz)
-    as_ = t.spine_a_mm(zz) + a_off(zz)
-    rxs, ras = rx(zz), ra(zz)
+    xs = t.spine_x_mm(zz) + x_off
+    as_ = t.spine_a_mm(zz) + a_off
+    rxs, ras = rx, ra
     isl = slice(int(np.searchsorted(g.x_mm, np.min(xs - rxs))), int(np.searchsorted(g.x_mm, np.max(xs + rxs), "right")))
     jsl = slice(int(np.searchsorted(g.y_mm, np.min(as_ - ras))), int(np.searchsorted(g.y_mm, np.max(as_ + ras), "right")))
     x = g.x_mm[isl][:, None, None]
@@ -345,20 +351,19 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
     ad = np.array([vt.body.a_mm for vt in verts])[::-1]
     lumbar = np.array([1.0 if vt.region == "lumbar" else 0.0 for vt in verts])[::-1]
     s1 = an.vertebrae[-1]
-    def interp(arr):
-        return lambda z: np.interp(z, zc, arr)
-
-    lum = interp(lumbar)
     k = an.params.vertebra_scale
     # autochthon (erector spinae + multifidus), bilateral, posterior to the laminae
     z0 = s1.center_mm[2] - 45.0
+    ksl = _z_slice(v.grid, z0, 1e9)
+    zz = v.grid.z_mm[ksl]
+    lum = np.interp(zz, zc, lumbar)
     for name, sgn in (("autochthon_left", -1.0), ("autochthon_right", 1.0)):
         _paint_tube(
-            v, an, z0, 1e9,
-            lambda z, s=sgn: s * k * (25.0 + 6.0 * lum(z)),
-            lambda z: -k * (42.0 + 9.0 * lum(z)),
-            lambda z: k * (15.0 + 6.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
-            lambda z: k * (13.0 + 4.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
+            v, an, ksl,
+            sgn * k * (25.0 + 6.0 * lum),
+            -k * (42.0 + 9.0 * lum),
+            k * (15.0 + 6.0 * lum) * np.clip(0.6 + (zz - z0) / 100.0, 0.6, 1.0),
+            k * (13.0 + 4.0 * lum) * np.clip(0.6 + (zz - z0) / 100.0, 0.6, 1.0),
             TOTALSEG_ID_BY_NAME[name],
         )
     # psoas along the lumbar bodies, then a capsule chain to the lesser trochanter (iliopsoas)
@@ -367,16 +372,15 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
     z_top = an.vertebra(top_name).center_mm[2]
     l5 = verts[-1]
     z_bot = 0.5 * (l5.inferior_endplate_mm[2] + s1.superior_endplate_mm[2])
-
-    def r_ps(z):
-        return 6.0 + 16.0 * np.clip((z_top - z) / (z_top - z_bot), 0.0, 1.0)
-
+    ksl = _z_slice(v.grid, z_bot, z_top)
+    zz = v.grid.z_mm[ksl]
+    r_ps = 6.0 + 16.0 * np.clip((z_top - zz) / (z_top - z_bot), 0.0, 1.0)
     for name, sgn, side in (("iliopsoas_left", -1.0, "left"), ("iliopsoas_right", 1.0, "right")):
         _paint_tube(
-            v, an, z_bot, z_top,
-            lambda z, s=sgn: s * (interp(bw)(z) + 0.6 * r_ps(z)),
-            lambda z: -0.2 * interp(ad)(z),
-            r_ps, lambda z: 0.85 * r_ps(z),
+            v, an, ksl,
+            sgn * (np.interp(zz, zc, bw) + 0.6 * r_ps),
+            -0.2 * np.interp(zz, zc, ad),
+            r_ps, 0.85 * r_ps,
             TOTALSEG_ID_BY_NAME[name],
         )
         h = an.pelvis.hip_center_mm[side]
