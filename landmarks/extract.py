@@ -708,59 +708,50 @@ class _SacrumResult:
     endplate_mm: NDArray[np.float64]
 
 
-def sacrum_landmarks(
-    regions: VertebraRegions,
-    l5_inferior_mm: NDArray[np.float64],
-    l5_rot: NDArray[np.float64],
-    l5_depth_mm: float,
-    definitions: Definitions = "design",
-) -> _SacrumResult:
-    """S1 landmarks (world RAS mm): endplate centre and normal, superior corners; more with a body subregion.
+def _sacrum_from_body(regions: VertebraRegions, body: MaskCrop, x5: NDArray[np.float64], z5: NDArray[np.float64],
+                      definitions: Definitions) -> _SacrumResult:
+    """S1 landmarks with a sacral body subregion (world RAS mm): frame at the body centroid, z = endplate normal.
 
-    With a sacral body subregion (49/50): frame origin = S1 body centroid, z = normal of the superior
-    endplate (plane fit to the body surface there), superior endplate centre = exit of the ray from the
-    centroid along z, the superior corners and edge midpoints of the mid-sagittal and shifted sections as for
-    a vertebra, superior articular points. Without it: endplate centre where the ray from the lowest
-    vertebra's inferior endplate centre along its -z enters the sacrum; normal by a plane fit to the sacral
-    surface within ``S1_PATCH_FRACTION`` x L5 depth; corners from the mid-sagittal outline a third of that
-    radius below the endplate; frame origin = the endplate centre (flagged).
+    ``x5``, ``z5``: the lowest presacral vertebra's x and z axes (the provisional frame).
     """
-    x5, _, z5 = l5_rot.T
-    sacrum = regions.whole
-    body = regions.region(BODY_SUBREGIONS)
     pts: list[Landmark] = []
     missing: list[str] = []
-    if not body.is_empty():
-        bfield = body.mask.astype(np.float32)
-        c = centroid_mm(body)
-        prov = orthonormal_frame(z5, x5)
-        top0 = ray_exit_mm(body, c, z5, field=bfield)
-        n = _endplate_normal(body, top0, prov, 1.0)
-        rot = orthonormal_frame(n, x5)
-        x, y, z = rot.T
-        _add(pts, "S1", LN.BODY_CENTROID, c, "mean of sacral-body voxels (subregions 49+50)")
-        edges, corners = rectangle_points(body, c, rot, bfield, definitions)
-        _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from the S1 body centroid along +z to the endplate")
-        _add(pts, "S1", LN.SUPERIOR_EDGE_MIDPOINT, edges["S"], "ray from the S1 body centroid along +z to the body surface")
-        _add(pts, "S1", LN.ANTERIOR_SUPERIOR_CORNER, corners["AS"], "mid-sagittal rectangle corner projected to the body outline")
-        _add(pts, "S1", LN.POSTERIOR_SUPERIOR_CORNER, corners["PS"], "mid-sagittal rectangle corner projected to the body outline")
-        lateral = ray_exit_mm(body, c, np.array([y, -y]), field=bfield)
-        width = float(np.linalg.norm(lateral[0] - lateral[1]))
-        shift, shift_text = _section_shift(regions, body, c, y, width, "tptbox" if definitions == "tptbox" else "body_third")
-        for side, sgn in (("left", 1.0), ("right", -1.0)):
-            e, cc = rectangle_points(body, c + sgn * shift * y, rot, bfield, definitions)
-            _add(pts, "S1", _EDGES[side][0], e["S"], f"ray along +z from the centroid shifted {side} by {shift_text}")
-            _add(pts, "S1", _CORNERS[side][0], cc["AS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
-            _add(pts, "S1", _CORNERS[side][1], cc["PS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
-        for name in (LN.SUPERIOR_ARTICULAR_LEFT, LN.SUPERIOR_ARTICULAR_RIGHT):
-            sid, _ = _ARTICULAR[name]
-            r = regions.region((sid,))
-            if r.is_empty():
-                missing.append(f"S1/{name.value}: no articular-process voxels (subregion {int(sid)})")
-            else:
-                _add(pts, "S1", name, _extreme(r, z, definitions == "tptbox"), "extreme point of articular process along +z")
-        return _SacrumResult(pts, missing, LocalFrame(c, rot), n, edges["S"])
+    bfield = body.mask.astype(np.float32)
+    c = centroid_mm(body)
+    prov = orthonormal_frame(z5, x5)
+    top0 = ray_exit_mm(body, c, z5, field=bfield)
+    n = _endplate_normal(body, top0, prov, 1.0)
+    rot = orthonormal_frame(n, x5)
+    _, y, z = rot.T
+    _add(pts, "S1", LN.BODY_CENTROID, c, "mean of sacral-body voxels (subregions 49+50)")
+    edges, corners = rectangle_points(body, c, rot, bfield, definitions)
+    _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from the S1 body centroid along +z to the endplate")
+    _add(pts, "S1", LN.SUPERIOR_EDGE_MIDPOINT, edges["S"], "ray from the S1 body centroid along +z to the body surface")
+    _add(pts, "S1", LN.ANTERIOR_SUPERIOR_CORNER, corners["AS"], "mid-sagittal rectangle corner projected to the body outline")
+    _add(pts, "S1", LN.POSTERIOR_SUPERIOR_CORNER, corners["PS"], "mid-sagittal rectangle corner projected to the body outline")
+    lateral = ray_exit_mm(body, c, np.array([y, -y]), field=bfield)
+    width = float(np.linalg.norm(lateral[0] - lateral[1]))
+    shift, shift_text = _section_shift(regions, body, c, y, width, "tptbox" if definitions == "tptbox" else "body_third")
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        e, cc = rectangle_points(body, c + sgn * shift * y, rot, bfield, definitions)
+        _add(pts, "S1", _EDGES[side][0], e["S"], f"ray along +z from the centroid shifted {side} by {shift_text}")
+        _add(pts, "S1", _CORNERS[side][0], cc["AS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+        _add(pts, "S1", _CORNERS[side][1], cc["PS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+    for name in (LN.SUPERIOR_ARTICULAR_LEFT, LN.SUPERIOR_ARTICULAR_RIGHT):
+        sid, _ = _ARTICULAR[name]
+        r = regions.region((sid,))
+        if r.is_empty():
+            missing.append(f"S1/{name.value}: no articular-process voxels (subregion {int(sid)})")
+        else:
+            _add(pts, "S1", name, _extreme(r, z, definitions == "tptbox"), "extreme point of articular process along +z")
+    return _SacrumResult(pts, missing, LocalFrame(c, rot), n, edges["S"])
 
+
+def _sacrum_from_l5_axis(sacrum: MaskCrop, l5_inferior_mm: NDArray[np.float64], x5: NDArray[np.float64],
+                         z5: NDArray[np.float64], l5_depth_mm: float) -> _SacrumResult:
+    """S1 landmarks without a body subregion: endplate centre where the L5 axis enters the sacrum (world RAS mm)."""
+    pts: list[Landmark] = []
+    missing: list[str] = []
     field = sacrum.mask.astype(np.float32)
     centre = ray_entry_mm(sacrum, l5_inferior_mm, -z5, field=field)
     if centre is None:
@@ -786,6 +777,30 @@ def sacrum_landmarks(
         _add(pts, "S1", name, nearest_on_outline_mm(outline, guess), "S1 rectangle corner projected to the sacrum outline")
     missing.append("S1/body_centroid: no sacral-body subregion; S1 frame origin = superior endplate centre")
     return _SacrumResult(pts, missing, LocalFrame(centre, rot), normal, centre)
+
+
+def sacrum_landmarks(
+    regions: VertebraRegions,
+    l5_inferior_mm: NDArray[np.float64],
+    l5_rot: NDArray[np.float64],
+    l5_depth_mm: float,
+    definitions: Definitions = "design",
+) -> _SacrumResult:
+    """S1 landmarks (world RAS mm): endplate centre and normal, superior corners; more with a body subregion.
+
+    With a sacral body subregion (49/50): frame origin = S1 body centroid, z = normal of the superior
+    endplate (plane fit to the body surface there), superior endplate centre = exit of the ray from the
+    centroid along z, the superior corners and edge midpoints of the mid-sagittal and shifted sections as for
+    a vertebra, superior articular points. Without it: endplate centre where the ray from the lowest
+    vertebra's inferior endplate centre along its -z enters the sacrum; normal by a plane fit to the sacral
+    surface within ``S1_PATCH_FRACTION`` x L5 depth; corners from the mid-sagittal outline a third of that
+    radius below the endplate; frame origin = the endplate centre (flagged).
+    """
+    x5, _, z5 = l5_rot.T
+    body = regions.region(BODY_SUBREGIONS)
+    if not body.is_empty():
+        return _sacrum_from_body(regions, body, x5, z5, definitions)
+    return _sacrum_from_l5_axis(regions.whole, l5_inferior_mm, x5, z5, l5_depth_mm)
 
 
 # --------------------------------------------------------------------------------------------------------
