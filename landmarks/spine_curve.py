@@ -4,7 +4,7 @@ The spline is parameterised by cumulative chord length from the most inferior po
 one, so its derivative points superior. Degree ``min(3, n - 1)``; smoothing ``s = n * tol^2`` with the
 per-point tolerance ``SPLINE_TOLERANCE_MM``. The default 0 makes it interpolating: a body centroid is the
 mean of some 10^4 voxels and precise to about 0.1 mm, and on the phantom (exact centroids on a known
-curve) any smoothing above 0.05 mm turned the tangents by 1-3 degrees, interpolation by at most 1 degree.
+curve) any smoothing above 0.05 mm turns the tangents by 1-3 degrees, interpolation by at most 1 degree.
 """
 
 from __future__ import annotations
@@ -25,7 +25,11 @@ _SAMPLES_PER_MM = 4.0
 
 @dataclass(frozen=True, eq=False)
 class SpineCurve:
-    """A parametric curve through points ordered inferior to superior (``points_mm`` (n, 3), world RAS)."""
+    """A parametric curve through points ordered inferior to superior (``points_mm`` (n, 3), world RAS).
+
+    It is fitted to measured body centroids; the phantom's prescribed curve is the different
+    ``phantom.anatomy.SampledSpineCurve``.
+    """
 
     points_mm: NDArray[np.float64]
     tck: tuple | None
