@@ -53,7 +53,6 @@ from lumbarload.landmarks.alignment import BODY_CUT_FLAG, compute_alignment
 from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.geometry import (
     MaskCrop,
-    _ray_exit_short,
     approach_walk_mm,
     centroid_mm,
     corner_search_mm,
@@ -70,6 +69,7 @@ from lumbarload.landmarks.geometry import (
     ray_entry_mm,
     ray_exit_mm,
     section_outline_mm,
+    short_ray_exits_mm,
     surface_points_mm,
     touches_border,
 )
@@ -429,7 +429,7 @@ def section_support_point_mm(
         d = math.cos(th) * u + math.sin(th) * v
         score = pts @ d
         cand = pts[score >= score.max() - vox]
-        exits = _ray_exit_short(region, cand, d, field, 2.5 * vox)
+        exits = short_ray_exits_mm(region, cand, d, field, 2.5 * vox)
         h[i] = float(np.max((exits - centre_mm) @ d))
     design = np.column_stack([np.cos(thetas), np.sin(thetas), np.ones_like(thetas)])
     (cu, cv, radius), *_ = np.linalg.lstsq(design, h, rcond=None)

@@ -406,17 +406,17 @@ def extreme_point_subvoxel_mm(
     if not inside.any():
         return extreme_point_mm(region, d)
     starts = starts[inside]
-    exits = _ray_exit_short(region, starts, d, field, 2.5 * vox)
+    exits = short_ray_exits_mm(region, starts, d, field, 2.5 * vox)
     proj = exits @ d
     cap = exits[proj >= proj.max() - cap_voxels * vox]
     m = cap.mean(axis=0)
     back = m - d * vox
     if _inside(region, back[None, :], field)[0]:
-        return _ray_exit_short(region, back[None, :], d, field, 2.5 * vox)[0]
+        return short_ray_exits_mm(region, back[None, :], d, field, 2.5 * vox)[0]
     return m
 
 
-def _ray_exit_short(
+def short_ray_exits_mm(
     region: MaskCrop, starts: NDArray[np.float64], d: NDArray[np.float64], field: NDArray[np.float32], max_len: float
 ) -> NDArray[np.float64]:
     """Exit points of parallel rays from inside points ``starts`` (n, 3) along ``d``, within ``max_len`` mm."""
