@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lumbarload.cohorts.manifest import read_manifest
-from lumbarload.landmarks.io import load_record
+from lumbarload.landmarks.record import load_record
 from lumbarload.pipeline.loadcases import load_catalogue
 from tests.support.fuzz import (
     csv_documents,

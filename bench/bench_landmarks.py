@@ -28,9 +28,10 @@ from bench.harness import peak_rss_mb
 from lumbarload import phantom
 from lumbarload.landmarks import io, types, validate
 from lumbarload.landmarks.extract import extract_landmarks
-from lumbarload.landmarks.io import load_inputs, load_record
+from lumbarload.landmarks.io import load_inputs
 from lumbarload.landmarks.labels import TOTALSEG_VERTEBRA_NAMES, VertebraLevel
 from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.record import load_record
 from lumbarload.landmarks.subregions import derive_subregions
 
 TARGET_S = 8.0

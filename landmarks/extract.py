@@ -1,7 +1,8 @@
-"""The landmark set of DESIGN 3.2 from vertebra (and subregion) masks, in world RAS millimetres.
+"""The landmark set from vertebra (and subregion) masks, in world RAS millimetres.
 
-Default definitions (``definitions="design"``: DESIGN 3.2 and the phantom truth of ``phantom/truth.py``),
-per presacral vertebra (T-levels present, L1-L5, L6/T13 when present), each a small strategy:
+Default definitions (``definitions="design"``: those of docs/architecture.md, "Landmarks", and of the
+phantom truth in ``phantom/truth.py``), per presacral vertebra (T-levels present, L1-L5, L6/T13 when
+present), each a small strategy:
 
 - body centroid: mean of the vertebral-body voxels (subregions 49 + 50), TPTBox 50;
 - vertebra frame: z = tangent of the spline through the body centroids (``landmarks.spine_curve``,
@@ -46,11 +47,12 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from lumbarload.landmarks.alignment import BODY_CUT_FLAG, compute_alignment
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.geometry import (
     MaskCrop,
-    _ray_exit_short,
     approach_walk_mm,
     centroid_mm,
     corner_search_mm,
@@ -61,22 +63,23 @@ from lumbarload.landmarks.geometry import (
     fit_sphere_mm,
     inside_mask,
     label_bboxes,
-    mask_bbox,
     nearest_on_outline_mm,
     orthonormal_frame,
     padded_slices,
     ray_entry_mm,
     ray_exit_mm,
     section_outline_mm,
+    short_ray_exits_mm,
     surface_points_mm,
     touches_border,
-    unit,
 )
 from lumbarload.landmarks.labels import BODY_SUBREGIONS, SPINE_ORDER, Subregion, VertebraLevel, joint_name
 from lumbarload.landmarks.names import TPTBOX_ID, tptbox_id
 from lumbarload.landmarks.names import LandmarkName as LN  # noqa: N817
 from lumbarload.landmarks.spine_curve import SpineCurve, fit_spine_curve
+from lumbarload.landmarks.subregions import derive_subregions
 from lumbarload.landmarks.types import Alignment, CaseImages, JointFrame, Landmark, LocalFrame, SpineLandmarks
+from lumbarload.landmarks.vectors import unit
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +181,7 @@ _FLAVUM = {
 
 SUBREGIONS_DERIVED_FLAG = "subregions derived from whole-vertebra masks"
 
-#: Which definitions to use where DESIGN 3.2 (and the phantom truth) and TPTBox's ``Location`` strategies
+#: Which definitions to use where docs/architecture.md, "Landmarks" (and the phantom truth) and TPTBox's ``Location`` strategies
 #: differ. ``"design"`` (default): spinous tip = most posterior (-x) point, transverse tips = most lateral
 #: (+-y), shifted sections at a third of the body's largest half-width, flavum points = arch points of the
 #: sagittal section nearest to the body corners. ``"tptbox"``: spinous tip along -x - 0.2 z, transverse tips
@@ -309,8 +312,8 @@ def rectangle_points(
     Edges: exits of rays from ``start`` along +z (superior), -x (posterior), -z (inferior), +x (anterior).
     Corners ("design"): the points of the section furthest along the rectangle's diagonals (+-x +- z),
     i.e. where the rectangle fitted to the section touches it, by the support-function fit of
-    :func:`section_support_point_mm` (the furthest outline point alone was off by up to 1.08 voxel
-    diagonals at 0.8 x 0.8 x 2.5 mm, the fit 0.74); ("tptbox"): the corner spanned by the two adjacent edge
+    :func:`section_support_point_mm` (the furthest outline point alone is off by up to 1.08 voxel
+    diagonals at 0.8 x 0.8 x 2.5 mm, the fit by 0.74); ("tptbox"): the corner spanned by the two adjacent edge
     points, pulled inside and pushed out to the surface (:func:`landmarks.geometry.corner_search_mm`).
     Keys "S", "P", "I", "A" and "AS", "PS", "AI", "PI".
     """
@@ -426,7 +429,7 @@ def section_support_point_mm(
         d = math.cos(th) * u + math.sin(th) * v
         score = pts @ d
         cand = pts[score >= score.max() - vox]
-        exits = _ray_exit_short(region, cand, d, field, 2.5 * vox)
+        exits = short_ray_exits_mm(region, cand, d, field, 2.5 * vox)
         h[i] = float(np.max((exits - centre_mm) @ d))
     design = np.column_stack([np.cos(thetas), np.sin(thetas), np.ones_like(thetas)])
     (cu, cv, radius), *_ = np.linalg.lstsq(design, h, rcond=None)
@@ -466,25 +469,18 @@ def _endplate_normal(body: MaskCrop, centre: NDArray[np.float64], rot: NDArray[n
     return n if n @ z > 0 else -n
 
 
-def vertebra_landmarks(
-    regions: VertebraRegions,
-    centroid: NDArray[np.float64],
-    z_axis: NDArray[np.float64],
-    x_hint: NDArray[np.float64],
-    definitions: Definitions = "design",
-) -> _VertebraResult:
-    """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
-    lvl = regions.level
-    pts: list[Landmark] = []
-    missing: list[str] = []
-    body = regions.region(BODY_SUBREGIONS)
-    post_dir = posterior_direction(regions, centroid, z_axis)
-    rot = orthonormal_frame(z_axis, -post_dir if post_dir is not None else x_hint)
-    x, y, z = rot.T
-    frame = LocalFrame(centroid, rot)
-    _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
-    field = body.mask.astype(np.float32)
+def _body_points(
+    lvl: str, body: MaskCrop, centroid: NDArray[np.float64], rot: NDArray[np.float64], field: NDArray[np.float32],
+    definitions: Definitions,
+) -> tuple[list[Landmark], dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]], float, float]:
+    """Body centroid, mid-sagittal edges and corners, endplate centres and lateral points (world RAS mm).
 
+    Returns the landmarks, the edges ("S", "P", "I", "A") and corners ("AS", "PS", "AI", "PI"), and the
+    body's depth and width (mm).
+    """
+    y = rot[:, 1]
+    pts: list[Landmark] = []
+    _add(pts, lvl, LN.BODY_CENTROID, centroid, "mean of vertebral-body voxels (subregions 49+50)")
     edges, corners = rectangle_points(body, centroid, rot, field, definitions)
     e_names, c_names = _EDGES[""], _CORNERS[""]
     for key, name in zip("SPIA", e_names, strict=True):
@@ -498,25 +494,38 @@ def vertebra_landmarks(
     _add(pts, lvl, LN.BODY_LATERAL_RIGHT, lateral[1], "ray from body centroid along -y (right) to the body surface")
     depth = float(np.linalg.norm(edges["A"] - edges["P"]))
     width = float(np.linalg.norm(lateral[0] - lateral[1]))
+    return pts, edges, corners, depth, width
 
-    # lateral shift of the parasagittal sections
-    tpt = definitions == "tptbox"
-    shift, shift_text = _section_shift(regions, body, centroid, y, width, "tptbox" if tpt else "body_third")
-    corner_by_side: dict[str, dict[str, NDArray[np.float64]]] = {"": corners}
+
+def _shifted_section_points(
+    lvl: str, body: MaskCrop, centroid: NDArray[np.float64], rot: NDArray[np.float64], field: NDArray[np.float32],
+    definitions: Definitions, shift_mm: float, shift_text: str,
+) -> tuple[list[Landmark], list[str]]:
+    """Edges and corners of the parasagittal body sections shifted left and right by ``shift_mm`` along y."""
+    y, z = rot[:, 1], rot[:, 2]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
-        start = centroid + sgn * shift * y
+        start = centroid + sgn * shift_mm * y
         inside = ray_exit_mm(body, start, z, field=field)
         if np.allclose(inside, start):
             missing.extend(f"{lvl}/{n.value}: shifted start outside the body" for n in (*_EDGES[side], *_CORNERS[side]))
             continue
         e, c = rectangle_points(body, start, rot, field, definitions)
-        corner_by_side[side] = c
         for key, name in zip("SPIA", _EDGES[side], strict=True):
             _add(pts, lvl, name, e[key], f"ray along {_axis_text(key)} from the centroid shifted {side} by {shift_text}")
         for key, name in zip(("AS", "PS", "AI", "PI"), _CORNERS[side], strict=True):
             _add(pts, lvl, name, c[key], f"corner ({_corner_text(definitions)}) of the section shifted {side} by {shift_text}")
+    return pts, missing
 
-    # posterior elements: extreme points along the vertebra's own axes
+
+def _process_tips(
+    lvl: str, regions: VertebraRegions, rot: NDArray[np.float64], tpt: bool,
+) -> tuple[list[Landmark], list[str]]:
+    """Spinous, transverse and articular process tips: extreme points along the vertebra's own axes."""
+    x, y, z = rot.T
+    pts: list[Landmark] = []
+    missing: list[str] = []
     spinous = regions.region((Subregion.SPINOUS_PROCESS,))
     if spinous.is_empty():
         missing.append(f"{lvl}/{LN.SPINOUS_PROCESS_TIP.value}: no spinous-process voxels")
@@ -541,54 +550,106 @@ def vertebra_landmarks(
             continue
         d = z if ax == "+z" else -z
         _add(pts, lvl, name, _extreme(r, d, tpt), f"extreme point of articular process along {ax}")
+    return pts, missing
 
-    # spinal canal: between the body's posterior surface and the arch along -x; its half-width along +-y
-    posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+
+def _canal_points(
+    lvl: str, regions: VertebraRegions, posterior: MaskCrop, body_posterior_mm: NDArray[np.float64],
+    rot: NDArray[np.float64],
+) -> tuple[list[Landmark], list[str], float | None]:
+    """Spinal canal centre between the body's posterior surface and the arch along -x (world RAS mm).
+
+    Returns the landmark, what is missing and the canal half-width along +-y (mm; None when not measured).
+    """
+    x, y = rot[:, 0], rot[:, 1]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     canal_hw = None
     if posterior.is_empty():
         missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch voxels")
-    else:
-        pfield = posterior.mask.astype(np.float32)
-        wall = ray_entry_mm(posterior, edges["P"], -x, field=pfield)
-        if wall is None:
-            missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch behind the body along -x")
-        else:
-            canal = 0.5 * (edges["P"] + wall)
-            _add(pts, lvl, LN.SPINAL_CANAL_CENTER, canal, "midpoint between the body's posterior surface and the arch along -x")
-            arch_all = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
-            sides = [ray_entry_mm(arch_all, canal, d) for d in (y, -y)]
-            if all(sd is not None for sd in sides):
-                canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
+        return pts, missing, canal_hw
+    pfield = posterior.mask.astype(np.float32)
+    wall = ray_entry_mm(posterior, body_posterior_mm, -x, field=pfield)
+    if wall is None:
+        missing.append(f"{lvl}/{LN.SPINAL_CANAL_CENTER.value}: no arch behind the body along -x")
+        return pts, missing, canal_hw
+    canal = 0.5 * (body_posterior_mm + wall)
+    _add(pts, lvl, LN.SPINAL_CANAL_CENTER, canal, "midpoint between the body's posterior surface and the arch along -x")
+    arch_all = regions.region(s for s in Subregion if s not in BODY_SUBREGIONS)
+    sides = [ray_entry_mm(arch_all, canal, d) for d in (y, -y)]
+    if all(sd is not None for sd in sides):
+        canal_hw = 0.5 * float(np.linalg.norm(sides[0] - sides[1]))
+    return pts, missing, canal_hw
 
-    # ligamentum flavum: in the mid-sagittal section, then shifted left and right (DESIGN 3.2)
+
+def _flavum_points(
+    lvl: str, regions: VertebraRegions, posterior: MaskCrop, corners: Mapping[str, NDArray[np.float64]],
+    rot: NDArray[np.float64], tpt: bool, canal_hw: float | None, shift_mm: float, shift_text: str,
+) -> tuple[list[Landmark], list[str]]:
+    """Ligamentum flavum attachments in the mid-sagittal section, then shifted left and right
+    (docs/architecture.md, "Landmarks"); the shift is half the canal half-width when it is measured."""
+    y = rot[:, 1]
+    pts: list[Landmark] = []
+    missing: list[str] = []
     if posterior.is_empty():
         missing.extend(f"{lvl}/{n.value}: no arch voxels" for pair in _FLAVUM.values() for n in pair)
-    else:
-        start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
-        # the flavum attaches to the laminae (arch, 41), not to the spinous process
-        arch = regions.region((Subregion.VERTEBRAL_ARCH,))
-        if arch.is_empty():
-            arch = posterior
-        afield = arch.mask.astype(np.float32)
-        fshift = canal_hw / 2.0 if canal_hw is not None else shift
-        ftext = "half the canal half-width" if canal_hw is not None else shift_text
-        for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
-            if tpt:
-                p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
-                how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
-            else:
-                p = flavum_section_point(arch, start0, rot, afield, vertical)
-                how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
-            if p is None:
-                missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
-                continue
-            _add(pts, lvl, name, p, f"{how} in the mid-sagittal section")
-            for side_name, sgn in zip(_side_names(name), (1.0, -1.0), strict=True):
-                _add(pts, lvl, side_name, p + sgn * fshift * y, f"{name.value} shifted {'left' if sgn > 0 else 'right'} by {ftext}")
+        return pts, missing
+    spinous = regions.region((Subregion.SPINOUS_PROCESS,))
+    start0 = centroid_mm(spinous) if not spinous.is_empty() else centroid_mm(posterior)
+    pfield = posterior.mask.astype(np.float32)
+    # the flavum attaches to the laminae (arch, 41), not to the spinous process
+    arch = regions.region((Subregion.VERTEBRAL_ARCH,))
+    if arch.is_empty():
+        arch = posterior
+    afield = arch.mask.astype(np.float32)
+    fshift = canal_hw / 2.0 if canal_hw is not None else shift_mm
+    ftext = "half the canal half-width" if canal_hw is not None else shift_text
+    for name, goal_key, vertical in zip(_FLAVUM[""], ("AS", "PI"), (1.0, -1.0), strict=True):
+        if tpt:
+            p = flavum_point(posterior, start0, corners[goal_key], rot, pfield, 1.0)
+            how = f"TPTBox walk +z/+x towards the body corner {goal_key}"
+        else:
+            p = flavum_section_point(arch, start0, rot, afield, vertical)
+            how = f"arch point furthest along +x {'+' if vertical > 0 else '-'}z (lamina edge nearest the body)"
+        if p is None:
+            missing.extend(f"{lvl}/{n.value}: no arch in the mid-sagittal section" for n in (name, *_side_names(name)))
+            continue
+        _add(pts, lvl, name, p, f"{how} in the mid-sagittal section")
+        for side_name, sgn in zip(_side_names(name), (1.0, -1.0), strict=True):
+            _add(pts, lvl, side_name, p + sgn * fshift * y, f"{name.value} shifted {'left' if sgn > 0 else 'right'} by {ftext}")
+    return pts, missing
+
+
+def vertebra_landmarks(
+    regions: VertebraRegions,
+    centroid: NDArray[np.float64],
+    z_axis: NDArray[np.float64],
+    x_hint: NDArray[np.float64],
+    definitions: Definitions = "design",
+) -> _VertebraResult:
+    """All landmarks of one presacral vertebra in world RAS mm, given its centroid-spline tangent."""
+    lvl = regions.level
+    tpt = definitions == "tptbox"
+    body = regions.region(BODY_SUBREGIONS)
+    post_dir = posterior_direction(regions, centroid, z_axis)
+    rot = orthonormal_frame(z_axis, -post_dir if post_dir is not None else x_hint)
+    frame = LocalFrame(centroid, rot)
+    field = body.mask.astype(np.float32)
+
+    pts, edges, corners, depth, width = _body_points(lvl, body, centroid, rot, field, definitions)
+    shift, shift_text = _section_shift(regions, body, centroid, rot[:, 1], width, "tptbox" if tpt else "body_third")
+    shifted, missing = _shifted_section_points(lvl, body, centroid, rot, field, definitions, shift, shift_text)
+    tips, tips_missing = _process_tips(lvl, regions, rot, tpt)
+    posterior = regions.region((Subregion.VERTEBRAL_ARCH, Subregion.SPINOUS_PROCESS))
+    canal, canal_missing, canal_hw = _canal_points(lvl, regions, posterior, edges["P"], rot)
+    flavum, flavum_missing = _flavum_points(lvl, regions, posterior, corners, rot, tpt, canal_hw, shift, shift_text)
 
     sup_n = _endplate_normal(body, edges["S"], rot, 1.0)
     inf_n = _endplate_normal(body, edges["I"], rot, -1.0)
-    return _VertebraResult(pts, missing, frame, sup_n, inf_n, depth)
+    return _VertebraResult(
+        [*pts, *shifted, *tips, *canal, *flavum], [*missing, *tips_missing, *canal_missing, *flavum_missing],
+        frame, sup_n, inf_n, depth,
+    )
 
 
 def _side_names(name: LN) -> tuple[LN, LN]:
@@ -647,59 +708,50 @@ class _SacrumResult:
     endplate_mm: NDArray[np.float64]
 
 
-def sacrum_landmarks(
-    regions: VertebraRegions,
-    l5_inferior_mm: NDArray[np.float64],
-    l5_rot: NDArray[np.float64],
-    l5_depth_mm: float,
-    definitions: Definitions = "design",
-) -> _SacrumResult:
-    """S1 landmarks (world RAS mm): endplate centre and normal, superior corners; more with a body subregion.
+def _sacrum_from_body(regions: VertebraRegions, body: MaskCrop, x5: NDArray[np.float64], z5: NDArray[np.float64],
+                      definitions: Definitions) -> _SacrumResult:
+    """S1 landmarks with a sacral body subregion (world RAS mm): frame at the body centroid, z = endplate normal.
 
-    With a sacral body subregion (49/50): frame origin = S1 body centroid, z = normal of the superior
-    endplate (plane fit to the body surface there), superior endplate centre = exit of the ray from the
-    centroid along z, the superior corners and edge midpoints of the mid-sagittal and shifted sections as for
-    a vertebra, superior articular points. Without it: endplate centre where the ray from the lowest
-    vertebra's inferior endplate centre along its -z enters the sacrum; normal by a plane fit to the sacral
-    surface within ``S1_PATCH_FRACTION`` x L5 depth; corners from the mid-sagittal outline a third of that
-    radius below the endplate; frame origin = the endplate centre (flagged).
+    ``x5``, ``z5``: the lowest presacral vertebra's x and z axes (the provisional frame).
     """
-    x5, _, z5 = l5_rot.T
-    sacrum = regions.whole
-    body = regions.region(BODY_SUBREGIONS)
     pts: list[Landmark] = []
     missing: list[str] = []
-    if not body.is_empty():
-        bfield = body.mask.astype(np.float32)
-        c = centroid_mm(body)
-        prov = orthonormal_frame(z5, x5)
-        top0 = ray_exit_mm(body, c, z5, field=bfield)
-        n = _endplate_normal(body, top0, prov, 1.0)
-        rot = orthonormal_frame(n, x5)
-        x, y, z = rot.T
-        _add(pts, "S1", LN.BODY_CENTROID, c, "mean of sacral-body voxels (subregions 49+50)")
-        edges, corners = rectangle_points(body, c, rot, bfield, definitions)
-        _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from the S1 body centroid along +z to the endplate")
-        _add(pts, "S1", LN.SUPERIOR_EDGE_MIDPOINT, edges["S"], "ray from the S1 body centroid along +z to the body surface")
-        _add(pts, "S1", LN.ANTERIOR_SUPERIOR_CORNER, corners["AS"], "mid-sagittal rectangle corner projected to the body outline")
-        _add(pts, "S1", LN.POSTERIOR_SUPERIOR_CORNER, corners["PS"], "mid-sagittal rectangle corner projected to the body outline")
-        lateral = ray_exit_mm(body, c, np.array([y, -y]), field=bfield)
-        width = float(np.linalg.norm(lateral[0] - lateral[1]))
-        shift, shift_text = _section_shift(regions, body, c, y, width, "tptbox" if definitions == "tptbox" else "body_third")
-        for side, sgn in (("left", 1.0), ("right", -1.0)):
-            e, cc = rectangle_points(body, c + sgn * shift * y, rot, bfield, definitions)
-            _add(pts, "S1", _EDGES[side][0], e["S"], f"ray along +z from the centroid shifted {side} by {shift_text}")
-            _add(pts, "S1", _CORNERS[side][0], cc["AS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
-            _add(pts, "S1", _CORNERS[side][1], cc["PS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
-        for name in (LN.SUPERIOR_ARTICULAR_LEFT, LN.SUPERIOR_ARTICULAR_RIGHT):
-            sid, _ = _ARTICULAR[name]
-            r = regions.region((sid,))
-            if r.is_empty():
-                missing.append(f"S1/{name.value}: no articular-process voxels (subregion {int(sid)})")
-            else:
-                _add(pts, "S1", name, _extreme(r, z, definitions == "tptbox"), "extreme point of articular process along +z")
-        return _SacrumResult(pts, missing, LocalFrame(c, rot), n, edges["S"])
+    bfield = body.mask.astype(np.float32)
+    c = centroid_mm(body)
+    prov = orthonormal_frame(z5, x5)
+    top0 = ray_exit_mm(body, c, z5, field=bfield)
+    n = _endplate_normal(body, top0, prov, 1.0)
+    rot = orthonormal_frame(n, x5)
+    _, y, z = rot.T
+    _add(pts, "S1", LN.BODY_CENTROID, c, "mean of sacral-body voxels (subregions 49+50)")
+    edges, corners = rectangle_points(body, c, rot, bfield, definitions)
+    _add(pts, "S1", LN.SUPERIOR_ENDPLATE_CENTER, edges["S"], "ray from the S1 body centroid along +z to the endplate")
+    _add(pts, "S1", LN.SUPERIOR_EDGE_MIDPOINT, edges["S"], "ray from the S1 body centroid along +z to the body surface")
+    _add(pts, "S1", LN.ANTERIOR_SUPERIOR_CORNER, corners["AS"], "mid-sagittal rectangle corner projected to the body outline")
+    _add(pts, "S1", LN.POSTERIOR_SUPERIOR_CORNER, corners["PS"], "mid-sagittal rectangle corner projected to the body outline")
+    lateral = ray_exit_mm(body, c, np.array([y, -y]), field=bfield)
+    width = float(np.linalg.norm(lateral[0] - lateral[1]))
+    shift, shift_text = _section_shift(regions, body, c, y, width, "tptbox" if definitions == "tptbox" else "body_third")
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        e, cc = rectangle_points(body, c + sgn * shift * y, rot, bfield, definitions)
+        _add(pts, "S1", _EDGES[side][0], e["S"], f"ray along +z from the centroid shifted {side} by {shift_text}")
+        _add(pts, "S1", _CORNERS[side][0], cc["AS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+        _add(pts, "S1", _CORNERS[side][1], cc["PS"], f"sagittal rectangle corner shifted {side} by {shift_text}, projected")
+    for name in (LN.SUPERIOR_ARTICULAR_LEFT, LN.SUPERIOR_ARTICULAR_RIGHT):
+        sid, _ = _ARTICULAR[name]
+        r = regions.region((sid,))
+        if r.is_empty():
+            missing.append(f"S1/{name.value}: no articular-process voxels (subregion {int(sid)})")
+        else:
+            _add(pts, "S1", name, _extreme(r, z, definitions == "tptbox"), "extreme point of articular process along +z")
+    return _SacrumResult(pts, missing, LocalFrame(c, rot), n, edges["S"])
 
+
+def _sacrum_from_l5_axis(sacrum: MaskCrop, l5_inferior_mm: NDArray[np.float64], x5: NDArray[np.float64],
+                         z5: NDArray[np.float64], l5_depth_mm: float) -> _SacrumResult:
+    """S1 landmarks without a body subregion: endplate centre where the L5 axis enters the sacrum (world RAS mm)."""
+    pts: list[Landmark] = []
+    missing: list[str] = []
     field = sacrum.mask.astype(np.float32)
     centre = ray_entry_mm(sacrum, l5_inferior_mm, -z5, field=field)
     if centre is None:
@@ -725,6 +777,30 @@ def sacrum_landmarks(
         _add(pts, "S1", name, nearest_on_outline_mm(outline, guess), "S1 rectangle corner projected to the sacrum outline")
     missing.append("S1/body_centroid: no sacral-body subregion; S1 frame origin = superior endplate centre")
     return _SacrumResult(pts, missing, LocalFrame(centre, rot), normal, centre)
+
+
+def sacrum_landmarks(
+    regions: VertebraRegions,
+    l5_inferior_mm: NDArray[np.float64],
+    l5_rot: NDArray[np.float64],
+    l5_depth_mm: float,
+    definitions: Definitions = "design",
+) -> _SacrumResult:
+    """S1 landmarks (world RAS mm): endplate centre and normal, superior corners; more with a body subregion.
+
+    With a sacral body subregion (49/50): frame origin = S1 body centroid, z = normal of the superior
+    endplate (plane fit to the body surface there), superior endplate centre = exit of the ray from the
+    centroid along z, the superior corners and edge midpoints of the mid-sagittal and shifted sections as for
+    a vertebra, superior articular points. Without it: endplate centre where the ray from the lowest
+    vertebra's inferior endplate centre along its -z enters the sacrum; normal by a plane fit to the sacral
+    surface within ``S1_PATCH_FRACTION`` x L5 depth; corners from the mid-sagittal outline a third of that
+    radius below the endplate; frame origin = the endplate centre (flagged).
+    """
+    x5, _, z5 = l5_rot.T
+    body = regions.region(BODY_SUBREGIONS)
+    if not body.is_empty():
+        return _sacrum_from_body(regions, body, x5, z5, definitions)
+    return _sacrum_from_l5_axis(regions.whole, l5_inferior_mm, x5, z5, l5_depth_mm)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -763,8 +839,6 @@ def hip_centre_mm(
     """
     if femur is None or femur.is_empty():
         return None
-    from scipy.spatial import cKDTree
-
     top = extreme_point_mm(femur, np.array([0.0, 0.0, 1.0]) + 0.3 * medial)
     femur = femur.sub_box(top, HIP_SEARCH_HALF_MM)
     fs = surface_points_mm(femur)
@@ -888,8 +962,126 @@ def joint_frame(
 # the public entry point
 
 
-def _level_name(level: VertebraLevel) -> str:
-    return level.name
+def _subregion_labels(images: CaseImages) -> tuple[NDArray[np.integer], list[str]]:
+    """Subregion ids (41-50) on the image grid: the given mask, else derived from the vertebra labels."""
+    if images.subregion_labels is not None:
+        return images.subregion_labels, []
+    return derive_subregions(images.vertebra_labels, images.world_from_voxel), [SUBREGIONS_DERIVED_FLAG]
+
+
+def _levels_present(bboxes: Sequence[tuple[slice, ...] | None],
+                    levels: Sequence[str | int] | None) -> list[VertebraLevel]:
+    """Levels with voxels in the labels (only ``levels`` when given), superior to inferior."""
+    wanted = None
+    if levels is not None:
+        wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
+    return [
+        lv for lv in SPINE_ORDER
+        if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
+    ]
+
+
+def _vertebral_bodies(
+    regions: Mapping[str, VertebraRegions],
+) -> tuple[dict[str, VertebraRegions], dict[str, NDArray[np.float64]], dict[str, bool], list[str]]:
+    """Body centroid (world RAS mm) of each vertebra and whether the field of view cuts its body.
+
+    A vertebra without a body subregion takes the whole vertebra as its body; its returned regions then
+    hold the whole vertebra as subregion 50.
+    """
+    out = dict(regions)
+    centroids: dict[str, NDArray[np.float64]] = {}
+    body_cut: dict[str, bool] = {}
+    flags: list[str] = []
+    for name, r in regions.items():
+        body = r.region(BODY_SUBREGIONS)
+        if body.is_empty():
+            flags.append(f"{name}: no vertebral-body subregion; body taken as the whole vertebra")
+            body = r.whole
+            r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
+            out[name] = r
+        centroids[name] = centroid_mm(body)
+        body_cut[name] = r.cut_by_fov(body)
+        if body_cut[name]:
+            flags.append(f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)")
+    return out, centroids, body_cut, flags
+
+
+def _centroid_curve(centroids: Sequence[NDArray[np.float64]],
+                    sacrum_endplate_mm: NDArray[np.float64] | None) -> SpineCurve:
+    """Spine curve through the body centroids (inferior to superior, world RAS mm).
+
+    It starts at the S1 endplate centre when given; a single point gets a second one 1 mm below it.
+    """
+    pts = list(centroids)
+    if sacrum_endplate_mm is not None:
+        pts = [sacrum_endplate_mm, *pts]
+    if len(pts) == 1:
+        pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
+    return fit_spine_curve(pts)
+
+
+def _vertebrae_along(
+    curve: SpineCurve,
+    names: Sequence[str],
+    regions: Mapping[str, VertebraRegions],
+    centroids: Mapping[str, NDArray[np.float64]],
+    definitions: Definitions,
+) -> dict[str, _VertebraResult]:
+    """Landmarks of the vertebrae ``names`` (superior to inferior) with z along ``curve``.
+
+    The x axis of each vertebra's frame is the hint for the next one's (the first gets +y).
+    """
+    out: dict[str, _VertebraResult] = {}
+    hint = np.array([0.0, 1.0, 0.0])
+    for n in names:
+        res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
+        hint = res.frame.rotation[:, 0]
+        out[n] = res
+    return out
+
+
+def _sacrum_below(s1: VertebraRegions, lowest: _VertebraResult, definitions: Definitions) -> _SacrumResult:
+    """S1 landmarks below the lowest presacral vertebra (its inferior endplate centre, frame and depth)."""
+    return sacrum_landmarks(s1, _point(lowest.points, LN.INFERIOR_ENDPLATE_CENTER), lowest.frame.rotation,
+                            lowest.depth_mm, definitions)
+
+
+def _joints(
+    level_names: Sequence[str],
+    results: Mapping[str, _VertebraResult],
+    sacrum: _SacrumResult | None,
+    frames: Mapping[str, LocalFrame],
+    curve: SpineCurve,
+) -> tuple[list[JointFrame], list[str]]:
+    """Joint frames between adjacent levels (world RAS mm); a gap between two levels is flagged."""
+    joints: list[JointFrame] = []
+    flags: list[str] = []
+    for up, lo in itertools.pairwise(level_names):
+        if sacrum is not None and lo == "S1":
+            lo_sup, lo_n = sacrum.endplate_mm, sacrum.normal
+        else:
+            lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
+        if _adjacent(up, lo):
+            hint = frames[lo].rotation[:, 0] + frames[up].rotation[:, 0]
+            joints.append(joint_frame(up, lo, _point(results[up].points, LN.INFERIOR_ENDPLATE_CENTER), lo_sup,
+                                      results[up].inf_normal, lo_n, curve, hint))
+        else:
+            flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
+    return joints, flags
+
+
+def _endplate_normals(
+    names: Sequence[str], results: Mapping[str, _VertebraResult], sacrum: _SacrumResult | None,
+) -> dict[tuple[str, str], NDArray[np.float64]]:
+    """Endplate normals by (level, "superior" / "inferior"), world RAS; the sacrum's superior one with S1."""
+    normals: dict[tuple[str, str], NDArray[np.float64]] = {}
+    for n in names:
+        normals[(n, "superior")] = results[n].sup_normal
+        normals[(n, "inferior")] = results[n].inf_normal
+    if sacrum is not None:
+        normals[("S1", "superior")] = sacrum.normal
+    return normals
 
 
 def extract_landmarks(
@@ -898,7 +1090,7 @@ def extract_landmarks(
     levels: Sequence[str | int] | None = None,
     definitions: Definitions = "design",
 ) -> SpineLandmarks:
-    """Every landmark of DESIGN 3.2 for the vertebrae present (world RAS mm), joints, alignment and flags.
+    """Every landmark (docs/architecture.md, "Landmarks") of the vertebrae present (world RAS mm), joints, alignment, flags.
 
     Parameters
     ----------
@@ -907,124 +1099,70 @@ def extract_landmarks(
     levels
         Restrict to these vertebrae (names like ``"L3"`` or VerSe ids); default all present.
     definitions
-        ``"design"`` (DESIGN 3.2 and the phantom truth, default) or ``"tptbox"`` (TPTBox's ``Location``
-        strategies where they differ); see ``Definitions``.
+        ``"design"`` (docs/architecture.md, "Landmarks", and the phantom truth; default) or ``"tptbox"``
+        (TPTBox's ``Location`` strategies where they differ); see ``Definitions``.
     """
-
-
     labels = images.vertebra_labels
+    aff = images.world_from_voxel
     flags: list[str] = list(images.flags)
-    missing: list[str] = []
-    subregions = images.subregion_labels
-    if subregions is None:
-        from lumbarload.landmarks.subregions import derive_subregions
-
-        derived = derive_subregions(images.vertebra_labels, images.world_from_voxel)
-        subregions = derived[0] if isinstance(derived, tuple) else derived
-        flags.append(SUBREGIONS_DERIVED_FLAG)
-    wanted = None
-    if levels is not None:
-        wanted = {VertebraLevel[x].value if isinstance(x, str) else int(x) for x in levels}
-    max_label = max(int(v) for v in VertebraLevel)
-    bboxes = label_bboxes(labels, max_label)
-    present = [
-        lv for lv in SPINE_ORDER if lv.value <= len(bboxes) and bboxes[lv.value - 1] is not None and (wanted is None or lv.value in wanted)
-    ]
+    subregions, more = _subregion_labels(images)
+    flags += more
+    bboxes = label_bboxes(labels, max(int(v) for v in VertebraLevel))
+    present = _levels_present(bboxes, levels)
     vertebrae = [lv for lv in present if lv != VertebraLevel.S1]
     if not vertebrae:
         raise ValueError("no presacral vertebra to extract landmarks from")
-    aff = images.world_from_voxel
     regions = {
         lv.name: vertebra_regions(lv.name, labels, subregions, lv.value, bboxes[lv.value - 1], aff) for lv in vertebrae
     }
     for name, r in regions.items():
         if r.touches_fov_border:
             flags.append(f"{name}: vertebra touches the field-of-view border (landmarks of the cut part unreliable)")
-    centroids: dict[str, NDArray[np.float64]] = {}
-    body_cut: dict[str, bool] = {}
-    for name, r in regions.items():
-        body = r.region(BODY_SUBREGIONS)
-        if body.is_empty():
-            flags.append(f"{name}: no vertebral-body subregion; body taken as the whole vertebra")
-            body = r.whole
-            r = dataclasses.replace(r, subregions={**r.subregions, int(Subregion.VERTEBRAL_BODY): r.whole})
-            regions[name] = r
-        centroids[name] = centroid_mm(body)
-        body_cut[name] = r.cut_by_fov(body)
-        if body_cut[name]:
-            flags.append(f"{name}: {BODY_CUT_FLAG} (centroid and frame biased)")
+    regions, centroids, body_cut, more = _vertebral_bodies(regions)
+    flags += more
     names = [lv.name for lv in vertebrae]  # superior to inferior
 
     # cut bodies have biased centroids: leave them out of the spline when two others remain
     spline_names = [n for n in names if not body_cut[n]]
     if len(spline_names) < 2:
         spline_names = names
+    spline_centroids = [centroids[n] for n in reversed(spline_names)]
 
-    def _curve(extra_inferior: NDArray[np.float64] | None) -> SpineCurve:
-        pts = [centroids[n] for n in reversed(spline_names)]
-        if extra_inferior is not None:
-            pts = [extra_inferior, *pts]
-        if len(pts) == 1:
-            pts = [pts[0] - np.array([0.0, 0.0, 1.0]), pts[0]]
-        return fit_spine_curve(pts)
-
-    def _run(curve: SpineCurve, only: Sequence[str] | None = None) -> dict[str, _VertebraResult]:
-        out: dict[str, _VertebraResult] = {}
-        hint = np.array([0.0, 1.0, 0.0])
-        for n in only or names:
-            res = vertebra_landmarks(regions[n], centroids[n], curve.tangent_at(centroids[n]), hint, definitions)
-            hint = res.frame.rotation[:, 0]
-            out[n] = res
-        return out
-
-    curve = _curve(None)
-    sacrum_res: _SacrumResult | None = None
+    curve = _centroid_curve(spline_centroids, None)
+    sacrum: _SacrumResult | None = None
     lowest = names[-1]
     if VertebraLevel.S1 not in present:
-        results = _run(curve)
+        results = _vertebrae_along(curve, names, regions, centroids, definitions)
         flags.append("S1: sacrum not segmented; no S1 landmarks, no L5_S1 joint")
     else:
-        results = _run(curve, [lowest])
-        s_bbox = bboxes[VertebraLevel.S1.value - 1]
-        s_regions = vertebra_regions("S1", labels, subregions, VertebraLevel.S1.value, s_bbox, aff)
-        low = results[lowest]
-        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
-        curve = _curve(sacrum_res.endplate_mm)
-        results = _run(curve)
-        low = results[lowest]
-        sacrum_res = sacrum_landmarks(s_regions, _point(low.points, LN.INFERIOR_ENDPLATE_CENTER), low.frame.rotation, low.depth_mm, definitions)
-        if s_regions.touches_fov_border:
+        s1 = vertebra_regions("S1", labels, subregions, VertebraLevel.S1.value, bboxes[VertebraLevel.S1.value - 1], aff)
+        # the spline starts at the S1 endplate, found first below the lowest vertebra framed on the
+        # centroids alone; the sacrum is then found again below the lowest vertebra on the final spline
+        first = _vertebrae_along(curve, [lowest], regions, centroids, definitions)
+        curve = _centroid_curve(spline_centroids, _sacrum_below(s1, first[lowest], definitions).endplate_mm)
+        results = _vertebrae_along(curve, names, regions, centroids, definitions)
+        sacrum = _sacrum_below(s1, results[lowest], definitions)
+        if s1.touches_fov_border:
             flags.append("S1: sacrum touches the field-of-view border")
 
     points: list[Landmark] = []
+    missing: list[str] = []
     frames: dict[str, LocalFrame] = {}
     for n in names:
         points.extend(results[n].points)
         missing.extend(results[n].missing)
         frames[n] = results[n].frame
     level_names = list(names)
-    if sacrum_res is not None:
-        points.extend(sacrum_res.points)
-        missing.extend(sacrum_res.missing)
-        frames["S1"] = sacrum_res.frame
+    if sacrum is not None:
+        points.extend(sacrum.points)
+        missing.extend(sacrum.missing)
+        frames["S1"] = sacrum.frame
         level_names.append("S1")
 
-    joints: list[JointFrame] = []
-    for up, lo in itertools.pairwise(level_names):
-        if VertebraLevel[lo].value in (VertebraLevel.S1,) and sacrum_res is not None:
-            lo_sup, lo_n = sacrum_res.endplate_mm, sacrum_res.normal
-        else:
-            lo_sup, lo_n = _point(results[lo].points, LN.SUPERIOR_ENDPLATE_CENTER), results[lo].sup_normal
-        if _adjacent(up, lo):
-            hint = frames[lo].rotation[:, 0] + frames[up].rotation[:, 0]
-            joints.append(
-                joint_frame(up, lo, _point(results[up].points, LN.INFERIOR_ENDPLATE_CENTER), lo_sup, results[up].inf_normal, lo_n, curve, hint)
-            )
-        else:
-            flags.append(f"{up}/{lo}: levels not adjacent (missing vertebra between them); no joint")
-
-    if sacrum_res is not None:
-        s1_plate_frame = LocalFrame(sacrum_res.endplate_mm, sacrum_res.frame.rotation)
+    joints, more = _joints(level_names, results, sacrum, frames, curve)
+    flags += more
+    if sacrum is not None:
+        s1_plate_frame = LocalFrame(sacrum.endplate_mm, sacrum.frame.rotation)
         pel, pflags = pelvis_landmarks(images, s1_plate_frame, results[lowest].depth_mm)
         points.extend(pel)
         flags.extend(pflags)
@@ -1043,12 +1181,7 @@ def extract_landmarks(
         missing=tuple(missing),
         flags=tuple(flags),
     )
-    normals: dict[tuple[str, str], NDArray[np.float64]] = {}
-    for n in names:
-        normals[(n, "superior")] = results[n].sup_normal
-        normals[(n, "inferior")] = results[n].inf_normal
-    if sacrum_res is not None:
-        normals[("S1", "superior")] = sacrum_res.normal
+    normals = _endplate_normals(names, results, sacrum)
     return dataclasses.replace(provisional, alignment=compute_alignment(provisional, normals))
 
 

@@ -22,7 +22,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.frames import voxel_to_world_mm, world_to_voxel
+from lumbarload.landmarks.vectors import unit
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,15 +84,6 @@ def centroid_mm(region: MaskCrop) -> NDArray[np.float64]:
         return np.full(3, np.nan)
     ijk = region.ijk.mean(axis=0)
     return voxel_to_world_mm(region.world_from_voxel, ijk)
-
-
-def unit(v: ArrayLike) -> NDArray[np.float64]:
-    """``v`` scaled to unit length."""
-    v = np.asarray(v, dtype=np.float64)
-    n = float(np.linalg.norm(v))
-    if n == 0.0 or not np.isfinite(n):
-        raise ZeroDivisionError("cannot normalise a zero or non-finite vector")
-    return v / n
 
 
 def extreme_point_mm(region: MaskCrop, direction: ArrayLike) -> NDArray[np.float64]:
@@ -267,6 +260,21 @@ def touches_border(bbox: tuple[slice, ...], shape: tuple[int, ...]) -> list[int]
     return [ax for ax, (s, n) in enumerate(zip(bbox, shape, strict=True)) if s.start == 0 or s.stop == n]
 
 
+def _inside_at(region: MaskCrop, field: NDArray[np.float32], p_mm: NDArray[np.float64]) -> bool:
+    """True when the world point ``p_mm`` lies inside ``region`` (trilinear ``field`` above 0.5)."""
+    return bool(_inside(region, p_mm[None, :], field)[0])
+
+
+def _closer_inside(region: MaskCrop, field: NDArray[np.float32], p_mm: NDArray[np.float64],
+                   goal_mm: NDArray[np.float64], best_mm: float) -> float | None:
+    """Distance (mm) from ``p_mm`` to ``goal_mm`` when ``p_mm`` is inside ``region`` and nearer than
+    ``best_mm``, else None."""
+    if not _inside(region, p_mm[None, :], field)[0]:
+        return None
+    d = float(np.linalg.norm(p_mm - goal_mm))
+    return d if d < best_mm else None
+
+
 def corner_search_mm(
     region: MaskCrop,
     start_mm: ArrayLike,
@@ -292,11 +300,8 @@ def corner_search_mm(
     va = np.asarray(edge_a_mm, dtype=np.float64) - s
     vb = np.asarray(edge_b_mm, dtype=np.float64) - s
 
-    def inside(fa: float, fb: float) -> bool:
-        return bool(_inside(region, (s + fa * va + fb * vb)[None, :], field)[0])
-
     fa = fb = 1.0
-    while not inside(fa, fb):
+    while not _inside_at(region, field, s + fa * va + fb * vb):
         fa *= shrink[0]
         fb *= shrink[1]
         if fa < 1e-3:
@@ -304,10 +309,10 @@ def corner_search_mm(
     sa, sb = first_steps
     while (sa + sb) / 2.0 > tol:
         moved = False
-        if inside(fa + sa, fb):
+        if _inside_at(region, field, s + (fa + sa) * va + fb * vb):
             fa += sa
             moved = True
-        if inside(fa, fb + sb):
+        if _inside_at(region, field, s + fa * va + (fb + sb) * vb):
             fb += sb
             moved = True
         if not moved:
@@ -341,21 +346,14 @@ def approach_walk_mm(
     fa = fb = 0.0
     best = float(np.linalg.norm(s - g))
 
-    def try_move(a: float, b: float) -> float | None:
-        p = s + a * da + b * db
-        if not _inside(region, p[None, :], field)[0]:
-            return None
-        d = float(np.linalg.norm(p - g))
-        return d if d < best else None
-
     while (sa + sb) / 2.0 > tol_mm:
         moved = False
-        d = try_move(fa + sa, fb)
+        d = _closer_inside(region, field, s + (fa + sa) * da + fb * db, g, best)
         if d is not None:
             fa += sa
             best = d
             moved = True
-        d = try_move(fa, fb + sb)
+        d = _closer_inside(region, field, s + fa * da + (fb + sb) * db, g, best)
         if d is not None:
             fb += sb
             best = d
@@ -364,18 +362,6 @@ def approach_walk_mm(
             sa /= 2.0
             sb /= 2.0
     return s + fa * da + fb * db
-
-
-def mask_bbox(mask: NDArray[np.bool_]) -> tuple[slice, ...] | None:
-    """Bounding box (slices) of the set voxels of a boolean array, or None when empty (axis projections)."""
-    out = []
-    for ax in range(mask.ndim):
-        other = tuple(a for a in range(mask.ndim) if a != ax)
-        idx = np.flatnonzero(mask.any(axis=other))
-        if len(idx) == 0:
-            return None
-        out.append(slice(int(idx[0]), int(idx[-1]) + 1))
-    return tuple(out)
 
 
 def label_bboxes(labels: NDArray[np.integer], max_label: int) -> list[tuple[slice, ...] | None]:
@@ -420,17 +406,17 @@ def extreme_point_subvoxel_mm(
     if not inside.any():
         return extreme_point_mm(region, d)
     starts = starts[inside]
-    exits = _ray_exit_short(region, starts, d, field, 2.5 * vox)
+    exits = short_ray_exits_mm(region, starts, d, field, 2.5 * vox)
     proj = exits @ d
     cap = exits[proj >= proj.max() - cap_voxels * vox]
     m = cap.mean(axis=0)
     back = m - d * vox
     if _inside(region, back[None, :], field)[0]:
-        return _ray_exit_short(region, back[None, :], d, field, 2.5 * vox)[0]
+        return short_ray_exits_mm(region, back[None, :], d, field, 2.5 * vox)[0]
     return m
 
 
-def _ray_exit_short(
+def short_ray_exits_mm(
     region: MaskCrop, starts: NDArray[np.float64], d: NDArray[np.float64], field: NDArray[np.float32], max_len: float
 ) -> NDArray[np.float64]:
     """Exit points of parallel rays from inside points ``starts`` (n, 3) along ``d``, within ``max_len`` mm."""

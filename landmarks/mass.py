@@ -1,4 +1,4 @@
-"""Per-level tissue-density segment masses from the CT (DESIGN 3.3), completed from anthropometry.
+"""Per-level tissue-density segment masses from the CT (docs/architecture.md, "Segment masses"), completed from anthropometry.
 
 Steps, all in world RAS mm through ``CaseImages.world_from_voxel`` (no reorientation):
 
@@ -185,6 +185,13 @@ def _coarse_torso(images: CaseImages, landmarks: SpineLandmarks, flags: list[str
     return band, cavity, f
 
 
+def _section(arr: NDArray, axis: int, s: int) -> NDArray:
+    """The 2D section ``s`` of ``arr`` across ``axis`` (a view)."""
+    idx = [slice(None)] * 3
+    idx[axis] = s
+    return arr[tuple(idx)]
+
+
 def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64], axis: int,
                            pixel_mm: tuple[float, float]) -> NDArray[np.bool_]:
     """Per section: the torso part of ``filled`` (the spine's component, arms split off at their contact).
@@ -202,14 +209,9 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     lab3, _ = ndimage.label(filled, structure=plane)
     pix = np.clip(np.round(spine[:, other]).astype(int), 0, np.array([filled.shape[a] for a in other]) - 1)
 
-    def section(arr: NDArray, s: int) -> NDArray:
-        idx = [slice(None)] * 3
-        idx[axis] = s
-        return arr[tuple(idx)]
-
     spine_labels = np.zeros(n_sec, dtype=lab3.dtype)
     for s in range(n_sec):
-        sec = section(lab3, s)
+        sec = _section(lab3, axis, s)
         v = sec[pix[s, 0], pix[s, 1]]
         spine_labels[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
     keep3 = np.isin(lab3, spine_labels[spine_labels > 0])
@@ -253,13 +255,13 @@ def _keep_spine_components(filled: NDArray[np.bool_], spine: NDArray[np.float64]
     del idx
     target = np.zeros(n_sec, dtype=nearest.dtype)
     for s in np.nonzero(split)[0]:
-        target[s] = section(nearest, s)[pix[s, 0], pix[s, 1]]
+        target[s] = _section(nearest, axis, s)[pix[s, 0], pix[s, 1]]
     part = keep3 & (nearest == target.reshape(shape_thr))
     # keep the 2D component of the part that contains the spine point
     labp, _ = ndimage.label(part, structure=plane)
     keep_lab = np.zeros(n_sec, dtype=labp.dtype)
     for s in np.nonzero(split)[0]:
-        sec = section(labp, s)
+        sec = _section(labp, axis, s)
         v = sec[pix[s, 0], pix[s, 1]]
         keep_lab[s] = v if v else (_label_near(sec, pix[s]) if sec.any() else 0)
     split_b = split.reshape(shape_thr)
@@ -342,6 +344,105 @@ class _CropView:
         return out
 
 
+def _crop_views(images: CaseImages, names: tuple[str, ...], perm: tuple[int, ...]) -> list[_CropView]:
+    """The segmented structures among ``names`` as crops in the transposed voxel order ``perm``."""
+    return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
+
+
+def _chunk_slab_index(
+    shape: tuple[int, ...], ijk: tuple[NDArray, NDArray, NDArray], fijk: tuple[NDArray, NDArray, NDArray],
+    plane_a: list[NDArray[np.float64]], plane_c: list[float],
+) -> tuple[NDArray[np.int8], set[int]]:
+    """Slab index per voxel of a chunk (0 = uppermost level ... len(planes) = pelvis) and the indices present.
+
+    ``ijk``: the chunk's voxel indices per (transposed) axis, ``fijk`` the same as float32; a joint plane
+    ``n`` has signed distance ``ijk . plane_a[n] + plane_c[n]``. A plane with one sign at all eight chunk
+    corners settles the whole chunk.
+    """
+    ii, jj, kk = ijk
+    fi, fj, fk = fijk
+    n_planes = len(plane_a)
+    seg = np.full(shape, n_planes, dtype=np.int8)
+    corners = np.array([[x, y, z] for x in (ii[0], ii[-1]) for y in (jj[0], jj[-1]) for z in (kk[0], kk[-1])],
+                       dtype=np.float64)
+    present = {n_planes}
+    for n in range(n_planes - 1, -1, -1):
+        dc = corners @ plane_a[n] + plane_c[n]
+        if np.all(dc >= 0):
+            seg[...] = n
+            present = {n}
+        elif np.any(dc >= 0):
+            a = plane_a[n].astype(np.float32)
+            d = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2] + plane_c[n])[None, None, :]
+            seg[d >= 0] = n
+            present.add(n)
+    return seg, present
+
+
+def _chunk_tissue_class(
+    sub: NDArray[np.float32], box: tuple[slice, ...], bone_label: NDArray[np.bool_], seg: NDArray[np.int8],
+    fat_struct: list[_CropView], musc_struct: list[_CropView], lung_struct: list[_CropView],
+    has_thoracic: bool, n_thoracic: int,
+) -> NDArray[np.int8]:
+    """Tissue class per voxel of a chunk: 0 gas, 1 lung, 2 fat, 3 other soft tissue, 4 bone.
+
+    From the HU thresholds, overridden by the segmented fat and muscle structures and the vertebra labels;
+    low values are lung inside the lung masks, else (without lung masks) in the thoracic segments.
+    """
+    cls = np.full(sub.shape, 3, dtype=np.int8)
+    cls[sub <= FAT_MAX_HU] = 2
+    low = sub < LUNG_OR_GAS_HU
+    cls[low] = 0
+    for m in fat_struct:
+        cls[m.chunk(box)] = 2
+    for m in musc_struct:
+        cls[m.chunk(box)] = 3
+    cls[(sub > BONE_MIN_HU) | bone_label] = 4
+    if lung_struct:
+        lung = np.zeros(sub.shape, dtype=bool)
+        for m in lung_struct:
+            lung |= m.chunk(box)
+        cls[low & lung] = 1
+    elif has_thoracic:
+        # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1
+        cls[low & (seg < n_thoracic)] = 1
+    return cls
+
+
+def _add_chunk_moments(
+    sums: dict[str, NDArray[np.float64]], w: NDArray[np.float32], seg: NDArray[np.int8], present: set[int],
+    ijk: tuple[NDArray, NDArray, NDArray], fijk: tuple[NDArray, NDArray, NDArray],
+    ant_a: list[NDArray[np.float64]], voxel_cm3: float,
+) -> None:
+    """Add a chunk's density weights ``w`` (g/cm^3) to ``sums`` per segment: mass, first and second moments
+    (voxel ijk, transposed order) and the most anterior weighted voxel."""
+    ii, jj, kk = ijk
+    fi, fj, fk = fijk
+    for n in sorted(present):
+        ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
+        w_ij = ws.sum(axis=2, dtype=np.float64)
+        w_ik = ws.sum(axis=1, dtype=np.float64)
+        w_jk = ws.sum(axis=0, dtype=np.float64)
+        mi, mj, mk = w_ij.sum(axis=1), w_ij.sum(axis=0), w_ik.sum(axis=0)
+        total = mi.sum()
+        if total <= 0:
+            continue
+        gi, gj, gk = ii.astype(np.float64), jj.astype(np.float64), kk.astype(np.float64)
+        sums["mass_g"][n] += total * voxel_cm3
+        sums["m1"][n] += voxel_cm3 * np.array([mi @ gi, mj @ gj, mk @ gk])
+        sums["m2"][n] += voxel_cm3 * np.array([
+            mi @ gi**2, mj @ gj**2, mk @ gk**2, gi @ w_ij @ gj, gi @ w_ik @ gk, gj @ w_jk @ gk])
+        a = ant_a[min(n, len(ant_a) - 1)].astype(np.float32)
+        proj = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2])[None, None, :]
+        proj[ws <= 0] = -np.inf
+        best = int(np.argmax(proj))
+        val = float(proj.flat[best])
+        if val > sums["ant_val"][n]:
+            bi, bj, bk = np.unravel_index(best, proj.shape)
+            sums["ant_val"][n] = val
+            sums["ant_ijk"][n] = (ii[bi], jj[bj], kk[bk])
+
+
 def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArray[np.bool_],
                 f: tuple[int, int, int], axis: int, planes: list[_Plane], segment_names: list[str], model: str,
                 ) -> dict[str, NDArray[np.float64]]:
@@ -367,12 +468,9 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
     thoracic = np.array([_is_thoracic(s) for s in segment_names])
     n_thoracic = int(np.argmin(thoracic)) if not thoracic.all() else len(thoracic)
 
-    def view(names: tuple[str, ...]) -> list[_CropView]:
-        return [_CropView(*images.structures.box(n), perm) for n in names if n in images.structures]
-
-    lung_struct = view(_LUNG_STRUCTURES)
-    fat_struct = view(_FAT_STRUCTURES)
-    musc_struct = view(_MUSCLE_STRUCTURES)
+    lung_struct = _crop_views(images, _LUNG_STRUCTURES, perm)
+    fat_struct = _crop_views(images, _FAT_STRUCTURES, perm)
+    musc_struct = _crop_views(images, _MUSCLE_STRUCTURES, perm)
     nz = np.argwhere(torso_c)
     lo = np.maximum(nz.min(axis=0) * np.asarray(f) - np.asarray(f), 0)
     hi = np.minimum((nz.max(axis=0) + 2) * np.asarray(f), shape)
@@ -407,64 +505,12 @@ def _accumulate(images: CaseImages, torso_c: NDArray[np.bool_], cavity_c: NDArra
         inside = tc & ((sub > OUTLINE_HU) | coarse_cav[ci])
         if not inside.any():
             continue
-        # slab index per voxel (0 = uppermost level ... len(planes) = pelvis)
-        seg = np.full(sub.shape, len(planes), dtype=np.int8)
-        corners = np.array([[x, y, z] for x in (ii[0], ii[-1]) for y in (jj[0], jj[-1]) for z in (kk[0], kk[-1])],
-                           dtype=np.float64)
-        present = {len(planes)}
-        for n in range(len(planes) - 1, -1, -1):
-            dc = corners @ plane_a[n] + plane_c[n]
-            if np.all(dc >= 0):
-                seg[...] = n
-                present = {n}
-            elif np.any(dc >= 0):
-                a = plane_a[n].astype(np.float32)
-                d = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2] + plane_c[n])[None, None, :]
-                seg[d >= 0] = n
-                present.add(n)
-        # tissue class -> density
-        cls = np.full(sub.shape, 3, dtype=np.int8)
-        cls[sub <= FAT_MAX_HU] = 2
-        low = sub < LUNG_OR_GAS_HU
-        cls[low] = 0
-        for m in fat_struct:
-            cls[m.chunk(box)] = 2
-        for m in musc_struct:
-            cls[m.chunk(box)] = 3
-        cls[(sub > BONE_MIN_HU) | (np.ascontiguousarray(labels[box]) > 0)] = 4
-        if lung_struct:
-            lung = np.zeros(sub.shape, dtype=bool)
-            for m in lung_struct:
-                lung |= m.chunk(box)
-            cls[low & lung] = 1
-        elif thoracic.any():
-            # thoracic segments are the uppermost ones: indices 0 .. n_thoracic - 1
-            cls[low & (seg < n_thoracic)] = 1
+        seg, present = _chunk_slab_index(sub.shape, (ii, jj, kk), (fi, fj, fk), plane_a, plane_c)
+        cls = _chunk_tissue_class(sub, box, np.ascontiguousarray(labels[box]) > 0, seg, fat_struct, musc_struct,
+                                  lung_struct, thoracic.any(), n_thoracic)
         w = lut[cls]
         np.multiply(w, inside, out=w)
-        for n in sorted(present):
-            ws = w if len(present) == 1 else np.where(seg == n, w, np.float32(0.0))
-            w_ij = ws.sum(axis=2, dtype=np.float64)
-            w_ik = ws.sum(axis=1, dtype=np.float64)
-            w_jk = ws.sum(axis=0, dtype=np.float64)
-            mi, mj, mk = w_ij.sum(axis=1), w_ij.sum(axis=0), w_ik.sum(axis=0)
-            total = mi.sum()
-            if total <= 0:
-                continue
-            gi, gj, gk = ii.astype(np.float64), jj.astype(np.float64), kk.astype(np.float64)
-            sums["mass_g"][n] += total * voxel_cm3
-            sums["m1"][n] += voxel_cm3 * np.array([mi @ gi, mj @ gj, mk @ gk])
-            sums["m2"][n] += voxel_cm3 * np.array([
-                mi @ gi**2, mj @ gj**2, mk @ gk**2, gi @ w_ij @ gj, gi @ w_ik @ gk, gj @ w_jk @ gk])
-            a = ant_a[min(n, len(planes) - 1)].astype(np.float32)
-            proj = (fi * a[0])[:, None, None] + (fj * a[1])[None, :, None] + (fk * a[2])[None, None, :]
-            proj[ws <= 0] = -np.inf
-            best = int(np.argmax(proj))
-            val = float(proj.flat[best])
-            if val > sums["ant_val"][n]:
-                bi, bj, bk = np.unravel_index(best, proj.shape)
-                sums["ant_val"][n] = val
-                sums["ant_ijk"][n] = (ii[bi], jj[bj], kk[bk])
+        _add_chunk_moments(sums, w, seg, present, (ii, jj, kk), (fi, fj, fk), ant_a, voxel_cm3)
     return sums
 
 

@@ -4,7 +4,7 @@ The spline is parameterised by cumulative chord length from the most inferior po
 one, so its derivative points superior. Degree ``min(3, n - 1)``; smoothing ``s = n * tol^2`` with the
 per-point tolerance ``SPLINE_TOLERANCE_MM``. The default 0 makes it interpolating: a body centroid is the
 mean of some 10^4 voxels and precise to about 0.1 mm, and on the phantom (exact centroids on a known
-curve) any smoothing above 0.05 mm turned the tangents by 1-3 degrees, interpolation by at most 1 degree.
+curve) any smoothing above 0.05 mm turns the tangents by 1-3 degrees, interpolation by at most 1 degree.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import interpolate
 
+from lumbarload.landmarks.vectors import unit
+
 #: Per-point smoothing tolerance of the centroid spline, mm (0 = interpolating; see the module docstring).
 SPLINE_TOLERANCE_MM = 0.0
 #: Samples per mm of chord length used to locate the curve point nearest to a query point.
@@ -23,7 +25,11 @@ _SAMPLES_PER_MM = 4.0
 
 @dataclass(frozen=True, eq=False)
 class SpineCurve:
-    """A parametric curve through points ordered inferior to superior (``points_mm`` (n, 3), world RAS)."""
+    """A parametric curve through points ordered inferior to superior (``points_mm`` (n, 3), world RAS).
+
+    It is fitted to measured body centroids; the phantom's prescribed curve is the different
+    ``phantom.anatomy.SampledSpineCurve``.
+    """
 
     points_mm: NDArray[np.float64]
     tck: tuple | None
@@ -32,10 +38,10 @@ class SpineCurve:
     def tangent_at(self, point_mm: ArrayLike) -> NDArray[np.float64]:
         """Unit tangent (pointing superior) at the curve point nearest to ``point_mm``."""
         if self.tck is None:
-            return _unit(self.points_mm[-1] - self.points_mm[0])
+            return unit(self.points_mm[-1] - self.points_mm[0])
         u = self._nearest_parameter(np.asarray(point_mm, dtype=np.float64))
         d = np.asarray(interpolate.splev(u, self.tck, der=1), dtype=np.float64)
-        return _unit(d)
+        return unit(d)
 
     def _nearest_parameter(self, p: NDArray[np.float64]) -> float:
         n = max(int(self.length_mm * _SAMPLES_PER_MM), 50)
@@ -43,10 +49,6 @@ class SpineCurve:
         u = np.linspace(-0.1, 1.1, n)
         xyz = np.asarray(interpolate.splev(u, self.tck), dtype=np.float64).T
         return float(u[np.argmin(np.linalg.norm(xyz - p, axis=1))])
-
-
-def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    return v / np.linalg.norm(v)
 
 
 def fit_spine_curve(points_inferior_to_superior_mm: ArrayLike) -> SpineCurve:

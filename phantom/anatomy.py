@@ -28,9 +28,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
+from lumbarload.landmarks.vectors import unit
 from lumbarload.phantom.params import PhantomParams
 from lumbarload.phantom.shapes import (
     Box,
@@ -136,8 +137,12 @@ class VertebraAnatomy:
 
 
 @dataclass(frozen=True, eq=False)
-class SpineCurve:
-    """Densely sampled spine curve: arc length, positions and unit tangents (world RAS mm)."""
+class SampledSpineCurve:
+    """The phantom's prescribed spine curve, densely sampled: arc length, positions and unit tangents (world RAS mm).
+
+    It is the ground truth the vertebrae are laid out along; ``landmarks.spine_curve.SpineCurve`` is the
+    different, measured curve: a spline fitted to the body centroids found in the masks.
+    """
 
     s_mm: NDArray[np.float64]
     points_mm: NDArray[np.float64]
@@ -235,7 +240,7 @@ class Anatomy:
     """Complete continuous phantom anatomy."""
 
     params: PhantomParams
-    curve: SpineCurve
+    curve: SampledSpineCurve
     presacral: tuple[str, ...]  # every level laid out, superior to inferior
     vertebrae: tuple[VertebraAnatomy, ...]  # built levels, superior to inferior, sacrum last
     discs: tuple[tuple[str, str, HalfSpaceSlab], ...]
@@ -324,7 +329,14 @@ def _curve_angles(params: PhantomParams, levels: tuple[str, ...], arc: dict[str,
     return theta, phi
 
 
-def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineCurve, dict[str, float], float]:
+def _thoracic_offset_mm(params: PhantomParams, levels: tuple[str, ...], arc: dict[str, float],
+                        s_mm: NDArray[np.float64], theta0: float, ds: float) -> float:
+    """Anterior (A) displacement of the curve over the arc lengths ``s_mm`` for the start angle ``theta0``."""
+    th, ph = _curve_angles(params, levels, arc, s_mm, theta0)
+    return float(np.sum(np.cos(ph) * np.sin(th)) * ds)
+
+
+def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SampledSpineCurve, dict[str, float], float]:
     """Integrate the spine curve from the S1 endplate upward; returns curve, centroid arc lengths, theta0.
 
     theta0 (the sacral slope against the scanner's anterior axis) is chosen so that the T12 body centroid
@@ -337,14 +349,10 @@ def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineC
     s_t12 = arc[[n for n in levels if n.startswith("T")][-1]]
     sel = s_grid <= s_t12
 
-    def offset(theta0: float) -> float:
-        th, ph = _curve_angles(params, levels, arc, s_grid[sel], theta0)
-        return float(np.sum(np.cos(ph) * np.sin(th)) * ds)
-
     lo, hi = math.radians(-30.0), math.radians(90.0)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if offset(mid) > 0.0:
+        if _thoracic_offset_mm(params, levels, arc, s_grid[sel], mid, ds) > 0.0:
             hi = mid
         else:
             lo = mid
@@ -353,10 +361,10 @@ def _build_curve(params: PhantomParams, levels: tuple[str, ...]) -> tuple[SpineC
     t = np.column_stack([np.sin(phi), np.cos(phi) * np.sin(theta), np.cos(phi) * np.cos(theta)])
     steps = 0.5 * (t[1:] + t[:-1]) * ds
     pts = S1_ENDPLATE_WORLD_MM + np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
-    return SpineCurve(s_grid, pts, t), arc, math.degrees(theta0)
+    return SampledSpineCurve(s_grid, pts, t), arc, math.degrees(theta0)
 
 
-def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: float) -> VertebraAnatomy:
+def _build_vertebra(name: str, params: PhantomParams, curve: SampledSpineCurve, s_c: float) -> VertebraAnatomy:
     d = _level_dims(name, params)
     k = d["k"]
     c, t = curve.at(s_c)
@@ -379,16 +387,15 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     lam_c_local = np.array([x_la, 0.0, 0.0]) - 0.5 * lam_t * ux
     lam_rot_local = np.column_stack([ux, [0.0, 1.0, 0.0], uz])
 
-    def w(q: NDArray) -> NDArray:
-        return c + rot @ np.asarray(q, float)
-
     r_lam = 1.5 * g  # rounded edges: the flavum points are smooth extreme points, robust to voxelisation
-    lamina = RoundedBox(w(lam_c_local), rot @ lam_rot_local, np.array([lam_t / 2.0, lam_hy, lam_hh]) - r_lam, r_lam)
+    lamina = RoundedBox(_to_world(c, rot, lam_c_local), rot @ lam_rot_local,
+                        np.array([lam_t / 2.0, lam_hy, lam_hh]) - r_lam, r_lam)
     z_p = 0.25 * hh
     parts: list[Part] = [Part("lamina", Subregion.VERTEBRAL_ARCH, lamina)]
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         y_ped = sgn * (canal_hw + 3.5 * g)
-        ped = EllipticCapsule(w([-0.6 * a, y_ped, z_p]), w([x_la - lam_t / 2.0, y_ped, z_p]), rot,
+        ped = EllipticCapsule(_to_world(c, rot, [-0.6 * a, y_ped, z_p]),
+                              _to_world(c, rot, [x_la - lam_t / 2.0, y_ped, z_p]), rot,
                               np.array([4.0 * g, 4.0 * g, 6.5 * g]))
         parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
     tau = math.radians(10.0 if lumbar else 40.0)
@@ -398,7 +405,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     sp_axis = np.array([-math.cos(tau), 0.0, -math.sin(tau)])
     sp_perp = np.cross(sp_axis, [0.0, 1.0, 0.0])
     sp_rot = rot @ np.column_stack([sp_axis, [0.0, 1.0, 0.0], sp_perp])
-    spinous = EllipticCapsule(w(sp_root), w(sp_tip), sp_rot,
+    spinous = EllipticCapsule(_to_world(c, rot, sp_root), _to_world(c, rot, sp_tip), sp_rot,
                               np.array([5.0 * g, 3.5 * g, (8.0 if lumbar else 5.0) * g]))
     parts.append(Part("spinous", Subregion.SPINOUS_PROCESS, spinous))
     tp: dict[str, EllipticCapsule] = {}
@@ -421,13 +428,13 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
          Subregion.INFERIOR_ARTICULAR_RIGHT),
     ):
         r_tp = 4.0 * g
-        tp[side] = EllipticCapsule(w([x_la + 2.0 * g, sgn * (canal_hw + 4.0 * g), tp_z]),
-                                   w([tp_x_tip, sgn * (tp_tip - r_tp), tp_z]), rot,
+        tp[side] = EllipticCapsule(_to_world(c, rot, [x_la + 2.0 * g, sgn * (canal_hw + 4.0 * g), tp_z]),
+                                   _to_world(c, rot, [tp_x_tip, sgn * (tp_tip - r_tp), tp_z]), rot,
                                    np.array([4.0 * g, r_tp, tp_rz]))
-        sap[side] = EllipticCapsule(w([x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
-                                    w([x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
-        iap[side] = EllipticCapsule(w([x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
-                                    w([x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 0.5 * g]), rot,
+        sap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 1.0 * g, sgn * y_sap, 0.3 * hh]),
+                                    _to_world(c, rot, [x_la - 1.0 * g, sgn * y_sap, hh + 6.0 * g]), rot, np.full(3, r_art))
+        iap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 0.8 * lam_t, sgn * y_iap, -0.2 * hh]),
+                                    _to_world(c, rot, [x_la - 0.8 * lam_t - 1.0 * g, sgn * y_iap, -hh - 0.5 * g]), rot,
                                     np.full(3, r_art))
         parts += [Part(f"tp_{side}", tp_sub, tp[side]), Part(f"sap_{side}", sap_sub, sap[side]),
                   Part(f"iap_{side}", iap_sub, iap[side])]
@@ -440,7 +447,7 @@ def _build_vertebra(name: str, params: PhantomParams, curve: SpineCurve, s_c: fl
     )
 
 
-def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
+def _build_sacrum(params: PhantomParams, curve: SampledSpineCurve) -> VertebraAnatomy:
     k = params.vertebra_scale
     p0, t0 = curve.at(0.0)
     rot = frame_from_tangent(t0)
@@ -448,17 +455,15 @@ def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
     c = p0 - hh * rot[:, 2]
     body = WaistedBody(c, rot, a, b, hh, 0.0)
 
-    def w(q: NDArray) -> NDArray:
-        return c + rot @ np.asarray(q, float)
-
     canal_depth, canal_hw = 12.0 * k, 11.0 * k
     x_la = -a - canal_depth
     parts: list[Part] = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
-        ala = Box(w([-4.0 * k, sgn * (b + 3.0 * k), -8.0 * k]), rot, np.array([15.0 * k, 11.0 * k, 15.0 * k]))
+        ala = Box(_to_world(c, rot, [-4.0 * k, sgn * (b + 3.0 * k), -8.0 * k]), rot,
+                  np.array([15.0 * k, 11.0 * k, 15.0 * k]))
         parts.append(Part(f"ala_{side}", Subregion.VERTEBRAL_ARCH, ala))
-        ped = capsule(w([-a + 4.0 * k, sgn * 17.0 * k, -2.0 * k]), w([x_la - 3.0 * k, sgn * 17.0 * k, -2.0 * k]),
-                      5.0 * k)
+        ped = capsule(_to_world(c, rot, [-a + 4.0 * k, sgn * 17.0 * k, -2.0 * k]),
+                      _to_world(c, rot, [x_la - 3.0 * k, sgn * 17.0 * k, -2.0 * k]), 5.0 * k)
         parts.append(Part(f"pedicle_{side}", Subregion.VERTEBRAL_ARCH, ped))
     # lower sacrum curving posteriorly (S2-S5), in a frame tilted 25 deg toward -x
     tilt = math.radians(25.0)
@@ -468,15 +473,16 @@ def _build_sacrum(params: PhantomParams, curve: SpineCurve) -> VertebraAnatomy:
     top = c - (hh - 2.0 * k) * rot[:, 2]
     s23 = Box(top + 24.0 * k * down, low_rot, np.array([13.0 * k, 28.0 * k, 24.0 * k]))
     s45 = Box(top + 60.0 * k * down - 6.0 * k * lx, low_rot, np.array([8.0 * k, 17.0 * k, 14.0 * k]))
-    dorsal = Box(w([x_la - 3.5 * k, 0.0, -22.0 * k]), low_rot, np.array([3.5 * k, 24.0 * k, 26.0 * k]))
+    dorsal = Box(_to_world(c, rot, [x_la - 3.5 * k, 0.0, -22.0 * k]), low_rot,
+                 np.array([3.5 * k, 24.0 * k, 26.0 * k]))
     parts += [Part("s2_s3", Subregion.VERTEBRAL_ARCH, s23), Part("s4_s5", Subregion.VERTEBRAL_ARCH, s45),
               Part("dorsal_plate", Subregion.VERTEBRAL_ARCH, dorsal)]
     sap: dict[str, EllipticCapsule] = {}
     y_sap = canal_hw + 8.5 * k
     for side, sgn, sub in (("left", 1.0, Subregion.SUPERIOR_ARTICULAR_LEFT),
                            ("right", -1.0, Subregion.SUPERIOR_ARTICULAR_RIGHT)):
-        sap[side] = EllipticCapsule(w([x_la - 1.0 * k, sgn * y_sap, -4.0 * k]),
-                                    w([x_la - 1.0 * k, sgn * y_sap, hh + 6.0 * k]), rot, np.full(3, 3.5 * k))
+        sap[side] = EllipticCapsule(_to_world(c, rot, [x_la - 1.0 * k, sgn * y_sap, -4.0 * k]),
+                                    _to_world(c, rot, [x_la - 1.0 * k, sgn * y_sap, hh + 6.0 * k]), rot, np.full(3, 3.5 * k))
         parts.append(Part(f"sap_{side}", sub, sap[side]))
     parts.append(Part("body", Subregion.VERTEBRAL_BODY, body))
     return VertebraAnatomy(
@@ -522,21 +528,29 @@ def _sacralise(l5: VertebraAnatomy, sacrum: VertebraAnatomy, k: float) -> Verteb
 _SS_REFERENCE_DEG = 29.0
 
 
+def _to_world(c: NDArray, rot: NDArray, q: ArrayLike) -> NDArray:
+    """World RAS mm of the point ``q`` given in the frame with origin ``c`` and axes ``rot``."""
+    return c + rot @ np.asarray(q, float)
+
+
+def _rotated_about(origin: NDArray, rot: NDArray, shift: NDArray, p: NDArray) -> NDArray:
+    """The point ``p`` rotated by ``rot`` about ``origin``, then shifted by ``shift`` (world RAS mm)."""
+    return origin + rot @ (np.asarray(p, float) - origin) + shift
+
+
 def _rigid(solid, rot: NDArray, origin: NDArray, shift: NDArray | None = None):
     """``solid`` rotated by ``rot`` about the point ``origin`` then shifted by ``shift`` (world RAS mm)."""
     sh = np.zeros(3) if shift is None else np.asarray(shift, float)
-
-    def pt(p: NDArray) -> NDArray:
-        return origin + rot @ (np.asarray(p, float) - origin) + sh
-
     if isinstance(solid, EllipticCapsule):
-        return EllipticCapsule(pt(solid.p0_mm), pt(solid.p1_mm), rot @ solid.axes, solid.radii_mm)
+        return EllipticCapsule(_rotated_about(origin, rot, sh, solid.p0_mm), _rotated_about(origin, rot, sh, solid.p1_mm),
+                               rot @ solid.axes, solid.radii_mm)
     if isinstance(solid, Ellipsoid):
-        return Ellipsoid(pt(solid.center_mm), rot @ solid.rotation, solid.semi_mm)
+        return Ellipsoid(_rotated_about(origin, rot, sh, solid.center_mm), rot @ solid.rotation, solid.semi_mm)
     if isinstance(solid, SphereShell):
-        return SphereShell(pt(solid.center_mm), solid.inner_mm, solid.outer_mm, rot @ solid.axis, solid.cos_limit)
+        return SphereShell(_rotated_about(origin, rot, sh, solid.center_mm), solid.inner_mm, solid.outer_mm,
+                           rot @ solid.axis, solid.cos_limit)
     if isinstance(solid, Sphere):
-        return Sphere(pt(solid.center_mm), solid.radius_mm)
+        return Sphere(_rotated_about(origin, rot, sh, solid.center_mm), solid.radius_mm)
     raise TypeError(f"cannot move {type(solid).__name__}")
 
 
@@ -573,10 +587,10 @@ def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float, k: float, k_lat: floa
         r_head = FEMORAL_HEAD_RADIUS_MM * k
         acet = SphereShell(h, r_head + 2.0, r_head + 10.0 * k, axis, -0.45)
         pub_r = 8.0 * k
-        pub_start = h + (r_head + 11.0 * k) * _unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
+        pub_start = h + (r_head + 11.0 * k) * unit(0.6 * medial + 0.6 * WORLD_ANTERIOR - 0.3 * WORLD_SUPERIOR)
         pub_end = np.array([sgn * (1.5 + pub_r), h[1] + 38.0 * k, h[2] - 38.0 * k])
         pub = capsule(pub_start, pub_end, pub_r)
-        isc = capsule(h + (r_head + 13.0 * k) * _unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
+        isc = capsule(h + (r_head + 13.0 * k) * unit(0.4 * medial - 0.5 * WORLD_ANTERIOR - 0.6 * WORLD_SUPERIOR),
                       h + k * np.array([-sgn * 10.0, -12.0, -62.0]), 10.0 * k)
         ram = capsule(isc.p1_mm, pub_end + k * np.array([0.0, -8.0, -12.0]), 6.0 * k)
         head = Sphere(h, r_head)
@@ -591,10 +605,6 @@ def _build_pelvis(s1_mm: NDArray, sacral_slope_deg: float, k: float, k_lat: floa
         # the femur turns with the pelvis (hip flexion), so the acetabulum keeps its fit around the neck
         femur_parts[side] = tuple(_rigid(sol, tilt, s1_mm) for sol in (head, neck, shaft, gt))
     return Pelvis(hips, hip_parts, femur_parts, ilium, pubis)
-
-
-def _unit(v: NDArray) -> NDArray:
-    return v / np.linalg.norm(v)
 
 
 def _sample_solids(solids, step_mm: float) -> NDArray[np.float64]:
@@ -626,17 +636,8 @@ def _fat_thickness_mm(rx: float, ry: float, fat_fraction: float) -> float:
     return (s - math.sqrt(s * s - 4.0 * rx * ry * f)) / 2.0
 
 
-def build_anatomy(params: PhantomParams) -> Anatomy:
-    """The continuous anatomy for ``params`` (deterministic; no random numbers)."""
-    levels = presacral_levels(params)
-    curve, arc, sacral_slope = _build_curve(params, levels)
-    top = params.resolved_top_vertebra
-    built = levels[levels.index(top):]
-    verts = [_build_vertebra(n, params, curve, arc[n]) for n in built]
-    sacrum = _build_sacrum(params, curve)
-    if params.transitional == "sacralized_L5":
-        verts = [_sacralise(v, sacrum, params.vertebra_scale) if v.name == "L5" else v for v in verts]
-    allv = (*verts, sacrum)
+def _build_discs(allv: tuple[VertebraAnatomy, ...]) -> list[tuple[str, str, HalfSpaceSlab]]:
+    """The disc between each pair of adjacent levels: a slab between their endplates (world RAS mm)."""
     discs = []
     for up, lo in itertools.pairwise(allv):
         e_u, e_l = up.inferior_endplate_mm, lo.superior_endplate_mm
@@ -648,6 +649,89 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
         discs.append((up.name, lo.name, HalfSpaceSlab(
             mid, rot, a, b, lo.superior_endplate_mm, lo.rotation[:, 2], e_u, up.rotation[:, 2],
             0.5 * np.linalg.norm(e_u - e_l) + 6.0)))
+    return discs
+
+
+def _build_ribs(verts: list[VertebraAnatomy], z_kn: NDArray, a_center: NDArray, rx_kn: NDArray, ry_kn: NDArray,
+                fat: float, skin: float) -> list[Rib]:
+    """Ribs of the thoracic levels T1-T12: from each transverse-process tip along the inside of the torso
+    wall (torso knots by height ``z_kn``, world RAS mm)."""
+    ribs: list[Rib] = []
+    for v in verts:
+        if v.region != "thoracic" or v.name == "T13":
+            continue
+        n = int(v.name[1:])
+        sweep = {12: 40.0, 11: 70.0}.get(n, 150.0 if n <= 7 else 150.0 - 8.0 * (n - 7))
+        for side in ("left", "right"):
+            tp_tip = v.tp[side].extreme_point_mm(v.rotation[:, 1] * (1.0 if side == "left" else -1.0))
+            sgn = -1.0 if side == "left" else 1.0
+            r_rib = 4.5
+            start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
+            zc0 = start[2]
+            ac0 = float(np.interp(zc0, z_kn, a_center))
+            rx_in = float(np.interp(zc0, z_kn, rx_kn)) - fat - skin - 18.0
+            ry_in = float(np.interp(zc0, z_kn, ry_kn)) - fat - skin - 18.0
+            s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
+            psi0 = math.asin(s0)
+            psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
+            drop = 45.0 if n >= 8 else 30.0
+            pts = [start]
+            for psi in psis:
+                pts.append(np.array([sgn * rx_in * math.sin(psi), ac0 - ry_in * math.cos(psi),
+                                     zc0 - drop * (psi - psi0) - 6.0]))
+            ribs.append(Rib(n, side, v.name, np.array(pts), r_rib))
+    return ribs
+
+
+def _build_lungs(verts: list[VertebraAnatomy], curve: SampledSpineCurve, arc: dict[str, float], z_kn: NDArray,
+                 a_center: NDArray, rx: float, ry: float) -> list[tuple[str, Ellipsoid]]:
+    """Left and right lungs as ellipsoids: base 10 mm below the T11 centre, apex 30 mm above T1 (world RAS mm)."""
+    lungs: list[tuple[str, Ellipsoid]] = []
+    t11 = next((v for v in verts if v.name == "T11"), None)
+    z_base = float(t11.center_mm[2] - 10.0) if t11 is not None else float(verts[0].center_mm[2] + 20.0)
+    z_apex = float(curve.at(arc["T1"])[0][2] + 30.0)
+    zc_l = 0.5 * (z_base + z_apex)
+    a_lung = float(np.interp(zc_l, z_kn, a_center)) - 0.1 * ry
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        lungs.append((side, Ellipsoid(np.array([sgn * 0.5 * rx, a_lung, zc_l]), np.eye(3),
+                                      np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
+    return lungs
+
+
+def _torso_around_bones(bones: list, z_kn: NDArray, rx: float, ry: float, table_top: float, lift: NDArray,
+                        margin: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Torso semi-axes and A centre per knot height ``z_kn`` (mm), widened where needed to hold every bone.
+
+    The torso must hold every bone with room for skin, fat and a little muscle (``margin``), judged on
+    points sampled inside the bone solids (4 mm lattice). Returns ``rx_kn``, ``ry_kn`` and ``a_center``.
+    """
+    bp = _sample_solids(bones, 4.0)
+    kz = np.clip(np.searchsorted(z_kn, bp[:, 2]), 0, len(z_kn) - 1)
+    front_req = np.full_like(z_kn, table_top + 2.0 * ry)
+    np.maximum.at(front_req, kz, bp[:, 1] + margin)
+    ry_kn = _smooth_max(z_kn, np.maximum(ry, 0.5 * (front_req - table_top - lift)), 25.0)
+    a_center = table_top + lift + ry_kn
+    dy = bp[:, 1] - a_center[kz]
+    p_exp = np.where(dy < 0.0, TORSO_POSTERIOR_EXPONENT, 2.0)
+    q = np.clip(1.0 - (np.abs(dy) / (ry_kn[kz] - margin)) ** p_exp, 0.2, 1.0)
+    rx_req = np.full_like(z_kn, rx)
+    np.maximum.at(rx_req, kz, margin + np.abs(bp[:, 0]) / q ** (1.0 / p_exp))
+    rx_kn = _smooth_max(z_kn, rx_req, 25.0)
+    return rx_kn, ry_kn, a_center
+
+
+def build_anatomy(params: PhantomParams) -> Anatomy:
+    """The continuous anatomy for ``params`` (deterministic; no random numbers)."""
+    levels = presacral_levels(params)
+    curve, arc, sacral_slope = _build_curve(params, levels)
+    top = params.resolved_top_vertebra
+    built = levels[levels.index(top):]
+    verts = [_build_vertebra(n, params, curve, arc[n]) for n in built]
+    sacrum = _build_sacrum(params, curve)
+    if params.transitional == "sacralized_L5":
+        verts = [_sacralise(v, sacrum, params.vertebra_scale) if v.name == "L5" else v for v in verts]
+    allv = (*verts, sacrum)
+    discs = _build_discs(allv)
     s1 = curve.at(0.0)[0]
     # --- torso ---------------------------------------------------------------------------------------
     # trunk = 45 % of body mass at ~1.0 g/cm3 over 30 % of the height, width/depth 1.45
@@ -690,23 +774,9 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
     bone_a_min = min(float(sol.bounds_mm()[0][1]) for sol in
                      [p.solid for p in sacrum.parts] + [q for side in pelvis.hip_parts.values() for q in side])
     table_top = min(float(np.min((a_kn - back_depth - lift)[spine_zone])), bone_a_min - fat - skin - 12.0)
-    # the torso must hold every bone with room for skin, fat and a little muscle: widen it where needed,
-    # judged on points sampled inside the bone solids (4 mm lattice)
-    margin = fat + skin + 4.0
     bones = [p.solid for vt in allv for p in vt.parts]
     bones += [q for side in (*pelvis.hip_parts.values(), *pelvis.femur_parts.values()) for q in side]
-    bp = _sample_solids(bones, 4.0)
-    kz = np.clip(np.searchsorted(z_kn, bp[:, 2]), 0, len(z_kn) - 1)
-    front_req = np.full_like(z_kn, table_top + 2.0 * ry)
-    np.maximum.at(front_req, kz, bp[:, 1] + margin)
-    ry_kn = _smooth_max(z_kn, np.maximum(ry, 0.5 * (front_req - table_top - lift)), 25.0)
-    a_center = table_top + lift + ry_kn
-    dy = bp[:, 1] - a_center[kz]
-    p_exp = np.where(dy < 0.0, TORSO_POSTERIOR_EXPONENT, 2.0)
-    q = np.clip(1.0 - (np.abs(dy) / (ry_kn[kz] - margin)) ** p_exp, 0.2, 1.0)
-    rx_req = np.full_like(z_kn, rx)
-    np.maximum.at(rx_req, kz, margin + np.abs(bp[:, 0]) / q ** (1.0 / p_exp))
-    rx_kn = _smooth_max(z_kn, rx_req, 25.0)
+    rx_kn, ry_kn, a_center = _torso_around_bones(bones, z_kn, rx, ry, table_top, lift, fat + skin + 4.0)
 
     # --- field of view (x, y) ------------------------------------------------------------------------
     arm_upper, arm_lower = 42.0, 34.0
@@ -715,42 +785,9 @@ def build_anatomy(params: PhantomParams) -> Anatomy:
     fov_lo = np.array([-x_half, table_top - 50.0 - 5.0, z_lo])
     fov_hi = np.array([x_half, a_front, z_hi])
 
-    # --- ribs ----------------------------------------------------------------------------------------
-    ribs: list[Rib] = []
-    for v in verts:
-        if v.region != "thoracic" or v.name == "T13":
-            continue
-        n = int(v.name[1:])
-        sweep = {12: 40.0, 11: 70.0}.get(n, 150.0 if n <= 7 else 150.0 - 8.0 * (n - 7))
-        for side in ("left", "right"):
-            tp_tip = v.tp[side].extreme_point_mm(v.rotation[:, 1] * (1.0 if side == "left" else -1.0))
-            sgn = -1.0 if side == "left" else 1.0
-            r_rib = 4.5
-            start = tp_tip + np.array([sgn * (2.0 + r_rib), -3.0, 0.0])
-            zc0 = start[2]
-            ac0 = float(np.interp(zc0, z_kn, a_center))
-            rx_in = float(np.interp(zc0, z_kn, rx_kn)) - fat - skin - 18.0
-            ry_in = float(np.interp(zc0, z_kn, ry_kn)) - fat - skin - 18.0
-            s0 = min(0.95, (abs(start[0]) + 18.0) / rx_in)
-            psi0 = math.asin(s0)
-            psis = np.linspace(psi0, psi0 + math.radians(sweep), 9)
-            drop = 45.0 if n >= 8 else 30.0
-            pts = [start]
-            for psi in psis:
-                pts.append(np.array([sgn * rx_in * math.sin(psi), ac0 - ry_in * math.cos(psi),
-                                     zc0 - drop * (psi - psi0) - 6.0]))
-            ribs.append(Rib(n, side, v.name, np.array(pts), r_rib))
+    ribs = _build_ribs(verts, z_kn, a_center, rx_kn, ry_kn, fat, skin)
 
-    # --- lungs ---------------------------------------------------------------------------------------
-    lungs: list[tuple[str, Ellipsoid]] = []
-    t11 = next((v for v in verts if v.name == "T11"), None)
-    z_base = float(t11.center_mm[2] - 10.0) if t11 is not None else float(verts[0].center_mm[2] + 20.0)
-    z_apex = float(curve.at(arc["T1"])[0][2] + 30.0)
-    zc_l = 0.5 * (z_base + z_apex)
-    a_lung = float(np.interp(zc_l, z_kn, a_center)) - 0.1 * ry
-    for side, sgn in (("left", -1.0), ("right", 1.0)):
-        lungs.append((side, Ellipsoid(np.array([sgn * 0.5 * rx, a_lung, zc_l]), np.eye(3),
-                                      np.array([0.32 * rx, 0.62 * ry, 0.5 * (z_apex - z_base)]))))
+    lungs = _build_lungs(verts, curve, arc, z_kn, a_center, rx, ry)
     return Anatomy(
         params=params, curve=curve, presacral=levels, vertebrae=allv, discs=tuple(discs),
         torso=Torso(rx, ry, z_kn, rx_kn, ry_kn, a_center, x_kn, a_kn, skin, fat, wall, back_depth, table_top),

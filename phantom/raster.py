@@ -13,9 +13,11 @@ from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from lumbarload.landmarks.labels import TOTALSEG_ID_BY_NAME, Subregion
 from lumbarload.phantom.anatomy import TORSO_POSTERIOR_EXPONENT, Anatomy
+from lumbarload.phantom.shapes import Ellipsoid, EllipticCapsule, capsule
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +161,27 @@ def _new_volumes(grid: Grid) -> Volumes:
     )
 
 
+@dataclass(frozen=True, eq=False)
+class _TorsoSection:
+    """The torso outline on the grid: squared offsets from its centre (float32, mm^2) and semi-axes per z (mm)."""
+
+    x2: NDArray[np.float32]  # (nx, 1, 1): x^2
+    dy2: NDArray[np.float32]  # (1, ny, nz): (a - A(z))^2
+    posterior: NDArray[np.bool_]  # (1, ny, nz): a < A(z)
+    rx_mm: NDArray[np.float64]  # (nz,)
+    ry_mm: NDArray[np.float64]  # (nz,)
+
+    def inside(self, inset_mm: float) -> NDArray[np.bool_]:
+        """Voxels inside the outline moved ``inset_mm`` inwards (Fortran order)."""
+        ax = (1.0 / (self.rx_mm - inset_mm) ** 2).astype(np.float32)[None, None, :]
+        ay = (1.0 / (self.ry_mm - inset_mm) ** 2).astype(np.float32)[None, None, :]
+        u, w = self.x2 * ax, self.dy2 * ay  # squared normalised coordinates
+        val = np.add(u, w, order="F")
+        # flat back: exponent 4 posteriorly (u^2 + w^2 = (|x|/rx)^4 + (|dy|/ry)^4)
+        val_post = np.add(u * u, w * w, order="F")
+        return np.less_equal(np.where(self.posterior, val_post, val), np.float32(1.0), order="F")
+
+
 def _paint_torso(v: Volumes, an: Anatomy) -> None:
     g, t = v.grid, an.torso
     rxz, ryz = t.rx_at(g.z_mm), t.ry_at(g.z_mm)
@@ -172,31 +195,23 @@ def _paint_torso(v: Volumes, an: Anatomy) -> None:
     region, tissue, hu = v.region[isl], v.tissue[isl], v.hu[isl]
 
     post = (dy < 0)[None, :, :]
+    torso = _TorsoSection(x2, dy2, post, rxz, ryz)
 
-    def inside(inset: float) -> NDArray[np.bool_]:
-        ax = (1.0 / (rxz - inset) ** 2).astype(np.float32)[None, None, :]
-        ay = (1.0 / (ryz - inset) ** 2).astype(np.float32)[None, None, :]
-        u, w = x2 * ax, dy2 * ay  # squared normalised coordinates
-        val = np.add(u, w, order="F")
-        # flat back: exponent 4 posteriorly (u^2 + w^2 = (|x|/rx)^4 + (|dy|/ry)^4)
-        val_post = np.add(u * u, w * w, order="F")
-        return np.less_equal(np.where(post, val_post, val), np.float32(1.0), order="F")
-
-    outer = inside(0.0)
+    outer = torso.inside(0.0)
     region[outer] = Region.TORSO
     tissue[outer] = Tissue.SOFT
     hu[outer] = HU_SKIN
-    fat = inside(t.skin_mm)
+    fat = torso.inside(t.skin_mm)
     tissue[fat] = Tissue.FAT
     hu[fat] = HU_FAT
-    wall = inside(t.skin_mm + t.fat_mm)
+    wall = torso.inside(t.skin_mm + t.fat_mm)
     tissue[wall] = Tissue.SOFT
     hu[wall] = HU_MUSCLE
-    inner = inside(t.skin_mm + t.fat_mm + t.wall_mm)
+    inner = torso.inside(t.skin_mm + t.fat_mm + t.wall_mm)
     hu[inner] = HU_VISCERA
     # rectus abdominis: the wall is 4 mm thicker paramedian anteriorly
     rectus = np.logical_and((np.abs(x) < 60.0)[:, None, None] & (dy > 0.5 * ryz[None, :])[None, :, :],
-                            inner & ~inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
+                            inner & ~torso.inside(t.skin_mm + t.fat_mm + t.wall_mm + 4.0), order="F")
     hu[rectus] = HU_MUSCLE
 
 
@@ -300,16 +315,22 @@ def _paint_bone(v: Volumes, solid, owner: int, owner_name: str, hu: float, *, ve
     return sl, m
 
 
-def _paint_tube(v: Volumes, an: Anatomy, z_lo: float, z_hi: float, x_off, a_off, rx, ra, structure: int) -> None:
-    """Paint muscle in per-slice ellipses about the spine curve: centre (spine_x + x_off, spine_a + a_off)."""
+def _z_slice(g: Grid, z_lo: float, z_hi: float) -> slice:
+    """The grid's k range with ``z_lo <= z <= z_hi`` (mm)."""
+    return slice(int(np.searchsorted(g.z_mm, z_lo)), int(np.searchsorted(g.z_mm, z_hi, side="right")))
+
+
+def _paint_tube(v: Volumes, an: Anatomy, ksl: slice, x_off: NDArray, a_off: NDArray, rx: NDArray, ra: NDArray,
+                structure: int) -> None:
+    """Paint muscle in per-slice ellipses about the spine curve over the slices ``ksl``: centre
+    (spine_x + x_off, spine_a + a_off), semi-axes rx, ra (mm, one value per slice)."""
     g, t = v.grid, an.torso
-    ksl = slice(int(np.searchsorted(g.z_mm, z_lo)), int(np.searchsorted(g.z_mm, z_hi, side="right")))
     zz = g.z_mm[ksl]
     if len(zz) == 0:
         return
-    xs = t.spine_x_mm(zz) + x_off(zz)
-    as_ = t.spine_a_mm(zz) + a_off(zz)
-    rxs, ras = rx(zz), ra(zz)
+    xs = t.spine_x_mm(zz) + x_off
+    as_ = t.spine_a_mm(zz) + a_off
+    rxs, ras = rx, ra
     isl = slice(int(np.searchsorted(g.x_mm, np.min(xs - rxs))), int(np.searchsorted(g.x_mm, np.max(xs + rxs), "right")))
     jsl = slice(int(np.searchsorted(g.y_mm, np.min(as_ - ras))), int(np.searchsorted(g.y_mm, np.max(as_ + ras), "right")))
     x = g.x_mm[isl][:, None, None]
@@ -330,20 +351,19 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
     ad = np.array([vt.body.a_mm for vt in verts])[::-1]
     lumbar = np.array([1.0 if vt.region == "lumbar" else 0.0 for vt in verts])[::-1]
     s1 = an.vertebrae[-1]
-    def interp(arr):
-        return lambda z: np.interp(z, zc, arr)
-
-    lum = interp(lumbar)
     k = an.params.vertebra_scale
     # autochthon (erector spinae + multifidus), bilateral, posterior to the laminae
     z0 = s1.center_mm[2] - 45.0
+    ksl = _z_slice(v.grid, z0, 1e9)
+    zz = v.grid.z_mm[ksl]
+    lum = np.interp(zz, zc, lumbar)
     for name, sgn in (("autochthon_left", -1.0), ("autochthon_right", 1.0)):
         _paint_tube(
-            v, an, z0, 1e9,
-            lambda z, s=sgn: s * k * (25.0 + 6.0 * lum(z)),
-            lambda z: -k * (42.0 + 9.0 * lum(z)),
-            lambda z: k * (15.0 + 6.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
-            lambda z: k * (13.0 + 4.0 * lum(z)) * np.clip(0.6 + (z - z0) / 100.0, 0.6, 1.0),
+            v, an, ksl,
+            sgn * k * (25.0 + 6.0 * lum),
+            -k * (42.0 + 9.0 * lum),
+            k * (15.0 + 6.0 * lum) * np.clip(0.6 + (zz - z0) / 100.0, 0.6, 1.0),
+            k * (13.0 + 4.0 * lum) * np.clip(0.6 + (zz - z0) / 100.0, 0.6, 1.0),
             TOTALSEG_ID_BY_NAME[name],
         )
     # psoas along the lumbar bodies, then a capsule chain to the lesser trochanter (iliopsoas)
@@ -352,16 +372,15 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
     z_top = an.vertebra(top_name).center_mm[2]
     l5 = verts[-1]
     z_bot = 0.5 * (l5.inferior_endplate_mm[2] + s1.superior_endplate_mm[2])
-
-    def r_ps(z):
-        return 6.0 + 16.0 * np.clip((z_top - z) / (z_top - z_bot), 0.0, 1.0)
-
+    ksl = _z_slice(v.grid, z_bot, z_top)
+    zz = v.grid.z_mm[ksl]
+    r_ps = 6.0 + 16.0 * np.clip((z_top - zz) / (z_top - z_bot), 0.0, 1.0)
     for name, sgn, side in (("iliopsoas_left", -1.0, "left"), ("iliopsoas_right", 1.0, "right")):
         _paint_tube(
-            v, an, z_bot, z_top,
-            lambda z, s=sgn: s * (interp(bw)(z) + 0.6 * r_ps(z)),
-            lambda z: -0.2 * interp(ad)(z),
-            r_ps, lambda z: 0.85 * r_ps(z),
+            v, an, ksl,
+            sgn * (np.interp(zz, zc, bw) + 0.6 * r_ps),
+            -0.2 * np.interp(zz, zc, ad),
+            r_ps, 0.85 * r_ps,
             TOTALSEG_ID_BY_NAME[name],
         )
         h = an.pelvis.hip_center_mm[side]
@@ -370,8 +389,6 @@ def _paint_muscles(v: Volumes, an: Anatomy) -> None:
         p_b = np.array([sgn * 62.0, s1.superior_endplate_mm[1] + 45.0, s1.superior_endplate_mm[2] - 60.0])
         p_c = np.array([sgn * 72.0, h[1] + 30.0, h[2]])
         p_d = np.array([sgn * 62.0, h[1] - 6.0, h[2] - 58.0])
-        from lumbarload.phantom.shapes import capsule
-
         for p, q, r in ((p_a, p_b, 20.0), (p_b, p_c, 17.0), (p_c, p_d, 13.0)):
             _paint(v, capsule(p, q, r), tissue=Tissue.SOFT, hu=HU_MUSCLE, structure=TOTALSEG_ID_BY_NAME[name])
 
@@ -402,8 +419,6 @@ def _paint_lungs(v: Volumes, an: Anatomy) -> None:
 
 
 def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
-    from lumbarload.phantom.shapes import Ellipsoid
-
     verts = [vt for vt in an.vertebrae if vt.region != "sacrum"]
     s1 = an.vertebrae[-1]
     z_lo = s1.superior_endplate_mm[2] + 15.0
@@ -429,8 +444,6 @@ def _paint_gas(v: Volumes, an: Anatomy, rng: np.random.Generator) -> list[dict]:
 
 
 def _paint_spine(v: Volumes, an: Anatomy) -> None:
-    from lumbarload.phantom.shapes import EllipticCapsule
-
     # spinal canal (CSF) and discs first; bones overwrite
     for vt in an.vertebrae:
         if vt.region == "sacrum":
@@ -481,8 +494,6 @@ def _keep_largest_muscle_parts(v: Volumes) -> None:
     The voxels of the smaller pieces stay muscle tissue; only their TotalSegmentator label is removed, as a
     segmentation would label one connected muscle.
     """
-    from scipy import ndimage
-
     boxes = ndimage.find_objects(v.structure)
     for name in ("autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right"):
         sid = TOTALSEG_ID_BY_NAME[name]

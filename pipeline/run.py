@@ -49,8 +49,9 @@ from lumbarload import __version__
 from lumbarload.atomic import write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.extract import extract_landmarks
-from lumbarload.landmarks.io import check_record_field, load_inputs, load_record
+from lumbarload.landmarks.io import load_inputs
 from lumbarload.landmarks.mass import compute_segment_masses
+from lumbarload.landmarks.record import check_record_field, load_record
 from lumbarload.landmarks.types import PatientRecord
 from lumbarload.musclemodel.transitional import model_anatomy
 from lumbarload.phantom import write_default_phantom

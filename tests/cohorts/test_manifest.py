@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from lumbarload.cohorts.manifest import RANGE_COLUMNS, SEX_VALUES, ManifestError, read_manifest
-from lumbarload.landmarks import io
+from lumbarload.landmarks import record
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.pipeline.inputs import PatientInputs
 
@@ -131,5 +131,5 @@ def test_module_list_and_check_for_make(tmp_path):
 
 
 def test_ranges_and_sex_spellings_match_the_record_reader():
-    assert RANGE_COLUMNS == io.RECORD_RANGES
-    assert SEX_VALUES == io._SEX_ALIASES
+    assert RANGE_COLUMNS == record.RECORD_RANGES
+    assert SEX_VALUES == record._SEX_ALIASES

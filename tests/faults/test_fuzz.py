@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 
 from lumbarload.cohorts.manifest import ManifestError, read_manifest
 from lumbarload.landmarks.errors import UnreadableImageError
-from lumbarload.landmarks.io import load_inputs, load_record, read_ct
+from lumbarload.landmarks.io import load_inputs, read_ct
+from lumbarload.landmarks.record import load_record
 from lumbarload.pipeline.loadcases import load_catalogue
 from tests.support.fuzz import (
     BIG_DIM,
