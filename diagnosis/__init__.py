@@ -4,7 +4,8 @@ Modules
 -------
 measurements  the measurements file format, validation, the bundled in-vivo data (derived from
               pipeline/data/invivo_reference.csv)
-model         ``Variant`` (patient model + load cases + options + mechanics modifiers), predictions from
+errors        ``DiagnosisError``
+model         ``Variant`` (patient model + load cases + options + mechanics hooks), predictions from
               ``pipeline.mechanics.solve_load_cases``, observations in the measurement's normalisation,
               subject-variability covariance
 effects       the effect library (frozen dataclasses with ``apply(variant, value)``)

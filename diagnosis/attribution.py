@@ -28,6 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+from scipy.stats import chi2 as chi2_dist
+from scipy.stats import norm
 
 from lumbarload.diagnosis.effects import Effect
 from lumbarload.diagnosis.model import (
@@ -38,7 +41,6 @@ from lumbarload.diagnosis.model import (
     prediction_vector,
     residual_scale,
 )
-from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 
@@ -58,23 +60,16 @@ MIN_DELTA_CHI2 = 9.0
 MIN_SIGNAL_CHI2 = 25.0
 #: A fit is credible when its magnitude or 68% interval meets the literature range widened by this fraction of the
 #: range's width on each side. The model the diagnosis runs on is never the subject's (CT-extracted geometry,
-#: nominal strengths), which biases fitted magnitudes by a few percent of the range: in the patient-mode blind
-#: check a co-contraction of 4.8% (range 0-5%) was fitted at 5.09% with a 68% interval of 5.05-5.13% and refused
-#: as implausible. A pelvic rhythm of 0.20 for the 0.25-0.60 range (the case the rule was made for) stays refused.
+#: nominal strengths), which biases fitted magnitudes by a few percent of the range (in the patient-mode blind
+#: check a co-contraction of 4.8%, range 0-5%, fits at about 5.1%); a pelvic rhythm of 0.20 for the 0.25-0.60
+#: range stays refused.
 CREDIBLE_MARGIN = 0.10
-#: Session 2's rule for a further effect (held-out RMSE lower by this fraction); kept for reference only, the
-#: combination now uses ``accepts_addition``.
-MIN_COMBINATION_GAIN = 0.10
 #: The gap report gives the gap shrink also for a stated sd this fraction smaller and larger (its sensitivity to the
 #: stated noise, ``EffectFit.gap_shrink_if_noise_were``).
 NOISE_SD_SENSITIVITY = 0.2
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
 #: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
 UNSOLVED_PENALTY = 9.0
-
-
-class DiagnosisError(BadInputError):
-    """A diagnosis that cannot be computed from these inputs."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -324,8 +319,6 @@ class _Model:
 
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[float], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
-        from scipy.optimize import minimize_scalar
-
         values = self.neutral_values()
         w = _weights(obs, rows)
         best = math.inf
@@ -519,12 +512,10 @@ def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: 
     generalised chi^2 both drop by at least ``MIN_DELTA_CHI2``, the added effect's own change is a 5-sigma
     signal (``MIN_SIGNAL_CHI2``), each in units of the residual the combination leaves
     (``residual_scale_factor``), and every effect is identifiable and credible. The held-out RMSE is reported, not
-    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one.
-
-    (Session 2 asked the held-out RMSE to drop by ``MIN_COMBINATION_GAIN`` = 10% instead. The RMSE weighs every
-    residual alike, so where the unknown subject or the noise dominates the residual after the first effect, a
-    well-determined second effect rarely moves it by 10%, while the generalised chi^2, which discounts the
-    directions in which subjects differ, sees it: both effects of a pair were attributed in 5% of the pairs.)
+    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one,
+    so where the unknown subject or the noise dominates the residual after the first effect, a well-determined
+    second effect rarely moves it much, while the generalised chi^2, which discounts the directions in which
+    subjects differ, sees it.
     """
     scale = residual_scale_factor(candidate)
     return ((current.heldout_chi2_after - candidate.heldout_chi2_after) / scale >= MIN_DELTA_CHI2
@@ -607,8 +598,6 @@ def sidak_bound(n: int, alpha: float = ADEQUACY_ALPHA) -> float:
     """Bound on max |z| of ``n`` standard normal residuals at family-wise level ``alpha`` (Sidak):
     |z| <= Phi^-1(1 - a/2) with a = 1 - (1 - alpha)^(1/n). Sidak's inequality holds for correlated normal
     residuals as well (the bound is then conservative). n = 1: the two-sided normal quantile."""
-    from scipy.stats import norm
-
     if n < 1:
         raise ValueError(f"sidak_bound needs at least one observation, got n = {n}")
     a = -math.expm1(math.log1p(-alpha) / n)  # 1 - (1 - alpha)^(1/n) without cancellation
@@ -700,8 +689,6 @@ def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float |
            heldout: bool = True, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
     """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, e.g.
     ``EffectFit.heldout_chi2_after``; else ``generalised_chi2``)."""
-    from scipy.stats import chi2 as chi2_dist
-
     n = int(np.count_nonzero(rows))
     if n == 0:
         return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, alpha, heldout)

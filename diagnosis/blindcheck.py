@@ -71,20 +71,25 @@ import itertools
 import json
 import logging
 import math
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
+from lumbarload.atomic import atomic_path, strict_json, write_bytes_atomic, write_text_atomic
 from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     MIN_SIGNAL_CHI2,
     NOISE_SD_SENSITIVITY,
+    _interp_rows,
+    _weights,
     response_surfaces,
 )
 from lumbarload.diagnosis.diagnose import diagnose
-from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.effects import Effect, select_effects
 from lumbarload.diagnosis.measurements import (
     ACTIVATION_PREFIX,
     MEASUREMENT_COLUMNS,
@@ -101,6 +106,13 @@ from lumbarload.diagnosis.model import (
     residual_scale,
     with_anatomy,
 )
+from lumbarload.musclemodel.types import LoadCase
+from lumbarload.phantom import generate_phantom, write_phantom
+from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
+from lumbarload.pipeline.generic import scaled_params
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.mechanics import build_patient_spine_model
+from lumbarload.pipeline.run import RunOptions, _inputs_from_phantom_files, build_patient_model
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +155,7 @@ MODES: tuple[str, ...] = ("patient", "reference")
 HEADLINE_MODE = "patient"
 #: Case sets: ``deep`` (default, with posture compliance) adds the catalogue's deeper flexion and hand-load
 #: cases the muscles carry with ``POSTURE_COMPLIANCE_DEG``; ``shallow`` is the set of prescribed kinematics
-#: (session 2: every case muscle-only without compliance, flexion up to 20 deg).
+#: (every case muscle-only without compliance, flexion up to 20 deg).
 CASE_SETS: tuple[str, ...] = ("deep", "shallow")
 _SHALLOW_CATALOGUE = "standing,flexion_10,flexion_20,standing_10kg,flexion_10_10kg,arms_elevated,axial_rotation_20"
 _DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_10kg,flexion_30_10kg,lateral_bending_20"
@@ -151,9 +163,6 @@ _DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_1
 
 def blind_cases(case_set: str = "deep"):
     """The load cases of the blind check (``CASE_SETS``; standing first)."""
-    from lumbarload.musclemodel.types import LoadCase
-    from lumbarload.pipeline.loadcases import select_load_cases
-
     if case_set not in CASE_SETS:
         raise MeasurementError("case_set", f"unknown blind case set {case_set!r}", f"use one of {', '.join(CASE_SETS)}")
     cat = select_load_cases(_SHALLOW_CATALOGUE)
@@ -171,16 +180,12 @@ def blind_cases(case_set: str = "deep"):
 def blind_options(case_set: str = "deep"):
     """``RunOptions`` of every model run of the blind check (generation and diagnosis alike): no reserves, no
     CT muscle individualisation, posture compliance ``POSTURE_COMPLIANCE_DEG`` for the deep set (0: shallow)."""
-    from lumbarload.pipeline.run import RunOptions
-
     return RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False,
                       posture_compliance_deg=POSTURE_COMPLIANCE_DEG if case_set == "deep" else 0.0)
 
 
 def subject_params(k: int, *, voxel_mm: float):
     """Phantom parameters of pool subject ``k`` (k = -1: the diagnosis/reference subject)."""
-    from lumbarload.pipeline.generic import scaled_params
-
     base = scaled_params(sex="male", height_m=1.75, body_mass_kg=70.0, voxel_mm=voxel_mm)
     if k < 0:
         return base
@@ -202,8 +207,6 @@ def perturb_strengths(pm, seed: int, sd: float = STRENGTH_SD):
 
 
 def _phantom(k: int, cache_dir: Path, voxel_mm: float):
-    from lumbarload.phantom import generate_phantom, write_phantom
-
     d = Path(cache_dir) / ("reference" if k < 0 else f"subject_{k:02d}")
     ph = generate_phantom(subject_params(k, voxel_mm=voxel_mm))
     return ph, write_phantom(ph, d), d
@@ -220,20 +223,14 @@ def subject_inputs(files, patient_id: str):
     femora, ribs, autochthon and iliopsoas) with SPINEPS subregions, the usual pair for a lumbar CT. Without
     hip and rib masks the pelvis landmarks are fallbacks 30-50 mm off (``landmarks.extract``), the largest
     extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
-    import dataclasses as dc
-
-    from lumbarload.pipeline.run import _inputs_from_phantom_files
-
     inputs = _inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
-    return dc.replace(inputs, subregions=Path(files.verse_subregions))
+    return dataclasses.replace(inputs, subregions=Path(files.verse_subregions))
 
 
 def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb: bool = True):
     """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks
     (``subject_inputs``, written once into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle
     strengths unless ``perturb`` is False."""
-    from lumbarload.pipeline.run import build_patient_model
-
     _, files, d = _phantom(k, cache_dir, voxel_mm)
     pm = build_patient_model(subject_inputs(files, d.name), options, timings={})
     return perturb_strengths(pm, strength_seed(k)) if k >= 0 and perturb else pm
@@ -243,10 +240,6 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses (``phantom.truth``)
     instead of those extracted from its CT, muscle strengths perturbed per group (the same draw as
     ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
-    from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
-    from lumbarload.pipeline.mechanics import build_patient_spine_model
-    from lumbarload.pipeline.run import build_patient_model
-
     d = Path(cache_dir) / f"subject_{k:02d}"
     if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
         truth = load_truth(d / "truth.json")
@@ -263,8 +256,6 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
 
 def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
     """Measurements (ratio to standing of compression) from predictions, with relative Gaussian noise."""
-    import pandas as pd
-
     rows = []
     for c in cases:
         for lv in BLIND_LEVELS:
@@ -287,8 +278,6 @@ def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
 
 def _surface_at(s, obs, value: float) -> NDArray:
     """Reference-subject prediction vector of surface ``s`` at ``value`` (linear between grid points)."""
-    from lumbarload.diagnosis.attribution import _interp_rows
-
     mat = s.matrix(obs)
     if s.effect.discrete:
         return mat[int(np.argmin(np.abs(s.grid - value)))]
@@ -298,8 +287,6 @@ def _surface_at(s, obs, value: float) -> NDArray:
 def expected_signal(surfaces, truth, base_vec, obs) -> tuple[float, NDArray]:
     """Generalised chi^2 (covariance of ``obs``) of the change the true effects make on the reference subject,
     and that oracle prediction (reference + sum of the true changes, first order)."""
-    from lumbarload.diagnosis.attribution import _weights
-
     change = np.zeros(len(obs))
     for t in truth:
         d = _surface_at(surfaces[t["effect"]], obs, t["magnitude"]) - base_vec
@@ -312,8 +299,6 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
     """Cosine between every two effects' changes after whitening with the residual covariance (noise + subject
     variability), each effect at both ends of its literature range (``name(below)`` / ``name(above)``, ends
     equal to neutral skipped): near +-1 the measurement set cannot tell the two apart. ``"a|b" -> cos``."""
-    from lumbarload.diagnosis.attribution import _weights
-
     chol = np.linalg.cholesky(_weights(obs, np.arange(len(obs))))
     vecs = {}
     for name, s in surfaces.items():
@@ -333,8 +318,6 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
 def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> dict[str, dict[str, float]]:
     """Per effect and direction ("below"/"above" neutral) the departure at which the reference subject's
     change reaches ``limit`` (generalised chi^2, covariance of ``obs_like``); inf: never in the literature range."""
-    from lumbarload.diagnosis.attribution import _interp_rows, _weights
-
     w = _weights(obs_like, np.arange(len(obs_like)))
     out = {}
     for name, s in surfaces.items():
@@ -362,14 +345,13 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
 
 
 #: Size of the diagnosis's uncertainty pool (``run_blindcheck``'s ``n_anatomy``): strength draws with extraction
-#: errors (patient mode) or other subjects (reference mode). 8: session 3's 4 left the extraction error out and gave
-#: a rank-4 covariance for 81 observations; 8 phantoms x 2 models cost about a minute per diagnosis side.
+#: errors (patient mode) or other subjects (reference mode). With 4 draws the covariance of 81 observations has rank
+#: 4 and leaves the extraction error out; 8 phantoms x 2 models cost about a minute per diagnosis side.
 N_UNCERTAINTY_POOL = 8
-#: Size of the reference mode's pool (other subjects' models, the anatomy covariance). 8 subjects left the
-#: covariance short of the anatomy variation: the no-effect cases of blind subject 1 (lordosis 25 deg, the
-#: reference 40 deg; with lordosis 40 it is not mistaken) were attributed passive stiffness in 41 of 45 (bench
-#: seed 20261215). Re-diagnosed with 24 subjects, the same cases gave 0 of 147 no-effect cases attributed and top-1
-#: 101 of 118 (92 with 8). One diagnosis side only, so the 16 extra subjects cost about 10 minutes once.
+#: Size of the reference mode's pool (other subjects' models, the anatomy covariance). 8 subjects leave the
+#: covariance short of the anatomy variation: the no-effect cases of a subject whose lordosis (25 deg) is far from
+#: the reference's (40 deg) are then mostly attributed passive stiffness; with 24 subjects no no-effect case is
+#: attributed. One diagnosis side only, so the 16 extra subjects cost about 10 minutes once.
 N_ANATOMY_POOL = 24
 
 
@@ -501,10 +483,6 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
     compliance, effect grids; reused only when the model still reproduces its baseline and two hook-using
     effects, ``_cache_still_valid``) so that parallel workers compute each subject once.
     """
-    import pickle
-
-    from lumbarload.atomic import write_bytes_atomic
-
     key = _side_key(mode, k, cases, options, effects, n_pool, voxel_mm)
     if mode == "patient":
         pm = build_subject(k, subjects_dir, voxel_mm=voxel_mm, options=options, perturb=False)
@@ -558,9 +536,6 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     the diagnosed model, each with one pool phantom's extraction error, in ``patient`` mode); ``cache_dir``: shared
     cache of the diagnosis sides' surfaces.
     """
-    from lumbarload.atomic import strict_json, write_text_atomic
-    from lumbarload.diagnosis.effects import select_effects
-
     if mode not in MODES:
         raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")
     out = Path(out_dir)
@@ -655,7 +630,6 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
                     "subjects": subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
                     "noise_rel": NOISE_REL, "strength_sd": STRENGTH_SD,
                     "load_cases": [c.name for c in cases], "levels": list(BLIND_LEVELS)})
-    import pandas as pd
 
     table = pd.DataFrame(rows)
     write_text_atomic(out / "cases.csv", table.to_csv(index=False))
@@ -672,10 +646,6 @@ CHECKPOINT_CASES = 25
 
 
 def _write_rows(rows, path: Path) -> None:
-    import pandas as pd
-
-    from lumbarload.atomic import write_text_atomic
-
     write_text_atomic(path, pd.DataFrame(rows).to_csv(index=False))
 
 
@@ -1023,16 +993,14 @@ def format_summary(summary: dict) -> str:
 
 
 def _write_confusion(table, effects, out: Path) -> None:
-    import pandas as pd
-
-    from lumbarload.atomic import atomic_path, write_text_atomic
-
+    """confusion.csv and confusion.png: true against first attributed effect over the single-effect and none cases."""
     single = table[~table["true_effects"].str.contains(r"\+")]
     labels = ["none", *[e.name for e in effects]]
     pred = single["predicted"].map(lambda p: p.split("+")[0])
     cm = pd.crosstab(pd.Categorical(single["true_effects"], labels), pd.Categorical(pred, labels), dropna=False)
     cm.index.name, cm.columns.name = "true", "predicted"
     write_text_atomic(out / "confusion.csv", cm.to_csv())
+    # deferred: matplotlib is only for the confusion figure
     import matplotlib
 
     matplotlib.use("Agg")

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from lumbarload.atomic import atomic_path, strict_json, write_text_atomic
 from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     COLLINEAR_COS,
     NOISE_SD_SENSITIVITY,
     Adequacy,
-    DiagnosisError,
     EffectFit,
     apply_combination,
     assess,
@@ -31,9 +31,13 @@ from lumbarload.diagnosis.attribution import (
     response_surfaces,
 )
 from lumbarload.diagnosis.effects import NOT_IMPLEMENTED, Effect
+from lumbarload.diagnosis.errors import DiagnosisError
 from lumbarload.diagnosis.localise import Localisation, case_features, localise, plot_features
 from lumbarload.diagnosis.measurements import Measurements
 from lumbarload.diagnosis.model import (
+    IDP_CONVERSION_CASE_REL,
+    IDP_CONVERSION_SHARED_REL,
+    IDP_FORCE_FACTOR,
     Variant,
     observations,
     predict,
@@ -257,12 +261,6 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
 def comparison_notes(obs) -> tuple[str, ...]:
     """What the comparison assumed: absolute IDPs through F = IDP_FORCE_FACTOR x IDP x A with the model's disc
     areas; ratios formed here with their standing reading's error as a shared covariance column."""
-    from lumbarload.diagnosis.model import (
-        IDP_CONVERSION_CASE_REL,
-        IDP_CONVERSION_SHARED_REL,
-        IDP_FORCE_FACTOR,
-    )
-
     notes = []
     q = list(obs.rows["quantity"])
     absolute_idp = sorted({k[1] for k, n, qq in zip(obs.key, obs.normalised, q, strict=True) if qq == "idp_MPa" and not n})
@@ -390,12 +388,12 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
 
 
 def plot_ranking(d: Diagnosis, path) -> Path:
+    """Figure: held-out RMSE before and after each ranked effect, with the measurement noise level."""
+    # deferred: matplotlib is only for the figure
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from lumbarload.atomic import atomic_path
 
     fig, ax = plt.subplots(figsize=(8, 4))
     names = [f.names[0] for f in d.ranking]
@@ -418,8 +416,6 @@ def write_report(d: Diagnosis, out_dir, *, command: str = "", figures: bool = Tr
                  uncertainty: str = "") -> dict[str, Path]:
     """gap_report.md, gap_report.json and (optionally) residuals_vs_features.png, effect_ranking.png;
     ``uncertainty``: ``format_report``'s sentence on the model uncertainty."""
-    from lumbarload.atomic import strict_json, write_text_atomic
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc = d.to_dict()

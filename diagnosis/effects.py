@@ -3,12 +3,13 @@
 Each effect is a frozen dataclass with one parameter (``parameter``, unit in the name), the value at which
 the effect is off (``neutral``), a literature range with its citation, the grid on which a diagnosis
 evaluates the real model (``grid``), and ``apply(variant, value) -> Variant`` that changes model *inputs*
-(load-case posture, segment masses, muscle strengths, the criterion, or mechanics modifiers that add
+(load-case posture, segment masses, muscle strengths, the criterion, or mechanics hooks that add
 forces / bounds / passive stiffness inside the per-case computation of ``pipeline.mechanics``). No effect
 touches outputs.
 
-Effects that need the ``modifiers`` hook of ``pipeline.mechanics.solve_load_cases`` (intra-abdominal
-pressure, co-contraction, passive stiffness, ligament pre-strain) report ``available() == False`` on a pipeline without it.
+Intra-abdominal pressure, co-contraction, passive stiffness and ligament pre-strain act through physics hooks
+(``pipeline.hooks.MechanicsHook``; the modifier classes here subclass its identity base ``NoChange``) that
+``pipeline.mechanics.solve_load_cases`` calls for every load case (``Variant.modifiers``).
 The posterior shift of the centre of rotation and curved erector spinae paths change the geometry with the
 posture: they add per-load-case model transforms (``Variant.case_transforms``; each case is solved with its
 own rebuilt ``SpineModel``).
@@ -18,13 +19,20 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import logging
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
+from lumbarload.diagnosis.errors import DiagnosisError
 from lumbarload.diagnosis.model import Variant
+from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS, build_chain
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.geometry import body_fixed_paths
+from lumbarload.musclemodel.model import SpineModel, build_model
+from lumbarload.musclemodel.posture import pose
+from lumbarload.musclemodel.types import PathPoint
 from lumbarload.pipeline.hooks import NoChange
 
 log = logging.getLogger(__name__)
@@ -53,30 +61,16 @@ def _grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
     """``n`` evenly spaced real-model evaluation points from ``lo`` to ``hi`` (rounded, so the neutral value is
     hit exactly: every grid contains its effect's neutral value). Grids reach about half the range beyond the
     literature range where the model can be evaluated, so a fit can show that the data want an implausible
-    magnitude (then the effect is reported, never attributed: ``diagnosis.attribution.greedy_combination``). Responses that saturate (co-contraction, passive stiffness, sigma_max near the feasibility
-    limit) were off by up to 4.5 measurement sd at the midpoints of a 5-point grid; these grids keep the
+    magnitude (then the effect is reported, never attributed: ``diagnosis.attribution.greedy_combination``).
+    Responses that saturate (co-contraction, passive stiffness, sigma_max near the feasibility
+    limit) are off by up to 4.5 measurement sd at the midpoints of a 5-point grid; these grids keep the
     linear interpolation error at most about 1.2 sd (rms <= 0.15 sd) on the blind check's reference subject."""
     return tuple(round(float(x), 10) for x in np.linspace(lo, hi, n))
 
 
-def model_anatomy(pm):
-    """Landmarks and segment masses the patient's model was built on (``pipeline.run``: the model's level
-    names for a transitional spine, ``extras["model_landmarks"/"model_masses"]``; else the patient's own)."""
-    extras = getattr(pm, "extras", None) or {}
-    return extras.get("model_landmarks", pm.landmarks), extras.get("model_masses", pm.masses)
-
-
-def _has_modifier_hook() -> bool:
-    from lumbarload.pipeline.mechanics import solve_load_cases
-
-    return "modifiers" in inspect.signature(solve_load_cases).parameters
-
-
 @functools.lru_cache(maxsize=4096)
 def _flexion_required_n_m(model_id: int, model, case) -> float:
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.posture import pose
-
+    """Required L4/L5 flexion moment of ``case`` (N m, joint frame; cached per model object and case)."""
     posture = pose(model.chain, model.neutral, case)
     req = joint_loads_required(model.chain, posture, case)
     return float(req.moment_vector_n_m([f"{HAND_MOMENT_LEVEL}/flexion"])[0])
@@ -109,11 +103,6 @@ class Effect:
     citation: str = ""
     description: str = ""
     discrete: bool = False
-    needs_hook: bool = False
-
-    def available(self) -> bool:
-        """Whether this pipeline can apply the effect."""
-        return not self.needs_hook or _has_modifier_hook()
 
     def apply(self, v: Variant, value: float) -> Variant:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -123,7 +112,7 @@ class Effect:
         return lo <= value <= hi
 
     def _with_modifier(self, v: Variant, value: float, modifier: type) -> Variant:
-        """``v`` with ``modifier(value)`` appended to its mechanics modifiers (none at the neutral value)."""
+        """``v`` with the hook ``modifier(value)`` appended to its mechanics modifiers (none at the neutral value)."""
         mods = v.modifiers + ((modifier(float(value)),) if value != self.neutral else ())
         return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
 
@@ -231,8 +220,6 @@ class CriterionExponent(Effect):
     def apply(self, v: Variant, value: float) -> Variant:
         name = {2.0: "squares", 3.0: "cubic"}.get(float(value))
         if name is None:
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
             raise DiagnosisError("criterion", f"exponent {value} not offered by pipeline.mechanics", "use 2 or 3")
         return dataclasses.replace(v, options=dataclasses.replace(v.options, criterion=name),
                                    label=f"{v.label}+{self.name}={value:g}")
@@ -253,8 +240,6 @@ class UpperBodyMass(Effect):
     description: str = "upper-body mass (gravity load above the lumbar spine)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
-
         if float(value) == 1.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
         scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
@@ -271,11 +256,8 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     patient's) masses; the chain and the neutral posture are rebuilt (``musclemodel.model.build_model``) with
     the model's muscles and ligaments as they are (strength changes of other effects are kept).
     ``keep_neutral``: only the chain is rebuilt, the neutral standing joint angles stay those of ``v``."""
-    from lumbarload.musclemodel.chain import build_chain
-    from lumbarload.musclemodel.model import build_model
-
     pm = v.pm
-    landmarks, model_masses = model_anatomy(pm)
+    landmarks, model_masses = pm.model_landmarks, pm.model_masses
 
     def apply_to(ms):
         return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
@@ -321,15 +303,11 @@ class UpperBodyCOMShift(Effect):
     description: str = "upper-body centre of mass moved anteriorly (mass unchanged)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
-
         if float(value) == 0.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=0")
-        lm, _ = model_anatomy(v.pm)
+        lm = v.pm.model_landmarks
         jf = next((j for j in lm.joints if j.name == COM_SHIFT_JOINT), None)
         if jf is None:
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
             raise DiagnosisError(self.name, f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
         shift_mm = float(value) * np.asarray(jf.frame.rotation, float)[:, 0]
 
@@ -340,7 +318,7 @@ class UpperBodyCOMShift(Effect):
         return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
 
-# --- mechanics-modifier effects (need the pipeline.mechanics ``modifiers`` hook) ------------------------------
+# --- mechanics-hook effects (``pipeline.hooks.MechanicsHook`` objects in ``Variant.modifiers``) -------------
 
 
 @dataclass(frozen=True, eq=False)
@@ -389,7 +367,6 @@ class IntraAbdominalPressure(Effect):
     citation: str = ("Stokes 2010 (IAP 5-10 kPa in loaded tasks, 18-31% less compression from 5 to 10 kPa); "
                      "Arjmand & Shirazi-Adl 2006 (about 19% less compression); gain range assumed")
     description: str = "pressure on the diaphragm: extensor moment and unloading force on the upper body"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, IAPModifier)
@@ -428,7 +405,6 @@ class CoContraction(Effect):
                      "the upper part of the range is a brace well beyond theirs; abdominal EMG in relaxed standing "
                      "is reported at a few %MVC at most (not in the shared data: verify before narrowing the range)")
     description: str = "minimum activation of rectus abdominis and the obliques (force a_min x 1 MPa x PCSA)"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, CoContractionModifier)
@@ -465,7 +441,6 @@ class PassiveStiffness(Effect):
                      "27% at scale 1 and 54% at 2 in standing flexed 40 deg (reference subject), below their 77% "
                      "(which includes passive muscle) over the whole range; range assumed 0.5-2")
     description: str = "ligament and disc stiffness"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, PassiveStiffnessModifier)
@@ -485,8 +460,6 @@ class LigamentPrestrainModifier(NoChange):
             p = float(w.prestrain)
             q = p + self.added_strain
             if not q > -1.0:
-                from lumbarload.diagnosis.attribution import DiagnosisError
-
                 raise DiagnosisError(w.name, f"pre-strain {q:g} (<= -1) has no rest length", "add a smaller slack")
             l_neutral = w.l0_m * (1.0 + p)
             l0 = l_neutral / (1.0 + q)
@@ -520,7 +493,6 @@ class LigamentPrestrain(Effect):
                      "0-10% per ligament, but +3% added to every ligament already raises standing compression x1.27 "
                      "and makes flexion_20 unsolvable on the 3 mm reference phantom")
     description: str = "ligament rest lengths shortened (pre-strain added to every ligament)"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, LigamentPrestrainModifier)
@@ -543,8 +515,6 @@ COR_INFERIOR_PER_POSTERIOR = 0.5
 
 def _relative_flexion_deg(model, case) -> dict[str, float]:
     """Segmental flexion of each spine joint in ``case`` relative to the neutral standing posture (deg)."""
-    from lumbarload.musclemodel.posture import pose
-
     posture = pose(model.chain, model.neutral, case)
     return {j: float(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))[0]) for j in model.chain.spine_joint_names}
 
@@ -552,9 +522,6 @@ def _relative_flexion_deg(model, case) -> dict[str, float]:
 def _with_chain(model, chain, muscles=None):
     """``model`` on another chain (or with other muscles): body-fixed paths re-derived, neutral posture kept
     (the same joint angles; the neutral standing reference of the ligaments is unchanged)."""
-    from lumbarload.musclemodel.geometry import body_fixed_paths
-    from lumbarload.musclemodel.model import SpineModel
-
     muscles = model.muscles if muscles is None else tuple(muscles)
     return SpineModel(chain, muscles, model.ligaments, model.neutral, body_fixed_paths(chain, muscles),
                       body_fixed_paths(chain, model.ligaments), dict(model.metadata))
@@ -571,15 +538,13 @@ class CoRShiftTransform:
     mm_per_deg: float = 0.0
 
     def __call__(self, pm, model, case):
-        from lumbarload.musclemodel.chain import build_chain
-
         if self.mm_per_deg == 0.0:
             return model
         flex = _relative_flexion_deg(model, case)
         shift = {j: self.mm_per_deg * max(0.0, f) for j, f in flex.items()}
         if not any(v > 0 for v in shift.values()):
             return model
-        lm, masses = model_anatomy(pm)
+        lm, masses = pm.model_landmarks, pm.model_masses
         joints = []
         for jf in lm.joints:
             s = shift.get(jf.name, 0.0)
@@ -627,11 +592,6 @@ class CurvedPathTransform:
     fraction: float = 0.0
 
     def __call__(self, pm, model, case):
-        import pinocchio as pin
-
-        from lumbarload.musclemodel.posture import pose
-        from lumbarload.musclemodel.types import PathPoint
-
         if self.fraction == 0.0:
             return model
         chain = model.chain
@@ -724,21 +684,11 @@ def effect_by_name(name: str) -> Effect:
     for e in LIBRARY:
         if e.name == name:
             return e
-    from lumbarload.diagnosis.attribution import DiagnosisError
-
     raise DiagnosisError("--effects", f"unknown effect {name!r}", f"use all or names from {', '.join(e.name for e in LIBRARY)}")
 
 
 def select_effects(spec: str | None) -> tuple[Effect, ...]:
-    """``all`` / None: every available effect; else comma-separated names (unavailable ones refused)."""
+    """``all`` / None: every effect of the library; else comma-separated names (unknown ones refused)."""
     if spec is None or spec.strip() in ("", "all"):
-        return tuple(e for e in LIBRARY if e.available())
-    out = []
-    for n in (s.strip() for s in spec.split(",") if s.strip()):
-        e = effect_by_name(n)
-        if not e.available():
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
-            raise DiagnosisError("--effects", f"effect {n} needs the pipeline.mechanics modifiers hook", "update pipeline")
-        out.append(e)
-    return tuple(out)
+        return LIBRARY
+    return tuple(effect_by_name(n) for n in (s.strip() for s in spec.split(",") if s.strip()))

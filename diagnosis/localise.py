@@ -21,7 +21,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
+from lumbarload.atomic import atomic_path
 from lumbarload.diagnosis.effects import hand_load_moment_n_m
 from lumbarload.diagnosis.model import Observations, relative_residuals
 
@@ -65,8 +67,6 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
     (``z``: residual over the measurement's sd with its shared parts, ``Observations.measurement_sd``). Both
     bootstraps resample load cases, ``n_bootstrap`` times, from one generator seeded with ``seed`` (the features
     first, in ``FEATURES`` order, then the levels)."""
-    import pandas as pd
-
     rel = 100.0 * relative_residuals(pred_vec, obs)
     df = pd.DataFrame({
         "load_case": list(obs.case), "level": [k[1] for k in obs.key], "quantity": list(obs.rows["quantity"]),
@@ -155,12 +155,11 @@ def format_level(level: str, summary: dict) -> str:
 
 def plot_features(loc: Localisation, path) -> object:
     """Figure: relative residual (percent) against each feature, one panel per feature."""
+    # deferred: matplotlib is only for the figure
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from lumbarload.atomic import atomic_path
 
     fig, axes = plt.subplots(2, 4, figsize=(14, 6.5))
     df = loc.residuals

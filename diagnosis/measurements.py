@@ -54,9 +54,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
+from lumbarload.atomic import write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
+from lumbarload.pipeline.validate import load_reference
 
 log = logging.getLogger(__name__)
 
@@ -292,8 +295,6 @@ def read_measurements(path: str | Path) -> Measurements:
     A quoted field spanning several lines shifts the row numbers of the messages after it (a blank line inside
     one is dropped like any blank line).
     """
-    import pandas as pd
-
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -322,10 +323,6 @@ def from_invivo_reference(reference=None) -> Measurements:
     ``ratio_to_standing`` (percent / 100). sd: ``SD_EXACT_IDP_MPA`` for exact text, ``SD_FIGURE_FRACTION`` of
     the value for figure readings (assumptions, see the module constants).
     """
-    import pandas as pd
-
-    from lumbarload.pipeline.validate import load_reference
-
     ref = load_reference() if reference is None else reference
     rows = []
     for r in ref.itertuples(index=False):
@@ -351,8 +348,6 @@ def bundled_measurements() -> Measurements:
 
 def write_measurements(m: Measurements, path: str | Path, *, header: str = "") -> Path:
     """Write a measurements table as CSV atomically (optional ``# header`` comment line)."""
-    from lumbarload.atomic import write_text_atomic
-
     text = m.table.to_csv(index=False, float_format="%.6g")
     if header:
         text = f"# {header}\n{text}"

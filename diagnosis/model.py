@@ -1,4 +1,4 @@
-"""The model side of a diagnosis: a model variant (patient model + load cases + options + modifiers), its
+"""The model side of a diagnosis: a model variant (patient model + load cases + options + mechanics hooks), its
 predictions, and the measurements mapped onto them in the measurement's own normalisation.
 
 A ``Variant`` is what an effect changes (``diagnosis.effects``): the ``PatientModel`` of ``pipeline.run``
@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
 from lumbarload.diagnosis.measurements import (
@@ -24,7 +25,11 @@ from lumbarload.diagnosis.measurements import (
     MeasurementError,
     Measurements,
     study_keys,
+    validate_table,
 )
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.pipeline.loadcases import LoadCaseError, select_load_cases
+from lumbarload.pipeline.mechanics import solve_load_cases
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +58,12 @@ IDP_CONVERSION_CASE_REL = 0.10
 
 @dataclass(frozen=True, eq=False)
 class Variant:
-    """A model state to evaluate: patient model, load cases (catalogue order), options, mechanics modifiers."""
+    """A model state to evaluate: patient model, load cases (catalogue order), options, mechanics hooks."""
 
     pm: object  # pipeline.run.PatientModel
     cases: tuple  # musclemodel.types.LoadCase
     options: object  # pipeline.run.RunOptions
+    #: ``pipeline.hooks.MechanicsHook`` objects passed to ``solve_load_cases`` (``diagnosis.effects`` modifiers).
     modifiers: tuple = ()
     label: str = "baseline"
     #: Per-load-case model changes, applied in order at solve time: callables ``(pm, model, case) -> SpineModel``
@@ -72,22 +78,14 @@ class Variant:
         return dataclasses.replace(self, pm=dataclasses.replace(self.pm, model=model))
 
 
-def _solve(pm, cases, options, modifiers):
-    from lumbarload.pipeline.mechanics import solve_load_cases
-
-    if modifiers:
-        return solve_load_cases(pm, cases, options, modifiers=modifiers)
-    return solve_load_cases(pm, cases, options)
-
-
 def solve_variant(v: Variant):
-    """``pipeline.mechanics.solve_load_cases`` for a variant (modifiers passed when there are any).
+    """``pipeline.mechanics.solve_load_cases`` for a variant, with its mechanics hooks (``Variant.modifiers``).
 
     With ``case_transforms`` every case is solved with its own transformed model (cases a transform leaves
     unchanged share the variant's model and are solved together); results come back in case order.
     """
     if not v.case_transforms:
-        return _solve(v.pm, v.cases, v.options, v.modifiers)
+        return solve_load_cases(v.pm, v.cases, v.options, modifiers=v.modifiers)
     groups: dict[int, tuple[object, list[int]]] = {}
     for i, c in enumerate(v.cases):
         model = v.pm.model
@@ -97,7 +95,7 @@ def solve_variant(v: Variant):
     out: list = [None] * len(v.cases)
     for model, idx in groups.values():
         pm = v.pm if model is v.pm.model else dataclasses.replace(v.pm, model=model)
-        for i, res in zip(idx, _solve(pm, [v.cases[i] for i in idx], v.options, v.modifiers), strict=True):
+        for i, res in zip(idx, solve_load_cases(pm, [v.cases[i] for i in idx], v.options, modifiers=v.modifiers), strict=True):
             out[i] = res
     return tuple(out)
 
@@ -187,11 +185,8 @@ def disc_areas_mm2(pm) -> dict[str, float]:
     ellipse pi/4 x depth x width, depth = anterior to posterior corner of the endplate in the mid-sagittal
     section, width = the vertebra's lateral body points (mid-height section); the disc's area is the mean over its
     two endplates (one where the other lacks those landmarks, e.g. the sacrum). Levels without either are left out.
-    The landmarks are those the model was built on (``pipeline.run``: ``extras["model_landmarks"]``)."""
-    from lumbarload.landmarks.names import LandmarkName
-
-    extras = getattr(pm, "extras", None) or {}
-    lm = extras.get("model_landmarks", pm.landmarks)
+    The landmarks are those the model was built on (``PatientModel.model_landmarks``)."""
+    lm = pm.model_landmarks
 
     def ellipse(level: str, corners: tuple) -> float | None:
         try:
@@ -330,10 +325,6 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
     as well (MPa, through the disc area: ``observations``). The standing reading is added as an absolute row and
     stays the denominator of the remaining ratios; another case's row turns absolute (its ratio is then a twin of
     the absolute reading, which ``observations`` prefers)."""
-    import pandas as pd
-
-    from lumbarload.diagnosis.measurements import validate_table
-
     t = m.table
     pick = (t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")
     if cases is not None:
@@ -358,18 +349,13 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 #: Share of the pool's per-observation variance added once more as independent (diagonal) variance in
 #: ``with_anatomy``. K pool draws span at most K of the n directions (K = 8, n = 81 in the blind check), while the
 #: diagnosed subject's own deviation has parts in every direction: a factor model, pool covariance (correlated part)
-#: + a share of its diagonal (independent part). Session 3 (360 patient-mode cases): with 0 the subject whose
-#: extraction error is largest gave top-1 0.58 above the detection limit, with 1 0.82. Calibrated by
-#: ``python -m bench diagnosis_calibration`` (each pool phantom as the patient, covariance from the others; 8 x 25
-#: no-effect data sets): chi^2/n median 1.25 / 1.02 / 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 31% / 5% /
-#: 1.5% / 0% for 0 / 0.25 / 0.5 / 1. 0.5: the adequacy check rejects about alpha of the no-effect subjects (1 was
-#: 1.4 times too wide, so the verdict never rejected and the detection limits were pessimistic). Session 5's saved
-#: blind cases re-diagnosed with 0.5 (1 in brackets): patient mode top-1 0.974 [0.986] of 235 [219] cases above the
-#: limit, no-effect cases attributed 0/144 [0/144] and rejected 0.7% [0%]; reference mode top-1 0.909 [0.915] of
-#: 121 [94], 0/139 [0/139] attributed. Fresh bench run (seed 20261217): patient top-1 0.983 of 239, 0/154 attributed,
-#: 0/154 rejected (baseline p median 0.78); reference top-1 0.903 of 134, 0/140 attributed. The reference mode's pool
-#: (24 other subjects) needs no diagonal for its chi^2 (same bench: chi^2/n 1.10 at 0, 0.55 at 0.5), but with 0 its
-#: saved cases gave top-1 0.80 of 227 above the limit (weak cases confused by the anatomy): one weight for both.
+#: + a share of its diagonal (independent part). Calibrated by ``python -m bench diagnosis_calibration`` (each pool
+#: phantom as the patient, covariance from the others; 8 x 25 no-effect data sets): chi^2/n median 1.25 / 1.02 /
+#: 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 in 31% / 5% / 1.5% / 0% for 0 / 0.25 / 0.5 / 1. With 0.5 the
+#: adequacy check rejects about alpha of the no-effect subjects (1 is 1.4 times too wide: the verdict never rejects
+#: and the detection limits are pessimistic). The reference mode's pool (24 other subjects) needs no diagonal for its
+#: chi^2 (chi^2/n 1.10 at 0, 0.55 at 0.5), but without it weak blind-check cases are confused by the anatomy: one
+#: weight serves both modes.
 POOL_INDEPENDENT_VARIANCE = 0.5
 
 
@@ -419,8 +405,6 @@ def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float
 
 def required_cases(m: Measurements, names: Sequence[str] | None = None):
     """The catalogue ``LoadCase`` objects the measurements need (standing first), from ``pipeline.loadcases``."""
-    from lumbarload.pipeline.loadcases import LoadCaseError, select_load_cases
-
     wanted = list(m.load_cases) if names is None else list(names)
     if STANDING_CASE not in wanted:
         wanted.insert(0, STANDING_CASE)

@@ -68,7 +68,6 @@ def test_higher_sigma_max_lowers_peak_activation_and_keeps_unsaturated_cases(ref
         assert res[c].max_activation < 0.999
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pred):
     import dataclasses
 
@@ -92,14 +91,12 @@ def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pr
     assert 0.18 <= drop <= 0.31, f"{nearest} ({moments[nearest]:.0f} N m): {100 * drop:.1f}% drop, Stokes 18-31%"
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_gain_scaled_iap_unloads_with_the_load(reference_variant, base_pred):
     p = predict(fx.IntraAbdominalPressure().apply(reference_variant, 5.0))
     drop = {c: 1 - _c(p, c) / _c(base_pred, c) for c in ("standing", "flexion_10", "flexion_10_10kg")}
     assert drop["standing"] < drop["flexion_10"] < drop["flexion_10_10kg"]
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_co_contraction_raises_compression_and_bracing_size_is_in_range(reference_variant, base_pred):
     """Physics: an imposed abdominal (flexor) force adds its own axial component and a flexion moment the extensors
     must balance, so compression rises monotonically with the floor once the floor exceeds the abdominal activation
@@ -145,7 +142,6 @@ def test_co_contraction_floor_is_force_per_pcsa_at_the_reference_stress_whatever
     assert np.all(f3[abd] / fmax3[abd] == pytest.approx(0.02 / 3.0))
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_passive_stiffness_raises_the_passive_share_of_the_flexion_moment(reference_variant):
     from lumbarload.diagnosis.model import solve_variant
 
@@ -159,7 +155,6 @@ def test_passive_stiffness_raises_the_passive_share_of_the_flexion_moment(refere
     assert shares[0] < shares[1] < shares[2]
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_passive_share_of_deep_flexion_scales_with_stiffness_and_stays_below_arjmand_shirazi_adl(reference_variant):
     """Size check against Arjmand & Shirazi-Adl 2006 (shared/data/invivo): passive ligamentous and muscle components
     resist up to 77% of the net moment in isometric flexion at 40-65 deg. The figure is an upper bound (and includes
@@ -312,7 +307,6 @@ def test_criterion_exponent_solutions_are_each_optimal_for_their_own_criterion(r
     assert compared >= 8
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_ligament_prestrain_law_is_the_data_law_with_the_added_prestrain(reference_variant):
     """Independent construction: the modifier's laws equal musclemodel.passive.law_from_parameters with the table's
     pre-strain + dp at the same neutral lengths."""
@@ -335,7 +329,6 @@ def test_ligament_prestrain_law_is_the_data_law_with_the_added_prestrain(referen
         assert w.l0_m < l_n / (1 + p.prestrain)  # rest length shortened
 
 
-@pytest.mark.skipif(not fx._has_modifier_hook(), reason="pipeline.mechanics has no modifiers hook")
 def test_ligament_prestrain_tensions_ligaments_and_compresses_the_disc(reference_variant, base_res):
     """Physics: shorter rest lengths tension the ligaments already in standing. Every ligament force acting across
     L4/L5 runs nearly along the spine (compresses the disc) and its moment must be balanced by muscles, which

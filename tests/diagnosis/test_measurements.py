@@ -127,7 +127,7 @@ class _Landmarks:
 def _pm():
     import types
 
-    return types.SimpleNamespace(landmarks=_Landmarks(), extras={})
+    return types.SimpleNamespace(model_landmarks=_Landmarks())
 
 
 def test_absolute_idp_is_compared_through_the_disc_area_with_the_conversion_uncertainty():

@@ -26,8 +26,6 @@ STANDING = ("standing", "L4_L5", "compression_N")
 def wilke(tmp_path_factory):
     from lumbarload.pipeline.run import RunOptions, build_patient_model, write_reference_subject
 
-    if not fx._has_modifier_hook():
-        pytest.skip("pipeline.mechanics has no modifiers hook")
     options = RunOptions(sigma_max_mpa=3.0, figures=False, reserve_actuators=False)
     inputs = write_reference_subject(Path(tmp_path_factory.mktemp("wilke")) / "input", voxel_mm=3.0)
     pm = build_patient_model(inputs, options, timings={})
