@@ -47,8 +47,8 @@ ABSOLUTE_IDP_OF_TABLE = {"ratios": "none", "absolute_standing": "standing", "abs
 
 
 def _table(name: str):
-    from lumbarload.diagnosis.commands import with_absolute_readings
     from lumbarload.diagnosis.measurements import bundled_measurements
+    from lumbarload.diagnosis.model import with_absolute_readings
 
     return with_absolute_readings(bundled_measurements(), ABSOLUTE_IDP_OF_TABLE[name])
 
@@ -141,9 +141,9 @@ def _summary(d, name: str, wall_s: float, standing: dict) -> dict:
 
 
 def _diagnose(quick: bool, out: Path, compliance_deg: float) -> dict:
+    from lumbarload.diagnosis.arguments import model_uncertainty_pool
     from lumbarload.diagnosis.attribution import response_surfaces
     from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL
-    from lumbarload.diagnosis.commands import model_uncertainty_pool
     from lumbarload.diagnosis.diagnose import diagnose, write_report
     from lumbarload.diagnosis.effects import select_effects
     from lumbarload.diagnosis.measurements import bundled_measurements

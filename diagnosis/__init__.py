@@ -14,5 +14,6 @@ attribution   response surfaces, fits, leave-one-case(study)-out scoring, bootst
               collinearity, greedy combinations
 diagnose      orchestration and the gap report (gap_report.md / .json, figures)
 blindcheck    the withheld-effect check (sealed truths, scoring, confusion matrix)
-commands      ``lumbarload diagnose`` and ``lumbarload blindcheck``
+arguments     what the ``diagnose`` / ``blindcheck`` arguments resolve to (subject inputs, effects, pools)
+commands      ``lumbarload diagnose`` and ``lumbarload blindcheck`` (parsers and handlers)
 """

@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import math
 import shlex
+import shutil
 import sys
 from pathlib import Path
+
+from lumbarload.landmarks.errors import BadInputError
 
 
 def register(subparsers) -> None:
@@ -66,193 +69,33 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_blindcheck)
 
 
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
-#: Files of a patient folder (``--patient DIR``), as ``phantom.write.write_phantom`` lays them out.
-CT_NAMES: tuple[str, ...] = ("ct.nii.gz", "ct.nii")
-RECORD_NAMES: tuple[str, ...] = ("record.toml", "record.csv")
-PATIENT_LAYOUT = ("ct.nii.gz; masks as verse/seg-vert_msk.nii.gz (subregions verse/seg-subreg_msk.nii.gz), "
-                  "totalseg/<class>.nii.gz or totalseg_multilabel.nii.gz; optional record.toml")
-
-
-def _one(folder: Path, stem: str) -> Path | None:
-    """The single NIfTI file ``*<stem>.nii.gz`` / ``*<stem>.nii`` of ``folder`` (None: none; several: refused)."""
-    from lumbarload.landmarks.errors import BadInputError
-
-    found = sorted(f for ext in (".nii.gz", ".nii") for f in folder.glob(f"*{stem}{ext}")
-                   if not f.name.startswith(".")) if folder.is_dir() else []
-    if len(found) > 1:
-        raise BadInputError(str(folder), f"{len(found)} files *{stem}.nii(.gz) ({', '.join(f.name for f in found)})",
-                            "keep one patient's masks per folder, or give --masks")
-    return found[0] if found else None
-
-
-def patient_folder_inputs(folder: Path):
-    """``PatientInputs`` of a patient folder in the ``lumbarload phantom`` layout (``PATIENT_LAYOUT``).
-
-    The masks are picked as ``pipeline.run._inputs_from_phantom_files`` picks them for a written phantom: VerSe
-    with its subregion mask (when present), else the TotalSegmentator folder, else the multilabel file; the
-    record when present (else sex, height and mass come from the CT). Patient id: the folder's name.
-    """
-    from lumbarload.landmarks.errors import BadInputError
-    from lumbarload.pipeline.run import PatientInputs
-
-    fix = f"give a folder with {PATIENT_LAYOUT}, or --masks MASKS [--ct CT]"
-    if not folder.is_dir():
-        raise BadInputError(str(folder), "no such folder" if not folder.exists() else "not a folder", fix)
-    ct = next((folder / n for n in CT_NAMES if (folder / n).is_file()), None)
-    if ct is None:
-        raise BadInputError(str(folder), f"no CT ({' or '.join(CT_NAMES)}) in the patient folder", fix)
-    record = next((folder / n for n in RECORD_NAMES if (folder / n).is_file()), None)
-    vertebrae = _one(folder / "verse", "seg-vert_msk")
-    totalseg_dir = folder / "totalseg"
-    multilabel = folder / "totalseg_multilabel.nii.gz"
-    if vertebrae is not None:
-        masks, subregions = vertebrae, _one(folder / "verse", "seg-subreg_msk")
-    elif totalseg_dir.is_dir() and any(totalseg_dir.glob("*.nii*")):
-        masks, subregions = totalseg_dir, None
-    elif multilabel.is_file():
-        masks, subregions = multilabel, None
-    else:
-        raise BadInputError(str(folder), "no vertebra masks (verse/*seg-vert_msk.nii.gz, totalseg/ or "
-                            "totalseg_multilabel.nii.gz) in the patient folder", fix)
-    return PatientInputs(patient_id=folder.resolve().name, ct=ct, masks=masks, subregions=subregions, record=record)
-
-
 def _check_number(option: str, value: float, lo: float, hi: float, *, lo_open: bool = False, fix: str = "") -> None:
     """Refuse an option value outside [lo, hi] (``lo_open``: (lo, hi]) or not finite."""
-    from lumbarload.landmarks.errors import BadInputError
-
     ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
     if not ok:
         lo_s = f"({lo:g}" if lo_open else f"[{lo:g}"
         raise BadInputError(option, f"{value:g} is outside {lo_s}, {hi:g}]", fix or f"give a value in {lo_s}, {hi:g}]")
 
 
-def _unique(effects) -> tuple:
-    """Effects without repeats (``--effects a,a``), first-appearance order."""
-    return tuple({e.name: e for e in effects}.values())
-
-
-def diagnose_effects(spec: str, sigma_max_mpa: float) -> tuple:
-    """The effects of ``--effects`` for a run at ``--sigma-max-mpa``.
-
-    The ``sigma_max`` effect scales the muscles' strength about its neutral 1 MPa over its literature range: at
-    another base stress its values would mean something else. Named explicitly it is refused; with ``all`` it is
-    left out, and said so.
-    """
-    from lumbarload.diagnosis.effects import MaxMuscleStress, select_effects
-    from lumbarload.landmarks.errors import BadInputError
-
-    effects = _unique(select_effects(spec))
-    if not effects:
-        raise BadInputError("--effects", f"no effect named in {spec!r}", "give all or comma-separated effect names")
-    neutral, (lo, hi) = MaxMuscleStress().neutral, MaxMuscleStress().literature_range
-    if sigma_max_mpa != neutral and any(e.name == "sigma_max" for e in effects):
-        if spec.strip() not in ("", "all"):
-            raise BadInputError("--effects", f"sigma_max cannot be diagnosed at --sigma-max-mpa {sigma_max_mpa:g}: the "
-                                f"effect varies the maximal muscle stress about {neutral:g} MPa over its literature range "
-                                f"{lo:g}-{hi:g} MPa, which another base stress would shift",
-                                f"drop sigma_max from --effects, or leave --sigma-max-mpa at {neutral:g}")
-        effects = tuple(e for e in effects if e.name != "sigma_max")
-        _progress(f"note: effect sigma_max left out (it is defined about {neutral:g} MPa; --sigma-max-mpa is "
-                  f"{sigma_max_mpa:g})")
-    return effects
-
-
-def diagnose_subject(args: argparse.Namespace):
-    """``PatientInputs`` of ``--patient`` or ``--masks`` (None: the reference subject, written later)."""
-    from lumbarload.landmarks.errors import BadInputError
-    from lumbarload.pipeline.run import PatientInputs
-
-    given = [o for o, v in (("--ct", args.ct), ("--subregions", args.subregions), ("--record", args.record))
-             if v is not None]
-    if args.patient is not None:
-        if given:
-            raise BadInputError(", ".join(given), "given with --patient, which reads the CT, subregions and record "
-                                "from its folder", "give either --patient DIR or --masks MASKS [--ct CT ...]")
-        return patient_folder_inputs(args.patient)
-    if args.masks is None:
-        if given:
-            raise BadInputError(", ".join(given), "given without --masks", "give --masks as well, or --patient DIR")
-        return None
-    return PatientInputs(patient_id=args.masks.name.split(".")[0], ct=args.ct, masks=args.masks,
-                         subregions=args.subregions, record=args.record)
-
-
-#: Files a diagnose output folder may hold (an earlier report there is replaced as a whole).
-REPORT_FILES: tuple[str, ...] = ("gap_report.md", "gap_report.json", "residuals_vs_features.png", "effect_ranking.png",
-                                 "input")
-
-
-def check_report_folder(out: Path) -> None:
-    """Refuse an ``--out`` that cannot be written, or that holds anything but an earlier diagnose report (it is
-    replaced as a whole, so other files there would be lost)."""
-    from lumbarload.pipeline.run import OutputFolderError, check_output_folder
-
-    check_output_folder(out)
-    if out.is_dir():
-        other = sorted(p.name for p in out.iterdir() if p.name not in REPORT_FILES)
-        if other:
-            raise OutputFolderError(str(out), f"the folder holds files that are not a diagnose report "
-                                    f"({', '.join(other[:3])}{', ...' if len(other) > 3 else ''}); diagnose replaces "
-                                    "--out as a whole", "give a new or empty --out, or the folder of an earlier report")
-
-
 #: ``diagnose --absolute-idp``: which standing-normalised idp_MPa readings are compared in MPa as well
 #: (``diagnosis.model.with_absolute_idp``). Default all: on the bundled Wilke data the ratios alone attribute
 #: co-contraction at 4.6%, which puts the standing IDP at 1.98 MPa against the measured 0.5 (bench diagnosis_wilke).
 ABSOLUTE_IDP_CHOICES = ("all", "standing", "none")
-#: ``diagnose --model-uncertainty``: the residual covariance beyond the measurements' sd (``model_uncertainty_pool``).
+#: ``diagnose --model-uncertainty``: the residual covariance beyond the measurements' sd
+#: (``diagnosis.arguments.model_uncertainty_pool``).
 MODEL_UNCERTAINTY_CHOICES = ("full", "strengths", "none")
 
 
-def with_absolute_readings(m, which: str):
-    """``m`` with its standing-normalised IDP readings also compared in MPa (``ABSOLUTE_IDP_CHOICES``); unchanged
-    when it has none (or ``which`` is none, or the standing reading is missing for ``standing``). What
-    ``diagnose --absolute-idp`` does, and the three comparisons of ``python -m bench diagnosis_wilke``."""
-    from lumbarload.diagnosis.measurements import STANDING_CASE
-    from lumbarload.diagnosis.model import with_absolute_idp
-
-    t = m.table
-    idp = t[(t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")]
-    if which == "none" or idp.empty or (which == "standing" and not (idp["load_case"] == STANDING_CASE).any()):
-        return m
-    return with_absolute_idp(m, (STANDING_CASE,) if which == "standing" else None)
-
-
-def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int) -> tuple[dict, ...]:
-    """The ``--model-uncertainty`` pool of ``diagnose`` (``diagnosis.blindcheck.uncertainty_pool``); the pool
-    phantoms of ``full`` are built in a temporary folder that is removed afterwards."""
-    import tempfile
-
-    from lumbarload.diagnosis.blindcheck import UNCERTAINTY_SEED, uncertainty_pool
-
-    if kind == "none":
-        return ()
-    if kind == "strengths":
-        return uncertainty_pool(pm, cases, options, n=n, seed=UNCERTAINTY_SEED + seed)
-    with tempfile.TemporaryDirectory(prefix="lumbarload_uncertainty_") as work:
-        return uncertainty_pool(pm, cases, options, n=n, seed=UNCERTAINTY_SEED + seed, subjects_dir=Path(work))
-
-
-def describe_model_uncertainty(kind: str, n_draws: int) -> tuple[dict, str]:
-    """The ``--model-uncertainty`` a report carries: its JSON fields and the sentence of gap_report.md."""
-    from lumbarload.diagnosis.blindcheck import STRENGTH_SD
-
-    strengths = f"{n_draws} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)"
-    sentence = {"full": f"{strengths}, each with the CT-extraction error of one pool phantom", "strengths": strengths,
-                "none": "none (the measurements' sd only)"}[kind]
-    fields = {"kind": kind, "draws": n_draws, "strength_sd": STRENGTH_SD,
-              "extraction_error_phantoms": n_draws if kind == "full" else 0}
-    return fields, sentence
-
-
 def _diagnose(args: argparse.Namespace) -> int:
-    import shutil
-
+    # deferred: CLI start-up (the diagnosis modules load the model and solver stack)
+    from lumbarload.diagnosis.arguments import (
+        check_report_folder,
+        describe_model_uncertainty,
+        diagnose_effects,
+        diagnose_subject,
+        model_uncertainty_pool,
+        progress,
+    )
     from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL
     from lumbarload.diagnosis.diagnose import diagnose, write_report
     from lumbarload.diagnosis.measurements import (
@@ -260,7 +103,7 @@ def _diagnose(args: argparse.Namespace) -> int:
         check_activation_groups,
         read_measurements,
     )
-    from lumbarload.diagnosis.model import Variant, required_cases
+    from lumbarload.diagnosis.model import Variant, required_cases, with_absolute_readings
     from lumbarload.musclemodel.muscles import MAX_PLAUSIBLE_SIGMA_MAX_MPA
     from lumbarload.pipeline.mechanics import MAX_POSTURE_COMPLIANCE_DEG
     from lumbarload.pipeline.run import (
@@ -303,17 +146,17 @@ def _diagnose(args: argparse.Namespace) -> int:
         if inputs is None:
             inputs = write_reference_subject(tmp / "input", voxel_mm=args.voxel_mm)
         try:
-            pm = build_patient_model(inputs, options, timings={}, progress=_progress)
+            pm = build_patient_model(inputs, options, timings={}, progress=progress)
         except PatientFailure as exc:
             print(f"lumbarload diagnose: {inputs.patient_id} failed in stage {exc.stage}: {exc.error_class}: "
                   f"{exc.message}", file=sys.stderr)
             return exc.exit_code
         check_activation_groups(m, {mu.group for mu in pm.model.muscles})
         if args.model_uncertainty != "none":
-            _progress(f"model uncertainty ({args.model_uncertainty}): {n_draws} draws")
+            progress(f"model uncertainty ({args.model_uncertainty}): {n_draws} draws")
         pool = model_uncertainty_pool(pm, cases, options, args.model_uncertainty, n_draws, args.seed)
         d = diagnose(m, Variant(pm, cases, options), effects, pool_predictions=pool, n_bootstrap=args.bootstrap,
-                     seed=args.seed, progress=_progress)
+                     seed=args.seed, progress=progress)
         cmd = "lumbarload " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         uncertainty, said = describe_model_uncertainty(args.model_uncertainty, len(pool))
         files = write_report(d, tmp, command=cmd, figures=not args.no_figures, uncertainty=said,
@@ -329,24 +172,10 @@ def _diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
-def blindcheck_effects(spec: str) -> tuple:
-    """The effects of ``blindcheck --effects``: at least two distinct ones (a blind case may draw a pair)."""
-    from lumbarload.diagnosis.blindcheck import P_PAIR
-    from lumbarload.diagnosis.effects import select_effects
-    from lumbarload.landmarks.errors import BadInputError
-
-    effects = _unique(select_effects(spec))
-    if len(effects) < 2:
-        named = ", ".join(e.name for e in effects) or "none"
-        raise BadInputError("--effects", f"{len(effects)} effect{'' if len(effects) == 1 else 's'} ({named}): the blind check draws two effects together "
-                            f"in {P_PAIR:.0%} of its cases and needs at least two to draw from",
-                            "name two or more effects, or all")
-    return effects
-
-
 def _blindcheck(args: argparse.Namespace) -> int:
+    # deferred: CLI start-up (the diagnosis modules load the model and solver stack)
+    from lumbarload.diagnosis.arguments import blindcheck_effects, progress
     from lumbarload.diagnosis.blindcheck import BLIND_VOXEL_MM, run_blindcheck
-    from lumbarload.landmarks.errors import BadInputError
     from lumbarload.pipeline.run import check_output_folder
 
     for option, n in (("--cases", args.cases), ("--subjects", args.subjects)):
@@ -358,7 +187,7 @@ def _blindcheck(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     s = run_blindcheck(args.cases, args.seed, args.out, effects=effects, n_subjects=args.subjects,
                        voxel_mm=voxel_mm, mode=args.mode, case_set=args.case_set, cache_dir=args.out / "cache",
-                       progress=_progress)
+                       progress=progress)
     print(f"blindcheck: top1 {s['top1_accuracy']:.2f}, top2 {s['top2_accuracy']:.2f}, magnitude error "
           f"{s['magnitude_error_median']:.2f}, gap shrink {s['gap_shrink_median']:.2f} (noise taken out; raw RMSE "
           f"{s['gap_shrink_raw_median']:.2f}), false positives "

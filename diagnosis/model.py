@@ -413,3 +413,15 @@ def required_cases(m: Measurements, names: Sequence[str] | None = None):
     except LoadCaseError as exc:
         raise MeasurementError(m.origin, f"load case(s) not in the catalogue: {exc.problem}",
                                "name catalogue cases (`lumbarload loadcases`)") from None
+
+
+def with_absolute_readings(m, which: str):
+    """``m`` with its standing-normalised IDP readings also compared in MPa (``which``: all, standing or none, the
+    choices of ``diagnose --absolute-idp``); unchanged
+    when it has none (or ``which`` is none, or the standing reading is missing for ``standing``). What
+    ``diagnose --absolute-idp`` does, and the three comparisons of ``python -m bench diagnosis_wilke``."""
+    t = m.table
+    idp = t[(t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")]
+    if which == "none" or idp.empty or (which == "standing" and not (idp["load_case"] == STANDING_CASE).any()):
+        return m
+    return with_absolute_idp(m, (STANDING_CASE,) if which == "standing" else None)

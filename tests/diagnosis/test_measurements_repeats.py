@@ -5,14 +5,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lumbarload.diagnosis.commands import with_absolute_readings
 from lumbarload.diagnosis.measurements import (
     MeasurementError,
     bundled_measurements,
     read_measurements,
     validate_table,
 )
-from lumbarload.diagnosis.model import observations
+from lumbarload.diagnosis.model import observations, with_absolute_readings
 from tests.diagnosis.test_measurement_input import HEADER, _write
 from tests.diagnosis.test_measurements import _pm, _row
 
