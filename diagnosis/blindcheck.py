@@ -411,8 +411,8 @@ _CACHE_CHECK_EFFECTS: tuple[str, ...] = ("co_contraction", "intra_abdominal_pres
 
 def _cache_still_valid(cached: dict, base: Variant, effects) -> bool:
     """A cached side is reused only when the model still gives its predictions: the baseline and one non-neutral
-    grid point of each of ``_CACHE_CHECK_EFFECTS`` are recomputed and compared (another engineer may have changed
-    the model physics since the cache was written)."""
+    grid point of each of ``_CACHE_CHECK_EFFECTS`` are recomputed and compared (the model physics may differ from
+    the code that wrote the cache)."""
     if not _same_predictions(predict(base), cached["baseline"]):
         return False
     for e in effects:
