@@ -243,12 +243,23 @@ class UpperBodyMass(Effect):
         if float(value) == 1.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
         scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
-        f = float(value)
+        out = _with_segments(v, scaled, functools.partial(_mass_scaled, float(value)))
+        return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
-        def change(s):
-            return dataclasses.replace(s, mass_kg=s.mass_kg * f, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * f)
 
-        return dataclasses.replace(_with_segments(v, scaled, change), label=f"{v.label}+{self.name}={value:g}")
+def _mass_scaled(factor: float, s):
+    """Segment ``s`` with mass and inertia times ``factor`` (COM unchanged)."""
+    return dataclasses.replace(s, mass_kg=s.mass_kg * factor, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * factor)
+
+
+def _com_shifted(shift_mm, s):
+    """Segment ``s`` with its COM moved by ``shift_mm`` (CT world RAS, mm; mass unchanged)."""
+    return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
+
+
+def _segments_changed(ms, segments, change):
+    """Segment masses ``ms`` with ``change`` applied to the named ``segments``."""
+    return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
 
 
 def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) -> Variant:
@@ -258,11 +269,7 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     ``keep_neutral``: only the chain is rebuilt, the neutral standing joint angles stay those of ``v``."""
     pm = v.pm
     landmarks, model_masses = pm.model_landmarks, pm.model_masses
-
-    def apply_to(ms):
-        return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
-
-    masses = apply_to(model_masses)
+    masses = _segments_changed(model_masses, segments, change)
     if keep_neutral:
         model = _with_chain(pm.model, build_chain(landmarks, masses))
     else:
@@ -270,7 +277,7 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     if model_masses is pm.masses:
         new_pm = dataclasses.replace(pm, masses=masses, model=model)
     else:  # transitional spine: the model's masses live in extras, the patient's are changed alike
-        new_pm = dataclasses.replace(pm, masses=apply_to(pm.masses), model=model,
+        new_pm = dataclasses.replace(pm, masses=_segments_changed(pm.masses, segments, change), model=model,
                                      extras={**pm.extras, "model_masses": masses})
     return dataclasses.replace(v, pm=new_pm)
 
@@ -311,10 +318,7 @@ class UpperBodyCOMShift(Effect):
             raise DiagnosisError(self.name, f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
         shift_mm = float(value) * np.asarray(jf.frame.rotation, float)[:, 0]
 
-        def change(s):
-            return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
-
-        out = _with_segments(v, set(UPPER_BODY_SEGMENTS), change, keep_neutral=True)
+        out = _with_segments(v, set(UPPER_BODY_SEGMENTS), functools.partial(_com_shifted, shift_mm), keep_neutral=True)
         return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
 
@@ -595,64 +599,82 @@ class CurvedPathTransform:
         if self.fraction == 0.0:
             return model
         chain = model.chain
-        realign = chain.realignment
         posture = pose(chain, model.neutral, case)
         if all(abs(a) < 1e-9 for ang in posture.angles.spine_deg.values() for a in ang):
             return model
-        frames = []
-        for q in (model.neutral.q, posture.q):
-            data = chain.model.createData()
-            pin.forwardKinematics(chain.model, data, np.asarray(q, float))
-            frames.append(data)
-        d_neu, d_case = frames
-
-        def world(data, body, local):
-            m = data.oMi[chain.body_joint_id(body)]
-            return m.rotation @ local + m.translation
-
-        def local_of(body, ras_mm):
-            f = chain.body_frames_ref[body]
-            return f.rotation.T @ (realign.standing_m_from_ras_mm(ras_mm) - f.origin_m)
-
-        def line_point(data, a, b, body):
-            # point of the straight line a-b on the mid-plane of vertebra ``body`` (through its centre, normal
-            # to its superior axis) in the configuration of ``data``
-            lo, hi = chain.joint_id(_JOINT_BELOW[body]), chain.joint_id(_JOINT_ABOVE[body])
-            c = 0.5 * (data.oMi[lo].translation + data.oMi[hi].translation)
-            z = data.oMi[lo].rotation[:, 2]
-            t = float(np.clip(((c - a) @ z) / ((b - a) @ z), 0.02, 0.98))
-            return a + t * (b - a)
-
+        d_neu, d_case = _posed(chain, model.neutral.q), _posed(chain, posture.q)
         muscles = []
         changed = False
         for el in model.muscles:
-            if el.group not in ERECTOR_GROUPS or len(el.points) != 2:
-                muscles.append(el)
-                continue
-            p0, p1 = el.points
-            i0, i1 = _BODY_ORDER.index(p0.body), _BODY_ORDER.index(p1.body)
-            lo, hi = min(i0, i1), max(i0, i1)
-            between = [b for b in _BODY_ORDER[lo + 1:hi] if b in _JOINT_BELOW]
+            between = _vertebrae_crossed(el)
             if not between:
                 muscles.append(el)
                 continue
-            if i0 > i1:
-                between = between[::-1]
-            l0, l1 = local_of(p0.body, p0.position_mm), local_of(p1.body, p1.position_mm)
-            a_n, b_n = world(d_neu, p0.body, l0), world(d_neu, p1.body, l1)
-            a_c, b_c = world(d_case, p0.body, l0), world(d_case, p1.body, l1)
-            vias = []
-            for body in between:
-                m_n, m_c = d_neu.oMi[chain.body_joint_id(body)], d_case.oMi[chain.body_joint_id(body)]
-                fixed_local = m_n.rotation.T @ (line_point(d_neu, a_n, b_n, body) - m_n.translation)
-                fixed_case = m_c.rotation @ fixed_local + m_c.translation
-                target = (1.0 - self.fraction) * line_point(d_case, a_c, b_c, body) + self.fraction * fixed_case
-                local = m_c.rotation.T @ (target - m_c.translation)
-                f = chain.body_frames_ref[body]
-                vias.append(PathPoint(body, _ras_mm_from_standing_m(realign, f.origin_m + f.rotation @ local)))
+            p0, p1 = el.points
+            vias = _curved_via_points(chain, d_neu, d_case, p0, p1, between, self.fraction)
             muscles.append(dataclasses.replace(el, points=(p0, *vias, p1)))
             changed = True
         return _with_chain(model, chain, muscles) if changed else model
+
+
+def _posed(chain, q):
+    """Pinocchio data of ``chain`` after forward kinematics at ``q`` (joint placements in the standing world W, m)."""
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, np.asarray(q, float))
+    return data
+
+
+def _world_m(chain, data, body, local_m):
+    """Standing-world position (W, m) of the body-fixed point ``local_m`` of ``body`` in the configuration ``data``."""
+    m = data.oMi[chain.body_joint_id(body)]
+    return m.rotation @ local_m + m.translation
+
+
+def _body_local_m(chain, body, ras_mm):
+    """Coordinates (m) of the CT world point ``ras_mm`` in the reference frame of ``body``."""
+    f = chain.body_frames_ref[body]
+    return f.rotation.T @ (chain.realignment.standing_m_from_ras_mm(ras_mm) - f.origin_m)
+
+
+def _line_on_midplane_m(chain, data, a, b, body):
+    """Point (W, m) of the straight line a-b on the mid-plane of vertebra ``body`` (through its centre, normal to
+    its superior axis) in the configuration ``data``; kept within 2-98% of the way from a to b."""
+    lo, hi = chain.joint_id(_JOINT_BELOW[body]), chain.joint_id(_JOINT_ABOVE[body])
+    c = 0.5 * (data.oMi[lo].translation + data.oMi[hi].translation)
+    z = data.oMi[lo].rotation[:, 2]
+    t = float(np.clip(((c - a) @ z) / ((b - a) @ z), 0.02, 0.98))
+    return a + t * (b - a)
+
+
+def _vertebrae_crossed(el) -> list[str]:
+    """The vertebrae a two-point erector spinae fascicle (``ERECTOR_GROUPS``) passes, in order from its first
+    point; empty for any other element or a fascicle that crosses no vertebra."""
+    if el.group not in ERECTOR_GROUPS or len(el.points) != 2:
+        return []
+    p0, p1 = el.points
+    i0, i1 = _BODY_ORDER.index(p0.body), _BODY_ORDER.index(p1.body)
+    lo, hi = min(i0, i1), max(i0, i1)
+    between = [b for b in _BODY_ORDER[lo + 1:hi] if b in _JOINT_BELOW]
+    return between[::-1] if i0 > i1 else between
+
+
+def _curved_via_points(chain, d_neu, d_case, p0, p1, between, fraction) -> list:
+    """Via points (``PathPoint``, CT world RAS mm) of the fascicle p0-p1 on each vertebra of ``between``:
+    ``fraction`` of the way from the posed straight line (configuration ``d_case``) to the point where the
+    standing line (``d_neu``) crosses the vertebra's mid-plane, carried with the vertebra."""
+    l0, l1 = _body_local_m(chain, p0.body, p0.position_mm), _body_local_m(chain, p1.body, p1.position_mm)
+    a_n, b_n = _world_m(chain, d_neu, p0.body, l0), _world_m(chain, d_neu, p1.body, l1)
+    a_c, b_c = _world_m(chain, d_case, p0.body, l0), _world_m(chain, d_case, p1.body, l1)
+    vias = []
+    for body in between:
+        m_n, m_c = d_neu.oMi[chain.body_joint_id(body)], d_case.oMi[chain.body_joint_id(body)]
+        fixed_local = m_n.rotation.T @ (_line_on_midplane_m(chain, d_neu, a_n, b_n, body) - m_n.translation)
+        fixed_case = m_c.rotation @ fixed_local + m_c.translation
+        target = (1.0 - fraction) * _line_on_midplane_m(chain, d_case, a_c, b_c, body) + fraction * fixed_case
+        local = m_c.rotation.T @ (target - m_c.translation)
+        f = chain.body_frames_ref[body]
+        vias.append(PathPoint(body, _ras_mm_from_standing_m(chain.realignment, f.origin_m + f.rotation @ local)))
+    return vias
 
 
 @dataclass(frozen=True)
