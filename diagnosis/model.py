@@ -187,23 +187,25 @@ def disc_areas_mm2(pm) -> dict[str, float]:
     two endplates (one where the other lacks those landmarks, e.g. the sacrum). Levels without either are left out.
     The landmarks are those the model was built on (``PatientModel.model_landmarks``)."""
     lm = pm.model_landmarks
-
-    def ellipse(level: str, corners: tuple) -> float | None:
-        try:
-            a, p = (np.asarray(lm.position_mm(level, n), float) for n in corners)
-            left, right = (np.asarray(lm.position_mm(level, n), float) for n in (LandmarkName.BODY_LATERAL_LEFT, LandmarkName.BODY_LATERAL_RIGHT))
-        except KeyError:
-            return None
-        return math.pi / 4.0 * float(np.linalg.norm(a - p)) * float(np.linalg.norm(left - right))
-
     out = {}
     for jf in lm.joints:
         upper, _, lower = jf.name.partition("_")
-        areas = [x for x in (ellipse(upper, (LandmarkName.ANTERIOR_INFERIOR_CORNER, LandmarkName.POSTERIOR_INFERIOR_CORNER)),
-                             ellipse(lower, (LandmarkName.ANTERIOR_SUPERIOR_CORNER, LandmarkName.POSTERIOR_SUPERIOR_CORNER))) if x]
+        areas = [x for x in (_endplate_area_mm2(lm, upper, (LandmarkName.ANTERIOR_INFERIOR_CORNER, LandmarkName.POSTERIOR_INFERIOR_CORNER)),
+                             _endplate_area_mm2(lm, lower, (LandmarkName.ANTERIOR_SUPERIOR_CORNER, LandmarkName.POSTERIOR_SUPERIOR_CORNER))) if x]
         if areas:
             out[jf.name] = float(np.mean(areas))
     return out
+
+
+def _endplate_area_mm2(lm, level: str, corners: tuple) -> float | None:
+    """Ellipse area (mm2) pi/4 x depth x width of one endplate of ``level``: depth between its anterior and posterior
+    ``corners``, width between the body's lateral points (CT world geometry); None without those landmarks."""
+    try:
+        a, p = (np.asarray(lm.position_mm(level, n), float) for n in corners)
+        left, right = (np.asarray(lm.position_mm(level, n), float) for n in (LandmarkName.BODY_LATERAL_LEFT, LandmarkName.BODY_LATERAL_RIGHT))
+    except KeyError:
+        return None
+    return math.pi / 4.0 * float(np.linalg.norm(a - p)) * float(np.linalg.norm(left - right))
 
 
 def observations(m: Measurements, *, pm=None) -> Observations:
@@ -231,48 +233,16 @@ def observations(m: Measurements, *, pm=None) -> Observations:
     keep, vals, sds, keys, norm, study, scale, shared = [], [], [], [], [], [], [], []
     areas = None
     for pos, (i, r) in enumerate(t.iterrows()):
+        if r["normalisation"] != "absolute" and r["load_case"] == STANDING_CASE:
+            continue  # the normalisation reference itself (ratio 1 by construction)
+        if r["normalisation"] == "absolute" and r["quantity"] == "idp_MPa":
+            areas = _disc_areas_for_idp(m, r, pm) if areas is None else areas
+        v, s, n, k_scale, cols = _reading(m, r, areas)
         q = r["quantity"]
-        mq = q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]
-        cols: dict[tuple, float] = {}
-        k_scale = 1.0
-        if r["normalisation"] == "absolute":
-            if not (q in ABSOLUTE_OK or q.startswith(ACTIVATION_PREFIX)):
-                raise MeasurementError(m.origin, f"{q} cannot be compared in absolute units",
-                                       "normalise it to standing")
-            v, s, n = r["value"], r["sd"], False
-            if q == "idp_MPa":
-                if pm is None:
-                    raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and "
-                                           "no model was given for the disc area",
-                                           "pass the patient model (observations(m, pm=...)) or normalise it to standing")
-                areas = disc_areas_mm2(pm) if areas is None else areas
-                if r["level"] not in areas:
-                    raise MeasurementError(m.origin, f"absolute idp_MPa at {r['level']}: the model has no endplate "
-                                           "landmarks there for the disc area", "normalise it to standing")
-                k_scale = 1.0 / (IDP_FORCE_FACTOR * areas[r["level"]])
-                s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
-                cols[("idp_conversion", str(r["subject_id"]), r["level"])] = IDP_CONVERSION_SHARED_REL * abs(v)
-                if r["load_case"] == STANDING_CASE:
-                    cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = float(r["sd"])
-                    s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
-        else:
-            if r["load_case"] == STANDING_CASE:
-                continue  # the normalisation reference itself (ratio 1 by construction)
-            if q == "ratio_to_standing":
-                v, s = r["value"], r["sd"]
-            else:
-                sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
-                        & (t["load_case"] == STANDING_CASE)]
-                ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])
-                if ref == 0:
-                    raise MeasurementError(m.origin, f"standing {q} at {r['level']} is 0", "fix the standing row")
-                v, s = r["value"] / ref, r["sd"] / abs(ref)
-                cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = -v * ref_sd / abs(ref)
-            n = True
         keep.append(i)
         vals.append(float(v))
         sds.append(float(s))
-        keys.append((r["load_case"], r["level"], mq))
+        keys.append((r["load_case"], r["level"], q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]))
         norm.append(n)
         study.append((studies_all[pos], str(r["subject_id"])))
         scale.append(k_scale)
@@ -280,32 +250,13 @@ def observations(m: Measurements, *, pm=None) -> Observations:
     if not keep:
         raise MeasurementError(m.origin, "no row to compare (only standing rows of standing-normalised data)",
                                "add measurements of other load cases")
-
-    def total_rel_sd(k: int) -> float:
-        tot = math.sqrt(sds[k] ** 2 + sum(c * c for c in shared[k].values()))
-        return tot / max(abs(vals[k]), 1e-300)
-
-    best: dict[tuple, int] = {}
-    for k in range(len(keep)):
-        trial = (study[k][1], keys[k])
-        j = best.get(trial)
-        if j is None or (not norm[k], -total_rel_sd(k)) > (not norm[j], -total_rel_sd(j)):
-            best[trial] = k
-    chosen = sorted(best.values())
+    chosen = _one_per_trial(vals, sds, keys, norm, study, shared)
     dropped = []
     for k in sorted(set(range(len(keep))) - set(chosen)):
         dropped.append(f"{keys[k][0]} {keys[k][1]} {t.loc[keep[k], 'quantity']} of {study[k][1]} "
                        f"(second reading of the trial; source {t.loc[keep[k], 'source']})")
         log.info("measurement %s left out: %s", keep[k], dropped[-1])
-    # a standing reading's column counts only when some chosen ratio was formed with it
-    ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
-    groups: list[tuple] = []
-    for k in chosen:
-        for g in list(shared[k]):
-            if g[0] == "standing_reading" and not norm[k] and g not in ratio_groups:
-                sds[k] = math.hypot(sds[k], shared[k].pop(g))  # no ratio shares it: back on the diagonal
-            elif g not in groups:
-                groups.append(g)
+    groups = _shared_groups(chosen, sds, norm, shared)
     cols = np.zeros((len(chosen), len(groups)))
     for row, k in enumerate(chosen):
         for g, c in shared[k].items():
@@ -318,6 +269,85 @@ def observations(m: Measurements, *, pm=None) -> Observations:
                         anatomy=cols if groups else None, n_measurement_columns=len(groups),
                         model_scale=None if np.all(scales == 1.0) else scales,
                         disc_area_mm2=areas)
+
+
+def _disc_areas_for_idp(m: Measurements, r, pm) -> dict[str, float]:
+    """The model's disc areas (mm2, ``disc_areas_mm2``) for the absolute ``idp_MPa`` row ``r``; refused without a
+    model."""
+    if pm is None:
+        raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and "
+                               "no model was given for the disc area",
+                               "pass the patient model (observations(m, pm=...)) or normalise it to standing")
+    return disc_areas_mm2(pm)
+
+
+def _reading(m: Measurements, r, areas) -> tuple[float, float, bool, float, dict]:
+    """One measurement row in the comparison's normalisation: (value, sd, normalised, model scale, shared
+    covariance columns), as ``observations`` describes; ``areas``: disc areas (mm2) for an absolute IDP."""
+    t = m.table
+    q = r["quantity"]
+    cols: dict[tuple, float] = {}
+    k_scale = 1.0
+    if r["normalisation"] == "absolute":
+        if not (q in ABSOLUTE_OK or q.startswith(ACTIVATION_PREFIX)):
+            raise MeasurementError(m.origin, f"{q} cannot be compared in absolute units",
+                                   "normalise it to standing")
+        v, s, n = r["value"], r["sd"], False
+        if q == "idp_MPa":
+            if r["level"] not in areas:
+                raise MeasurementError(m.origin, f"absolute idp_MPa at {r['level']}: the model has no endplate "
+                                       "landmarks there for the disc area", "normalise it to standing")
+            k_scale = 1.0 / (IDP_FORCE_FACTOR * areas[r["level"]])
+            s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
+            cols[("idp_conversion", str(r["subject_id"]), r["level"])] = IDP_CONVERSION_SHARED_REL * abs(v)
+            if r["load_case"] == STANDING_CASE:
+                cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = float(r["sd"])
+                s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
+        return v, s, n, k_scale, cols
+    if q == "ratio_to_standing":
+        return r["value"], r["sd"], True, k_scale, cols
+    sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
+            & (t["load_case"] == STANDING_CASE)]
+    ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])
+    if ref == 0:
+        raise MeasurementError(m.origin, f"standing {q} at {r['level']} is 0", "fix the standing row")
+    v, s = r["value"] / ref, r["sd"] / abs(ref)
+    cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = -v * ref_sd / abs(ref)
+    return v, s, True, k_scale, cols
+
+
+def _total_rel_sd(sd: float, value: float, cols: dict) -> float:
+    """A reading's sd with its shared parts, relative to its value."""
+    tot = math.sqrt(sd ** 2 + sum(c * c for c in cols.values()))
+    return tot / max(abs(value), 1e-300)
+
+
+def _one_per_trial(vals, sds, keys, norm, study, shared) -> list[int]:
+    """Indices of the readings compared, one per trial (subject, load case, level, model quantity): an absolute
+    reading before a normalised one, else the smallest relative sd with its shared parts; in reading order."""
+    best: dict[tuple, int] = {}
+    for k in range(len(vals)):
+        trial = (study[k][1], keys[k])
+        j = best.get(trial)
+        if j is None or ((not norm[k], -_total_rel_sd(sds[k], vals[k], shared[k]))
+                         > (not norm[j], -_total_rel_sd(sds[j], vals[j], shared[j]))):
+            best[trial] = k
+    return sorted(best.values())
+
+
+def _shared_groups(chosen, sds, norm, shared) -> list[tuple]:
+    """The shared covariance columns of the chosen readings, in first-use order. A standing reading's column
+    counts only when some chosen ratio was formed with it; otherwise its sd goes back on the diagonal of the
+    absolute reading (``sds`` and ``shared`` are updated in place)."""
+    ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
+    groups: list[tuple] = []
+    for k in chosen:
+        for g in list(shared[k]):
+            if g[0] == "standing_reading" and not norm[k] and g not in ratio_groups:
+                sds[k] = math.hypot(sds[k], shared[k].pop(g))  # no ratio shares it: back on the diagonal
+            elif g not in groups:
+                groups.append(g)
+    return groups
 
 
 def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_CASE,)) -> Measurements:
