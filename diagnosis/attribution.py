@@ -317,6 +317,11 @@ class _Model:
         others = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)])
         return others[None, :] + self.delta[e] - self.delta_at(e, self.surfaces[e].effect.neutral)[None, :]
 
+    def _objective_along(self, t: float, e: int, rest: NDArray, obs: Observations, penalty: NDArray, rows: NDArray,
+                         w: NDArray) -> float:
+        """Generalised sum z^2 with effect ``e`` at magnitude ``t`` and the others' contribution ``rest``."""
+        return float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
+
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[float], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
         values = self.neutral_values()
@@ -336,10 +341,8 @@ class _Model:
                 neutral_delta = self.delta_at(e, self.surfaces[e].effect.neutral)
                 rest = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)]) - neutral_delta
 
-                def f(t, e=e, rest=rest):
-                    return float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
-
-                res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6 * (d[-1] - d[0])})
+                res = minimize_scalar(self._objective_along, bounds=(lo, hi), args=(e, rest, obs, penalty, rows, w),
+                                      method="bounded", options={"xatol": 1e-6 * (d[-1] - d[0])})
                 if np.isfinite(res.fun) and res.fun < best:
                     values[e], best = float(res.x), float(res.fun)
         return values, best

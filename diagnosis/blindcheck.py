@@ -551,17 +551,8 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     for k in (subjects if mode == "patient" else subjects[:1]):
         sides[k] = diagnosis_side(mode, k, sdir, cases=cases, options=options, effects=effects, n_pool=n_anatomy,
                                   voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
-
-    def side_of(k: int) -> DiagnosisSide:
-        return sides[k] if mode == "patient" else sides[subjects[0]]
-
-    gen = {}
-    for k in subjects:
-        if mode == "patient":
-            ct_pm = side_of(k).base.pm
-            gen[k] = Variant(build_truth_subject(k, sdir, voxel_mm=voxel_mm, options=options, ct_pm=ct_pm), cases, options)
-        else:
-            gen[k] = Variant(build_subject(k, sdir, voxel_mm=voxel_mm, options=options), cases, options)
+    side_of = {k: sides[k] if mode == "patient" else sides[subjects[0]] for k in subjects}
+    gen = _generating_variants(mode, subjects, side_of, sdir, cases, options, voxel_mm)
     gen_pred = {k: predict(v) for k, v in gen.items()}
     if progress is not None:
         progress(f"[blindcheck] {mode} mode: {len(sides)} diagnosis side(s), {len(subjects)} subjects; {len(effects)} effects")
@@ -570,54 +561,20 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_cases):
-        u = rng.uniform()
-        k = subjects[int(rng.integers(0, len(subjects)))]
-        if u < P_NONE:
-            chosen = []
-        elif u < P_NONE + P_PAIR:
-            chosen = list(rng.choice(len(effects), 2, replace=False))
-        else:
-            chosen = [int(rng.integers(0, len(effects)))]
-        truth = []
-        v = gen[k]
-        for j in chosen:
-            e = effects[j]
-            lo, hi = e.literature_range
-            m = float(rng.choice([g for g in e.grid if g != e.neutral])) if e.discrete else float(rng.uniform(lo, hi))
-            truth.append({"effect": e.name, "magnitude": m})
-            v = e.apply(v, m)
+        k, chosen = _draw_case(rng, subjects, len(effects))
+        truth, v = _hidden_effects(rng, [effects[j] for j in chosen], gen[k])
         pred = gen_pred[k] if not chosen else predict(v)
         try:
             meas = synthetic_measurements(pred, cases, NOISE_REL, rng, f"blind_{i:04d}")
         except MeasurementError:  # the subject cannot stand with this effect: no data to diagnose
-            rows.append({"case": i, "subject": k, "true_effects": "+".join(t["effect"] for t in truth) or "none",
-                         "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth), "predicted": "unsolvable",
-                         "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
-                         "gap_shrink": math.nan, "gap_shrink_raw": math.nan})
+            rows.append(_unsolvable_row(i, k, truth))
             continue
         write_measurements(meas, out / "measurements" / f"case_{i:04d}.csv", header=f"blind case {i} ({mode} mode)")
         sealed = out / "sealed" / f"case_{i:04d}.json"
         write_text_atomic(sealed, json.dumps({"subject": k, "effects": truth}) + "\n")
-        del truth  # the diagnosis below sees only ``meas`` and its own model
-        side = side_of(k)
-        d = diagnose(meas, side.base, effects, surfaces=side.surfaces, baseline=side.baseline,
-                     pool_predictions=side.pool_predictions, n_bootstrap=n_bootstrap, seed=seed + i, verify=False)
-        truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
-        obs = observations(meas)
-        ref_vec_i = prediction_vector(side.baseline, obs)
-        obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
-        expected = expected_signal(side.surfaces, truth, ref_vec_i, obs_u) if truth else (0.0, ref_vec_i)
-        extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u, expected=expected)
-        extra["n_observations"] = len(obs)
-        if len(truth) == 2:
-            sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
-            extra["pair_signals_chi2"] = "+".join(f"{x:.4g}" for x in sig)
-            extra["pair_both_detectable"] = bool(min(sig) >= DETECT_CHI2)
-        row = _score(i, k, truth, d, effects, thresholds, extra)
-        row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
-                                                      prediction_vector(gen_pred[k], obs)) if chosen else math.nan
-        row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), expected[1]))
-        rows.append(row)
+        del truth  # the diagnosis sees only ``meas`` and its own model; the scoring unseals the file
+        rows.append(_diagnosed_row(i, k, meas, sealed, side_of[k], effects, thresholds, n_bootstrap=n_bootstrap,
+                                   seed=seed, pred=pred, gen_pred=gen_pred[k] if chosen else None))
         if (i + 1) % CHECKPOINT_CASES == 0:
             _write_rows(rows, out / "cases.partial.csv")
             if progress is not None:
@@ -630,7 +587,83 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
                     "subjects": subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
                     "noise_rel": NOISE_REL, "strength_sd": STRENGTH_SD,
                     "load_cases": [c.name for c in cases], "levels": list(BLIND_LEVELS)})
+    _write_results(out, rows, summary, effects)
+    return summary
 
+
+def _generating_variants(mode: str, subjects, side_of, sdir: Path, cases, options, voxel_mm: float) -> dict:
+    """Per subject the model the blind measurements come from: its ground-truth model (``patient`` mode, reusing
+    the images of its diagnosis side's CT-built model) or its CT-built model (``reference`` mode)."""
+    gen = {}
+    for k in subjects:
+        if mode == "patient":
+            ct_pm = side_of[k].base.pm
+            gen[k] = Variant(build_truth_subject(k, sdir, voxel_mm=voxel_mm, options=options, ct_pm=ct_pm), cases, options)
+        else:
+            gen[k] = Variant(build_subject(k, sdir, voxel_mm=voxel_mm, options=options), cases, options)
+    return gen
+
+
+def _draw_case(rng, subjects, n_effects: int) -> tuple[int, list]:
+    """A blind case's subject and hidden effects (indices): none with ``P_NONE``, a pair with ``P_PAIR``, else one."""
+    u = rng.uniform()
+    k = subjects[int(rng.integers(0, len(subjects)))]
+    if u < P_NONE:
+        chosen = []
+    elif u < P_NONE + P_PAIR:
+        chosen = list(rng.choice(n_effects, 2, replace=False))
+    else:
+        chosen = [int(rng.integers(0, n_effects))]
+    return k, chosen
+
+
+def _hidden_effects(rng, hidden, v: Variant) -> tuple[list[dict], Variant]:
+    """Magnitudes of the ``hidden`` effects (uniform over the literature range; discrete: a non-neutral grid
+    value) and ``v`` with them applied; the truth as ``[{"effect", "magnitude"}]``."""
+    truth = []
+    for e in hidden:
+        lo, hi = e.literature_range
+        m = float(rng.choice([g for g in e.grid if g != e.neutral])) if e.discrete else float(rng.uniform(lo, hi))
+        truth.append({"effect": e.name, "magnitude": m})
+        v = e.apply(v, m)
+    return truth, v
+
+
+def _unsolvable_row(i: int, k: int, truth) -> dict:
+    """The cases.csv row of a blind case whose generating model cannot carry its load cases (no data)."""
+    return {"case": i, "subject": k, "true_effects": "+".join(t["effect"] for t in truth) or "none",
+            "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth), "predicted": "unsolvable",
+            "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
+            "gap_shrink": math.nan, "gap_shrink_raw": math.nan}
+
+
+def _diagnosed_row(i: int, k: int, meas, sealed: Path, side: DiagnosisSide, effects, thresholds, *, n_bootstrap: int,
+                   seed: int, pred, gen_pred) -> dict:
+    """Diagnose blind case ``i`` on ``side`` from its measurements alone, then unseal its truth and score it (the
+    cases.csv row). ``pred``: the generating model's predictions with the hidden effects; ``gen_pred``: without
+    them (None for a no-effect case)."""
+    d = diagnose(meas, side.base, effects, surfaces=side.surfaces, baseline=side.baseline,
+                 pool_predictions=side.pool_predictions, n_bootstrap=n_bootstrap, seed=seed + i, verify=False)
+    truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
+    obs = observations(meas)
+    ref_vec_i = prediction_vector(side.baseline, obs)
+    obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
+    expected = expected_signal(side.surfaces, truth, ref_vec_i, obs_u) if truth else (0.0, ref_vec_i)
+    extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u, expected=expected)
+    extra["n_observations"] = len(obs)
+    if len(truth) == 2:
+        sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
+        extra["pair_signals_chi2"] = "+".join(f"{x:.4g}" for x in sig)
+        extra["pair_both_detectable"] = bool(min(sig) >= DETECT_CHI2)
+    row = _score(i, k, truth, d, effects, thresholds, extra)
+    row["effect_gap_closed"] = (_effect_gap_closed(d, obs, ref_vec_i, prediction_vector(gen_pred, obs))
+                                if gen_pred is not None else math.nan)
+    row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), expected[1]))
+    return row
+
+
+def _write_results(out: Path, rows, summary: dict, effects) -> None:
+    """cases.csv, summary.json, summary.md and the confusion matrix (csv, png) of a blind check."""
     table = pd.DataFrame(rows)
     write_text_atomic(out / "cases.csv", table.to_csv(index=False))
     # strict JSON: a detection limit never reached within the literature range (inf in summary.md) and an undefined
@@ -638,7 +671,6 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     write_text_atomic(out / "summary.json", strict_json(summary))
     write_text_atomic(out / "summary.md", format_summary(summary))
     _write_confusion(table, effects, out)
-    return summary
 
 
 #: The rows so far are written to cases.partial.csv every this many cases (a long run can be scored while it runs).
@@ -677,14 +709,17 @@ def noise_free_shrinks(d, obs, ref_vec, clean_vec, oracle_vec) -> dict:
     before = (ref_vec - clean_vec) / scale
     ok = np.isfinite(before)
     rmse_before = float(np.sqrt(np.mean(before[ok] ** 2))) if ok.any() else math.nan
-
-    def shrink(vec) -> float:
-        r = np.where(np.isfinite(vec), (vec - clean_vec) / scale, before)
-        return 1.0 - float(np.sqrt(np.mean(r[ok] ** 2))) / rmse_before if rmse_before > 0 else math.nan
-
     held = d.combination[-1].heldout_prediction if d.combination else None
-    return {"gap_shrink_noise_free": shrink(held) if held is not None else 0.0,
-            "oracle_max_shrink_noise_free": shrink(oracle_vec)}
+    return {"gap_shrink_noise_free": (_shrink_to_clean(held, clean_vec, scale, before, ok, rmse_before)
+                                      if held is not None else 0.0),
+            "oracle_max_shrink_noise_free": _shrink_to_clean(oracle_vec, clean_vec, scale, before, ok, rmse_before)}
+
+
+def _shrink_to_clean(vec, clean_vec, scale, before, ok, rmse_before: float) -> float:
+    """1 - RMSE(``vec`` - clean) / ``rmse_before`` over the rows ``ok`` (residuals over ``scale``; a row ``vec``
+    leaves unsolved keeps its residual ``before``)."""
+    r = np.where(np.isfinite(vec), (vec - clean_vec) / scale, before)
+    return 1.0 - float(np.sqrt(np.mean(r[ok] ** 2))) / rmse_before if rmse_before > 0 else math.nan
 
 
 def truth_scores(surfaces, truth, ref_vec, obs, expected: tuple[float, NDArray] | None = None) -> dict:
@@ -802,12 +837,14 @@ def _mean_of(rows, key: str) -> float:
     return _rate(rows, lambda r: r[key])
 
 
+def _finite_median(x) -> float:
+    """Median of the finite values of ``x`` (NaN when there are none)."""
+    x = [v for v in x if np.isfinite(v)]
+    return float(np.median(x)) if x else math.nan
+
+
 def summarise(rows, effects, thresholds) -> dict:
     """The summary numbers of the blind check (see the module docstring)."""
-    def med(x):
-        x = [v for v in x if np.isfinite(v)]
-        return float(np.median(x)) if x else math.nan
-
     unsolvable = [r for r in rows if r["predicted"] == "unsolvable"]
     rows = [r for r in rows if r["predicted"] != "unsolvable"]
     singles = [r for r in rows if "+" not in r["true_effects"] and r["true_effects"] != "none"]
@@ -833,29 +870,29 @@ def summarise(rows, effects, thresholds) -> dict:
         per.append({"effect": e.name, "detectability_threshold": thresholds[e.name], "n_single": len(allr),
                     "n_above_threshold": len(rs), "top1_accuracy": float(np.mean([r["top1"] for r in rs])) if rs else math.nan,
                     "top2_accuracy": float(np.mean([r["top2"] for r in rs])) if rs else math.nan,
-                    "magnitude_error_median": med([r["magnitude_error"] for r in rs]),
-                    "gap_shrink_median": med([r["gap_shrink"] for r in rs]),
-                    "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in rs]),
-                    "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in rs]),
-                    "oracle_max_shrink_median": med([r.get("oracle_max_shrink", math.nan) for r in rs]),
-                    "gap_shrink_relative_to_oracle_median": med([r.get("oracle_relative_shrink", math.nan) for r in rs]),
-                    "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in rs])})
+                    "magnitude_error_median": _finite_median([r["magnitude_error"] for r in rs]),
+                    "gap_shrink_median": _finite_median([r["gap_shrink"] for r in rs]),
+                    "gap_shrink_noise_free_median": _finite_median([r.get("gap_shrink_noise_free", math.nan) for r in rs]),
+                    "gap_shrink_raw_median": _finite_median([r.get("gap_shrink_raw", math.nan) for r in rs]),
+                    "oracle_max_shrink_median": _finite_median([r.get("oracle_max_shrink", math.nan) for r in rs]),
+                    "gap_shrink_relative_to_oracle_median": _finite_median([r.get("oracle_relative_shrink", math.nan) for r in rs]),
+                    "effect_gap_closed_median": _finite_median([r.get("effect_gap_closed", math.nan) for r in rs])})
     return {
         "top1_accuracy": float(np.mean([r["top1"] for r in above])) if above else math.nan,
         "top2_accuracy": float(np.mean([r["top2"] for r in above])) if above else math.nan,
-        "magnitude_error_median": med([r["magnitude_error"] for r in above]),
-        "magnitude_error_true_fit_median": med([r.get("magnitude_error_true_fit", math.nan) for r in above]),
-        "gap_shrink_median": med([r["gap_shrink"] for r in above]),
+        "magnitude_error_median": _finite_median([r["magnitude_error"] for r in above]),
+        "magnitude_error_true_fit_median": _finite_median([r.get("magnitude_error_true_fit", math.nan) for r in above]),
+        "gap_shrink_median": _finite_median([r["gap_shrink"] for r in above]),
         "n_baseline_within_noise": int(sum(_truthy(r.get("baseline_within_noise", False)) for r in above)),
-        "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in above]),
+        "gap_shrink_raw_median": _finite_median([r.get("gap_shrink_raw", math.nan) for r in above]),
         # what the headline would be had the stated sd been NOISE_SD_SENSITIVITY smaller / larger than the true noise
-        "gap_shrink_sd_smaller_median": med([r.get("gap_shrink_sd_smaller", math.nan) for r in above]),
-        "gap_shrink_sd_larger_median": med([r.get("gap_shrink_sd_larger", math.nan) for r in above]),
+        "gap_shrink_sd_smaller_median": _finite_median([r.get("gap_shrink_sd_smaller", math.nan) for r in above]),
+        "gap_shrink_sd_larger_median": _finite_median([r.get("gap_shrink_sd_larger", math.nan) for r in above]),
         # per case, the noise-removed shrink minus the noise-free one: the check that taking the noise out is unbiased
-        "gap_shrink_minus_noise_free_median": med([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),
-        "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
-        "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in above]),
-        "oracle_max_shrink_noise_free_median": med([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
+        "gap_shrink_minus_noise_free_median": _finite_median([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),
+        "effect_gap_closed_median": _finite_median([r.get("effect_gap_closed", math.nan) for r in above]),
+        "gap_shrink_noise_free_median": _finite_median([r.get("gap_shrink_noise_free", math.nan) for r in above]),
+        "oracle_max_shrink_noise_free_median": _finite_median([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
         # calibration of the verdict (diagnosis.attribution.Adequacy, alpha ADEQUACY_ALPHA): with a right covariance
         # about alpha of the no-effect baselines and of the identified cases' combinations are judged inadequate
         "none_baseline_inadequate_rate": _rate([r for r in nones if np.isfinite(r.get("baseline_p", math.nan))],
@@ -876,10 +913,10 @@ def summarise(rows, effects, thresholds) -> dict:
         "detect_chi2": DETECT_CHI2, "decision_chi2": DECISION_CHI2,
         "top1_accuracy_at_decision_threshold": _mean_of(decided, "top1"),
         "n_at_decision_threshold": len(decided),
-        "noise_floor_max_shrink_median": med([r.get("noise_floor_max_shrink", math.nan) for r in above]),
-        "oracle_max_shrink_median": med([r.get("oracle_max_shrink", math.nan) for r in above]),
-        "gap_shrink_relative_to_noise_floor_median": med([r.get("noise_floor_relative_shrink", math.nan) for r in above]),
-        "gap_shrink_relative_to_oracle_median": med([r.get("oracle_relative_shrink", math.nan) for r in above]),
+        "noise_floor_max_shrink_median": _finite_median([r.get("noise_floor_max_shrink", math.nan) for r in above]),
+        "oracle_max_shrink_median": _finite_median([r.get("oracle_max_shrink", math.nan) for r in above]),
+        "gap_shrink_relative_to_noise_floor_median": _finite_median([r.get("noise_floor_relative_shrink", math.nan) for r in above]),
+        "gap_shrink_relative_to_oracle_median": _finite_median([r.get("oracle_relative_shrink", math.nan) for r in above]),
         "top1_by_signal_band": bands,
         "confusion_above_threshold": confusion,
         "per_effect": per,
