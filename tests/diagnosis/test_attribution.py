@@ -234,7 +234,7 @@ def test_second_effect_joins_on_generalised_evidence_not_on_rmse():
     steps = greedy_combination(surf, obs, np.ones(8), ranking, n_bootstrap=10)
     assert [s.names for s in steps] == [("a",), ("a", "b")]
     first, pair = steps
-    # the RMSE gain alone (session 2's 10% rule) would have refused it
+    # a rule on the held-out RMSE gain alone (10%) would refuse it
     assert pair.heldout_rmse_after_pct > 0.9 * first.heldout_rmse_after_pct
     from lumbarload.diagnosis.attribution import residual_scale_factor
 

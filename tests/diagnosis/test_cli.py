@@ -193,7 +193,7 @@ def test_out_holding_other_files_is_refused_and_left_alone(tmp_path, capsys):
 
 
 def test_invalid_diagnosis_replaces_the_report_and_no_figures_leaves_no_stale_png(tmp_path, capsys):
-    """The bundled Wilke data at 1 MPa: INVALID (3 of its 5 cases unsolved: standing, now compared in MPa, and the
+    """The bundled Wilke data at 1 MPa: INVALID (3 of its 5 cases unsolved: standing, compared in MPa as well, and the
     20 kg at 20 cm case are solved), report written, exit 2; the figures of an earlier report in --out are gone after
     a --no-figures run."""
     out = tmp_path / "o"

@@ -1,7 +1,7 @@
 """The blind check's measurement tables (ratio_to_standing rows with their own sd, absolute activation rows) are
-compared exactly as before the standing-error covariance and the absolute IDP were added: same observation vectors,
-no measurement covariance columns, no model scale, and the same fit to the last digit (numbers recorded with the
-observations() of commit ab14663, before the change)."""
+compared as they are: the observation vectors are the rows themselves, with no measurement covariance columns and no
+model scale (the standing-error covariance and the absolute IDP do not touch them), and the fit is pinned to the
+last digit."""
 
 import types
 
@@ -27,7 +27,7 @@ def _pred(theta: float, shift: float = 0.0) -> dict:
     return out
 
 
-def test_blind_check_tables_give_the_same_observations_and_fits_as_before():
+def test_blind_check_tables_are_compared_row_for_row_and_fit_to_a_pinned_magnitude():
     cases = [types.SimpleNamespace(name=n) for n in NAMES]
     m = synthetic_measurements(_pred(0.6), cases, NOISE_REL, np.random.default_rng(4), "blind_0001")
     obs = observations(m)
@@ -40,13 +40,13 @@ def test_blind_check_tables_give_the_same_observations_and_fits_as_before():
     np.testing.assert_array_equal(obs.measurement_sd, obs.sd)
     base = prediction_vector(_pred(0.0), obs)
     pool = [prediction_vector(_pred(0.0, s), obs) for s in (-20.0, 15.0, 30.0)]
-    # the pool's own covariance as before (its independent diagonal part, added later, is tested in test_attribution)
+    # the pool's own covariance only (its independent diagonal part is tested in test_attribution)
     obs_u = with_anatomy(obs, base, pool, independent=0.0)
     np.testing.assert_array_equal(obs_u.anatomy, np.stack([p - base for p in pool], axis=1) / np.sqrt(3))
     eff = Effect(name="pin", parameter="theta", neutral=0.0, literature_range=(0.0, 1.0), grid=(0.0, 0.5, 1.0, 1.5))
     surf = ResponseSurface(eff, np.array(eff.grid), tuple(_pred(g) for g in eff.grid))
     fit = fit_effects([surf], obs_u, base, n_bootstrap=5, seed=1)
-    # recorded with the previous observations()/with_anatomy() on the same inputs
+    # pinned value of this fit on these inputs
     assert fit.magnitude[0] == pytest.approx(0.464541392956671, rel=1e-12)
     assert fit.chi2_fit == pytest.approx(31.87481566678091, rel=1e-12)
     assert fit.heldout_rmse_after_pct == pytest.approx(3.580171055404298, rel=1e-12)
