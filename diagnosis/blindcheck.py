@@ -1041,6 +1041,7 @@ def _write_confusion(table, effects, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: pyplot is imported once the non-interactive backend is chosen
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 6))

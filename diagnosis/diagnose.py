@@ -393,6 +393,7 @@ def plot_ranking(d: Diagnosis, path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: pyplot is imported once the non-interactive backend is chosen
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4))

@@ -159,6 +159,7 @@ def plot_features(loc: Localisation, path) -> object:
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: pyplot is imported once the non-interactive backend is chosen
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 4, figsize=(14, 6.5))
