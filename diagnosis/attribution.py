@@ -400,14 +400,54 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     chi2_base = float(_objective(base_vec[None], obs, penalty, all_rows)[0])
     idx, chi2 = model.fit(obs, all_rows, penalty)
     mags = model.values(idx)
-    # flat objective: for each effect the range of the 1-D objective with the others at their fit
-    flat = []
-    for e in range(len(surfaces)):
-        obj = _objective(model.profile(e, idx), obs, penalty, all_rows)
-        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
-    # held-out: leave one load case out
+    flat = _flat_effects(model, idx, obs, penalty)
     cases = np.array(obs.case)
     before = _rel(base_vec, obs)
+    after, held_pred, held_mags, unsolved = _leave_one_case_out(model, obs, penalty, base_vec)
+    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
+    after = np.where(np.isfinite(after), after, before)
+    w_all = _weights(obs, all_rows)
+    r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
+    r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
+    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
+    change = model.predict(idx) - base_vec
+    change = np.where(np.isfinite(change), change, 0.0)
+    signal = float(change @ w_all @ change)
+    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
+    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
+    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
+    study_rmse, study_maxdev = _leave_one_study_out(model, obs, penalty, before)
+    ci, sd = _bootstrap_magnitudes(model, obs, penalty, mags, n_bootstrap, seed)
+    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
+    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
+    return EffectFit(
+        names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
+        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
+        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
+        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
+        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
+        study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
+        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
+        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
+    )
+
+
+def _flat_effects(model: _Model, idx, obs: Observations, penalty: NDArray) -> list[bool]:
+    """Per effect whether its 1-D objective (the others at their fit ``idx``) varies by less than ``FLAT_CHI2``."""
+    all_rows = np.arange(len(obs))
+    flat = []
+    for e in range(len(model.surfaces)):
+        obj = _objective(model.profile(e, idx), obs, penalty, all_rows)
+        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
+    return flat
+
+
+def _leave_one_case_out(model: _Model, obs: Observations, penalty: NDArray, base_vec: NDArray):
+    """Fit without each load case and predict it: per observation the held-out relative residual (percent; NaN
+    where unsolved) and prediction, the held-out magnitudes per case, and how many observations the baseline
+    solves that a held-out fit leaves unsolved."""
+    n = len(obs)
+    cases = np.array(obs.case)
     after = np.full(n, np.nan)
     held_pred = np.full(n, np.nan)
     held_mags = {}
@@ -423,29 +463,28 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         unsolved += int(np.sum(test & ~np.isfinite(p) & np.isfinite(base_vec)))
         held_pred[test] = p[test]
         held_mags[str(c)] = model.values(k)
-    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
-    after = np.where(np.isfinite(after), after, before)
-    w_all = _weights(obs, all_rows)
-    r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
-    r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
-    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
-    change = model.predict(idx) - base_vec
-    change = np.where(np.isfinite(change), change, 0.0)
-    signal = float(change @ w_all @ change)
-    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
-    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
-    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
+    return after, held_pred, held_mags, unsolved
+
+
+def _leave_one_study_out(model: _Model, obs: Observations, penalty: NDArray, before: NDArray) -> tuple[float, float]:
+    """RMSE and maximal |residual| (percent) of leave-one-study-out predictions (a study's rows the fit leaves
+    unsolved keep their baseline residual ``before``); NaN with a single study."""
+    if len(set(obs.study)) <= 1:
+        return math.nan, math.nan
     studies = np.array(obs.study)
-    study_rmse = study_maxdev = math.nan
-    if len(set(obs.study)) > 1:
-        after_s = np.full(n, np.nan)
-        for s in dict.fromkeys(obs.study):
-            test = studies == s
-            k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
-            after_s[test] = _rel(model.predict(k), obs)[test]
-        study_rmse = _rmse(np.where(np.isfinite(after_s), after_s, before))
-        study_maxdev = _maxabs(np.where(np.isfinite(after_s), after_s, before))
-    # bootstrap over observations
+    after_s = np.full(len(obs), np.nan)
+    for s in dict.fromkeys(obs.study):
+        test = studies == s
+        k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
+        after_s[test] = _rel(model.predict(k), obs)[test]
+    return (_rmse(np.where(np.isfinite(after_s), after_s, before)),
+            _maxabs(np.where(np.isfinite(after_s), after_s, before)))
+
+
+def _bootstrap_magnitudes(model: _Model, obs: Observations, penalty: NDArray, mags, n_bootstrap: int, seed: int):
+    """68% intervals (16th-84th percentile) and sd of the fitted magnitudes over ``n_bootstrap`` resamples of the
+    observations (seeded); without resamples the fit ``mags`` itself."""
+    n = len(obs)
     rng = np.random.default_rng(seed)
     boot = []
     for _ in range(n_bootstrap):
@@ -453,20 +492,10 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         k, _ = model.fit(obs, rows, penalty)
         boot.append(model.values(k))
     boot = np.array(boot) if boot else np.array(mags)[None]
-    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(len(surfaces)))
-    sd = tuple(float(np.std(boot[:, e])) for e in range(len(surfaces)))
-    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
-    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
-    return EffectFit(
-        names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
-        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
-        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
-        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
-        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
-        study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
-        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
-        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
-    )
+    n_effects = len(model.surfaces)
+    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(n_effects))
+    sd = tuple(float(np.std(boot[:, e])) for e in range(n_effects))
+    return ci, sd
 
 
 def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) -> list[tuple[str, str, float]]:
