@@ -111,7 +111,7 @@ def _dense(grid: NDArray, discrete: bool) -> NDArray:
     return grid.copy() if discrete else np.union1d(np.linspace(grid[0], grid[-1], FIT_POINTS), grid)
 
 
-def _interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
+def interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
     """Linear interpolation of each column of ``mat`` (n_grid, n) at ``thetas`` (t,) -> (t, n)."""
     idx = np.clip(np.searchsorted(grid, thetas, side="right") - 1, 0, len(grid) - 2)
     w = ((thetas - grid[idx]) / (grid[idx + 1] - grid[idx]))[:, None]
@@ -128,7 +128,7 @@ _WEIGHTS_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _WEIGHTS_MAX = 512
 
 
-def _weights(obs: Observations, rows: NDArray) -> NDArray:
+def residual_weights(obs: Observations, rows: NDArray) -> NDArray:
     """Inverse residual covariance of ``rows``: diag(sd^2) (+ anatomy @ anatomy.T when given); read-only."""
     rows = np.asarray(rows)
     per = _WEIGHTS_CACHE.setdefault(obs, {})
@@ -157,7 +157,7 @@ def unsolved_penalty(base_vec: NDArray, obs: Observations) -> NDArray:
 
 def _objective(pred: NDArray, obs: Observations, penalty: NDArray, rows: NDArray, w: NDArray | None = None) -> NDArray:
     """Generalised sum z^2 over ``rows`` for each prediction row (t, n), plus ``penalty`` for unsolved rows."""
-    w = _weights(obs, rows) if w is None else w
+    w = residual_weights(obs, rows) if w is None else w
     r = pred[:, rows] - obs.value[rows]
     bad = ~np.isfinite(r)
     r = np.where(bad, 0.0, r)
@@ -292,7 +292,7 @@ class _Model:
         self.delta = []  # (t_e, n) change from the baseline at each dense magnitude
         for s, mat in zip(self.surfaces, self.mats, strict=True):
             d = _dense(s.grid, s.effect.discrete)
-            vals = mat if s.effect.discrete else _interp_rows(s.grid, mat, d)
+            vals = mat if s.effect.discrete else interp_rows(s.grid, mat, d)
             self.dense.append(d)
             self.delta.append(vals - base_vec[None, :])
 
@@ -301,7 +301,7 @@ class _Model:
         s = self.surfaces[e]
         if s.effect.discrete:
             return self.mats[e][int(np.argmin(np.abs(s.grid - value)))] - self.base
-        return _interp_rows(s.grid, self.mats[e], np.array([float(value)]))[0] - self.base
+        return interp_rows(s.grid, self.mats[e], np.array([float(value)]))[0] - self.base
 
     def predict(self, values: Sequence[float]) -> NDArray:
         out = self.base.copy()
@@ -325,7 +325,7 @@ class _Model:
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[float], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
         values = self.neutral_values()
-        w = _weights(obs, rows)
+        w = residual_weights(obs, rows)
         best = math.inf
         for _ in range(passes if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
@@ -406,7 +406,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     after, held_pred, held_mags, unsolved = _leave_one_case_out(model, obs, penalty, base_vec)
     # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
     after = np.where(np.isfinite(after), after, before)
-    w_all = _weights(obs, all_rows)
+    w_all = residual_weights(obs, all_rows)
     r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
     r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
     chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
@@ -535,7 +535,7 @@ def marginal_signal_chi2(surfaces: Sequence[ResponseSurface], obs: Observations,
     model = _Model(surfaces, obs, base_vec)
     d = model.delta_at(e, float(magnitudes[e]))
     d = np.where(np.isfinite(d), d, 0.0)
-    return float(d @ _weights(obs, np.arange(len(obs))) @ d)
+    return float(d @ residual_weights(obs, np.arange(len(obs))) @ d)
 
 
 def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: float) -> bool:
@@ -707,7 +707,7 @@ def generalised_chi2(residual: NDArray, obs: Observations) -> float:
     """r^T C^-1 r over all rows (C the full residual covariance; a row with residual 0 takes no part in the sum,
     though C's correlations with it still condition the others: as ``fit_effects`` computes it)."""
     r = np.where(np.isfinite(residual), residual, 0.0)
-    return float(r @ _weights(obs, np.arange(len(obs))) @ r)
+    return float(r @ residual_weights(obs, np.arange(len(obs))) @ r)
 
 
 def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tuple[float, tuple[str, str, str], float]:

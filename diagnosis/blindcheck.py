@@ -84,8 +84,8 @@ from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     MIN_SIGNAL_CHI2,
     NOISE_SD_SENSITIVITY,
-    _interp_rows,
-    _weights,
+    interp_rows,
+    residual_weights,
     response_surfaces,
 )
 from lumbarload.diagnosis.diagnose import diagnose
@@ -281,7 +281,7 @@ def _surface_at(s, obs, value: float) -> NDArray:
     mat = s.matrix(obs)
     if s.effect.discrete:
         return mat[int(np.argmin(np.abs(s.grid - value)))]
-    return _interp_rows(s.grid, mat, np.array([float(value)]))[0]
+    return interp_rows(s.grid, mat, np.array([float(value)]))[0]
 
 
 def expected_signal(surfaces, truth, base_vec, obs) -> tuple[float, NDArray]:
@@ -291,7 +291,7 @@ def expected_signal(surfaces, truth, base_vec, obs) -> tuple[float, NDArray]:
     for t in truth:
         d = _surface_at(surfaces[t["effect"]], obs, t["magnitude"]) - base_vec
         change += np.where(np.isfinite(d), d, 0.0)
-    w = _weights(obs, np.arange(len(obs)))
+    w = residual_weights(obs, np.arange(len(obs)))
     return float(change @ w @ change), base_vec + change
 
 
@@ -299,7 +299,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
     """Cosine between every two effects' changes after whitening with the residual covariance (noise + subject
     variability), each effect at both ends of its literature range (``name(below)`` / ``name(above)``, ends
     equal to neutral skipped): near +-1 the measurement set cannot tell the two apart. ``"a|b" -> cos``."""
-    chol = np.linalg.cholesky(_weights(obs, np.arange(len(obs))))
+    chol = np.linalg.cholesky(residual_weights(obs, np.arange(len(obs))))
     vecs = {}
     for name, s in surfaces.items():
         e = s.effect
@@ -318,7 +318,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
 def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> dict[str, dict[str, float]]:
     """Per effect and direction ("below"/"above" neutral) the departure at which the reference subject's
     change reaches ``limit`` (generalised chi^2, covariance of ``obs_like``); inf: never in the literature range."""
-    w = _weights(obs_like, np.arange(len(obs_like)))
+    w = residual_weights(obs_like, np.arange(len(obs_like)))
     out = {}
     for name, s in surfaces.items():
         e = s.effect
@@ -335,7 +335,7 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
                 vals = np.stack([mat[int(np.argmin(np.abs(s.grid - g)))] for g in dense]) if dense.size else np.empty((0, len(obs_like)))
             else:
                 dense = np.linspace(e.neutral, end, 201)
-                vals = _interp_rows(s.grid, mat, dense)
+                vals = interp_rows(s.grid, mat, dense)
             dv = np.where(np.isfinite(vals - base_vec[None]), vals - base_vec[None], 0.0)
             chi = np.einsum("ti,ij,tj->t", dv, w, dv)
             hit = np.flatnonzero(chi >= limit)

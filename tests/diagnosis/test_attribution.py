@@ -165,7 +165,7 @@ def test_the_pool_covariance_carries_its_diagonal_again_as_independent_variance(
     """Residual covariance with a pool of K draws: diag(sd^2) + S + independent x diag(S), S = D D^T / K. A gap
     orthogonal to every pool direction is then weighed by 1 / (sd^2 + independent x diag S) per observation, not by
     1 / sd^2."""
-    from lumbarload.diagnosis.attribution import _weights
+    from lumbarload.diagnosis.attribution import residual_weights
     from lumbarload.diagnosis.model import POOL_INDEPENDENT_VARIANCE, with_anatomy
 
     feature = np.linspace(0, 1, 8)
@@ -175,12 +175,12 @@ def test_the_pool_covariance_carries_its_diagonal_again_as_independent_variance(
     d = np.stack([p - base for p in pool], axis=1)
     s = d @ d.T / 2
     for lam in (0.0, 1.0, 2.5):
-        cov = np.linalg.inv(_weights(with_anatomy(obs, base, pool, independent=lam), np.arange(8)))
+        cov = np.linalg.inv(residual_weights(with_anatomy(obs, base, pool, independent=lam), np.arange(8)))
         np.testing.assert_allclose(cov, np.diag(np.full(8, 1e-4)) + s + lam * np.diag(np.diag(s)), rtol=1e-10, atol=1e-14)
     g = np.zeros(8)
     g[[3, 4]] = (1.0, -1.0)  # orthogonal to the pool's one direction (feature) only if weighted equally: project out
     g -= (g @ feature) / (feature @ feature) * feature
-    w = _weights(with_anatomy(obs, base, pool), np.arange(8))
+    w = residual_weights(with_anatomy(obs, base, pool), np.arange(8))
     v = 1e-4 + POOL_INDEPENDENT_VARIANCE * np.diag(s)
     assert POOL_INDEPENDENT_VARIANCE > 0
     assert g @ w @ g == pytest.approx(float(np.sum(g**2 / v)), rel=0.2)

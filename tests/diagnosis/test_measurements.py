@@ -31,7 +31,7 @@ def test_idp_rows_normalise_to_the_standing_idp_and_share_its_error():
     """Wilke 1999's IDPs (0.5, 1.1, 2.3 MPa, sd 0.05) as ratios to the standing one: each ratio's own sd is
     s / x0 = 0.1, and the standing reading's error is one covariance column -r s0 / x0, common to both ratios
     (first order: r sqrt((s/x)^2 + (s0/x0)^2) = 0.242 for flexion instead of the 0.10 that ignored it)."""
-    from lumbarload.diagnosis.attribution import _weights
+    from lumbarload.diagnosis.attribution import residual_weights
 
     obs = observations(_wilke_idp_only())
     assert obs.case == ("standing_flexed_40", "lifting_20kg_round_back")  # the reference is not a comparison
@@ -42,12 +42,12 @@ def test_idp_rows_normalise_to_the_standing_idp_and_share_its_error():
     np.testing.assert_allclose(obs.anatomy[:, 0], -r * 0.05 / 0.5)
     np.testing.assert_allclose(obs.measurement_sd, r * np.sqrt((0.05 / np.array([1.1, 2.3])) ** 2 + (0.05 / 0.5) ** 2))
     assert obs.measurement_sd[0] == pytest.approx(0.2417, abs=1e-4)
-    cov = np.linalg.inv(_weights(obs, np.arange(2)))
+    cov = np.linalg.inv(residual_weights(obs, np.arange(2)))
     assert cov[0, 1] == pytest.approx(r[0] * r[1] * (0.05 / 0.5) ** 2)  # both ratios move with the standing reading
     # a standing reading 1 sd low makes every ratio high by the same factor: one error, counted once
     # (u^T (D + u u^T)^-1 u = a / (1 + a) < 1), where independent sds would count it once per ratio
     d = obs.anatomy[:, 0]
-    chi2 = d @ _weights(obs, np.arange(2)) @ d
+    chi2 = d @ residual_weights(obs, np.arange(2)) @ d
     a = np.sum(d**2 / obs.sd**2)
     assert chi2 == pytest.approx(a / (1 + a)) and chi2 < 1.0
     assert np.sum(d**2 / obs.measurement_sd**2) > 1.7  # the per-row (first-order) sd would count it almost twice
