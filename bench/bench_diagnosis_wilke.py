@@ -34,13 +34,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from lumbarload.diagnosis.arguments import model_uncertainty_pool
 from lumbarload.diagnosis.attribution import apply_combination, response_surfaces
 from lumbarload.diagnosis.blindcheck import N_UNCERTAINTY_POOL, POSTURE_COMPLIANCE_DEG
-from lumbarload.diagnosis.commands import model_uncertainty_pool, with_absolute_readings
 from lumbarload.diagnosis.diagnose import diagnose, write_report
 from lumbarload.diagnosis.effects import external_flexion_moment_n_m, select_effects
 from lumbarload.diagnosis.measurements import STANDING_CASE, bundled_measurements
-from lumbarload.diagnosis.model import IDP_FORCE_FACTOR, Variant, disc_areas_mm2, predict, required_cases
+from lumbarload.diagnosis.model import (
+    IDP_FORCE_FACTOR,
+    Variant,
+    disc_areas_mm2,
+    predict,
+    required_cases,
+    with_absolute_readings,
+)
 from lumbarload.pipeline.run import RunOptions, build_patient_model
 from lumbarload.pipeline.validate import write_reference_subject
 

@@ -4,7 +4,8 @@ Modules
 -------
 measurements  the measurements file format, validation, the bundled in-vivo data (derived from
               pipeline/data/invivo_reference.csv)
-model         ``Variant`` (patient model + load cases + options + mechanics modifiers), predictions from
+errors        ``DiagnosisError``
+model         ``Variant`` (patient model + load cases + options + mechanics hooks), predictions from
               ``pipeline.mechanics.solve_load_cases``, observations in the measurement's normalisation,
               subject-variability covariance
 effects       the effect library (frozen dataclasses with ``apply(variant, value)``)
@@ -13,5 +14,6 @@ attribution   response surfaces, fits, leave-one-case(study)-out scoring, bootst
               collinearity, greedy combinations
 diagnose      orchestration and the gap report (gap_report.md / .json, figures)
 blindcheck    the withheld-effect check (sealed truths, scoring, confusion matrix)
-commands      ``lumbarload diagnose`` and ``lumbarload blindcheck``
+arguments     what the ``diagnose`` / ``blindcheck`` arguments resolve to (subject inputs, effects, pools)
+commands      ``lumbarload diagnose`` and ``lumbarload blindcheck`` (parsers and handlers)
 """

@@ -28,6 +28,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+from scipy.stats import chi2 as chi2_dist
+from scipy.stats import norm
 
 from lumbarload.diagnosis.effects import Effect
 from lumbarload.diagnosis.model import (
@@ -38,7 +41,6 @@ from lumbarload.diagnosis.model import (
     prediction_vector,
     residual_scale,
 )
-from lumbarload.landmarks.errors import BadInputError
 
 log = logging.getLogger(__name__)
 
@@ -58,23 +60,16 @@ MIN_DELTA_CHI2 = 9.0
 MIN_SIGNAL_CHI2 = 25.0
 #: A fit is credible when its magnitude or 68% interval meets the literature range widened by this fraction of the
 #: range's width on each side. The model the diagnosis runs on is never the subject's (CT-extracted geometry,
-#: nominal strengths), which biases fitted magnitudes by a few percent of the range: in the patient-mode blind
-#: check a co-contraction of 4.8% (range 0-5%) was fitted at 5.09% with a 68% interval of 5.05-5.13% and refused
-#: as implausible. A pelvic rhythm of 0.20 for the 0.25-0.60 range (the case the rule was made for) stays refused.
+#: nominal strengths), which biases fitted magnitudes by a few percent of the range (in the patient-mode blind
+#: check a co-contraction of 4.8%, range 0-5%, fits at about 5.1%); a pelvic rhythm of 0.20 for the 0.25-0.60
+#: range stays refused.
 CREDIBLE_MARGIN = 0.10
-#: Session 2's rule for a further effect (held-out RMSE lower by this fraction); kept for reference only, the
-#: combination now uses ``accepts_addition``.
-MIN_COMBINATION_GAIN = 0.10
 #: The gap report gives the gap shrink also for a stated sd this fraction smaller and larger (its sensitivity to the
 #: stated noise, ``EffectFit.gap_shrink_if_noise_were``).
 NOISE_SD_SENSITIVITY = 0.2
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
 #: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
 UNSOLVED_PENALTY = 9.0
-
-
-class DiagnosisError(BadInputError):
-    """A diagnosis that cannot be computed from these inputs."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +111,7 @@ def _dense(grid: NDArray, discrete: bool) -> NDArray:
     return grid.copy() if discrete else np.union1d(np.linspace(grid[0], grid[-1], FIT_POINTS), grid)
 
 
-def _interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
+def interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
     """Linear interpolation of each column of ``mat`` (n_grid, n) at ``thetas`` (t,) -> (t, n)."""
     idx = np.clip(np.searchsorted(grid, thetas, side="right") - 1, 0, len(grid) - 2)
     w = ((thetas - grid[idx]) / (grid[idx + 1] - grid[idx]))[:, None]
@@ -133,7 +128,7 @@ _WEIGHTS_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _WEIGHTS_MAX = 512
 
 
-def _weights(obs: Observations, rows: NDArray) -> NDArray:
+def residual_weights(obs: Observations, rows: NDArray) -> NDArray:
     """Inverse residual covariance of ``rows``: diag(sd^2) (+ anatomy @ anatomy.T when given); read-only."""
     rows = np.asarray(rows)
     per = _WEIGHTS_CACHE.setdefault(obs, {})
@@ -162,7 +157,7 @@ def unsolved_penalty(base_vec: NDArray, obs: Observations) -> NDArray:
 
 def _objective(pred: NDArray, obs: Observations, penalty: NDArray, rows: NDArray, w: NDArray | None = None) -> NDArray:
     """Generalised sum z^2 over ``rows`` for each prediction row (t, n), plus ``penalty`` for unsolved rows."""
-    w = _weights(obs, rows) if w is None else w
+    w = residual_weights(obs, rows) if w is None else w
     r = pred[:, rows] - obs.value[rows]
     bad = ~np.isfinite(r)
     r = np.where(bad, 0.0, r)
@@ -297,7 +292,7 @@ class _Model:
         self.delta = []  # (t_e, n) change from the baseline at each dense magnitude
         for s, mat in zip(self.surfaces, self.mats, strict=True):
             d = _dense(s.grid, s.effect.discrete)
-            vals = mat if s.effect.discrete else _interp_rows(s.grid, mat, d)
+            vals = mat if s.effect.discrete else interp_rows(s.grid, mat, d)
             self.dense.append(d)
             self.delta.append(vals - base_vec[None, :])
 
@@ -306,7 +301,7 @@ class _Model:
         s = self.surfaces[e]
         if s.effect.discrete:
             return self.mats[e][int(np.argmin(np.abs(s.grid - value)))] - self.base
-        return _interp_rows(s.grid, self.mats[e], np.array([float(value)]))[0] - self.base
+        return interp_rows(s.grid, self.mats[e], np.array([float(value)]))[0] - self.base
 
     def predict(self, values: Sequence[float]) -> NDArray:
         out = self.base.copy()
@@ -322,12 +317,15 @@ class _Model:
         others = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)])
         return others[None, :] + self.delta[e] - self.delta_at(e, self.surfaces[e].effect.neutral)[None, :]
 
+    def _objective_along(self, t: float, e: int, rest: NDArray, obs: Observations, penalty: NDArray, rows: NDArray,
+                         w: NDArray) -> float:
+        """Generalised sum z^2 with effect ``e`` at magnitude ``t`` and the others' contribution ``rest``."""
+        return float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
+
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[float], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
-        from scipy.optimize import minimize_scalar
-
         values = self.neutral_values()
-        w = _weights(obs, rows)
+        w = residual_weights(obs, rows)
         best = math.inf
         for _ in range(passes if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
@@ -343,10 +341,8 @@ class _Model:
                 neutral_delta = self.delta_at(e, self.surfaces[e].effect.neutral)
                 rest = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)]) - neutral_delta
 
-                def f(t, e=e, rest=rest):
-                    return float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
-
-                res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6 * (d[-1] - d[0])})
+                res = minimize_scalar(self._objective_along, bounds=(lo, hi), args=(e, rest, obs, penalty, rows, w),
+                                      method="bounded", options={"xatol": 1e-6 * (d[-1] - d[0])})
                 if np.isfinite(res.fun) and res.fun < best:
                     values[e], best = float(res.x), float(res.fun)
         return values, best
@@ -404,14 +400,54 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     chi2_base = float(_objective(base_vec[None], obs, penalty, all_rows)[0])
     idx, chi2 = model.fit(obs, all_rows, penalty)
     mags = model.values(idx)
-    # flat objective: for each effect the range of the 1-D objective with the others at their fit
-    flat = []
-    for e in range(len(surfaces)):
-        obj = _objective(model.profile(e, idx), obs, penalty, all_rows)
-        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
-    # held-out: leave one load case out
+    flat = _flat_effects(model, idx, obs, penalty)
     cases = np.array(obs.case)
     before = _rel(base_vec, obs)
+    after, held_pred, held_mags, unsolved = _leave_one_case_out(model, obs, penalty, base_vec)
+    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
+    after = np.where(np.isfinite(after), after, before)
+    w_all = residual_weights(obs, all_rows)
+    r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
+    r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
+    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
+    change = model.predict(idx) - base_vec
+    change = np.where(np.isfinite(change), change, 0.0)
+    signal = float(change @ w_all @ change)
+    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
+    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
+    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
+    study_rmse, study_maxdev = _leave_one_study_out(model, obs, penalty, before)
+    ci, sd = _bootstrap_magnitudes(model, obs, penalty, mags, n_bootstrap, seed)
+    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
+    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
+    return EffectFit(
+        names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
+        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
+        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
+        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
+        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
+        study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
+        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
+        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
+    )
+
+
+def _flat_effects(model: _Model, idx, obs: Observations, penalty: NDArray) -> list[bool]:
+    """Per effect whether its 1-D objective (the others at their fit ``idx``) varies by less than ``FLAT_CHI2``."""
+    all_rows = np.arange(len(obs))
+    flat = []
+    for e in range(len(model.surfaces)):
+        obj = _objective(model.profile(e, idx), obs, penalty, all_rows)
+        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
+    return flat
+
+
+def _leave_one_case_out(model: _Model, obs: Observations, penalty: NDArray, base_vec: NDArray):
+    """Fit without each load case and predict it: per observation the held-out relative residual (percent; NaN
+    where unsolved) and prediction, the held-out magnitudes per case, and how many observations the baseline
+    solves that a held-out fit leaves unsolved."""
+    n = len(obs)
+    cases = np.array(obs.case)
     after = np.full(n, np.nan)
     held_pred = np.full(n, np.nan)
     held_mags = {}
@@ -427,29 +463,28 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         unsolved += int(np.sum(test & ~np.isfinite(p) & np.isfinite(base_vec)))
         held_pred[test] = p[test]
         held_mags[str(c)] = model.values(k)
-    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
-    after = np.where(np.isfinite(after), after, before)
-    w_all = _weights(obs, all_rows)
-    r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
-    r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
-    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
-    change = model.predict(idx) - base_vec
-    change = np.where(np.isfinite(change), change, 0.0)
-    signal = float(change @ w_all @ change)
-    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
-    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
-    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
+    return after, held_pred, held_mags, unsolved
+
+
+def _leave_one_study_out(model: _Model, obs: Observations, penalty: NDArray, before: NDArray) -> tuple[float, float]:
+    """RMSE and maximal |residual| (percent) of leave-one-study-out predictions (a study's rows the fit leaves
+    unsolved keep their baseline residual ``before``); NaN with a single study."""
+    if len(set(obs.study)) <= 1:
+        return math.nan, math.nan
     studies = np.array(obs.study)
-    study_rmse = study_maxdev = math.nan
-    if len(set(obs.study)) > 1:
-        after_s = np.full(n, np.nan)
-        for s in dict.fromkeys(obs.study):
-            test = studies == s
-            k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
-            after_s[test] = _rel(model.predict(k), obs)[test]
-        study_rmse = _rmse(np.where(np.isfinite(after_s), after_s, before))
-        study_maxdev = _maxabs(np.where(np.isfinite(after_s), after_s, before))
-    # bootstrap over observations
+    after_s = np.full(len(obs), np.nan)
+    for s in dict.fromkeys(obs.study):
+        test = studies == s
+        k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
+        after_s[test] = _rel(model.predict(k), obs)[test]
+    return (_rmse(np.where(np.isfinite(after_s), after_s, before)),
+            _maxabs(np.where(np.isfinite(after_s), after_s, before)))
+
+
+def _bootstrap_magnitudes(model: _Model, obs: Observations, penalty: NDArray, mags, n_bootstrap: int, seed: int):
+    """68% intervals (16th-84th percentile) and sd of the fitted magnitudes over ``n_bootstrap`` resamples of the
+    observations (seeded); without resamples the fit ``mags`` itself."""
+    n = len(obs)
     rng = np.random.default_rng(seed)
     boot = []
     for _ in range(n_bootstrap):
@@ -457,20 +492,10 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         k, _ = model.fit(obs, rows, penalty)
         boot.append(model.values(k))
     boot = np.array(boot) if boot else np.array(mags)[None]
-    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(len(surfaces)))
-    sd = tuple(float(np.std(boot[:, e])) for e in range(len(surfaces)))
-    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
-    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
-    return EffectFit(
-        names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
-        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
-        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
-        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
-        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
-        study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
-        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
-        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
-    )
+    n_effects = len(model.surfaces)
+    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(n_effects))
+    sd = tuple(float(np.std(boot[:, e])) for e in range(n_effects))
+    return ci, sd
 
 
 def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) -> list[tuple[str, str, float]]:
@@ -510,7 +535,7 @@ def marginal_signal_chi2(surfaces: Sequence[ResponseSurface], obs: Observations,
     model = _Model(surfaces, obs, base_vec)
     d = model.delta_at(e, float(magnitudes[e]))
     d = np.where(np.isfinite(d), d, 0.0)
-    return float(d @ _weights(obs, np.arange(len(obs))) @ d)
+    return float(d @ residual_weights(obs, np.arange(len(obs))) @ d)
 
 
 def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: float) -> bool:
@@ -519,12 +544,10 @@ def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: 
     generalised chi^2 both drop by at least ``MIN_DELTA_CHI2``, the added effect's own change is a 5-sigma
     signal (``MIN_SIGNAL_CHI2``), each in units of the residual the combination leaves
     (``residual_scale_factor``), and every effect is identifiable and credible. The held-out RMSE is reported, not
-    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one.
-
-    (Session 2 asked the held-out RMSE to drop by ``MIN_COMBINATION_GAIN`` = 10% instead. The RMSE weighs every
-    residual alike, so where the unknown subject or the noise dominates the residual after the first effect, a
-    well-determined second effect rarely moves it by 10%, while the generalised chi^2, which discounts the
-    directions in which subjects differ, sees it: both effects of a pair were attributed in 5% of the pairs.)
+    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one,
+    so where the unknown subject or the noise dominates the residual after the first effect, a well-determined
+    second effect rarely moves it much, while the generalised chi^2, which discounts the directions in which
+    subjects differ, sees it.
     """
     scale = residual_scale_factor(candidate)
     return ((current.heldout_chi2_after - candidate.heldout_chi2_after) / scale >= MIN_DELTA_CHI2
@@ -607,8 +630,6 @@ def sidak_bound(n: int, alpha: float = ADEQUACY_ALPHA) -> float:
     """Bound on max |z| of ``n`` standard normal residuals at family-wise level ``alpha`` (Sidak):
     |z| <= Phi^-1(1 - a/2) with a = 1 - (1 - alpha)^(1/n). Sidak's inequality holds for correlated normal
     residuals as well (the bound is then conservative). n = 1: the two-sided normal quantile."""
-    from scipy.stats import norm
-
     if n < 1:
         raise ValueError(f"sidak_bound needs at least one observation, got n = {n}")
     a = -math.expm1(math.log1p(-alpha) / n)  # 1 - (1 - alpha)^(1/n) without cancellation
@@ -686,7 +707,7 @@ def generalised_chi2(residual: NDArray, obs: Observations) -> float:
     """r^T C^-1 r over all rows (C the full residual covariance; a row with residual 0 takes no part in the sum,
     though C's correlations with it still condition the others: as ``fit_effects`` computes it)."""
     r = np.where(np.isfinite(residual), residual, 0.0)
-    return float(r @ _weights(obs, np.arange(len(obs))) @ r)
+    return float(r @ residual_weights(obs, np.arange(len(obs))) @ r)
 
 
 def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tuple[float, tuple[str, str, str], float]:
@@ -700,8 +721,6 @@ def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float |
            heldout: bool = True, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
     """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, e.g.
     ``EffectFit.heldout_chi2_after``; else ``generalised_chi2``)."""
-    from scipy.stats import chi2 as chi2_dist
-
     n = int(np.count_nonzero(rows))
     if n == 0:
         return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, alpha, heldout)

@@ -71,20 +71,25 @@ import itertools
 import json
 import logging
 import math
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
+from lumbarload.atomic import atomic_path, strict_json, write_bytes_atomic, write_text_atomic
 from lumbarload.diagnosis.attribution import (
     ADEQUACY_ALPHA,
     MIN_SIGNAL_CHI2,
     NOISE_SD_SENSITIVITY,
+    interp_rows,
+    residual_weights,
     response_surfaces,
 )
 from lumbarload.diagnosis.diagnose import diagnose
-from lumbarload.diagnosis.effects import Effect
+from lumbarload.diagnosis.effects import Effect, select_effects
 from lumbarload.diagnosis.measurements import (
     ACTIVATION_PREFIX,
     MEASUREMENT_COLUMNS,
@@ -101,6 +106,14 @@ from lumbarload.diagnosis.model import (
     residual_scale,
     with_anatomy,
 )
+from lumbarload.musclemodel.types import LoadCase
+from lumbarload.phantom import generate_phantom, write_phantom
+from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
+from lumbarload.pipeline.generic import scaled_params
+from lumbarload.pipeline.inputs import inputs_from_phantom_files
+from lumbarload.pipeline.loadcases import select_load_cases
+from lumbarload.pipeline.mechanics import build_patient_spine_model
+from lumbarload.pipeline.run import RunOptions, build_patient_model
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +156,7 @@ MODES: tuple[str, ...] = ("patient", "reference")
 HEADLINE_MODE = "patient"
 #: Case sets: ``deep`` (default, with posture compliance) adds the catalogue's deeper flexion and hand-load
 #: cases the muscles carry with ``POSTURE_COMPLIANCE_DEG``; ``shallow`` is the set of prescribed kinematics
-#: (session 2: every case muscle-only without compliance, flexion up to 20 deg).
+#: (every case muscle-only without compliance, flexion up to 20 deg).
 CASE_SETS: tuple[str, ...] = ("deep", "shallow")
 _SHALLOW_CATALOGUE = "standing,flexion_10,flexion_20,standing_10kg,flexion_10_10kg,arms_elevated,axial_rotation_20"
 _DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_10kg,flexion_30_10kg,lateral_bending_20"
@@ -151,9 +164,6 @@ _DEEP_CATALOGUE = "flexion_30,standing_flexed_40,standing_20kg_20cm,flexion_20_1
 
 def blind_cases(case_set: str = "deep"):
     """The load cases of the blind check (``CASE_SETS``; standing first)."""
-    from lumbarload.musclemodel.types import LoadCase
-    from lumbarload.pipeline.loadcases import select_load_cases
-
     if case_set not in CASE_SETS:
         raise MeasurementError("case_set", f"unknown blind case set {case_set!r}", f"use one of {', '.join(CASE_SETS)}")
     cat = select_load_cases(_SHALLOW_CATALOGUE)
@@ -171,16 +181,12 @@ def blind_cases(case_set: str = "deep"):
 def blind_options(case_set: str = "deep"):
     """``RunOptions`` of every model run of the blind check (generation and diagnosis alike): no reserves, no
     CT muscle individualisation, posture compliance ``POSTURE_COMPLIANCE_DEG`` for the deep set (0: shallow)."""
-    from lumbarload.pipeline.run import RunOptions
-
     return RunOptions(individualise_muscles=False, figures=False, reserve_actuators=False,
                       posture_compliance_deg=POSTURE_COMPLIANCE_DEG if case_set == "deep" else 0.0)
 
 
 def subject_params(k: int, *, voxel_mm: float):
     """Phantom parameters of pool subject ``k`` (k = -1: the diagnosis/reference subject)."""
-    from lumbarload.pipeline.generic import scaled_params
-
     base = scaled_params(sex="male", height_m=1.75, body_mass_kg=70.0, voxel_mm=voxel_mm)
     if k < 0:
         return base
@@ -202,8 +208,6 @@ def perturb_strengths(pm, seed: int, sd: float = STRENGTH_SD):
 
 
 def _phantom(k: int, cache_dir: Path, voxel_mm: float):
-    from lumbarload.phantom import generate_phantom, write_phantom
-
     d = Path(cache_dir) / ("reference" if k < 0 else f"subject_{k:02d}")
     ph = generate_phantom(subject_params(k, voxel_mm=voxel_mm))
     return ph, write_phantom(ph, d), d
@@ -220,20 +224,14 @@ def subject_inputs(files, patient_id: str):
     femora, ribs, autochthon and iliopsoas) with SPINEPS subregions, the usual pair for a lumbar CT. Without
     hip and rib masks the pelvis landmarks are fallbacks 30-50 mm off (``landmarks.extract``), the largest
     extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
-    import dataclasses as dc
-
-    from lumbarload.pipeline.inputs import inputs_from_phantom_files
-
     inputs = inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
-    return dc.replace(inputs, subregions=Path(files.verse_subregions))
+    return dataclasses.replace(inputs, subregions=Path(files.verse_subregions))
 
 
 def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb: bool = True):
     """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks
     (``subject_inputs``, written once into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle
     strengths unless ``perturb`` is False."""
-    from lumbarload.pipeline.run import build_patient_model
-
     _, files, d = _phantom(k, cache_dir, voxel_mm)
     pm = build_patient_model(subject_inputs(files, d.name), options, timings={})
     return perturb_strengths(pm, strength_seed(k)) if k >= 0 and perturb else pm
@@ -243,10 +241,6 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses (``phantom.truth``)
     instead of those extracted from its CT, muscle strengths perturbed per group (the same draw as
     ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
-    from lumbarload.phantom.truth import load_truth, truth_to_segment_masses, truth_to_spine_landmarks
-    from lumbarload.pipeline.mechanics import build_patient_spine_model
-    from lumbarload.pipeline.run import build_patient_model
-
     d = Path(cache_dir) / f"subject_{k:02d}"
     if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
         truth = load_truth(d / "truth.json")
@@ -263,8 +257,6 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
 
 def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
     """Measurements (ratio to standing of compression) from predictions, with relative Gaussian noise."""
-    import pandas as pd
-
     rows = []
     for c in cases:
         for lv in BLIND_LEVELS:
@@ -287,24 +279,20 @@ def synthetic_measurements(pred, cases, noise_rel: float, rng, subject_id: str):
 
 def _surface_at(s, obs, value: float) -> NDArray:
     """Reference-subject prediction vector of surface ``s`` at ``value`` (linear between grid points)."""
-    from lumbarload.diagnosis.attribution import _interp_rows
-
     mat = s.matrix(obs)
     if s.effect.discrete:
         return mat[int(np.argmin(np.abs(s.grid - value)))]
-    return _interp_rows(s.grid, mat, np.array([float(value)]))[0]
+    return interp_rows(s.grid, mat, np.array([float(value)]))[0]
 
 
 def expected_signal(surfaces, truth, base_vec, obs) -> tuple[float, NDArray]:
     """Generalised chi^2 (covariance of ``obs``) of the change the true effects make on the reference subject,
     and that oracle prediction (reference + sum of the true changes, first order)."""
-    from lumbarload.diagnosis.attribution import _weights
-
     change = np.zeros(len(obs))
     for t in truth:
         d = _surface_at(surfaces[t["effect"]], obs, t["magnitude"]) - base_vec
         change += np.where(np.isfinite(d), d, 0.0)
-    w = _weights(obs, np.arange(len(obs)))
+    w = residual_weights(obs, np.arange(len(obs)))
     return float(change @ w @ change), base_vec + change
 
 
@@ -312,9 +300,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
     """Cosine between every two effects' changes after whitening with the residual covariance (noise + subject
     variability), each effect at both ends of its literature range (``name(below)`` / ``name(above)``, ends
     equal to neutral skipped): near +-1 the measurement set cannot tell the two apart. ``"a|b" -> cos``."""
-    from lumbarload.diagnosis.attribution import _weights
-
-    chol = np.linalg.cholesky(_weights(obs, np.arange(len(obs))))
+    chol = np.linalg.cholesky(residual_weights(obs, np.arange(len(obs))))
     vecs = {}
     for name, s in surfaces.items():
         e = s.effect
@@ -333,9 +319,7 @@ def sensitivity_cosines(surfaces, base_vec, obs) -> dict[str, float]:
 def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> dict[str, dict[str, float]]:
     """Per effect and direction ("below"/"above" neutral) the departure at which the reference subject's
     change reaches ``limit`` (generalised chi^2, covariance of ``obs_like``); inf: never in the literature range."""
-    from lumbarload.diagnosis.attribution import _interp_rows, _weights
-
-    w = _weights(obs_like, np.arange(len(obs_like)))
+    w = residual_weights(obs_like, np.arange(len(obs_like)))
     out = {}
     for name, s in surfaces.items():
         e = s.effect
@@ -352,7 +336,7 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
                 vals = np.stack([mat[int(np.argmin(np.abs(s.grid - g)))] for g in dense]) if dense.size else np.empty((0, len(obs_like)))
             else:
                 dense = np.linspace(e.neutral, end, 201)
-                vals = _interp_rows(s.grid, mat, dense)
+                vals = interp_rows(s.grid, mat, dense)
             dv = np.where(np.isfinite(vals - base_vec[None]), vals - base_vec[None], 0.0)
             chi = np.einsum("ti,ij,tj->t", dv, w, dv)
             hit = np.flatnonzero(chi >= limit)
@@ -362,14 +346,13 @@ def detectability(surfaces, base_vec, obs_like, limit: float = DETECT_CHI2) -> d
 
 
 #: Size of the diagnosis's uncertainty pool (``run_blindcheck``'s ``n_anatomy``): strength draws with extraction
-#: errors (patient mode) or other subjects (reference mode). 8: session 3's 4 left the extraction error out and gave
-#: a rank-4 covariance for 81 observations; 8 phantoms x 2 models cost about a minute per diagnosis side.
+#: errors (patient mode) or other subjects (reference mode). With 4 draws the covariance of 81 observations has rank
+#: 4 and leaves the extraction error out; 8 phantoms x 2 models cost about a minute per diagnosis side.
 N_UNCERTAINTY_POOL = 8
-#: Size of the reference mode's pool (other subjects' models, the anatomy covariance). 8 subjects left the
-#: covariance short of the anatomy variation: the no-effect cases of blind subject 1 (lordosis 25 deg, the
-#: reference 40 deg; with lordosis 40 it is not mistaken) were attributed passive stiffness in 41 of 45 (bench
-#: seed 20261215). Re-diagnosed with 24 subjects, the same cases gave 0 of 147 no-effect cases attributed and top-1
-#: 101 of 118 (92 with 8). One diagnosis side only, so the 16 extra subjects cost about 10 minutes once.
+#: Size of the reference mode's pool (other subjects' models, the anatomy covariance). 8 subjects leave the
+#: covariance short of the anatomy variation: the no-effect cases of a subject whose lordosis (25 deg) is far from
+#: the reference's (40 deg) are then mostly attributed passive stiffness; with 24 subjects no no-effect case is
+#: attributed. One diagnosis side only, so the 16 extra subjects cost about 10 minutes once.
 N_ANATOMY_POOL = 24
 
 
@@ -429,8 +412,8 @@ _CACHE_CHECK_EFFECTS: tuple[str, ...] = ("co_contraction", "intra_abdominal_pres
 
 def _cache_still_valid(cached: dict, base: Variant, effects) -> bool:
     """A cached side is reused only when the model still gives its predictions: the baseline and one non-neutral
-    grid point of each of ``_CACHE_CHECK_EFFECTS`` are recomputed and compared (another engineer may have changed
-    the model physics since the cache was written)."""
+    grid point of each of ``_CACHE_CHECK_EFFECTS`` are recomputed and compared (the model physics may differ from
+    the code that wrote the cache)."""
     if not _same_predictions(predict(base), cached["baseline"]):
         return False
     for e in effects:
@@ -501,10 +484,6 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
     compliance, effect grids; reused only when the model still reproduces its baseline and two hook-using
     effects, ``_cache_still_valid``) so that parallel workers compute each subject once.
     """
-    import pickle
-
-    from lumbarload.atomic import write_bytes_atomic
-
     key = _side_key(mode, k, cases, options, effects, n_pool, voxel_mm)
     if mode == "patient":
         pm = build_subject(k, subjects_dir, voxel_mm=voxel_mm, options=options, perturb=False)
@@ -558,9 +537,6 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     the diagnosed model, each with one pool phantom's extraction error, in ``patient`` mode); ``cache_dir``: shared
     cache of the diagnosis sides' surfaces.
     """
-    from lumbarload.atomic import strict_json, write_text_atomic
-    from lumbarload.diagnosis.effects import select_effects
-
     if mode not in MODES:
         raise MeasurementError("mode", f"unknown blind mode {mode!r}", f"use one of {', '.join(MODES)}")
     out = Path(out_dir)
@@ -576,17 +552,8 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     for k in (subjects if mode == "patient" else subjects[:1]):
         sides[k] = diagnosis_side(mode, k, sdir, cases=cases, options=options, effects=effects, n_pool=n_anatomy,
                                   voxel_mm=voxel_mm, cache_dir=cache_dir, progress=progress)
-
-    def side_of(k: int) -> DiagnosisSide:
-        return sides[k] if mode == "patient" else sides[subjects[0]]
-
-    gen = {}
-    for k in subjects:
-        if mode == "patient":
-            ct_pm = side_of(k).base.pm
-            gen[k] = Variant(build_truth_subject(k, sdir, voxel_mm=voxel_mm, options=options, ct_pm=ct_pm), cases, options)
-        else:
-            gen[k] = Variant(build_subject(k, sdir, voxel_mm=voxel_mm, options=options), cases, options)
+    side_of = {k: sides[k] if mode == "patient" else sides[subjects[0]] for k in subjects}
+    gen = _generating_variants(mode, subjects, side_of, sdir, cases, options, voxel_mm)
     gen_pred = {k: predict(v) for k, v in gen.items()}
     if progress is not None:
         progress(f"[blindcheck] {mode} mode: {len(sides)} diagnosis side(s), {len(subjects)} subjects; {len(effects)} effects")
@@ -595,54 +562,20 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     rng = np.random.default_rng(seed)
     rows = []
     for i in range(n_cases):
-        u = rng.uniform()
-        k = subjects[int(rng.integers(0, len(subjects)))]
-        if u < P_NONE:
-            chosen = []
-        elif u < P_NONE + P_PAIR:
-            chosen = list(rng.choice(len(effects), 2, replace=False))
-        else:
-            chosen = [int(rng.integers(0, len(effects)))]
-        truth = []
-        v = gen[k]
-        for j in chosen:
-            e = effects[j]
-            lo, hi = e.literature_range
-            m = float(rng.choice([g for g in e.grid if g != e.neutral])) if e.discrete else float(rng.uniform(lo, hi))
-            truth.append({"effect": e.name, "magnitude": m})
-            v = e.apply(v, m)
+        k, chosen = _draw_case(rng, subjects, len(effects))
+        truth, v = _hidden_effects(rng, [effects[j] for j in chosen], gen[k])
         pred = gen_pred[k] if not chosen else predict(v)
         try:
             meas = synthetic_measurements(pred, cases, NOISE_REL, rng, f"blind_{i:04d}")
         except MeasurementError:  # the subject cannot stand with this effect: no data to diagnose
-            rows.append({"case": i, "subject": k, "true_effects": "+".join(t["effect"] for t in truth) or "none",
-                         "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth), "predicted": "unsolvable",
-                         "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
-                         "gap_shrink": math.nan, "gap_shrink_raw": math.nan})
+            rows.append(_unsolvable_row(i, k, truth))
             continue
         write_measurements(meas, out / "measurements" / f"case_{i:04d}.csv", header=f"blind case {i} ({mode} mode)")
         sealed = out / "sealed" / f"case_{i:04d}.json"
         write_text_atomic(sealed, json.dumps({"subject": k, "effects": truth}) + "\n")
-        del truth  # the diagnosis below sees only ``meas`` and its own model
-        side = side_of(k)
-        d = diagnose(meas, side.base, effects, surfaces=side.surfaces, baseline=side.baseline,
-                     pool_predictions=side.pool_predictions, n_bootstrap=n_bootstrap, seed=seed + i, verify=False)
-        truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
-        obs = observations(meas)
-        ref_vec_i = prediction_vector(side.baseline, obs)
-        obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
-        expected = expected_signal(side.surfaces, truth, ref_vec_i, obs_u) if truth else (0.0, ref_vec_i)
-        extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u, expected=expected)
-        extra["n_observations"] = len(obs)
-        if len(truth) == 2:
-            sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
-            extra["pair_signals_chi2"] = "+".join(f"{x:.4g}" for x in sig)
-            extra["pair_both_detectable"] = bool(min(sig) >= DETECT_CHI2)
-        row = _score(i, k, truth, d, effects, thresholds, extra)
-        row["effect_gap_closed"] = _effect_gap_closed(d, obs, ref_vec_i,
-                                                      prediction_vector(gen_pred[k], obs)) if chosen else math.nan
-        row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), expected[1]))
-        rows.append(row)
+        del truth  # the diagnosis sees only ``meas`` and its own model; the scoring unseals the file
+        rows.append(_diagnosed_row(i, k, meas, sealed, side_of[k], effects, thresholds, n_bootstrap=n_bootstrap,
+                                   seed=seed, pred=pred, gen_pred=gen_pred[k] if chosen else None))
         if (i + 1) % CHECKPOINT_CASES == 0:
             _write_rows(rows, out / "cases.partial.csv")
             if progress is not None:
@@ -655,8 +588,83 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
                     "subjects": subjects, "n_anatomy_pool": n_anatomy, "voxel_mm": voxel_mm,
                     "noise_rel": NOISE_REL, "strength_sd": STRENGTH_SD,
                     "load_cases": [c.name for c in cases], "levels": list(BLIND_LEVELS)})
-    import pandas as pd
+    _write_results(out, rows, summary, effects)
+    return summary
 
+
+def _generating_variants(mode: str, subjects, side_of, sdir: Path, cases, options, voxel_mm: float) -> dict:
+    """Per subject the model the blind measurements come from: its ground-truth model (``patient`` mode, reusing
+    the images of its diagnosis side's CT-built model) or its CT-built model (``reference`` mode)."""
+    gen = {}
+    for k in subjects:
+        if mode == "patient":
+            ct_pm = side_of[k].base.pm
+            gen[k] = Variant(build_truth_subject(k, sdir, voxel_mm=voxel_mm, options=options, ct_pm=ct_pm), cases, options)
+        else:
+            gen[k] = Variant(build_subject(k, sdir, voxel_mm=voxel_mm, options=options), cases, options)
+    return gen
+
+
+def _draw_case(rng, subjects, n_effects: int) -> tuple[int, list]:
+    """A blind case's subject and hidden effects (indices): none with ``P_NONE``, a pair with ``P_PAIR``, else one."""
+    u = rng.uniform()
+    k = subjects[int(rng.integers(0, len(subjects)))]
+    if u < P_NONE:
+        chosen = []
+    elif u < P_NONE + P_PAIR:
+        chosen = list(rng.choice(n_effects, 2, replace=False))
+    else:
+        chosen = [int(rng.integers(0, n_effects))]
+    return k, chosen
+
+
+def _hidden_effects(rng, hidden, v: Variant) -> tuple[list[dict], Variant]:
+    """Magnitudes of the ``hidden`` effects (uniform over the literature range; discrete: a non-neutral grid
+    value) and ``v`` with them applied; the truth as ``[{"effect", "magnitude"}]``."""
+    truth = []
+    for e in hidden:
+        lo, hi = e.literature_range
+        m = float(rng.choice([g for g in e.grid if g != e.neutral])) if e.discrete else float(rng.uniform(lo, hi))
+        truth.append({"effect": e.name, "magnitude": m})
+        v = e.apply(v, m)
+    return truth, v
+
+
+def _unsolvable_row(i: int, k: int, truth) -> dict:
+    """The cases.csv row of a blind case whose generating model cannot carry its load cases (no data)."""
+    return {"case": i, "subject": k, "true_effects": "+".join(t["effect"] for t in truth) or "none",
+            "true_magnitudes": "+".join(f"{t['magnitude']:.4g}" for t in truth), "predicted": "unsolvable",
+            "above_threshold": False, "top1": False, "top2": False, "magnitude_error": math.nan,
+            "gap_shrink": math.nan, "gap_shrink_raw": math.nan}
+
+
+def _diagnosed_row(i: int, k: int, meas, sealed: Path, side: DiagnosisSide, effects, thresholds, *, n_bootstrap: int,
+                   seed: int, pred, gen_pred) -> dict:
+    """Diagnose blind case ``i`` on ``side`` from its measurements alone, then unseal its truth and score it (the
+    cases.csv row). ``pred``: the generating model's predictions with the hidden effects; ``gen_pred``: without
+    them (None for a no-effect case)."""
+    d = diagnose(meas, side.base, effects, surfaces=side.surfaces, baseline=side.baseline,
+                 pool_predictions=side.pool_predictions, n_bootstrap=n_bootstrap, seed=seed + i, verify=False)
+    truth = json.loads(sealed.read_text(encoding="utf-8"))["effects"]  # unseal
+    obs = observations(meas)
+    ref_vec_i = prediction_vector(side.baseline, obs)
+    obs_u = with_anatomy(obs, ref_vec_i, [prediction_vector(p, obs) for p in side.pool_predictions])
+    expected = expected_signal(side.surfaces, truth, ref_vec_i, obs_u) if truth else (0.0, ref_vec_i)
+    extra = truth_scores(side.surfaces, truth, ref_vec_i, obs_u, expected=expected)
+    extra["n_observations"] = len(obs)
+    if len(truth) == 2:
+        sig = [expected_signal(side.surfaces, [t], ref_vec_i, obs_u)[0] for t in truth]
+        extra["pair_signals_chi2"] = "+".join(f"{x:.4g}" for x in sig)
+        extra["pair_both_detectable"] = bool(min(sig) >= DETECT_CHI2)
+    row = _score(i, k, truth, d, effects, thresholds, extra)
+    row["effect_gap_closed"] = (_effect_gap_closed(d, obs, ref_vec_i, prediction_vector(gen_pred, obs))
+                                if gen_pred is not None else math.nan)
+    row.update(noise_free_shrinks(d, obs, ref_vec_i, prediction_vector(pred, obs), expected[1]))
+    return row
+
+
+def _write_results(out: Path, rows, summary: dict, effects) -> None:
+    """cases.csv, summary.json, summary.md and the confusion matrix (csv, png) of a blind check."""
     table = pd.DataFrame(rows)
     write_text_atomic(out / "cases.csv", table.to_csv(index=False))
     # strict JSON: a detection limit never reached within the literature range (inf in summary.md) and an undefined
@@ -664,7 +672,6 @@ def run_blindcheck(n_cases: int, seed: int, out_dir, *, effects: tuple[Effect, .
     write_text_atomic(out / "summary.json", strict_json(summary))
     write_text_atomic(out / "summary.md", format_summary(summary))
     _write_confusion(table, effects, out)
-    return summary
 
 
 #: The rows so far are written to cases.partial.csv every this many cases (a long run can be scored while it runs).
@@ -672,10 +679,6 @@ CHECKPOINT_CASES = 25
 
 
 def _write_rows(rows, path: Path) -> None:
-    import pandas as pd
-
-    from lumbarload.atomic import write_text_atomic
-
     write_text_atomic(path, pd.DataFrame(rows).to_csv(index=False))
 
 
@@ -707,14 +710,17 @@ def noise_free_shrinks(d, obs, ref_vec, clean_vec, oracle_vec) -> dict:
     before = (ref_vec - clean_vec) / scale
     ok = np.isfinite(before)
     rmse_before = float(np.sqrt(np.mean(before[ok] ** 2))) if ok.any() else math.nan
-
-    def shrink(vec) -> float:
-        r = np.where(np.isfinite(vec), (vec - clean_vec) / scale, before)
-        return 1.0 - float(np.sqrt(np.mean(r[ok] ** 2))) / rmse_before if rmse_before > 0 else math.nan
-
     held = d.combination[-1].heldout_prediction if d.combination else None
-    return {"gap_shrink_noise_free": shrink(held) if held is not None else 0.0,
-            "oracle_max_shrink_noise_free": shrink(oracle_vec)}
+    return {"gap_shrink_noise_free": (_shrink_to_clean(held, clean_vec, scale, before, ok, rmse_before)
+                                      if held is not None else 0.0),
+            "oracle_max_shrink_noise_free": _shrink_to_clean(oracle_vec, clean_vec, scale, before, ok, rmse_before)}
+
+
+def _shrink_to_clean(vec, clean_vec, scale, before, ok, rmse_before: float) -> float:
+    """1 - RMSE(``vec`` - clean) / ``rmse_before`` over the rows ``ok`` (residuals over ``scale``; a row ``vec``
+    leaves unsolved keeps its residual ``before``)."""
+    r = np.where(np.isfinite(vec), (vec - clean_vec) / scale, before)
+    return 1.0 - float(np.sqrt(np.mean(r[ok] ** 2))) / rmse_before if rmse_before > 0 else math.nan
 
 
 def truth_scores(surfaces, truth, ref_vec, obs, expected: tuple[float, NDArray] | None = None) -> dict:
@@ -832,12 +838,14 @@ def _mean_of(rows, key: str) -> float:
     return _rate(rows, lambda r: r[key])
 
 
+def _finite_median(x) -> float:
+    """Median of the finite values of ``x`` (NaN when there are none)."""
+    x = [v for v in x if np.isfinite(v)]
+    return float(np.median(x)) if x else math.nan
+
+
 def summarise(rows, effects, thresholds) -> dict:
     """The summary numbers of the blind check (see the module docstring)."""
-    def med(x):
-        x = [v for v in x if np.isfinite(v)]
-        return float(np.median(x)) if x else math.nan
-
     unsolvable = [r for r in rows if r["predicted"] == "unsolvable"]
     rows = [r for r in rows if r["predicted"] != "unsolvable"]
     singles = [r for r in rows if "+" not in r["true_effects"] and r["true_effects"] != "none"]
@@ -863,29 +871,29 @@ def summarise(rows, effects, thresholds) -> dict:
         per.append({"effect": e.name, "detectability_threshold": thresholds[e.name], "n_single": len(allr),
                     "n_above_threshold": len(rs), "top1_accuracy": float(np.mean([r["top1"] for r in rs])) if rs else math.nan,
                     "top2_accuracy": float(np.mean([r["top2"] for r in rs])) if rs else math.nan,
-                    "magnitude_error_median": med([r["magnitude_error"] for r in rs]),
-                    "gap_shrink_median": med([r["gap_shrink"] for r in rs]),
-                    "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in rs]),
-                    "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in rs]),
-                    "oracle_max_shrink_median": med([r.get("oracle_max_shrink", math.nan) for r in rs]),
-                    "gap_shrink_relative_to_oracle_median": med([r.get("oracle_relative_shrink", math.nan) for r in rs]),
-                    "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in rs])})
+                    "magnitude_error_median": _finite_median([r["magnitude_error"] for r in rs]),
+                    "gap_shrink_median": _finite_median([r["gap_shrink"] for r in rs]),
+                    "gap_shrink_noise_free_median": _finite_median([r.get("gap_shrink_noise_free", math.nan) for r in rs]),
+                    "gap_shrink_raw_median": _finite_median([r.get("gap_shrink_raw", math.nan) for r in rs]),
+                    "oracle_max_shrink_median": _finite_median([r.get("oracle_max_shrink", math.nan) for r in rs]),
+                    "gap_shrink_relative_to_oracle_median": _finite_median([r.get("oracle_relative_shrink", math.nan) for r in rs]),
+                    "effect_gap_closed_median": _finite_median([r.get("effect_gap_closed", math.nan) for r in rs])})
     return {
         "top1_accuracy": float(np.mean([r["top1"] for r in above])) if above else math.nan,
         "top2_accuracy": float(np.mean([r["top2"] for r in above])) if above else math.nan,
-        "magnitude_error_median": med([r["magnitude_error"] for r in above]),
-        "magnitude_error_true_fit_median": med([r.get("magnitude_error_true_fit", math.nan) for r in above]),
-        "gap_shrink_median": med([r["gap_shrink"] for r in above]),
+        "magnitude_error_median": _finite_median([r["magnitude_error"] for r in above]),
+        "magnitude_error_true_fit_median": _finite_median([r.get("magnitude_error_true_fit", math.nan) for r in above]),
+        "gap_shrink_median": _finite_median([r["gap_shrink"] for r in above]),
         "n_baseline_within_noise": int(sum(_truthy(r.get("baseline_within_noise", False)) for r in above)),
-        "gap_shrink_raw_median": med([r.get("gap_shrink_raw", math.nan) for r in above]),
+        "gap_shrink_raw_median": _finite_median([r.get("gap_shrink_raw", math.nan) for r in above]),
         # what the headline would be had the stated sd been NOISE_SD_SENSITIVITY smaller / larger than the true noise
-        "gap_shrink_sd_smaller_median": med([r.get("gap_shrink_sd_smaller", math.nan) for r in above]),
-        "gap_shrink_sd_larger_median": med([r.get("gap_shrink_sd_larger", math.nan) for r in above]),
+        "gap_shrink_sd_smaller_median": _finite_median([r.get("gap_shrink_sd_smaller", math.nan) for r in above]),
+        "gap_shrink_sd_larger_median": _finite_median([r.get("gap_shrink_sd_larger", math.nan) for r in above]),
         # per case, the noise-removed shrink minus the noise-free one: the check that taking the noise out is unbiased
-        "gap_shrink_minus_noise_free_median": med([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),
-        "effect_gap_closed_median": med([r.get("effect_gap_closed", math.nan) for r in above]),
-        "gap_shrink_noise_free_median": med([r.get("gap_shrink_noise_free", math.nan) for r in above]),
-        "oracle_max_shrink_noise_free_median": med([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
+        "gap_shrink_minus_noise_free_median": _finite_median([r["gap_shrink"] - r.get("gap_shrink_noise_free", math.nan) for r in above]),
+        "effect_gap_closed_median": _finite_median([r.get("effect_gap_closed", math.nan) for r in above]),
+        "gap_shrink_noise_free_median": _finite_median([r.get("gap_shrink_noise_free", math.nan) for r in above]),
+        "oracle_max_shrink_noise_free_median": _finite_median([r.get("oracle_max_shrink_noise_free", math.nan) for r in above]),
         # calibration of the verdict (diagnosis.attribution.Adequacy, alpha ADEQUACY_ALPHA): with a right covariance
         # about alpha of the no-effect baselines and of the identified cases' combinations are judged inadequate
         "none_baseline_inadequate_rate": _rate([r for r in nones if np.isfinite(r.get("baseline_p", math.nan))],
@@ -906,10 +914,10 @@ def summarise(rows, effects, thresholds) -> dict:
         "detect_chi2": DETECT_CHI2, "decision_chi2": DECISION_CHI2,
         "top1_accuracy_at_decision_threshold": _mean_of(decided, "top1"),
         "n_at_decision_threshold": len(decided),
-        "noise_floor_max_shrink_median": med([r.get("noise_floor_max_shrink", math.nan) for r in above]),
-        "oracle_max_shrink_median": med([r.get("oracle_max_shrink", math.nan) for r in above]),
-        "gap_shrink_relative_to_noise_floor_median": med([r.get("noise_floor_relative_shrink", math.nan) for r in above]),
-        "gap_shrink_relative_to_oracle_median": med([r.get("oracle_relative_shrink", math.nan) for r in above]),
+        "noise_floor_max_shrink_median": _finite_median([r.get("noise_floor_max_shrink", math.nan) for r in above]),
+        "oracle_max_shrink_median": _finite_median([r.get("oracle_max_shrink", math.nan) for r in above]),
+        "gap_shrink_relative_to_noise_floor_median": _finite_median([r.get("noise_floor_relative_shrink", math.nan) for r in above]),
+        "gap_shrink_relative_to_oracle_median": _finite_median([r.get("oracle_relative_shrink", math.nan) for r in above]),
         "top1_by_signal_band": bands,
         "confusion_above_threshold": confusion,
         "per_effect": per,
@@ -1023,19 +1031,18 @@ def format_summary(summary: dict) -> str:
 
 
 def _write_confusion(table, effects, out: Path) -> None:
-    import pandas as pd
-
-    from lumbarload.atomic import atomic_path, write_text_atomic
-
+    """confusion.csv and confusion.png: true against first attributed effect over the single-effect and none cases."""
     single = table[~table["true_effects"].str.contains(r"\+")]
     labels = ["none", *[e.name for e in effects]]
     pred = single["predicted"].map(lambda p: p.split("+")[0])
     cm = pd.crosstab(pd.Categorical(single["true_effects"], labels), pd.Categorical(pred, labels), dropna=False)
     cm.index.name, cm.columns.name = "true", "predicted"
     write_text_atomic(out / "confusion.csv", cm.to_csv())
+    # deferred: matplotlib is only for the confusion figure
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred: pyplot is imported once the non-interactive backend is chosen
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 6))

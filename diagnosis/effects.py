@@ -3,12 +3,13 @@
 Each effect is a frozen dataclass with one parameter (``parameter``, unit in the name), the value at which
 the effect is off (``neutral``), a literature range with its citation, the grid on which a diagnosis
 evaluates the real model (``grid``), and ``apply(variant, value) -> Variant`` that changes model *inputs*
-(load-case posture, segment masses, muscle strengths, the criterion, or mechanics modifiers that add
+(load-case posture, segment masses, muscle strengths, the criterion, or mechanics hooks that add
 forces / bounds / passive stiffness inside the per-case computation of ``pipeline.mechanics``). No effect
 touches outputs.
 
-Effects that need the ``modifiers`` hook of ``pipeline.mechanics.solve_load_cases`` (intra-abdominal
-pressure, co-contraction, passive stiffness, ligament pre-strain) report ``available() == False`` on a pipeline without it.
+Intra-abdominal pressure, co-contraction, passive stiffness and ligament pre-strain act through physics hooks
+(``pipeline.hooks.MechanicsHook``; the modifier classes here subclass its identity base ``NoChange``) that
+``pipeline.mechanics.solve_load_cases`` calls for every load case (``Variant.modifiers``).
 The posterior shift of the centre of rotation and curved erector spinae paths change the geometry with the
 posture: they add per-load-case model transforms (``Variant.case_transforms``; each case is solved with its
 own rebuilt ``SpineModel``).
@@ -18,13 +19,20 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 import logging
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
+from lumbarload.diagnosis.errors import DiagnosisError
 from lumbarload.diagnosis.model import Variant
+from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS, build_chain
+from lumbarload.musclemodel.dynamics import joint_loads_required
+from lumbarload.musclemodel.geometry import body_fixed_paths
+from lumbarload.musclemodel.model import SpineModel, build_model
+from lumbarload.musclemodel.posture import pose
+from lumbarload.musclemodel.types import PathPoint
 from lumbarload.pipeline.hooks import NoChange
 
 log = logging.getLogger(__name__)
@@ -53,30 +61,16 @@ def _grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
     """``n`` evenly spaced real-model evaluation points from ``lo`` to ``hi`` (rounded, so the neutral value is
     hit exactly: every grid contains its effect's neutral value). Grids reach about half the range beyond the
     literature range where the model can be evaluated, so a fit can show that the data want an implausible
-    magnitude (then the effect is reported, never attributed: ``diagnosis.attribution.greedy_combination``). Responses that saturate (co-contraction, passive stiffness, sigma_max near the feasibility
-    limit) were off by up to 4.5 measurement sd at the midpoints of a 5-point grid; these grids keep the
+    magnitude (then the effect is reported, never attributed: ``diagnosis.attribution.greedy_combination``).
+    Responses that saturate (co-contraction, passive stiffness, sigma_max near the feasibility
+    limit) are off by up to 4.5 measurement sd at the midpoints of a 5-point grid; these grids keep the
     linear interpolation error at most about 1.2 sd (rms <= 0.15 sd) on the blind check's reference subject."""
     return tuple(round(float(x), 10) for x in np.linspace(lo, hi, n))
 
 
-def model_anatomy(pm):
-    """Landmarks and segment masses the patient's model was built on (``pipeline.run``: the model's level
-    names for a transitional spine, ``extras["model_landmarks"/"model_masses"]``; else the patient's own)."""
-    extras = getattr(pm, "extras", None) or {}
-    return extras.get("model_landmarks", pm.landmarks), extras.get("model_masses", pm.masses)
-
-
-def _has_modifier_hook() -> bool:
-    from lumbarload.pipeline.mechanics import solve_load_cases
-
-    return "modifiers" in inspect.signature(solve_load_cases).parameters
-
-
 @functools.lru_cache(maxsize=4096)
 def _flexion_required_n_m(model_id: int, model, case) -> float:
-    from lumbarload.musclemodel.dynamics import joint_loads_required
-    from lumbarload.musclemodel.posture import pose
-
+    """Required L4/L5 flexion moment of ``case`` (N m, joint frame; cached per model object and case)."""
     posture = pose(model.chain, model.neutral, case)
     req = joint_loads_required(model.chain, posture, case)
     return float(req.moment_vector_n_m([f"{HAND_MOMENT_LEVEL}/flexion"])[0])
@@ -109,11 +103,6 @@ class Effect:
     citation: str = ""
     description: str = ""
     discrete: bool = False
-    needs_hook: bool = False
-
-    def available(self) -> bool:
-        """Whether this pipeline can apply the effect."""
-        return not self.needs_hook or _has_modifier_hook()
 
     def apply(self, v: Variant, value: float) -> Variant:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -123,7 +112,7 @@ class Effect:
         return lo <= value <= hi
 
     def _with_modifier(self, v: Variant, value: float, modifier: type) -> Variant:
-        """``v`` with ``modifier(value)`` appended to its mechanics modifiers (none at the neutral value)."""
+        """``v`` with the hook ``modifier(value)`` appended to its mechanics modifiers (none at the neutral value)."""
         mods = v.modifiers + ((modifier(float(value)),) if value != self.neutral else ())
         return dataclasses.replace(v, modifiers=mods, label=f"{v.label}+{self.name}={value:g}")
 
@@ -231,8 +220,6 @@ class CriterionExponent(Effect):
     def apply(self, v: Variant, value: float) -> Variant:
         name = {2.0: "squares", 3.0: "cubic"}.get(float(value))
         if name is None:
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
             raise DiagnosisError("criterion", f"exponent {value} not offered by pipeline.mechanics", "use 2 or 3")
         return dataclasses.replace(v, options=dataclasses.replace(v.options, criterion=name),
                                    label=f"{v.label}+{self.name}={value:g}")
@@ -253,17 +240,26 @@ class UpperBodyMass(Effect):
     description: str = "upper-body mass (gravity load above the lumbar spine)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
-
         if float(value) == 1.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=1")
         scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
-        f = float(value)
+        out = _with_segments(v, scaled, functools.partial(_mass_scaled, float(value)))
+        return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
-        def change(s):
-            return dataclasses.replace(s, mass_kg=s.mass_kg * f, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * f)
 
-        return dataclasses.replace(_with_segments(v, scaled, change), label=f"{v.label}+{self.name}={value:g}")
+def _mass_scaled(factor: float, s):
+    """Segment ``s`` with mass and inertia times ``factor`` (COM unchanged)."""
+    return dataclasses.replace(s, mass_kg=s.mass_kg * factor, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * factor)
+
+
+def _com_shifted(shift_mm, s):
+    """Segment ``s`` with its COM moved by ``shift_mm`` (CT world RAS, mm; mass unchanged)."""
+    return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
+
+
+def _segments_changed(ms, segments, change):
+    """Segment masses ``ms`` with ``change`` applied to the named ``segments``."""
+    return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
 
 
 def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) -> Variant:
@@ -271,16 +267,9 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     patient's) masses; the chain and the neutral posture are rebuilt (``musclemodel.model.build_model``) with
     the model's muscles and ligaments as they are (strength changes of other effects are kept).
     ``keep_neutral``: only the chain is rebuilt, the neutral standing joint angles stay those of ``v``."""
-    from lumbarload.musclemodel.chain import build_chain
-    from lumbarload.musclemodel.model import build_model
-
     pm = v.pm
-    landmarks, model_masses = model_anatomy(pm)
-
-    def apply_to(ms):
-        return dataclasses.replace(ms, segments=tuple(change(s) if s.segment in segments else s for s in ms.segments))
-
-    masses = apply_to(model_masses)
+    landmarks, model_masses = pm.model_landmarks, pm.model_masses
+    masses = _segments_changed(model_masses, segments, change)
     if keep_neutral:
         model = _with_chain(pm.model, build_chain(landmarks, masses))
     else:
@@ -288,7 +277,7 @@ def _with_segments(v: Variant, segments, change, *, keep_neutral: bool = False) 
     if model_masses is pm.masses:
         new_pm = dataclasses.replace(pm, masses=masses, model=model)
     else:  # transitional spine: the model's masses live in extras, the patient's are changed alike
-        new_pm = dataclasses.replace(pm, masses=apply_to(pm.masses), model=model,
+        new_pm = dataclasses.replace(pm, masses=_segments_changed(pm.masses, segments, change), model=model,
                                      extras={**pm.extras, "model_masses": masses})
     return dataclasses.replace(v, pm=new_pm)
 
@@ -321,26 +310,19 @@ class UpperBodyCOMShift(Effect):
     description: str = "upper-body centre of mass moved anteriorly (mass unchanged)"
 
     def apply(self, v: Variant, value: float) -> Variant:
-        from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
-
         if float(value) == 0.0:
             return dataclasses.replace(v, label=f"{v.label}+{self.name}=0")
-        lm, _ = model_anatomy(v.pm)
+        lm = v.pm.model_landmarks
         jf = next((j for j in lm.joints if j.name == COM_SHIFT_JOINT), None)
         if jf is None:
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
             raise DiagnosisError(self.name, f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
         shift_mm = float(value) * np.asarray(jf.frame.rotation, float)[:, 0]
 
-        def change(s):
-            return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
-
-        out = _with_segments(v, set(UPPER_BODY_SEGMENTS), change, keep_neutral=True)
+        out = _with_segments(v, set(UPPER_BODY_SEGMENTS), functools.partial(_com_shifted, shift_mm), keep_neutral=True)
         return dataclasses.replace(out, label=f"{v.label}+{self.name}={value:g}")
 
 
-# --- mechanics-modifier effects (need the pipeline.mechanics ``modifiers`` hook) ------------------------------
+# --- mechanics-hook effects (``pipeline.hooks.MechanicsHook`` objects in ``Variant.modifiers``) -------------
 
 
 @dataclass(frozen=True, eq=False)
@@ -389,7 +371,6 @@ class IntraAbdominalPressure(Effect):
     citation: str = ("Stokes 2010 (IAP 5-10 kPa in loaded tasks, 18-31% less compression from 5 to 10 kPa); "
                      "Arjmand & Shirazi-Adl 2006 (about 19% less compression); gain range assumed")
     description: str = "pressure on the diaphragm: extensor moment and unloading force on the upper body"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, IAPModifier)
@@ -428,7 +409,6 @@ class CoContraction(Effect):
                      "the upper part of the range is a brace well beyond theirs; abdominal EMG in relaxed standing "
                      "is reported at a few %MVC at most (not in the shared data: verify before narrowing the range)")
     description: str = "minimum activation of rectus abdominis and the obliques (force a_min x 1 MPa x PCSA)"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, CoContractionModifier)
@@ -465,7 +445,6 @@ class PassiveStiffness(Effect):
                      "27% at scale 1 and 54% at 2 in standing flexed 40 deg (reference subject), below their 77% "
                      "(which includes passive muscle) over the whole range; range assumed 0.5-2")
     description: str = "ligament and disc stiffness"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, PassiveStiffnessModifier)
@@ -485,8 +464,6 @@ class LigamentPrestrainModifier(NoChange):
             p = float(w.prestrain)
             q = p + self.added_strain
             if not q > -1.0:
-                from lumbarload.diagnosis.attribution import DiagnosisError
-
                 raise DiagnosisError(w.name, f"pre-strain {q:g} (<= -1) has no rest length", "add a smaller slack")
             l_neutral = w.l0_m * (1.0 + p)
             l0 = l_neutral / (1.0 + q)
@@ -520,7 +497,6 @@ class LigamentPrestrain(Effect):
                      "0-10% per ligament, but +3% added to every ligament already raises standing compression x1.27 "
                      "and makes flexion_20 unsolvable on the 3 mm reference phantom")
     description: str = "ligament rest lengths shortened (pre-strain added to every ligament)"
-    needs_hook: bool = True
 
     def apply(self, v: Variant, value: float) -> Variant:
         return self._with_modifier(v, value, LigamentPrestrainModifier)
@@ -543,8 +519,6 @@ COR_INFERIOR_PER_POSTERIOR = 0.5
 
 def _relative_flexion_deg(model, case) -> dict[str, float]:
     """Segmental flexion of each spine joint in ``case`` relative to the neutral standing posture (deg)."""
-    from lumbarload.musclemodel.posture import pose
-
     posture = pose(model.chain, model.neutral, case)
     return {j: float(posture.angles.spine_deg.get(j, (0.0, 0.0, 0.0))[0]) for j in model.chain.spine_joint_names}
 
@@ -552,9 +526,6 @@ def _relative_flexion_deg(model, case) -> dict[str, float]:
 def _with_chain(model, chain, muscles=None):
     """``model`` on another chain (or with other muscles): body-fixed paths re-derived, neutral posture kept
     (the same joint angles; the neutral standing reference of the ligaments is unchanged)."""
-    from lumbarload.musclemodel.geometry import body_fixed_paths
-    from lumbarload.musclemodel.model import SpineModel
-
     muscles = model.muscles if muscles is None else tuple(muscles)
     return SpineModel(chain, muscles, model.ligaments, model.neutral, body_fixed_paths(chain, muscles),
                       body_fixed_paths(chain, model.ligaments), dict(model.metadata))
@@ -571,15 +542,13 @@ class CoRShiftTransform:
     mm_per_deg: float = 0.0
 
     def __call__(self, pm, model, case):
-        from lumbarload.musclemodel.chain import build_chain
-
         if self.mm_per_deg == 0.0:
             return model
         flex = _relative_flexion_deg(model, case)
         shift = {j: self.mm_per_deg * max(0.0, f) for j, f in flex.items()}
         if not any(v > 0 for v in shift.values()):
             return model
-        lm, masses = model_anatomy(pm)
+        lm, masses = pm.model_landmarks, pm.model_masses
         joints = []
         for jf in lm.joints:
             s = shift.get(jf.name, 0.0)
@@ -627,72 +596,85 @@ class CurvedPathTransform:
     fraction: float = 0.0
 
     def __call__(self, pm, model, case):
-        import pinocchio as pin
-
-        from lumbarload.musclemodel.posture import pose
-        from lumbarload.musclemodel.types import PathPoint
-
         if self.fraction == 0.0:
             return model
         chain = model.chain
-        realign = chain.realignment
         posture = pose(chain, model.neutral, case)
         if all(abs(a) < 1e-9 for ang in posture.angles.spine_deg.values() for a in ang):
             return model
-        frames = []
-        for q in (model.neutral.q, posture.q):
-            data = chain.model.createData()
-            pin.forwardKinematics(chain.model, data, np.asarray(q, float))
-            frames.append(data)
-        d_neu, d_case = frames
-
-        def world(data, body, local):
-            m = data.oMi[chain.body_joint_id(body)]
-            return m.rotation @ local + m.translation
-
-        def local_of(body, ras_mm):
-            f = chain.body_frames_ref[body]
-            return f.rotation.T @ (realign.standing_m_from_ras_mm(ras_mm) - f.origin_m)
-
-        def line_point(data, a, b, body):
-            # point of the straight line a-b on the mid-plane of vertebra ``body`` (through its centre, normal
-            # to its superior axis) in the configuration of ``data``
-            lo, hi = chain.joint_id(_JOINT_BELOW[body]), chain.joint_id(_JOINT_ABOVE[body])
-            c = 0.5 * (data.oMi[lo].translation + data.oMi[hi].translation)
-            z = data.oMi[lo].rotation[:, 2]
-            t = float(np.clip(((c - a) @ z) / ((b - a) @ z), 0.02, 0.98))
-            return a + t * (b - a)
-
+        d_neu, d_case = _posed(chain, model.neutral.q), _posed(chain, posture.q)
         muscles = []
         changed = False
         for el in model.muscles:
-            if el.group not in ERECTOR_GROUPS or len(el.points) != 2:
-                muscles.append(el)
-                continue
-            p0, p1 = el.points
-            i0, i1 = _BODY_ORDER.index(p0.body), _BODY_ORDER.index(p1.body)
-            lo, hi = min(i0, i1), max(i0, i1)
-            between = [b for b in _BODY_ORDER[lo + 1:hi] if b in _JOINT_BELOW]
+            between = _vertebrae_crossed(el)
             if not between:
                 muscles.append(el)
                 continue
-            if i0 > i1:
-                between = between[::-1]
-            l0, l1 = local_of(p0.body, p0.position_mm), local_of(p1.body, p1.position_mm)
-            a_n, b_n = world(d_neu, p0.body, l0), world(d_neu, p1.body, l1)
-            a_c, b_c = world(d_case, p0.body, l0), world(d_case, p1.body, l1)
-            vias = []
-            for body in between:
-                m_n, m_c = d_neu.oMi[chain.body_joint_id(body)], d_case.oMi[chain.body_joint_id(body)]
-                fixed_local = m_n.rotation.T @ (line_point(d_neu, a_n, b_n, body) - m_n.translation)
-                fixed_case = m_c.rotation @ fixed_local + m_c.translation
-                target = (1.0 - self.fraction) * line_point(d_case, a_c, b_c, body) + self.fraction * fixed_case
-                local = m_c.rotation.T @ (target - m_c.translation)
-                f = chain.body_frames_ref[body]
-                vias.append(PathPoint(body, _ras_mm_from_standing_m(realign, f.origin_m + f.rotation @ local)))
+            p0, p1 = el.points
+            vias = _curved_via_points(chain, d_neu, d_case, p0, p1, between, self.fraction)
             muscles.append(dataclasses.replace(el, points=(p0, *vias, p1)))
             changed = True
         return _with_chain(model, chain, muscles) if changed else model
+
+
+def _posed(chain, q):
+    """Pinocchio data of ``chain`` after forward kinematics at ``q`` (joint placements in the standing world W, m)."""
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, np.asarray(q, float))
+    return data
+
+
+def _world_m(chain, data, body, local_m):
+    """Standing-world position (W, m) of the body-fixed point ``local_m`` of ``body`` in the configuration ``data``."""
+    m = data.oMi[chain.body_joint_id(body)]
+    return m.rotation @ local_m + m.translation
+
+
+def _body_local_m(chain, body, ras_mm):
+    """Coordinates (m) of the CT world point ``ras_mm`` in the reference frame of ``body``."""
+    f = chain.body_frames_ref[body]
+    return f.rotation.T @ (chain.realignment.standing_m_from_ras_mm(ras_mm) - f.origin_m)
+
+
+def _line_on_midplane_m(chain, data, a, b, body):
+    """Point (W, m) of the straight line a-b on the mid-plane of vertebra ``body`` (through its centre, normal to
+    its superior axis) in the configuration ``data``; kept within 2-98% of the way from a to b."""
+    lo, hi = chain.joint_id(_JOINT_BELOW[body]), chain.joint_id(_JOINT_ABOVE[body])
+    c = 0.5 * (data.oMi[lo].translation + data.oMi[hi].translation)
+    z = data.oMi[lo].rotation[:, 2]
+    t = float(np.clip(((c - a) @ z) / ((b - a) @ z), 0.02, 0.98))
+    return a + t * (b - a)
+
+
+def _vertebrae_crossed(el) -> list[str]:
+    """The vertebrae a two-point erector spinae fascicle (``ERECTOR_GROUPS``) passes, in order from its first
+    point; empty for any other element or a fascicle that crosses no vertebra."""
+    if el.group not in ERECTOR_GROUPS or len(el.points) != 2:
+        return []
+    p0, p1 = el.points
+    i0, i1 = _BODY_ORDER.index(p0.body), _BODY_ORDER.index(p1.body)
+    lo, hi = min(i0, i1), max(i0, i1)
+    between = [b for b in _BODY_ORDER[lo + 1:hi] if b in _JOINT_BELOW]
+    return between[::-1] if i0 > i1 else between
+
+
+def _curved_via_points(chain, d_neu, d_case, p0, p1, between, fraction) -> list:
+    """Via points (``PathPoint``, CT world RAS mm) of the fascicle p0-p1 on each vertebra of ``between``:
+    ``fraction`` of the way from the posed straight line (configuration ``d_case``) to the point where the
+    standing line (``d_neu``) crosses the vertebra's mid-plane, carried with the vertebra."""
+    l0, l1 = _body_local_m(chain, p0.body, p0.position_mm), _body_local_m(chain, p1.body, p1.position_mm)
+    a_n, b_n = _world_m(chain, d_neu, p0.body, l0), _world_m(chain, d_neu, p1.body, l1)
+    a_c, b_c = _world_m(chain, d_case, p0.body, l0), _world_m(chain, d_case, p1.body, l1)
+    vias = []
+    for body in between:
+        m_n, m_c = d_neu.oMi[chain.body_joint_id(body)], d_case.oMi[chain.body_joint_id(body)]
+        fixed_local = m_n.rotation.T @ (_line_on_midplane_m(chain, d_neu, a_n, b_n, body) - m_n.translation)
+        fixed_case = m_c.rotation @ fixed_local + m_c.translation
+        target = (1.0 - fraction) * _line_on_midplane_m(chain, d_case, a_c, b_c, body) + fraction * fixed_case
+        local = m_c.rotation.T @ (target - m_c.translation)
+        f = chain.body_frames_ref[body]
+        vias.append(PathPoint(body, _ras_mm_from_standing_m(chain.realignment, f.origin_m + f.rotation @ local)))
+    return vias
 
 
 @dataclass(frozen=True)
@@ -724,21 +706,11 @@ def effect_by_name(name: str) -> Effect:
     for e in LIBRARY:
         if e.name == name:
             return e
-    from lumbarload.diagnosis.attribution import DiagnosisError
-
     raise DiagnosisError("--effects", f"unknown effect {name!r}", f"use all or names from {', '.join(e.name for e in LIBRARY)}")
 
 
 def select_effects(spec: str | None) -> tuple[Effect, ...]:
-    """``all`` / None: every available effect; else comma-separated names (unavailable ones refused)."""
+    """``all`` / None: every effect of the library; else comma-separated names (unknown ones refused)."""
     if spec is None or spec.strip() in ("", "all"):
-        return tuple(e for e in LIBRARY if e.available())
-    out = []
-    for n in (s.strip() for s in spec.split(",") if s.strip()):
-        e = effect_by_name(n)
-        if not e.available():
-            from lumbarload.diagnosis.attribution import DiagnosisError
-
-            raise DiagnosisError("--effects", f"effect {n} needs the pipeline.mechanics modifiers hook", "update pipeline")
-        out.append(e)
-    return tuple(out)
+        return LIBRARY
+    return tuple(effect_by_name(n) for n in (s.strip() for s in spec.split(",") if s.strip()))

@@ -1,4 +1,4 @@
-"""The model side of a diagnosis: a model variant (patient model + load cases + options + modifiers), its
+"""The model side of a diagnosis: a model variant (patient model + load cases + options + mechanics hooks), its
 predictions, and the measurements mapped onto them in the measurement's own normalisation.
 
 A ``Variant`` is what an effect changes (``diagnosis.effects``): the ``PatientModel`` of ``pipeline.run``
@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
 from lumbarload.diagnosis.measurements import (
@@ -24,7 +25,11 @@ from lumbarload.diagnosis.measurements import (
     MeasurementError,
     Measurements,
     study_keys,
+    validate_table,
 )
+from lumbarload.landmarks.names import LandmarkName
+from lumbarload.pipeline.loadcases import LoadCaseError, select_load_cases
+from lumbarload.pipeline.mechanics import solve_load_cases
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +58,12 @@ IDP_CONVERSION_CASE_REL = 0.10
 
 @dataclass(frozen=True, eq=False)
 class Variant:
-    """A model state to evaluate: patient model, load cases (catalogue order), options, mechanics modifiers."""
+    """A model state to evaluate: patient model, load cases (catalogue order), options, mechanics hooks."""
 
     pm: object  # pipeline.run.PatientModel
     cases: tuple  # musclemodel.types.LoadCase
     options: object  # pipeline.run.RunOptions
+    #: ``pipeline.hooks.MechanicsHook`` objects passed to ``solve_load_cases`` (``diagnosis.effects`` modifiers).
     modifiers: tuple = ()
     label: str = "baseline"
     #: Per-load-case model changes, applied in order at solve time: callables ``(pm, model, case) -> SpineModel``
@@ -72,22 +78,14 @@ class Variant:
         return dataclasses.replace(self, pm=dataclasses.replace(self.pm, model=model))
 
 
-def _solve(pm, cases, options, modifiers):
-    from lumbarload.pipeline.mechanics import solve_load_cases
-
-    if modifiers:
-        return solve_load_cases(pm, cases, options, modifiers=modifiers)
-    return solve_load_cases(pm, cases, options)
-
-
 def solve_variant(v: Variant):
-    """``pipeline.mechanics.solve_load_cases`` for a variant (modifiers passed when there are any).
+    """``pipeline.mechanics.solve_load_cases`` for a variant, with its mechanics hooks (``Variant.modifiers``).
 
     With ``case_transforms`` every case is solved with its own transformed model (cases a transform leaves
     unchanged share the variant's model and are solved together); results come back in case order.
     """
     if not v.case_transforms:
-        return _solve(v.pm, v.cases, v.options, v.modifiers)
+        return solve_load_cases(v.pm, v.cases, v.options, modifiers=v.modifiers)
     groups: dict[int, tuple[object, list[int]]] = {}
     for i, c in enumerate(v.cases):
         model = v.pm.model
@@ -97,7 +95,7 @@ def solve_variant(v: Variant):
     out: list = [None] * len(v.cases)
     for model, idx in groups.values():
         pm = v.pm if model is v.pm.model else dataclasses.replace(v.pm, model=model)
-        for i, res in zip(idx, _solve(pm, [v.cases[i] for i in idx], v.options, v.modifiers), strict=True):
+        for i, res in zip(idx, solve_load_cases(pm, [v.cases[i] for i in idx], v.options, modifiers=v.modifiers), strict=True):
             out[i] = res
     return tuple(out)
 
@@ -187,28 +185,27 @@ def disc_areas_mm2(pm) -> dict[str, float]:
     ellipse pi/4 x depth x width, depth = anterior to posterior corner of the endplate in the mid-sagittal
     section, width = the vertebra's lateral body points (mid-height section); the disc's area is the mean over its
     two endplates (one where the other lacks those landmarks, e.g. the sacrum). Levels without either are left out.
-    The landmarks are those the model was built on (``pipeline.run``: ``extras["model_landmarks"]``)."""
-    from lumbarload.landmarks.names import LandmarkName
-
-    extras = getattr(pm, "extras", None) or {}
-    lm = extras.get("model_landmarks", pm.landmarks)
-
-    def ellipse(level: str, corners: tuple) -> float | None:
-        try:
-            a, p = (np.asarray(lm.position_mm(level, n), float) for n in corners)
-            left, right = (np.asarray(lm.position_mm(level, n), float) for n in (LandmarkName.BODY_LATERAL_LEFT, LandmarkName.BODY_LATERAL_RIGHT))
-        except KeyError:
-            return None
-        return math.pi / 4.0 * float(np.linalg.norm(a - p)) * float(np.linalg.norm(left - right))
-
+    The landmarks are those the model was built on (``PatientModel.model_landmarks``)."""
+    lm = pm.model_landmarks
     out = {}
     for jf in lm.joints:
         upper, _, lower = jf.name.partition("_")
-        areas = [x for x in (ellipse(upper, (LandmarkName.ANTERIOR_INFERIOR_CORNER, LandmarkName.POSTERIOR_INFERIOR_CORNER)),
-                             ellipse(lower, (LandmarkName.ANTERIOR_SUPERIOR_CORNER, LandmarkName.POSTERIOR_SUPERIOR_CORNER))) if x]
+        areas = [x for x in (_endplate_area_mm2(lm, upper, (LandmarkName.ANTERIOR_INFERIOR_CORNER, LandmarkName.POSTERIOR_INFERIOR_CORNER)),
+                             _endplate_area_mm2(lm, lower, (LandmarkName.ANTERIOR_SUPERIOR_CORNER, LandmarkName.POSTERIOR_SUPERIOR_CORNER))) if x]
         if areas:
             out[jf.name] = float(np.mean(areas))
     return out
+
+
+def _endplate_area_mm2(lm, level: str, corners: tuple) -> float | None:
+    """Ellipse area (mm2) pi/4 x depth x width of one endplate of ``level``: depth between its anterior and posterior
+    ``corners``, width between the body's lateral points (CT world geometry); None without those landmarks."""
+    try:
+        a, p = (np.asarray(lm.position_mm(level, n), float) for n in corners)
+        left, right = (np.asarray(lm.position_mm(level, n), float) for n in (LandmarkName.BODY_LATERAL_LEFT, LandmarkName.BODY_LATERAL_RIGHT))
+    except KeyError:
+        return None
+    return math.pi / 4.0 * float(np.linalg.norm(a - p)) * float(np.linalg.norm(left - right))
 
 
 def observations(m: Measurements, *, pm=None) -> Observations:
@@ -236,48 +233,16 @@ def observations(m: Measurements, *, pm=None) -> Observations:
     keep, vals, sds, keys, norm, study, scale, shared = [], [], [], [], [], [], [], []
     areas = None
     for pos, (i, r) in enumerate(t.iterrows()):
+        if r["normalisation"] != "absolute" and r["load_case"] == STANDING_CASE:
+            continue  # the normalisation reference itself (ratio 1 by construction)
+        if r["normalisation"] == "absolute" and r["quantity"] == "idp_MPa":
+            areas = _disc_areas_for_idp(m, r, pm) if areas is None else areas
+        v, s, n, k_scale, cols = _reading(m, r, areas)
         q = r["quantity"]
-        mq = q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]
-        cols: dict[tuple, float] = {}
-        k_scale = 1.0
-        if r["normalisation"] == "absolute":
-            if not (q in ABSOLUTE_OK or q.startswith(ACTIVATION_PREFIX)):
-                raise MeasurementError(m.origin, f"{q} cannot be compared in absolute units",
-                                       "normalise it to standing")
-            v, s, n = r["value"], r["sd"], False
-            if q == "idp_MPa":
-                if pm is None:
-                    raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and "
-                                           "no model was given for the disc area",
-                                           "pass the patient model (observations(m, pm=...)) or normalise it to standing")
-                areas = disc_areas_mm2(pm) if areas is None else areas
-                if r["level"] not in areas:
-                    raise MeasurementError(m.origin, f"absolute idp_MPa at {r['level']}: the model has no endplate "
-                                           "landmarks there for the disc area", "normalise it to standing")
-                k_scale = 1.0 / (IDP_FORCE_FACTOR * areas[r["level"]])
-                s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
-                cols[("idp_conversion", str(r["subject_id"]), r["level"])] = IDP_CONVERSION_SHARED_REL * abs(v)
-                if r["load_case"] == STANDING_CASE:
-                    cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = float(r["sd"])
-                    s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
-        else:
-            if r["load_case"] == STANDING_CASE:
-                continue  # the normalisation reference itself (ratio 1 by construction)
-            if q == "ratio_to_standing":
-                v, s = r["value"], r["sd"]
-            else:
-                sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
-                        & (t["load_case"] == STANDING_CASE)]
-                ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])
-                if ref == 0:
-                    raise MeasurementError(m.origin, f"standing {q} at {r['level']} is 0", "fix the standing row")
-                v, s = r["value"] / ref, r["sd"] / abs(ref)
-                cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = -v * ref_sd / abs(ref)
-            n = True
         keep.append(i)
         vals.append(float(v))
         sds.append(float(s))
-        keys.append((r["load_case"], r["level"], mq))
+        keys.append((r["load_case"], r["level"], q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q]))
         norm.append(n)
         study.append((studies_all[pos], str(r["subject_id"])))
         scale.append(k_scale)
@@ -285,32 +250,13 @@ def observations(m: Measurements, *, pm=None) -> Observations:
     if not keep:
         raise MeasurementError(m.origin, "no row to compare (only standing rows of standing-normalised data)",
                                "add measurements of other load cases")
-
-    def total_rel_sd(k: int) -> float:
-        tot = math.sqrt(sds[k] ** 2 + sum(c * c for c in shared[k].values()))
-        return tot / max(abs(vals[k]), 1e-300)
-
-    best: dict[tuple, int] = {}
-    for k in range(len(keep)):
-        trial = (study[k][1], keys[k])
-        j = best.get(trial)
-        if j is None or (not norm[k], -total_rel_sd(k)) > (not norm[j], -total_rel_sd(j)):
-            best[trial] = k
-    chosen = sorted(best.values())
+    chosen = _one_per_trial(vals, sds, keys, norm, study, shared)
     dropped = []
     for k in sorted(set(range(len(keep))) - set(chosen)):
         dropped.append(f"{keys[k][0]} {keys[k][1]} {t.loc[keep[k], 'quantity']} of {study[k][1]} "
                        f"(second reading of the trial; source {t.loc[keep[k], 'source']})")
         log.info("measurement %s left out: %s", keep[k], dropped[-1])
-    # a standing reading's column counts only when some chosen ratio was formed with it
-    ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
-    groups: list[tuple] = []
-    for k in chosen:
-        for g in list(shared[k]):
-            if g[0] == "standing_reading" and not norm[k] and g not in ratio_groups:
-                sds[k] = math.hypot(sds[k], shared[k].pop(g))  # no ratio shares it: back on the diagonal
-            elif g not in groups:
-                groups.append(g)
+    groups = _shared_groups(chosen, sds, norm, shared)
     cols = np.zeros((len(chosen), len(groups)))
     for row, k in enumerate(chosen):
         for g, c in shared[k].items():
@@ -325,15 +271,90 @@ def observations(m: Measurements, *, pm=None) -> Observations:
                         disc_area_mm2=areas)
 
 
+def _disc_areas_for_idp(m: Measurements, r, pm) -> dict[str, float]:
+    """The model's disc areas (mm2, ``disc_areas_mm2``) for the absolute ``idp_MPa`` row ``r``; refused without a
+    model."""
+    if pm is None:
+        raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and "
+                               "no model was given for the disc area",
+                               "pass the patient model (observations(m, pm=...)) or normalise it to standing")
+    return disc_areas_mm2(pm)
+
+
+def _reading(m: Measurements, r, areas) -> tuple[float, float, bool, float, dict]:
+    """One measurement row in the comparison's normalisation: (value, sd, normalised, model scale, shared
+    covariance columns), as ``observations`` describes; ``areas``: disc areas (mm2) for an absolute IDP."""
+    t = m.table
+    q = r["quantity"]
+    cols: dict[tuple, float] = {}
+    k_scale = 1.0
+    if r["normalisation"] == "absolute":
+        if not (q in ABSOLUTE_OK or q.startswith(ACTIVATION_PREFIX)):
+            raise MeasurementError(m.origin, f"{q} cannot be compared in absolute units",
+                                   "normalise it to standing")
+        v, s, n = r["value"], r["sd"], False
+        if q == "idp_MPa":
+            if r["level"] not in areas:
+                raise MeasurementError(m.origin, f"absolute idp_MPa at {r['level']}: the model has no endplate "
+                                       "landmarks there for the disc area", "normalise it to standing")
+            k_scale = 1.0 / (IDP_FORCE_FACTOR * areas[r["level"]])
+            s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
+            cols[("idp_conversion", str(r["subject_id"]), r["level"])] = IDP_CONVERSION_SHARED_REL * abs(v)
+            if r["load_case"] == STANDING_CASE:
+                cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = float(r["sd"])
+                s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
+        return v, s, n, k_scale, cols
+    if q == "ratio_to_standing":
+        return r["value"], r["sd"], True, k_scale, cols
+    sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
+            & (t["load_case"] == STANDING_CASE)]
+    ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])
+    if ref == 0:
+        raise MeasurementError(m.origin, f"standing {q} at {r['level']} is 0", "fix the standing row")
+    v, s = r["value"] / ref, r["sd"] / abs(ref)
+    cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = -v * ref_sd / abs(ref)
+    return v, s, True, k_scale, cols
+
+
+def _total_rel_sd(sd: float, value: float, cols: dict) -> float:
+    """A reading's sd with its shared parts, relative to its value."""
+    tot = math.sqrt(sd ** 2 + sum(c * c for c in cols.values()))
+    return tot / max(abs(value), 1e-300)
+
+
+def _one_per_trial(vals, sds, keys, norm, study, shared) -> list[int]:
+    """Indices of the readings compared, one per trial (subject, load case, level, model quantity): an absolute
+    reading before a normalised one, else the smallest relative sd with its shared parts; in reading order."""
+    best: dict[tuple, int] = {}
+    for k in range(len(vals)):
+        trial = (study[k][1], keys[k])
+        j = best.get(trial)
+        if j is None or ((not norm[k], -_total_rel_sd(sds[k], vals[k], shared[k]))
+                         > (not norm[j], -_total_rel_sd(sds[j], vals[j], shared[j]))):
+            best[trial] = k
+    return sorted(best.values())
+
+
+def _shared_groups(chosen, sds, norm, shared) -> list[tuple]:
+    """The shared covariance columns of the chosen readings, in first-use order. A standing reading's column
+    counts only when some chosen ratio was formed with it; otherwise its sd goes back on the diagonal of the
+    absolute reading (``sds`` and ``shared`` are updated in place)."""
+    ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
+    groups: list[tuple] = []
+    for k in chosen:
+        for g in list(shared[k]):
+            if g[0] == "standing_reading" and not norm[k] and g not in ratio_groups:
+                sds[k] = math.hypot(sds[k], shared[k].pop(g))  # no ratio shares it: back on the diagonal
+            elif g not in groups:
+                groups.append(g)
+    return groups
+
+
 def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_CASE,)) -> Measurements:
     """``m`` with its standing-normalised ``idp_MPa`` readings of ``cases`` (None: all) compared in absolute units
     as well (MPa, through the disc area: ``observations``). The standing reading is added as an absolute row and
     stays the denominator of the remaining ratios; another case's row turns absolute (its ratio is then a twin of
     the absolute reading, which ``observations`` prefers)."""
-    import pandas as pd
-
-    from lumbarload.diagnosis.measurements import validate_table
-
     t = m.table
     pick = (t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")
     if cases is not None:
@@ -358,18 +379,13 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 #: Share of the pool's per-observation variance added once more as independent (diagonal) variance in
 #: ``with_anatomy``. K pool draws span at most K of the n directions (K = 8, n = 81 in the blind check), while the
 #: diagnosed subject's own deviation has parts in every direction: a factor model, pool covariance (correlated part)
-#: + a share of its diagonal (independent part). Session 3 (360 patient-mode cases): with 0 the subject whose
-#: extraction error is largest gave top-1 0.58 above the detection limit, with 1 0.82. Calibrated by
-#: ``python -m bench diagnosis_calibration`` (each pool phantom as the patient, covariance from the others; 8 x 25
-#: no-effect data sets): chi^2/n median 1.25 / 1.02 / 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 31% / 5% /
-#: 1.5% / 0% for 0 / 0.25 / 0.5 / 1. 0.5: the adequacy check rejects about alpha of the no-effect subjects (1 was
-#: 1.4 times too wide, so the verdict never rejected and the detection limits were pessimistic). Session 5's saved
-#: blind cases re-diagnosed with 0.5 (1 in brackets): patient mode top-1 0.974 [0.986] of 235 [219] cases above the
-#: limit, no-effect cases attributed 0/144 [0/144] and rejected 0.7% [0%]; reference mode top-1 0.909 [0.915] of
-#: 121 [94], 0/139 [0/139] attributed. Fresh bench run (seed 20261217): patient top-1 0.983 of 239, 0/154 attributed,
-#: 0/154 rejected (baseline p median 0.78); reference top-1 0.903 of 134, 0/140 attributed. The reference mode's pool
-#: (24 other subjects) needs no diagonal for its chi^2 (same bench: chi^2/n 1.10 at 0, 0.55 at 0.5), but with 0 its
-#: saved cases gave top-1 0.80 of 227 above the limit (weak cases confused by the anatomy): one weight for both.
+#: + a share of its diagonal (independent part). Calibrated by ``python -m bench diagnosis_calibration`` (each pool
+#: phantom as the patient, covariance from the others; 8 x 25 no-effect data sets): chi^2/n median 1.25 / 1.02 /
+#: 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 in 31% / 5% / 1.5% / 0% for 0 / 0.25 / 0.5 / 1. With 0.5 the
+#: adequacy check rejects about alpha of the no-effect subjects (1 is 1.4 times too wide: the verdict never rejects
+#: and the detection limits are pessimistic). The reference mode's pool (24 other subjects) needs no diagonal for its
+#: chi^2 (chi^2/n 1.10 at 0, 0.55 at 0.5), but without it weak blind-check cases are confused by the anatomy: one
+#: weight serves both modes.
 POOL_INDEPENDENT_VARIANCE = 0.5
 
 
@@ -419,8 +435,6 @@ def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float
 
 def required_cases(m: Measurements, names: Sequence[str] | None = None):
     """The catalogue ``LoadCase`` objects the measurements need (standing first), from ``pipeline.loadcases``."""
-    from lumbarload.pipeline.loadcases import LoadCaseError, select_load_cases
-
     wanted = list(m.load_cases) if names is None else list(names)
     if STANDING_CASE not in wanted:
         wanted.insert(0, STANDING_CASE)
@@ -429,3 +443,15 @@ def required_cases(m: Measurements, names: Sequence[str] | None = None):
     except LoadCaseError as exc:
         raise MeasurementError(m.origin, f"load case(s) not in the catalogue: {exc.problem}",
                                "name catalogue cases (`lumbarload loadcases`)") from None
+
+
+def with_absolute_readings(m, which: str):
+    """``m`` with its standing-normalised IDP readings also compared in MPa (``which``: all, standing or none, the
+    choices of ``diagnose --absolute-idp``); unchanged
+    when it has none (or ``which`` is none, or the standing reading is missing for ``standing``). What
+    ``diagnose --absolute-idp`` does, and the three comparisons of ``python -m bench diagnosis_wilke``."""
+    t = m.table
+    idp = t[(t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")]
+    if which == "none" or idp.empty or (which == "standing" and not (idp["load_case"] == STANDING_CASE).any()):
+        return m
+    return with_absolute_idp(m, (STANDING_CASE,) if which == "standing" else None)

@@ -82,7 +82,7 @@ def test_missing_patient_folder_exit_2(tmp_path, capsys):
 def test_patient_folder_is_read_like_the_pipeline_reads_a_written_phantom(phantom_dir):
     """--patient DIR takes the phantom's CT, VerSe masks, subregions and record: the same inputs the pipeline
     builds for the phantom it wrote; the record's 90 kg reaches the masses, the subregions the landmarks."""
-    from lumbarload.diagnosis.commands import patient_folder_inputs
+    from lumbarload.diagnosis.arguments import patient_folder_inputs
     from lumbarload.landmarks.extract import SUBREGIONS_DERIVED_FLAG
     from lumbarload.phantom.write import PhantomFiles
     from lumbarload.pipeline.inputs import inputs_from_phantom_files
@@ -104,7 +104,7 @@ def test_patient_folder_of_totalsegmentator_masks_only(phantom_dir, tmp_path):
     """Without verse/ the TotalSegmentator folder is taken (no subregions); without record.toml no record."""
     import shutil
 
-    from lumbarload.diagnosis.commands import patient_folder_inputs
+    from lumbarload.diagnosis.arguments import patient_folder_inputs
 
     d = tmp_path / "ts"
     d.mkdir()
@@ -194,7 +194,7 @@ def test_out_holding_other_files_is_refused_and_left_alone(tmp_path, capsys):
 
 
 def test_invalid_diagnosis_replaces_the_report_and_no_figures_leaves_no_stale_png(tmp_path, capsys):
-    """The bundled Wilke data at 1 MPa: INVALID (3 of its 5 cases unsolved: standing, now compared in MPa, and the
+    """The bundled Wilke data at 1 MPa: INVALID (3 of its 5 cases unsolved: standing, compared in MPa as well, and the
     20 kg at 20 cm case are solved), report written, exit 2; the figures of an earlier report in --out are gone after
     a --no-figures run."""
     out = tmp_path / "o"
@@ -218,7 +218,7 @@ def test_sigma_max_named_with_another_base_stress_is_refused(tmp_path, capsys):
 
 
 def test_sigma_max_left_out_of_all_at_another_base_stress():
-    from lumbarload.diagnosis.commands import diagnose_effects
+    from lumbarload.diagnosis.arguments import diagnose_effects
     from lumbarload.diagnosis.effects import select_effects
 
     every = [e.name for e in select_effects("all")]
@@ -265,7 +265,7 @@ def test_blindcheck_bad_arguments_exit_2_before_anything_runs(tmp_path, capsys, 
     (("ct.nii.gz", "verse/a_seg-vert_msk.nii.gz", "verse/b_seg-vert_msk.nii.gz"), "2 files *seg-vert_msk.nii(.gz)"),
 ])
 def test_patient_folder_without_its_files_is_refused_by_name(tmp_path, files, message):
-    from lumbarload.diagnosis.commands import patient_folder_inputs
+    from lumbarload.diagnosis.arguments import patient_folder_inputs
     from lumbarload.landmarks.errors import BadInputError
 
     for f in files:
@@ -282,8 +282,8 @@ def test_absolute_idp_option_turns_standing_normalised_idp_rows_absolute():
     rows: unchanged."""
     import pandas as pd
 
-    from lumbarload.diagnosis.commands import with_absolute_readings
     from lumbarload.diagnosis.measurements import validate_table
+    from lumbarload.diagnosis.model import with_absolute_readings
 
     def row(case, q, v, norm="standing"):
         return {"subject_id": "s", "load_case": case, "level": "L4_L5", "quantity": q, "value": v, "sd": 0.05 * v,
