@@ -1,7 +1,7 @@
 """lumbarload cohorts: batch runs over many patients, resumable and failure-isolating, with cohort tables.
 
 - ``cohorts.manifest``: ``read_manifest(path) -> Manifest`` (CSV/TSV, validated as a whole; ``ManifestError``
-  lists every problem); a ``ManifestEntry`` is a ``pipeline.run.PatientInputs`` (``entry.inputs``) plus the
+  lists every problem); a ``ManifestEntry`` is a ``pipeline.inputs.PatientInputs`` (``entry.inputs``) plus the
   manifest line and extra columns; ``python -m lumbarload.cohorts.manifest list|check FILE`` for make.
 - ``cohorts.runner``: ``run_cohort(manifest, out_dir, *, workers=1, dask=None, options=None, progress=True,
   patient_functions=PIPELINE_FUNCTIONS) -> CohortResult`` on a local process pool or Dask (``"local"`` or a scheduler address);

@@ -96,7 +96,7 @@ class ManifestError(BadInputError):
 
 @dataclass(frozen=True)
 class ManifestEntry:
-    """One patient row: its ``pipeline.run.PatientInputs`` plus the manifest-only fields.
+    """One patient row: its ``pipeline.inputs.PatientInputs`` plus the manifest-only fields.
 
     ``inputs`` holds the per-patient inputs (paths resolved to absolute paths, record values parsed, None =
     not given), the one definition shared with ``lumbarload run``; ``row`` is the manifest line and ``extra``
@@ -120,7 +120,7 @@ class ManifestEntry:
         return {**{k: getattr(self.inputs, k) for k in RECORD_COLUMNS}, **self.extra}
 
     def to_inputs(self) -> PatientInputs:
-        """The ``pipeline.run.PatientInputs`` of this row (record columns as overrides)."""
+        """The ``pipeline.inputs.PatientInputs`` of this row (record columns as overrides)."""
         return self.inputs
 
     # Pickle support for MappingProxyType (process pools and Dask ship entries to workers).

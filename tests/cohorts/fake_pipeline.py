@@ -36,7 +36,7 @@ class FakeOptions:
 
 
 class FakeFailureError(Exception):
-    """Stands in for ``pipeline.run.PatientFailure``."""
+    """Stands in for ``pipeline.stages.PatientFailure``."""
 
     def __init__(self, stage: str, error_class: str, message: str) -> None:
         self.stage, self.error_class, self.message = stage, error_class, message
