@@ -23,13 +23,12 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from lumbarload.diagnosis.errors import DiagnosisError
 from lumbarload.diagnosis.model import Variant
 from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS, build_chain
 from lumbarload.musclemodel.dynamics import joint_loads_required
-from lumbarload.musclemodel.geometry import body_fixed_paths
+from lumbarload.musclemodel.geometry import body_fixed_paths, joint_placements
 from lumbarload.musclemodel.model import SpineModel, build_model
 from lumbarload.musclemodel.posture import pose
 from lumbarload.musclemodel.types import PathPoint
@@ -602,7 +601,7 @@ class CurvedPathTransform:
         posture = pose(chain, model.neutral, case)
         if all(abs(a) < 1e-9 for ang in posture.angles.spine_deg.values() for a in ang):
             return model
-        d_neu, d_case = _posed(chain, model.neutral.q), _posed(chain, posture.q)
+        d_neu, d_case = joint_placements(chain, model.neutral.q), joint_placements(chain, posture.q)
         muscles = []
         changed = False
         for el in model.muscles:
@@ -617,17 +616,10 @@ class CurvedPathTransform:
         return _with_chain(model, chain, muscles) if changed else model
 
 
-def _posed(chain, q):
-    """Pinocchio data of ``chain`` after forward kinematics at ``q`` (joint placements in the standing world W, m)."""
-    data = chain.model.createData()
-    pin.forwardKinematics(chain.model, data, np.asarray(q, float))
-    return data
-
-
-def _world_m(chain, data, body, local_m):
-    """Standing-world position (W, m) of the body-fixed point ``local_m`` of ``body`` in the configuration ``data``."""
-    m = data.oMi[chain.body_joint_id(body)]
-    return m.rotation @ local_m + m.translation
+def _world_m(chain, placements, body, local_m):
+    """Standing-world position (W, m) of the body-fixed point ``local_m`` of ``body`` (``JointPlacements``)."""
+    i = chain.body_joint_id(body)
+    return placements.rotation[i] @ local_m + placements.origin_m[i]
 
 
 def _body_local_m(chain, body, ras_mm):
@@ -636,12 +628,12 @@ def _body_local_m(chain, body, ras_mm):
     return f.rotation.T @ (chain.realignment.standing_m_from_ras_mm(ras_mm) - f.origin_m)
 
 
-def _line_on_midplane_m(chain, data, a, b, body):
+def _line_on_midplane_m(chain, placements, a, b, body):
     """Point (W, m) of the straight line a-b on the mid-plane of vertebra ``body`` (through its centre, normal to
-    its superior axis) in the configuration ``data``; kept within 2-98% of the way from a to b."""
+    its superior axis) at the configuration of ``placements``; kept within 2-98% of the way from a to b."""
     lo, hi = chain.joint_id(_JOINT_BELOW[body]), chain.joint_id(_JOINT_ABOVE[body])
-    c = 0.5 * (data.oMi[lo].translation + data.oMi[hi].translation)
-    z = data.oMi[lo].rotation[:, 2]
+    c = 0.5 * (placements.origin_m[lo] + placements.origin_m[hi])
+    z = placements.rotation[lo][:, 2]
     t = float(np.clip(((c - a) @ z) / ((b - a) @ z), 0.02, 0.98))
     return a + t * (b - a)
 
@@ -660,18 +652,20 @@ def _vertebrae_crossed(el) -> list[str]:
 
 def _curved_via_points(chain, d_neu, d_case, p0, p1, between, fraction) -> list:
     """Via points (``PathPoint``, CT world RAS mm) of the fascicle p0-p1 on each vertebra of ``between``:
-    ``fraction`` of the way from the posed straight line (configuration ``d_case``) to the point where the
-    standing line (``d_neu``) crosses the vertebra's mid-plane, carried with the vertebra."""
+    ``fraction`` of the way from the posed straight line (placements ``d_case``) to the point where the
+    standing line (placements ``d_neu``) crosses the vertebra's mid-plane, carried with the vertebra."""
     l0, l1 = _body_local_m(chain, p0.body, p0.position_mm), _body_local_m(chain, p1.body, p1.position_mm)
     a_n, b_n = _world_m(chain, d_neu, p0.body, l0), _world_m(chain, d_neu, p1.body, l1)
     a_c, b_c = _world_m(chain, d_case, p0.body, l0), _world_m(chain, d_case, p1.body, l1)
     vias = []
     for body in between:
-        m_n, m_c = d_neu.oMi[chain.body_joint_id(body)], d_case.oMi[chain.body_joint_id(body)]
-        fixed_local = m_n.rotation.T @ (_line_on_midplane_m(chain, d_neu, a_n, b_n, body) - m_n.translation)
-        fixed_case = m_c.rotation @ fixed_local + m_c.translation
+        i = chain.body_joint_id(body)
+        rot_n, origin_n = d_neu.rotation[i], d_neu.origin_m[i]
+        rot_c, origin_c = d_case.rotation[i], d_case.origin_m[i]
+        fixed_local = rot_n.T @ (_line_on_midplane_m(chain, d_neu, a_n, b_n, body) - origin_n)
+        fixed_case = rot_c @ fixed_local + origin_c
         target = (1.0 - fraction) * _line_on_midplane_m(chain, d_case, a_c, b_c, body) + fraction * fixed_case
-        local = m_c.rotation.T @ (target - m_c.translation)
+        local = rot_c.T @ (target - origin_c)
         f = chain.body_frames_ref[body]
         vias.append(PathPoint(body, _ras_mm_from_standing_m(chain.realignment, f.origin_m + f.rotation @ local)))
     return vias

@@ -125,6 +125,30 @@ def _joint_placements(chain: LumbarChain, data: pin.Data) -> tuple[NDArray, NDAr
     return rot, trans
 
 
+@dataclass(frozen=True, eq=False)
+class JointPlacements:
+    """Every Pinocchio joint frame of a chain at one configuration, in the standing world W (m):
+    ``rotation[i]`` (3, 3, columns = the frame's axes) and ``origin_m[i]`` (3,), indexed by
+    ``LumbarChain.joint_id`` / ``LumbarChain.body_joint_id`` (index 0 is the universe)."""
+
+    rotation: NDArray[np.float64]
+    origin_m: NDArray[np.float64]
+
+
+def joint_placements(chain: LumbarChain, q: NDArray[np.float64]) -> JointPlacements:
+    """Forward kinematics of ``chain`` at ``q``: the placement of every joint frame in W."""
+    data = chain.model.createData()
+    pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
+    n = chain.model.njoints
+    # each rotation[i] column-major like Pinocchio's own matrices, so products with it round as theirs do
+    rotation = np.empty((n, 3, 3)).transpose(0, 2, 1)
+    origin = np.empty((n, 3))
+    for i in range(n):
+        rotation[i] = data.oMi[i].rotation
+        origin[i] = data.oMi[i].translation
+    return JointPlacements(rotation, origin)
+
+
 def _points_world(paths: BodyFixedPaths, rot: NDArray, trans: NDArray) -> NDArray[np.float64]:
     r = rot[paths.point_joint_id]
     return np.einsum("pij,pj->pi", r, paths.point_local_m) + trans[paths.point_joint_id]

@@ -398,23 +398,22 @@ def _level_index(setup: _Setup, level: str) -> int:
     return setup.joints.index(level)
 
 
-def _compression_n(model, prep: _Case, k: int, force_n: NDArray[np.float64], data) -> float:
+def _compression_n(model, prep: _Case, k: int, force_n: NDArray[np.float64]) -> float:
     """Disc compression (N, posed disc frame) at joint ``k`` of a prepared case with muscle tensions ``force_n``."""
     return joint_contact_loads(model.chain, prep.posture, prep.required, model.elements, force_n,
-                               prep.ligament_forces_n, data=data)[k].compression_n
+                               prep.ligament_forces_n)[k].compression_n
 
 
 def _compression_coefficients(pm, prep: _Case, k: int) -> tuple[float, NDArray[np.float64]]:
     """``(offset_n, per_newton)`` of ``compression_coefficients`` for a prepared case at joint index ``k``."""
     model = pm.model
-    data = model.chain.model.createData()
     base_f = np.zeros(len(model.muscles)) if prep.force_floor_n is None else np.asarray(prep.force_floor_n)
-    c0 = _compression_n(model, prep, k, base_f, data)
+    c0 = _compression_n(model, prep, k, base_f)
     per_n = np.empty(len(model.muscles))
     for i in range(len(model.muscles)):
         f = base_f.copy()
         f[i] += 1.0
-        per_n[i] = _compression_n(model, prep, k, f, data) - c0
+        per_n[i] = _compression_n(model, prep, k, f) - c0
     return float(c0), per_n
 
 

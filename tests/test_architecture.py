@@ -182,6 +182,24 @@ def test_stages_import_only_downwards():
     assert wrong == []
 
 
+#: Third-party packages whose objects stay inside one stage (the others get plain numpy and dataclasses).
+CONFINED_IMPORTS: dict[str, str] = {"pinocchio": "lumbarload.musclemodel"}
+
+
+def test_pinocchio_stays_inside_musclemodel():
+    """Only musclemodel builds and poses the Pinocchio model; other stages use its functions and dataclasses."""
+    outside = []
+    for module, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                owner = CONFINED_IMPORTS.get(name.split(".")[0])
+                if owner and _stage(module) != owner:
+                    outside.append(f"{module} imports {name}")
+    assert outside == []
+
+
 def _deferred_comment(lines: list[str], lineno: int) -> bool:
     """Whether the nearest non-blank line above ``lineno`` (1-based; skipping other imports of the same block
     and a ``try:``) is a ``# deferred:`` comment."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -13,6 +15,7 @@ from lumbarload.musclemodel.geometry import (
     PathGeometryError,
     body_fixed_paths,
     element_lengths_m,
+    joint_placements,
     lines_of_action,
     moment_arm_matrix_m,
     moment_arms_cross_product,
@@ -157,3 +160,32 @@ def test_same_body_length_constant_and_bad_elements(setup):
     single = PathElement("y", "g", "left", "muscle", (PathPoint("L1", [0, 0, 0]),))
     with pytest.raises(PathGeometryError, match="point"):
         body_fixed_paths(chain, [single])
+
+
+def test_joint_placements_are_the_chain_frames_and_move_rigidly(setup):
+    """At the reference configuration each joint frame is the chain's CT-derived frame (landmarks, realigned);
+    in a flexed, bent and twisted posture the frames stay orthonormal, the joint centres keep their distances
+    (rigid bodies), and each spherical joint's rotation relative to its parent is the quaternion in q."""
+    _, chain, neutral, _ = setup
+    ref = joint_placements(chain, chain.q_reference())
+    for joint, frame in chain.joint_frames_ref.items():
+        i = chain.joint_id(joint)
+        np.testing.assert_allclose(ref.origin_m[i], frame.origin_m, atol=1e-12)
+        np.testing.assert_allclose(ref.rotation[i], frame.rotation, atol=1e-12)
+    posture = pose(chain, neutral, POSTURE_CASES[3])
+    posed = joint_placements(chain, posture.q)
+    names = ("hip", *chain.spine_joint_names)
+    for a, b in itertools.pairwise(names):
+        ia, ib = chain.joint_id(a), chain.joint_id(b)
+        assert np.linalg.norm(posed.origin_m[ia] - posed.origin_m[ib]) == pytest.approx(
+            np.linalg.norm(ref.origin_m[ia] - ref.origin_m[ib]), abs=1e-12)
+    for joint in chain.spine_joint_names:
+        i = chain.joint_id(joint)
+        rot = posed.rotation[i]
+        np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-12)
+        parent = chain.model.parents[i]
+        relative = posed.rotation[parent].T @ rot
+        x, y, z, w = posture.q[chain.q_slice(joint)]
+        quat = pin.Quaternion(w, x, y, z).toRotationMatrix()
+        ref_relative = ref.rotation[parent].T @ ref.rotation[i]
+        np.testing.assert_allclose(relative, ref_relative @ quat, atol=1e-12)
