@@ -232,6 +232,23 @@ def test_function_local_imports_are_documented():
     assert documented < 120, f"{documented} deferred imports: defer only optional dependencies and CLI handlers"
 
 
+#: Scripts beside the package that follow the same import rule (benchmarks and one-off derivation tools).
+SCRIPT_FOLDERS = ("bench", "tools")
+
+
+def test_benchmarks_and_tools_import_at_the_top():
+    undocumented = []
+    for folder in SCRIPT_FOLDERS:
+        for path in sorted((REPO / folder).rglob("*.py")):
+            lines = path.read_text(encoding="utf-8").splitlines()
+            for node in ast.walk(ast.parse("\n".join(lines))):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    undocumented += [f"{path.relative_to(REPO)}:{n.lineno}" for n in ast.walk(node)
+                                     if isinstance(n, ast.Import | ast.ImportFrom)
+                                     and not _deferred_comment(lines, n.lineno)]
+    assert undocumented == []
+
+
 def test_deferred_comment_detection():
     src = ["def f():", "    # deferred: opensim is optional", "    import opensim", "    from a import (",
            "        b,", "    )", "    from c import d", "    x = 1", "    import e"]
