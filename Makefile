@@ -7,6 +7,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# pytest-xdist processes of `make test` (the CI machine has 2 cores; each process builds its own session fixtures)
+TEST_WORKERS ?= 2
 TSTAMP := $(VENV)/.installed-test
 
 .PHONY: demo test test-slow bench lint venv clean
@@ -29,7 +31,7 @@ demo: $(STAMP)
 	$(BIN)/lumbarload run
 
 test: $(TSTAMP)
-	$(BIN)/python -m pytest -q -m "not slow and not opensim"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not opensim"
 
 test-slow: $(TSTAMP)
 	$(BIN)/python -m pytest -q -m "slow"
