@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
-from tests.landmarks.test_io import _write_dicom_series
+from tests.support.dicom import write_dicom_series
 
 Builder = Callable[[object, Path], dict[str, str | None]]
 
@@ -131,9 +131,9 @@ def ct_folder_without_dicom(files, work):
 def _dicom_folder(work: Path, *, two_series: bool = False, skip: tuple[int, ...] = ()) -> Path:
     hu = np.full((6, 6, 5), -500.0, dtype=np.float32)
     folder = work / "dicom"
-    _write_dicom_series(folder, hu, series_uid="1.2.826.0.1.3680043.2.1125.101", skip=skip)
+    write_dicom_series(folder, hu, series_uid="1.2.826.0.1.3680043.2.1125.101", skip=skip)
     if two_series:
-        _write_dicom_series(folder, hu, series_uid="1.2.826.0.1.3680043.2.1125.202")
+        write_dicom_series(folder, hu, series_uid="1.2.826.0.1.3680043.2.1125.202")
     return folder
 
 

@@ -7,7 +7,6 @@ import gzip
 import nibabel as nib
 import numpy as np
 import pytest
-import SimpleITK as sitk  # noqa: N813
 
 from lumbarload.landmarks.errors import (
     BadInputError,
@@ -27,6 +26,7 @@ from tests.landmarks.test_io_fixtures import (
     write_totalseg_multilabel,
     write_verse,
 )
+from tests.support.dicom import write_dicom_series
 
 
 @pytest.fixture(scope="module")
@@ -295,41 +295,6 @@ def test_wrong_extension(verse_files, tmp_path):
 # --- DICOM -------------------------------------------------------------------------------------------------
 
 
-def _write_dicom_series(folder, hu, *, spacing=(0.8, 0.8, 2.5), slope=2.0, intercept=-1024.0,
-                        series_uid="1.2.826.0.1.3680043.2.1125.1", skip=()):
-    """Write ``hu`` (i, j, k) as a DICOM CT series with rescale slope/intercept tags.
-
-    ITK's GDCM writer takes real-world values and stores ``(hu - intercept) / slope`` when the rescale
-    tags are set; ``_stored_pixels`` reads the raw stored values back to prove it.
-    """
-    folder.mkdir(parents=True, exist_ok=True)
-    writer = sitk.ImageFileWriter()
-    writer.KeepOriginalImageUIDOn()
-    for k in range(hu.shape[2]):
-        if k in skip:
-            continue
-        sl = sitk.GetImageFromArray(hu[:, :, k].T[None, ...].astype(np.int16).copy())  # (1, rows=j, cols=i)
-        sl.SetSpacing(spacing)
-        origin_lps = (-10.0, -20.0, 30.0 + k * spacing[2])
-        sl.SetOrigin(origin_lps)
-        for tag, value in {
-            "0008|0060": "CT",
-            "0020|000d": "1.2.826.0.1.3680043.2.1125.9",
-            "0020|000e": series_uid,
-            "0020|0032": "\\".join(f"{v:.4f}" for v in origin_lps),
-            "0020|0037": "1\\0\\0\\0\\1\\0",
-            "0020|0013": str(k + 1),
-            "0018|0050": f"{spacing[2]:.4f}",
-            "0028|1052": f"{intercept:g}",
-            "0028|1053": f"{slope:g}",
-            "0008|0018": f"{series_uid}.{k + 1}",
-        }.items():
-            sl.SetMetaData(tag, value)
-        writer.SetFileName(str(folder / f"slice_{series_uid[-3:]}_{k:03d}.dcm"))
-        writer.Execute(sl)
-    return folder
-
-
 def _stored_pixels(path, n):
     """The raw stored pixel values (last ``n`` little-endian 16-bit words of an uncompressed DICOM file)."""
     data = path.read_bytes()
@@ -339,7 +304,7 @@ def _stored_pixels(path, n):
 def test_dicom_series_rescale_and_affine(tmp_path):
     rng = np.random.default_rng(20240601)
     hu = (2 * rng.integers(-500, 750, size=(6, 5, 4)) ).astype(np.float32)  # even: exact with slope 2
-    folder = _write_dicom_series(tmp_path / "dcm", hu)
+    folder = write_dicom_series(tmp_path / "dcm", hu)
     first = sorted(folder.iterdir())[0]
     stored = _stored_pixels(first, 6 * 5)
     np.testing.assert_array_equal(stored, ((hu[:, :, 0].T.ravel() + 1024) / 2).astype(np.int16))
@@ -355,8 +320,8 @@ def test_dicom_series_rescale_and_affine(tmp_path):
 def test_dicom_two_series_refused(tmp_path):
     hu = np.zeros((4, 4, 3), dtype=np.float32) - 500
     folder = tmp_path / "dcm"
-    _write_dicom_series(folder, hu, series_uid="1.2.3.4.101")
-    _write_dicom_series(folder, hu, series_uid="1.2.3.4.202")
+    write_dicom_series(folder, hu, series_uid="1.2.3.4.101")
+    write_dicom_series(folder, hu, series_uid="1.2.3.4.202")
     from lumbarload.landmarks.io import read_ct
 
     with pytest.raises(UnreadableImageError) as e:
@@ -366,7 +331,7 @@ def test_dicom_two_series_refused(tmp_path):
 
 def test_dicom_missing_slice_refused(tmp_path):
     hu = np.zeros((4, 4, 6), dtype=np.float32) - 500
-    folder = _write_dicom_series(tmp_path / "dcm", hu, skip=(3,))
+    folder = write_dicom_series(tmp_path / "dcm", hu, skip=(3,))
     from lumbarload.landmarks.io import read_ct
 
     with pytest.raises(UnreadableImageError) as e:
