@@ -8,7 +8,6 @@ from pathlib import Path
 
 from lumbarload.cohorts.manifest import read_manifest
 from lumbarload.pipeline.criteria import CRITERIA, CRITERION_HELP
-from lumbarload.pipeline.run import RunOptions
 
 #: Exit status when at least one patient failed (bad manifests exit with BadInputError.exit_code = 2).
 EXIT_PATIENT_FAILED = 1
@@ -25,6 +24,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace):
     """``pipeline.run.RunOptions`` from the shared options, the pipeline's defaults for what was not given."""
+    # deferred: CLI start-up (pipeline.run loads the whole model and solver stack)
+    from lumbarload.pipeline.run import RunOptions
+
     load_cases = args.load_cases
     if load_cases is not None and Path(load_cases).is_file():
         load_cases = str(Path(load_cases).resolve())  # workers may run in another folder (make, Dask)

@@ -326,3 +326,16 @@ def _has_cmeel() -> bool:
     except ImportError:
         return False
     return True
+
+
+#: Packages that ``lumbarload --help`` must not load: the CLI handlers defer them (``# deferred: CLI start-up``).
+HEAVY_FOR_HELP = ("pinocchio", "cvxpy", "clarabel", "pandas", "matplotlib", "SimpleITK", "dask")
+
+
+def test_help_loads_no_model_solver_or_table_stack():
+    """Building the parser (what ``lumbarload --help`` does) imports none of the heavy packages, so the deferred
+    imports of the CLI handlers do what their comments say."""
+    probe = ("import sys\nfrom lumbarload.cli import build_parser\nbuild_parser().format_help()\n"
+             f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY_FOR_HELP!r})))\n")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, check=True)
+    assert result.stdout.strip() == "[]"
