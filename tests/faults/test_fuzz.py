@@ -128,8 +128,9 @@ def test_unsupported_voxel_type_is_refused(tmp_path, datatype, bitpix):
         load_inputs(None, p)
 
 
-@pytest.mark.parametrize(("content", "suffix"), [(gzip.compress(b""), ".nii.gz"), (b"\x5c\x01" + bytes(100), ".nii"),
-                                                 (HEADER[:200], ".nii")])
+@pytest.mark.parametrize(("content", "suffix"), [(gzip.compress(b"", mtime=0), ".nii.gz"),
+                                                 (b"\x5c\x01" + bytes(100), ".nii"), (HEADER[:200], ".nii")],
+                         ids=["empty-gzip", "short-nii", "half-header"])
 def test_file_shorter_than_a_header_is_unreadable(tmp_path, content, suffix):
     p = tmp_path / f"short{suffix}"
     p.write_bytes(content)
