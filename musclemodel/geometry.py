@@ -139,14 +139,9 @@ def joint_placements(chain: LumbarChain, q: NDArray[np.float64]) -> JointPlaceme
     """Forward kinematics of ``chain`` at ``q``: the placement of every joint frame in W."""
     data = chain.model.createData()
     pin.forwardKinematics(chain.model, data, np.asarray(q, dtype=np.float64))
-    n = chain.model.njoints
+    rotation, origin = _joint_placements(chain, data)
     # each rotation[i] column-major like Pinocchio's own matrices, so products with it round as theirs do
-    rotation = np.empty((n, 3, 3)).transpose(0, 2, 1)
-    origin = np.empty((n, 3))
-    for i in range(n):
-        rotation[i] = data.oMi[i].rotation
-        origin[i] = data.oMi[i].translation
-    return JointPlacements(rotation, origin)
+    return JointPlacements(rotation.transpose(0, 2, 1).copy().transpose(0, 2, 1), origin)
 
 
 def _points_world(paths: BodyFixedPaths, rot: NDArray, trans: NDArray) -> NDArray[np.float64]:
