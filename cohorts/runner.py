@@ -53,7 +53,6 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from lumbarload.atomic import write_text_atomic
-from lumbarload.cohorts.aggregate import aggregate as aggregate_cohort
 from lumbarload.cohorts.layout import (
     FAILURES_DIR,
     LOGS_DIR,
@@ -575,6 +574,10 @@ def run_cohort(
     agg = None
     t1 = time.perf_counter()
     if aggregate:
+        # deferred: the aggregation imports pandas and pyarrow, which a worker or a one-patient make target
+        # does not need
+        from lumbarload.cohorts.aggregate import aggregate as aggregate_cohort
+
         agg = aggregate_cohort(out_dir, manifest, figures=aggregate_figures)
     return CohortResult(
         out_dir,

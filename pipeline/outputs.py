@@ -16,8 +16,6 @@ import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-import pandas as pd
-
 from lumbarload.atomic import write_text_atomic
 from lumbarload.musclemodel.export import write_osim, write_urdf
 from lumbarload.musclemodel.model import SpineModel
@@ -207,6 +205,9 @@ def write_result_tables(
 
 def read_table(path: str | Path):
     """Read one of the CSVs written here into a pandas DataFrame (skips the comment line)."""
+    # deferred: pandas (0.35-0.5 s to import) is only for reading tables back; a patient run writes without it
+    import pandas as pd
+
     return pd.read_csv(path, comment="#", keep_default_na=True)
 
 

@@ -201,8 +201,8 @@ def test_pinocchio_stays_inside_musclemodel():
 
 
 def _deferred_comment(lines: list[str], lineno: int) -> bool:
-    """Whether the nearest non-blank line above ``lineno`` (1-based; skipping other imports of the same block
-    and a ``try:``) is a ``# deferred:`` comment."""
+    """Whether a ``# deferred:`` comment stands above ``lineno`` (1-based), with only other imports of the same
+    block, a ``try:``, blank lines or the comment's own continuation lines in between."""
     i = lineno - 2
     while i >= 0:
         text = lines[i].strip()
@@ -210,7 +210,7 @@ def _deferred_comment(lines: list[str], lineno: int) -> bool:
             return True
         is_import_line = text.startswith(("import ", "from ")) or text in ("try:", ")") or (
             text.endswith(",") and not text.startswith("#"))
-        if text and not is_import_line:
+        if text and not is_import_line and not text.startswith("#"):
             return False
         i -= 1
     return False
@@ -254,6 +254,10 @@ def test_deferred_comment_detection():
            "        b,", "    )", "    from c import d", "    x = 1", "    import e"]
     assert _deferred_comment(src, 3) and _deferred_comment(src, 4) and _deferred_comment(src, 7)
     assert not _deferred_comment(src, 9)
+    two_lines = ["def g():", "    # deferred: pandas is heavy and", "    # only the reader needs it", "    import pandas"]
+    assert _deferred_comment(two_lines, 4)
+    plain = ["def h():", "    x = 1", "    # read the table", "    import pandas"]
+    assert not _deferred_comment(plain, 4)
 
 
 #: What the wheel build does not need from the checkout (and must not write into it: setuptools builds in place).
@@ -337,5 +341,17 @@ def test_help_loads_no_model_solver_or_table_stack():
     imports of the CLI handlers do what their comments say."""
     probe = ("import sys\nfrom lumbarload.cli import build_parser\nbuild_parser().format_help()\n"
              f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY_FOR_HELP!r})))\n")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, check=True)
+    assert result.stdout.strip() == "[]"
+
+
+#: Packages that the per-patient pipeline and the cohort runner (what each worker and each make target imports)
+#: must not load at import: they serve table readers, the aggregation, figures, DICOM input and Dask runs.
+DEFERRED_FOR_RUN = ("pandas", "matplotlib", "SimpleITK", "dask")
+
+
+def test_patient_pipeline_import_defers_readers_figures_dicom_and_dask():
+    probe = ("import sys\nimport lumbarload.pipeline.run, lumbarload.cohorts.runner\n"
+             f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({DEFERRED_FOR_RUN!r})))\n")
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, check=True)
     assert result.stdout.strip() == "[]"
