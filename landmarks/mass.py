@@ -47,9 +47,11 @@ Steps, all in world RAS mm through ``CaseImages.world_from_voxel`` (no reorienta
    anthropometric mass when the CT part is smaller (``"ct+anthropometry"``; COM and inertia shape stay the
    CT part's, as in ``phantom/truth.py``). Missing trunk levels up to T1,
    ``head_neck`` and the two arms come from the table scaled by body mass (``"anthropometry"``), placed by
-   extending the spine straight along the uppermost joint's z with the table's level lengths scaled by
-   height, each level's COM offset from the spine like the uppermost complete CT level's; the head-neck COM
-   sits the table's C7/T1-to-ear-canal height above T1; the arms hang from the shoulders (half biacromial
+   extending the spine from the uppermost joint with the table's level lengths scaled by height, turning
+   anteriorly by an equal share of a 40 deg T1-T12 kyphosis at each level (``THORACIC_KYPHOSIS_PRIOR_DEG``), each
+   level's COM offset from the spine like the uppermost complete CT level's (in that level's turned frame); the
+   head-neck COM sits the table's C7/T1-to-ear-canal height above T1 along the thoracic chord (T12/L1 joint to
+   T1's top, so the same whichever level the scan ends at); the arms hang from the shoulders (half biacromial
    width to either side of T1 along the frame y) down the trunk (supine CT pose, arms at the sides) with
    the whole-arm COM at its Winter distance from the shoulder. Inertia of completed trunk levels is the
    uppermost complete CT level's scaled by mass; the head-neck is a 0.1 m sphere and each arm a slender rod.
@@ -61,6 +63,7 @@ Steps, all in world RAS mm through ``CaseImages.world_from_voxel`` (no reorienta
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -76,6 +79,13 @@ from lumbarload.landmarks.types import CaseImages, PatientRecord, SegmentMass, S
 log = logging.getLogger(__name__)
 
 OUTLINE_HU = -500.0
+#: Thoracic kyphosis T1-T12 the spine is extended with above the field of view (deg), spread evenly over its
+#: ``N_KYPHOSIS_SEGMENTS`` vertebra-disc segments: 40 deg, the widely used threshold of normal adult kyphosis
+#: ("The relationship between thoracic kyphosis and age, and normative values across age groups: a systematic
+#: review of healthy adults", J Orthop Surg Res 2021, doi:10.1186/s13018-021-02592-2: 34 studies, n = 7633, 65% of adults
+#: above it; normal 20-40 or 30-50 deg by source).
+THORACIC_KYPHOSIS_PRIOR_DEG = 40.0
+N_KYPHOSIS_SEGMENTS = 12
 #: Start of the flag of a torso cut in-plane by the field of view and completed by mirroring (rule 1b).
 TORSO_CUT_FLAG = "body outline cut in-plane by the field of view"
 COARSE_MM = 3.0
@@ -816,31 +826,44 @@ def complete_from_anthropometry(
                                   note=f"all CT above {planes[0].name} (cut by the field of view)")
         flags.append(f"{top}: cut by the field of view (all CT above {planes[0].name} assigned to it)")
 
-    # completed trunk levels above the top, up to T1
+    # completed trunk levels above the top, up to T1, along the kyphosis prior
     above = _levels_above(top)
     offset = (ref.com_mm - landmarks.vertebra_frames[ref_name].origin_mm
               if ref_name in landmarks.vertebra_frames and np.all(np.isfinite(ref.com_mm)) else np.zeros(3))
-    start = planes[0].origin_mm + top_len * z_top
+    x_top = planes[0].anterior
+    y_axis = landmarks.joints[0].frame.rotation[:, 1]
+    off_xyz = (float(offset @ x_top), float(offset @ y_axis), float(offset @ z_top))
+    kappa = math.radians(THORACIC_KYPHOSIS_PRIOR_DEG / N_KYPHOSIS_SEGMENTS)
     completed: list[SegmentMass] = []
-    cursor = start
+    cursor = planes[0].origin_mm + top_len * z_top
+    z, x = z_top, x_top
     for lvl in reversed(above):  # from just above the top upward
+        z, x = _turned_anterior(z, x, kappa)
         length = anth.level_length_mm(lvl, height_m)
-        centre = cursor + 0.5 * length * z_top
+        centre = cursor + 0.5 * length * z
         m = anth.mass_fraction(lvl, sex) * body_mass
+        com = centre + off_xyz[0] * x + off_xyz[1] * y_axis + off_xyz[2] * z
         completed.append(SegmentMass(
-            lvl, m, centre + offset, ref.inertia_about_com_kg_m2 * (m / max(ref.mass_kg, 1e-9)), "anthropometry",
-            0.0, None, note=f"outside the field of view: {anth.source_of(lvl)}; placed by extending the spine"))
-        cursor = cursor + length * z_top
+            lvl, m, com, ref.inertia_about_com_kg_m2 * (m / max(ref.mass_kg, 1e-9)), "anthropometry",
+            0.0, None, note=f"outside the field of view: {anth.source_of(lvl)}; placed by extending the spine "
+                            f"with the kyphosis prior ({THORACIC_KYPHOSIS_PRIOR_DEG:g} deg over T1-T12)"))
+        cursor = cursor + length * z
     if above:
         flags.append(f"{above[0]}-{above[-1]}: outside the field of view, from anthropometry (Pearsall 1996 "
-                     "slices, interpolated between T1 1.1% and L5 2.6%)")
+                     "slices, interpolated between T1 1.1% and L5 2.6%), placed along the spine extended with "
+                     f"a {THORACIC_KYPHOSIS_PRIOR_DEG:g} deg T1-T12 kyphosis")
     t1_top = cursor
-    y_axis = landmarks.joints[0].frame.rotation[:, 1]
+    # head and arms along the thoracic chord, from the thoracolumbar joint (else the top joint) to T1's top: the
+    # same axis whichever level the scan ends at
+    tl = next((j.frame.origin_mm for j in landmarks.joints if j.upper == "T12" and j.lower == "L1"),
+              planes[0].origin_mm)
+    chord = t1_top - np.asarray(tl, dtype=np.float64)
+    z_top = chord / np.linalg.norm(chord) if np.linalg.norm(chord) > 0 else z_top
     head_mass = anth.mass_fraction("head_neck", sex) * body_mass
     head = SegmentMass(
         "head_neck", head_mass, t1_top + anth.head_neck_com_height_mm(height_m) * z_top,
         0.4 * head_mass * _HEAD_RADIUS_M**2 * np.eye(3), "anthropometry", 0.0, None,
-        note=f"{anth.source_of('head_neck')}; COM above T1 along the extended spine")
+        note=f"{anth.source_of('head_neck')}; COM above T1 along the thoracic chord")
     arms = []
     shoulder_level = t1_top - 0.5 * anth.level_length_mm("T1", height_m) * z_top
     arm_mass = anth.mass_fraction("arm", sex) * body_mass
@@ -857,6 +880,14 @@ def complete_from_anthropometry(
 
     segments = (head, *reversed(completed), *(ct_seg[n] for n in names), *arms)
     return segments, flags
+
+
+def _turned_anterior(z: NDArray[np.float64], x: NDArray[np.float64], angle_rad: float
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The axes ``z`` (superior) and ``x`` (anterior) turned by ``angle_rad`` about their common normal, z toward
+    x (a kyphotic turn going up the spine)."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return c * z + s * x, c * x - s * z
 
 
 def _levels_above(top: str) -> list[str]:

@@ -6,6 +6,9 @@ import pytest
 from lumbarload.diagnosis import effects as fx
 from lumbarload.diagnosis.model import predict
 
+#: Stokes et al. 2010's efforts: 60 N m at L4/L5 in each direction.
+STOKES_MOMENT_N_M = 60.0
+
 
 def _c(pred, case, level="L4_L5"):
     return pred[(case, level, "compression_N")]
@@ -91,15 +94,22 @@ def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pr
     for case in loaded:
         assert _c(p10, case) < _c(p5, case) < _c(base_pred, case)
     # Stokes 2010: 5 -> 10 kPa lowers compression by 18-31% for 60 N m efforts (18 flexion, 21 extension, 29 lateral,
-    # 31 axial). The pressure force is fixed, so the relative drop depends on the moment: compare the case whose
-    # external flexion moment is nearest Stokes's 60 N m (it must be at least 45 N m to be comparable). Band: the
-    # span of Stokes's four directions, not widened (the piston model has no abdominal-wall tension; a model outside
-    # that span is a finding to report, not a tolerance to add).
-    moments = {c: fx.external_flexion_moment_n_m(reference_variant.pm.model, _case(reference_variant, c)) for c in loaded}
-    nearest = min(loaded, key=lambda c: abs(moments[c] - 60.0))
-    assert moments[nearest] >= 45.0, f"no loaded case near Stokes's 60 N m ({moments})"
-    drop = 1 - _c(p10, nearest) / _c(p5, nearest)
-    assert 0.18 <= drop <= 0.31, f"{nearest} ({moments[nearest]:.0f} N m): {100 * drop:.1f}% drop, Stokes 18-31%"
+    # 31 axial). The pressure force is fixed, so the relative drop depends on the moment: compare at Stokes's 60 N m,
+    # the case flexion_15_5kg_chest with its chest load set so that the external flexion moment at L4/L5 is 60 N m
+    # (the moment is linear in the load). Band: the span of Stokes's four directions, not widened (the piston model
+    # has no abdominal-wall tension; a model outside that span is a finding to report, not a tolerance to add).
+    base_case = _case(reference_variant, "flexion_15_5kg_chest")
+    m_kg = {kg: fx.external_flexion_moment_n_m(reference_variant.pm.model, dataclasses.replace(base_case, hand_load_kg=kg))
+            for kg in (0.0, base_case.hand_load_kg)}
+    load_kg = base_case.hand_load_kg * (STOKES_MOMENT_N_M - m_kg[0.0]) / (m_kg[base_case.hand_load_kg] - m_kg[0.0])
+    assert 0.0 < load_kg < 20.0, f"{load_kg:.1f} kg at the chest for Stokes's 60 N m"
+    stokes = dataclasses.replace(base_case, name="stokes_60_n_m", hand_load_kg=load_kg)
+    assert fx.external_flexion_moment_n_m(reference_variant.pm.model, stokes) == pytest.approx(STOKES_MOMENT_N_M, rel=1e-6)
+    at_60 = dataclasses.replace(reference_variant, cases=(stokes,))
+    c5, c10 = (_c(predict(dataclasses.replace(at_60, modifiers=(fx.IAPModifier(0.0, kpa),))), stokes.name)
+               for kpa in (5.0, 10.0))
+    drop = 1 - c10 / c5
+    assert 0.18 <= drop <= 0.31, f"{load_kg:.1f} kg at the chest (60 N m): {100 * drop:.1f}% drop, Stokes 18-31%"
 
 
 @pytest.mark.evidence("law")
@@ -284,17 +294,14 @@ def test_cor_shift_moves_each_joint_posteriorly_and_inferiorly_by_the_stated_amo
 
 
 @pytest.mark.evidence("law")
-@pytest.mark.xfail(strict=True, reason=(
-    "model miss (issue 20): with T12/L1 flexing and the deeper sacral and thoracic attachments, a posterior centre "
-    "of rotation shift of 0.25 / 0.5 mm per degree lowers flexion_20 compression at T12/L1-L4/L5 (L4/L5 969.8 -> "
-    "969.5 -> 969.4 N, T12/L1 977 -> 970 -> 963 N) while it still raises flexion_10 at L3/L4-L5/S1: the "
-    "redistribution over the long fascicles outweighs the shorter extensor arms. Decomposed at T12/L1 in "
-    "flexion_20 at 0.5 mm/deg: the external moment rises (23.2 -> 23.6 N m) and the PCSA-weighted extensor arm "
-    "shrinks (4.56 -> 4.45 cm), yet the ligaments' tension falls 7.5% (91.6 -> 84.7 N: the posterior ligaments "
-    "lie nearer the shifted centre) and the muscles carry 3% more moment with a 1.3% smaller force resultant "
-    "(623.9 -> 615.5 N): the cumulative posterior shift of the levels above moves the long fascicles' lines. "
-    "Whether a posterior COR must raise compression at every level is therefore not settled physics"))
 def test_cor_shift_raises_compression_in_flexion_only(reference_variant, base_pred):
+    """A posterior centre of rotation shortens the extensor arms at L4/L5, so flexion raises its compression;
+    standing (no flexion) is unchanged.
+
+    The rise is small: flexion_20 L4/L5 971.1 -> 971.6 -> 972.2 N at 0.25 / 0.5 mm per degree (flexion_10 682.4 ->
+    683.3 -> 684.2 N), and it is not a law of every level: at T12/L1-L3/L4 in flexion_20 compression falls (T12/L1
+    997 -> 990 N), because the shifted levels above move the long fascicles' lines and the posterior ligaments lie
+    nearer the shifted centres (fewer N of ligament tension)."""
     eff = fx.CentreOfRotationShift()
     preds = [predict(eff.apply(reference_variant, k)) for k in (0.25, 0.5)]
     for case in ("flexion_10", "flexion_20"):

@@ -242,3 +242,36 @@ def test_estimated_body_mass_grows_with_the_true_body_mass():
         assert sm.body_mass_source == "estimated_from_ct"
         est.append(sm.body_mass_kg)
     assert est[1] / est[0] == pytest.approx(95.0 / 55.0, rel=0.15)
+
+
+#: What lies above the T12/L1 joint: the levels a field of view ending in the thoracic spine leaves out.
+_ABOVE_L1 = ("head_neck", "arm_left", "arm_right", *(f"T{i}" for i in range(1, 13)))
+
+
+def _mass_and_com(sm, names) -> tuple[float, np.ndarray]:
+    segs = [sm.get(n) for n in names]
+    m = sum(s.mass_kg for s in segs)
+    return m, sum(s.mass_kg * s.com_mm for s in segs) / m
+
+
+@pytest.mark.evidence("analytic")
+def test_completed_thoracic_levels_follow_the_phantoms_kyphosis(sides):
+    """The trunk above the field of view is placed along the spine extended with the 40 deg kyphosis prior (the
+    phantom's own kyphosis is 40 deg T1-T12): the mass above L1 sits within 5 mm front-to-back of the phantom
+    body's (measured 3.7 mm; extended straight along the top joint instead, it lies 27.6 mm behind)."""
+    _, got, truth = sides
+    _, c_got = _mass_and_com(got, _ABOVE_L1)
+    _, c_truth = _mass_and_com(truth, _ABOVE_L1)
+    assert abs(c_got[1] - c_truth[1]) <= 5.0, (c_got, c_truth)  # RAS y: anterior
+
+
+@pytest.mark.evidence("law")
+def test_where_the_field_of_view_ends_does_not_move_the_upper_body(sides):
+    """The same body scanned from T10 or from T12: the mass above L1 within 3% and its COM within 3 mm
+    (measured 2.9%, 1.9 mm; extended straight along the top joint instead, 13.8 mm apart)."""
+    _, from_t10, _ = sides
+    _, from_t12, _ = _run(arms="sides", orientation="PIR", top_vertebra="T12")
+    m10, c10 = _mass_and_com(from_t10, _ABOVE_L1)
+    m12, c12 = _mass_and_com(from_t12, _ABOVE_L1)
+    assert m12 == pytest.approx(m10, rel=0.03)
+    assert np.linalg.norm(c12 - c10) <= 3.0, (c10, c12)
