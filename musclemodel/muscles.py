@@ -22,7 +22,10 @@ rotation pinned at the L5/S1 joint centre): the plain pelvis fit puts them up to
 phantom, which makes some multifidus fascicles flexors at L5/S1. The landmark set has no posterior sacral
 point: an S1 posterior end (the interspinales at L5/S1) takes the point ``musclemodel.passive`` constructs
 for the L5/S1 ligaments (``s1_fallback_points_mm``: L5's point carried onto S1 by the endplate motion),
-and ``attachment`` says ``fallback``.
+and ``attachment`` says ``fallback``. A thoracic spinous-process end the scan does not show (the thoracic
+multifidus at T11 when the scan ends at T12, or a tip not found) takes the tip of the level below moved by one level pitch
+(``extrapolated_spinous_tips_mm``: tip(T11) = tip(T12) + the L1/L2-to-T12/L1 joint-centre vector), and
+``attachment`` says ``fallback``; it moves with the upper body, as the vertebrae above L1 do in the model.
 
 Strength: ``max_force_n = sigma_max_mpa * pcsa_mm2`` (1 MPa = 1 N/mm2), PCSA from the table (reference
 F_max / 0.46 N/mm2), optionally scaled per side by the patient's muscle cross-sections
@@ -38,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.names import LandmarkName
@@ -264,10 +268,12 @@ def _place_point(
     ref_mm: tuple[float, float, float] | None,
     name: str,
     s1_fallback_mm: dict[LandmarkName, np.ndarray] | None = None,
+    spinous_fallback_mm: dict[str, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, str]:
     """Position (world RAS mm) of one path point and how it was placed: the named landmark of ``end``, else
-    the constructed S1 posterior point of ``s1_fallback_mm`` (S1 ends), else ``ref_mm`` mapped by the ``body``
-    transform (also when that landmark is missing)."""
+    the constructed S1 posterior point of ``s1_fallback_mm`` (S1 ends), else the extrapolated thoracic spinous
+    tip of ``spinous_fallback_mm``, else ``ref_mm`` mapped by the ``body`` transform (also when that landmark is
+    missing)."""
     if end is not None and end.attach != MAPPED:
         try:
             return landmarks.position_mm(end.level, LandmarkName(end.attach)), f"{end.level}/{end.attach}"
@@ -275,6 +281,10 @@ def _place_point(
             constructed = (s1_fallback_mm or {}).get(LandmarkName(end.attach)) if end.level == "S1" else None
             if constructed is not None:
                 return constructed, f"fallback S1/{end.attach} (carried from L5 by the endplate motion)"
+            tip = ((spinous_fallback_mm or {}).get(end.level)
+                   if end.attach == LandmarkName.SPINOUS_PROCESS_TIP.value else None)
+            if tip is not None:
+                return tip, f"fallback {end.level}/{end.attach} ({EXTRAPOLATED_SPINOUS_NOTE})"
             if ref_mm is None:
                 raise
             log.warning(
@@ -284,6 +294,38 @@ def _place_point(
             return t.apply(ref_mm), f"mapped {body} (landmark {end.level}/{end.attach} missing)"
     t = transforms[body]
     return t.apply(ref_mm), f"mapped {body}"
+
+
+#: Thoracic levels whose spinous-process tip is extrapolated when the scan does not show it, lowest first.
+EXTRAPOLATED_SPINOUS_LEVELS: tuple[str, ...] = ("T12", "T11", "T10")
+#: In ``PathElement.attachment`` of a fascicle end placed on an extrapolated spinous tip.
+EXTRAPOLATED_SPINOUS_NOTE = "not found in the scan: the spinous tip below moved by one level pitch"
+
+
+def extrapolated_spinous_tips_mm(landmarks: SpineLandmarks) -> dict[str, NDArray[np.float64]]:
+    """Spinous-process tips (world RAS mm) of the thoracic levels of ``EXTRAPOLATED_SPINOUS_LEVELS`` that the
+    landmarks lack: the tip of the level below (measured or already extrapolated) moved by one level pitch, the
+    joint-centre-to-joint-centre vector of the highest vertebra whose two joints are known (L1's when the scan
+    ends at T12). Empty when no such vertebra or no tip below exists."""
+    pitch = None
+    for lv in ("L2", "L1", *EXTRAPOLATED_SPINOUS_LEVELS):
+        upper = next((j for j in landmarks.joints if j.lower == lv), None)
+        lower = next((j for j in landmarks.joints if j.upper == lv), None)
+        if upper is not None and lower is not None:
+            pitch = upper.frame.origin_mm - lower.frame.origin_mm
+    if pitch is None:
+        return {}
+    out: dict[str, NDArray[np.float64]] = {}
+    below = None
+    for lv in ("L1", *EXTRAPOLATED_SPINOUS_LEVELS):
+        try:
+            below = np.asarray(landmarks.position_mm(lv, LandmarkName.SPINOUS_PROCESS_TIP), dtype=np.float64)
+        except KeyError:
+            if below is None or lv == "L1":
+                below = None
+                continue
+            below = out[lv] = below + pitch
+    return out
 
 
 def _check_sigma_max(sigma_max_mpa: float) -> None:
@@ -308,6 +350,7 @@ def _placed_path(
     transforms: dict[str, SimilarityTransform],
     row: FascicleRow,
     s1_fallback_mm: dict[LandmarkName, np.ndarray] | None = None,
+    spinous_fallback_mm: dict[str, np.ndarray] | None = None,
 ) -> tuple[list[PathPoint], list[str]] | None:
     """The fascicle's path points on the patient (world RAS mm, CT pose) and the notes on how its ends were
     placed; None (logged) when a landmark end is missing and has no reference coordinate."""
@@ -318,7 +361,8 @@ def _placed_path(
         end = row.origin if i == 0 else row.insertion if i == n - 1 else None
         frame = SACRUM if body == "pelvis" and row.group in SACRAL_GROUPS else body
         try:
-            pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name, s1_fallback_mm)
+            pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name, s1_fallback_mm,
+                                    spinous_fallback_mm)
         except KeyError as err:
             log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
             return None
@@ -364,6 +408,7 @@ def build_muscles(
             raise FascicleTableError(str(added_table_path), f"names already in {table_path}: {clash}", "rename them")
         rows = rows + added
     s1_fallback = s1_fallback_points_mm(landmarks)
+    spinous_fallback = extrapolated_spinous_tips_mm(landmarks)
     transforms = dict(bone_transforms(landmarks))
     scales: dict[tuple[str, str], float] = {}
     scale_notes: dict[tuple[str, str], str] = {}
@@ -374,7 +419,7 @@ def build_muscles(
             scale_notes[(f.group, f.side)] = f.note
     out = []
     for row in rows:
-        placed = _placed_path(landmarks, transforms, row, s1_fallback)
+        placed = _placed_path(landmarks, transforms, row, s1_fallback, spinous_fallback)
         if placed is None:
             continue
         points, notes = placed

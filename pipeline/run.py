@@ -52,6 +52,7 @@ from lumbarload.landmarks.mass import TORSO_CUT_FLAG, compute_segment_masses
 from lumbarload.landmarks.record import check_record_field, load_record
 from lumbarload.landmarks.types import PatientRecord
 from lumbarload.musclemodel.attach import arch_shift_mm, bone_fit_rms_mm, bone_transforms
+from lumbarload.musclemodel.muscles import EXTRAPOLATED_SPINOUS_NOTE
 from lumbarload.musclemodel.transitional import model_anatomy
 from lumbarload.outdir import (
     check_output_folder,
@@ -334,6 +335,10 @@ def _model_flags(images, landmarks, masses, model, level_map) -> tuple[str, ...]
         if level_map is not None and not level_map.is_identity:
             chain_flags = [f"model chain (model level names): {f}" for f in chain_flags]
         flags += chain_flags
+        extrapolated = [m.name for m in model.muscles if EXTRAPOLATED_SPINOUS_NOTE in m.attachment]
+        if extrapolated:
+            flags.append(f"fallback thoracic spinous tips: {len(extrapolated)} fascicles end on a tip "
+                         f"{EXTRAPOLATED_SPINOUS_NOTE} ({', '.join(extrapolated)})")
         if model.neutral.at_limit:
             flags.append(neutral_limit_flag(model))
     return tuple(dict.fromkeys(flags))

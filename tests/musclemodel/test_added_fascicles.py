@@ -22,7 +22,12 @@ import pytest
 from lumbarload.landmarks.names import LandmarkName
 from lumbarload.musclemodel.geometry import moment_arm_matrix_m
 from lumbarload.musclemodel.model import build_model
-from lumbarload.musclemodel.muscles import ADDED_FASCICLE_TABLE_PATH, build_muscles, load_fascicle_table
+from lumbarload.musclemodel.muscles import (
+    ADDED_FASCICLE_TABLE_PATH,
+    EXTRAPOLATED_SPINOUS_NOTE,
+    build_muscles,
+    load_fascicle_table,
+)
 from lumbarload.musclemodel.passive import build_ligaments
 from lumbarload.musclemodel.posture import pose
 from lumbarload.musclemodel.types import SPINE_JOINT_NAMES, LoadCase
@@ -95,14 +100,20 @@ def test_interspinales_l5_s1_sacral_end_is_the_point_the_l5_s1_ligaments_use(pha
 
 
 @pytest.mark.evidence("contract")
-def test_a_missing_thoracic_spinous_tip_leaves_only_its_fascicles_out(phantom_landmarks):
+def test_a_missing_thoracic_spinous_tip_moves_only_its_fascicles_to_the_extrapolated_tip(phantom_landmarks):
+    """T11 in the scan but its spinous tip not found: every fascicle stays; only the six T11 multifidus fascicles
+    end elsewhere, on the tip extrapolated from T12's (musclemodel.muscles.extrapolated_spinous_tips_mm)."""
     lms, _ = phantom_landmarks
-    full = {m.name for m in build_muscles(lms)}
+    full = {m.name: m for m in build_muscles(lms)}
     without = dataclasses.replace(
         lms, points=tuple(p for p in lms.points if not (p.level == "T11" and p.name == LandmarkName.SPINOUS_PROCESS_TIP))
     )
-    cut = {m.name for m in build_muscles(without)}
-    assert full - cut == {n for n in full if n.startswith("MF_T11_")} and len(full - cut) == 6
+    cut = {m.name: m for m in build_muscles(without)}
+    assert set(cut) == set(full)
+    moved = {n for n in full if not all(np.array_equal(a.position_mm, b.position_mm)
+                                        for a, b in zip(full[n].points, cut[n].points, strict=True))}
+    assert moved == {n for n in full if n.startswith("MF_T11_")} and len(moved) == 6
+    assert all(EXTRAPOLATED_SPINOUS_NOTE in cut[n].attachment for n in moved)
 
 
 @pytest.mark.evidence("law")

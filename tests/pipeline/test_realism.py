@@ -175,21 +175,10 @@ def test_fast_subset_of_the_realism_matrix_keeps_the_loads_within_10_percent(tmp
 
 #: Entries the pipeline does not yet carry, with what the matrix measured (`python -m bench realism`), per base.
 OPEN_ENTRIES: dict[str, dict[str, str]] = {"box": {
-    "fov_top_t12": "with the field of view ending at T12 the trunk above it is extended straight along the T12/L1 "
-                   "joint's axis (10 deg behind the T10/T11 axis the clean phantom extends along): the upper body's "
-                   "COM 20 mm further back, compression 10.9% from the clean phantom (a 40 deg kyphosis prior for "
-                   "the completion brings the COMs within 2 mm but moves every patient's loads: not merged)",
     "transitional_l6": "six lumbar vertebrae make a longer spine (the upper body's COM 34 mm higher) than the "
-                       "five-lumbar clean phantom, so this is other anatomy, not a degradation: compression 12.3% "
+                       "five-lumbar clean phantom, so this is other anatomy, not a degradation: compression 13.6% "
                        "from it",
-}, "verse004": {
-    "fov_top_t12": "as on the box phantom (the trunk above T12 extended straight along the T12/L1 axis): "
-                   "compression 11.8% from the clean phantom",
-    "sacrum_missing": "the S1 endplate is now found in the CT below L5 (sacral slope 25.1 against 26.7 deg with "
-                      "the mask; the lumbosacral prior gave 35.2) but L5's own frame moves ~3 deg without the "
-                      "sacrum in the spine curve: compression 12.2% from the clean phantom (8.9% with the kyphosis "
-                      "prior's completion)",
-}}
+}, "verse004": {}}
 
 
 def _entry_params(base: str) -> list:
