@@ -35,8 +35,8 @@ import time
 from pathlib import Path
 
 from lumbarload.blindcheck.harness import POSTURE_COMPLIANCE_DEG
-from lumbarload.diagnosis.arguments import model_uncertainty_pool
 from lumbarload.diagnosis.attribution import apply_combination, response_surfaces
+from lumbarload.diagnosis.commands import model_uncertainty_pool
 from lumbarload.diagnosis.diagnose import diagnose, write_report
 from lumbarload.diagnosis.effects import external_flexion_moment_n_m, select_effects
 from lumbarload.diagnosis.measurements import STANDING_CASE, bundled_measurements

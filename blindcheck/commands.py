@@ -43,7 +43,7 @@ def blindcheck_effects(spec: str) -> tuple:
     """The effects of ``blindcheck --effects``: at least two distinct ones (a blind case may draw a pair)."""
     # deferred: CLI start-up (the effect library loads the model stack)
     from lumbarload.blindcheck.harness import P_PAIR
-    from lumbarload.diagnosis.arguments import unique_effects
+    from lumbarload.diagnosis.commands import unique_effects
     from lumbarload.diagnosis.effects import select_effects
 
     effects = unique_effects(select_effects(spec))
@@ -63,7 +63,7 @@ def _blindcheck(args: argparse.Namespace) -> int:
         BLINDCHECK_ENTRIES,
         run_blindcheck,
     )
-    from lumbarload.diagnosis.arguments import progress
+    from lumbarload.diagnosis.commands import progress
 
     for option, n in (("--cases", args.cases), ("--subjects", args.subjects), ("--lumbarload-cases", args.lumbarload_cases)):
         if n is not None and n < 1:
@@ -95,7 +95,7 @@ def _second_world(args: argparse.Namespace, effects, voxel_mm: float) -> int:
     # deferred: CLI start-up (the check loads the model and solver stack)
     from lumbarload.blindcheck.harness import BLIND_VOXEL_MM, BLINDCHECK_COMMAND
     from lumbarload.blindcheck.second_check import ALL_ENTRIES, run_both, run_second_world, world_side
-    from lumbarload.diagnosis.arguments import progress
+    from lumbarload.diagnosis.commands import progress
 
     fixed = [o for o, given in (("--mode reference", args.mode != "patient"), ("--case-set shallow", args.case_set != "deep"),
                                 ("--subjects", args.subjects != 3), ("--voxel-mm", voxel_mm != BLIND_VOXEL_MM)) if given]

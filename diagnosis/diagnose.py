@@ -33,9 +33,8 @@ from lumbarload.diagnosis.attribution import (
     response_surfaces,
 )
 from lumbarload.diagnosis.effects import NOT_IMPLEMENTED, Effect
-from lumbarload.diagnosis.errors import DiagnosisError
 from lumbarload.diagnosis.localise import Localisation, case_features, localise, plot_features
-from lumbarload.diagnosis.measurements import Measurements
+from lumbarload.diagnosis.measurements import DiagnosisError, Measurements
 from lumbarload.diagnosis.model import (
     IDP_CONVERSION_CASE_REL,
     IDP_CONVERSION_SHARED_REL,

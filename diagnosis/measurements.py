@@ -95,6 +95,10 @@ class MeasurementError(BadInputError):
     """A measurements file or row the diagnosis refuses."""
 
 
+class DiagnosisError(BadInputError):
+    """A diagnosis that cannot be computed from these inputs."""
+
+
 @dataclass(frozen=True, eq=False)
 class Measurements:
     """A validated measurements table (``table``: pandas DataFrame with ``MEASUREMENT_COLUMNS``).

@@ -30,7 +30,7 @@ def test_load_rising_co_contraction_floor_is_gain_times_moment_times_pcsa(refere
 def test_constant_iap_is_one_pressure_in_every_case_and_shapes_share_their_family(reference_variant):
     """intra_abdominal_pressure@constant appends one IAPModifier with no gain (the same pressure whatever the
     moment); neutral adds nothing; every shape maps to its family."""
-    e = fx.ConstantIntraAbdominalPressure()
+    e = fx.CONSTANT_INTRA_ABDOMINAL_PRESSURE
     v = e.apply(reference_variant, 3.0)
     (mod,) = v.modifiers[len(reference_variant.modifiers):]
     assert isinstance(mod, fx.IAPModifier) and mod.gain_kpa_per_100_n_m == 0.0 and mod.base_kpa == 3.0

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 #: Every module ``lumbarload diagnose`` runs through (its handler's imports), the shared uncertainty pool included.
-DIAGNOSE_MODULES = ("lumbarload.diagnosis.commands", "lumbarload.diagnosis.arguments", "lumbarload.diagnosis.diagnose",
+DIAGNOSE_MODULES = ("lumbarload.diagnosis.commands", "lumbarload.diagnosis.diagnose",
                     "lumbarload.diagnosis.uncertainty", "lumbarload.diagnosis.attribution", "lumbarload.diagnosis.effects")
 
 

@@ -18,8 +18,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lumbarload.diagnosis.arguments import diagnose_effects
 from lumbarload.diagnosis.attribution import apply_combination, response_surfaces
+from lumbarload.diagnosis.commands import diagnose_effects
 from lumbarload.diagnosis.diagnose import diagnose
 from lumbarload.diagnosis.measurements import bundled_measurements
 from lumbarload.diagnosis.model import predict, with_absolute_readings
@@ -125,7 +125,7 @@ def test_diagnosis_corrected_model_with_the_default_model_uncertainty_reaches_le
     """As ``lumbarload diagnose --sigma-max-mpa 3`` runs it: with its default model uncertainty (8 strength draws,
     each with one pool phantom's CT-extraction error; the phantoms are built) and 200 bootstrap resamples: a few
     minutes."""
-    from lumbarload.diagnosis.arguments import model_uncertainty_pool
+    from lumbarload.diagnosis.commands import model_uncertainty_pool
     from lumbarload.diagnosis.uncertainty import N_UNCERTAINTY_POOL
 
     base, baseline = wilke_base
