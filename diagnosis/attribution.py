@@ -1,30 +1,21 @@
 """Which effect closes the gap, and how far: response surfaces, cross-validated fits, bootstrap, greedy
-combinations, identifiability.
+combinations, identifiability and the adequacy verdict.
 
-Per effect the real model is evaluated once per grid magnitude (``response_surfaces``); fits interpolate
-those predictions linearly between grid points (discrete effects use the grid points only). A fit minimises
-the generalised sum z^2 (noise + subject-variability covariance) in the measurement's normalisation: a
-global dense-grid search refined by bounded Brent minimisation (``_Model``). Grids reach somewhat beyond the
-literature range where the model allows, so that a fit can say the data want an implausible magnitude;
-such an effect is ranked and reported but never attributed (``greedy_combination``). Held-out scoring: leave one
-load case out (and one study out when the data hold several): fit on the rest, predict the held-out rows.
-The gap is the RMSE and maximal absolute value of the relative residuals (prediction - measured)/measured
-in percent. Against noisy measurements that RMSE also holds the measurement noise, which no model removes; the
-sim-to-real gap proper is its part above the noise (``noise_removed_rms``), and the gap shrink the diagnosis reports
-(``EffectFit.gap_shrink``) is that part's held-out reduction. Combinations assume the effects' changes add (first order); the chosen combination is then
-re-run on the real model with all effects applied together and that run's gap is reported as well. Whether
-the baseline or a combination explains the data up to the stated uncertainty is the adequacy verdict (``Adequacy``:
-held-out chi^2 against chi^2(n), the worst observation against a Sidak bound). A greedy combination is attributed
-only when its held-out predictions remove most of the baseline's excess chi^2 (``MIN_EXPLAINED_SHARE``,
-``judge_combination``); otherwise it is a structural mismatch and its effects are candidates. An attributed
-combination the adequacy test rejects explains most of the gap, not all of it.
+Per effect the real model is evaluated once per grid magnitude (``response_surfaces``); fits interpolate those
+predictions linearly between grid points (discrete effects use the grid points only) and minimise the generalised
+sum z^2 (noise + subject-variability covariance) in the measurement's normalisation (``_Model``). An effect the
+data want only at an implausible magnitude is ranked and reported, never attributed. Held-out scoring leaves one
+load case out (and one study, with several). The gap is the RMSE of the relative residuals in percent; its part
+above the measurement noise is the sim-to-real gap proper (``noise_removed_rms``), whose held-out reduction is the
+gap shrink. Combinations assume the effects' changes add; the chosen one is re-run on the real model. A greedy
+combination is attributed only when its held-out predictions remove most of the baseline's excess chi^2
+(``judge_combination``); otherwise it is a structural mismatch and its effects are candidates.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import logging
 import math
 import weakref
 from collections.abc import Mapping, Sequence
@@ -46,8 +37,6 @@ from lumbarload.diagnosis.model import (
     residual_scale,
 )
 
-log = logging.getLogger(__name__)
-
 #: Points of the dense magnitude grid a fit searches between the surface's grid points.
 FIT_POINTS = 121
 #: An objective whose range over the grid is below this (sum z^2 units) is flat: not identifiable.
@@ -62,18 +51,24 @@ MIN_DELTA_CHI2 = 9.0
 #: An attributed effect's fitted change must itself be a 5-sigma signal: (change)^T C^-1 (change) >= this, with
 #: C the residual covariance (the same criterion defines the blind check's detectability threshold).
 MIN_SIGNAL_CHI2 = 25.0
-#: A fit is credible when its magnitude or 68% interval meets the literature range widened by this fraction of the
-#: range's width on each side. The model the diagnosis runs on is never the subject's (CT-extracted geometry,
-#: nominal strengths), which biases fitted magnitudes by a few percent of the range (in the patient-mode blind
-#: check a co-contraction of 4.8%, range 0-5%, fits at about 5.1%); a pelvic rhythm of 0.20 for the 0.25-0.60
-#: range stays refused.
+#: A fit is credible when its magnitude or 68% interval meets the literature range widened by this fraction of its
+#: width on each side: the model is never the subject's, which biases fitted magnitudes by a few percent of the range
+#: (patient-mode blind check: a co-contraction of 4.8%, range 0-5%, fits at about 5.1%).
 CREDIBLE_MARGIN = 0.10
-#: The gap report gives the gap shrink also for a stated sd this fraction smaller and larger (its sensitivity to the
-#: stated noise, ``EffectFit.gap_shrink_if_noise_were``).
+#: The gap report gives the gap shrink also for a stated sd this fraction smaller and larger.
 NOISE_SD_SENSITIVITY = 0.2
 #: Penalty (sum z^2 units) per observation a magnitude leaves unsolved that the baseline solved (a 3-sigma miss:
 #: the diagnosed subject's muscles may be weaker than the measured subject's, so this is not a hard bound).
 UNSOLVED_PENALTY = 9.0
+#: Grid points per task of a parallel ``response_surfaces``: the model is sent (pickled) once per task.
+POINTS_PER_TASK = 8
+#: Significance level of the adequacy verdict (held-out chi^2 and, through ``sidak_bound``, the worst single
+#: observation). 1%, not 5%: a held-out chi^2 is only approximately chi^2(n) (the fit's parameter uncertainty, a
+#: partly assumed covariance), which inflates it a little even for the true explanation.
+ADEQUACY_ALPHA = 0.01
+#: A greedy combination is attributed only when its held-out predictions remove at least this share of the
+#: baseline's excess generalised chi^2 (chi^2 - n); else it is reported as a candidate. A majority, not a tuned number.
+MIN_EXPLAINED_SHARE = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,19 +84,13 @@ class ResponseSurface:
         return np.stack([prediction_vector(p, obs) for p in self.predictions])
 
 
-#: Grid points per task of a parallel ``response_surfaces``: the model is sent (pickled) once per task.
-POINTS_PER_TASK = 8
-
-
 def _predict_at(base: Variant, points: tuple[tuple[Effect, float], ...]) -> list[Predictions]:
-    """The real model's predictions with each effect ``points[k][0]`` at magnitude ``points[k][1]``."""
     return [predict(effect.apply(base, value)) for effect, value in points]
 
 
 def start_response_surfaces(base: Variant, effects: Sequence[Effect], pool=None) -> list:
-    """Start the real-model runs of every effect's grid points (the neutral ones excepted) on ``pool``'s processes
-    (``diagnosis.jobs.submit_all``; None: computed by ``response_surfaces`` here); the caller's process is free
-    meanwhile."""
+    """Start the real-model runs of every effect's grid points but the neutral ones on ``pool``'s processes
+    (``diagnosis.jobs.submit_all``; None: computed later by ``response_surfaces``)."""
     points = [(e, float(g)) for e in effects for g in e.grid if float(g) != float(e.neutral)]
     # the workers need the model, not the images it was built from
     sent = base if pool is None else dataclasses.replace(base, pm=dataclasses.replace(base.pm, images=None))
@@ -112,11 +101,8 @@ def start_response_surfaces(base: Variant, effects: Sequence[Effect], pool=None)
 def response_surfaces(base: Variant, effects: Sequence[Effect], *, baseline: Predictions | None = None,
                       progress=None, pool=None, tally: TaskLog | None = None, started: list | None = None,
                       ) -> dict[str, ResponseSurface]:
-    """Evaluate every effect on its grid with the real model (the neutral grid point reuses the baseline).
-
-    ``pool``: a ``diagnosis.jobs.worker_pool`` whose processes evaluate the grid points (the same predictions as
-    here); ``started``: those runs when the caller started them already (``start_response_surfaces``);
-    ``tally``: where their warnings go."""
+    """Every effect on its grid with the real model (the neutral point reuses the baseline); ``pool``: worker
+    processes, ``started``: the runs ``start_response_surfaces`` started, ``tally``: where their warnings go."""
     started = start_response_surfaces(base, effects, pool) if started is None else started
     baseline = predict(base) if baseline is None else baseline
     found = iter([p for chunk in gather(started, tally) for p in chunk])
@@ -132,24 +118,17 @@ def response_surfaces(base: Variant, effects: Sequence[Effect], *, baseline: Pre
 # --- fitting ------------------------------------------------------------------------------------------------
 
 
-def _dense(grid: NDArray, discrete: bool) -> NDArray:
-    """The magnitudes a fit tries: the grid (discrete) or a fine linspace that contains every grid point."""
-    return grid.copy() if discrete else np.union1d(np.linspace(grid[0], grid[-1], FIT_POINTS), grid)
-
-
 def interp_rows(grid: NDArray, mat: NDArray, thetas: NDArray) -> NDArray:
     """Linear interpolation of each column of ``mat`` (n_grid, n) at ``thetas`` (t,) -> (t, n)."""
     idx = np.clip(np.searchsorted(grid, thetas, side="right") - 1, 0, len(grid) - 2)
     w = ((thetas - grid[idx]) / (grid[idx + 1] - grid[idx]))[:, None]
     lo, hi = mat[idx], mat[idx + 1]
-    out = lo * (1 - w) + hi * w
     # at a grid point the neighbour's value does not matter (an unsolved neighbour must not give NaN)
-    out = np.where(w == 0.0, lo, out)
-    return np.where(w == 1.0, hi, out)
+    return np.where(w == 1.0, hi, np.where(w == 0.0, lo, lo * (1 - w) + hi * w))
 
 
-#: Inverse covariances already computed, per observation set (by identity) and row subset: the fits, their folds
-#: and bootstraps ask for the same ones hundreds of times per diagnosis. Cleared per set beyond ``_WEIGHTS_MAX``.
+#: Inverse covariances per observation set (by identity) and row subset: fits, folds and bootstraps ask for the
+#: same ones hundreds of times per diagnosis. Cleared per set beyond ``_WEIGHTS_MAX``.
 _WEIGHTS_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _WEIGHTS_MAX = 512
 
@@ -173,22 +152,21 @@ def residual_weights(obs: Observations, rows: NDArray) -> NDArray:
     return w
 
 
-def unsolved_penalty(base_vec: NDArray, obs: Observations) -> NDArray:
-    """Per observation, the cost of a magnitude that leaves it unsolved: never less than the baseline's own
-    z^2 there (an unsolved case must not look better than the baseline), at least ``UNSOLVED_PENALTY``; 0 where
-    the baseline itself is unsolved (those rows take no part)."""
-    zb = ((base_vec - obs.value) / obs.sd) ** 2
-    return np.where(np.isfinite(zb), np.maximum(UNSOLVED_PENALTY, zb), 0.0)
-
-
 def _objective(pred: NDArray, obs: Observations, penalty: NDArray, rows: NDArray, w: NDArray | None = None) -> NDArray:
     """Generalised sum z^2 over ``rows`` for each prediction row (t, n), plus ``penalty`` for unsolved rows."""
     w = residual_weights(obs, rows) if w is None else w
     r = pred[:, rows] - obs.value[rows]
     bad = ~np.isfinite(r)
     r = np.where(bad, 0.0, r)
-    pen = (bad * penalty[rows]).sum(axis=1)
-    return ((r @ w) * r).sum(axis=1) + pen
+    return ((r @ w) * r).sum(axis=1) + (bad * penalty[rows]).sum(axis=1)
+
+
+def noise_removed_rms(rms_pct: float, noise_rms_pct: float) -> float:
+    """sqrt(max(RMS^2 - noise RMS^2, 0)): on held-out rows the noise is independent of the fit, so E[RMS^2] =
+    gap^2 + noise^2; the RMS itself without a noise estimate (NaN)."""
+    if not math.isfinite(noise_rms_pct):
+        return rms_pct
+    return math.sqrt(max(rms_pct**2 - noise_rms_pct**2, 0.0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -217,11 +195,9 @@ class EffectFit:
     heldout_chi2_before: float = math.nan  # generalised sum z^2 of the baseline residuals (all rows)
     heldout_chi2_after: float = math.nan  # the same of the leave-one-case-out residuals
     signal_chi2: float = math.nan  # generalised size of the fitted change of the predictions
-    #: per effect: the fitted magnitude or its 68% bootstrap interval lies in the literature range (an effect
-    #: the data want only at an implausible magnitude is reported but never taken as the explanation)
+    #: per effect: the fitted magnitude or its 68% interval meets the literature range (``CREDIBLE_MARGIN``)
     credible: tuple[bool, ...] = ()
-    #: RMS of the measurement uncertainty over the scored rows (percent of each measurement's scale): its own sd and
-    #: the measurement errors it shares with other rows (``Observations.measurement_sd``)
+    #: RMS of the measurement uncertainty over the scored rows (percent; ``Observations.measurement_sd``)
     heldout_noise_rms_pct: float = math.nan
 
     @property
@@ -233,30 +209,24 @@ class EffectFit:
 
     @property
     def heldout_gap_before_pct(self) -> float:
-        """The baseline's sim-to-real gap over the scored rows with the measurement noise taken out (percent)."""
         return noise_removed_rms(self.heldout_rmse_before_pct, self.heldout_noise_rms_pct)
 
     @property
     def heldout_gap_after_pct(self) -> float:
-        """The held-out predictions' gap with the measurement noise taken out (percent)."""
         return noise_removed_rms(self.heldout_rmse_after_pct, self.heldout_noise_rms_pct)
 
     @property
     def gap_shrink(self) -> float:
-        """Held-out reduction of the sim-to-real gap, 1 - gap after / gap before (fraction; the gaps with the
-        measurement noise taken out, ``noise_removed_rms``): 1 when the held-out predictions are off by no more than
-        the noise. NaN when the baseline itself is within the noise (there is no gap to shrink)."""
+        """1 - gap after / gap before of the noise-removed held-out gaps; NaN when the baseline is within the noise."""
         return self.gap_shrink_if_noise_were(1.0)
 
     @property
     def gap_shrink_sd_smaller_larger(self) -> tuple[float, float]:
-        """``gap_shrink`` had the stated sd been ``NOISE_SD_SENSITIVITY`` smaller, and larger."""
         return (self.gap_shrink_if_noise_were(1.0 - NOISE_SD_SENSITIVITY),
                 self.gap_shrink_if_noise_were(1.0 + NOISE_SD_SENSITIVITY))
 
     def gap_shrink_if_noise_were(self, factor: float) -> float:
-        """``gap_shrink`` had the measurements' stated sd been ``factor`` times what it is: the estimate is only as
-        good as the stated noise (an overstated sd hides gap, an understated one leaves noise in it)."""
+        """``gap_shrink`` had the measurements' stated sd been ``factor`` times what it is."""
         noise = factor * self.heldout_noise_rms_pct
         before = noise_removed_rms(self.heldout_rmse_before_pct, noise)
         if not before > 0:
@@ -265,20 +235,17 @@ class EffectFit:
 
     @property
     def heldout_chi2_drop(self) -> float:
-        """Held-out evidence: generalised sum z^2 of the baseline minus that of the held-out predictions."""
         return self.heldout_chi2_before - self.heldout_chi2_after
 
     @property
     def attributed(self) -> bool:
-        """The effect explains the gap: held-out and in-sample generalised chi^2 both drop by at least
-        ``MIN_DELTA_CHI2``, the held-out RMSE shrinks by at least ``MIN_SHRINK``, and it is identifiable."""
+        """The attribution rule: held-out and in-sample chi^2 drops >= ``MIN_DELTA_CHI2``, held-out RMSE shrink >=
+        ``MIN_SHRINK``, signal >= ``MIN_SIGNAL_CHI2``, identifiable (credibility is checked by the selection)."""
         return (self.heldout_chi2_drop >= MIN_DELTA_CHI2 and self.chi2_baseline - self.chi2_fit >= MIN_DELTA_CHI2
                 and self.shrink >= MIN_SHRINK and self.signal_chi2 >= MIN_SIGNAL_CHI2 and all(self.identifiable))
 
     def to_dict(self, *, in_combination: bool = False) -> dict:
-        """JSON row. ``passes_rule``: the attribution rule (``attributed``) holds for this fit alone; it does not
-        check credibility nor say the effect was chosen. ``in_combination``: every effect of the row belongs to
-        the combination the diagnosis accepted (``greedy_combination``), as the caller states."""
+        """JSON row; ``passes_rule`` is ``attributed``, ``in_combination`` as the caller states."""
         return {
             "effects": list(self.names), "magnitude": list(self.magnitude),
             "magnitude_ci68": [list(c) for c in self.magnitude_ci], "magnitude_sd": list(self.magnitude_sd),
@@ -304,24 +271,22 @@ class EffectFit:
 class _Model:
     """Additive prediction model of a set of effects (one magnitude each), linear between real-model grid points.
 
-    A 1-D fit is a global search over a dense grid (``FIT_POINTS`` over the grid bounds, plus the grid points:
-    a multimodal objective, e.g. from unsolved magnitudes, cannot trap it), refined exactly between the best dense
-    point's neighbours: between two grid points the predictions are linear in the magnitude, so the objective there
-    is a quadratic (plus the constant penalty of the rows unsolved inside) with a closed-form minimum
-    (``_interval_minima``). Several effects: coordinate descent of such 1-D fits.
+    A 1-D fit is a global search over a dense grid (``FIT_POINTS`` plus the grid points: a multimodal objective
+    cannot trap it), refined between the best dense point's neighbours, where the predictions are linear in the
+    magnitude and the objective a quadratic with a closed-form minimum (``_interval_minima``). Several effects:
+    coordinate descent of such 1-D fits.
     """
 
     def __init__(self, surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray) -> None:
         self.surfaces = list(surfaces)
         self.base = base_vec
         self.mats = [s.matrix(obs) for s in self.surfaces]
-        self.dense = []
-        self.delta = []  # (t_e, n) change from the baseline at each dense magnitude
+        self.dense, self.delta = [], []  # delta: (t_e, n) change from the baseline at each dense magnitude
         for s, mat in zip(self.surfaces, self.mats, strict=True):
-            d = _dense(s.grid, s.effect.discrete)
-            vals = mat if s.effect.discrete else interp_rows(s.grid, mat, d)
+            d = s.grid.copy() if s.effect.discrete else np.union1d(np.linspace(s.grid[0], s.grid[-1], FIT_POINTS), s.grid)
             self.dense.append(d)
-            self.delta.append(vals - base_vec[None, :])
+            self.delta.append((mat if s.effect.discrete else interp_rows(s.grid, mat, d)) - base_vec[None, :])
+        self.neutral = [float(s.effect.neutral) for s in self.surfaces]
 
     def delta_at(self, e: int, value: float) -> NDArray:
         """Change of the predictions from the baseline with effect ``e`` at ``value`` (the others off)."""
@@ -336,48 +301,40 @@ class _Model:
             out = out + self.delta_at(e, v)
         return out
 
-    def neutral_values(self) -> list[float]:
-        return [float(s.effect.neutral) for s in self.surfaces]
+    def _others(self, e: int, values: Sequence[float]) -> NDArray:
+        """Predictions with the other effects at ``values`` and effect ``e`` at its neutral value."""
+        return self.predict([v if j != e else self.neutral[e] for j, v in enumerate(values)])
 
     def profile(self, e: int, values: Sequence[float]) -> NDArray:
         """(t_e, n) predictions along effect ``e``'s dense grid with the other effects at ``values``."""
-        others = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)])
-        return others[None, :] + self.delta[e] - self.delta_at(e, self.surfaces[e].effect.neutral)[None, :]
+        return self._others(e, values)[None, :] + self.delta[e] - self.delta_at(e, self.neutral[e])[None, :]
 
-    def _objective_along(self, t: float, e: int, rest: NDArray, obs: Observations, penalty: NDArray, rows: NDArray,
-                         w: NDArray) -> float:
-        """Generalised sum z^2 with effect ``e`` at magnitude ``t`` and the others' contribution ``rest``."""
-        return float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
-
-    def fit(self, obs: Observations, rows: NDArray, penalty: NDArray, passes: int = 3) -> tuple[list[float], float]:
+    def fit(self, obs: Observations, rows: NDArray, penalty: NDArray) -> tuple[tuple[float, ...], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
-        values = self.neutral_values()
+        values = list(self.neutral)
         w = residual_weights(obs, rows)
         best = math.inf
-        for _ in range(passes if len(self.surfaces) > 1 else 1):
+        for _ in range(3 if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
                 obj = _objective(self.profile(e, values), obs, penalty, rows, w)
                 k = int(np.nanargmin(obj))
                 values[e], best = float(self.dense[e][k]), float(obj[k])
-                if self.surfaces[e].effect.discrete:
-                    continue
                 d = self.dense[e]
                 lo, hi = float(d[max(k - 1, 0)]), float(d[min(k + 1, len(d) - 1)])
-                if hi <= lo:
+                if self.surfaces[e].effect.discrete or hi <= lo:
                     continue
-                neutral_delta = self.delta_at(e, self.surfaces[e].effect.neutral)
-                rest = self.predict([v if j != e else self.surfaces[e].effect.neutral for j, v in enumerate(values)]) - neutral_delta
+                rest = self._others(e, values) - self.delta_at(e, self.neutral[e])
                 for t in self._interval_minima(e, rest, obs, rows, w, lo, hi):
-                    f = self._objective_along(t, e, rest, obs, penalty, rows, w)
+                    f = float(_objective((rest + self.delta_at(e, t))[None], obs, penalty, rows, w)[0])
                     if np.isfinite(f) and f < best:
                         values[e], best = t, f
-        return values, best
+        return tuple(float(v) for v in values), best
 
     def _interval_minima(self, e: int, rest: NDArray, obs: Observations, rows: NDArray, w: NDArray, lo: float,
                          hi: float) -> list[float]:
-        """Per grid interval of effect ``e`` meeting [lo, hi], the magnitude there that minimises the generalised sum
-        z^2 with the others' contribution ``rest``: p(t) = rest + (mat_i - base) + (t - g_i) slope_i, so the minimum
-        of the quadratic is at -(slope^T W r0) / (slope^T W slope) from g_i (clipped to the interval)."""
+        """Per grid interval of effect ``e`` meeting [lo, hi], the minimiser of the generalised sum z^2 with the
+        others' contribution ``rest``: p(t) = rest + (mat_i - base) + (t - g_i) slope_i, so the minimum of the
+        quadratic is at -(slope^T W r0) / (slope^T W slope) from g_i (clipped to the interval)."""
         g, mat = self.surfaces[e].grid, self.mats[e]
         out = []
         for i in range(len(g) - 1):
@@ -394,44 +351,28 @@ class _Model:
             out.append(min(max(t, a), b))
         return out
 
-    def values(self, values: Sequence[float]) -> tuple[float, ...]:
-        return tuple(float(v) for v in values)
-
 
 def _rel(pred: NDArray, obs: Observations) -> NDArray:
     """Residuals in percent of each measurement's own scale (``diagnosis.model.residual_scale``)."""
     return 100.0 * (pred - obs.value) / residual_scale(obs)
 
 
-def noise_removed_rms(rms_pct: float, noise_rms_pct: float) -> float:
-    """The part of a residual RMS above the measurement noise: sqrt(max(RMS^2 - noise RMS^2, 0)).
-
-    A residual against a measurement is (model - truth) + noise; on held-out rows the noise is independent of the
-    fit, so E[RMS^2] = gap^2 + noise^2 and RMS^2 - noise^2 estimates the squared gap without the noise's bias
-    (clipped at 0: a residual within the noise is no gap). Without a noise estimate (NaN) the RMS itself."""
-    if not math.isfinite(noise_rms_pct):
-        return rms_pct
-    return math.sqrt(max(rms_pct**2 - noise_rms_pct**2, 0.0))
+def _finite(x: NDArray, stat) -> float:
+    """``stat`` of the finite entries of ``x`` (NaN when there are none)."""
+    x = x[np.isfinite(x)]
+    return float(stat(x)) if x.size else math.nan
 
 
 def _rmse(x: NDArray) -> float:
-    x = x[np.isfinite(x)]
-    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
-
-
-def _mean(x: NDArray) -> float:
-    x = x[np.isfinite(x)]
-    return float(np.mean(x)) if x.size else math.nan
+    return _finite(x, lambda y: np.sqrt(np.mean(y**2)))
 
 
 def _maxabs(x: NDArray) -> float:
-    x = x[np.isfinite(x)]
-    return float(np.max(np.abs(x))) if x.size else math.nan
+    return _finite(x, lambda y: np.max(np.abs(y)))
 
 
 def _credible(effect: Effect, magnitude: float, ci: tuple[float, float]) -> bool:
-    """The fitted magnitude or its 68% interval meets the literature range widened by ``CREDIBLE_MARGIN`` of its
-    width on each side."""
+    """The magnitude or its 68% interval meets the literature range widened by ``CREDIBLE_MARGIN`` on each side."""
     lo, hi = effect.literature_range
     pad = CREDIBLE_MARGIN * (hi - lo)
     return bool(lo - pad <= magnitude <= hi + pad or (ci[0] <= hi + pad and ci[1] >= lo - pad))
@@ -441,64 +382,50 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
                 n_bootstrap: int = 100, seed: int = 0) -> EffectFit:
     """Fit one effect or an additive combination; held-out (leave-one-case-out) gap; bootstrap magnitudes."""
     model = _Model(surfaces, obs, base_vec)
-    n = len(obs)
-    all_rows = np.arange(n)
-    penalty = unsolved_penalty(base_vec, obs)
+    all_rows = np.arange(len(obs))
+    zb = ((base_vec - obs.value) / obs.sd) ** 2
+    # an unsolved row costs at least the baseline's own z^2 there (and UNSOLVED_PENALTY); none where it is unsolved
+    penalty = np.where(np.isfinite(zb), np.maximum(UNSOLVED_PENALTY, zb), 0.0)
     chi2_base = float(_objective(base_vec[None], obs, penalty, all_rows)[0])
-    idx, chi2 = model.fit(obs, all_rows, penalty)
-    mags = model.values(idx)
-    flat = _flat_effects(model, idx, obs, penalty)
+    mags, chi2 = model.fit(obs, all_rows, penalty)
+    flat = [bool(np.nanmax(o) - np.nanmin(o) < FLAT_CHI2)
+            for o in (_objective(model.profile(e, mags), obs, penalty, all_rows) for e in range(len(surfaces)))]
     cases = np.array(obs.case)
     before = _rel(base_vec, obs)
     after, held_pred, held_mags, unsolved = _leave_one_case_out(model, obs, penalty, base_vec)
-    # a held-out case the fitted magnitude leaves unsolved gets no credit: it keeps its baseline residual
-    after = np.where(np.isfinite(after), after, before)
+    after = np.where(np.isfinite(after), after, before)  # a held-out case left unsolved keeps its baseline residual
     w_all = residual_weights(obs, all_rows)
     r_before = np.where(np.isfinite(base_vec), base_vec - obs.value, 0.0)
     r_after = np.where(np.isfinite(held_pred), held_pred - obs.value, r_before)
-    chi2_held_before, chi2_held_after = float(r_before @ w_all @ r_before), float(r_after @ w_all @ r_after)
-    change = model.predict(idx) - base_vec
+    change = model.predict(mags) - base_vec
     change = np.where(np.isfinite(change), change, 0.0)
-    signal = float(change @ w_all @ change)
-    per_case = {str(c): (_mean(before[cases == c]), _mean(after[cases == c])) for c in dict.fromkeys(obs.case)}
     noise = 100.0 * obs.measurement_sd / residual_scale(obs)
-    noise_rms = _rmse(np.where(np.isfinite(before), noise, np.nan))
     study_rmse, study_maxdev = _leave_one_study_out(model, obs, penalty, before)
     ci, sd = _bootstrap_magnitudes(model, obs, penalty, mags, n_bootstrap, seed)
-    plausible = tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True))
-    credible = tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True))
     return EffectFit(
         names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
-        plausible=plausible, chi2_baseline=chi2_base, chi2_fit=chi2, identifiable=tuple(not f for f in flat),
-        flat=tuple(flat), heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
+        plausible=tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True)), chi2_baseline=chi2_base,
+        chi2_fit=chi2, identifiable=tuple(not f for f in flat), flat=tuple(flat),
+        heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
         heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
-        heldout_per_case_pct=per_case, study_heldout_rmse_after_pct=study_rmse,
-        study_heldout_maxdev_after_pct=study_maxdev, heldout_magnitudes=held_mags,
-        heldout_prediction=held_pred, heldout_unsolved=unsolved, heldout_chi2_before=chi2_held_before,
-        heldout_chi2_after=chi2_held_after, signal_chi2=signal, credible=credible, heldout_noise_rms_pct=noise_rms,
+        heldout_per_case_pct={str(c): (_finite(before[cases == c], np.mean), _finite(after[cases == c], np.mean))
+                              for c in dict.fromkeys(obs.case)},
+        study_heldout_rmse_after_pct=study_rmse, study_heldout_maxdev_after_pct=study_maxdev,
+        heldout_magnitudes=held_mags, heldout_prediction=held_pred, heldout_unsolved=unsolved,
+        heldout_chi2_before=float(r_before @ w_all @ r_before), heldout_chi2_after=float(r_after @ w_all @ r_after),
+        signal_chi2=float(change @ w_all @ change),
+        credible=tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True)),
+        heldout_noise_rms_pct=_rmse(np.where(np.isfinite(before), noise, np.nan)),
     )
-
-
-def _flat_effects(model: _Model, idx, obs: Observations, penalty: NDArray) -> list[bool]:
-    """Per effect whether its 1-D objective (the others at their fit ``idx``) varies by less than ``FLAT_CHI2``."""
-    all_rows = np.arange(len(obs))
-    flat = []
-    for e in range(len(model.surfaces)):
-        obj = _objective(model.profile(e, idx), obs, penalty, all_rows)
-        flat.append(bool(np.nanmax(obj) - np.nanmin(obj) < FLAT_CHI2))
-    return flat
 
 
 def _leave_one_case_out(model: _Model, obs: Observations, penalty: NDArray, base_vec: NDArray):
     """Fit without each load case and predict it: per observation the held-out relative residual (percent; NaN
     where unsolved) and prediction, the held-out magnitudes per case, and how many observations the baseline
     solves that a held-out fit leaves unsolved."""
-    n = len(obs)
     cases = np.array(obs.case)
-    after = np.full(n, np.nan)
-    held_pred = np.full(n, np.nan)
-    held_mags = {}
-    unsolved = 0
+    after, held_pred = np.full(len(obs), np.nan), np.full(len(obs), np.nan)
+    held_mags, unsolved = {}, 0
     for c in dict.fromkeys(obs.case):
         test = cases == c
         train = np.flatnonzero(~test)
@@ -506,16 +433,15 @@ def _leave_one_case_out(model: _Model, obs: Observations, penalty: NDArray, base
             continue
         k, _ = model.fit(obs, train, penalty)
         p = model.predict(k)
-        after[test] = _rel(p, obs)[test]
+        after[test], held_pred[test] = _rel(p, obs)[test], p[test]
         unsolved += int(np.sum(test & ~np.isfinite(p) & np.isfinite(base_vec)))
-        held_pred[test] = p[test]
-        held_mags[str(c)] = model.values(k)
+        held_mags[str(c)] = k
     return after, held_pred, held_mags, unsolved
 
 
 def _leave_one_study_out(model: _Model, obs: Observations, penalty: NDArray, before: NDArray) -> tuple[float, float]:
-    """RMSE and maximal |residual| (percent) of leave-one-study-out predictions (a study's rows the fit leaves
-    unsolved keep their baseline residual ``before``); NaN with a single study."""
+    """RMSE and maximal |residual| (percent) of leave-one-study-out predictions (rows left unsolved keep their
+    baseline residual ``before``); NaN with a single study."""
     if len(set(obs.study)) <= 1:
         return math.nan, math.nan
     studies = np.array(obs.study)
@@ -524,25 +450,18 @@ def _leave_one_study_out(model: _Model, obs: Observations, penalty: NDArray, bef
         test = studies == s
         k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
         after_s[test] = _rel(model.predict(k), obs)[test]
-    return (_rmse(np.where(np.isfinite(after_s), after_s, before)),
-            _maxabs(np.where(np.isfinite(after_s), after_s, before)))
+    after_s = np.where(np.isfinite(after_s), after_s, before)
+    return _rmse(after_s), _maxabs(after_s)
 
 
 def _bootstrap_magnitudes(model: _Model, obs: Observations, penalty: NDArray, mags, n_bootstrap: int, seed: int):
-    """68% intervals (16th-84th percentile) and sd of the fitted magnitudes over ``n_bootstrap`` resamples of the
-    observations (seeded); without resamples the fit ``mags`` itself."""
-    n = len(obs)
+    """68% intervals (16th-84th percentile) and sd of the fitted magnitudes over ``n_bootstrap`` seeded resamples of
+    the observations; without resamples the fit ``mags`` itself."""
     rng = np.random.default_rng(seed)
-    boot = []
-    for _ in range(n_bootstrap):
-        rows = rng.integers(0, n, n)
-        k, _ = model.fit(obs, rows, penalty)
-        boot.append(model.values(k))
-    boot = np.array(boot) if boot else np.array(mags)[None]
-    n_effects = len(model.surfaces)
-    ci = tuple((float(np.percentile(boot[:, e], 16)), float(np.percentile(boot[:, e], 84))) for e in range(n_effects))
-    sd = tuple(float(np.std(boot[:, e])) for e in range(n_effects))
-    return ci, sd
+    boot = np.array([model.fit(obs, rng.integers(0, len(obs), len(obs)), penalty)[0] for _ in range(n_bootstrap)]
+                    if n_bootstrap > 0 else np.array(mags)[None])
+    ci = tuple((float(np.percentile(b, 16)), float(np.percentile(b, 84))) for b in boot.T)
+    return ci, tuple(float(np.std(b)) for b in boot.T)
 
 
 def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) -> list[tuple[str, str, float]]:
@@ -554,22 +473,19 @@ def collinear_pairs(surfaces: Mapping[str, ResponseSurface], obs: Observations) 
         d = np.where(np.isfinite(d), d, 0.0)
         if np.linalg.norm(d) > 0:
             vecs[name] = d / np.linalg.norm(d)
-    names = list(vecs)
-    out = []
+    names, out = list(vecs), []
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             c = float(vecs[a] @ vecs[b])
-            if np.count_nonzero((vecs[a] != 0) & (vecs[b] != 0)) < 3:
-                continue  # too few common rows to call two effects collinear
-            if abs(c) > COLLINEAR_COS:
+            # too few common rows to call two effects collinear
+            if np.count_nonzero((vecs[a] != 0) & (vecs[b] != 0)) >= 3 and abs(c) > COLLINEAR_COS:
                 out.append((a, b, c))
     return out
 
 
 def rank_effects(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray, *,
                  n_bootstrap: int = 100, seed: int = 0) -> list[EffectFit]:
-    """Single-effect fits ranked by held-out evidence (generalised chi^2 drop of the leave-one-case-out
-    predictions, largest first)."""
+    """Single-effect fits ranked by held-out evidence (chi^2 drop of the leave-one-case-out predictions)."""
     fits = [fit_effects([s], obs, base_vec, n_bootstrap=n_bootstrap, seed=seed) for s in surfaces.values()]
     fits.sort(key=lambda f: (-f.heldout_chi2_drop if np.isfinite(f.heldout_chi2_drop) else math.inf))
     return fits
@@ -577,25 +493,18 @@ def rank_effects(surfaces: Mapping[str, ResponseSurface], obs: Observations, bas
 
 def marginal_signal_chi2(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray,
                          magnitudes: Sequence[float], e: int) -> float:
-    """Generalised size (noise + subject-variability covariance) of the change effect ``e`` alone makes at its
-    fitted magnitude in an additive combination: the evidence that effect carries by itself."""
-    model = _Model(surfaces, obs, base_vec)
-    d = model.delta_at(e, float(magnitudes[e]))
+    """Generalised size of the change effect ``e`` alone makes at its fitted magnitude in an additive combination."""
+    d = _Model(surfaces, obs, base_vec).delta_at(e, float(magnitudes[e]))
     d = np.where(np.isfinite(d), d, 0.0)
     return float(d @ residual_weights(obs, np.arange(len(obs))) @ d)
 
 
 def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: float) -> bool:
-    """The rule by which a further effect joins a combination: the same evidence an effect alone needs
-    (``EffectFit.attributed``), measured against the combination so far. The held-out and the in-sample
-    generalised chi^2 both drop by at least ``MIN_DELTA_CHI2``, the added effect's own change is a 5-sigma
-    signal (``MIN_SIGNAL_CHI2``), each in units of the residual the combination leaves
-    (``residual_scale_factor``), and every effect is identifiable and credible. The held-out RMSE is reported, not
-    required to fall: it weighs a row with a large sd (or along a subject-variability direction) like a precise one,
-    so where the unknown subject or the noise dominates the residual after the first effect, a well-determined
-    second effect rarely moves it much, while the generalised chi^2, which discounts the directions in which
-    subjects differ, sees it.
-    """
+    """A further effect joins a combination on the evidence an effect alone needs, against the combination so far:
+    held-out and in-sample chi^2 drops >= ``MIN_DELTA_CHI2`` and its own change a 5-sigma signal, each in units of
+    the residual the combination leaves (``residual_scale_factor``), every effect identifiable and credible. The
+    held-out RMSE is not required to fall: it weighs rows with a large sd (or along a subject-variability direction)
+    like precise ones, which the generalised chi^2 discounts."""
     scale = residual_scale_factor(candidate)
     return ((current.heldout_chi2_after - candidate.heldout_chi2_after) / scale >= MIN_DELTA_CHI2
             and (current.chi2_fit - candidate.chi2_fit) / scale >= MIN_DELTA_CHI2
@@ -603,115 +512,65 @@ def accepts_addition(current: EffectFit, candidate: EffectFit, marginal_signal: 
 
 
 def residual_scale_factor(fit: EffectFit) -> float:
-    """max(1, chi^2 / degrees of freedom) of a fit's in-sample residuals (the Birge ratio squared): how much larger
-    than the stated covariance the residual the fit leaves is. A combination's evidence is divided by it, so that
-    when the model the diagnosis runs on cannot match the subject (geometry, strengths it does not know) a further
-    effect is not taken for absorbing a few chi^2 of that mismatch."""
+    """max(1, chi^2 / degrees of freedom) of a fit's in-sample residuals: a combination's evidence is divided by it,
+    so that a further effect is not taken for absorbing a few chi^2 of a mismatch the model cannot match."""
     n = 0 if fit.heldout_prediction is None else int(np.count_nonzero(np.isfinite(fit.heldout_prediction)))
     dof = n - len(fit.names)
     return max(1.0, fit.chi2_fit / dof) if dof > 0 else 1.0
 
 
 def greedy_combination(surfaces: Mapping[str, ResponseSurface], obs: Observations, base_vec: NDArray,
-                       ranking: Sequence[EffectFit], *, max_effects: int = 3, n_bootstrap: int = 50,
-                       seed: int = 0) -> list[EffectFit]:
-    """Greedy forward selection under the same held-out scoring; returns the accepted steps (may be empty).
-
-    Starts from the best-ranked effect whose fit is credible (magnitude or 68% interval in the literature
-    range) if it passes the attribution rule; an effect or combination that explains the data only at an
-    implausible magnitude is never accepted (it stays in the ranking, marked). Each step tries every other
-    effect with the chosen ones, takes the one with the lowest held-out generalised chi^2 and keeps it when
-    ``accepts_addition`` holds."""
+                       ranking: Sequence[EffectFit], *, n_bootstrap: int = 50, seed: int = 0) -> list[EffectFit]:
+    """Greedy forward selection (at most 3 effects) under the same held-out scoring; the accepted steps (may be
+    empty). It starts from the best-ranked credible effect if that passes the attribution rule; each step tries
+    every other effect with the chosen ones, takes the lowest held-out chi^2 among the credible combinations and
+    keeps it when ``accepts_addition`` holds."""
     credible = [f for f in ranking if all(f.credible)]
     if not credible or not credible[0].attributed:
         return []
-    first = credible[0]
-    chosen = [first.names[0]]
-    steps = [first]
-    current = first
-    while len(chosen) < max_effects:
-        best = None
-        for name in surfaces:
-            if name in chosen:
-                continue
-            f = fit_effects([surfaces[n] for n in (*chosen, name)], obs, base_vec, n_bootstrap=0, seed=seed)
-            if not all(f.credible):
-                continue
-            if best is None or f.heldout_chi2_after < best.heldout_chi2_after:
-                best = f
-        if best is None:
+    steps = [credible[0]]
+    while len(steps[-1].names) < 3:
+        tried = [fit_effects([surfaces[n] for n in (*steps[-1].names, name)], obs, base_vec, n_bootstrap=0, seed=seed)
+                 for name in surfaces if name not in steps[-1].names]
+        tried = [f for f in tried if all(f.credible)]
+        if not tried:
             break
+        best = min(tried, key=lambda f: f.heldout_chi2_after)  # the first of equals, as in the order tried
         group = [surfaces[n] for n in best.names]
-        if not accepts_addition(current, best, marginal_signal_chi2(group, obs, base_vec, best.magnitude, len(group) - 1)):
+        if not accepts_addition(steps[-1], best, marginal_signal_chi2(group, obs, base_vec, best.magnitude, len(group) - 1)):
             break
         best = fit_effects(group, obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
         added = surfaces[best.names[-1]].effect
         if abs(best.magnitude[-1] - added.neutral) <= 1e-4 * (max(added.grid) - min(added.grid)):
             break  # the all-data fit leaves the added effect off: it explains nothing
-        chosen = list(best.names)
         steps.append(best)
-        current = best
     return steps
 
 
 def apply_combination(base: Variant, surfaces: Mapping[str, ResponseSurface], fit: EffectFit) -> Variant:
     """The base variant with every effect of ``fit`` applied at its fitted magnitude (real model)."""
-    v = base
     for name, m in zip(fit.names, fit.magnitude, strict=True):
-        v = surfaces[name].effect.apply(v, m)
-    return v
+        base = surfaces[name].effect.apply(base, m)
+    return base
 
 
 # --- adequacy: does an explanation account for the data up to the stated uncertainty? ---------------------------
 
-#: Significance level of the adequacy verdict (held-out chi^2 and, through ``sidak_bound``, the worst single
-#: observation). 1%, not 5%: under the hypothesis "this explanation accounts for the data" the held-out chi^2 is
-#: only approximately chi^2(n) (a leave-one-case-out prediction also carries its fit's parameter uncertainty, and
-#: the covariance is partly assumed: IDP conversion sd, a pool of a few draws), which inflates it a little even for
-#: the true explanation; a 1% test does not call that a miss, while a gap such as the Wilke standing IDP (one
-#: observation at several sigma) lies far beyond either level.
-ADEQUACY_ALPHA = 0.01
-
 
 def sidak_bound(n: int, alpha: float = ADEQUACY_ALPHA) -> float:
-    """Bound on max |z| of ``n`` standard normal residuals at family-wise level ``alpha`` (Sidak):
-    |z| <= Phi^-1(1 - a/2) with a = 1 - (1 - alpha)^(1/n). Sidak's inequality holds for correlated normal
-    residuals as well (the bound is then conservative). n = 1: the two-sided normal quantile."""
+    """Bound on max |z| of ``n`` standard normal residuals at family-wise level ``alpha`` (Sidak, conservative for
+    correlated ones): Phi^-1(1 - a/2), a = 1 - (1 - alpha)^(1/n)."""
     if n < 1:
         raise ValueError(f"sidak_bound needs at least one observation, got n = {n}")
-    a = -math.expm1(math.log1p(-alpha) / n)  # 1 - (1 - alpha)^(1/n) without cancellation
-    return float(norm.isf(a / 2.0))
-
-
-def residual_sd(obs: Observations) -> NDArray[np.float64]:
-    """Per row, the sd of the residual under the full covariance the fits use: sqrt of the diagonal of
-    diag(sd^2) + anatomy @ anatomy.T (measurement error, its shared columns and subject variability)."""
-    if obs.anatomy is None:
-        return obs.sd.copy()
-    return np.sqrt(obs.sd**2 + np.sum(obs.anatomy**2, axis=1))
-
-
-def observation_label(obs: Observations, i: int) -> tuple[str, str, str]:
-    """(load case, level, quantity) of row ``i``; the quantity as measured, with '(ratio to standing)' when it is
-    compared as a ratio."""
-    rows = obs.rows
-    q = str(rows["quantity"].iloc[i]) if rows is not None and "quantity" in rows else str(obs.key[i][2])
-    if obs.normalised[i] and q != "ratio_to_standing":
-        q += " (ratio to standing)"
-    return str(obs.case[i]), str(obs.key[i][1]), q
+    return float(norm.isf(-math.expm1(math.log1p(-alpha) / n) / 2.0))
 
 
 @dataclass(frozen=True)
 class Adequacy:
-    """Goodness of fit of one explanation (the baseline model, or a combination's leave-one-case-out predictions)
-    against the measurements' full covariance C (measurement sd, shared measurement columns, subject variability).
-
-    ``chi2`` = r^T C^-1 r over the ``n`` rows the baseline solves, r the residuals (held-out ones for a
-    combination: each load case predicted from a fit to the others; all rows are whitened together, so residuals of
-    different cases that C correlates are not taken as independent). Under the hypothesis it is approximately
-    chi^2 with n degrees of freedom (exactly for the baseline, which fits nothing). ``z`` per row = r / sqrt(C_ii);
-    ``worst`` the row of the largest |z| (load case, level, quantity), ``z_bound`` the Sidak bound for n rows.
-    """
+    """Goodness of fit of one explanation (the baseline, or a combination's leave-one-case-out predictions) against
+    the full covariance C: ``chi2`` = r^T C^-1 r over the ``n`` rows the baseline solves (approximately chi^2(n)
+    under the hypothesis, exactly for the baseline), the largest |z| = |r| / sqrt(C_ii) (``worst`` row) against the
+    Sidak bound ``z_bound``."""
 
     label: str
     chi2: float
@@ -726,11 +585,9 @@ class Adequacy:
 
     @property
     def adequate(self) -> bool:
-        """p >= alpha and max |z| within the Sidak bound."""
         return bool(self.p_value >= self.alpha and self.max_abs_z <= self.z_bound)
 
     def describe(self) -> str:
-        """One clause: chi2 for n (p), the worst observation against the bound."""
         kind = "held-out " if self.heldout else ""
         return (f"{kind}chi2 {self.chi2:.1f} for n = {self.n} (p = {self.p_value:.2g}), largest {kind}|z| "
                 f"{abs(self.worst_z):.1f} at {' '.join(self.worst)} (z {self.worst_z:+.1f}; Sidak bound {self.z_bound:.2f} "
@@ -744,65 +601,50 @@ class Adequacy:
                 "adequate": self.adequate}
 
 
-def _as_residual(pred: NDArray, obs: Observations, fallback: NDArray | None = None) -> NDArray:
-    """pred - measured; where ``pred`` is not finite, ``fallback`` (else 0: the row takes no part)."""
-    r = pred - obs.value
-    return np.where(np.isfinite(r), r, 0.0 if fallback is None else fallback)
-
-
 def generalised_chi2(residual: NDArray, obs: Observations) -> float:
-    """r^T C^-1 r over all rows (C the full residual covariance; a row with residual 0 takes no part in the sum,
-    though C's correlations with it still condition the others: as ``fit_effects`` computes it)."""
+    """r^T C^-1 r over all rows (C the full residual covariance; a row with residual 0 takes no part)."""
     r = np.where(np.isfinite(residual), residual, 0.0)
     return float(r @ residual_weights(obs, np.arange(len(obs))) @ r)
 
 
 def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tuple[float, tuple[str, str, str], float]:
-    """(max |z|, its row's label, its signed z) over the boolean ``rows``; z = residual / ``residual_sd``."""
-    z = np.where(rows, residual / residual_sd(obs), 0.0)
+    """(max |z|, its row's (load case, level, quantity as measured), its signed z) over the boolean ``rows``; z =
+    residual / the full covariance's sd (measurement, shared columns, subject variability)."""
+    sd = obs.sd.copy() if obs.anatomy is None else np.sqrt(obs.sd**2 + np.sum(obs.anatomy**2, axis=1))
+    z = np.where(rows, residual / sd, 0.0)
     i = int(np.argmax(np.abs(z)))
-    return float(abs(z[i])), observation_label(obs, i), float(z[i])
+    q = str(obs.rows["quantity"].iloc[i]) if obs.rows is not None and "quantity" in obs.rows else str(obs.key[i][2])
+    if obs.normalised[i] and q != "ratio_to_standing":
+        q += " (ratio to standing)"
+    return float(abs(z[i])), (str(obs.case[i]), str(obs.key[i][1]), q), float(z[i])
 
 
 def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float | None = None, label: str,
-           heldout: bool = True, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
-    """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, e.g.
-    ``EffectFit.heldout_chi2_after``; else ``generalised_chi2``)."""
+           heldout: bool = True) -> Adequacy:
+    """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, else
+    ``generalised_chi2``)."""
     n = int(np.count_nonzero(rows))
     if n == 0:
-        return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, alpha, heldout)
+        return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, heldout=heldout)
     r = np.where(rows, residual, 0.0)
     c2 = generalised_chi2(r, obs) if chi2 is None else float(chi2)
     zmax, worst, zw = worst_observation(r, obs, rows)
-    return Adequacy(label, c2, n, float(chi2_dist.sf(c2, n)), zmax, worst, zw, sidak_bound(n, alpha), alpha, heldout)
+    return Adequacy(label, c2, n, float(chi2_dist.sf(c2, n)), zmax, worst, zw, sidak_bound(n), heldout=heldout)
 
 
-def baseline_adequacy(obs: Observations, base_vec: NDArray, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
-    """Adequacy of the baseline model (no effect): residuals base - measured over the rows it solves; its chi2 is
-    ``EffectFit.heldout_chi2_before`` (nothing is fitted, so chi^2(n) holds exactly under the hypothesis)."""
-    rows = np.isfinite(base_vec)
-    return assess(_as_residual(base_vec, obs), obs, rows, label="baseline", heldout=False, alpha=alpha)
+def baseline_adequacy(obs: Observations, base_vec: NDArray) -> Adequacy:
+    """Adequacy of the baseline model over the rows it solves (nothing fitted: chi^2(n) holds exactly)."""
+    r = np.where(np.isfinite(base_vec - obs.value), base_vec - obs.value, 0.0)
+    return assess(r, obs, np.isfinite(base_vec), label="baseline", heldout=False)
 
 
-def fit_adequacy(fit: EffectFit, obs: Observations, base_vec: NDArray, alpha: float = ADEQUACY_ALPHA) -> Adequacy:
-    """Adequacy of a fit's leave-one-case-out predictions: the residuals ``fit_effects`` scores (a held-out row the
-    fitted magnitude leaves unsolved keeps its baseline residual), chi2 ``fit.heldout_chi2_after``, n the rows the
-    baseline solves."""
-    rows = np.isfinite(base_vec)
-    r_base = _as_residual(base_vec, obs)
+def fit_adequacy(fit: EffectFit, obs: Observations, base_vec: NDArray) -> Adequacy:
+    """Adequacy of a fit's leave-one-case-out predictions as ``fit_effects`` scores them (a held-out row left unsolved
+    keeps its baseline residual), n the rows the baseline solves."""
+    r_base = np.where(np.isfinite(base_vec - obs.value), base_vec - obs.value, 0.0)
     held = fit.heldout_prediction if fit.heldout_prediction is not None else np.full(len(obs), np.nan)
-    return assess(_as_residual(held, obs, r_base), obs, rows, chi2=fit.heldout_chi2_after,
-                  label="+".join(fit.names), alpha=alpha)
-
-
-# --- structural mismatch: does a combination explain most of the gap? -------------------------------------------
-
-#: A greedy combination is attributed only when its held-out predictions remove at least this share of the
-#: baseline's excess generalised chi^2 (chi^2 - n: n is its expectation under a model that explains the data). When
-#: most of the gap remains, the model differs from the data in a way no effect of the library explains, and an
-#: effect that absorbs a part of that difference would be a structural mismatch read as the effect: it is reported
-#: as a candidate. A majority, not a tuned number.
-MIN_EXPLAINED_SHARE = 0.5
+    r = np.where(np.isfinite(held - obs.value), held - obs.value, r_base)
+    return assess(r, obs, np.isfinite(base_vec), chi2=fit.heldout_chi2_after, label="+".join(fit.names))
 
 
 @dataclass(frozen=True)
@@ -834,6 +676,5 @@ class GapShare:
 
 
 def judge_combination(candidate: EffectFit, adequacy: Adequacy) -> GapShare:
-    """The share of the gap the greedy combination ``candidate`` explains held out (its adequacy ``adequacy`` gives
-    n, the rows the baseline solves); it is attributed when ``GapShare.passes``."""
+    """The share of the gap the greedy combination ``candidate`` explains held out (n from its ``adequacy``)."""
     return GapShare(candidate.heldout_chi2_before, candidate.heldout_chi2_after, adequacy.n)
