@@ -1,7 +1,5 @@
-"""``diagnose``: localisation, single-effect ranking, greedy combination, the real-model check of the
-chosen combination and the verdict whether it explains the data (``diagnosis.attribution.Adequacy``);
-``write_report`` writes gap_report.md, gap_report.json and the figures.
-"""
+"""``diagnose``: localisation, ranking, greedy combination, the real-model check of the chosen combination and the
+verdict (``diagnosis.attribution.Adequacy``); ``write_report`` writes gap_report.md, gap_report.json and figures."""
 
 from __future__ import annotations
 
@@ -61,7 +59,6 @@ class UnsolvedCasesError(DiagnosisError):
     """More than half of the measured load cases are not solved by the baseline model."""
 
 
-
 @dataclass(frozen=True, eq=False)
 class Diagnosis:
     """Result of one diagnosis (see ``write_report`` for the files)."""
@@ -109,8 +106,7 @@ class Diagnosis:
 
     @property
     def invalid_reason(self) -> str:
-        """Why the diagnosis must not be used ('' when it may): more than ``MAX_UNSOLVED_FRACTION`` of the
-        measured load cases unsolved by the baseline model."""
+        """Why the diagnosis must not be used ('' when it may): too many measured cases unsolved."""
         n = len(self.measured_cases)
         if n and len(self.not_solved_cases) > MAX_UNSOLVED_FRACTION * n:
             return (f"{len(self.not_solved_cases)} of {n} measured load cases are not solved by the baseline model "
@@ -122,16 +118,11 @@ class Diagnosis:
         return not self.invalid_reason
 
     def raise_if_invalid(self, source: str = "diagnose") -> None:
-        """Raise ``UnsolvedCasesError`` (a ``BadInputError``: CLI exit code 2) when the diagnosis is invalid."""
+        """Raise ``UnsolvedCasesError`` (CLI exit code 2) when the diagnosis is invalid."""
         if not self.valid:
             n = len(self.measured_cases)
             raise UnsolvedCasesError(source, f"{len(self.not_solved_cases)} of {n} measured load cases not solved by "
                                      f"the baseline model ({', '.join(self.not_solved_cases)})", UNSOLVED_FIX)
-
-    @property
-    def top(self) -> tuple[str, ...]:
-        """Names of the effects ranked (best first)."""
-        return tuple(f.names[0] for f in self.ranking)
 
     @property
     def attributed(self) -> tuple[str, ...]:
@@ -139,7 +130,6 @@ class Diagnosis:
         return self.combination[-1].names if self.combination else ()
 
     def in_combination(self, fit: EffectFit) -> bool:
-        """Every effect of ``fit`` belongs to the accepted combination (``attributed``)."""
         return bool(self.attributed) and all(n in self.attributed for n in fit.names)
 
     @property
@@ -148,27 +138,20 @@ class Diagnosis:
         return self.step_adequacy[-1] if self.step_adequacy and self.combination else None
 
     @property
-    def candidate_adequacy(self) -> Adequacy | None:
-        """Adequacy of the last greedy step's held-out predictions, attributed or not (None: no step)."""
-        return self.step_adequacy[-1] if self.step_adequacy and self.candidates else None
-
-    @property
     def rejected(self) -> bool:
         """Greedy candidates exist but explain less than most of the gap (``explained``)."""
         return bool(self.candidates) and not self.combination
 
     @property
     def structural_mismatch(self) -> bool:
-        """The model differs from the data in a way no effect of the library explains: the candidates were rejected
-        (``rejected``), or the best account of the data (the attributed combination, else the baseline) misses them."""
+        """The candidates were rejected, or the best account of the data (the attributed combination, else the
+        baseline) misses them: the model differs from the data in a way no effect of the library explains."""
         best = self.combination_adequacy if self.combination else self.baseline_adequacy
         return self.rejected or (best is not None and best.n > 0 and not best.adequate)
 
     @property
     def verdict(self) -> str:
-        """'explains the gap' / 'explains most of the gap' (the attributed combination; the rest is a structural
-        mismatch), 'structural mismatch' (candidates rejected), else 'the model is consistent with the data' / 'the
-        gap is unexplained' (the baseline); '' when not assessed."""
+        """The verdict of the attributed combination, the rejected candidates or the baseline ('': not assessed)."""
         a = self.combination_adequacy
         if a is not None:
             return "explains the gap" if a.adequate else "explains most of the gap"
@@ -187,7 +170,7 @@ class Diagnosis:
             return ""
         base = f"baseline {b.describe()}" if b is not None else ""
         if self.rejected:
-            c = self.candidate_adequacy
+            c = self.step_adequacy[-1] if self.step_adequacy else None
             why = self.explained.describe() if self.explained is not None else "not assessed"
             return (f"The best combination of the library, {' + '.join(self.candidates[-1].names)}, is a candidate, not "
                     f"an attribution: {why} ({c.describe() if c is not None else 'not assessed'}); the model differs "
@@ -213,20 +196,18 @@ class Diagnosis:
 
     @property
     def noise_rms_pct(self) -> float:
-        """RMS of the measurements' stated uncertainty over the scored rows (percent of each scale; NaN without a
-        ranked effect, which is where it is computed)."""
+        """RMS of the measurements' stated uncertainty over the scored rows (percent; NaN without a ranked effect)."""
         return self.ranking[0].heldout_noise_rms_pct if self.ranking else math.nan
 
     @property
     def baseline_gap_pct(self) -> float:
-        """The baseline's RMSE with the measurement noise taken out (``noise_removed_rms``); the RMSE itself without
-        a noise estimate."""
+        """The baseline's RMSE with the measurement noise taken out (``noise_removed_rms``)."""
         return noise_removed_rms(self.baseline_rmse_pct, self.noise_rms_pct)
 
     @property
     def answer(self) -> tuple[str, str, str]:
-        """The report's first three sentences: where the gap lies, which effect explains it (or that none of the
-        library does: a structural mismatch), and how far it shrinks, with its uncertainty."""
+        """The report's first three sentences: where the gap lies, which effect (or a structural mismatch), how far
+        it shrinks."""
         return self._where(), self._which(), self._how_far()
 
     def _where(self) -> str:
@@ -250,20 +231,16 @@ class Diagnosis:
 
     def _which(self) -> str:
         if self.combination:
-            f = self.combination[-1]
-            mags = ", ".join(f"{n} = {m:.3g} (68% CI {lo:.3g}-{hi:.3g})"
-                             for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
+            mags = _magnitudes(self.combination[-1])
             twins = [o for n in self.attributed for o, _ in self.inseparable(n)]
             return (f"It is attributed to {mags}" + (f", which these data cannot separate from {', '.join(twins)}"
                                                      if twins else "") + f"; verdict: {self.verdict or 'not assessed'}.")
         b = self.baseline_adequacy
         if self.rejected:
-            f = self.candidates[-1]
-            mags = ", ".join(f"{n} = {m:.3g} (68% CI {lo:.3g}-{hi:.3g})"
-                             for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
             why = f": {self.explained.describe()}" if self.explained is not None else ""
             return (f"It is a structural mismatch: the model differs from these data in a way no effect of the library "
-                    f"explains (the best combination leaves most of the gap{why}); candidates, not attributed: {mags}.")
+                    f"explains (the best combination leaves most of the gap{why}); candidates, not attributed: "
+                    f"{_magnitudes(self.candidates[-1])}.")
         if b is not None and b.n and b.adequate:
             return "The baseline model is consistent with the data up to the stated uncertainty: no effect is needed."
         best = self.ranking[0].names[0] if self.ranking else ""
@@ -295,8 +272,7 @@ class Diagnosis:
                 f"{f.magnitude_ci[0][1]:.3g}{outside}), would shrink it held out by {_pct(f.gap_shrink)}.")
 
     def inseparable(self, name: str) -> tuple[tuple[str, float], ...]:
-        """Effects the data cannot separate from ``name`` (``collinear``: |cos| of the standardised sensitivities
-        above ``diagnosis.attribution.COLLINEAR_COS``), with the cosine."""
+        """Effects the data cannot separate from ``name`` (``collinear``), with the cosine."""
         return tuple((b if a == name else a, c) for a, b, c in self.collinear if name in (a, b))
 
     def to_dict(self) -> dict:
@@ -338,13 +314,9 @@ class Diagnosis:
 def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect], *, surfaces=None,
              baseline=None, pool_predictions: Sequence = (), n_bootstrap: int = 100, seed: int = 0,
              verify: bool = True, progress=None) -> Diagnosis:
-    """Diagnose the gap between ``base`` (the model) and ``measurements``.
-
-    ``surfaces`` / ``baseline`` may be precomputed (``response_surfaces``, ``predict``) for the same ``base``
-    and cases; the measurements then only enter the fits. ``pool_predictions``: baseline predictions of other
-    subjects (same cases); their spread enters the fits as subject-variability covariance
-    (``diagnosis.model.with_anatomy``).
-    """
+    """Diagnose the gap between ``base`` (the model) and ``measurements``; ``surfaces`` / ``baseline`` may be
+    precomputed for the same ``base`` and cases; ``pool_predictions``: the uncertainty pool's predictions (same cases),
+    whose spread enters the fits as covariance (``diagnosis.model.with_anatomy``)."""
     obs = observations(measurements, pm=base.pm)
     baseline = predict(base) if baseline is None else baseline
     if surfaces is None:
@@ -392,8 +364,7 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
 
 
 def comparison_notes(obs) -> tuple[str, ...]:
-    """What the comparison assumed: absolute IDPs through F = IDP_FORCE_FACTOR x IDP x A with the model's disc
-    areas; ratios formed here with their standing reading's error as a shared covariance column."""
+    """What the comparison assumed (absolute IDPs through the disc area; ratios formed here)."""
     notes = []
     q = list(obs.rows["quantity"])
     absolute_idp = sorted({k[1] for k, n, qq in zip(obs.key, obs.normalised, q, strict=True) if qq == "idp_MPa" and not n})
@@ -419,11 +390,16 @@ def _pct(fraction) -> str:
     return "n/a" if fraction is None or not np.isfinite(fraction) else f"{100 * fraction:.0f}%"
 
 
-def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command: str = "", uncertainty: str = "",
-                  run: dict | None = None) -> str:
+def _magnitudes(f: EffectFit, ci: str = "(68% CI {:.3g}-{:.3g})") -> str:
+    """``name = magnitude`` and its 68% interval (in the format ``ci``) of each effect of ``f``."""
+    return ", ".join(f"{n} = {m:.3g} " + ci.format(lo, hi)
+                     for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
+
+
+def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run: dict | None = None) -> str:
     """Markdown text of the report; ``uncertainty``: what the residual covariance holds beyond the measurements' sd;
     ``run``: ``write_report``'s (time per stage, the model runs' warnings)."""
-    L = [f"# {title}", ""]
+    L = ["# lumbarload gap report", ""]
     if not d.valid:
         L += [f"**INVALID DIAGNOSIS**: {d.invalid_reason}. The ranking and attribution below rest on a minority of "
               "the measured cases and must not be used.", ""]
@@ -499,7 +475,7 @@ def format_report(d: Diagnosis, *, title: str = "lumbarload gap report", command
                  "RMSE shrink >= 10%, fitted change a 5-sigma signal, identifiable, fitted magnitude or its 68% interval in the "
                  "literature range): the gap is not attributed to any effect of the library.")
     for f in d.candidates:
-        mags = ", ".join(f"{n} = {m:.3g} [{lo:.3g}, {hi:.3g}]" for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
+        mags = _magnitudes(f, "[{:.3g}, {:.3g}]")
         study = (f"; leave-one-study-out RMSE {_fmt(f.study_heldout_rmse_after_pct)}%, max |dev| "
                  f"{_fmt(f.study_heldout_maxdev_after_pct)}%" if np.isfinite(f.study_heldout_rmse_after_pct) else "")
         fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)

@@ -1,53 +1,10 @@
-"""Measurements file: the in-vivo (or synthetic) data a diagnosis compares the model with.
-
-One row per measurement, columns ``MEASUREMENT_COLUMNS``:
-
-subject_id, load_case, level, quantity, value, sd, normalisation, source
-
-- ``level``: a lumbar joint name of ``landmarks.labels.LUMBAR_JOINTS`` (``"L4_L5"``; ``"L4-L5"`` is accepted)
-  for forces, pressures and ratios; ``"all"`` (and only ``"all"``) for activations, which the model gives per
-  muscle group over the whole trunk.
-- ``quantity``: one of ``QUANTITIES`` or ``activation:<group>`` (a musclemodel group, e.g.
-  ``activation:longissimus``; the group's force-weighted mean activation F/Fmax).
-- ``normalisation``: ``"absolute"`` (compare the value as it is: compression_N, ap_shear_N,
-  implant_force_N in N, activation in 0-1) or ``"standing"`` (compare ``value / value(standing)`` of the
-  same subject, level and quantity with the model's ``prediction / prediction(standing)``;
-  ``ratio_to_standing`` rows are ratios already, ``value`` = 1 for standing). Intradiscal pressure
-  (``idp_MPa``) is proportional to disc compression (Nachemson 1960): normalised to standing it is compared as a
-  ratio; absolute, through the model's disc area (``diagnosis.model.observations``); an implant force (Rohlmann
-  2008 telemetric vertebral body replacement) either way.
-- ``sd``: the measurement's standard deviation in its own units (> 0).
-- lines starting with ``#`` are comments (anywhere in the file); a ``#`` inside a field (a URL's
-  ``#fragment`` in ``source``) is data. Row numbers in error messages are the file's line numbers.
-- every text column above must be filled: a blank cell (empty, or spaces only) is refused, naming the row and
-  the column (``FILL_FIX``). ``source`` too: it is part of a row's identity (below) and is shown in messages and reports, so a
-  blank one would make rows of unknown origin count as one source. Only an empty cell is blank: ``NA``,
-  ``n/a`` or ``nan`` are read as the text written (pandas' default missing-value strings are not applied).
-- optional ``study_id``: the study (measurement campaign) a row belongs to; without it, or where its cell is
-  blank, the row's subject is its study. The study key of leave-one-study-out scoring
-  (``Measurements.study_keys``) is never ``source``, which may name the figure or table of each row.
-
-One row per measurement: two rows with the same ``REPEAT_KEY`` (study, subject, load case, level, quantity,
-normalisation and source) are refused, whether their values differ (repeated trials: combine them into one row,
-mean and sd) or not (a row written twice, or two trials that agree: the reader cannot tell which, and the sd of
-their mean is not the sd of either). ``source`` is part of the key: two studies, or two figures of one study,
-that measured the same trial are distinct rows (and one observation of the comparison, below). A subject's
-standing reading of a quantity whose other rows are normalised to it must be one value (and sd): the ratios of
-every source are formed with it, so two differing standing readings are refused whatever their sources.
-
-Rows of the same subject, load case, level and model quantity are one trial measured or read more than once
-(Wilke 1999's IDP in the text and the same trial's ratio read from Wilke 2001's figure): the comparison keeps
-one observation per trial (``diagnosis.model.observations``), so twins neither leak across held-out folds
-nor count twice in fits, RMSE and bootstrap.
-
-The bundled in-vivo data (``BUNDLED_FILE``) are derived from ``pipeline/data/invivo_reference.csv`` (the
-one source of truth) by ``tools/derive_invivo_measurements.py``, which rewrites it.
-"""
+"""The measurements file a diagnosis compares the model with (format: docs/diagnosis.md): reading, validation
+and the bundled in-vivo data (``BUNDLED_FILE``, derived from ``pipeline/data/invivo_reference.csv`` by
+``tools/derive_invivo_measurements.py``)."""
 
 from __future__ import annotations
 
 import io
-import logging
 import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
@@ -60,8 +17,6 @@ from lumbarload.atomic import write_text_atomic
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
 from lumbarload.landmarks.textio import read_text
-
-log = logging.getLogger(__name__)
 
 MEASUREMENT_COLUMNS: tuple[str, ...] = (
     "subject_id", "load_case", "level", "quantity", "value", "sd", "normalisation", "source",
@@ -91,6 +46,7 @@ FILL_FIX: dict[str, str] = {
 REPEAT_KEY: tuple[str, ...] = ("subject_id", "load_case", "level", "quantity", "normalisation", "source")
 BUNDLED_FILE: Path = Path(__file__).parent / "data" / "invivo_measurements.csv"
 
+
 class MeasurementError(BadInputError):
     """A measurements file or row the diagnosis refuses."""
 
@@ -101,17 +57,15 @@ class DiagnosisError(BadInputError):
 
 @dataclass(frozen=True, eq=False)
 class Measurements:
-    """A validated measurements table (``table``: pandas DataFrame with ``MEASUREMENT_COLUMNS``).
-
-    ``lines``: the file line of each table row (empty: a table not read from a file, rows counted from line 2).
-    """
+    """A validated measurements table (pandas, ``MEASUREMENT_COLUMNS``); ``lines``: the file line of each row
+    (empty: not read from a file, rows counted from line 2)."""
 
     table: object
     origin: str = "<memory>"
     lines: tuple[int, ...] = ()
 
     def row_source(self, i: int) -> str:
-        """``"<origin>: row <line>"`` of table row ``i`` (the error-message source of that row)."""
+        """The error-message source of table row ``i``."""
         return _row_source(self.origin, self.lines[i] if len(self.lines) == len(self.table) else i + 2)
 
     @property
@@ -122,14 +76,9 @@ class Measurements:
         return tuple(names)
 
     @property
-    def study_keys(self) -> tuple[str, ...]:
-        """Study of each row: ``study_id`` when the table has it (blank cells fall back), else ``subject_id``."""
-        return study_keys(self.table)
-
-    @property
     def studies(self) -> tuple[str, ...]:
         """Distinct studies (``study_keys``)."""
-        return tuple(dict.fromkeys(self.study_keys))
+        return tuple(dict.fromkeys(study_keys(self.table)))
 
     def __len__(self) -> int:
         return len(self.table)
@@ -160,22 +109,12 @@ def _level(raw: object, src: str) -> str:
 
 
 def _row_source(origin: str, line: int) -> str:
-    """Error-message source of a measurement row: its file line (header on line 1 when not read from a file)."""
     return f"{origin}: row {line}"
 
 
 def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None = None) -> Measurements:
-    """Check columns, quantities, levels, normalisations and numbers; return ``Measurements``.
-
-    ``lines``: the file line of each row of ``df`` for the messages (default: header on line 1, rows from 2).
-
-    Raises
-    ------
-    MeasurementError
-        Missing columns, a blank cell (``FILL_FIX``), unknown quantity/level/normalisation, a level the
-        quantity cannot have (``all`` on a force, a joint on an activation), non-finite value, sd <= 0, two rows of one ``REPEAT_KEY``, a
-        standing-normalised row without its standing row or with two differing standing readings.
-    """
+    """The validated ``Measurements`` of ``df`` (docs/diagnosis.md); ``lines``: the file line of each row for the
+    messages (default: header on line 1, rows from 2). Raises ``MeasurementError``."""
     missing = [c for c in MEASUREMENT_COLUMNS if c not in df.columns]
     if missing:
         raise MeasurementError(origin, f"missing column(s) {', '.join(missing)}", f"give the columns {', '.join(MEASUREMENT_COLUMNS)}")
@@ -268,8 +207,7 @@ def _refuse_repeated_rows(df, origin: str, lines: Sequence[int]) -> None:
 
 
 def check_activation_groups(m: Measurements, groups: Collection[str]) -> None:
-    """Refuse activation rows of a muscle group the model does not have (``groups``: the ``group`` fields of the
-    model's muscles, ``pm.model.muscles``): the model could never predict them."""
+    """Refuse activation rows of a muscle group not in ``groups`` (the model's): it could never predict them."""
     valid = sorted(set(groups))
     for i, q in enumerate(m.table["quantity"]):
         if q.startswith(ACTIVATION_PREFIX) and q[len(ACTIVATION_PREFIX):] not in valid:
@@ -278,7 +216,7 @@ def check_activation_groups(m: Measurements, groups: Collection[str]) -> None:
 
 
 def _data_lines(text: str) -> tuple[str, tuple[int, ...]]:
-    """The CSV text without comment lines (starting with '#') and blank lines, and the file line of each line kept."""
+    """The CSV text without comment and blank lines, and the file line of each line kept."""
     kept, numbers = [], []
     for n, line in enumerate(text.split("\n"), start=1):  # not splitlines: \u2028 etc. may be data
         if line.startswith("#") or not line.strip():
@@ -289,11 +227,8 @@ def _data_lines(text: str) -> tuple[str, tuple[int, ...]]:
 
 
 def read_measurements(path: str | Path) -> Measurements:
-    """Read and validate a measurements CSV (comment lines start with '#'; a '#' inside a field is data).
-
-    A quoted field spanning several lines shifts the row numbers of the messages after it (a blank line inside
-    one is dropped like any blank line).
-    """
+    """Read and validate a measurements CSV (comment lines start with '#'; a '#' inside a field is data). A quoted
+    field spanning several lines shifts the row numbers of the messages after it."""
     path = Path(path)
     try:
         text = read_text(path, what="measurements CSV")

@@ -1,10 +1,6 @@
-"""The model side of a diagnosis: a model variant (patient model + load cases + options + mechanics hooks), its
-predictions, and the measurements mapped onto them in the measurement's own normalisation.
-
-A ``Variant`` is what an effect changes (``diagnosis.effects``): the ``PatientModel`` of ``pipeline.run``
-(its ``SpineModel`` elements and masses), the ``LoadCase`` fields, ``RunOptions`` (criterion). Predictions
-always come from ``pipeline.mechanics.solve_load_cases``: the real model, never a correction of outputs.
-"""
+"""The model side of a diagnosis: a ``Variant`` (what an effect changes: patient model, load cases, options,
+mechanics hooks), its predictions (always ``pipeline.mechanics.solve_load_cases``, never a correction of outputs),
+and the measurements mapped onto them in the measurement's own normalisation."""
 
 from __future__ import annotations
 
@@ -65,9 +61,8 @@ class Variant:
     #: ``pipeline.hooks.MechanicsHook`` objects passed to ``solve_load_cases`` (``diagnosis.effects`` modifiers).
     modifiers: tuple = ()
     label: str = "baseline"
-    #: Per-load-case model changes, applied in order at solve time: callables ``(pm, model, case) -> SpineModel``
-    #: (posture-dependent geometry: centre-of-rotation shift, curved muscle paths; ``diagnosis.effects``). A
-    #: transform returns ``model`` itself when it leaves the case unchanged.
+    #: Per-load-case model changes, applied in order at solve time: ``(pm, model, case) -> SpineModel`` (``model``
+    #: itself when the case is unchanged).
     case_transforms: tuple = ()
 
     def with_cases(self, cases) -> Variant:
@@ -78,11 +73,8 @@ class Variant:
 
 
 def solve_variant(v: Variant):
-    """``pipeline.mechanics.solve_load_cases`` for a variant, with its mechanics hooks (``Variant.modifiers``).
-
-    With ``case_transforms`` every case is solved with its own transformed model (cases a transform leaves
-    unchanged share the variant's model and are solved together); results come back in case order.
-    """
+    """``pipeline.mechanics.solve_load_cases`` for a variant, with its hooks; with ``case_transforms`` each case on
+    its own transformed model (cases left unchanged are solved together); results in case order."""
     if not v.case_transforms:
         return solve_load_cases(v.pm, v.cases, v.options, modifiers=v.modifiers)
     groups: dict[int, tuple[object, list[int]]] = {}
@@ -100,9 +92,8 @@ def solve_variant(v: Variant):
 
 
 def reserve_moments_n_m(v: Variant, names: Sequence[str]) -> dict[str, dict[str, float]]:
-    """For the load cases ``names`` of ``v`` (those the muscles alone cannot carry): the reserve moment (N m) per
-    level that the same model needs with reserve actuators (``RunOptions.reserve_actuators``), levels without
-    one left out: how far each case is from being solved."""
+    """Per load case ``names`` of ``v`` (those the muscles cannot carry): the reserve moment (N m) per level the
+    model needs with reserve actuators (levels without one left out)."""
     cases = tuple(c for c in v.cases if c.name in set(names))
     if not cases:
         return {}
@@ -115,10 +106,7 @@ Predictions = dict  # (load_case, level, model_quantity) -> float (NaN: case not
 
 
 def predict(v: Variant) -> Predictions:
-    """Per load case: compression/AP/lateral shear per level (N) and per-group mean activation (level 'all').
-
-    Case names are the *original* names of the variant's cases (effects keep names), so measurements match.
-    """
+    """Per load case (by name): compression/AP/lateral shear per level (N), per-group mean activation (level 'all')."""
     out: Predictions = {}
     for res in solve_variant(v):
         name = res.load_case.name
@@ -140,14 +128,9 @@ def predict(v: Variant) -> Predictions:
 
 @dataclass(frozen=True, eq=False)
 class Observations:
-    """Measurement rows compared with the model (standing rows of standing-normalised data dropped; one row
-    per trial, see ``observations``).
-
-    ``value``/``sd`` in the measurement's normalisation (ratios for 'standing'); ``key`` the model entry
-    (load_case, level, model quantity); ``normalised`` whether to divide by the standing prediction;
-    ``study`` the study key of each row (``diagnosis.measurements.study_keys``: study_id, else subject_id);
-    ``twins_dropped`` the rows left out as second readings of a trial already compared.
-    """
+    """Measurement rows compared with the model (``observations``): ``value``/``sd`` in the measurement's
+    normalisation; ``key`` the model entry (load_case, level, model quantity); ``normalised``: divided by the
+    standing prediction; ``study`` the study key of each row; ``twins_dropped`` the second readings left out."""
 
     rows: object  # pandas DataFrame of the rows used
     value: NDArray[np.float64]
@@ -156,14 +139,11 @@ class Observations:
     normalised: NDArray[np.bool_]
     case: tuple[str, ...]
     study: tuple[str, ...]
-    #: (n, K) extra covariance columns, residual covariance diag(sd^2) + anatomy @ anatomy.T: the first
-    #: ``n_measurement_columns`` are measurement errors shared by several rows (the standing reading of ratios
-    #: formed here, the IDP-to-force conversion of absolute IDPs; ``observations``), the rest subject-variability
-    #: directions (``with_anatomy``).
+    #: (n, K) extra covariance columns (residual covariance diag(sd^2) + anatomy @ anatomy.T): first the
+    #: ``n_measurement_columns`` measurement errors shared by several rows, then the pool's (``with_anatomy``).
     anatomy: NDArray[np.float64] | None = None
     twins_dropped: tuple[str, ...] = ()
-    #: per row, the factor from the model quantity to the measured one (MPa per N for an absolute IDP:
-    #: 1 / (IDP_FORCE_FACTOR x disc area)); None: 1 everywhere.
+    #: per row, the factor from the model quantity to the measured one (MPa per N for an absolute IDP); None: 1.
     model_scale: NDArray[np.float64] | None = None
     n_measurement_columns: int = 0
     #: disc area (mm2) per level used to compare absolute IDPs
@@ -171,7 +151,6 @@ class Observations:
 
     @property
     def n_studies(self) -> int:
-        """Number of distinct studies (leave-one-study-out needs at least two)."""
         return len(set(self.study))
 
     def __len__(self) -> int:
@@ -183,8 +162,7 @@ class Observations:
 
     @property
     def measurement_sd(self) -> NDArray[np.float64]:
-        """Per row, the sd of the measurement with its shared parts (diagonal of diag(sd^2) + the measurement
-        columns' contribution; subject variability not included)."""
+        """Per row, the sd of the measurement with its shared parts (subject variability not included)."""
         if self.anatomy is None or self.n_measurement_columns == 0:
             return self.sd.copy()
         u = self.anatomy[:, : self.n_measurement_columns]
@@ -192,11 +170,8 @@ class Observations:
 
 
 def disc_areas_mm2(pm) -> dict[str, float]:
-    """Cross-sectional area (mm2) of each disc of the model (CT world geometry): per endplate facing the disc an
-    ellipse pi/4 x depth x width, depth = anterior to posterior corner of the endplate in the mid-sagittal
-    section, width = the vertebra's lateral body points (mid-height section); the disc's area is the mean over its
-    two endplates (one where the other lacks those landmarks, e.g. the sacrum). Levels without either are left out.
-    The landmarks are those the model was built on (``PatientModel.model_landmarks``)."""
+    """Cross-sectional area (mm2) of each disc of the model (``model_landmarks``): the mean over the two endplates
+    facing it (one where the other lacks the landmarks, e.g. the sacrum) of ``_endplate_area_mm2``."""
     lm = pm.model_landmarks
     out = {}
     for jf in lm.joints:
@@ -209,8 +184,8 @@ def disc_areas_mm2(pm) -> dict[str, float]:
 
 
 def _endplate_area_mm2(lm, level: str, corners: tuple) -> float | None:
-    """Ellipse area (mm2) pi/4 x depth x width of one endplate of ``level``: depth between its anterior and posterior
-    ``corners``, width between the body's lateral points (CT world geometry); None without those landmarks."""
+    """Ellipse area (mm2) pi/4 x depth (between the endplate's ``corners``) x width (the body's lateral points) of
+    one endplate of ``level``; None without those landmarks."""
     try:
         a, p = (np.asarray(lm.position_mm(level, n), float) for n in corners)
         left, right = (np.asarray(lm.position_mm(level, n), float) for n in (LandmarkName.BODY_LATERAL_LEFT, LandmarkName.BODY_LATERAL_RIGHT))
@@ -220,25 +195,9 @@ def _endplate_area_mm2(lm, level: str, corners: tuple) -> float | None:
 
 
 def observations(m: Measurements, *, pm=None) -> Observations:
-    """Measured values in their own normalisation, one entry per trial, with their covariance.
-
-    - Standing-normalised rows of a quantity other than ``ratio_to_standing`` become ratios x / x0 to the same
-      subject's standing reading x0 (sd0); the ratio's own sd is s / x0 and the standing reading's error, common
-      to every ratio formed with it, is one covariance column (-r sd0 / x0 per ratio r; first order). All ratios of
-      one subject and level share that denominator, so a per-row sd r sqrt((s/x)^2 + (sd0/x0)^2) would count its
-      error once per ratio as if independent. ``ratio_to_standing`` rows keep the sd they state.
-    - Absolute ``idp_MPa`` rows are compared with the model's disc compression through
-      IDP = F / (IDP_FORCE_FACTOR x A), A the model's disc area (``disc_areas_mm2`` of ``pm``, needed then): sd
-      sqrt(s^2 + (IDP_CONVERSION_CASE_REL x) ^2) and one column IDP_CONVERSION_SHARED_REL x per subject and level
-      (the factor and the area are the same for all of them). When the standing IDP is also the denominator of
-      ratios compared here, its reading error sits in the ratios' column (+sd0 on the absolute row).
-
-    Rows of one subject with the same load case, level and model quantity are readings of one trial (e.g. an
-    intradiscal pressure from a paper's text and the ratio read from a figure of the same trial): the model
-    predicts one number for them and they are not independent, so one is compared: an absolute reading before a
-    normalised one (with the absolute standing value it carries the ratio and the level), else the most precise
-    (smallest sd with its shared parts relative to the value); the others are listed in ``twins_dropped``.
-    """
+    """Measured values in their own normalisation, one observation per trial, with their covariance
+    (docs/diagnosis.md, "How the measurements are compared"); ``pm``: the model, for the disc areas of absolute
+    IDPs."""
     t = m.table
     compared = check_comparable(m)
     studies_all = study_keys(t)
@@ -281,8 +240,7 @@ def observations(m: Measurements, *, pm=None) -> Observations:
 
 
 def check_comparable(m: Measurements) -> NDArray[np.bool_]:
-    """The rows ``observations`` compares (all but the standing rows of standing-normalised data, the ratios'
-    reference); refused without one. Needs no model, so ``diagnose`` checks it before building one."""
+    """The rows ``observations`` compares (all but the standing references of ratios); refused without one."""
     t = m.table
     compared = ((t["normalisation"] == "absolute") | (t["load_case"] != STANDING_CASE)).to_numpy(bool)
     if not compared.any():
@@ -292,14 +250,12 @@ def check_comparable(m: Measurements) -> NDArray[np.bool_]:
 
 
 def fascicle_groups() -> frozenset[str]:
-    """The muscle groups of musclemodel's fascicle tables: every group a model can have (one built on a spine that
-    lacks a level may place fewer), known before any model is built."""
+    """The muscle groups of musclemodel's fascicle tables: every group a model can have."""
     return frozenset(r.group for path in (FASCICLE_TABLE_PATH, ADDED_FASCICLE_TABLE_PATH) for r in load_fascicle_table(path))
 
 
 def _disc_areas_for_idp(m: Measurements, r, pm) -> dict[str, float]:
-    """The model's disc areas (mm2, ``disc_areas_mm2``) for the absolute ``idp_MPa`` row ``r``; refused without a
-    model."""
+    """The model's disc areas for the absolute ``idp_MPa`` row ``r``; refused without a model."""
     if pm is None:
         raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and "
                                "no model was given for the disc area",
@@ -308,8 +264,7 @@ def _disc_areas_for_idp(m: Measurements, r, pm) -> dict[str, float]:
 
 
 def _reading(m: Measurements, r, areas) -> tuple[float, float, bool, float, dict]:
-    """One measurement row in the comparison's normalisation: (value, sd, normalised, model scale, shared
-    covariance columns), as ``observations`` describes; ``areas``: disc areas (mm2) for an absolute IDP."""
+    """One row in the comparison's normalisation: (value, sd, normalised, model scale, shared covariance columns)."""
     t = m.table
     q = r["quantity"]
     cols: dict[tuple, float] = {}
@@ -338,14 +293,12 @@ def _reading(m: Measurements, r, areas) -> tuple[float, float, bool, float, dict
 
 
 def _total_rel_sd(sd: float, value: float, cols: dict) -> float:
-    """A reading's sd with its shared parts, relative to its value."""
-    tot = math.sqrt(sd ** 2 + sum(c * c for c in cols.values()))
-    return tot / max(abs(value), 1e-300)
+    return math.sqrt(sd ** 2 + sum(c * c for c in cols.values())) / max(abs(value), 1e-300)
 
 
 def _one_per_trial(vals, sds, keys, norm, study, shared) -> list[int]:
-    """Indices of the readings compared, one per trial (subject, load case, level, model quantity): an absolute
-    reading before a normalised one, else the smallest relative sd with its shared parts; in reading order."""
+    """Indices of the readings compared, one per trial: an absolute reading before a normalised one, else the
+    smallest relative sd with its shared parts; in reading order."""
     best: dict[tuple, int] = {}
     for k in range(len(vals)):
         trial = (study[k][1], keys[k])
@@ -357,9 +310,8 @@ def _one_per_trial(vals, sds, keys, norm, study, shared) -> list[int]:
 
 
 def _shared_groups(chosen, sds, norm, shared) -> list[tuple]:
-    """The shared covariance columns of the chosen readings, in first-use order. A standing reading's column
-    counts only when some chosen ratio was formed with it; otherwise its sd goes back on the diagonal of the
-    absolute reading (``sds`` and ``shared`` are updated in place)."""
+    """The shared covariance columns of the chosen readings, in first-use order; a standing reading's column only
+    when a chosen ratio was formed with it, else its sd goes back on the diagonal (``sds``, ``shared`` updated)."""
     ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
     groups: list[tuple] = []
     for k in chosen:
@@ -372,10 +324,9 @@ def _shared_groups(chosen, sds, norm, shared) -> list[tuple]:
 
 
 def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_CASE,)) -> Measurements:
-    """``m`` with its standing-normalised ``idp_MPa`` readings of ``cases`` (None: all) compared in absolute units
-    as well (MPa, through the disc area: ``observations``). The standing reading is added as an absolute row and
-    stays the denominator of the remaining ratios; another case's row turns absolute (its ratio is then a twin of
-    the absolute reading, which ``observations`` prefers)."""
+    """``m`` with its standing-normalised ``idp_MPa`` readings of ``cases`` (None: all) compared in MPa as well: the
+    standing reading is added as an absolute row (and stays the ratios' denominator), another case's row turns
+    absolute."""
     t = m.table
     pick = (t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")
     if cases is not None:
@@ -398,25 +349,17 @@ def with_absolute_idp(m: Measurements, cases: Sequence[str] | None = (STANDING_C
 
 
 #: Share of the pool's per-observation variance added once more as independent (diagonal) variance in
-#: ``with_anatomy``. K pool draws span at most K of the n directions (K = 8, n = 81 in the blind check), while the
-#: diagnosed subject's own deviation has parts in every direction: a factor model, pool covariance (correlated part)
-#: + a share of its diagonal (independent part). Calibrated by ``python -m bench diagnosis_calibration`` (each pool
-#: phantom as the patient, covariance from the others; 8 x 25 no-effect data sets): chi^2/n median 1.25 / 1.02 /
-#: 0.88 / 0.71 and rejected at ADEQUACY_ALPHA = 0.01 in 31% / 5% / 1.5% / 0% for 0 / 0.25 / 0.5 / 1. With 0.5 the
-#: adequacy check rejects about alpha of the no-effect subjects (1 is 1.4 times too wide: the verdict never rejects
-#: and the detection limits are pessimistic). The reference mode's pool (24 other subjects) needs no diagonal for its
-#: chi^2 (chi^2/n 1.10 at 0, 0.55 at 0.5), but without it weak blind-check cases are confused by the anatomy: one
-#: weight serves both modes.
+#: ``with_anatomy``: K pool draws span at most K of the n directions, while the diagnosed subject's own deviation has
+#: parts in every direction. Calibrated by ``python -m bench diagnosis_calibration`` (each pool phantom as the
+#: patient, covariance from the others; 8 x 25 no-effect data sets): rejected at ADEQUACY_ALPHA = 0.01 in 31% / 5% /
+#: 1.5% / 0% for 0 / 0.25 / 0.5 / 1, so 0.5 rejects about alpha of the no-effect subjects.
 POOL_INDEPENDENT_VARIANCE = 0.5
 
 
 def with_anatomy(obs: Observations, base_vec: NDArray, pool_vecs: Sequence[NDArray],
                  independent: float = POOL_INDEPENDENT_VARIANCE) -> Observations:
-    """Observations whose model uncertainty includes subject variability: ``anatomy`` columns are the
-    deviations of other subjects' predictions (in the measurement normalisation) from the diagnosed subject's,
-    over sqrt(K), plus ``independent`` x their per-observation variance on the diagonal
-    (``POOL_INDEPENDENT_VARIANCE``), so that the residual covariance is ``diag(sd^2) + anatomy @ anatomy.T``
-    (fits are then generalised least squares: directions in which subjects differ count less)."""
+    """``obs`` with the pool's deviations from ``base_vec`` over sqrt(K) as covariance columns, plus ``independent``
+    x their per-observation variance on the diagonal (docs/diagnosis.md)."""
     if not pool_vecs:
         return obs
     u = np.stack([np.asarray(p, dtype=np.float64) - base_vec for p in pool_vecs], axis=1) / math.sqrt(len(pool_vecs))
@@ -443,8 +386,7 @@ def prediction_vector(pred: Predictions, obs: Observations) -> NDArray[np.float6
 
 
 def residual_scale(obs: Observations) -> NDArray[np.float64]:
-    """Scale of each observation's residual: |measured| for forces, pressures and ratios (relative residual),
-    1 for activations (residual in units of maximal activation: x 100 = percentage points of MVC)."""
+    """Scale of each observation's residual: |measured| (relative residual), 1 for activations (units of MVC)."""
     act = np.array([k[2].startswith(ACTIVATION_PREFIX) for k in obs.key], dtype=bool)
     return np.where(act, 1.0, np.abs(obs.value))
 
@@ -467,10 +409,8 @@ def required_cases(m: Measurements, names: Sequence[str] | None = None):
 
 
 def with_absolute_readings(m, which: str):
-    """``m`` with its standing-normalised IDP readings also compared in MPa (``which``: all, standing or none, the
-    choices of ``diagnose --absolute-idp``); unchanged
-    when it has none (or ``which`` is none, or the standing reading is missing for ``standing``). What
-    ``diagnose --absolute-idp`` does, and the three comparisons of ``python -m bench diagnosis_wilke``."""
+    """``diagnose --absolute-idp``: ``m`` with its standing-normalised IDP readings also compared in MPa (``which``:
+    all, standing or none); unchanged when there is nothing to compare."""
     t = m.table
     idp = t[(t["quantity"] == "idp_MPa") & (t["normalisation"] == "standing")]
     if which == "none" or idp.empty or (which == "standing" and not (idp["load_case"] == STANDING_CASE).any()):
