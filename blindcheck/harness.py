@@ -379,7 +379,7 @@ def diagnosis_side(mode: str, k: int, subjects_dir: Path, *, cases, options, eff
 
     ``patient``: the model the normal pipeline builds from subject ``k``'s CT and masks, nominal strengths; its
     uncertainty pool is ``n_pool`` strength draws of that model (lognormal sd ``STRENGTH_SD`` per group, the prior
-    of the unknown strengths), each carrying the extraction error of one pool phantom (``extraction_errors``: what
+    of the unknown strengths), each carrying the extraction error of one pool phantom (``diagnosis.uncertainty.extraction_error``: what
     the pipeline gets wrong from CT and masks, 3-4x the strength spread on the blind subjects). ``reference``: the
     reference subject; the pool is ``n_pool`` other subjects (anatomy). Surfaces and pool predictions are cached in ``cache_dir`` (pickle, keyed by mode, subject, cases,
     compliance, effect grids; reused only when the model still reproduces its baseline and two hook-using

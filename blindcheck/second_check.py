@@ -21,7 +21,6 @@ import dataclasses
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +56,7 @@ from lumbarload.blindcheck.second_world import (
 from lumbarload.diagnosis.attribution import residual_weights
 from lumbarload.diagnosis.diagnose import diagnose
 from lumbarload.diagnosis.effects import effect_family
+from lumbarload.diagnosis.jobs import gather, submit_all, worker_pool
 from lumbarload.diagnosis.measurements import ACTIVATION_PREFIX, write_measurements
 from lumbarload.diagnosis.model import observations, prediction_vector, with_anatomy
 from lumbarload.diagnosis.uncertainty import subject_params
@@ -507,7 +507,8 @@ def run_both(n_cases: int, seed: int, out_dir, *, effects, n_bootstrap: int = 20
              cache_dir=None, progress=None, workers: int = 1) -> dict:
     """Both worlds on ``seed`` (the lumbarload world with ``n_lumbarload`` cases, default ``n_cases``), diagnosed on
     the same side (computed first, into ``cache_dir``); writes lumbarload_world/, second_world/ and
-    side_by_side.md/csv/json into ``out_dir``. ``workers`` 2: the two worlds run in two processes."""
+    side_by_side.md/csv/json into ``out_dir``. ``workers`` 2: the two worlds run in two worker processes with
+    single-threaded numerics (``diagnosis.jobs.worker_pool``, as ``diagnose``'s)."""
     out = Path(out_dir)
     cache = out / "cache" if cache_dir is None else Path(cache_dir)
     side = world_side(out, effects=effects, cache_dir=cache, progress=progress)
@@ -515,10 +516,8 @@ def run_both(n_cases: int, seed: int, out_dir, *, effects, n_bootstrap: int = 20
     jobs = ((n_cases, seed, out / "second_world", tuple(effects), n_bootstrap, cache),
             (n_l, seed, out / "lumbarload_world", tuple(effects), n_bootstrap, cache))
     if workers > 1:
-        with ProcessPoolExecutor(2) as pool:
-            futures = [pool.submit(_second_job, jobs[0]), pool.submit(_lumbarload_job, jobs[1])]
-            two = futures[0].result()
-            futures[1].result()
+        with worker_pool(2) as pool:
+            two, _ = gather([*submit_all(pool, _second_job, [jobs[0]]), *submit_all(pool, _lumbarload_job, [jobs[1]])])
     else:
         two = run_second_world(n_cases, seed, out / "second_world", side=side, effects=effects,
                                n_bootstrap=n_bootstrap, progress=progress)

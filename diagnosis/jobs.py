@@ -1,10 +1,8 @@
 """Work spread over processes (``diagnose --jobs``), and the model runs' warnings summarised once per run.
 
-``worker_pool(jobs)`` is a spawned process pool whose workers run single-threaded numerics (the work is many small
-solves: processes, not threads, use the cores); ``run_all`` maps a function over it in order and returns what a
-sequential loop would. Every task of a worker runs under ``tallied_warnings`` (a ``TaskLog``); the tallies come back with the
-results, so that a run reports "posture compliance: ... not converged" once with its count and worst step instead
-of once per load case and solve.
+``worker_pool(jobs)`` is a spawned process pool whose workers run single-threaded numerics (many small solves:
+processes, not threads, use the cores). Every task runs under ``tallied_warnings`` (a ``TaskLog``) and its tally
+comes back with its result, so that a run reports a warning once with its count and worst step.
 """
 
 from __future__ import annotations
@@ -48,9 +46,8 @@ copyreg.pickle(types.MappingProxyType, _reduce_mapping_proxy)
 
 @dataclass
 class TaskLog:
-    """Warnings of ``TALLIED_LOGGERS`` caught instead of printed (per message template: how many, which first
-    arguments (load cases), and the record whose last number is largest: the worst step), and the CPU seconds the
-    worker processes' tasks took."""
+    """Warnings of ``TALLIED_LOGGERS`` per message template (how many, which first arguments (load cases), the
+    message whose last number is largest: the worst step), and the CPU seconds of the workers' tasks."""
 
     counts: dict[str, int] = field(default_factory=dict)
     subjects: dict[str, list[str]] = field(default_factory=dict)
@@ -118,9 +115,8 @@ def tallied_warnings(tally: TaskLog | None = None) -> Iterator[TaskLog]:
 
 @contextlib.contextmanager
 def single_threaded() -> Iterator[None]:
-    """Within the block, the numerical libraries' thread pools (BLAS, OpenMP) use one thread, as the workers do: the
-    diagnosis is many small matrix products, which threads only slow down (one blind case on a loaded 2-core
-    machine: 162 s wall for 32 s CPU with the default pools, a few seconds with one thread)."""
+    """Within the block, the numerical libraries' thread pools use one thread, as the workers do: threads only slow
+    many small matrix products down (one blind case on a loaded 2-core machine: 162 s wall for 32 s CPU)."""
     # deferred: threadpoolctl is needed only where numerics run
     from threadpoolctl import threadpool_limits
 
@@ -128,10 +124,8 @@ def single_threaded() -> Iterator[None]:
         yield
 
 
-def report_warnings(tally: TaskLog, progress: Callable[[str], None] | None, what: str) -> None:
+def report_warnings(tally: TaskLog, progress: Callable[[str], None], what: str) -> None:
     """The run's tallied warnings, one line per kind (nothing when there were none)."""
-    if progress is None:
-        return
     for line in tally.lines():
         progress(f"[{what}] warnings of the model runs, summarised: {line}")
 
@@ -141,7 +135,7 @@ WARM_IMPORTS: tuple[str, ...] = ("lumbarload.diagnosis.uncertainty", "lumbarload
 
 
 def _init_worker(parent_pid: int) -> None:
-    """Die with the process that opened the pool (``lumbarload.lifetime``), run single-threaded numerics, import."""
+    """Die with the process that opened the pool, run single-threaded numerics, import ``WARM_IMPORTS``."""
     # deferred: threadpoolctl is needed only in worker processes
     from threadpoolctl import threadpool_limits
 
@@ -165,9 +159,8 @@ def _tallied_call(fn: Callable, item) -> tuple[object, TaskLog]:
 
 @contextlib.contextmanager
 def worker_pool(jobs: int) -> Iterator[concurrent.futures.ProcessPoolExecutor | None]:
-    """A pool of ``jobs`` spawned worker processes (single-threaded numerics; they end when this process does,
-    killed or not: ``lumbarload.lifetime.die_with_parent``); None for ``jobs`` <= 1 (the caller's process does the
-    work)."""
+    """A pool of ``jobs`` spawned worker processes that end when this process does, killed or not; None for
+    ``jobs`` <= 1 (the caller's process does the work)."""
     if jobs <= 1:
         yield None
         return
@@ -190,8 +183,7 @@ def worker_pool(jobs: int) -> Iterator[concurrent.futures.ProcessPoolExecutor | 
 
 
 def submit_all(pool, fn: Callable, items: Sequence) -> list:
-    """Start ``fn`` on every item: futures on ``pool``, or (``pool`` None) calls left to ``gather``, which computes
-    them here in order (their warnings then go wherever this process sends them: a caller's ``tallied_warnings``)."""
+    """Start ``fn`` on every item: futures on ``pool``, or (``pool`` None) calls ``gather`` makes here in order."""
     if pool is None:
         return [functools.partial(fn, x) for x in items]
     return [pool.submit(_tallied_call, fn, x) for x in items]

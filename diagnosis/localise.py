@@ -1,18 +1,10 @@
 """Where the gap lies: residuals per load case, level and quantity, and the load-case features they follow.
 
-Features of a load case (``case_features``): trunk flexion, the external flexion moment of the hand load about
-L4/L5 (``pin.rnea`` with and without the load), hand-load distance and mass, arm elevation, lateral bending,
-axial rotation. Per feature: the least-squares slope of the relative residual (percent) against the feature,
-Pearson r, and a bootstrap 68% interval of the slope that resamples load cases (seeded); a feature with fewer
-than three distinct values is reported as not testable. A case's observations (its levels and quantities) share
-its posture, load and muscle solution, so their residuals are not independent: resampling them one by one
-would narrow the intervals (on 300 synthetic data sets of 40 cases with six observations each, the slope's 68%
-interval covered the true slope in 0.27 of them; resampling cases, 0.63: tests/diagnosis/test_localise_features.py).
-
-Per level: the mean relative residual (percent) and RMSE over the level's observations, with a bootstrap 68%
-interval of the mean that resamples load cases (a case's observations at a level share its posture, load and
-muscle solution, so they are not independent: resampling them one by one would narrow the interval); a level
-measured in fewer than two load cases has no interval.
+Per feature of a load case (``FEATURES``): the least-squares slope of the relative residual (percent), Pearson r
+and a bootstrap 68% interval of the slope; per level: the mean relative residual with a bootstrap 68% interval,
+and the RMSE. Both bootstraps resample load cases: a case's observations share its posture, load and muscle
+solution, so resampling them one by one would narrow the intervals (300 synthetic data sets of 40 cases with six
+observations each: the slope's 68% interval covered the true slope in 0.27 of them; resampling cases, 0.63).
 """
 
 from __future__ import annotations
@@ -63,10 +55,9 @@ class Localisation:
 
 
 def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 200, seed: int = 0) -> Localisation:
-    """Residuals of the baseline prediction ``pred_vec`` against ``obs``, their feature trends and level summaries
-    (``z``: residual over the measurement's sd with its shared parts, ``Observations.measurement_sd``). Both
-    bootstraps resample load cases, ``n_bootstrap`` times, from one generator seeded with ``seed`` (the features
-    first, in ``FEATURES`` order, then the levels)."""
+    """Residuals of the baseline prediction ``pred_vec`` against ``obs`` (``z`` on ``Observations.measurement_sd``),
+    their feature trends and level summaries; one generator seeded with ``seed`` draws the features' bootstraps
+    (in ``FEATURES`` order), then the levels'."""
     rel = 100.0 * relative_residuals(pred_vec, obs)
     df = pd.DataFrame({
         "load_case": list(obs.case), "level": [k[1] for k in obs.key], "quantity": list(obs.rows["quantity"]),
@@ -84,8 +75,7 @@ def localise(obs: Observations, pred_vec, features: dict, *, n_bootstrap: int = 
 
 
 def case_counts(rng: np.random.Generator, n_cases: int, n_bootstrap: int) -> np.ndarray:
-    """(n_bootstrap, n_cases): how often each load case is drawn in each of ``n_bootstrap`` resamples of
-    ``n_cases`` cases with replacement (the one bootstrap of features and levels)."""
+    """(n_bootstrap, n_cases): how often each load case is drawn in each resample of the cases with replacement."""
     draw = rng.integers(0, n_cases, (n_bootstrap, n_cases))
     counts = np.bincount((draw + n_cases * np.arange(n_bootstrap)[:, None]).ravel(), minlength=n_bootstrap * n_cases)
     return counts.reshape(n_bootstrap, n_cases).astype(float)
@@ -93,10 +83,8 @@ def case_counts(rng: np.random.Generator, n_cases: int, n_bootstrap: int) -> np.
 
 def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dict:
     """``{testable, n_distinct, slope_pct_per_unit, slope_ci68, pearson_r}`` of residuals ``y`` (percent) against
-    one feature ``x`` (rows with a finite ``x``), ``case`` the load case of each row. The 68% interval (16th-84th
-    percentile) is of the least-squares slope over the observations of as many load cases as there are, drawn with
-    replacement (``n_bootstrap`` draws; draws holding a single feature value are skipped); NaN without resamples.
-    Not testable with fewer than three distinct feature values."""
+    one feature ``x`` (rows with a finite ``x``; ``case`` the load case of each row); the interval over resamples
+    of the cases (those holding a single feature value skipped). Not testable below three distinct values."""
     at = np.isfinite(x)
     x, y, case = x[at], y[at], case[at]
     nd = len(np.unique(x))
@@ -123,10 +111,8 @@ def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dic
 
 
 def level_summaries(residuals, rng: np.random.Generator, n_bootstrap: int) -> dict:
-    """``level -> {mean_residual_pct, mean_residual_ci68, rmse_pct, n, n_cases}`` of a residual table (columns
-    load_case, level, residual_pct; finite residuals). The 68% interval (16th-84th percentile) is of the mean over
-    the observations of ``n_cases`` load cases drawn with replacement from the level's cases; NaN with fewer than
-    two cases or no resamples."""
+    """``level -> {mean_residual_pct, mean_residual_ci68, rmse_pct, n, n_cases}`` of a residual table (finite
+    residuals); the interval over resamples of the level's cases (NaN below two cases)."""
     case_code = np.unique(residuals["load_case"].to_numpy(str), return_inverse=True)[1]
     level = residuals["level"].to_numpy(str)
     res = residuals["residual_pct"].to_numpy(float)

@@ -1,8 +1,6 @@
 """The model-uncertainty pool ``diagnose`` and the blind check share: strength draws of the diagnosed model (the
-prior of the muscle strengths nobody measured), each carrying the CT-extraction error of one generated pool phantom
-(its ground-truth model minus the model the pipeline builds from its CT and masks), and the subjects that error is
-sampled on.
-"""
+prior of the strengths nobody measured), each carrying the CT-extraction error of one generated pool phantom (its
+ground-truth model minus the model the pipeline builds from its CT and masks), and the subjects it is sampled on."""
 
 from __future__ import annotations
 
@@ -31,14 +29,10 @@ from lumbarload.pipeline.run import build_patient_model
 
 log = logging.getLogger(__name__)
 
-#: Voxel size of the pool phantoms whose extraction error the diagnosis carries (and of the blind check's
-#: subjects), mm: the resolution at which TotalSegmentator's default ``total`` task segments (five 1.5 mm networks;
-#: its ``--fast`` network works at 3 mm), the masks our users bring. Extraction error per blind observation (truth
-#: vs CT-built model with the truth's strengths, sigma RMS, pool phantoms 100-103 and subjects 1-2): 0.68 at 3 mm,
-#: 0.43 at 2 mm, 0.34 at 1.5 mm; 1.5 mm builds a subject in 10-20 s (1.4 GB).
+#: Voxel size of the pool phantoms (and of the blind check's subjects), mm: the resolution of TotalSegmentator's
+#: default ``total`` task, the masks our users bring. Extraction error per blind observation (sigma RMS, phantoms
+#: 100-103 and subjects 1-2): 0.68 at 3 mm, 0.43 at 2 mm, 0.34 at 1.5 mm; 1.5 mm builds a subject in 10-20 s.
 POOL_VOXEL_MM = 1.5
-
-
 #: Lognormal sd of each muscle group's strength about the model's nominal one (the prior of the unknown strengths).
 STRENGTH_SD = 0.10
 
@@ -72,39 +66,33 @@ def _phantom(k: int, cache_dir: Path, voxel_mm: float):
 
 
 def strength_seed(k: int) -> int:
-    """Seed of subject ``k``'s own strength draw (``perturb_strengths``): its CT-built and ground-truth models
-    share it, so that they differ only by what the pipeline extracts."""
+    """Seed of subject ``k``'s strength draw, shared by its CT-built and ground-truth models."""
     return 2000 + k
 
 
 def subject_inputs(files, patient_id: str):
-    """What a blind subject's segmentation gives the pipeline: TotalSegmentator's folder (vertebrae, hip bones,
-    femora, ribs, autochthon and iliopsoas) with SPINEPS subregions, the usual pair for a lumbar CT. Without
-    hip and rib masks the pelvis landmarks are fallbacks 30-50 mm off (``landmarks.extract``), the largest
-    extraction error in lateral bending (1.49 -> 0.97 sigma RMS per observation on subject 1)."""
+    """What a generated subject's segmentation gives the pipeline: TotalSegmentator's folder with SPINEPS
+    subregions, the usual pair for a lumbar CT (without hip and rib masks the pelvis landmarks are 30-50 mm off)."""
     inputs = inputs_from_phantom_files(files, patient_id, convention="totalseg_folder")
     return dataclasses.replace(inputs, subregions=Path(files.verse_subregions))
 
 
 def _generated(options):
-    """``options`` for a phantom's own CT and masks: without the registration check (they are registered by
-    construction; the check changes no result, ``pipeline.run.RunOptions``)."""
+    """``options`` without the registration check (a phantom's CT and masks are registered by construction)."""
     return dataclasses.replace(options, registration_check=False)
 
 
 def build_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, perturb: bool = True):
-    """Patient model of subject ``k`` built by the normal pipeline from its phantom's CT and masks
-    (``subject_inputs``, written once into ``cache_dir``); pool subjects (k >= 0) get perturbed muscle
-    strengths unless ``perturb`` is False."""
+    """Patient model of subject ``k`` built by the pipeline from its phantom's CT and masks (written into
+    ``cache_dir``); pool subjects (k >= 0) get perturbed strengths unless ``perturb`` is False."""
     _, files, d = _phantom(k, cache_dir, voxel_mm)
     pm = build_patient_model(subject_inputs(files, d.name), _generated(options), timings={})
     return perturb_strengths(pm, strength_seed(k)) if k >= 0 and perturb else pm
 
 
 def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct_pm=None):
-    """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses (``phantom.truth``)
-    instead of those extracted from its CT, muscle strengths perturbed per group (the same draw as
-    ``build_subject``). ``ct_pm``: the CT-built model of the same subject (its images are reused)."""
+    """Ground-truth model of pool subject ``k``: the phantom's analytic landmarks and masses, strengths perturbed as
+    in ``build_subject``; ``ct_pm``: its CT-built model (the images are reused)."""
     d = Path(cache_dir) / f"subject_{k:02d}"
     if ct_pm is not None and (d / "truth.json").exists():  # written with the CT by ``build_subject``
         truth = load_truth(d / "truth.json")
@@ -119,33 +107,24 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     return perturb_strengths(pm, strength_seed(k))
 
 
-#: Size of the diagnosis's uncertainty pool (``run_blindcheck``'s ``n_anatomy``): strength draws with extraction
-#: errors (patient mode) or other subjects (reference mode). With 4 draws the covariance of 81 observations has rank
-#: 4 and leaves the extraction error out; 8 phantoms x 2 models cost about a minute per diagnosis side.
+#: Size of the uncertainty pool. With 4 draws the covariance of 81 observations has rank 4 and leaves the extraction
+#: error out; 8 phantoms x 2 models cost about a minute per diagnosis side.
 N_UNCERTAINTY_POOL = 8
-
-
-#: Pool subjects of the diagnosis (subject-variability covariance) are numbered from here: never blind subjects.
+#: Pool subjects are numbered from here: never blind subjects.
 ANATOMY_POOL_OFFSET = 100
-
-
-#: Seeds of the strength draws of the patient mode's uncertainty pool (never a blind subject's own draw, ``strength_seed``).
+#: Seeds of the pool's strength draws (never a blind subject's own draw, ``strength_seed``).
 UNCERTAINTY_SEED = 50_000
-
-
 #: Environment variable naming the folder where extraction-error samples are kept between runs (default
 #: ``~/.cache/lumbarload``; ``diagnose --no-cache`` keeps nothing).
 CACHE_ENV = "LUMBARLOAD_CACHE_DIR"
-#: The installed packages and modules whose code and data an extraction-error sample depends on (a change to any
-#: of their files: a new key): the pipeline that builds both models and the model runs' predictions; not the rest of
-#: the diagnosis (effects, attribution, report), which never enters a sample.
+#: The packages and modules whose code and data an extraction-error sample depends on (a change to any of their
+#: files: a new key); not the rest of the diagnosis, which never enters a sample.
 CODE_PACKAGES: tuple[str, ...] = ("lumbarload", "lumbarload.landmarks", "lumbarload.phantom", "lumbarload.musclemodel",
                                   "lumbarload.solvers", "lumbarload.pipeline")
 CODE_MODULES: tuple[str, ...] = ("lumbarload.diagnosis.model", "lumbarload.diagnosis.measurements",
                                  "lumbarload.diagnosis.uncertainty")
 _CODE_SUFFIXES = (".py", ".csv", ".toml", ".json")
-#: Extraction-error samples shipped with the package for ``diagnose``'s defaults (``tools/pool_data.py`` writes it):
-#: read like the cache, under the same keys, so it serves only the code, cases and options that wrote it.
+#: Extraction-error samples shipped for ``diagnose``'s defaults (``tools/pool_data.py``), keyed like the cache.
 PACKAGED_SAMPLES = Path(__file__).parent / "data" / "pool_extraction_errors.json"
 
 
@@ -156,8 +135,7 @@ def cache_dir() -> Path:
 
 @functools.cache
 def code_digest() -> str:
-    """sha256 over every source and data file of ``CODE_PACKAGES``: a cached sample is used only by the code
-    that wrote it."""
+    """sha256 over the files of ``CODE_PACKAGES`` and ``CODE_MODULES``."""
     h = hashlib.sha256()
     for name in CODE_PACKAGES:
         root = Path(importlib.util.find_spec(name).submodule_search_locations[0])
@@ -217,11 +195,8 @@ def _from_json(rows: list) -> dict:
 def extraction_error(j: int, *, subjects_dir: Path, cases, options, voxel_mm: float,
                      cache: Path | None = None, packaged: bool = True) -> tuple[dict, dict]:
     """One sample of the pipeline's extraction error: the predictions of pool phantom ``ANATOMY_POOL_OFFSET + j``'s
-    CT-built model and of its ground-truth model (``build_truth_subject``), both with the same perturbed
-    strengths, so that they differ only by what the pipeline extracts from CT and masks (never a blind subject).
-    ``cache``: a folder (``cache_dir``) where the sample is read from when this code wrote it for the same cases,
-    options and voxel size (``sample_cache_path``), and written to otherwise; the shipped samples
-    (``PACKAGED_SAMPLES``) are read after it unless ``packaged`` is False."""
+    CT-built and ground-truth models with the same perturbed strengths. Read from ``cache`` (``sample_cache_path``)
+    or, with ``packaged``, the shipped samples when stored there, else computed and written into ``cache``."""
     stored = stored_sample(j, cases, options, voxel_mm, cache, packaged)
     if stored is not None:
         return stored
@@ -238,9 +213,8 @@ def extraction_error(j: int, *, subjects_dir: Path, cases, options, voxel_mm: fl
 
 def start_extraction_errors(n: int, subjects_dir: Path, *, cases, options, voxel_mm: float, pool=None,
                             cache: Path | None = None, packaged: bool = True) -> list:
-    """Start ``n`` extraction-error samples (``extraction_error``, j = 0 .. n - 1) on ``pool``'s processes
-    (``diagnosis.jobs.worker_pool``; None: computed here; a sample in ``cache`` or, with ``packaged``, shipped is
-    read here); ``diagnosis.jobs.gather`` collects them in order."""
+    """Start samples j = 0 .. n - 1 of ``extraction_error`` on ``pool``'s processes (None, or a stored sample: read
+    or computed here by ``diagnosis.jobs.gather``, which collects them in order)."""
     one = functools.partial(extraction_error, subjects_dir=Path(subjects_dir), cases=tuple(cases), options=options,
                             voxel_mm=voxel_mm, cache=cache, packaged=packaged)
     cached = [n_stored(cache, [j], cases, options, voxel_mm, packaged) == 1 for j in range(n)]
@@ -249,23 +223,15 @@ def start_extraction_errors(n: int, subjects_dir: Path, *, cases, options, voxel
 
 
 def n_stored(cache: Path | None, samples, cases, options, voxel_mm: float, packaged: bool = True) -> int:
-    """How many of ``samples`` (indices) the cache or (``packaged``) the shipped samples hold for this code, cases
-    and options."""
+    """How many of ``samples`` (indices) the cache or (``packaged``) the shipped samples hold."""
     keys = packaged_samples() if packaged else {}
     return sum((cache is not None and sample_cache_path(cache, j, cases, options, voxel_mm).is_file())
                or sample_key(j, cases, options, voxel_mm) in keys for j in samples)
 
 
-def extraction_errors(n: int, subjects_dir: Path, *, cases, options, voxel_mm: float, pool=None) -> tuple[tuple[dict, dict], ...]:
-    """``n`` samples of the pipeline's extraction error (``extraction_error``), in order."""
-    return tuple(gather(start_extraction_errors(n, subjects_dir, cases=cases, options=options, voxel_mm=voxel_mm,
-                                                pool=pool)))
-
-
 def with_extraction_error(pred: dict, ct_pred: dict, truth_pred: dict) -> dict:
-    """``pred`` carrying the extraction error of another subject (truth - CT-built): forces and pressures
-    scaled by truth / CT (so ratios to standing carry the ratio of the two), activations shifted by truth - CT.
-    NaN where either of that subject's models did not solve the entry."""
+    """``pred`` carrying another subject's extraction error: forces and pressures scaled by truth / CT-built,
+    activations shifted by truth - CT-built; NaN where either model did not solve the entry."""
     out = {}
     for key, v in pred.items():
         c, t = ct_pred.get(key, math.nan), truth_pred.get(key, math.nan)
@@ -278,15 +244,12 @@ def with_extraction_error(pred: dict, ct_pred: dict, truth_pred: dict) -> dict:
 
 def uncertainty_pool(pm, cases, options, *, n: int, seed: int, subjects_dir: Path | None = None,
                      voxel_mm: float = POOL_VOXEL_MM, errors=None) -> tuple[dict, ...]:
-    """Predictions of a patient model's uncertainty pool (the blind check's patient mode, and ``lumbarload
-    diagnose``): ``n`` strength draws of ``pm`` (``perturb_strengths``, seeds ``seed`` .. ``seed + n - 1``: the
-    prior of the unknown strengths), each carrying the extraction error of one pool phantom (``extraction_errors``,
-    written into ``subjects_dir``: what the pipeline gets wrong from CT and masks); strength draws only when
-    ``subjects_dir`` is None. ``errors``: the ``n`` extraction-error samples when the caller has them
-    (``start_extraction_errors``)."""
+    """Predictions of ``pm``'s uncertainty pool: ``n`` strength draws (seeds ``seed`` ..), each carrying the
+    extraction error of one pool phantom (``errors`` when the caller has them, else built in ``subjects_dir``);
+    strength draws only without either."""
     draws = [predict(Variant(perturb_strengths(pm, seed + j), cases, options)) for j in range(n)]
     if subjects_dir is None and errors is None:
         return tuple(draws)
     if errors is None:
-        errors = extraction_errors(n, subjects_dir, cases=cases, options=options, voxel_mm=voxel_mm)
+        errors = gather(start_extraction_errors(n, subjects_dir, cases=cases, options=options, voxel_mm=voxel_mm))
     return tuple(with_extraction_error(p, *e) for p, e in zip(draws, errors, strict=True))
