@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -437,114 +439,38 @@ def _curved_via_points(chain, d_neu, d_case, p0, p1, between, fraction) -> list:
     return vias
 
 
-# --- the library ------------------------------------------------------------------------------------------------
+# --- the library (diagnosis/data/effects.toml: names, parameters, ranges, grids, citations) ----------------------
 
-INTRA_ABDOMINAL_PRESSURE = Effect(
-    "intra_abdominal_pressure", "iap_gain_kpa_per_100_n_m", 0.0, (0.0, 10.0), _grid(0.0, 15.0, 13),
-    "Stokes 2010 (IAP 5-10 kPa in loaded tasks, 18-31% less compression from 5 to 10 kPa); "
-    "Arjmand & Shirazi-Adl 2006 (about 19% less compression); gain range assumed",
-    "pressure on the diaphragm: extensor moment and unloading force on the upper body",
-    change=functools.partial(_add_modifier, IAPModifier))
-CONSTANT_INTRA_ABDOMINAL_PRESSURE = Effect(
-    "intra_abdominal_pressure@constant", "iap_constant_kpa", 0.0, (0.0, 5.0), _grid(0.0, 7.5, 11),
-    "Cholewicki, Juluru & McGill 1999 J Biomech 32:13 (IAP raised by abdominal bracing or a "
-    "Valsalva manoeuvre whatever the trunk moment, stiffening the spine); McGill & Norman 1987 "
-    "(IAP rises with the extensor moment in lifting: the other shape); range 0-5 kPa assumed",
-    "pressure on the diaphragm at one level in every case (not following the moment)",
-    change=functools.partial(_add_modifier, functools.partial(IAPModifier, 0.0)))
-CO_CONTRACTION = Effect(
-    "co_contraction", "abdominal_min_activation", 0.0, (0.0, 0.05), _grid(0.0, 0.075, 25),
-    "Grenier & McGill 2007 (abdominal bracing: +15% lumbar compression; shared/data/invivo). Range "
-    "0-5% abdominal activation (%MVC, force at 1 MPa x PCSA) assumed, not from the shared data: in "
-    "this model a floor of 0.7% already gives Grenier & McGill's +15% in standing and 4.8% raises "
-    "standing L4/L5 compression 3.4-fold (446 -> 1521 N, 3 mm reference subject, blind-check "
-    "options), so "
-    "the upper part of the range is a brace well beyond theirs; abdominal EMG in relaxed standing "
-    "is reported at a few %MVC at most (not in the shared data: verify before narrowing the range)",
-    "minimum activation of rectus abdominis and the obliques (force a_min x 1 MPa x PCSA)",
-    change=functools.partial(_add_modifier, CoContractionModifier))
-LOAD_RISING_CO_CONTRACTION = Effect(
-    "co_contraction@load_rising", "abdominal_activation_per_100_n_m", 0.0, (0.0, 0.06), _grid(0.0, 0.09, 13),
-    "Granata & Marras 1995 Spine 20:913 and Granata & Orishimo 2001 J Biomech 34:1117 (antagonist "
-    "trunk muscle co-activation rises with the load and the trunk moment); Marras & Mirka 1992 "
-    "(co-activity grows with the extensor moment in lifting); gain range 0-6% MVC per 100 N m "
-    "assumed (about 5-10% MVC at the 100-150 N m of the deepest blind cases)",
-    "abdominal activation floor proportional to the external flexion moment at L4/L5",
-    change=functools.partial(_add_modifier, LoadRisingCoContractionModifier))
-BACKWARD_LEAN = Effect(
-    "backward_lean", "lean_deg_per_10_n_m", 0.0, (0.0, 1.0), _grid(0.0, 1.5, 13),
-    "Lerchl 2022 discussion (subjects lean back holding loads away from the body; not modelled); "
-    "range assumed: up to about 10-15 deg of extension for 20 kg at 55-60 cm (Wilke 2001 task)",
-    "extra trunk extension proportional to the anterior hand-load moment", change=_lean_back)
-PASSIVE_STIFFNESS = Effect(
-    "passive_stiffness", "passive_stiffness_scale", 1.0, (0.5, 2.0), _grid(0.25, 2.5, 19),
-    "Pintar 1992 ligament stiffness (wide inter-specimen scatter); Arjmand & Shirazi-Adl 2006 "
-    "(passive ligamentous and muscle components resist up to 77% of the net moment in isometric "
-    "flexion at 40-65 deg; shared/data/invivo): with prescribed kinematics the model's passive "
-    "(ligament + disc) share of the L4/L5 flexion moment scales exactly with the stiffness, about "
-    "27% at scale 1 and 54% at 2 in standing flexed 40 deg (reference subject), below their 77% "
-    "(which includes passive muscle) over the whole range; range assumed 0.5-2",
-    "ligament and disc stiffness", change=functools.partial(_add_modifier, PassiveStiffnessModifier))
-LUMBOPELVIC_RHYTHM = Effect(
-    "lumbopelvic_rhythm", "pelvis_share", 0.40, (0.25, 0.60), _grid(0.15, 0.70, 12),
-    "Lerchl 2022 (0.40 after Liu 2018, Wong 2006); Tojima et al. 2016 J Hum Kinet 50:53 (8 men; "
-    "shared/data/invivo): lumbar/hip ratio 1.2-1.9 (mean 1.6) moving into trunk extension and 1.9 to "
-    "0.5 (mean 1.5) returning, i.e. pelvic share 1/(1 + ratio) = 0.34-0.45 and 0.34-0.67, the neutral "
-    "0.40 (ratio 1.5) at their means; theirs is an extension task, not forward flexion, so the range "
-    "0.25-0.60 stays an assumption that covers their spread",
-    "pelvic share of trunk flexion (the lumbar spine takes the rest)", change=_pelvis_share, change_at_neutral=True)
-UPPER_BODY_MASS = Effect(
-    "upper_body_mass", "upper_body_mass_scale", 1.0, (0.85, 1.15), _grid(0.8, 1.2, 9),
-    "trunk 41.6% (Pearsall 1996) vs 46.8% (Plagenhoef 1983) of body mass: about +-12% between "
-    "anthropometric tables (shared/data/README.md)",
-    "upper-body mass (gravity load above the lumbar spine)", change=_upper_body_mass)
-MAX_MUSCLE_STRESS = Effect(
-    "sigma_max", "sigma_max_mpa", 1.0, (0.6, 1.5), _grid(0.6, 2.0, 29),
-    "Lerchl 2022 (0.6 then 1.0 MPa); values down to 0.3 MPa appear in lumbar models but leave this "
-    "model unable to carry standing, so the range used is 0.6-1.5",
-    "maximal muscle stress (upper bounds of the static optimisation)", change=_sigma_max, change_at_neutral=True)
-CRITERION_EXPONENT = Effect(
-    "criterion", "criterion_exponent", 3.0, (2.0, 3.0), (2.0, 3.0),
-    "Crowninshield & Brand 1981 (p = 3); sum of squares common in OpenSim/AnyBody studies",
-    "optimisation criterion (the pipeline exposes p = 2 and 3 by name)", discrete=True, change=_criterion,
-    change_at_neutral=True)
-CENTRE_OF_ROTATION_SHIFT = Effect(
-    "cor_posterior_shift", "cor_shift_mm_per_deg", 0.0, (0.0, 0.5), _grid(0.0, 0.75, 13),
-    "Pearcy & Bogduk 1988 (flexion ICRs of the lumbar segments lie posterior and inferior of the disc "
-    "centre, scattered over several mm); Schmidt et al. 2008 (the helical axis migrates with the flexion "
-    "angle); range assumed 0-0.5 mm per degree of segmental flexion (0-5 mm at 10 deg)",
-    "lumbar joint centres move posteriorly/inferiorly with segmental flexion",
-    change=functools.partial(_add_case_transform, CoRShiftTransform))
-CURVED_MUSCLE_PATHS = Effect(
-    "curved_muscle_paths", "path_curvature_fraction", 0.0, (0.0, 1.0), (0.0, 0.25, 0.5, 0.75, 1.0),
-    "Jorgensen et al. 2001 (MRI: erector spinae moment arms change little with flexion, the muscles "
-    "follow the lumbar curve); Arjmand & Shirazi-Adl 2006 (wrapping of the global extensors in "
-    "flexion); 0 = straight lines (this model), 1 = standing muscle-to-vertebra distance kept",
-    "via points that keep the erector spinae's distance to each vertebra in flexion",
-    change=functools.partial(_add_case_transform, CurvedPathTransform))
-LIGAMENT_PRESTRAIN = Effect(
-    "ligament_prestrain", "added_prestrain", 0.0, (-0.03, 0.03), _grid(-0.045, 0.045, 7),
-    "Tkaczuk 1968 (ALL/PLL pre-strain about 10% in situ); Nachemson & Evans 1968 (ligamentum flavum "
-    "pre-tensioned in situ; 5% in this model after Lerchl 2022); Robertson et al. 2013 (ISL/SSL slack "
-    "in neutral); Pintar 1992 (failure strains 0.1-0.3 bound a pre-strain from above): added "
-    "pre-strain range assumed -3% to +3% around the model's values: the literature's in-situ pre-strains span "
-    "0-10% per ligament, but +3% added to every ligament already raises standing compression x1.27 "
-    "and makes flexion_20 unsolvable on the 3 mm reference phantom",
-    "ligament rest lengths shortened (pre-strain added to every ligament)",
-    change=functools.partial(_add_modifier, LigamentPrestrainModifier))
-UPPER_BODY_COM_SHIFT = Effect(
-    "upper_body_com_shift", "upper_body_com_anterior_mm", 0.0, (-10.0, 20.0), _grid(-15.0, 30.0, 10),
-    "Pearsall et al. 1996 (CT: trunk segment COMs lie anterior of the vertebral bodies, position "
-    "varying between subjects); de Leva 1996 (adjusted segment COM locations differ from older "
-    "tables by several % of segment length); the model's COMs come from the CT with assumed "
-    "densities and tabulated head/arm parts: range assumed -10 to +20 mm (anterior)",
-    "upper-body centre of mass moved anteriorly (mass unchanged)", change=_upper_body_com)
+LIBRARY_FILE = Path(__file__).parent / "data" / "effects.toml"
+#: Per library effect: the change it makes to the model (``Effect.change``) and whether it applies at the neutral
+#: value too (where the change is not the identity there, e.g. a pelvic share the catalogue case does not have).
+CHANGES: dict[str, tuple[Callable[[Variant, float], Variant], bool]] = {
+    "intra_abdominal_pressure": (functools.partial(_add_modifier, IAPModifier), False),
+    "co_contraction": (functools.partial(_add_modifier, CoContractionModifier), False),
+    "backward_lean": (_lean_back, False),
+    "passive_stiffness": (functools.partial(_add_modifier, PassiveStiffnessModifier), False),
+    "lumbopelvic_rhythm": (_pelvis_share, True),
+    "upper_body_mass": (_upper_body_mass, False),
+    "sigma_max": (_sigma_max, True),
+    "criterion": (_criterion, True),
+    "cor_posterior_shift": (functools.partial(_add_case_transform, CoRShiftTransform), False),
+    "curved_muscle_paths": (functools.partial(_add_case_transform, CurvedPathTransform), False),
+    "ligament_prestrain": (functools.partial(_add_modifier, LigamentPrestrainModifier), False),
+    "upper_body_com_shift": (_upper_body_com, False),
+    "intra_abdominal_pressure@constant": (functools.partial(_add_modifier, functools.partial(IAPModifier, 0.0)), False),
+    "co_contraction@load_rising": (functools.partial(_add_modifier, LoadRisingCoContractionModifier), False),
+}
 
-LIBRARY: tuple[Effect, ...] = (
-    INTRA_ABDOMINAL_PRESSURE, CO_CONTRACTION, BACKWARD_LEAN, PASSIVE_STIFFNESS, LUMBOPELVIC_RHYTHM, UPPER_BODY_MASS,
-    MAX_MUSCLE_STRESS, CRITERION_EXPONENT, CENTRE_OF_ROTATION_SHIFT, CURVED_MUSCLE_PATHS, LIGAMENT_PRESTRAIN,
-    UPPER_BODY_COM_SHIFT, CONSTANT_INTRA_ABDOMINAL_PRESSURE, LOAD_RISING_CO_CONTRACTION,
-)
+
+def _library() -> tuple[Effect, ...]:
+    """The effects of ``LIBRARY_FILE`` in its order, each with its ``CHANGES`` entry."""
+    rows = tomllib.loads(LIBRARY_FILE.read_text(encoding="utf-8"))["effect"]
+    return tuple(Effect(r["name"], r["parameter"], float(r["neutral"]), tuple(float(x) for x in r["literature_range"]),
+                        _grid(*r["grid"]), r["citation"], r["description"], r.get("discrete", False),
+                        *CHANGES[r["name"]]) for r in rows)
+
+
+LIBRARY: tuple[Effect, ...] = _library()
 
 
 def effect_family(name: str) -> str:

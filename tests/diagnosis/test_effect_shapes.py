@@ -30,7 +30,7 @@ def test_load_rising_co_contraction_floor_is_gain_times_moment_times_pcsa(refere
 def test_constant_iap_is_one_pressure_in_every_case_and_shapes_share_their_family(reference_variant):
     """intra_abdominal_pressure@constant appends one IAPModifier with no gain (the same pressure whatever the
     moment); neutral adds nothing; every shape maps to its family."""
-    e = fx.CONSTANT_INTRA_ABDOMINAL_PRESSURE
+    e = fx.effect_by_name("intra_abdominal_pressure@constant")
     v = e.apply(reference_variant, 3.0)
     (mod,) = v.modifiers[len(reference_variant.modifiers):]
     assert isinstance(mod, fx.IAPModifier) and mod.gain_kpa_per_100_n_m == 0.0 and mod.base_kpa == 3.0
@@ -42,3 +42,16 @@ def test_constant_iap_is_one_pressure_in_every_case_and_shapes_share_their_famil
                                                                                  "intra_abdominal_pressure"}
     assert fx.effect_family("co_contraction@load_rising") == fx.effect_family("co_contraction") == "co_contraction"
     assert fx.select_effects("co_contraction@load_rising")[0] is fx.effect_by_name("co_contraction@load_rising")
+
+
+@pytest.mark.evidence("contract")
+def test_library_file_and_changes_name_the_same_effects_and_neutral_values_change_nothing_but_the_label():
+    """Every effect of diagnosis/data/effects.toml has its change in ``CHANGES`` and no change is left without an
+    effect; an effect not applied at its neutral value returns the variant as it was, the label apart."""
+    assert [e.name for e in fx.LIBRARY] and {e.name for e in fx.LIBRARY} == set(fx.CHANGES)
+    probe = fx.Variant(pm=None, cases=(), options=None)
+    for e in fx.LIBRARY:
+        if not e.change_at_neutral:
+            out = e.apply(probe, e.neutral)
+            assert (out.pm, out.cases, out.modifiers, out.case_transforms) == (None, (), (), ())
+            assert out.label == f"baseline+{e.name}={e.neutral:g}"

@@ -30,7 +30,7 @@ def measured(reference_variant):
 
 
 def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_applicable(reference_variant, measured, tmp_path):
-    d = diagnose(measured, reference_variant, (fx.CRITERION_EXPONENT,), n_bootstrap=5, verify=False)
+    d = diagnose(measured, reference_variant, (fx.effect_by_name("criterion"),), n_bootstrap=5, verify=False)
     assert d.valid and d.invalid_reason == "" and d.not_solved_cases == ()
     assert d.n_studies == 1  # per-row source strings are not studies
     d.raise_if_invalid()
@@ -50,8 +50,8 @@ def test_a_solvable_diagnosis_is_valid_and_says_leave_one_study_out_is_not_appli
 
 
 def test_most_cases_unsolved_marks_the_diagnosis_invalid_naming_cases_and_fix(reference_variant, measured):
-    weak = fx.MAX_MUSCLE_STRESS.apply(reference_variant, 0.12)  # leaves most of the 6 measured cases unsolved
-    d = diagnose(measured, weak, (fx.CRITERION_EXPONENT,), n_bootstrap=5, verify=False)
+    weak = fx.effect_by_name("sigma_max").apply(reference_variant, 0.12)  # leaves most of the 6 measured cases unsolved
+    d = diagnose(measured, weak, (fx.effect_by_name("criterion"),), n_bootstrap=5, verify=False)
     assert len(d.not_solved_cases) > len(MEASURED) / 2
     assert not d.valid
     for c in d.not_solved_cases:

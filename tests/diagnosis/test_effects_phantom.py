@@ -18,14 +18,14 @@ def base_pred(reference_variant):
 
 @pytest.mark.evidence("law")
 def test_upper_body_mass_raises_compression_in_standing(reference_variant, base_pred):
-    heavier = predict(fx.UPPER_BODY_MASS.apply(reference_variant, 1.15))
-    lighter = predict(fx.UPPER_BODY_MASS.apply(reference_variant, 0.85))
+    heavier = predict(fx.effect_by_name("upper_body_mass").apply(reference_variant, 1.15))
+    lighter = predict(fx.effect_by_name("upper_body_mass").apply(reference_variant, 0.85))
     assert _c(lighter, "standing") < _c(base_pred, "standing") < _c(heavier, "standing")
 
 
 @pytest.mark.evidence("law")
 def test_backward_lean_unloads_only_cases_with_an_anterior_hand_load(reference_variant, base_pred):
-    leaned = predict(fx.BACKWARD_LEAN.apply(reference_variant, 1.0))
+    leaned = predict(fx.effect_by_name("backward_lean").apply(reference_variant, 1.0))
     assert _c(leaned, "chest_5kg_20cm") < _c(base_pred, "chest_5kg_20cm")
     assert _c(leaned, "flexion_10") == pytest.approx(_c(base_pred, "flexion_10"))
     assert fx.hand_load_moment_n_m(reference_variant.pm.model, reference_variant.cases[0]) == 0.0
@@ -61,7 +61,7 @@ def test_higher_sigma_max_lowers_peak_activation_and_keeps_unsaturated_cases(ref
     """Physics: Fmax = sigma_max x PCSA. Below saturation the cubic criterion sum (F/PCSA)^3 and the equilibrium do
     not involve Fmax, so the forces stay and every activation F/Fmax falls exactly as 1/sigma_max; a case saturated
     at the old bound (peak 1) gets room and its peak falls below 1."""
-    stronger_v = fx.MAX_MUSCLE_STRESS.apply(reference_variant, 1.5)
+    stronger_v = fx.effect_by_name("sigma_max").apply(reference_variant, 1.5)
     stronger, res = predict(stronger_v), _results(stronger_v)
     # tolerances: the optimiser's (dual Newton to 1e-11 of the moments, KKT-verified); the two runs solve separately
     assert _c(stronger, "standing") == pytest.approx(_c(base_pred, "standing"), rel=1e-6)
@@ -104,7 +104,7 @@ def test_iap_unloads_loaded_cases_within_stokes_range(reference_variant, base_pr
 
 @pytest.mark.evidence("law")
 def test_gain_scaled_iap_unloads_with_the_load(reference_variant, base_pred):
-    p = predict(fx.INTRA_ABDOMINAL_PRESSURE.apply(reference_variant, 5.0))
+    p = predict(fx.effect_by_name("intra_abdominal_pressure").apply(reference_variant, 5.0))
     drop = {c: 1 - _c(p, c) / _c(base_pred, c) for c in ("standing", "flexion_10", "flexion_10_10kg")}
     assert drop["standing"] < drop["flexion_10"] < drop["flexion_10_10kg"]
 
@@ -115,7 +115,7 @@ def test_co_contraction_raises_compression(reference_variant, base_pred):
     must balance, so compression rises monotonically with the floor once the floor exceeds the abdominal activation
     the optimiser already chooses in standing (here up to 0.6%: below that the floor only redistributes, -0.6% at
     0.25%)."""
-    eff = fx.CO_CONTRACTION
+    eff = fx.effect_by_name("co_contraction")
     levels = (0.0075, 0.01, 0.02)
     c = [_c(predict(eff.apply(reference_variant, a)), "standing") for a in levels]
     c0 = _c(base_pred, "standing")
@@ -151,7 +151,7 @@ def test_co_contraction_reaches_grenier_mcgill_15_percent_only_at_a_real_brace(r
     model's compression rises by 15% (linear interpolation of its monotonic response) must be at least 10% MVC, in
     standing and with a bilateral hand load (10 kg) as in their task. The model's floor is force a x 1 MPa x PCSA
     (diagnosis.effects.CoContraction), its %MVC at a maximal stress of 1 MPa."""
-    eff = fx.CO_CONTRACTION
+    eff = fx.effect_by_name("co_contraction")
     levels = np.array([0.0, 0.0075, 0.01, 0.02, 0.05, LOWEST_BRACE_MVC])
     a15 = {}
     for case in ("standing", "standing_10kg"):
@@ -168,7 +168,7 @@ def test_co_contraction_floor_is_force_per_pcsa_at_the_reference_stress_whatever
     """The floor a_min means a_min x 1 MPa x PCSA (literature %MVC), not a_min x Fmax: the same newtons at
     sigma_max 1 and 3 MPa, zero on non-abdominal fascicles."""
     pm = reference_variant.pm
-    strong = fx.MAX_MUSCLE_STRESS.apply(reference_variant, 3.0).pm
+    strong = fx.effect_by_name("sigma_max").apply(reference_variant, 3.0).pm
     mod = fx.CoContractionModifier(0.02)
     f1 = mod.muscle_force_floor_n(pm, None, None)
     f3 = mod.muscle_force_floor_n(strong, None, None)
@@ -191,7 +191,7 @@ def test_passive_stiffness_raises_the_passive_share_of_the_flexion_moment(refere
         jl = next(j for j in res.joints if j.level == "L4_L5")
         return jl.ligament_moment_share + jl.disc_moment_share
 
-    eff = fx.PASSIVE_STIFFNESS
+    eff = fx.effect_by_name("passive_stiffness")
     shares = [passive_share(eff.apply(reference_variant, k)) for k in (0.5, 1.0, 2.0)]
     assert shares[0] < shares[1] < shares[2]
 
@@ -209,9 +209,9 @@ def test_passive_share_of_deep_flexion_scales_with_stiffness_and_stays_below_arj
     does not depend on them, so the share scales exactly with the stiffness (measured: 27% at 1, 54% at 2)."""
     from lumbarload.pipeline.loadcases import select_load_cases
 
-    strong = fx.MAX_MUSCLE_STRESS.apply(reference_variant, 3.0)  # the deep case is carried at 3 MPa
+    strong = fx.effect_by_name("sigma_max").apply(reference_variant, 3.0)  # the deep case is carried at 3 MPa
     v = strong.with_cases(select_load_cases("standing,standing_flexed_40"))
-    eff = fx.PASSIVE_STIFFNESS
+    eff = fx.effect_by_name("passive_stiffness")
     lo, hi = eff.literature_range
     shares = {}
     for k in (lo, 1.0, hi):
@@ -234,7 +234,7 @@ def test_lumbopelvic_rhythm_splits_the_posed_trunk_flexion_between_pelvis_and_lu
 
     from lumbarload.musclemodel.posture import pose
 
-    eff = fx.LUMBOPELVIC_RHYTHM
+    eff = fx.effect_by_name("lumbopelvic_rhythm")
     model = reference_variant.pm.model
     pmodel = model.chain.model
 
@@ -295,7 +295,7 @@ def test_cor_shift_moves_each_joint_posteriorly_and_inferiorly_by_the_stated_amo
     "(623.9 -> 615.5 N): the cumulative posterior shift of the levels above moves the long fascicles' lines. "
     "Whether a posterior COR must raise compression at every level is therefore not settled physics"))
 def test_cor_shift_raises_compression_in_flexion_only(reference_variant, base_pred):
-    eff = fx.CENTRE_OF_ROTATION_SHIFT
+    eff = fx.effect_by_name("cor_posterior_shift")
     preds = [predict(eff.apply(reference_variant, k)) for k in (0.25, 0.5)]
     for case in ("flexion_10", "flexion_20"):
         assert _c(base_pred, case) < _c(preds[0], case) < _c(preds[1], case)
@@ -339,7 +339,7 @@ def test_curved_paths_change_nothing_in_standing(reference_variant, base_pred):
     arms (test above, at 60 deg) but also turn the lines of action along the spine, which puts more of each
     newton on the disc; at 20 deg the two nearly cancel (+0.04 % at L4/L5 on this subject), so the flexion
     case is not asserted."""
-    p = predict(fx.CURVED_MUSCLE_PATHS.apply(reference_variant, 1.0))
+    p = predict(fx.effect_by_name("curved_muscle_paths").apply(reference_variant, 1.0))
     assert _c(p, "standing") == pytest.approx(_c(base_pred, "standing"), rel=1e-9)
 
 
@@ -348,7 +348,7 @@ def test_lumbopelvic_rhythm_moves_flexion_between_pelvis_and_lumbar_spine(refere
     """Physics (kinematics): the lumbar joints share (1 - pelvis_share) x trunk flexion, so a larger pelvic share
     leaves the lumbar spine less flexed and its ligaments and discs less stretched: their share of the L4/L5 flexion
     moment falls. Standing (no trunk flexion) is unchanged."""
-    eff = fx.LUMBOPELVIC_RHYTHM
+    eff = fx.effect_by_name("lumbopelvic_rhythm")
     shares, passive = (0.25, 0.40, 0.60), []
     for s in shares:
         v = eff.apply(reference_variant, s)
@@ -374,7 +374,7 @@ def test_criterion_exponent_solutions_are_each_optimal_for_their_own_criterion(r
     the smaller sum of cubed stresses (both balance the same required moments). Physics: a higher exponent punishes
     the most stressed fascicle more and spreads the load (towards min-max), so the peak activation is lower with
     p = 3 (Crowninshield & Brand 1981)."""
-    squares = _results(fx.CRITERION_EXPONENT.apply(reference_variant, 2.0))
+    squares = _results(fx.effect_by_name("criterion").apply(reference_variant, 2.0))
     compared = 0
     for name, r3 in base_res.items():
         r2 = squares[name]
@@ -419,7 +419,7 @@ def test_ligament_prestrain_tensions_ligaments_and_compresses_the_disc(reference
     tension, in both directions; and the passive share of the flexion moment rises with the pre-strain. The size of the
     compression change is no law: the posterior ligaments' tension also extends the segment and so unloads the
     extensors (20.8 N for 21.6 N of ligament tension on this subject)."""
-    eff = fx.LIGAMENT_PRESTRAIN
+    eff = fx.effect_by_name("ligament_prestrain")
     res = {dp: _results(eff.apply(reference_variant, dp)) for dp in (-0.03, 0.015)}
     res[0.0] = base_res
 
@@ -451,7 +451,7 @@ def test_upper_body_com_shift_adds_its_gravity_moment_and_the_extensors_carry_it
     from lumbarload.musclemodel.chain import UPPER_BODY_SEGMENTS
 
     d_mm = 10.0
-    v = fx.UPPER_BODY_COM_SHIFT.apply(reference_variant, d_mm)
+    v = fx.effect_by_name("upper_body_com_shift").apply(reference_variant, d_mm)
     pm0 = reference_variant.pm
     m_ub = sum(s.mass_kg for s in pm0.masses.segments if s.segment in UPPER_BODY_SEGMENTS)
     moved = {s.segment: s for s in v.pm.masses.segments}

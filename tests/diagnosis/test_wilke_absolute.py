@@ -31,7 +31,7 @@ DISC_AREA_MM2 = (900.0, 2000.0)
 @pytest.fixture(scope="module")
 def wilke(wilke_base):
     base, baseline = wilke_base
-    effects = (fx.CO_CONTRACTION,)
+    effects = (fx.effect_by_name("co_contraction"),)
     return base, effects, baseline, response_surfaces(base, effects, baseline=baseline)
 
 
@@ -51,9 +51,9 @@ def test_ratios_alone_attribute_co_contraction_that_closes_the_ratios_but_breaks
     d = diagnose(bundled_measurements(), base, effects, surfaces=surfaces, baseline=baseline, n_bootstrap=5, verify=False)
     assert d.attributed == ("co_contraction",)
     a = d.combination[-1].magnitude[0]
-    lo, hi = fx.CO_CONTRACTION.literature_range
+    lo, hi = fx.effect_by_name("co_contraction").literature_range
     assert lo < a <= hi  # an attributed effect is credible: inside its literature range
-    braced = predict(fx.CO_CONTRACTION.apply(base, a))
+    braced = predict(fx.effect_by_name("co_contraction").apply(base, a))
     meas = measured_ratio_pct()
 
     def off(pred, case):  # |predicted - measured| / measured of the ratio to standing
