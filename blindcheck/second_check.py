@@ -302,8 +302,8 @@ def format_structure(table: pd.DataFrame, ctx: WorldContext) -> str:
              f"{ratios.loc[ratios.difference_pct.abs().idxmax(), 'level']}); erector spinae EMG: RMS "
              f"{float(np.sqrt(np.nanmean(emg.difference_pct.to_numpy(float) ** 2))):.1f} percentage points of MVC.", "",
              f"Passive share of the external flexion moment at L4/L5 in standing_flexed_40: second world "
-             f"{100 * passive_share(ctx):.0f}% (lumbarload on its reference subject: about 27%, diagnosis/effects.py "
-             "PassiveStiffness citation).", "",
+             f"{100 * passive_share(ctx):.0f}% (lumbarload on its reference subject: about 27%, diagnosis/data/effects.toml "
+             "passive_stiffness citation).", "",
              "| load case | level | quantity | second world | lumbarload | difference |", "|---|---|---|---|---|---|"]
     for r in table.itertuples(index=False):
         unit = "% of the world's" if r.quantity == "ratio_to_standing" else "points of MVC"

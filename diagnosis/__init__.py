@@ -2,20 +2,13 @@
 
 Modules
 -------
-measurements  the measurements file format, validation, the bundled in-vivo data (derived from
-              pipeline/data/invivo_reference.csv)
-errors        ``DiagnosisError``
-model         ``Variant`` (patient model + load cases + options + mechanics hooks), predictions from
-              ``pipeline.mechanics.solve_load_cases``, observations in the measurement's normalisation,
-              subject-variability covariance
-effects       the effect library (frozen dataclasses with ``apply(variant, value)``)
+measurements  the measurements file (docs/diagnosis.md), its validation, the bundled in-vivo data; the errors
+model         ``Variant``, predictions from ``pipeline.mechanics.solve_load_cases``, observations and covariance
+effects       the effect library (``Effect``; names, ranges and citations in data/effects.toml)
 localise      residuals per case/level/quantity, feature trends with bootstrap intervals, the figure
-attribution   response surfaces, fits, leave-one-case(study)-out scoring, bootstrap, identifiability,
-              collinearity, greedy combinations
+attribution   response surfaces, held-out fits, bootstrap, greedy combinations, the adequacy verdict
 diagnose      orchestration and the gap report (gap_report.md / .json, figures), led by its answer
-uncertainty   the model-uncertainty pool (strength draws with pool phantoms' CT-extraction error), shared with
-              the blind check (``lumbarload.blindcheck``, which this package never imports)
-jobs          the model runs spread over worker processes (``--jobs``), their warnings summarised once per run
-arguments     what the ``diagnose`` arguments resolve to (subject inputs, effects, pools)
-commands      ``lumbarload diagnose`` (parser and handler)
+uncertainty   the model-uncertainty pool, shared with the blind check (``lumbarload.blindcheck``, never imported here)
+jobs          model runs spread over worker processes (``--jobs``), their warnings summarised once per run
+commands      ``lumbarload diagnose``: parser, what its arguments resolve to, handler
 """
