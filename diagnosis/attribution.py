@@ -363,11 +363,13 @@ def _finite(x: NDArray, stat) -> float:
     return float(stat(x)) if x.size else math.nan
 
 
-def _rmse(x: NDArray) -> float:
+def rmse(x: NDArray) -> float:
+    """RMS of the finite entries of ``x`` (NaN: none)."""
     return _finite(x, lambda y: np.sqrt(np.mean(y**2)))
 
 
-def _maxabs(x: NDArray) -> float:
+def max_abs(x: NDArray) -> float:
+    """Largest |entry| of the finite entries of ``x`` (NaN: none)."""
     return _finite(x, lambda y: np.max(np.abs(y)))
 
 
@@ -406,8 +408,8 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
         plausible=tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True)), chi2_baseline=chi2_base,
         chi2_fit=chi2, identifiable=tuple(not f for f in flat), flat=tuple(flat),
-        heldout_rmse_before_pct=_rmse(before), heldout_rmse_after_pct=_rmse(after),
-        heldout_maxdev_before_pct=_maxabs(before), heldout_maxdev_after_pct=_maxabs(after),
+        heldout_rmse_before_pct=rmse(before), heldout_rmse_after_pct=rmse(after),
+        heldout_maxdev_before_pct=max_abs(before), heldout_maxdev_after_pct=max_abs(after),
         heldout_per_case_pct={str(c): (_finite(before[cases == c], np.mean), _finite(after[cases == c], np.mean))
                               for c in dict.fromkeys(obs.case)},
         study_heldout_rmse_after_pct=study_rmse, study_heldout_maxdev_after_pct=study_maxdev,
@@ -415,7 +417,7 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
         heldout_chi2_before=float(r_before @ w_all @ r_before), heldout_chi2_after=float(r_after @ w_all @ r_after),
         signal_chi2=float(change @ w_all @ change),
         credible=tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True)),
-        heldout_noise_rms_pct=_rmse(np.where(np.isfinite(before), noise, np.nan)),
+        heldout_noise_rms_pct=rmse(np.where(np.isfinite(before), noise, np.nan)),
     )
 
 
@@ -451,7 +453,7 @@ def _leave_one_study_out(model: _Model, obs: Observations, penalty: NDArray, bef
         k, _ = model.fit(obs, np.flatnonzero(~test), penalty)
         after_s[test] = _rel(model.predict(k), obs)[test]
     after_s = np.where(np.isfinite(after_s), after_s, before)
-    return _rmse(after_s), _maxabs(after_s)
+    return rmse(after_s), max_abs(after_s)
 
 
 def _bootstrap_magnitudes(model: _Model, obs: Observations, penalty: NDArray, mags, n_bootstrap: int, seed: int):

@@ -26,9 +26,11 @@ from lumbarload.diagnosis.attribution import (
     fit_adequacy,
     greedy_combination,
     judge_combination,
+    max_abs,
     noise_removed_rms,
     rank_effects,
     response_surfaces,
+    rmse,
 )
 from lumbarload.diagnosis.effects import NOT_IMPLEMENTED, Effect
 from lumbarload.diagnosis.localise import Localisation, case_features, localise, plot_features
@@ -327,7 +329,6 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
     feats = case_features(base.pm.model, base.cases)
     loc = localise(obs, base_vec, feats, seed=seed)
     rel = 100.0 * relative_residuals(base_vec, obs)
-    finite = rel[np.isfinite(rel)]
     ranking = rank_effects(surfaces, obs, base_vec, n_bootstrap=n_bootstrap, seed=seed)
     candidates = greedy_combination(surfaces, obs, base_vec, ranking, n_bootstrap=n_bootstrap, seed=seed)
     step_adequacy = tuple(fit_adequacy(f, obs, base_vec) for f in candidates)
@@ -338,10 +339,8 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
         v = apply_combination(base, surfaces, combo[-1])
         vec = prediction_vector(predict(v), obs)
         r = 100.0 * relative_residuals(vec, obs)
-        rf = r[np.isfinite(r)]
         verified = {"effects": list(combo[-1].names), "magnitude": list(combo[-1].magnitude),
-                    "in_sample_rmse_pct": float(np.sqrt(np.mean(rf**2))) if rf.size else math.nan,
-                    "in_sample_max_abs_deviation_pct": float(np.max(np.abs(rf))) if rf.size else math.nan,
+                    "in_sample_rmse_pct": rmse(r), "in_sample_max_abs_deviation_pct": max_abs(r),
                     "per_case_residual_pct": {c: float(np.nanmean(r[np.array(obs.case) == c])) for c in obs.cases}}
         # in-sample (fitted on all rows): its largest |z| against the same Sidak bound as the held-out verdict
         solved = np.isfinite(vec) & np.isfinite(base_vec)
@@ -351,9 +350,8 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
         verified.update({"n_compared": real["n"],
                          "unsolved": int(np.count_nonzero(np.isfinite(base_vec) & ~np.isfinite(vec)))})
     not_solved = tuple(c for c in obs.cases if not np.all(np.isfinite(base_vec[np.array(obs.case) == c])))
-    d = Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)),
-                  float(np.sqrt(np.mean(finite**2))) if finite.size else math.nan,
-                  float(np.max(np.abs(finite))) if finite.size else math.nan, verified, tuple(effects), not_solved,
+    d = Diagnosis(loc, tuple(ranking), tuple(combo), tuple(collinear_pairs(surfaces, obs)), rmse(rel), max_abs(rel),
+                  verified, tuple(effects), not_solved,
                   measured_cases=tuple(obs.cases), n_studies=obs.n_studies, twins_dropped=obs.twins_dropped,
                   notes=comparison_notes(obs), baseline_adequacy=baseline_adequacy(obs, base_vec),
                   step_adequacy=step_adequacy, reserves_n_m=reserve_moments_n_m(base, not_solved),
