@@ -55,14 +55,9 @@ class TaskLog:
     worker_cpu_s: float = 0.0
 
     def add(self, template: str, message: str, first_arg: str) -> None:
-        self.counts[template] = self.counts.get(template, 0) + 1
-        seen = self.subjects.setdefault(template, [])
-        if first_arg not in seen:
-            seen.append(first_arg)
         numbers = _NUMBER.findall(message)
         value = float(numbers[-1]) if numbers else float("-inf")
-        if template not in self.worst or value > self.worst[template][0]:
-            self.worst[template] = (value, message)
+        self.merge(TaskLog({template: 1}, {template: [first_arg]}, {template: (value, message)}))
 
     def merge(self, other: TaskLog) -> None:
         self.worker_cpu_s += other.worker_cpu_s
