@@ -219,7 +219,8 @@ def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int, err
 
 def describe_model_uncertainty(kind: str, n_draws: int) -> tuple[dict, str]:
     """The ``--model-uncertainty`` a report carries: its JSON fields and the sentence of gap_report.md."""
-    from lumbarload.diagnosis.uncertainty import STRENGTH_SD  # deferred: CLI start-up
+    # deferred: CLI start-up
+    from lumbarload.diagnosis.uncertainty import STRENGTH_SD
 
     strengths = f"{n_draws} draws of the muscle strengths (lognormal sd {STRENGTH_SD:g} per group)"
     sentence = {"full": f"{strengths}, each with the CT-extraction error of one pool phantom", "strengths": strengths,

@@ -9,6 +9,7 @@ from lumbarload.diagnosis.measurements import (
     MeasurementError,
     bundled_measurements,
     read_measurements,
+    study_keys,
     validate_table,
     write_measurements,
 )
@@ -226,7 +227,7 @@ def test_study_id_column_is_the_study_key_and_blank_falls_back_to_the_subject():
             _row(load_case="flexion_20", source="a, fig 2", study_id="S1"),
             _row(load_case="flexion_5", subject_id="t", source="b", study_id="")]
     m = validate_table(pd.DataFrame(rows))
-    assert m.study_keys == ("S1", "S1", "t")
+    assert study_keys(m.table) == ("S1", "S1", "t")
     assert observations(m).study == ("S1", "S1", "t")
     assert validate_table(pd.DataFrame([_row(source="x"), _row(load_case="flexion_5", source="y")])).studies == ("s",)
 

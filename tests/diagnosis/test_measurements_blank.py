@@ -9,6 +9,7 @@ from lumbarload.diagnosis.measurements import (
     MEASUREMENT_COLUMNS,
     MeasurementError,
     read_measurements,
+    study_keys,
     validate_table,
 )
 from tests.diagnosis.test_measurement_input import HEADER, STANDING, _write
@@ -53,4 +54,4 @@ def test_a_blank_study_id_cell_falls_back_to_the_subject(tmp_path):
     p = _write(tmp_path, HEADER.replace("source\n", "source,study_id\n") + "s,standing,L4_L5,compression_N,500,50,absolute,a,S1\n"
                "t,flexion_10,L4_L5,compression_N,700,70,absolute,b,\n" "u,flexion_20,L4_L5,compression_N,800,80,absolute,c, \n")
     m = read_measurements(p)
-    assert m.study_keys == ("S1", "t", "u") and list(m.table["study_id"]) == ["S1", "t", "u"]
+    assert study_keys(m.table) == ("S1", "t", "u") and list(m.table["study_id"]) == ["S1", "t", "u"]
