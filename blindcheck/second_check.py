@@ -21,7 +21,6 @@ import dataclasses
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +56,7 @@ from lumbarload.blindcheck.second_world import (
 from lumbarload.diagnosis.attribution import residual_weights
 from lumbarload.diagnosis.diagnose import diagnose
 from lumbarload.diagnosis.effects import effect_family
+from lumbarload.diagnosis.jobs import gather, submit_all, worker_pool
 from lumbarload.diagnosis.measurements import ACTIVATION_PREFIX, write_measurements
 from lumbarload.diagnosis.model import observations, prediction_vector, with_anatomy
 from lumbarload.diagnosis.uncertainty import subject_params
@@ -302,8 +302,8 @@ def format_structure(table: pd.DataFrame, ctx: WorldContext) -> str:
              f"{ratios.loc[ratios.difference_pct.abs().idxmax(), 'level']}); erector spinae EMG: RMS "
              f"{float(np.sqrt(np.nanmean(emg.difference_pct.to_numpy(float) ** 2))):.1f} percentage points of MVC.", "",
              f"Passive share of the external flexion moment at L4/L5 in standing_flexed_40: second world "
-             f"{100 * passive_share(ctx):.0f}% (lumbarload on its reference subject: about 27%, diagnosis/effects.py "
-             "PassiveStiffness citation).", "",
+             f"{100 * passive_share(ctx):.0f}% (lumbarload on its reference subject: about 27%, diagnosis/data/effects.toml "
+             "passive_stiffness citation).", "",
              "| load case | level | quantity | second world | lumbarload | difference |", "|---|---|---|---|---|---|"]
     for r in table.itertuples(index=False):
         unit = "% of the world's" if r.quantity == "ratio_to_standing" else "points of MVC"
@@ -507,7 +507,8 @@ def run_both(n_cases: int, seed: int, out_dir, *, effects, n_bootstrap: int = 20
              cache_dir=None, progress=None, workers: int = 1) -> dict:
     """Both worlds on ``seed`` (the lumbarload world with ``n_lumbarload`` cases, default ``n_cases``), diagnosed on
     the same side (computed first, into ``cache_dir``); writes lumbarload_world/, second_world/ and
-    side_by_side.md/csv/json into ``out_dir``. ``workers`` 2: the two worlds run in two processes."""
+    side_by_side.md/csv/json into ``out_dir``. ``workers`` 2: the two worlds run in two worker processes with
+    single-threaded numerics (``diagnosis.jobs.worker_pool``, as ``diagnose``'s)."""
     out = Path(out_dir)
     cache = out / "cache" if cache_dir is None else Path(cache_dir)
     side = world_side(out, effects=effects, cache_dir=cache, progress=progress)
@@ -515,10 +516,8 @@ def run_both(n_cases: int, seed: int, out_dir, *, effects, n_bootstrap: int = 20
     jobs = ((n_cases, seed, out / "second_world", tuple(effects), n_bootstrap, cache),
             (n_l, seed, out / "lumbarload_world", tuple(effects), n_bootstrap, cache))
     if workers > 1:
-        with ProcessPoolExecutor(2) as pool:
-            futures = [pool.submit(_second_job, jobs[0]), pool.submit(_lumbarload_job, jobs[1])]
-            two = futures[0].result()
-            futures[1].result()
+        with worker_pool(2) as pool:
+            two, _ = gather([*submit_all(pool, _second_job, [jobs[0]]), *submit_all(pool, _lumbarload_job, [jobs[1]])])
     else:
         two = run_second_world(n_cases, seed, out / "second_world", side=side, effects=effects,
                                n_bootstrap=n_bootstrap, progress=progress)
