@@ -173,6 +173,73 @@ def _wrong_format(path: Path, role: str, head: bytes, *, decompressed: bool) -> 
     )
 
 
+#: Compressed bytes read from a gzip file per call.
+_COMPRESSED_CHUNK_BYTES = 1 << 20
+#: Decompressed bytes zlib produces per call: small enough to stay in the CPU cache before they are copied.
+_INFLATE_PIECE_BYTES = 1 << 20
+
+
+class _GzipStream:
+    """The decompressed bytes of a gzip file, read with ``read(n)`` / ``readinto(view)`` (a context manager).
+
+    The bytes ``gzip.open`` gives, inflated by zlib directly: gzip's reader feeds zlib 8 kB of input per call
+    and copies its output twice, 0.2 s per 512 x 512 x 400 uint8 class file against 0.06 s here. Members
+    follow one another and zero padding between them is skipped, as gzip does; zlib checks each member's
+    CRC-32 and length (``zlib.error``); a file that ends inside a member raises ``EOFError``.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._fh = open(path, "rb")
+        self._inflater = zlib.decompressobj(wbits=31)
+        self._input = b""  # compressed bytes not yet given to zlib
+        self._in_member = True
+
+    def __enter__(self) -> _GzipStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def read(self, n: int) -> bytes:
+        """Up to ``n`` (> 0) decompressed bytes; ``b""`` at the end of the file."""
+        while True:
+            if not self._in_member:  # between members: skip zero padding, then start the next member or end
+                self._input = self._input.lstrip(b"\x00")
+                if not self._input:
+                    self._input = self._fh.read(_COMPRESSED_CHUNK_BYTES)
+                    if not self._input:
+                        return b""
+                    continue
+                self._inflater = zlib.decompressobj(wbits=31)
+                self._in_member = True
+            if not self._input:
+                self._input = self._fh.read(_COMPRESSED_CHUNK_BYTES)
+                if not self._input:
+                    raise EOFError("Compressed file ended before the end-of-stream marker was reached")
+            out = self._inflater.decompress(self._input, n)
+            if self._inflater.eof:
+                self._input = self._inflater.unused_data
+                self._in_member = False
+            else:
+                self._input = self._inflater.unconsumed_tail
+            if out:
+                return out
+
+    def readinto(self, view: memoryview) -> int:
+        """Fill ``view`` with decompressed bytes (fewer only at the end of the file); returns the count."""
+        got = 0
+        while got < len(view):
+            part = self.read(min(len(view) - got, _INFLATE_PIECE_BYTES))
+            if not part:
+                break
+            view[got:got + len(part)] = part
+            got += len(part)
+        return got
+
+
 def _open_stream(path: Path, role: str) -> tuple[BinaryIO, bool]:
     """``path`` opened for reading its NIfTI bytes: through gzip when its first bytes say gzip, whatever its name.
 
@@ -187,7 +254,7 @@ def _open_stream(path: Path, role: str) -> tuple[BinaryIO, bool]:
     if magic[:2] == _GZIP_MAGIC:
         if not path.name.endswith(".gz"):
             log.warning("%s: named .nii but gzip-compressed; read as .nii.gz", path)
-        return gzip.open(path, "rb"), True
+        return _GzipStream(path), True
     if path.name.endswith(".gz"):
         log.warning("%s: named .nii.gz but not gzip-compressed; read as an uncompressed .nii", path)
     return open(path, "rb"), False
@@ -284,6 +351,22 @@ def _load_nifti(path: Path, role: str, *, limit_bytes: int | None = None) -> tup
     """
     path = Path(path)
     limit_bytes = max_image_bytes() if limit_bytes is None else limit_bytes
+    file_bytes = _check_nifti_path(path, role)
+    stream, compressed = _open_stream(path, role)
+    try:
+        with stream:
+            return _read_nifti_stream(stream, path, role, limit_bytes, compressed, file_bytes)
+    except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
+        raise _corrupt(path, role, exc) from exc
+
+
+def _corrupt(path: Path, role: str, exc: BaseException) -> UnreadableImageError:
+    return UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
+                                "copy or export the file again")
+
+
+def _check_nifti_path(path: Path, role: str) -> int:
+    """The size in bytes of the NIfTI file ``path``; a missing, empty or non-NIfTI path or a folder is refused."""
     if not path.exists():
         raise UnreadableImageError(str(path), f"the {role} file does not exist", "check the path")
     if path.is_dir():
@@ -295,18 +378,42 @@ def _load_nifti(path: Path, role: str, *, limit_bytes: int | None = None) -> tup
     if not _is_nifti(path):
         raise UnreadableImageError(str(path), f"the {role} file is not a NIfTI file (.nii or .nii.gz)",
                                    "convert it to NIfTI, or pass a DICOM series folder for the CT")
-    stream, compressed = _open_stream(path, role)
-    try:
-        with stream:
-            return _read_nifti_stream(stream, path, role, limit_bytes, compressed, file_bytes)
-    except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
-        raise UnreadableImageError(str(path), f"the {role} file is truncated or corrupt ({exc})",
-                                   "copy or export the file again") from exc
+    return file_bytes
 
 
 def _read_nifti_stream(stream: BinaryIO, path: Path, role: str, limit_bytes: int, compressed: bool,
                        file_bytes: int) -> tuple[nib.Nifti1Image, memoryview]:
     """The ``_load_nifti`` steps once the (decompressing) stream is open."""
+    img, head, offset, needed = _read_nifti_header(stream, path, role, limit_bytes, compressed, file_bytes)
+    try:
+        buf = np.empty(needed, dtype=np.uint8)  # not bytearray: it zero-fills (0.1-0.5 s per 100 MB)
+    except MemoryError:
+        raise ImageTooLargeError(str(path), f"the {role} image needs {needed} bytes ({needed / GIB:.2f} GiB), more "
+                                 "memory than this machine can give", "free memory, or lower --max-image-gib to "
+                                 "refuse such images from their header") from None
+    view = memoryview(buf)
+    got = min(len(head), needed)
+    view[:got] = head[:got]
+    while got < needed:
+        n = stream.readinto(view[got:got + _READ_CHUNK_BYTES])
+        if not n:
+            raise _truncated(path, role, img, offset, needed, got, compressed)
+        got += n
+    if compressed:  # to the end of the stream: gzip checks the CRC and the length there
+        _read_to_end(stream)
+    return img, view.toreadonly()
+
+
+def _read_to_end(stream: BinaryIO) -> None:
+    """Read a decompressing stream to its end (where the CRC and length are checked)."""
+    while stream.read(_READ_CHUNK_BYTES):
+        pass
+
+
+def _read_nifti_header(stream: BinaryIO, path: Path, role: str, limit_bytes: int, compressed: bool,
+                       file_bytes: int) -> tuple[nib.Nifti1Image, bytes, int, int]:
+    """The header of a NIfTI stream, checked (``_check_header``): (lazy image, the bytes read so far, which
+    may run into the voxel data, the data offset, the bytes the file must hold)."""
     head = _read_exactly(stream, _NIFTI2_HEADER_BYTES + 4)
     if compressed:
         wrong = _wrong_format(path, role, head, decompressed=True)
@@ -323,24 +430,7 @@ def _read_nifti_stream(stream: BinaryIO, path: Path, role: str, limit_bytes: int
     offset, needed = _check_header(img, path, role, limit_bytes)
     if not compressed and needed > file_bytes:
         raise _truncated(path, role, img, offset, needed, file_bytes, compressed)
-    try:
-        buf = np.empty(needed, dtype=np.uint8)  # not bytearray: it zero-fills (0.1-0.5 s per 100 MB)
-    except MemoryError:
-        raise ImageTooLargeError(str(path), f"the {role} image needs {needed} bytes ({needed / GIB:.2f} GiB), more "
-                                 "memory than this machine can give", "free memory, or lower --max-image-gib to "
-                                 "refuse such images from their header") from None
-    view = memoryview(buf)
-    got = min(len(head), needed)
-    view[:got] = head[:got]
-    while got < needed:
-        n = stream.readinto(view[got:got + _READ_CHUNK_BYTES])
-        if not n:
-            raise _truncated(path, role, img, offset, needed, got, compressed)
-        got += n
-    if compressed:  # to the end of the stream: gzip checks the CRC and the length there
-        while stream.read(_READ_CHUNK_BYTES):
-            pass
-    return img, view.toreadonly()
+    return img, head, offset, needed
 
 
 def _voxels(img: nib.Nifti1Image, raw: bytes, dtype: np.dtype | type | None) -> NDArray:
@@ -614,7 +704,7 @@ def _add_box(boxes: dict[str, tuple], name: str, mask: NDArray[np.bool_]) -> Non
 
 
 #: Class files of a TotalSegmentator folder decompressed at once (threads: zlib releases the GIL, so two files
-#: inflate on two cores). Each one in flight holds its full-grid array (100 MB at 512 x 512 x 400 uint8).
+#: inflate on two cores). Each one in flight holds its nonzero planes (``_read_class_crop``).
 READ_THREADS = max(1, min(2, os.cpu_count() or 1))
 
 
@@ -636,6 +726,116 @@ def _read_in_order(read, items: Sequence, threads: int | None = None):
             yield result
 
 
+#: Bytes of a class file's voxel planes decompressed at a time while it is cropped (they stay in the CPU cache).
+_PLANE_GROUP_BYTES = 2 * 2**20
+
+
+@dataclass(frozen=True)
+class _ClassCrop:
+    """A per-class file's grid and the bounding box of its nonzero voxels (None: empty) with their values."""
+
+    shape: tuple[int, int, int]
+    world_from_voxel: NDArray[np.float64]
+    box: tuple[slice, ...] | None
+    crop: NDArray | None
+
+
+def _integer_unscaled(img: nib.Nifti1Image) -> bool:
+    """True when the stored integer voxels are the values (no scl_slope/scl_inter), stored plane after plane."""
+    proxy = img.dataobj
+    return (proxy.dtype.kind in "biu" and proxy.order == "F" and float(proxy.slope) == 1.0
+            and float(proxy.inter) == 0.0)
+
+
+def _read_class_crop(path: Path, role: str, limit_bytes: int) -> _ClassCrop:
+    """A TotalSegmentator class file cropped to its nonzero voxels without holding it at full size.
+
+    The same box as ``mask_bbox`` of the whole array and the same voxels in it. NIfTI stores the planes of the
+    last axis one after the other: they are decompressed a few at a time (``_PLANE_GROUP_BYTES``, cache-sized)
+    and each group keeps only its own bounding box (``_box_pieces``); a 512 x 512 x 400 uint8 class file is
+    100 MB, a vertebra's box 0.5 MB. A file whose voxels are scaled or not integers is read whole
+    (``_read_label_array``).
+    """
+    file_bytes = _check_nifti_path(path, role)
+    stream, compressed = _open_stream(path, role)
+    try:
+        with stream:
+            img, head, offset, needed = _read_nifti_header(stream, path, role, limit_bytes, compressed, file_bytes)
+            if _integer_unscaled(img):
+                shape = tuple(int(n) for n in img.shape[:3])
+                pieces = _box_pieces(stream, head, img, offset, needed, path, role, compressed)
+                if compressed:
+                    _read_to_end(stream)
+                box, crop = _assemble_pieces(pieces, img.get_data_dtype())
+                return _ClassCrop(shape, _affine(img, path, role), box, crop)
+    except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
+        raise _corrupt(path, role, exc) from exc
+    arr, affine, _ = _read_label_array(path, role, keep_dtype=True, limit_bytes=limit_bytes)
+    box = mask_bbox(arr)
+    return _ClassCrop(tuple(arr.shape[:3]), affine, box, None if box is None else arr[box])
+
+
+#: One plane group's nonzero voxels: (start index along x, y, z; the box's voxels indexed [z, y, x]).
+_Piece = tuple[int, int, int, NDArray]
+
+
+def _box_pieces(stream: BinaryIO, head: bytes, img: nib.Nifti1Image, offset: int, needed: int, path: Path,
+                role: str, compressed: bool) -> list[_Piece]:
+    """The bounding box of each group of planes that holds a nonzero voxel, read from ``stream`` past the header
+    (``head``: the bytes read before it, from the file's start)."""
+    nx, ny, nz = (int(n) for n in img.shape[:3])
+    dtype = img.get_data_dtype()
+    plane_bytes = nx * ny * dtype.itemsize
+    per_group = max(1, _PLANE_GROUP_BYTES // max(plane_bytes, 1))
+    buf = np.empty(per_group * plane_bytes, dtype=np.uint8)
+    view = memoryview(buf)
+    if len(head) < offset:  # header extensions beyond the bytes read so far
+        head += _read_exactly(stream, offset - len(head))
+        if len(head) < offset:
+            raise _truncated(path, role, img, offset, needed, len(head), compressed)
+    carried = head[offset:needed]  # voxel bytes that came with the header
+    done = offset
+    # a row (nx voxels) is nonzero when one of its 8-byte words is: 8x fewer elements to test
+    row_words = np.uint64 if (nx * dtype.itemsize) % 8 == 0 else np.uint8
+    pieces: list[_Piece] = []
+    for k in range(0, nz, per_group):
+        n_planes = min(per_group, nz - k)
+        n_bytes = n_planes * plane_bytes
+        filled = min(len(carried), n_bytes)
+        view[:filled] = carried[:filled]
+        carried = carried[filled:]
+        while filled < n_bytes:
+            n = stream.readinto(view[filled:n_bytes])
+            if not n:
+                raise _truncated(path, role, img, offset, needed, done + filled, compressed)
+            filled += n
+        done += n_bytes
+        raw = buf[:n_bytes]
+        rows = raw.view(row_words).reshape(n_planes, ny, -1).any(axis=2)  # [z, y]
+        if not rows.any():
+            continue
+        zs, ys = np.flatnonzero(rows.any(axis=1)), np.flatnonzero(rows.any(axis=0))
+        z0, z1, y0, y1 = int(zs[0]), int(zs[-1]) + 1, int(ys[0]), int(ys[-1]) + 1
+        voxels = raw.view(dtype).reshape(n_planes, ny, nx)[z0:z1, y0:y1]
+        xs = np.flatnonzero(voxels.any(axis=(0, 1)))
+        x0, x1 = int(xs[0]), int(xs[-1]) + 1
+        pieces.append((x0, y0, k + z0, voxels[:, :, x0:x1].copy()))
+    return pieces
+
+
+def _assemble_pieces(pieces: list[_Piece], dtype: np.dtype) -> tuple[tuple[slice, ...] | None, NDArray | None]:
+    """(box, voxels indexed [x, y, z]) of the union of the pieces' boxes, or (None, None) without pieces."""
+    if not pieces:
+        return None, None
+    lo = [min(p[a] for p in pieces) for a in range(3)]
+    hi = [max(p[a] + p[3].shape[2 - a] for p in pieces) for a in range(3)]
+    out = np.zeros((hi[2] - lo[2], hi[1] - lo[1], hi[0] - lo[0]), dtype=dtype)  # [z, y, x]
+    for x0, y0, z0, vox in pieces:
+        dz, dy, dx = vox.shape
+        out[z0 - lo[2]:z0 - lo[2] + dz, y0 - lo[1]:y0 - lo[1] + dy, x0 - lo[0]:x0 - lo[0] + dx] = vox
+    return tuple(slice(a, b) for a, b in zip(lo, hi, strict=True)), out.transpose(2, 1, 0)
+
+
 def _read_totalseg_folder(folder: Path, limit_bytes: int) -> tuple[NDArray[np.int16], NDArray[np.float64],
                                                   BoxedMasks, list[str]]:
     """Read a TotalSegmentator per-class folder into VerSe vertebra labels and structures (cropped)."""
@@ -655,27 +855,25 @@ def _read_totalseg_folder(folder: Path, limit_bytes: int) -> tuple[NDArray[np.in
     flags: list[str] = []
     wanted = sorted(vertebra_files.items()) + sorted((n, p) for n, p in files.items() if n in STRUCTURE_NAMES)
 
-    def read(item: tuple[str, Path]) -> tuple[NDArray, NDArray[np.float64]]:
-        arr, affine, _ = _read_label_array(item[1], f"TotalSegmentator {item[0]}", keep_dtype=True,
-                                           limit_bytes=limit_bytes)
-        return arr, affine
+    def read(item: tuple[str, Path]) -> _ClassCrop:
+        return _read_class_crop(item[1], f"TotalSegmentator {item[0]}", limit_bytes)
 
-    for (name, path), (arr, affine) in zip(wanted, _read_in_order(read, wanted), strict=True):
+    for (name, path), read_crop in zip(wanted, _read_in_order(read, wanted), strict=True):
+        shape, affine = read_crop.shape, read_crop.world_from_voxel
         if labels is None:
-            labels = np.zeros(arr.shape, dtype=np.int16)
+            labels = np.zeros(shape, dtype=np.int16)
             ref_affine, ref_name = affine, str(path)
-        elif not same_grid(arr.shape, affine, labels.shape, ref_affine):
+        elif not same_grid(shape, affine, labels.shape, ref_affine):
             raise GridMismatchError(
                 str(path),
                 "the per-class files of one TotalSegmentator folder have different grids.\n"
-                f"{_grid_description(str(path), arr.shape, affine)}\n"
+                f"{_grid_description(str(path), shape, affine)}\n"
                 f"{_grid_description(ref_name, labels.shape, ref_affine)}",
                 "pass one TotalSegmentator output folder; do not mix files of different runs",
             )
-        box = mask_bbox(arr)
-        if box is None:
+        box, sub = read_crop.box, read_crop.crop
+        if box is None or sub is None:
             continue  # TotalSegmentator writes every class; an empty file means "not found"
-        sub = arr[box]
         if sub.min() < 0 or sub.max() > 1:
             values = np.unique(sub)
             raise LabelError(str(path), f"a per-class file must be binary (0/1), found labels {values[:10].tolist()}",
