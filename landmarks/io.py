@@ -968,6 +968,32 @@ def _read_reference_ct(ct: Path, max_image_gib: float | None) -> tuple[NDArray[n
     return read_ct(ct, max_image_gib=max_image_gib)
 
 
+def _read_ct_and_masks(ct: Path | None, masks: Path, convention: MaskConvention | None, limit_bytes: int,
+                       max_image_gib: float | None) -> tuple[tuple | None, _VertebraMasks]:
+    """The CT (``_read_reference_ct``; None without one) and the vertebra masks, read at the same time.
+
+    The CT is read in a second thread (zlib and numpy release the GIL: on two cores the CT's 1-2 s hide behind
+    the masks). Errors are those of reading the CT first: a bad CT is reported before anything wrong with the
+    masks.
+    """
+    def read_masks() -> _VertebraMasks:
+        if not masks.exists():
+            raise UnreadableImageError(str(masks), "the masks file or folder does not exist", "check the path")
+        return (_read_masks_folder(masks, convention, limit_bytes) if masks.is_dir()
+                else _read_masks_file(masks, convention, limit_bytes))
+
+    if ct is None:
+        return None, read_masks()
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ct_read = pool.submit(_read_reference_ct, ct, max_image_gib)
+        try:
+            vm = read_masks()
+        except BaseException:
+            ct_read.result()  # a bad CT is reported first, as when it was read first
+            raise
+        return ct_read.result(), vm
+
+
 def _read_masks_folder(masks: Path, convention: MaskConvention | None, limit_bytes: int) -> _VertebraMasks:
     """A TotalSegmentator per-class folder; a requested convention other than the folder's is refused."""
     detected, why = detect_convention(masks)
@@ -1187,17 +1213,13 @@ def load_inputs(
     sources: dict[str, str] = {"masks": str(masks)}
     hu = None
     grid: _ReferenceGrid | None = None
-    if ct is not None:
-        ct = Path(ct)
-        hu, ct_affine, how = _read_reference_ct(ct, max_image_gib)
+    ct = None if ct is None else Path(ct)
+    ct_read, vm = _read_ct_and_masks(ct, masks, convention, limit_bytes, max_image_gib)
+    if ct is not None and ct_read is not None:
+        hu, ct_affine, how = ct_read
         grid = _ReferenceGrid(hu.shape, ct_affine, f"CT {ct}")
         sources["ct"] = str(ct)
         flags.append(f"ct: read as {how}")
-    if not masks.exists():
-        raise UnreadableImageError(str(masks), "the masks file or folder does not exist", "check the path")
-
-    vm = (_read_masks_folder(masks, convention, limit_bytes) if masks.is_dir()
-          else _read_masks_file(masks, convention, limit_bytes))
     flags += vm.flags
     flags.append(f"masks: convention {vm.convention} ({vm.why})")
 
