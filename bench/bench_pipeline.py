@@ -148,7 +148,7 @@ def _scenario(spec: dict, tmp: str, queue) -> None:
         return Path(spec[k]) if spec.get(k) else None
 
     inputs = PatientInputs(spec["patient_id"], opt("ct"), Path(spec["masks"]), opt("subregions"), opt("record"))
-    options = RunOptions(load_cases=spec["load_cases"])
+    options = RunOptions(load_cases=spec["load_cases"], parallel_figures=True)  # as ``lumbarload run`` does
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     base_mb = r0.ru_maxrss / 1024.0
     load_before = _loadavg()
@@ -158,12 +158,15 @@ def _scenario(spec: dict, tmp: str, queue) -> None:
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     r1 = resource.getrusage(resource.RUSAGE_SELF)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)  # the figure worker, ended with the run
     queue.put(
         {
             "wall_s": wall,
             "cpu_total_s": cpu,
             "user_s": r1.ru_utime - r0.ru_utime,
             "system_s": r1.ru_stime - r0.ru_stime,
+            "figure_worker_cpu_s": children.ru_utime + children.ru_stime,
+            "figure_worker_peak_rss_mb": children.ru_maxrss / 1024.0,
             "minor_page_faults": r1.ru_minflt - r0.ru_minflt,
             "peak_rss_mb": r1.ru_maxrss / 1024.0,
             "peak_rss_before_run_mb": base_mb,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -45,6 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--generic", action="store_true",
                    help="use the population-average geometry scaled to the patient's height and mass")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figure-worker", dest="figure_worker", action="store_false",
+                   help="draw the figures in this process after the tables, instead of in a second process while "
+                        "the run goes on (default on a machine with more than one core; same figures)")
     p.add_argument("--no-registration-check", dest="registration_check", action="store_false",
                    help="do not refuse vertebra masks that do not lie on the CT's bone (misregistration, another "
                         "patient's masks; landmarks.registration): for a CT whose bone the check misjudges")
@@ -154,6 +158,7 @@ def _run(args: argparse.Namespace) -> int:
         generic=args.generic, figures=not args.no_figures, reserve_actuators=not args.no_reserve,
         posture_compliance_deg=args.posture_compliance_deg, criterion=args.criterion,
         max_image_gib=args.max_image_gib, registration_check=args.registration_check,
+        parallel_figures=args.figure_worker and (os.cpu_count() or 1) > 1,
     )
     try:
         result = run_patient(inputs, out, options=options, progress=say, force=args.force)

@@ -21,6 +21,7 @@ import io
 import json
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -279,15 +280,25 @@ def _reformat(volume: NDArray, world_from_voxel: NDArray, origin: NDArray, u: ND
     return out.reshape(nv, nu)
 
 
-def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Path:
-    """Sagittal and coronal reformats through the spine (world mm, upright) with the landmarks, as PNG."""
-    # deferred: matplotlib is only for figures
-    import matplotlib
+@dataclass(frozen=True)
+class QcPanels:
+    """What qc.png shows, without the images: the sagittal and coronal reformats with their extents (world mm)
+    and display range, the landmarks as (level, is_fallback, position_mm) and each level's frame origin."""
 
-    matplotlib.use("Agg")
-    # deferred: matplotlib is only for figures; pyplot once the Agg backend is set
-    import matplotlib.pyplot as plt
+    case_id: str
+    sagittal: NDArray
+    coronal: NDArray
+    sagittal_extent: tuple[float, float, float, float]
+    coronal_extent: tuple[float, float, float, float]
+    cmap: str
+    vmin: float
+    vmax: float
+    points: tuple[tuple[str, bool, NDArray], ...]
+    origins: Mapping[str, NDArray]
 
+
+def qc_panels(lm: SpineLandmarks, images: CaseImages) -> QcPanels:
+    """The reformats through the spine and the landmarks of qc.png (``plot_qc``)."""
     pts = np.array([p.position_mm for p in lm.points if not p.is_fallback])
     lo = pts.min(axis=0) - QC_MARGIN_MM
     hi = pts.max(axis=0) + QC_MARGIN_MM
@@ -305,38 +316,59 @@ def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Pa
     # coronal: horizontal = patient right -> left (world -x, radiological: right on the viewer's left)
     nx = int((hi[0] - lo[0]) / step) + 1
     cor = _reformat(vol, images.world_from_voxel, np.array([hi[0], centre[1], lo[2]]), -ex, ez, nx, nz, step, order)
+    return QcPanels(
+        case_id=lm.case_id, sagittal=sag, coronal=cor,
+        sagittal_extent=(lo[1], lo[1] + ny * step, lo[2], lo[2] + nz * step),
+        coronal_extent=(-hi[0], -hi[0] + nx * step, lo[2], lo[2] + nz * step),
+        cmap=cmap, vmin=vmin, vmax=vmax,
+        points=tuple((p.level, p.is_fallback, np.asarray(p.position_mm)) for p in lm.points),
+        origins={lv: np.asarray(lm.vertebra_frames[lv].origin_mm) for lv in lm.levels if lv in lm.vertebra_frames},
+    )
+
+
+def plot_qc(panels: QcPanels, path: str | Path) -> Path:
+    """Draw qc.png: the sagittal and coronal reformats (world mm, upright) with the landmarks."""
+    # deferred: matplotlib is only for figures
+    import matplotlib
+
+    matplotlib.use("Agg")
+    # deferred: matplotlib is only for figures; pyplot once the Agg backend is set
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 2, figsize=(11, 8), dpi=90)
-    levels = list(dict.fromkeys(p.level for p in lm.points))
+    levels = list(dict.fromkeys(level for level, _, _ in panels.points))
     colors = {lv: _COLORS[k % len(_COLORS)] for k, lv in enumerate(levels)}
-    for ax, img, title, horiz, hlabel in (
-        (axes[0], sag, "sagittal (world, through the spine)", lambda p: p[1], "posterior <- y_RAS (mm) -> anterior"),
-        (axes[1], cor, "coronal (world, through the spine)", lambda p: -p[0], "patient right <- -x_RAS (mm) -> left"),
+    for ax, img, extent, title, horiz, hlabel in (
+        (axes[0], panels.sagittal, panels.sagittal_extent, "sagittal (world, through the spine)", lambda p: p[1],
+         "posterior <- y_RAS (mm) -> anterior"),
+        (axes[1], panels.coronal, panels.coronal_extent, "coronal (world, through the spine)", lambda p: -p[0],
+         "patient right <- -x_RAS (mm) -> left"),
     ):
-        if ax is axes[0]:
-            extent = (lo[1], lo[1] + ny * step, lo[2], lo[2] + nz * step)
-        else:
-            extent = (-hi[0], -hi[0] + nx * step, lo[2], lo[2] + nz * step)
-        ax.imshow(img, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, extent=extent, interpolation="nearest")
+        ax.imshow(img, origin="lower", cmap=panels.cmap, vmin=panels.vmin, vmax=panels.vmax, extent=extent,
+                  interpolation="nearest")
         groups: dict[tuple[str, bool], list] = {}  # one marker line per level and kind, not one per point
-        for p in lm.points:
-            groups.setdefault((p.level, p.is_fallback), []).append(p.position_mm)
+        for level, fallback, position in panels.points:
+            groups.setdefault((level, fallback), []).append(position)
         for (level, fallback), pos in groups.items():
             pos = np.asarray(pos)
             ax.plot([horiz(q) for q in pos], pos[:, 2], "x" if fallback else "o", ms=3, color=colors[level])
-        for lv in lm.levels:
-            if lv in lm.vertebra_frames:
-                o = lm.vertebra_frames[lv].origin_mm
-                ax.text(horiz(o), o[2], f" {lv}", color=colors[lv], fontsize=9, fontweight="bold")
+        for lv, o in panels.origins.items():
+            ax.text(horiz(o), o[2], f" {lv}", color=colors[lv], fontsize=9, fontweight="bold")
         ax.set_title(title)
         ax.set_xlabel(hlabel)
         ax.set_ylabel("z_RAS (mm), superior up")
         ax.set_aspect("equal")
-    fig.suptitle(f"{lm.case_id}: landmarks (o measured, x fallback)")
+    fig.suptitle(f"{panels.case_id}: landmarks (o measured, x fallback)")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return Path(path)
+
+
+def write_qc_png(lm: SpineLandmarks, images: CaseImages, path: str | Path) -> Path:
+    """Sagittal and coronal reformats through the spine (world mm, upright) with the landmarks, as PNG."""
+    return plot_qc(qc_panels(lm, images), path)
 
 
 def write_landmark_outputs(

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lumbarload.landmarks.types import PatientRecord
+from lumbarload.pipeline.figure_worker import FigureQueue
 from lumbarload.pipeline.figures import plot_risk
 from lumbarload.pipeline.outputs import write_risk_tables
 from lumbarload.pipeline.results import LoadCaseResult
@@ -27,8 +28,11 @@ def compressions_by_case(results: Sequence[LoadCaseResult]) -> dict[str, dict[st
 
 def write_risk_outputs(out_dir: Path, patient_id: str, pm, results: Sequence[LoadCaseResult],
                        disc_levels: Sequence[str], record: PatientRecord | None, *, figures: bool,
-                       generic: bool) -> tuple[str, ...]:
-    """Compute the patient's factor of risk and write its files into ``out_dir``; returns the run's risk flags."""
+                       generic: bool, figure_queue: FigureQueue | None = None) -> tuple[str, ...]:
+    """Compute the patient's factor of risk and write its files into ``out_dir``; returns the run's risk flags.
+
+    ``figure_queue``: risk.png is queued there (written by its ``write_to``) instead of drawn now.
+    """
     images = pm.images
     if generic or pm.landmarks is None or getattr(images, "ct_hu", None) is None:
         write_risk_tables(out_dir, patient_id, None)
@@ -36,6 +40,8 @@ def write_risk_outputs(out_dir: Path, patient_id: str, pm, results: Sequence[Loa
     risk = patient_risk(images, pm.landmarks, compressions_by_case(results), disc_levels=disc_levels,
                         record=record)
     write_risk_tables(out_dir, patient_id, risk)
-    if figures:
+    if figures and figure_queue is not None:
+        figure_queue.submit("risk.png", plot_risk, risk_rows(patient_id, risk), patient_id=patient_id)
+    elif figures:
         plot_risk(risk_rows(patient_id, risk), Path(out_dir) / "risk.png", patient_id=patient_id)
     return risk.flags

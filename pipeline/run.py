@@ -64,10 +64,11 @@ from lumbarload.outdir import (
 )
 from lumbarload.phantom import write_default_phantom
 from lumbarload.pipeline.criteria import DEFAULT_CRITERION
+from lumbarload.pipeline.figure_worker import FigureQueue
 from lumbarload.pipeline.figures import plot_loads, plot_model_card, plot_postures
 from lumbarload.pipeline.generic import write_scaled_phantom
 from lumbarload.pipeline.inputs import PatientInputs, inputs_from_phantom_files
-from lumbarload.pipeline.landmark_outputs import write_landmark_outputs
+from lumbarload.pipeline.landmark_outputs import OUTPUT_NAMES, plot_qc, qc_panels, write_landmark_outputs
 from lumbarload.pipeline.loadcases import load_case_to_dict, select_load_cases
 from lumbarload.pipeline.mechanics import (
     LEVELS,
@@ -114,6 +115,7 @@ class RunOptions:
     posture_compliance_deg: float = 0.0  # per-level flexion may settle +- this far from prescribed (0 = off)
     max_image_gib: float | None = None  # image size limit (landmarks.limits; None: env or 4 GiB), not a result input
     registration_check: bool = True  # refuse masks not on the CT's bone (landmarks.registration), not a result input
+    parallel_figures: bool = False  # draw the figures in a worker process (pipeline.figure_worker), not a result input
 
 
 @dataclass(frozen=True)
@@ -198,7 +200,7 @@ def library_versions() -> dict[str, str | None]:
 
 
 #: Run options that cannot change a result (an input above the size limit is refused, not computed otherwise).
-_OPTIONS_NOT_IN_FINGERPRINT = frozenset({"max_image_gib", "registration_check"})
+_OPTIONS_NOT_IN_FINGERPRINT = frozenset({"max_image_gib", "registration_check", "parallel_figures"})
 
 
 def input_fingerprint(inputs: PatientInputs, options: RunOptions) -> dict:
@@ -276,8 +278,12 @@ def build_patient_model(
     timings: dict[str, float],
     progress: Progress | None = None,
     with_model: bool = True,
+    figures: FigureQueue | None = None,
 ) -> PatientModel:
-    """The stages before the load cases: load_inputs, landmarks, masses, model (skipped: ``with_model=False``)."""
+    """The stages before the load cases: load_inputs, landmarks, masses, model (skipped: ``with_model=False``).
+
+    ``figures``: qc.png is queued there as soon as the landmarks are known (``options.figures``).
+    """
     with stage("load_inputs", timings, progress, f"reading {inputs.masks}"):
         images = load_inputs(
             inputs.ct,
@@ -295,6 +301,9 @@ def build_patient_model(
             for flag in landmarks.flags:
                 if flag.startswith(S1_ESTIMATED_FLAG):
                     progress(f"[landmarks] {flag}")
+    if figures is not None and options.figures:
+        with stage("write", timings, None, ""):
+            figures.submit(OUTPUT_NAMES["qc"], plot_qc, qc_panels(landmarks, images))
     with stage("masses", timings, progress, f"segment masses ({options.density_model} densities)"):
         masses = compute_segment_masses(images, landmarks, record=record, density_model=options.density_model)
         if progress is not None:
@@ -479,28 +488,32 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
     with stage("load_inputs", timings, None, ""):
         fingerprint = input_fingerprint(inputs, options)
 
-    if options.generic:
-        pm = generic_patient_model(inputs, options, timings=timings, progress=progress)
-    else:
-        pm = build_patient_model(inputs, options, timings=timings, progress=progress)
-
-    with stage("load_cases", timings, progress, f"{len(cases)} load cases"):
-        results = patient_level_results(solve_load_cases(pm, cases, options, progress=progress),
-                                        pm.extras.get("level_map"))
-
+    with stage("write", timings, None, ""):
+        figures = FigureQueue(parallel=options.figures and options.parallel_figures)
     tmp = temporary_sibling(out_dir)
     try:
+        if options.generic:
+            pm = generic_patient_model(inputs, options, timings=timings, progress=progress, figures=figures)
+        else:
+            pm = build_patient_model(inputs, options, timings=timings, progress=progress, figures=figures)
+
+        with stage("load_cases", timings, progress, f"{len(cases)} load cases"):
+            results = patient_level_results(solve_load_cases(pm, cases, options, progress=progress),
+                                            pm.extras.get("level_map"))
+
         with stage("write", timings, progress, f"writing outputs to {out_dir}"):
             try:
                 check_output_folder(out_dir)
                 start_temporary(tmp, command=PATIENT_COMMAND, patient_id=inputs.patient_id)
-                flags = _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start)
+                flags = _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start,
+                                   figures)
             except OSError as exc:
                 if exc.errno in _NO_SPACE_ERRNOS:
                     raise _no_space_error(out_dir, tmp, exc) from exc
                 raise
             commit_output(tmp, out_dir, **owner)
     finally:
+        figures.close()
         if tmp.exists():
             remove_owned(tmp)
     statuses = {r.load_case.name: r.status for r in results}
@@ -518,16 +531,24 @@ def _run_patient(inputs: PatientInputs, out_dir: Path, *, options: RunOptions, p
     )
 
 
-def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start) -> tuple[str, ...]:
-    """Every output file of a patient into the folder ``tmp``, provenance.json last; returns the run's flags."""
+def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t_start,
+               figures: FigureQueue) -> tuple[str, ...]:
+    """Every output file of a patient into the folder ``tmp``, provenance.json last; returns the run's flags.
+
+    The figures go to ``figures`` first, so that a worker draws them while the tables are computed and written.
+    """
+    if options.figures and pm.model is not None:
+        figures.submit("loads.png", plot_loads, results, patient_id=inputs.patient_id)
+        figures.submit("postures.png", plot_postures, posture_geometries(pm, results), patient_id=inputs.patient_id)
     write_result_tables(tmp, inputs.patient_id, results, patient_levels(pm),
                         s1_source=pm.landmarks.s1_source if pm.landmarks is not None else "")
     flags = list(pm.flags)
     flags += [f"{r.load_case.name}: {r.status}: {r.message}" for r in results if not r.ok]
     flags += write_risk_outputs(tmp, inputs.patient_id, pm, results, patient_levels(pm), resolve_record(inputs),
-                                figures=options.figures, generic=options.generic)
+                                figures=options.figures, generic=options.generic, figure_queue=figures)
     if pm.landmarks is not None:
-        write_landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses, figures=options.figures)
+        qc_queued = OUTPUT_NAMES["qc"] in figures
+        write_landmark_outputs(tmp, pm.landmarks, pm.images, pm.masses, figures=options.figures and not qc_queued)
     if pm.model is not None:
         write_model_files(tmp, pm.model, cases)
         level_map = pm.extras.get("level_map")
@@ -536,9 +557,8 @@ def _write_all(tmp, inputs, options, pm, cases, results, fingerprint, timings, t
                                 level_name=rename, bone_name=rename)
         write_model_card(tmp, inputs.patient_id, card)
     if options.figures and pm.model is not None:
-        plot_loads(results, tmp / "loads.png", patient_id=inputs.patient_id)
-        plot_postures(posture_geometries(pm, results), tmp / "postures.png", patient_id=inputs.patient_id)
-        plot_model_card(card, tmp / "model_card.png", patient_id=inputs.patient_id)
+        figures.submit("model_card.png", plot_model_card, card, patient_id=inputs.patient_id)
+    figures.write_to(tmp)
     timings_now = dict(timings)
     timings_now["total"] = time.perf_counter() - t_start
     provenance = {
@@ -569,7 +589,7 @@ def default_inputs(input_dir: str | Path, *, patient_id: str = "default", force:
 
 
 def generic_patient_model(inputs: PatientInputs, options: RunOptions, *, timings: dict[str, float],
-                          progress: Progress | None = None) -> PatientModel:
+                          progress: Progress | None = None, figures: FigureQueue | None = None) -> PatientModel:
     """The generic subject's ``PatientModel`` for a patient: its sex, height and mass on average geometry
     (``pipeline.generic``).
 
@@ -591,7 +611,7 @@ def generic_patient_model(inputs: PatientInputs, options: RunOptions, *, timings
             g = write_scaled_phantom(tmp, patient_id=inputs.patient_id, sex=sex, height_m=height, body_mass_kg=mass,
                                      voxel_mm=options.generic_voxel_mm)
             g = PatientInputs(**{**g.__dict__, "sex": sex, "height_m": height, "body_mass_kg": mass})
-        pm = build_patient_model(g, options, timings=timings, progress=progress)
+        pm = build_patient_model(g, options, timings=timings, progress=progress, figures=figures)
     flags.append(
         f"generic geometry: default phantom scaled to sex={sex or 'default'}, height_m={height}, body_mass_kg={mass}"
     )

@@ -45,7 +45,7 @@ def test_fingerprint_tracks_bytes_parameters_and_cases(files):
     assert input_fingerprint(files, opts)["inputs"]["ct"] == a["inputs"]["ct"]
 
 
-def _fake_model(inputs, options, *, timings, progress=None):
+def _fake_model(inputs, options, *, timings, progress=None, figures=None):
     timings["landmarks"] = 0.0
     return prun.PatientModel(images=None, landmarks=None, masses=None, model=None, flags=("fake",))
 

@@ -1,0 +1,116 @@
+"""A patient's figures drawn beside the run: ``FigureQueue`` renders them in one spawned worker process while the
+run goes on (``RunOptions.parallel_figures``), or here, in order, when the files are written.
+
+Drawing the figures of a 512 x 512 x 400 patient is about 6 s of matplotlib, single-threaded, after the load
+cases; with a worker it runs on the second core while this process solves, measures the bone and writes the
+tables, and matplotlib is imported there while the inputs are read. The worker only draws: it returns each
+figure's PNG bytes (drawn into a temporary folder of its own), and this process writes them atomically into the
+run's output folder (``lumbarload.atomic``), so nothing outside this process touches the outputs, and a failed
+run leaves no figure behind. A figure that fails in the worker raises its error here, from ``write_to``; when
+the worker itself is lost (killed; or spawned from a script without an ``if __name__ == "__main__"`` guard,
+which multiprocessing refuses), the figures are drawn here instead, with a warning. The worker ends with the
+queue (``close``) and with this process when it is killed (``lumbarload.lifetime``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import multiprocessing
+import os
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor
+from pathlib import Path
+
+from lumbarload.atomic import write_bytes_atomic
+from lumbarload.lifetime import die_with_parent
+
+log = logging.getLogger(__name__)
+
+#: Modules the worker imports as it starts (matplotlib and the plotting code), before the first figure.
+WARM_IMPORTS: tuple[str, ...] = ("lumbarload.pipeline.figures", "matplotlib.pyplot")
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Die with the process that opened the queue, select the Agg backend and import the plotting code."""
+    die_with_parent(parent_pid)
+    # deferred: matplotlib only in the figure worker
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    for name in WARM_IMPORTS:
+        importlib.import_module(name)
+
+
+def _started() -> None:
+    """A task that only makes the pool start its worker (and import) now."""
+
+
+def render_png(plot: Callable, data: object, kwargs: dict) -> bytes:
+    """The PNG bytes ``plot(data, path, **kwargs)`` writes, drawn into a temporary folder of this process."""
+    with tempfile.TemporaryDirectory(prefix="lumbarload_figure_") as tmp:
+        path = Path(tmp) / "figure.png"
+        plot(data, path, **kwargs)
+        return path.read_bytes()
+
+
+class FigureQueue:
+    """Figures of one run, each ``plot(data, path, **kwargs)`` (a module-level function, ``data`` picklable).
+
+    ``parallel``: draw them in one spawned worker process from ``submit`` on (started at construction);
+    otherwise each is drawn by ``write_to``, in submission order, straight into the output folder.
+    """
+
+    def __init__(self, *, parallel: bool) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+        if parallel:
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(os.getpid(),))
+            self._pool.submit(_started)
+        self._queued: list[tuple[str, Callable, object, dict, Future | None]] = []
+
+    @property
+    def parallel(self) -> bool:
+        """True when a worker process draws the figures."""
+        return self._pool is not None
+
+    def submit(self, name: str, plot: Callable, data: object, **kwargs) -> None:
+        """Queue the figure file ``name`` (relative to the output folder) drawn by ``plot(data, path, **kwargs)``."""
+        future = None if self._pool is None else self._pool.submit(render_png, plot, data, kwargs)
+        self._queued.append((name, plot, data, kwargs, future))
+
+    def __contains__(self, name: object) -> bool:
+        return any(queued[0] == name for queued in self._queued)
+
+    def write_to(self, out_dir: Path) -> list[Path]:
+        """Write every queued figure into ``out_dir`` (atomically), in submission order; returns their paths."""
+        written = []
+        for name, plot, data, kwargs, future in self._queued:
+            target = Path(out_dir) / name
+            png = None
+            if future is not None:
+                try:
+                    png = future.result()
+                except BrokenExecutor as exc:  # the worker died (killed, or a script without a __main__ guard)
+                    log.warning("figure worker lost (%s); drawing %s in this process", exc, name)
+            if png is None:
+                plot(data, target, **kwargs)
+            else:
+                write_bytes_atomic(target, png)
+            written.append(target)
+        self._queued.clear()
+        return written
+
+    def close(self) -> None:
+        """End the worker: figures not started are dropped, one being drawn is waited for."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._queued.clear()
+
+    def __enter__(self) -> FigureQueue:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
