@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from lumbarload.landmarks.boxes import mask_bbox
 from lumbarload.landmarks.labels import Subregion, VertebraLevel
 from lumbarload.landmarks.subregions import derive_subregions
 from lumbarload.landmarks.types import CaseImages, SpineLandmarks
@@ -72,6 +73,19 @@ def _level_box(images: CaseImages, landmarks: SpineLandmarks, level: str) -> tup
     return tuple(slice(int(a), int(b)) for a, b in zip(start, stop, strict=True))
 
 
+def _depth_mm(mask: np.ndarray, spacing_mm) -> np.ndarray:
+    """``ndimage.distance_transform_edt(mask, sampling=spacing_mm)``, computed on the mask's bounding box grown
+    by one voxel when that lies within the array (its rim is then background, and every voxel's nearest
+    background voxel lies in it: the same distances), 0 outside it; the corpus fills a fifth of its search box."""
+    box = mask_bbox(mask)
+    grown = None if box is None else tuple(slice(b.start - 1, b.stop + 1) for b in box)
+    if grown is None or any(g.start < 0 or g.stop > n for g, n in zip(grown, mask.shape, strict=True)):
+        return ndimage.distance_transform_edt(mask, sampling=spacing_mm)
+    out = np.zeros(mask.shape, dtype=np.float64)
+    out[grown] = ndimage.distance_transform_edt(mask[grown], sampling=spacing_mm)
+    return out
+
+
 def measure_vertebrae(images: CaseImages, landmarks: SpineLandmarks, calibration: Calibration, *,
                       levels: Sequence[str]) -> tuple[VertebraDensity, ...]:
     """Density and mid-height area of each vertebra of ``levels`` present in the images."""
@@ -102,7 +116,7 @@ def measure_vertebrae(images: CaseImages, landmarks: SpineLandmarks, calibration
         body = corpus | (vert & (sub == int(Subregion.VERTEBRAL_BODY_BORDER)))
         ct = images.ct_hu[box]
         flags = []
-        core = ndimage.distance_transform_edt(corpus, sampling=images.spacing_mm) >= CORE_EROSION_MM
+        core = _depth_mm(corpus, images.spacing_mm) >= CORE_EROSION_MM
         n_core = int(np.count_nonzero(core))
         if n_core < MIN_CORE_VOXELS:
             flags.append(f"{level}: trabecular core of {n_core} voxels (< {MIN_CORE_VOXELS}): no vBMD")
