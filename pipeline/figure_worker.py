@@ -3,7 +3,8 @@ run goes on (``RunOptions.parallel_figures``), or here, in order, when the files
 
 Drawing the figures of a 512 x 512 x 400 patient is about 6 s of matplotlib, single-threaded, after the load
 cases; with a worker it runs on the second core while this process solves, measures the bone and writes the
-tables, and matplotlib is imported there while the inputs are read. The worker only draws: it returns each
+tables. The run starts the worker once its inputs are read (``start``), so that matplotlib is imported on the
+second core while this process extracts the landmarks, not while both cores decompress the inputs. The worker only draws: it returns each
 figure's PNG bytes (drawn into a temporary folder of its own), and this process writes them atomically into the
 run's output folder (``lumbarload.atomic``), so nothing outside this process touches the outputs, and a failed
 run leaves no figure behind. A figure that fails in the worker raises its error here, from ``write_to``; when
@@ -58,25 +59,30 @@ def render_png(plot: Callable, data: object, kwargs: dict) -> bytes:
 class FigureQueue:
     """Figures of one run, each ``plot(data, path, **kwargs)`` (a module-level function, ``data`` picklable).
 
-    ``parallel``: draw them in one spawned worker process from ``submit`` on (started at construction);
+    ``parallel``: draw them in one spawned worker process, started by ``start`` (or the first ``submit``);
     otherwise each is drawn by ``write_to``, in submission order, straight into the output folder.
     """
 
     def __init__(self, *, parallel: bool) -> None:
+        self._parallel = parallel
         self._pool: ProcessPoolExecutor | None = None
-        if parallel:
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_init_worker, initargs=(os.getpid(),))
-            self._pool.submit(_started)
         self._queued: list[tuple[str, Callable, object, dict, Future | None]] = []
 
     @property
     def parallel(self) -> bool:
         """True when a worker process draws the figures."""
-        return self._pool is not None
+        return self._parallel
+
+    def start(self) -> None:
+        """Start the worker (it imports matplotlib) now, if ``parallel`` and not started yet."""
+        if self._parallel and self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(os.getpid(),))
+            self._pool.submit(_started)
 
     def submit(self, name: str, plot: Callable, data: object, **kwargs) -> None:
         """Queue the figure file ``name`` (relative to the output folder) drawn by ``plot(data, path, **kwargs)``."""
+        self.start()
         future = None if self._pool is None else self._pool.submit(render_png, plot, data, kwargs)
         self._queued.append((name, plot, data, kwargs, future))
 
@@ -107,6 +113,7 @@ class FigureQueue:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._parallel = False
         self._queued.clear()
 
     def __enter__(self) -> FigureQueue:

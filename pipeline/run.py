@@ -295,6 +295,9 @@ def build_patient_model(
             registration_check=options.registration_check,
         )
         record = resolve_record(inputs)
+    if figures is not None and options.figures:
+        with stage("write", timings, None, ""):
+            figures.start()  # the figure worker imports while the landmarks are extracted
     with stage("landmarks", timings, progress, "extracting landmarks"):
         landmarks = extract_landmarks(images, estimate_s1=True)
         if progress is not None:
