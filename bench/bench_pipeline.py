@@ -11,8 +11,11 @@ Scenarios, each in a fresh spawned process so its peak memory is its own:
 Per-stage wall times come from ``PatientResult.timings_s``, per-stage CPU times from ``PatientResult.cpu_s``
 (``time.process_time``, less sensitive to other jobs on the machine than wall time). Each scenario also records
 the load average before and after, its user/system CPU and page faults (``getrusage``) and the peak resident
-memory (``ru_maxrss`` of the spawned process). ``cpu_total_s`` is the best estimate of the wall time on a quiet
-machine: the run is single-threaded apart from short BLAS calls, so on an idle core wall ~= CPU.
+memory (``ru_maxrss`` of the spawned process). The run draws its figures in a worker process, as ``lumbarload run``
+does (``RunOptions.parallel_figures``): ``cpu_total_s`` and ``stage_cpu_s`` are the run's own process (all its
+threads: load_inputs reads the CT and two class files at once), ``figure_worker_cpu_s`` the worker's (``getrusage``
+of the ended children). On a quiet 2-core machine the wall time lies between ``cpu_total_s`` / 2 and
+``cpu_total_s``; on a loaded one the threads and the worker wait for cores and wall can exceed it.
 """
 
 from __future__ import annotations
@@ -166,7 +169,6 @@ def _scenario(spec: dict, tmp: str, queue) -> None:
             "user_s": r1.ru_utime - r0.ru_utime,
             "system_s": r1.ru_stime - r0.ru_stime,
             "figure_worker_cpu_s": children.ru_utime + children.ru_stime,
-            "figure_worker_peak_rss_mb": children.ru_maxrss / 1024.0,
             "minor_page_faults": r1.ru_minflt - r0.ru_minflt,
             "peak_rss_mb": r1.ru_maxrss / 1024.0,
             "peak_rss_before_run_mb": base_mb,
