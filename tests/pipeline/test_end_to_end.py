@@ -507,8 +507,8 @@ L5S1_SHEAR_RATIO_MAX = 0.3
     "issue 20's band: L5/S1 shear about 0.1-0.3 of compression in upright loaded tasks, the range the issue states "
     "from the literature (its primary sources not read here)"))
 @pytest.mark.xfail(strict=True, reason=(
-    "model miss (issue 20): L5/S1 |AP shear| / compression is 0.32 (20 kg at 20 cm) and 0.35 (at 55 cm) on this "
-    "3 mm phantom (0.26 with 10 kg; the 1.5 mm default patient 0.29 / 0.30); the L5/S1 disc stays tilted by the "
+    "model miss (issue 20): L5/S1 |AP shear| / compression is 0.30 (20 kg at 20 cm) and 0.32 (at 55 cm) on this "
+    "3 mm phantom (0.27 with 10 kg; the 1.5 mm default patient 0.29 / 0.30); the L5/S1 disc stays tilted by the "
     "-8 deg standing compensation on its bound (item 4) and no facet joints share the shear. The muscles add "
     "anterior shear: on the default patient the thoracic longissimus and iliocostalis global actuators (two thirds of the "
     "muscle force at 55 cm) have S/C +0.19 and +0.7 at L5/S1, as their segments in the reference (MyoTorso) "
