@@ -79,8 +79,10 @@ def test_lumbar_bone_fits_on_phantoms_within_4_mm(variant, capsys):
     reason="model miss (issue 20): the pelvis fit leaves 17.2 / 21.8 / 16.4 / 14.6 mm RMS on the default, "
     "lordosis 20, lordosis 60 and vertebra_scale 0.85 phantoms: the reference hemipelves (MyoLegs gait-model "
     "pelvis) differ in shape from the phantom's (default phantom: L5/S1 joint centre 36 mm lower relative to "
-    "the hip bones, crest tops 15 mm further out, PSIS 12 mm higher); a similarity cannot take that up. The "
-    "sacral attachments are pinned at L5/S1 (sacrum_transform)",
+    "the hip bones, crest tops 15 mm further out, PSIS 12 mm higher); no linear map takes that up (per-axis scales leave "
+    "16.5 mm, a full affine 16.5 mm on the default phantom, 14.0-20.3 mm on the others: the reference puts the L5/S1 "
+    "joint 149 mm from the hip-axis midpoint, the phantom 108 mm). The sacral attachments are pinned at L5/S1 "
+    "(sacrum_transform)",
 )
 @pytest.mark.parametrize("variant", list(PHANTOM_VARIANTS))
 def test_pelvis_fit_on_phantoms_within_4_mm(variant):
