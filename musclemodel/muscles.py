@@ -37,6 +37,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,7 +47,7 @@ from numpy.typing import NDArray
 from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.names import LandmarkName
 from lumbarload.landmarks.types import CaseImages, SpineLandmarks
-from lumbarload.musclemodel.attach import SACRUM, SimilarityTransform, bone_transforms
+from lumbarload.musclemodel.attach import SACRUM, SimilarityTransform, bone_transforms, patient_point_mm
 from lumbarload.musclemodel.individualise import individualise_pcsa
 from lumbarload.musclemodel.passive import s1_fallback_points_mm
 from lumbarload.musclemodel.types import BODY_NAMES, PathElement, PathPoint
@@ -267,24 +268,20 @@ def _place_point(
     end: FascicleEnd | None,
     ref_mm: tuple[float, float, float] | None,
     name: str,
-    s1_fallback_mm: dict[LandmarkName, np.ndarray] | None = None,
-    spinous_fallback_mm: dict[str, np.ndarray] | None = None,
+    fallback_mm: Mapping[tuple[str, LandmarkName], tuple[np.ndarray, str]] | None = None,
 ) -> tuple[np.ndarray, str]:
     """Position (world RAS mm) of one path point and how it was placed: the named landmark of ``end``, else
-    the constructed S1 posterior point of ``s1_fallback_mm`` (S1 ends), else the extrapolated thoracic spinous
-    tip of ``spinous_fallback_mm``, else ``ref_mm`` mapped by the ``body`` transform (also when that landmark is
+    its constructed point in ``fallback_mm`` ((level, landmark) -> (point, how it was constructed); see
+    ``fallback_points_mm``), else ``ref_mm`` mapped by the ``body`` transform (also when that landmark is
     missing)."""
     if end is not None and end.attach != MAPPED:
         try:
             return landmarks.position_mm(end.level, LandmarkName(end.attach)), f"{end.level}/{end.attach}"
         except KeyError:
-            constructed = (s1_fallback_mm or {}).get(LandmarkName(end.attach)) if end.level == "S1" else None
+            constructed = (fallback_mm or {}).get((end.level, LandmarkName(end.attach)))
             if constructed is not None:
-                return constructed, f"fallback S1/{end.attach} (carried from L5 by the endplate motion)"
-            tip = ((spinous_fallback_mm or {}).get(end.level)
-                   if end.attach == LandmarkName.SPINOUS_PROCESS_TIP.value else None)
-            if tip is not None:
-                return tip, f"fallback {end.level}/{end.attach} ({EXTRAPOLATED_SPINOUS_NOTE})"
+                point, how = constructed
+                return point, f"fallback {end.level}/{end.attach} ({how})"
             if ref_mm is None:
                 raise
             log.warning(
@@ -316,15 +313,24 @@ def extrapolated_spinous_tips_mm(landmarks: SpineLandmarks) -> dict[str, NDArray
     if pitch is None:
         return {}
     out: dict[str, NDArray[np.float64]] = {}
-    below = None
-    for lv in ("L1", *EXTRAPOLATED_SPINOUS_LEVELS):
-        try:
-            below = np.asarray(landmarks.position_mm(lv, LandmarkName.SPINOUS_PROCESS_TIP), dtype=np.float64)
-        except KeyError:
-            if below is None or lv == "L1":
-                below = None
-                continue
-            below = out[lv] = below + pitch
+    tip_name = LandmarkName.SPINOUS_PROCESS_TIP.value
+    below = patient_point_mm(landmarks, "L1", tip_name)
+    for lv in EXTRAPOLATED_SPINOUS_LEVELS:
+        tip = patient_point_mm(landmarks, lv, tip_name)
+        if tip is None and below is not None:
+            tip = out[lv] = below + pitch
+        below = tip
+    return out
+
+
+def fallback_points_mm(landmarks: SpineLandmarks) -> dict[tuple[str, LandmarkName], tuple[np.ndarray, str]]:
+    """Constructed points for fascicle ends whose landmark the scan lacks, (level, landmark) -> (world RAS mm,
+    how): S1's posterior points carried from L5 (``s1_fallback_points_mm``) and the thoracic spinous tips
+    (``extrapolated_spinous_tips_mm``)."""
+    out = {("S1", name): (p, "carried from L5 by the endplate motion")
+           for name, p in s1_fallback_points_mm(landmarks).items()}
+    out.update({(lv, LandmarkName.SPINOUS_PROCESS_TIP): (p, EXTRAPOLATED_SPINOUS_NOTE)
+                for lv, p in extrapolated_spinous_tips_mm(landmarks).items()})
     return out
 
 
@@ -349,8 +355,7 @@ def _placed_path(
     landmarks: SpineLandmarks,
     transforms: dict[str, SimilarityTransform],
     row: FascicleRow,
-    s1_fallback_mm: dict[LandmarkName, np.ndarray] | None = None,
-    spinous_fallback_mm: dict[str, np.ndarray] | None = None,
+    fallback_mm: Mapping[tuple[str, LandmarkName], tuple[np.ndarray, str]] | None = None,
 ) -> tuple[list[PathPoint], list[str]] | None:
     """The fascicle's path points on the patient (world RAS mm, CT pose) and the notes on how its ends were
     placed; None (logged) when a landmark end is missing and has no reference coordinate."""
@@ -361,8 +366,7 @@ def _placed_path(
         end = row.origin if i == 0 else row.insertion if i == n - 1 else None
         frame = SACRUM if body == "pelvis" and row.group in SACRAL_GROUPS else body
         try:
-            pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name, s1_fallback_mm,
-                                    spinous_fallback_mm)
+            pos, how = _place_point(landmarks, transforms, frame, end, ref, row.name, fallback_mm)
         except KeyError as err:
             log.warning("%s: %s and no reference coordinate; fascicle left out", row.name, err)
             return None
@@ -407,8 +411,7 @@ def build_muscles(
         if clash:
             raise FascicleTableError(str(added_table_path), f"names already in {table_path}: {clash}", "rename them")
         rows = rows + added
-    s1_fallback = s1_fallback_points_mm(landmarks)
-    spinous_fallback = extrapolated_spinous_tips_mm(landmarks)
+    fallback = fallback_points_mm(landmarks)
     transforms = dict(bone_transforms(landmarks))
     scales: dict[tuple[str, str], float] = {}
     scale_notes: dict[tuple[str, str], str] = {}
@@ -419,7 +422,7 @@ def build_muscles(
             scale_notes[(f.group, f.side)] = f.note
     out = []
     for row in rows:
-        placed = _placed_path(landmarks, transforms, row, s1_fallback, spinous_fallback)
+        placed = _placed_path(landmarks, transforms, row, fallback)
         if placed is None:
             continue
         points, notes = placed

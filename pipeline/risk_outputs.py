@@ -28,10 +28,10 @@ def compressions_by_case(results: Sequence[LoadCaseResult]) -> dict[str, dict[st
 
 def write_risk_outputs(out_dir: Path, patient_id: str, pm, results: Sequence[LoadCaseResult],
                        disc_levels: Sequence[str], record: PatientRecord | None, *, figures: bool,
-                       generic: bool, figure_queue: FigureQueue | None = None) -> tuple[str, ...]:
-    """Compute the patient's factor of risk and write its files into ``out_dir``; returns the run's risk flags.
+                       generic: bool, figure_queue: FigureQueue) -> tuple[str, ...]:
+    """Compute the patient's factor of risk and write its tables into ``out_dir``; returns the run's risk flags.
 
-    ``figure_queue``: risk.png is queued there (written by its ``write_to``) instead of drawn now.
+    risk.png (``figures``) is queued in ``figure_queue`` and written by its ``write_to``.
     """
     images = pm.images
     if generic or pm.landmarks is None or getattr(images, "ct_hu", None) is None:
@@ -40,8 +40,6 @@ def write_risk_outputs(out_dir: Path, patient_id: str, pm, results: Sequence[Loa
     risk = patient_risk(images, pm.landmarks, compressions_by_case(results), disc_levels=disc_levels,
                         record=record)
     write_risk_tables(out_dir, patient_id, risk)
-    if figures and figure_queue is not None:
+    if figures:
         figure_queue.submit("risk.png", plot_risk, risk_rows(patient_id, risk), patient_id=patient_id)
-    elif figures:
-        plot_risk(risk_rows(patient_id, risk), Path(out_dir) / "risk.png", patient_id=patient_id)
     return risk.flags
