@@ -2,8 +2,8 @@
 
 A scan ending at T12 shows no T11 spinous process, where Lerchl 2022's thoracic multifidus fascicles end. The tip
 is the tip below moved by one level pitch (a joint-centre-to-joint-centre vector), so those fascicles stay in the
-model (they were left out before, which took the field-of-view-at-T12 entry of the realism matrix 11% from the
-clean phantom; with them 6.8%, and 8.5% on the real bone shapes).
+model: with them the field-of-view-at-T12 entry of the realism matrix is 6.8% from the clean phantom (8.5% on the
+real bone shapes); without them it is 11%.
 """
 
 from __future__ import annotations
