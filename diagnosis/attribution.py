@@ -4,11 +4,10 @@ identifiability and the adequacy verdict.
 Fits interpolate the real model's predictions between grid magnitudes (``response_surfaces``) and minimise the
 generalised sum z^2 (noise + subject-variability covariance) in the measurement's normalisation (``_Model``); an
 effect wanted only at an implausible magnitude is ranked, never attributed. Held-out scoring leaves one load case
-out (and one study, with several). The gap is the RMSE of the relative residuals (percent); above the measurement
-noise (``noise_removed_rms``) it is the sim-to-real gap proper. Combinations assume the effects' changes add; one
-removing less than most of the baseline's excess chi^2 (``judge_combination``) is attributed as a part of the gap
-only when its first effect passes the rule on evidence divided by the dispersion it leaves (``attributed_as_part``),
-else its effects are candidates.
+out (and one study, with several); the gap is the RMSE of the relative residuals (percent) less the
+measurement noise (``noise_removed_rms``). Combinations assume the effects' changes add
+(``greedy_combination``); one removing less than most of the excess chi^2 (``judge_combination``) may be a
+part of the gap (``attributed_as_part``).
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ import functools
 import math
 import weakref
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -159,10 +158,9 @@ def _objective(pred: NDArray, obs: Observations, penalty: NDArray, rows: NDArray
     return ((r @ w) * r).sum(axis=1) + (bad * penalty[rows]).sum(axis=1)
 
 
-def _residual(pred: NDArray, obs: Observations, fill: NDArray | float = 0.0) -> NDArray:
-    """pred - measured, ``fill`` where the prediction is not finite (an unsolved case)."""
-    r = pred - obs.value
-    return np.where(np.isfinite(r), r, fill)
+def _scored(heldout: NDArray, base_vec: NDArray) -> NDArray:
+    """Held-out predictions as scored: a row they leave unsolved (not finite) keeps the baseline's."""
+    return np.where(np.isfinite(heldout), heldout, base_vec)
 
 
 def noise_removed_rms(rms_pct: float, noise_rms_pct: float) -> float:
@@ -192,23 +190,22 @@ class EffectFit:
     heldout_maxdev_before_pct: float
     heldout_maxdev_after_pct: float
     heldout_per_case_pct: Mapping[str, tuple[float, float]]  # case -> (before, after) mean relative residual
-    study_heldout_rmse_after_pct: float = math.nan
-    study_heldout_maxdev_after_pct: float = math.nan  # leave-one-study-out maximal |deviation|
-    heldout_magnitudes: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
-    heldout_prediction: NDArray[np.float64] | None = None  # (n_obs,) leave-one-case-out predictions
-    heldout_unsolved: int = 0  # held-out rows the fitted magnitude leaves unsolved (scored at their baseline)
-    heldout_chi2_before: float = math.nan  # generalised sum z^2 of the baseline residuals (all rows)
-    heldout_chi2_after: float = math.nan  # the same of the leave-one-case-out residuals
-    signal_chi2: float = math.nan  # generalised size of the fitted change of the predictions
-    credible: tuple[bool, ...] = ()  # per effect: magnitude or 68% interval meets the range (CREDIBLE_MARGIN)
-    heldout_noise_rms_pct: float = math.nan  # RMS of Observations.measurement_sd over the scored rows
+    study_heldout_rmse_after_pct: float  # leave one study out (NaN with one study)
+    study_heldout_maxdev_after_pct: float  # leave-one-study-out maximal |deviation|
+    heldout_magnitudes: Mapping[str, tuple[float, ...]]  # case -> the magnitudes fitted without it
+    heldout_prediction: NDArray[np.float64]  # (n_obs,) leave-one-case-out predictions
+    heldout_unsolved: int  # held-out rows the fitted magnitude leaves unsolved (scored at their baseline)
+    heldout_chi2_before: float  # generalised sum z^2 of the baseline residuals (all rows)
+    heldout_chi2_after: float  # the same of the leave-one-case-out residuals
+    signal_chi2: float  # generalised size of the fitted change of the predictions
+    credible: tuple[bool, ...]  # per effect: magnitude or 68% interval meets the range (CREDIBLE_MARGIN)
+    heldout_noise_rms_pct: float  # RMS of Observations.measurement_sd over the scored rows
 
     @property
     def shrink(self) -> float:
         """Held-out RMSE reduction 1 - after/before (fraction), the measurement noise included."""
-        if not self.heldout_rmse_before_pct > 0:
-            return 0.0
-        return 1.0 - self.heldout_rmse_after_pct / self.heldout_rmse_before_pct
+        before = self.heldout_rmse_before_pct
+        return 1.0 - self.heldout_rmse_after_pct / before if before > 0 else 0.0
 
     @property
     def heldout_gap_before_pct(self) -> float:
@@ -243,9 +240,8 @@ class EffectFit:
         return self.passes_rule()
 
     def passes_rule(self, scale: float = 1.0, *, rmse_shrink: bool = True) -> bool:
-        """Held-out and in-sample chi^2 drops >= ``MIN_DELTA_CHI2`` and signal >= ``MIN_SIGNAL_CHI2``, each divided
-        by ``scale``, held-out RMSE shrink >= ``MIN_SHRINK`` (unless ``rmse_shrink`` is False), identifiable
-        (credibility is checked by the selection)."""
+        """The attribution rule (``MIN_DELTA_CHI2``, ``MIN_SIGNAL_CHI2``, ``MIN_SHRINK``, identifiable) on
+        evidence / ``scale``, the RMSE shrink only if ``rmse_shrink`` (the selection checks credibility)."""
         return (self.heldout_chi2_drop / scale >= MIN_DELTA_CHI2
                 and (self.chi2_baseline - self.chi2_fit) / scale >= MIN_DELTA_CHI2
                 and (not rmse_shrink or self.shrink >= MIN_SHRINK) and self.signal_chi2 / scale >= MIN_SIGNAL_CHI2
@@ -277,13 +273,11 @@ class EffectFit:
 
 class _Model:
     """Additive prediction model of a set of effects (one magnitude each), linear between real-model grid points.
-    A 1-D fit searches a dense grid (``FIT_POINTS`` plus the grid points), then the closed-form minima of the
-    quadratic objective between the best point's neighbours (``_interval_minima``); several effects: coordinate
-    descent of such fits."""
+    A 1-D fit searches a dense grid (``FIT_POINTS`` plus the grid points), then the closed-form minima between
+    the best point's neighbours (``_interval_minima``); several effects: coordinate descent of such fits."""
 
     def __init__(self, surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray) -> None:
-        self.surfaces = list(surfaces)
-        self.base = base_vec
+        self.surfaces, self.base = list(surfaces), base_vec
         self.mats = [s.matrix(obs) for s in self.surfaces]
         self.dense, self.delta = [], []  # delta: (t_e, n) change from the baseline at each dense magnitude
         for s, mat in zip(self.surfaces, self.mats, strict=True):
@@ -315,15 +309,12 @@ class _Model:
 
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray) -> tuple[tuple[float, ...], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
-        values = list(self.neutral)
-        w = residual_weights(obs, rows)
-        best = math.inf
+        values, best, w = list(self.neutral), math.inf, residual_weights(obs, rows)
         for _ in range(3 if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
                 obj = _objective(self.profile(e, values), obs, penalty, rows, w)
-                k = int(np.nanargmin(obj))
-                values[e], best = float(self.dense[e][k]), float(obj[k])
-                d = self.dense[e]
+                k, d = int(np.nanargmin(obj)), self.dense[e]
+                values[e], best = float(d[k]), float(obj[k])
                 lo, hi = float(d[max(k - 1, 0)]), float(d[min(k + 1, len(d) - 1)])
                 if self.surfaces[e].effect.discrete or hi <= lo:
                     continue
@@ -392,37 +383,33 @@ def fit_effects(surfaces: Sequence[ResponseSurface], obs: Observations, base_vec
     zb = ((base_vec - obs.value) / obs.sd) ** 2
     # an unsolved row costs at least the baseline's own z^2 there (and UNSOLVED_PENALTY); none where it is unsolved
     penalty = np.where(np.isfinite(zb), np.maximum(UNSOLVED_PENALTY, zb), 0.0)
-    chi2_base = float(_objective(base_vec[None], obs, penalty, all_rows)[0])
     mags, chi2 = model.fit(obs, all_rows, penalty)
     flat = [bool(np.nanmax(o) - np.nanmin(o) < FLAT_CHI2)
             for o in (_objective(model.profile(e, mags), obs, penalty, all_rows) for e in range(len(surfaces)))]
     cases = np.array(obs.case)
-    before = _rel(base_vec, obs)
     # leave one load case out; a held-out case left unsolved keeps its baseline residual (and counts as unsolved)
     held_pred, held_mags = _held_out(model, obs, penalty, obs.case)
     unsolved = int(np.sum(np.isin(cases, list(held_mags)) & ~np.isfinite(held_pred) & np.isfinite(base_vec)))
-    after = _rel(held_pred, obs)
-    after = np.where(np.isfinite(after), after, before)
-    r_before = _residual(base_vec, obs)
-    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
+    before, after = _rel(base_vec, obs), _rel(_scored(held_pred, base_vec), obs)
     study_rmse = study_maxdev = math.nan  # leave one study out, with several
     if obs.n_studies > 1:
-        after_s = _rel(_held_out(model, obs, penalty, obs.study)[0], obs)
-        after_s = np.where(np.isfinite(after_s), after_s, before)
+        after_s = _rel(_scored(_held_out(model, obs, penalty, obs.study)[0], base_vec), obs)
         study_rmse, study_maxdev = rmse(after_s), max_abs(after_s)
+    noise = 100.0 * obs.measurement_sd / residual_scale(obs)
     ci, sd = _bootstrap_magnitudes(model, obs, penalty, mags, n_bootstrap, seed)
     return EffectFit(
         names=tuple(s.effect.name for s in surfaces), magnitude=mags, magnitude_ci=ci, magnitude_sd=sd,
-        plausible=tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True)), chi2_baseline=chi2_base,
-        chi2_fit=chi2, identifiable=tuple(not f for f in flat), flat=tuple(flat),
+        plausible=tuple(s.effect.in_range(m) for s, m in zip(surfaces, mags, strict=True)),
+        chi2_baseline=float(_objective(base_vec[None], obs, penalty, all_rows)[0]), chi2_fit=chi2,
+        identifiable=tuple(not f for f in flat), flat=tuple(flat),
         heldout_rmse_before_pct=rmse(before), heldout_rmse_after_pct=rmse(after),
         heldout_maxdev_before_pct=max_abs(before), heldout_maxdev_after_pct=max_abs(after),
         heldout_per_case_pct={str(c): (_finite(before[cases == c], np.mean), _finite(after[cases == c], np.mean))
-                              for c in dict.fromkeys(obs.case)},
+                              for c in obs.cases},
         study_heldout_rmse_after_pct=study_rmse, study_heldout_maxdev_after_pct=study_maxdev,
         heldout_magnitudes=held_mags, heldout_prediction=held_pred, heldout_unsolved=unsolved,
-        heldout_chi2_before=generalised_chi2(r_before, obs),
-        heldout_chi2_after=generalised_chi2(_residual(held_pred, obs, r_before), obs),
+        heldout_chi2_before=generalised_chi2(base_vec - obs.value, obs),
+        heldout_chi2_after=generalised_chi2(_scored(held_pred, base_vec) - obs.value, obs),
         signal_chi2=generalised_chi2(model.predict(mags) - base_vec, obs),
         credible=tuple(_credible(s.effect, m, c) for s, m, c in zip(surfaces, mags, ci, strict=True)),
         heldout_noise_rms_pct=rmse(np.where(np.isfinite(before), noise, np.nan)),
@@ -506,17 +493,15 @@ def discrepancy_refit(fit: EffectFit, surfaces: Mapping[str, ResponseSurface], o
 
 def survives_discrepancy(refit: EffectFit) -> bool:
     """``passes_rule`` on evidence divided by ``residual_scale_factor`` still holds beside the model discrepancy,
-    every magnitude credible: the effect does not rest on the part of the gap a structural error of the model could
-    make. The raw RMSE shrink is not asked: the discrepancy's share of the residual stays in the RMSE whatever the
-    effect."""
+    every magnitude credible: the effect does not rest on what a structural error of the model could make. The
+    RMSE shrink is not asked: the discrepancy's share of the residual stays in it whatever the effect."""
     return refit.passes_rule(residual_scale_factor(refit), rmse_shrink=False) and all(refit.credible)
 
 
 def residual_scale_factor(fit: EffectFit) -> float:
     """max(1, chi^2 / degrees of freedom) of a fit's in-sample residuals, dividing a combination's evidence so that a
     further effect is not taken for absorbing a few chi^2 of a mismatch the model cannot match."""
-    n = 0 if fit.heldout_prediction is None else int(np.count_nonzero(np.isfinite(fit.heldout_prediction)))
-    dof = n - len(fit.names)
+    dof = int(np.count_nonzero(np.isfinite(fit.heldout_prediction))) - len(fit.names)
     return max(1.0, fit.chi2_fit / dof) if dof > 0 else 1.0
 
 
@@ -606,10 +591,10 @@ def generalised_chi2(residual: NDArray, obs: Observations) -> float:
 def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tuple[float, tuple[str, str, str], float]:
     """(max |z|, its row's (load case, level, quantity as measured), its signed z) over the boolean ``rows``; z =
     residual / the full covariance's sd (measurement, shared columns, subject variability)."""
-    sd = obs.sd.copy() if obs.anatomy is None else np.sqrt(obs.sd**2 + np.sum(obs.anatomy**2, axis=1))
+    sd = obs.sd if obs.anatomy is None else np.sqrt(obs.sd**2 + np.sum(obs.anatomy**2, axis=1))
     z = np.where(rows, residual / sd, 0.0)
     i = int(np.argmax(np.abs(z)))
-    q = str(obs.rows["quantity"].iloc[i]) if obs.rows is not None and "quantity" in obs.rows else str(obs.key[i][2])
+    q = str(obs.rows["quantity"].iloc[i])
     if obs.normalised[i] and q != "ratio_to_standing":
         q += " (ratio to standing)"
     return float(abs(z[i])), (str(obs.case[i]), str(obs.key[i][1]), q), float(z[i])
@@ -617,8 +602,7 @@ def worst_observation(residual: NDArray, obs: Observations, rows: NDArray) -> tu
 
 def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float | None = None, label: str,
            heldout: bool = True) -> Adequacy:
-    """Adequacy of the residuals over the boolean ``rows`` (``chi2`` when the caller has it, else
-    ``generalised_chi2``)."""
+    """Adequacy of the residuals over the boolean ``rows`` (``chi2``: the caller's, else generalised)."""
     n = int(np.count_nonzero(rows))
     if n == 0:
         return Adequacy(label, math.nan, 0, math.nan, math.nan, ("", "", ""), math.nan, math.nan, heldout=heldout)
@@ -630,14 +614,12 @@ def assess(residual: NDArray, obs: Observations, rows: NDArray, *, chi2: float |
 
 def baseline_adequacy(obs: Observations, base_vec: NDArray) -> Adequacy:
     """Adequacy of the baseline model over the rows it solves (nothing fitted: chi^2(n) holds exactly)."""
-    return assess(_residual(base_vec, obs), obs, np.isfinite(base_vec), label="baseline", heldout=False)
+    return assess(base_vec - obs.value, obs, np.isfinite(base_vec), label="baseline", heldout=False)
 
 
 def fit_adequacy(fit: EffectFit, obs: Observations, base_vec: NDArray) -> Adequacy:
-    """Adequacy of a fit's leave-one-case-out predictions as ``fit_effects`` scores them (a held-out row left unsolved
-    keeps its baseline residual), n the rows the baseline solves."""
-    held = fit.heldout_prediction if fit.heldout_prediction is not None else np.full(len(obs), np.nan)
-    return assess(_residual(held, obs, _residual(base_vec, obs)), obs, np.isfinite(base_vec),
+    """Adequacy of a fit's held-out predictions as scored (``_scored``) over the rows the baseline solves."""
+    return assess(_scored(fit.heldout_prediction, base_vec) - obs.value, obs, np.isfinite(base_vec),
                   chi2=fit.heldout_chi2_after, label="+".join(fit.names))
 
 

@@ -190,8 +190,7 @@ def _diagnose(args: argparse.Namespace) -> int:
     measurements.check_activation_groups(m, fascicle_groups())
     # what needs the model (a disc area for an absolute IDP, a group the model did not place) is checked once it
     # is built, before any effect is run
-    out = default_report_folder(inputs) if args.out is None else args.out
-    out = out.resolve()
+    out = (default_report_folder(inputs) if args.out is None else args.out).resolve()
     given = {"--measurements": args.measurements, "--patient": args.patient, "--masks": args.masks, "--ct": args.ct,
              "--subregions": args.subregions, "--record": args.record}
     owner = {"command": DIAGNOSE_COMMAND, "patient_id": REFERENCE_PATIENT_ID if inputs is None else inputs.patient_id,

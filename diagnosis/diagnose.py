@@ -175,7 +175,7 @@ class Diagnosis:
                 return f"The baseline model is consistent with the data ({base}); no effect is attributed."
             return (f"No effect of the library is attributed and the baseline model misses the data ({base}): the gap "
                     "is unexplained.")
-        names = " + ".join(a.label.split("+"))
+        names = " + ".join(self.attributed)
         real, v = "", self.verified
         if v and np.isfinite(v.get("max_abs_z", math.nan)):
             within = v["max_abs_z"] <= v["z_bound_sidak"]
@@ -214,14 +214,14 @@ class Diagnosis:
         if ok.empty:
             return "No measured case is solved by the baseline model, so the gap cannot be located."
         worst = ok.iloc[int(np.argmax(np.abs(ok["z"].to_numpy(float))))]
-        levels = sorted(self.localisation.levels.items(), key=lambda kv: -abs(kv[1]["mean_residual_pct"]))
+        level, at = max(self.localisation.levels.items(), key=lambda kv: abs(kv[1]["mean_residual_pct"]))
         trends = [(f, i) for f, i in self.localisation.features.items() if i["testable"]
                   and np.prod(np.sign(i["slope_ci68"])) > 0]  # 68% interval excludes 0
         trend = ""
         if trends:
             f, i = max(trends, key=lambda fi: abs(fi[1]["pearson_r"]))
             trend = f", and it follows {f} ({i['slope_pct_per_unit']:+.2f}% per unit, r {i['pearson_r']:+.2f})"
-        return (f"The gap lies at {levels[0][0]} (mean residual {levels[0][1]['mean_residual_pct']:+.0f}%), largest "
+        return (f"The gap lies at {level} (mean residual {at['mean_residual_pct']:+.0f}%), largest "
                 f"in {worst.load_case} ({worst.quantity}: predicted {_fmt(worst.predicted, '.3g')} against measured "
                 f"{worst.measured:.3g}, {worst.residual_pct:+.0f}%, z {worst.z:+.1f} on the measurement's sd){trend}; "
                 f"over all compared observations the baseline misses by {_fmt(self.baseline_gap_pct, '.0f')}% RMS "
@@ -236,11 +236,9 @@ class Diagnosis:
                     + f"; verdict: {self.verdict or 'not assessed'}.")
         b = self.baseline_adequacy
         if self.rejected:
-            if self.discrepancy_sentence():
-                why = "its evidence does not hold beside the model's own structural uncertainty"
-            else:
-                why = "the best combination leaves most of the gap" + (
-                    f": {self.explained.describe()}" if self.explained is not None else "")
+            why = ("its evidence does not hold beside the model's own structural uncertainty"
+                   if self.discrepancy_sentence() else "the best combination leaves most of the gap"
+                   + (f": {self.explained.describe()}" if self.explained is not None else ""))
             return (f"It is a structural mismatch: {MISMATCH} ({why}); "
                     f"candidates, not attributed: {_magnitudes(self.candidates[-1])}.")
         if b is not None and b.n and b.adequate:
@@ -333,7 +331,7 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
     checks = tuple(attribution.discrepancy_refit(f, surfaces, obs_d, base_vec) for f in candidates)
     n_kept = n_surviving(checks)
     kept = candidates[:n_kept]
-    last = n_kept - 1 if kept else len(candidates) - 1
+    last = (n_kept or len(candidates)) - 1
     explained = attribution.judge_combination(candidates[last], step_adequacy[last]) if candidates else None
     combo = kept if kept and (explained.passes or attribution.attributed_as_part(kept[0])) else []
     verified = _verified(base, surfaces, combo[-1], obs, base_vec) if verify and combo else {}
@@ -393,9 +391,9 @@ def _pct(fraction) -> str:
     return "n/a" if fraction is None or not np.isfinite(fraction) else f"{100 * fraction:.0f}%"
 
 
-def _magnitudes(f: EffectFit, ci: str = "(68% CI {:.3g}-{:.3g})") -> str:
-    """``name = magnitude`` and its 68% interval (in the format ``ci``) of each effect of ``f``."""
-    return ", ".join(f"{n} = {m:.3g} " + ci.format(lo, hi)
+def _magnitudes(f: EffectFit, ci: str = " (68% CI {:.3g}-{:.3g})") -> str:
+    """``name = magnitude`` and its 68% interval (in the format ``ci``; '': none) of each effect of ``f``."""
+    return ", ".join(f"{n} = {m:.3g}" + ci.format(lo, hi)
                      for n, m, (lo, hi) in zip(f.names, f.magnitude, f.magnitude_ci, strict=True))
 
 
@@ -417,8 +415,7 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
               "spinae moment arms; Kennedy & O'Hagan 2001); a gap along that direction is a structural mismatch, not "
               "an effect.", ""]
     if d.verdict:
-        att = ", ".join(f"{n} = {m:.3g}" for n, m in zip(d.attributed, d.combination[-1].magnitude, strict=True)) \
-            if d.combination else "none"
+        att = _magnitudes(d.combination[-1], "") if d.combination else "none"
         cand = f"; candidates, not attributed: {' + '.join(d.candidates[-1].names)}" if d.rejected else ""
         L += [f"**Verdict: {d.verdict}** (attributed: {att}{cand}). {d.verdict_sentence}", ""]
     L += [d.solved_text(), "", "## Where the gap lies", "",
@@ -473,8 +470,8 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
     L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
     if d.n_studies <= 1:
         L += ["One study: leave-one-study-out not applicable (held-out scores leave one load case out).", ""]
-    if d.discrepancy_sentence():
-        L.append(d.discrepancy_sentence() + ".")
+    if held := d.discrepancy_sentence():
+        L.append(held + ".")
     if d.rejected:
         L.append("Greedy selection accepted the steps below, but they are candidates, not an attribution: "
                  + (d.explained.describe() if d.explained is not None else "not assessed") + " (structural mismatch).")
@@ -489,7 +486,7 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
                  "RMSE shrink >= 10%, fitted change a 5-sigma signal, identifiable, fitted magnitude or its 68% interval in the "
                  "literature range): the gap is not attributed to any effect of the library.")
     for f in d.candidates:
-        mags = _magnitudes(f, "[{:.3g}, {:.3g}]")
+        mags = _magnitudes(f, " [{:.3g}, {:.3g}]")
         study = (f"; leave-one-study-out RMSE {_fmt(f.study_heldout_rmse_after_pct)}%, max |dev| "
                  f"{_fmt(f.study_heldout_maxdev_after_pct)}%" if np.isfinite(f.study_heldout_rmse_after_pct) else "")
         fit_a = next((a for a in d.step_adequacy if a.label == "+".join(f.names)), None)
@@ -520,8 +517,8 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
               + ("; CPU " + ", ".join(f"{v:.1f} s in {k}" for k, v in run["cpu_s"].items()) if run.get("cpu_s") else "")
               + (f"; {run['pool_samples_from_cache']} pool phantoms' extraction errors stored (shipped with the package or cached)"
                  if run.get("pool_samples_from_cache") else "") + "."]
-        L += ["", "Warnings of the model runs (summarised): " + ("; ".join(run["model_run_warnings"])
-                                                               if run.get("model_run_warnings") else "none") + "."]
+        warnings = run.get("model_run_warnings") or ["none"]
+        L += ["", f"Warnings of the model runs (summarised): {'; '.join(warnings)}."]
     return "\n".join(L) + "\n"
 
 

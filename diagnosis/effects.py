@@ -54,7 +54,7 @@ def _grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
 
 
 @functools.lru_cache(maxsize=4096)
-def _flexion_required_n_m(model_id: int, model, case) -> float:
+def _flexion_required_n_m(model, case) -> float:
     """Required L4/L5 flexion moment of ``case`` (N m, joint frame; cached per model object and case)."""
     req = joint_loads_required(model.chain, pose(model.chain, model.neutral, case), case)
     return float(req.moment_vector_n_m([f"{HAND_MOMENT_LEVEL}/flexion"])[0])
@@ -65,13 +65,13 @@ def hand_load_moment_n_m(model, case) -> float:
     the case minus that of the same posture without the load (``pin.rnea``)."""
     if case.hand_load_kg <= 0:
         return 0.0
-    without = _flexion_required_n_m(id(model), model, dataclasses.replace(case, hand_load_kg=0.0))
-    return -(_flexion_required_n_m(id(model), model, case) - without)
+    without = _flexion_required_n_m(model, dataclasses.replace(case, hand_load_kg=0.0))
+    return -(_flexion_required_n_m(model, case) - without)
 
 
 def external_flexion_moment_n_m(model, case) -> float:
     """External (gravity + hand load) flexion moment about L4/L5 in the case's posture, N m (positive flexing)."""
-    return -_flexion_required_n_m(id(model), model, case)
+    return -_flexion_required_n_m(model, case)
 
 
 @dataclass(frozen=True)
@@ -110,8 +110,7 @@ def _appended(name: str, make: Callable, v: Variant, value: float) -> Variant:
 
 
 def _hook(make: Callable, name: str = "modifiers") -> Callable[[Variant, float], Variant]:
-    """The change adding ``make(value)`` to a variant's mechanics hooks (``modifiers``) or per-case model
-    transforms (``case_transforms``)."""
+    """The change ``_appended`` makes with ``make`` (a partial: effects are pickled with their change)."""
     return functools.partial(_appended, name, make)
 
 
@@ -147,20 +146,12 @@ def _criterion(v: Variant, exponent: float) -> Variant:
     return dataclasses.replace(v, options=dataclasses.replace(v.options, criterion=name))
 
 
-def _mass_scaled(factor: float, s):
-    """Segment ``s`` with mass and inertia times ``factor`` (COM unchanged)."""
-    return dataclasses.replace(s, mass_kg=s.mass_kg * factor, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * factor)
-
-
-def _com_shifted(shift_mm, s):
-    """Segment ``s`` with its COM moved by ``shift_mm`` (CT world RAS, mm; mass unchanged)."""
-    return dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)
-
-
 def _upper_body_mass(v: Variant, scale: float) -> Variant:
     """Upper-body (T12 and above, head-neck, arms) mass and inertia times ``scale``, COM positions unchanged."""
-    scaled = set(UPPER_BODY_SEGMENTS) | {"arm_left", "arm_right"}
-    return dataclasses.replace(v, pm=v.pm.with_segment_masses(scaled, functools.partial(_mass_scaled, scale)))
+    upper = {*UPPER_BODY_SEGMENTS, "arm_left", "arm_right"}
+    pm = v.pm.with_segment_masses(upper, lambda s: dataclasses.replace(
+        s, mass_kg=s.mass_kg * scale, inertia_about_com_kg_m2=s.inertia_about_com_kg_m2 * scale))
+    return dataclasses.replace(v, pm=pm)
 
 
 def _upper_body_com(v: Variant, anterior_mm: float) -> Variant:
@@ -171,8 +162,8 @@ def _upper_body_com(v: Variant, anterior_mm: float) -> Variant:
     if jf is None:
         raise DiagnosisError("upper_body_com_shift", f"the model has no {COM_SHIFT_JOINT} joint", "use a model with T12/L1")
     shift_mm = anterior_mm * np.asarray(jf.frame.rotation, float)[:, 0]
-    shifted = v.pm.with_segment_masses(set(UPPER_BODY_SEGMENTS), functools.partial(_com_shifted, shift_mm),
-                                       keep_neutral=True)
+    shifted = v.pm.with_segment_masses(set(UPPER_BODY_SEGMENTS), keep_neutral=True, change=lambda s: (
+        dataclasses.replace(s, com_mm=np.asarray(s.com_mm, float) + shift_mm)))
     return dataclasses.replace(v, pm=shifted)
 
 
@@ -195,14 +186,11 @@ class IAPModifier(NoChange):
         p_pa = 1000.0 * self.pressure_kpa(ext_flex)
         if p_pa <= 0:
             return required
-        rots = required.joint_rotation_world
+        rots, origins = required.joint_rotation_world, required.joint_origin_world_m
         force_w = p_pa * IAP_AREA_M2 * rots[k_top][:, 2]
-        point_w = required.joint_origin_world_m[k_top] + IAP_LEVER_M * rots[k_top][:, 0]
-        m_w = np.array(required.required_moment_world_n_m, copy=True)
-        f_w = np.array(required.required_force_world_n, copy=True)
-        for k in range(len(required.joint_names)):
-            m_w[k] -= np.cross(point_w - required.joint_origin_world_m[k], force_w)
-            f_w[k] -= force_w
+        point_w = origins[k_top] + IAP_LEVER_M * rots[k_top][:, 0]
+        m_w = required.required_moment_world_n_m - np.cross(point_w - origins, force_w)
+        f_w = required.required_force_world_n - force_w
         return dataclasses.replace(required, required_moment_world_n_m=m_w, required_force_world_n=f_w,
                                    required_moment_local_n_m=np.einsum("kji,kj->ki", rots, m_w),
                                    required_force_local_n=np.einsum("kji,kj->ki", rots, f_w))
@@ -290,8 +278,6 @@ class CoRShiftTransform:
     mm_per_deg: float = 0.0
 
     def __call__(self, pm, model, case):
-        if self.mm_per_deg == 0.0:
-            return model
         shift = {j: self.mm_per_deg * max(0.0, f) for j, f in _relative_flexion_deg(model, case).items()}
         if not any(v > 0 for v in shift.values()):
             return model

@@ -82,7 +82,7 @@ def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dic
     at = np.isfinite(x)
     x, y, case = x[at], y[at], case[at]
     nd = len(np.unique(x))
-    if nd < 3 or len(x) < 3:
+    if nd < 3:
         return {"testable": False, "n_distinct": nd, "slope_pct_per_unit": math.nan, "slope_ci68": [math.nan, math.nan],
                 "pearson_r": math.nan}
     slope = float(np.polyfit(x, y, 1)[0])
@@ -91,9 +91,7 @@ def feature_trend(x, y, case, rng: np.random.Generator, n_bootstrap: int) -> dic
     n_cases = int(code.max()) + 1
     xc = x - x.mean()
     sums = np.stack([np.bincount(code, weights=w, minlength=n_cases) for w in (np.ones_like(xc), xc, y, xc * xc, xc * y)], axis=1)
-    x_min, x_max = np.full(n_cases, np.inf), np.full(n_cases, -np.inf)
-    np.minimum.at(x_min, code, x)
-    np.maximum.at(x_max, code, x)
+    x_min, x_max = pd.Series(x).groupby(code).agg(["min", "max"]).to_numpy().T
     counts = case_counts(rng, n_cases, n_bootstrap)
     n, sx, sy, sxx, sxy = (counts @ sums).T
     drawn = counts > 0

@@ -17,12 +17,10 @@ from lumbarload.landmarks.errors import BadInputError
 from lumbarload.landmarks.labels import LUMBAR_JOINTS
 from lumbarload.landmarks.textio import read_text
 
-MEASUREMENT_COLUMNS: tuple[str, ...] = (
-    "subject_id", "load_case", "level", "quantity", "value", "sd", "normalisation", "source",
-)
-QUANTITIES: tuple[str, ...] = (
-    "compression_N", "ap_shear_N", "lateral_shear_N", "idp_MPa", "implant_force_N", "ratio_to_standing",
-)
+MEASUREMENT_COLUMNS: tuple[str, ...] = ("subject_id", "load_case", "level", "quantity", "value", "sd",
+                                        "normalisation", "source")
+QUANTITIES: tuple[str, ...] = ("compression_N", "ap_shear_N", "lateral_shear_N", "idp_MPa", "implant_force_N",
+                               "ratio_to_standing")
 #: Optional columns kept when present.
 OPTIONAL_COLUMNS: tuple[str, ...] = ("study_id",)
 ACTIVATION_PREFIX = "activation:"
@@ -67,13 +65,6 @@ class Measurements:
         """The error-message source of table row ``i``."""
         return f"{self.origin}: row {self.lines[i] if len(self.lines) == len(self.table) else i + 2}"
 
-    @property
-    def load_cases(self) -> tuple[str, ...]:
-        """Load-case names in first-appearance order, standing first when present."""
-        names = list(dict.fromkeys(self.table["load_case"]))
-        names.sort(key=lambda n: n != STANDING_CASE)
-        return tuple(names)
-
     def __len__(self) -> int:
         return len(self.table)
 
@@ -81,25 +72,15 @@ class Measurements:
 def study_keys(table) -> tuple[str, ...]:
     """Study key of each row of a measurements table: ``study_id`` if given and not blank, else ``subject_id``
     (a subject's rows share one spine and one measurement campaign: they are never independent studies)."""
-    subjects = [str(x) for x in table["subject_id"]]
-    if "study_id" not in table.columns:
-        return tuple(subjects)
-    return tuple(subj if is_blank(sid) else str(sid).strip()
-                 for sid, subj in zip(table["study_id"], subjects, strict=True))
+    study_ids = table["study_id"] if "study_id" in table.columns else [None] * len(table)
+    return tuple(str(subject) if is_blank(sid) else str(sid).strip()
+                 for sid, subject in zip(study_ids, table["subject_id"], strict=True))
 
 
 def is_blank(cell: object) -> bool:
     """A cell with nothing in it: None, NaN (pandas' empty cell) or text of spaces only."""
-    if cell is None or (isinstance(cell, float) and math.isnan(cell)):
-        return True
-    return isinstance(cell, str) and not cell.strip()
-
-
-def _level(raw: object, src: str) -> str:
-    s = str(raw).strip().replace("-", "_").replace("/", "_")
-    if s == ALL_LEVELS or s in LUMBAR_JOINTS:
-        return s
-    raise MeasurementError(src, f"level {raw!r} is not a lumbar joint", f"use one of {', '.join(LUMBAR_JOINTS)} or 'all'")
+    return (cell is None or (isinstance(cell, float) and math.isnan(cell))
+            or (isinstance(cell, str) and not cell.strip()))
 
 
 def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None = None) -> Measurements:
@@ -112,8 +93,6 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
         raise MeasurementError(origin, "no measurement rows", "add at least one row")
     df = df.loc[:, list(MEASUREMENT_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in df.columns]].reset_index(drop=True)
     lines = tuple(range(2, len(df) + 2)) if lines is None else tuple(int(n) for n in lines)
-    if len(lines) != len(df):
-        raise ValueError(f"{len(lines)} line numbers for {len(df)} rows")
     rows = []
     for line, r in zip(lines, df.itertuples(index=False), strict=True):
         src = f"{origin}: row {line}"
@@ -135,7 +114,10 @@ def validate_table(df, origin: str = "<memory>", *, lines: Sequence[int] | None 
             raise MeasurementError(src, f"sd {r.sd!r} must be a positive number", "give the measurement's standard deviation")
         if q == "ratio_to_standing" and r.normalisation != "standing":
             raise MeasurementError(src, "ratio_to_standing rows must have normalisation 'standing'", "write standing")
-        level = _level(r.level, src)
+        level = str(r.level).strip().replace("-", "_").replace("/", "_")
+        if level != ALL_LEVELS and level not in LUMBAR_JOINTS:
+            raise MeasurementError(src, f"level {r.level!r} is not a lumbar joint",
+                                   f"use one of {', '.join(LUMBAR_JOINTS)} or 'all'")
         if q.startswith(ACTIVATION_PREFIX) and level != ALL_LEVELS:
             raise MeasurementError(src, f"{q} at level {level}: the model's activations are per muscle group over the "
                                    "whole trunk, not per joint", f"write level '{ALL_LEVELS}' for activation rows")
@@ -202,14 +184,6 @@ def check_activation_groups(m: Measurements, groups: Collection[str]) -> None:
                                    f"of the model", f"use one of {', '.join(ACTIVATION_PREFIX + g for g in valid)}")
 
 
-def _data_lines(text: str) -> tuple[str, tuple[int, ...]]:
-    """The CSV text without comment and blank lines, and the file line of each line kept."""
-    # not splitlines: \u2028 etc. may be data
-    kept = [(n, line) for n, line in enumerate(text.split("\n"), start=1)
-            if line.strip() and not line.startswith("#")]
-    return "\n".join(line for _, line in kept) + "\n", tuple(n for n, _ in kept)
-
-
 def read_measurements(path: str | Path) -> Measurements:
     """Read and validate a measurements CSV (comment lines start with '#'; a '#' inside a field is data). A quoted
     field spanning several lines shifts the row numbers of the messages after it."""
@@ -222,7 +196,10 @@ def read_measurements(path: str | Path) -> Measurements:
         raise MeasurementError(str(path), "is a folder, not a CSV file", "give the measurements CSV file") from None
     except OSError as exc:
         raise MeasurementError(str(path), f"cannot read the file ({exc.strerror or exc})", "give a readable CSV") from None
-    body, numbers = _data_lines(text)
+    # without comment and blank lines, each kept with its file line; not splitlines: \u2028 etc. may be data
+    kept = [(n, line) for n, line in enumerate(text.split("\n"), start=1)
+            if line.strip() and not line.startswith("#")]
+    body, numbers = "\n".join(line for _, line in kept) + "\n", tuple(n for n, _ in kept)
     try:
         df = pd.read_csv(io.StringIO(body), keep_default_na=False, na_values=[""])  # only an empty cell is blank
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:

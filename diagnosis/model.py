@@ -87,8 +87,6 @@ def reserve_moments_n_m(v: Variant, names: Sequence[str]) -> dict[str, dict[str,
     """Per load case ``names`` of ``v`` (those the muscles cannot carry): the reserve moment (N m) per level the
     model needs with reserve actuators (levels without one left out)."""
     cases = tuple(c for c in v.cases if c.name in set(names))
-    if not cases:
-        return {}
     with_reserves = dataclasses.replace(v, cases=cases, options=dataclasses.replace(v.options, reserve_actuators=True))
     return {r.load_case.name: {jl.level: float(jl.reserve_moment_n_m) for jl in r.joints if jl.reserve_moment_n_m > 0}
             for r in solve_variant(with_reserves)}
@@ -192,39 +190,48 @@ def observations(m: Measurements, *, pm=None) -> Observations:
     IDPs."""
     t = m.table
     compared = check_comparable(m)
-    studies_all = study_keys(t)
-    readings, areas = [], None
-    for pos, (i, r) in enumerate(t.iterrows()):
-        if not compared[pos]:
-            continue
-        if r["normalisation"] == "absolute" and r["quantity"] == "idp_MPa" and areas is None:
-            if pm is None:
-                raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and no model "
-                                       "was given for the disc area",
-                                       "pass the patient model (observations(m, pm=...)) or normalise it to standing")
-            areas = disc_areas_mm2(pm)
-        v, s, n, k_scale, cols = _reading(m, r, areas)
-        q = r["quantity"]
-        key = (r["load_case"], r["level"], q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q])
-        who = (studies_all[pos], str(r["subject_id"]))  # study and subject
-        readings.append((i, float(v), float(s), key, n, who, k_scale, cols))
-    keep, vals, sds, keys, norm, study, scale, shared = map(list, zip(*readings, strict=True))
-    chosen = _one_per_trial(vals, sds, keys, norm, study, shared)
-    dropped = []
-    for k in sorted(set(range(len(keep))) - set(chosen)):  # second readings of a trial
-        dropped.append(f"{keys[k][0]} {keys[k][1]} {t.loc[keep[k], 'quantity']} of {study[k][1]} "
-                       f"(second reading of the trial; source {t.loc[keep[k], 'source']})")
-        log.info("measurement %s left out: %s", keep[k], dropped[-1])
-    groups = _shared_groups(chosen, sds, norm, shared)
+    absolute_idp = t[(t["normalisation"] == "absolute") & (t["quantity"] == "idp_MPa")]
+    if len(absolute_idp) and pm is None:
+        r = absolute_idp.iloc[0]
+        raise MeasurementError(m.origin, f"idp_MPa of {r['load_case']} at {r['level']} is absolute and no "
+                               "model was given for the disc area",
+                               "pass the patient model (observations(m, pm=...)) or normalise it to standing")
+    areas = disc_areas_mm2(pm) if len(absolute_idp) else None
+    studies = study_keys(t)
+    readings = [_reading(m, r, i, studies[pos], areas) for pos, (i, r) in enumerate(t.iterrows())
+                if compared[pos]]
+    best: dict[tuple, _Reading] = {}  # per trial
+    for r in readings:
+        j = best.setdefault((r.subject, r.key), r)
+        if r.preference > j.preference:
+            best[(r.subject, r.key)] = r
+    chosen, twins = [], []
+    for r in readings:
+        if best[(r.subject, r.key)] is r:
+            chosen.append(r)
+        else:
+            twins.append(f"{r.key[0]} {r.key[1]} {t.loc[r.row, 'quantity']} of {r.subject} (second reading "
+                           f"of the trial; source {t.loc[r.row, 'source']})")
+            log.info("measurement %s left out: %s", r.row, twins[-1])
+    # the shared covariance columns in first-use order; a standing reading's only when a chosen ratio was
+    # formed with it, else its sd goes back on the diagonal
+    ratio_groups = {g for r in chosen if r.normalised for g in r.shared if g[0] == "standing_reading"}
+    groups: list[tuple] = []
+    for r in chosen:
+        for g in list(r.shared):
+            if g[0] == "standing_reading" and g not in ratio_groups:
+                r.sd = math.hypot(r.sd, r.shared.pop(g))
+            elif g not in groups:
+                groups.append(g)
     cols = np.zeros((len(chosen), len(groups)))
-    for row, k in enumerate(chosen):
-        for g, c in shared[k].items():
+    for row, r in enumerate(chosen):
+        for g, c in r.shared.items():
             cols[row, groups.index(g)] = c
-    rows = t.loc[[keep[k] for k in chosen]].reset_index(drop=True)
-    scales = np.array([scale[k] for k in chosen])
-    return Observations(rows, np.array([vals[k] for k in chosen]), np.array([sds[k] for k in chosen]),
-                        tuple(keys[k] for k in chosen), np.array([norm[k] for k in chosen], dtype=bool),
-                        tuple(rows["load_case"]), tuple(study[k][0] for k in chosen), twins_dropped=tuple(dropped),
+    rows = t.loc[[r.row for r in chosen]].reset_index(drop=True)
+    scales = np.array([r.scale for r in chosen])
+    return Observations(rows, np.array([r.value for r in chosen]), np.array([r.sd for r in chosen]),
+                        tuple(r.key for r in chosen), np.array([r.normalised for r in chosen], dtype=bool),
+                        tuple(rows["load_case"]), tuple(r.study for r in chosen), twins_dropped=tuple(twins),
                         anatomy=cols if groups else None, n_measurement_columns=len(groups),
                         model_scale=None if np.all(scales == 1.0) else scales, disc_area_mm2=areas)
 
@@ -239,64 +246,51 @@ def check_comparable(m: Measurements) -> NDArray[np.bool_]:
     return compared
 
 
-def _reading(m: Measurements, r, areas) -> tuple[float, float, bool, float, dict]:
-    """One row in the comparison's normalisation: (value, sd, normalised, model scale, shared covariance columns)."""
-    t = m.table
-    q = r["quantity"]
-    cols: dict[tuple, float] = {}
-    k_scale = 1.0
-    if r["normalisation"] == "absolute":  # every quantity but ratio_to_standing (validate_table refuses that)
-        v, s, n = r["value"], r["sd"], False
-        if q == "idp_MPa":
-            if r["level"] not in areas:
-                raise MeasurementError(m.origin, f"absolute idp_MPa at {r['level']}: the model has no endplate "
-                                       "landmarks there for the disc area", "normalise it to standing")
-            k_scale = 1.0 / (IDP_FORCE_FACTOR * areas[r["level"]])
-            s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
-            cols[("idp_conversion", str(r["subject_id"]), r["level"])] = IDP_CONVERSION_SHARED_REL * abs(v)
-            if r["load_case"] == STANDING_CASE:
-                cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = float(r["sd"])
-                s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
-        return v, s, n, k_scale, cols
-    if q == "ratio_to_standing":
-        return r["value"], r["sd"], True, k_scale, cols
-    sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == r["level"]) & (t["quantity"] == q)
-            & (t["load_case"] == STANDING_CASE)]
-    ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])  # not 0: validate_table
-    v, s = r["value"] / ref, r["sd"] / abs(ref)
-    cols[("standing_reading", str(r["subject_id"]), r["level"], q)] = -v * ref_sd / abs(ref)
-    return v, s, True, k_scale, cols
+@dataclass(eq=False)
+class _Reading:
+    """One compared measurement (table index ``row``) in the comparison's normalisation."""
+
+    row: object
+    value: float
+    sd: float
+    key: tuple  # (load_case, level, model quantity)
+    normalised: bool  # divided by the standing reading
+    study: str
+    subject: str
+    scale: float  # from the model quantity to the measured one (MPa per N for an absolute IDP)
+    shared: dict  # covariance columns shared with other readings: group -> entry
+
+    @property
+    def preference(self) -> tuple[bool, float]:
+        """Rank among the readings of one trial: an absolute reading first, else the smallest relative sd with
+        its shared parts."""
+        total_sd = math.sqrt(self.sd ** 2 + sum(c * c for c in self.shared.values()))
+        return not self.normalised, -total_sd / max(abs(self.value), 1e-300)
 
 
-def _total_rel_sd(sd: float, value: float, cols: dict) -> float:
-    return math.sqrt(sd ** 2 + sum(c * c for c in cols.values())) / max(abs(value), 1e-300)
-
-
-def _one_per_trial(vals, sds, keys, norm, study, shared) -> list[int]:
-    """Indices of the readings compared, one per trial: an absolute reading before a normalised one, else the
-    smallest relative sd with its shared parts; in reading order."""
-    best: dict[tuple, int] = {}
-    for k in range(len(vals)):
-        trial = (study[k][1], keys[k])
-        j = best.get(trial)
-        if j is None or ((not norm[k], -_total_rel_sd(sds[k], vals[k], shared[k]))
-                         > (not norm[j], -_total_rel_sd(sds[j], vals[j], shared[j]))):
-            best[trial] = k
-    return sorted(best.values())
-
-
-def _shared_groups(chosen, sds, norm, shared) -> list[tuple]:
-    """The shared covariance columns of the chosen readings, in first-use order; a standing reading's column only
-    when a chosen ratio was formed with it, else its sd goes back on the diagonal (``sds``, ``shared`` updated)."""
-    ratio_groups = {g for k in chosen if norm[k] for g in shared[k] if g[0] == "standing_reading"}
-    groups: list[tuple] = []
-    for k in chosen:
-        for g in list(shared[k]):
-            if g[0] == "standing_reading" and not norm[k] and g not in ratio_groups:
-                sds[k] = math.hypot(sds[k], shared[k].pop(g))  # no ratio shares it: back on the diagonal
-            elif g not in groups:
-                groups.append(g)
-    return groups
+def _reading(m: Measurements, r, row, study: str, areas) -> _Reading:
+    """Table row ``r`` (index ``row``) in the comparison's normalisation, with its shared columns."""
+    t, q, subject, level = m.table, r["quantity"], str(r["subject_id"]), r["level"]
+    key = (r["load_case"], level, q if q.startswith(ACTIVATION_PREFIX) else MODEL_QUANTITY[q])
+    v, s, scale, shared = r["value"], r["sd"], 1.0, {}
+    if r["normalisation"] == "absolute" and q == "idp_MPa":
+        if level not in areas:
+            raise MeasurementError(m.origin, f"absolute idp_MPa at {level}: the model has no endplate "
+                                   "landmarks there for the disc area", "normalise it to standing")
+        scale = 1.0 / (IDP_FORCE_FACTOR * areas[level])
+        s = math.hypot(s, IDP_CONVERSION_CASE_REL * v)
+        shared[("idp_conversion", subject, level)] = IDP_CONVERSION_SHARED_REL * abs(v)
+        if r["load_case"] == STANDING_CASE:
+            shared[("standing_reading", subject, level, q)] = float(r["sd"])
+            s = IDP_CONVERSION_CASE_REL * abs(v)  # its reading error is in the column above
+    elif r["normalisation"] == "standing" and q != "ratio_to_standing":
+        sel = t[(t["subject_id"] == r["subject_id"]) & (t["level"] == level) & (t["quantity"] == q)
+                & (t["load_case"] == STANDING_CASE)]
+        ref, ref_sd = float(sel["value"].iloc[0]), float(sel["sd"].iloc[0])  # not 0: validate_table
+        v, s = r["value"] / ref, r["sd"] / abs(ref)
+        shared[("standing_reading", subject, level, q)] = -v * ref_sd / abs(ref)
+    normalised = r["normalisation"] == "standing"
+    return _Reading(row, float(v), float(s), key, normalised, study, subject, scale, shared)
 
 
 #: Share of the pool's per-observation variance added once more as independent (diagonal) variance in
@@ -371,13 +365,10 @@ def relative_residuals(pred_vec: NDArray, obs: Observations) -> NDArray[np.float
     return (pred_vec - obs.value) / residual_scale(obs)
 
 
-def required_cases(m: Measurements, names: Sequence[str] | None = None):
+def required_cases(m: Measurements):
     """The catalogue ``LoadCase`` objects the measurements need (standing first), from ``pipeline.loadcases``."""
-    wanted = list(m.load_cases) if names is None else list(names)
-    if STANDING_CASE not in wanted:
-        wanted.insert(0, STANDING_CASE)
     try:
-        return select_load_cases(",".join(wanted))
+        return select_load_cases(",".join(dict.fromkeys((STANDING_CASE, *m.table["load_case"]))))
     except LoadCaseError as exc:
         raise MeasurementError(m.origin, f"load case(s) not in the catalogue: {exc.problem}",
                                "name catalogue cases (`lumbarload loadcases`)") from None
@@ -394,9 +385,7 @@ def with_absolute_readings(m: Measurements, which: str) -> Measurements:
     if which == "none" or not pick.any():
         return m
     out = t.copy()
+    out.loc[pick, "source"] += " [compared absolute]"
     out.loc[pick & (t["load_case"] != STANDING_CASE), "normalisation"] = "absolute"
-    added = t[pick & (t["load_case"] == STANDING_CASE)].copy()
-    added["normalisation"] = "absolute"
-    out = pd.concat([out, added], ignore_index=True)
-    out.loc[pick.reindex(out.index, fill_value=False) | (out.index >= len(t)), "source"] += " [compared absolute]"
-    return validate_table(out, m.origin)
+    added = out[pick & (t["load_case"] == STANDING_CASE)].assign(normalisation="absolute")
+    return validate_table(pd.concat([out, added], ignore_index=True), m.origin)
