@@ -63,7 +63,7 @@ class Measurements:
 
     def row_source(self, i: int) -> str:
         """The error-message source of table row ``i``."""
-        return f"{self.origin}: row {self.lines[i] if len(self.lines) == len(self.table) else i + 2}"
+        return f"{self.origin}: row {self.lines[i]}"
 
     def __len__(self) -> int:
         return len(self.table)

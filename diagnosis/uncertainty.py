@@ -108,8 +108,8 @@ def build_truth_subject(k: int, cache_dir: Path, *, voxel_mm: float, options, ct
     return perturb_strengths(pm, strength_seed(k))
 
 
-#: Size of the uncertainty pool (4 draws: a rank-4 covariance of 81 observations, the extraction error left out;
-#: 8 phantoms x 2 models cost about a minute per diagnosis side).
+#: Size of the uncertainty pool: 8 draws, a rank-8 covariance beside the measurements' own sd; building their
+#: 8 phantoms x 2 models, when not stored, costs about a minute per diagnosis side.
 N_UNCERTAINTY_POOL = 8
 #: Pool subjects are numbered from here: never blind subjects.
 ANATOMY_POOL_OFFSET = 100
