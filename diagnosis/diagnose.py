@@ -470,7 +470,7 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
     L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
     if d.n_studies <= 1:
         L += ["One study: leave-one-study-out not applicable (held-out scores leave one load case out).", ""]
-    if held := d.discrepancy_sentence():
+    if (held := d.discrepancy_sentence()) and not d.rejected:  # a rejection says it in the verdict line
         L.append(held + ".")
     if d.rejected:
         L.append("Greedy selection accepted the steps below, but they are candidates, not an attribution: "
