@@ -128,6 +128,11 @@ class Diagnosis:
                 f"and {attribution.MIN_SIGNAL_CHI2:g}{'' if all(c.credible) else ', and a credible magnitude'})")
 
     @property
+    def held_back(self) -> bool:
+        """The first candidate step fails beside the model discrepancy, so nothing is attributed for that reason."""
+        return bool(self.candidates) and bool(self.discrepancy_checks) and n_surviving(self.discrepancy_checks) == 0
+
+    @property
     def rejected(self) -> bool:
         """Greedy candidates exist but are not attributed (less than most of the gap, not even as a part)."""
         return bool(self.candidates) and not self.combination
@@ -167,7 +172,10 @@ class Diagnosis:
         base = f"baseline {b.describe()}" if b is not None else ""
         if self.rejected:
             c = self.step_adequacy[-1] if self.step_adequacy else None
-            why = self.discrepancy_sentence() or (self.explained.describe() if self.explained is not None else "not assessed")
+            if self.held_back:
+                why = self.discrepancy_sentence()
+            else:
+                why = self.explained.describe() if self.explained is not None else "not assessed"
             return (f"The best combination of the library, {' + '.join(self.candidates[-1].names)}, is a candidate, not "
                     f"an attribution: {why} ({c.describe() if c is not None else 'not assessed'}); {MISMATCH} ({base}).")
         if a is None:
@@ -236,9 +244,11 @@ class Diagnosis:
                     + f"; verdict: {self.verdict or 'not assessed'}.")
         b = self.baseline_adequacy
         if self.rejected:
-            why = ("its evidence does not hold beside the model's own structural uncertainty"
-                   if self.discrepancy_sentence() else "the best combination leaves most of the gap"
-                   + (f": {self.explained.describe()}" if self.explained is not None else ""))
+            if self.held_back:
+                why = "its evidence does not hold beside the model's own structural uncertainty"
+            else:
+                why = "the best combination leaves most of the gap" + (
+                    f": {self.explained.describe()}" if self.explained is not None else "")
             return (f"It is a structural mismatch: {MISMATCH} ({why}); "
                     f"candidates, not attributed: {_magnitudes(self.candidates[-1])}.")
         if b is not None and b.n and b.adequate:
@@ -331,7 +341,7 @@ def diagnose(measurements: Measurements, base: Variant, effects: Sequence[Effect
     checks = tuple(attribution.discrepancy_refit(f, surfaces, obs_d, base_vec) for f in candidates)
     n_kept = n_surviving(checks)
     kept = candidates[:n_kept]
-    last = (n_kept or len(candidates)) - 1
+    last = (n_kept or len(candidates)) - 1  # the share is judged on the kept steps (all of them if none is kept)
     explained = attribution.judge_combination(candidates[last], step_adequacy[last]) if candidates else None
     combo = kept if kept and (explained.passes or attribution.attributed_as_part(kept[0])) else []
     verified = _verified(base, surfaces, combo[-1], obs, base_vec) if verify and combo else {}
@@ -470,7 +480,7 @@ def format_report(d: Diagnosis, *, command: str = "", uncertainty: str = "", run
     L += ["", "## Combination (greedy forward selection, same held-out scoring)", ""]
     if d.n_studies <= 1:
         L += ["One study: leave-one-study-out not applicable (held-out scores leave one load case out).", ""]
-    if (held := d.discrepancy_sentence()) and not d.rejected:  # a rejection says it in the verdict line
+    if (held := d.discrepancy_sentence()) and not d.held_back:  # held back, the verdict line says it
         L.append(held + ".")
     if d.rejected:
         L.append("Greedy selection accepted the steps below, but they are candidates, not an attribution: "

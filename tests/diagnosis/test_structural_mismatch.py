@@ -4,6 +4,7 @@ part of the gap only when its first effect passes the rule on evidence divided b
 and takes at least ``attribution.MIN_PART_GAP_SHRINK`` of the gap (``attribution.attributed_as_part``); otherwise the report answers "structural mismatch" and lists the effects as
 candidates, not as the attribution."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -196,3 +197,37 @@ def test_the_structural_difference_alone_is_not_attributed_as_a_part():
     rng = np.random.default_rng(12)
     d = _wide_diagnosis(base + 8 * SD * (-1.0) ** np.arange(len(f)) + SD * rng.standard_normal(len(f)))
     assert d.attributed == () and d.structural_mismatch and d.verdict in ("structural mismatch", "the gap is unexplained")
+
+
+def _evidence(fit, names, held_out_drop):
+    """``fit`` as a discrepancy refit of ``names`` with a chosen held-out chi2 drop (in-sample drop and signal
+    large, a residual dispersion of 1)."""
+    return dataclasses.replace(fit, names=names, magnitude=(0.5,) * len(names), magnitude_ci=((0.4, 0.6),) * len(names),
+                               identifiable=(True,) * len(names), credible=(True,) * len(names),
+                               chi2_baseline=500.0, chi2_fit=1.0, heldout_chi2_before=500.0,
+                               heldout_chi2_after=500.0 - held_out_drop, signal_chi2=400.0)
+
+
+@pytest.mark.evidence("contract")
+def test_a_rejection_names_the_reason_of_its_first_step_not_of_a_later_one():
+    """Two greedy steps: the first holds beside the model discrepancy but explains less than most of the gap, the
+    second does not hold. The rejection's reason is the first step's share; the discrepancy sentence about the
+    second stands in the combination section only. With the first step held back, it is the reason."""
+    rng = np.random.default_rng(7)
+    d = _diagnosis(BASE + ALTERNATING + 0.15 * FEATURE * 0.5 + SD * rng.standard_normal(8))
+    a = d.candidates[0]
+    ab = _evidence(a, ("a", "b"), 0.0)
+    later = dataclasses.replace(d, candidates=(a, ab), step_adequacy=(*d.step_adequacy, d.step_adequacy[0]),
+                                discrepancy_checks=(_evidence(a, ("a",), 400.0), ab), discrepancy_sd=1 / 12)
+    assert later.rejected and not later.held_back
+    assert later.discrepancy_sentence().startswith("b is not attributed: its evidence does not hold")
+    assert later.explained.describe() in later.verdict_sentence
+    assert "does not hold" not in later.verdict_sentence and "does not hold" not in later.answer[1]
+    assert format_report(later).count(later.discrepancy_sentence()) == 1
+
+    first = dataclasses.replace(d, discrepancy_checks=(_evidence(a, ("a",), 0.0),), discrepancy_sd=1 / 12)
+    assert first.rejected and first.held_back
+    assert first.discrepancy_sentence().startswith("a is not attributed: its evidence does not hold")
+    assert first.discrepancy_sentence() in first.verdict_sentence
+    assert "its evidence does not hold beside the model's own structural uncertainty" in first.answer[1]
+    assert format_report(first).count(first.discrepancy_sentence()) == 1
