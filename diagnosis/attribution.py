@@ -277,7 +277,8 @@ class _Model:
     the best point's neighbours (``_interval_minima``); several effects: coordinate descent of such fits."""
 
     def __init__(self, surfaces: Sequence[ResponseSurface], obs: Observations, base_vec: NDArray) -> None:
-        self.surfaces, self.base = list(surfaces), base_vec
+        self.surfaces = list(surfaces)
+        self.base = base_vec
         self.mats = [s.matrix(obs) for s in self.surfaces]
         self.dense, self.delta = [], []  # delta: (t_e, n) change from the baseline at each dense magnitude
         for s, mat in zip(self.surfaces, self.mats, strict=True):
@@ -309,7 +310,9 @@ class _Model:
 
     def fit(self, obs: Observations, rows: NDArray, penalty: NDArray) -> tuple[tuple[float, ...], float]:
         """Magnitudes minimising the generalised sum z^2 over ``rows`` (see the class docstring)."""
-        values, best, w = list(self.neutral), math.inf, residual_weights(obs, rows)
+        values = list(self.neutral)
+        w = residual_weights(obs, rows)
+        best = math.inf
         for _ in range(3 if len(self.surfaces) > 1 else 1):
             for e in range(len(self.surfaces)):
                 obj = _objective(self.profile(e, values), obs, penalty, rows, w)

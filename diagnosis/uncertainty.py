@@ -261,8 +261,10 @@ def model_uncertainty_pool(pm, cases, options, kind: str, n: int, seed: int, err
     (``errors``) ``full`` builds its pool phantoms in a temporary folder, removed afterwards."""
     if kind == "none":
         return ()
-    seed, errors = UNCERTAINTY_SEED + seed, None if kind == "strengths" else errors
-    if kind == "strengths" or errors is not None:
+    seed = UNCERTAINTY_SEED + seed
+    if kind == "strengths":
+        return uncertainty_pool(pm, cases, options, n=n, seed=seed)
+    if errors is not None:
         return uncertainty_pool(pm, cases, options, n=n, seed=seed, errors=errors)
     with tempfile.TemporaryDirectory(prefix="lumbarload_uncertainty_") as work:
         return uncertainty_pool(pm, cases, options, n=n, seed=seed, subjects_dir=Path(work))
