@@ -206,7 +206,7 @@ def test_diagnosis_never_imports_the_blind_check():
     assert wrong == []
 
 
-@pytest.mark.xfail(strict=True, reason="issue 23 item 3 open: diagnosis/*.py hold 2891 lines, not 2500")
+@pytest.mark.xfail(strict=True, reason="issue 23 item 3 open: diagnosis/*.py hold 2906 lines, not 2500")
 def test_diagnosis_stays_within_its_line_budget():
     """diagnosis/*.py (the product: measurements, model, effects, localisation, attribution, the report, the
     CLI and the uncertainty pool shared with the blind check) hold at most ``DIAGNOSIS_MAX_LINES`` lines."""
